@@ -1,1 +1,201 @@
-//! placeholder
+//! What every CPML binary shares at its edge: the Zenoh endpoint arguments (spelled as in
+//! Zenoh's own tools), their translation into a [`zenoh::Config`], and logging setup.
+//!
+//! [`EndpointArgs`] is both a clap `Args` group (flatten it into a binary's CLI) and a serde
+//! table (the `[zenoh]` section of a binary's TOML file). [`EndpointArgs::overridden_by`]
+//! layers the command line over the file; [`EndpointArgs::to_zenoh_config`] builds the config:
+//! the Zenoh JSON5 file first, then mode, endpoints, scouting and `--cfg` overrides.
+//!
+//! ```
+//! use cpml_endpoint::{EndpointArgs, Mode};
+//! let args = EndpointArgs { mode: Some(Mode::Peer), listen: vec!["tcp/127.0.0.1:0".into()], no_multicast_scouting: true, ..Default::default() };
+//! let config = args.to_zenoh_config().unwrap();
+//! ```
+#![deny(missing_docs)]
+
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+
+/// Zenoh session mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// Talks to other peers directly (default).
+    Peer,
+    /// Connects through a router.
+    Client,
+    /// Routes for others.
+    Router,
+}
+
+impl Mode {
+    fn as_str(self) -> &'static str {
+        match self {
+            Mode::Peer => "peer",
+            Mode::Client => "client",
+            Mode::Router => "router",
+        }
+    }
+}
+
+/// The Zenoh endpoint flags of every CPML binary (the same names as Zenoh's examples).
+#[derive(Debug, Clone, Default, PartialEq, clap::Args, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EndpointArgs {
+    /// Zenoh configuration file (JSON5), applied before every other endpoint setting.
+    #[arg(long = "zenoh-config", env = "CPML_ZENOH_CONFIG", value_name = "FILE")]
+    pub zenoh_config: Option<PathBuf>,
+    /// Zenoh config override as KEY:VALUE with a JSON5 value, e.g. `transport/shared_memory/enabled:false`.
+    #[arg(long = "cfg", value_name = "KEY:VALUE")]
+    pub cfg: Vec<String>,
+    /// Session mode [default: peer].
+    #[arg(short = 'm', long, env = "CPML_MODE", value_enum)]
+    pub mode: Option<Mode>,
+    /// Endpoint to connect to, e.g. `tcp/127.0.0.1:7447` (repeatable; comma-separated in the env).
+    #[arg(short = 'e', long = "connect", env = "CPML_CONNECT", value_delimiter = ',', value_name = "ENDPOINT")]
+    pub connect: Vec<String>,
+    /// Endpoint to listen on, e.g. `tcp/0.0.0.0:7447` (repeatable; comma-separated in the env).
+    #[arg(short = 'l', long = "listen", env = "CPML_LISTEN", value_delimiter = ',', value_name = "ENDPOINT")]
+    pub listen: Vec<String>,
+    /// Disable multicast scouting (peers then find each other only through --connect/--listen).
+    #[arg(long, env = "CPML_NO_MULTICAST_SCOUTING")]
+    pub no_multicast_scouting: bool,
+}
+
+/// An endpoint setting Zenoh refused.
+#[derive(Debug, thiserror::Error)]
+pub enum EndpointError {
+    /// The Zenoh config file could not be loaded.
+    #[error("zenoh config file {path}: {message}")]
+    ConfigFile {
+        /// File path.
+        path: String,
+        /// Zenoh's message.
+        message: String,
+    },
+    /// A field has an invalid value.
+    #[error("{field} = {value}: {message}")]
+    Field {
+        /// Flag or config key, e.g. `connect` or `cfg scouting/delay`.
+        field: String,
+        /// The value given.
+        value: String,
+        /// Why it was refused.
+        message: String,
+    },
+}
+
+fn check_endpoint(field: &str, e: &str) -> Result<(), EndpointError> {
+    let bad = |message: &str| EndpointError::Field { field: field.to_owned(), value: e.to_owned(), message: message.to_owned() };
+    let (proto, addr) = e.split_once('/').ok_or_else(|| bad("expected PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447"))?;
+    if !["tcp", "udp"].contains(&proto) {
+        return Err(bad("this build supports the tcp and udp transports"));
+    }
+    if addr.is_empty() || !addr.contains(':') {
+        return Err(bad("expected HOST:PORT after the protocol"));
+    }
+    Ok(())
+}
+
+impl EndpointArgs {
+    /// `self` (the command line) over `file` (the config file): every setting given on the
+    /// command line wins; lists replace, they do not append.
+    pub fn overridden_by(self, cli: EndpointArgs) -> EndpointArgs {
+        EndpointArgs {
+            zenoh_config: cli.zenoh_config.or(self.zenoh_config),
+            cfg: if cli.cfg.is_empty() { self.cfg } else { cli.cfg },
+            mode: cli.mode.or(self.mode),
+            connect: if cli.connect.is_empty() { self.connect } else { cli.connect },
+            listen: if cli.listen.is_empty() { self.listen } else { cli.listen },
+            no_multicast_scouting: cli.no_multicast_scouting || self.no_multicast_scouting,
+        }
+    }
+
+    /// Builds the Zenoh configuration; errors name the offending flag or key.
+    pub fn to_zenoh_config(&self) -> Result<zenoh::Config, EndpointError> {
+        let mut config = match &self.zenoh_config {
+            Some(path) => zenoh::Config::from_file(path)
+                .map_err(|e| EndpointError::ConfigFile { path: path.display().to_string(), message: e.to_string() })?,
+            None => zenoh::Config::default(),
+        };
+        let mut set = |field: &str, key: &str, value: String| {
+            config
+                .insert_json5(key, &value)
+                .map_err(|e| EndpointError::Field { field: field.to_owned(), value, message: e.to_string() })
+        };
+        if let Some(mode) = self.mode {
+            set("mode", "mode", format!("\"{}\"", mode.as_str()))?;
+        }
+        for (field, list) in [("connect", &self.connect), ("listen", &self.listen)] {
+            for e in list {
+                check_endpoint(field, e)?;
+            }
+            if !list.is_empty() {
+                let json = serde_json::to_string(list).map_err(|e| EndpointError::Field {
+                    field: field.to_owned(),
+                    value: list.join(","),
+                    message: e.to_string(),
+                })?;
+                set(field, &format!("{field}/endpoints"), json)?;
+            }
+        }
+        if self.no_multicast_scouting {
+            set("no_multicast_scouting", "scouting/multicast/enabled", "false".to_owned())?;
+        }
+        for kv in &self.cfg {
+            let (key, value) = kv.split_once(':').ok_or_else(|| EndpointError::Field {
+                field: "cfg".to_owned(),
+                value: kv.clone(),
+                message: "expected KEY:VALUE".to_owned(),
+            })?;
+            set(&format!("cfg {key}"), key, value.to_owned())?;
+        }
+        Ok(config)
+    }
+}
+
+/// Logs to stderr through `tracing`, filtered by `RUST_LOG` (default: `info`, zenoh at `warn`).
+pub fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=warn"));
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cli_overrides_file_and_lists_replace() {
+        let file = EndpointArgs { mode: Some(Mode::Client), connect: vec!["tcp/10.0.0.1:7447".into()], ..Default::default() };
+        let cli = EndpointArgs { connect: vec!["tcp/127.0.0.1:7447".into()], ..Default::default() };
+        let merged = file.overridden_by(cli);
+        assert_eq!(merged.mode, Some(Mode::Client));
+        assert_eq!(merged.connect, vec!["tcp/127.0.0.1:7447".to_owned()]);
+    }
+
+    #[test]
+    fn bad_endpoints_and_overrides_name_the_field() {
+        let e = EndpointArgs { connect: vec!["127.0.0.1:7447".into()], ..Default::default() }.to_zenoh_config().unwrap_err();
+        assert!(e.to_string().starts_with("connect = 127.0.0.1:7447"), "{e}");
+        let e = EndpointArgs { listen: vec!["quic/127.0.0.1:7447".into()], ..Default::default() }.to_zenoh_config().unwrap_err();
+        assert!(e.to_string().starts_with("listen"), "{e}");
+        let e = EndpointArgs { cfg: vec!["no/such/key:1".into()], ..Default::default() }.to_zenoh_config().unwrap_err();
+        assert!(e.to_string().starts_with("cfg no/such/key"), "{e}");
+        let e = EndpointArgs { cfg: vec!["novalue".into()], ..Default::default() }.to_zenoh_config().unwrap_err();
+        assert!(e.to_string().contains("KEY:VALUE"), "{e}");
+    }
+
+    #[test]
+    fn valid_settings_build_a_config() {
+        let args = EndpointArgs {
+            mode: Some(Mode::Router),
+            listen: vec!["tcp/127.0.0.1:0".into(), "udp/127.0.0.1:0".into()],
+            no_multicast_scouting: true,
+            cfg: vec!["timestamping/enabled:true".into()],
+            ..Default::default()
+        };
+        args.to_zenoh_config().unwrap();
+    }
+}

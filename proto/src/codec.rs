@@ -12,9 +12,21 @@
 //!    like bytes together for the compressor.
 //! 4. Compress the block with LZ4.
 //!
-//! Payload: `varint(point_count) ‖ varint(block_len) ‖ lz4_block`. The decoder checks every
-//! length against the declared point count *before* allocating, so hostile input cannot make it
-//! allocate more than `point_count × 30` bytes, and it never panics.
+//! Payload: `varint(point_count) ‖ varint(block_len) ‖ lz4_block`.
+//!
+//! Every decoder checks lengths against the declared point count (itself capped at
+//! [`MAX_POINTS`]) *before* allocating, checks every value against the codec's range, rejects
+//! trailing bytes, and never panics on any input.
+//!
+//! # `POINT_CODEC_QUANT_DELTA_RICE` (the agents' default)
+//!
+//! Steps 1–3 as above, but each column of zig-zag deltas is written as a Golomb-Rice code with
+//! its own parameter `k` (chosen near log2 of the column mean): `v >> k` in unary, then the low
+//! `k` bits; quotients of 24 or more escape to a raw 24-bit value. Byte-aligned varints cost at
+//! least one byte per value and 2 bytes for most position deltas, and LZ4 finds little to
+//! repeat in noisy coordinates, so this bit-level code is what brings a radar frame below a
+//! third of its float32 size. Payload: `varint(point_count) ‖ k × 6 (a byte each) ‖ bits`,
+//! LSB first, zero-padded to a byte.
 //!
 //! # `POINT_CODEC_RAW_F32`
 //!
@@ -97,6 +109,8 @@ pub enum CodecError {
 const FIELDS: [&str; 6] = ["x_m", "y_m", "z_m", "doppler_mps", "snr_db", "noise_db"];
 /// Size of one quantisation step per field, in the field's unit.
 const STEP: [f64; 6] = [0.001, 0.001, 0.001, 0.01, 0.1, 0.1];
+/// Steps per unit (multiplying is cheaper than dividing on the hot path).
+const PER_UNIT: [f64; 6] = [1000.0, 1000.0, 1000.0, 100.0, 10.0, 10.0];
 /// Largest magnitude per field in steps: 1 km, 100 m/s, 1000 dB. Keeps every delta within 32 bits.
 const LIMIT: [i64; 6] = [1_000_000, 1_000_000, 1_000_000, 10_000, 10_000, 10_000];
 /// Largest varint a delta needs: |delta| ≤ 2·10⁶ → zig-zag < 2²² → 4 bytes; allow 5 for slack.
@@ -137,7 +151,8 @@ pub fn encode(points: &[RadarPoint], codec: PointCodec) -> Result<Vec<u8>, Codec
     check_count(points.len())?;
     match codec {
         PointCodec::RawF32 => encode_raw(points),
-        PointCodec::QuantDeltaLz4 => encode_quantised(points),
+        PointCodec::QuantDeltaLz4 => encode_lz4(points),
+        PointCodec::QuantDeltaRice => encode_rice(points),
         PointCodec::Unspecified => Err(CodecError::UnsupportedCodec(codec as i32)),
     }
 }
@@ -152,7 +167,8 @@ pub fn decode(
     check_count(declared_count)?;
     match PointCodec::try_from(codec) {
         Ok(PointCodec::RawF32) => decode_raw(payload, declared_count),
-        Ok(PointCodec::QuantDeltaLz4) => decode_quantised(payload, declared_count),
+        Ok(PointCodec::QuantDeltaLz4) => decode_lz4(payload, declared_count),
+        Ok(PointCodec::QuantDeltaRice) => decode_rice(payload, declared_count),
         _ => Err(CodecError::UnsupportedCodec(codec)),
     }
 }
@@ -209,7 +225,7 @@ fn quantise(index: usize, p: &RadarPoint) -> Result<Quantised, CodecError> {
     check_finite(index, &values)?;
     let mut q = [0i32; 6];
     for k in 0..6 {
-        let steps = (f64::from(values[k]) / STEP[k]).round();
+        let steps = (f64::from(values[k]) * PER_UNIT[k]).round();
         if steps.abs() > LIMIT[k] as f64 {
             return Err(CodecError::OutOfRange {
                 index,
@@ -272,22 +288,57 @@ fn get_varint(
     Err(CodecError::Corrupt("varint too long"))
 }
 
-fn encode_quantised(points: &[RadarPoint]) -> Result<Vec<u8>, CodecError> {
+/// Quantises, orders along the Morton curve and returns the zig-zag deltas column by column
+/// (x, y, z, doppler, snr, noise), `6 × n` values.
+fn delta_columns(points: &[RadarPoint]) -> Result<Vec<u64>, CodecError> {
     let mut keyed: Vec<(u64, Quantised)> = points
         .iter()
         .enumerate()
         .map(|(i, p)| quantise(i, p).map(|q| (morton_key(&q), q)))
         .collect::<Result<_, _>>()?;
     keyed.sort_unstable();
-
-    let mut block = Vec::with_capacity(points.len() * 6 * 2);
+    let mut deltas = Vec::with_capacity(points.len() * 6);
     for k in 0..6 {
         let mut prev = 0i64;
         for (_, q) in &keyed {
             let v = i64::from(q[k]);
-            put_varint(&mut block, zigzag(v - prev));
+            deltas.push(zigzag(v - prev));
             prev = v;
         }
+    }
+    Ok(deltas)
+}
+
+/// Inverse of [`delta_columns`] (in codec order), checking every value against the limits.
+fn points_from_deltas(n: usize, deltas: &[u64]) -> Result<Vec<RadarPoint>, CodecError> {
+    let mut q = vec![[0i32; 6]; n];
+    for (k, column) in deltas.chunks_exact(n.max(1)).take(6).enumerate() {
+        let mut prev = 0i64;
+        for (point, &d) in q.iter_mut().zip(column) {
+            let v = prev + unzigzag(d);
+            if v.abs() > LIMIT[k] {
+                return Err(CodecError::Corrupt("value outside the codec's range"));
+            }
+            point[k] = v as i32;
+            prev = v;
+        }
+    }
+    Ok(q.iter().map(|q| point_from(std::array::from_fn(|k| (f64::from(q[k]) * STEP[k]) as f32))).collect())
+}
+
+fn check_payload_count(payload: &[u8], pos: &mut usize, declared: usize) -> Result<(), CodecError> {
+    let found = get_varint(payload, pos, 10, "point count")?;
+    if found != declared as u64 {
+        return Err(CodecError::CountMismatch { declared, found: usize::try_from(found).unwrap_or(usize::MAX) });
+    }
+    Ok(())
+}
+
+fn encode_lz4(points: &[RadarPoint]) -> Result<Vec<u8>, CodecError> {
+    let deltas = delta_columns(points)?;
+    let mut block = Vec::with_capacity(deltas.len() * 2);
+    for d in deltas {
+        put_varint(&mut block, d);
     }
     let compressed = lz4_flex::block::compress(&block);
     let mut out = Vec::with_capacity(compressed.len() + 6);
@@ -297,18 +348,11 @@ fn encode_quantised(points: &[RadarPoint]) -> Result<Vec<u8>, CodecError> {
     Ok(out)
 }
 
-fn decode_quantised(payload: &[u8], declared: usize) -> Result<Vec<RadarPoint>, CodecError> {
+fn decode_lz4(payload: &[u8], declared: usize) -> Result<Vec<RadarPoint>, CodecError> {
     let mut pos = 0;
-    let found = get_varint(payload, &mut pos, 10, "point count")?;
-    if found != declared as u64 {
-        return Err(CodecError::CountMismatch {
-            declared,
-            found: usize::try_from(found).unwrap_or(usize::MAX),
-        });
-    }
+    check_payload_count(payload, &mut pos, declared)?;
     let block_len = get_varint(payload, &mut pos, 10, "block length")?;
-    let max_block = declared * 6 * MAX_VARINT_BYTES;
-    let min_block = declared * 6;
+    let (min_block, max_block) = (declared * 6, declared * 6 * MAX_VARINT_BYTES);
     if block_len < min_block as u64 || block_len > max_block as u64 {
         return Err(CodecError::LengthMismatch {
             expected: format!("{min_block}..={max_block} bytes for {declared} points"),
@@ -321,32 +365,180 @@ fn decode_quantised(payload: &[u8], declared: usize) -> Result<Vec<RadarPoint>, 
     if written != block.len() {
         return Err(CodecError::Corrupt("LZ4 block shorter than announced"));
     }
-
-    let mut q = vec![[0i32; 6]; declared];
     let mut at = 0;
-    for k in 0..6 {
-        let mut prev = 0i64;
-        for point in q.iter_mut() {
-            let delta = unzigzag(get_varint(
-                &block,
-                &mut at,
-                MAX_VARINT_BYTES,
-                "point column",
-            )?);
-            let v = prev + delta;
-            if v.abs() > LIMIT[k] {
-                return Err(CodecError::Corrupt("value outside the codec's range"));
-            }
-            point[k] = v as i32;
-            prev = v;
-        }
-    }
+    let deltas = (0..declared * 6)
+        .map(|_| get_varint(&block, &mut at, MAX_VARINT_BYTES, "point column"))
+        .collect::<Result<Vec<_>, _>>()?;
     if at != block.len() {
         return Err(CodecError::Corrupt("trailing bytes after the last column"));
     }
-    Ok(q.iter()
-        .map(|q| point_from(std::array::from_fn(|k| (f64::from(q[k]) * STEP[k]) as f32)))
-        .collect())
+    points_from_deltas(declared, &deltas)
+}
+
+/// Quotients at or above this are escaped: the escape run is followed by the raw value.
+const RICE_ESCAPE: u64 = 24;
+/// Raw width of an escaped value; zig-zag deltas stay below 2²³ by the limits.
+const RICE_RAW_BITS: u32 = 24;
+
+fn rice_cost(column: &[u64], k: u32) -> u64 {
+    column
+        .iter()
+        .map(|&v| {
+            let q = v >> k;
+            if q < RICE_ESCAPE {
+                q + 1 + u64::from(k)
+            } else {
+                RICE_ESCAPE + u64::from(RICE_RAW_BITS)
+            }
+        })
+        .sum()
+}
+
+/// Near-optimal Rice parameter: around log2 of the column mean, the best of three.
+fn rice_parameter(column: &[u64]) -> u32 {
+    let mean = column.iter().sum::<u64>() / column.len().max(1) as u64;
+    let k0 = 63 - mean.max(1).leading_zeros();
+    (k0.saturating_sub(1)..=(k0 + 1).min(RICE_RAW_BITS - 1)).min_by_key(|&k| rice_cost(column, k)).unwrap_or(0)
+}
+
+/// LSB-first bit writer.
+struct BitWriter {
+    out: Vec<u8>,
+    acc: u64,
+    bits: u32,
+}
+
+impl BitWriter {
+    /// Appends the low `width` (≤ 32) bits of `value`.
+    fn put(&mut self, value: u64, width: u32) {
+        self.acc |= value << self.bits;
+        self.bits += width;
+        if self.bits >= 32 {
+            self.out.extend_from_slice(&(self.acc as u32).to_le_bytes());
+            self.acc >>= 32;
+            self.bits -= 32;
+        }
+    }
+    fn finish(mut self) -> Vec<u8> {
+        let tail = self.bits.div_ceil(8) as usize;
+        self.out.extend_from_slice(&self.acc.to_le_bytes()[..tail]);
+        self.out
+    }
+}
+
+/// LSB-first bit reader over a byte slice; reading past the end is [`CodecError::Truncated`].
+struct BitReader<'a> {
+    buf: &'a [u8],
+    pos: usize,
+    acc: u64,
+    bits: u32,
+}
+
+impl BitReader<'_> {
+    /// Tops the window up to at least 57 bits, or to the end of the input.
+    fn refill(&mut self) {
+        while self.bits <= 56 {
+            let Some(&b) = self.buf.get(self.pos) else { break };
+            self.acc |= u64::from(b) << self.bits;
+            self.bits += 8;
+            self.pos += 1;
+        }
+    }
+
+    fn consume(&mut self, width: u32) {
+        self.acc = if width >= 64 { 0 } else { self.acc >> width };
+        self.bits -= width;
+    }
+
+    fn get(&mut self, width: u32) -> Result<u64, CodecError> {
+        if self.bits < width {
+            self.refill();
+            if self.bits < width {
+                return Err(CodecError::Truncated("Rice bit stream"));
+            }
+        }
+        let v = self.acc & ((1u64 << width) - 1);
+        self.consume(width);
+        Ok(v)
+    }
+
+    /// A run of ones ended by a zero (the zero is consumed), or `max` ones (an escape).
+    fn unary(&mut self, max: u32) -> Result<u64, CodecError> {
+        if self.bits <= max {
+            self.refill();
+        }
+        let ones = self.acc.trailing_ones().min(self.bits);
+        if ones >= max {
+            self.consume(max);
+            return Ok(u64::from(max));
+        }
+        if ones == self.bits {
+            return Err(CodecError::Truncated("Rice bit stream"));
+        }
+        self.consume(ones + 1);
+        Ok(u64::from(ones))
+    }
+
+    /// Whether only zero padding (less than a byte) is left.
+    fn at_clean_end(&self) -> bool {
+        self.pos == self.buf.len() && self.bits < 8 && self.acc == 0
+    }
+}
+
+fn encode_rice(points: &[RadarPoint]) -> Result<Vec<u8>, CodecError> {
+    let n = points.len();
+    let deltas = delta_columns(points)?;
+    // about 7 bytes a point; one allocation in the common case
+    let mut header = Vec::with_capacity(16 + n * 8);
+    put_varint(&mut header, n as u64);
+    if n == 0 {
+        return Ok(header);
+    }
+    let mut w = BitWriter { out: header, acc: 0, bits: 0 };
+    let params: Vec<u32> = deltas.chunks_exact(n).map(rice_parameter).collect();
+    for &k in &params {
+        w.put(u64::from(k), 8);
+    }
+    for (column, &k) in deltas.chunks_exact(n).zip(&params) {
+        for &v in column {
+            let q = v >> k;
+            if q < RICE_ESCAPE {
+                w.put((1u64 << q) - 1, q as u32 + 1); // q ones, then the terminating zero
+                w.put(v & ((1u64 << k) - 1), k);
+            } else {
+                w.put((1u64 << RICE_ESCAPE) - 1, RICE_ESCAPE as u32);
+                w.put(v, RICE_RAW_BITS);
+            }
+        }
+    }
+    Ok(w.finish())
+}
+
+fn decode_rice(payload: &[u8], declared: usize) -> Result<Vec<RadarPoint>, CodecError> {
+    let mut pos = 0;
+    check_payload_count(payload, &mut pos, declared)?;
+    if declared == 0 {
+        return if pos == payload.len() { Ok(Vec::new()) } else { Err(CodecError::Corrupt("trailing bytes")) };
+    }
+    let mut r = BitReader { buf: &payload[pos..], pos: 0, acc: 0, bits: 0 };
+    let mut params = [0u32; 6];
+    for k in params.iter_mut() {
+        *k = r.get(8)? as u32;
+        if *k >= RICE_RAW_BITS {
+            return Err(CodecError::Corrupt("Rice parameter out of range"));
+        }
+    }
+    let mut deltas = Vec::with_capacity(declared * 6);
+    for &k in &params {
+        for _ in 0..declared {
+            let q = r.unary(RICE_ESCAPE as u32)?;
+            deltas.push(if q < RICE_ESCAPE { (q << k) | r.get(k)? } else { r.get(RICE_RAW_BITS)? });
+        }
+    }
+    if !r.at_clean_end() {
+        return Err(CodecError::Corrupt("trailing bits after the last column"));
+    }
+    points_from_deltas(declared, &deltas)
 }
 
 #[cfg(test)]

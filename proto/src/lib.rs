@@ -8,7 +8,7 @@
 //! use cpml_proto::{codec::{self, RadarPoint}, v1, wire};
 //! let points = vec![RadarPoint { x_m: 2.0, y_m: 0.5, z_m: 0.3, doppler_mps: -0.4, snr_db: 18.2, noise_db: 52.0 }];
 //! let header = wire::header(7, 0, 1_000_000);
-//! let frame = wire::radar_frame(header, None, 0, &points, v1::PointCodec::QuantDeltaLz4).unwrap();
+//! let frame = wire::radar_frame(header, None, 0, &points, v1::PointCodec::QuantDeltaRice).unwrap();
 //! let bytes = wire::encode(&frame);
 //! let (decoded, pts) = wire::decode_radar_frame(&bytes).unwrap();
 //! assert_eq!(decoded.header.unwrap().robot_id, 7);

@@ -1,1 +1,29 @@
-//! Integration tests live in tests/.
+//! Helpers shared by the integration tests in `tests/tests/`: loopback Zenoh sessions that find
+//! each other only through explicit endpoints (no multicast), on free ports.
+#![deny(missing_docs)]
+
+use cpml_endpoint::{EndpointArgs, Mode};
+
+/// A TCP endpoint on a currently free loopback port.
+pub fn free_tcp_endpoint() -> String {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("bind an ephemeral port");
+    let port = listener.local_addr().expect("local address").port();
+    format!("tcp/127.0.0.1:{port}")
+}
+
+/// Endpoint args for a peer on loopback that listens on `listen` and connects to `connect`.
+pub fn loopback_peer(listen: &[String], connect: &[String]) -> EndpointArgs {
+    EndpointArgs {
+        mode: Some(Mode::Peer),
+        listen: listen.to_vec(),
+        connect: connect.to_vec(),
+        no_multicast_scouting: true,
+        ..Default::default()
+    }
+}
+
+/// Opens a Zenoh session from endpoint args.
+pub async fn open(args: &EndpointArgs) -> zenoh::Session {
+    let config = args.to_zenoh_config().expect("valid endpoint config");
+    zenoh::open(config).await.expect("open zenoh session")
+}

@@ -1,0 +1,208 @@
+//! The live agent: a thin async shell that maps wall time to session time, sleeps until each
+//! event of the robot's timeline, and publishes what the pure builders in [`crate::messages`]
+//! produce. It also answers the server's clock-sync requests and holds the robot's liveliness
+//! token while it runs.
+
+use std::future::Future;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use tokio::time::Instant;
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::Wait;
+
+use cpml_proto::keys::Keys;
+use cpml_proto::v1::{ClockSyncResponse, PointCodec};
+use cpml_proto::wire;
+use cpml_sim::{ClockModel, Event, Session};
+
+use crate::config::{AgentConfig, ConfigError};
+use crate::messages::{pose_message, radar_message, seconds_to_ns};
+
+/// Why the agent stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum AgentError {
+    /// The configuration is invalid.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    /// The simulation could not be set up.
+    #[error(transparent)]
+    Sim(#[from] cpml_sim::session::SimError),
+    /// Zenoh refused a declaration.
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+}
+
+/// What the agent did, returned when it stops.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct AgentReport {
+    /// Robot id.
+    pub robot_id: u32,
+    /// Radar frames published.
+    pub radar_frames: u64,
+    /// Pose samples published.
+    pub poses: u64,
+    /// Radar points published.
+    pub radar_points: u64,
+    /// Bytes of radar frame messages published.
+    pub radar_bytes: u64,
+    /// Clock-sync requests answered.
+    pub clock_replies: u64,
+    /// Malformed clock-sync requests refused.
+    pub clock_rejected: u64,
+    /// Puts Zenoh failed.
+    pub publish_errors: u64,
+    /// Radar frames the codec refused (never expected from the simulator).
+    pub encode_errors: u64,
+    /// Latest an event went out after its capture time.
+    pub max_lateness: Duration,
+}
+
+/// Wall-clock time, ns since the Unix epoch (the "true" time the simulated clocks drift from).
+pub fn unix_now_ns() -> i64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos() as i64).unwrap_or(0)
+}
+
+/// Runs the agent on `zenoh` until the configured duration has passed or `shutdown` completes.
+pub async fn run(config: &AgentConfig, zenoh: &zenoh::Session, shutdown: impl Future<Output = ()>) -> Result<AgentReport, AgentError> {
+    let spec = config.session_spec()?;
+    let session = Session::new(spec)?;
+    let keys = Keys::new(&config.key_prefix).map_err(|e| ConfigError::Invalid { field: "key_prefix", message: e.to_string() })?;
+    let id = config.id;
+    let codec: PointCodec = config.codec.into();
+    let epoch = config.session_epoch_unix_ns;
+    let mut clock = config.clock;
+    if clock.epoch_ns == 0 {
+        clock.epoch_ns = unix_now_ns();
+    }
+    let zerr = |e: zenoh::Error| AgentError::Zenoh(e.to_string());
+
+    let radar_pub = zenoh
+        .declare_publisher(keys.radar(id))
+        .priority(Priority::DataHigh)
+        .congestion_control(CongestionControl::Drop)
+        .express(true)
+        .await
+        .map_err(zerr)?;
+    let pose_pub = zenoh
+        .declare_publisher(keys.pose(id))
+        .priority(Priority::DataHigh)
+        .congestion_control(CongestionControl::Drop)
+        .express(true)
+        .await
+        .map_err(zerr)?;
+    let replies = Arc::new(AtomicU64::new(0));
+    let rejected = Arc::new(AtomicU64::new(0));
+    let clock_queryable = {
+        let (replies, rejected) = (replies.clone(), rejected.clone());
+        zenoh
+            .declare_queryable(keys.clock(id))
+            .callback(move |query| answer_clock_sync(id, &clock, &query, &replies, &rejected))
+            .await
+            .map_err(zerr)?
+    };
+    let token = zenoh.liveliness().declare_token(keys.alive_robot(id)).await.map_err(zerr)?;
+
+    // one (monotonic, wall) pair maps every session time to an Instant to sleep until
+    let (base_instant, base_wall_ns) = (Instant::now(), unix_now_ns());
+    let start_s = (base_wall_ns - epoch) as f64 / 1e9;
+    let end_s = config.duration_s.map_or(f64::INFINITY, |d| start_s + d);
+    let instant_of = |t_s: f64| {
+        let ahead_ns = epoch + seconds_to_ns(t_s) - base_wall_ns;
+        base_instant + Duration::from_nanos(ahead_ns.max(0) as u64)
+    };
+    tracing::info!(
+        robot = id,
+        layout = %session.spec().layout.name,
+        scenario = %session.spec().scenario,
+        seed = session.spec().seed,
+        radar = %keys.radar(id),
+        "agent started at session time {start_s:.3} s"
+    );
+
+    let mut report = AgentReport { robot_id: id, ..Default::default() };
+    let (mut radar_seq, mut pose_seq) = (0u64, 0u64);
+    tokio::pin!(shutdown);
+    for (t_s, event) in session.timeline(id, start_s, end_s) {
+        let due = instant_of(t_s);
+        tokio::select! {
+            _ = tokio::time::sleep_until(due) => {}
+            _ = &mut shutdown => break,
+        }
+        report.max_lateness = report.max_lateness.max(Instant::now().saturating_duration_since(due));
+        let (bytes, publisher) = match event {
+            Event::Radar(k) => match radar_message(&session, &clock, epoch, id, k, radar_seq, codec) {
+                Ok(frame) => {
+                    radar_seq += 1;
+                    report.radar_frames += 1;
+                    report.radar_points += u64::from(frame.point_count);
+                    let bytes = wire::encode(&frame);
+                    report.radar_bytes += bytes.len() as u64;
+                    (bytes, &radar_pub)
+                }
+                Err(e) => {
+                    report.encode_errors += 1;
+                    tracing::warn!(robot = id, frame = k, "radar frame not encodable: {e}");
+                    continue;
+                }
+            },
+            Event::Pose(k) => {
+                let pose = pose_message(&session, &clock, epoch, id, k, pose_seq);
+                pose_seq += 1;
+                report.poses += 1;
+                (wire::encode(&pose), &pose_pub)
+            }
+        };
+        if let Err(e) = publisher.put(bytes).await {
+            report.publish_errors += 1;
+            tracing::warn!(robot = id, "publish failed: {e}");
+        }
+    }
+
+    // leave cleanly: the token's disappearance tells the server this robot is gone
+    token.undeclare().await.map_err(zerr)?;
+    clock_queryable.undeclare().await.map_err(zerr)?;
+    report.clock_replies = replies.load(Ordering::Relaxed);
+    report.clock_rejected = rejected.load(Ordering::Relaxed);
+    tracing::info!(
+        robot = id,
+        radar_frames = report.radar_frames,
+        poses = report.poses,
+        clock_replies = report.clock_replies,
+        max_lateness_us = report.max_lateness.as_micros() as u64,
+        "agent stopped"
+    );
+    Ok(report)
+}
+
+/// NTP-style: stamp t2 on arrival and t3 just before replying, both in the agent's clock.
+fn answer_clock_sync(id: u32, clock: &ClockModel, query: &zenoh::query::Query, replies: &AtomicU64, rejected: &AtomicU64) {
+    let t2 = clock.local_ns(unix_now_ns());
+    let request = query.payload().map(|p| p.to_bytes()).ok_or("missing payload").and_then(|b| {
+        wire::decode_clock_request(&b).map_err(|e| {
+            tracing::debug!(robot = id, "clock-sync request rejected: {e}");
+            "malformed ClockSyncRequest"
+        })
+    });
+    let result = match request {
+        Ok(req) => {
+            let t3 = clock.local_ns(unix_now_ns());
+            let resp = ClockSyncResponse {
+                header: Some(wire::header(id, req.seq, t3)),
+                server_send_ns: req.server_send_ns,
+                robot_receive_ns: t2,
+                robot_transmit_ns: t3,
+            };
+            replies.fetch_add(1, Ordering::Relaxed);
+            query.reply(query.key_expr().clone(), wire::encode(&resp)).wait()
+        }
+        Err(why) => {
+            rejected.fetch_add(1, Ordering::Relaxed);
+            query.reply_err(why).wait()
+        }
+    };
+    if let Err(e) = result {
+        tracing::debug!(robot = id, "clock-sync reply failed: {e}");
+    }
+}

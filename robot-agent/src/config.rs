@@ -1,0 +1,196 @@
+//! The agent's configuration: a TOML file, then command-line flags and `CPML_AGENT_*`
+//! environment variables over it. Errors name the field.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use cpml_endpoint::EndpointArgs;
+use cpml_proto::keys::Keys;
+use cpml_proto::v1::PointCodec;
+use cpml_sim::{ClockModel, PoseConfig, RadarConfig, SessionSpec};
+use cpml_world::{Layout, RobotSpec, Scenario};
+
+/// Point codec names as written in config files and flags.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum CodecName {
+    /// Fixed point + Morton order + zig-zag deltas, Golomb-Rice coded (default, smallest).
+    QuantDeltaRice,
+    /// Fixed point + Morton order + zig-zag varints + LZ4.
+    QuantDeltaLz4,
+    /// Raw float32 (for comparison).
+    RawF32,
+}
+
+impl From<CodecName> for PointCodec {
+    fn from(c: CodecName) -> Self {
+        match c {
+            CodecName::QuantDeltaRice => PointCodec::QuantDeltaRice,
+            CodecName::QuantDeltaLz4 => PointCodec::QuantDeltaLz4,
+            CodecName::RawF32 => PointCodec::RawF32,
+        }
+    }
+}
+
+/// Everything a robot agent needs. Every field has a default; `id` usually comes from `--id`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AgentConfig {
+    /// Robot id, 1..=robots.
+    pub id: u32,
+    /// Layout: `layout1`..`layout3` or a path to a layout TOML file.
+    pub layout: String,
+    /// Motion scenario.
+    pub scenario: Scenario,
+    /// Session seed; every agent of a session must use the same one.
+    pub seed: u64,
+    /// Robots in the session (the agent simulates the others as obstacles it can see).
+    pub robots: usize,
+    /// Point codec for radar frames.
+    pub codec: CodecName,
+    /// Key expression prefix.
+    pub key_prefix: String,
+    /// Wall-clock time (Unix ns) that is session time 0. Agents of one session share it; with
+    /// the default 0 any agents started independently agree on where every robot is.
+    pub session_epoch_unix_ns: i64,
+    /// Stop after this many seconds (unset: run until SIGINT/SIGTERM).
+    pub duration_s: Option<f64>,
+    /// The agent's clock error.
+    pub clock: ClockModel,
+    /// Robot geometry.
+    pub robot: RobotSpec,
+    /// Radar model.
+    pub radar: RadarConfig,
+    /// Pose stream.
+    pub pose: PoseConfig,
+    /// Zenoh endpoint.
+    pub zenoh: EndpointArgs,
+}
+
+impl Default for AgentConfig {
+    fn default() -> Self {
+        AgentConfig {
+            id: 1,
+            layout: "layout1".to_owned(),
+            scenario: Scenario::HorizontalDiagonal,
+            seed: 1,
+            robots: 2,
+            codec: CodecName::QuantDeltaRice,
+            key_prefix: "cpml".to_owned(),
+            session_epoch_unix_ns: 0,
+            duration_s: None,
+            clock: ClockModel::default(),
+            robot: RobotSpec::default(),
+            radar: RadarConfig::default(),
+            pose: PoseConfig::default(),
+            zenoh: EndpointArgs::default(),
+        }
+    }
+}
+
+/// A configuration the agent cannot run with.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("reading {path}: {source}")]
+    Io {
+        /// Path.
+        path: String,
+        /// Cause.
+        source: std::io::Error,
+    },
+    /// Invalid TOML or a field of the wrong type / unknown field.
+    #[error("{path}: {message}")]
+    Parse {
+        /// Path.
+        path: String,
+        /// The parser's message (names the field).
+        message: String,
+    },
+    /// A field's value is out of range.
+    #[error("{field}: {message}")]
+    Invalid {
+        /// Field name.
+        field: &'static str,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+impl AgentConfig {
+    /// Reads a TOML file (missing fields take their defaults).
+    pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| ConfigError::Io { path: path.display().to_string(), source })?;
+        Self::from_toml(&text, &path.display().to_string())
+    }
+
+    /// Parses TOML text; `origin` names it in errors.
+    pub fn from_toml(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        toml::from_str(text).map_err(|e| ConfigError::Parse { path: origin.to_owned(), message: e.to_string() })
+    }
+
+    /// Checks everything and builds the session spec.
+    pub fn session_spec(&self) -> Result<SessionSpec, ConfigError> {
+        let invalid = |field, message: String| ConfigError::Invalid { field, message };
+        if self.robots == 0 || self.robots > 64 {
+            return Err(invalid("robots", format!("{} is not in 1..=64", self.robots)));
+        }
+        if self.id == 0 || self.id as usize > self.robots {
+            return Err(invalid("id", format!("{} is not in 1..={} (robots)", self.id, self.robots)));
+        }
+        Keys::new(&self.key_prefix).map_err(|e| invalid("key_prefix", e.to_string()))?;
+        if let Some(d) = self.duration_s {
+            if !(d.is_finite() && d > 0.0) {
+                return Err(invalid("duration_s", format!("{d} must be a positive number of seconds")));
+            }
+        }
+        self.clock.validate().map_err(|e| invalid("clock", e.to_string()))?;
+        self.radar.validate().map_err(|e| invalid("radar", e.to_string()))?;
+        self.pose.validate().map_err(|e| invalid("pose", e))?;
+        let layout = Layout::load(&self.layout).map_err(|e| invalid("layout", e.to_string()))?;
+        Ok(SessionSpec {
+            layout,
+            scenario: self.scenario,
+            seed: self.seed,
+            robots: self.robots,
+            robot: self.robot,
+            radar: self.radar.clone(),
+            pose: self.pose,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_partial_file_takes_defaults() {
+        let c = AgentConfig::from_toml("id = 2\nscenario = 'random'\n[clock]\noffset_ns = 250000000\n", "t").unwrap();
+        assert_eq!(c.id, 2);
+        assert_eq!(c.scenario, Scenario::Random);
+        assert_eq!(c.clock.offset_ns, 250_000_000);
+        assert_eq!(c.radar, RadarConfig::default());
+        c.session_spec().unwrap();
+    }
+
+    #[test]
+    fn bad_values_name_their_field() {
+        let e = AgentConfig::from_toml("idd = 2\n", "agent.toml").unwrap_err();
+        assert!(e.to_string().contains("idd"), "{e}");
+        let e = AgentConfig::from_toml("scenario = 'sideways'\n", "agent.toml").unwrap_err();
+        assert!(e.to_string().contains("scenario"), "{e}");
+        let e = AgentConfig { id: 3, ..Default::default() }.session_spec().unwrap_err();
+        assert!(e.to_string().starts_with("id:"), "{e}");
+        let mut c = AgentConfig::default();
+        c.radar.frame_rate_hz = -1.0;
+        assert!(c.session_spec().unwrap_err().to_string().contains("radar.frame_rate_hz"));
+        let c = AgentConfig { layout: "nowhere.toml".into(), ..Default::default() };
+        assert!(c.session_spec().unwrap_err().to_string().starts_with("layout:"));
+        let mut c = AgentConfig::default();
+        c.clock.drift_ppm = 500.0;
+        assert!(c.session_spec().unwrap_err().to_string().contains("clock.drift_ppm"));
+    }
+}

@@ -1,0 +1,128 @@
+//! `robot-agent`: runs one simulated robot and publishes its radar frames and poses over Zenoh.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::Parser;
+
+use cpml_endpoint::EndpointArgs;
+use cpml_world::Scenario;
+use robot_agent::config::{AgentConfig, CodecName};
+
+/// Simulated CPML robot: publishes <prefix>/robot/<id>/radar (30 Hz) and <prefix>/robot/<id>/pose,
+/// answers clock-sync queries on <prefix>/robot/<id>/clock and holds <prefix>/alive/robot/<id>.
+///
+/// Settings come from --config (TOML), then flags, then their environment variables.
+#[derive(Debug, Parser)]
+#[command(version)]
+struct Cli {
+    /// Agent config file (TOML); see robot-agent/agent.example.toml.
+    #[arg(long, env = "CPML_AGENT_CONFIG", value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Robot id (1..=robots).
+    #[arg(long, env = "CPML_AGENT_ID")]
+    id: Option<u32>,
+    /// Layout: layout1, layout2, layout3 or a layout TOML file.
+    #[arg(long, env = "CPML_LAYOUT")]
+    layout: Option<String>,
+    /// Motion scenario: horizontal, diagonal, vertical, horizontal-diagonal, horizontal-vertical, vertical-horizontal, random.
+    #[arg(long, env = "CPML_SCENARIO")]
+    scenario: Option<Scenario>,
+    /// Session seed (all agents of a session use the same).
+    #[arg(long, env = "CPML_SEED")]
+    seed: Option<u64>,
+    /// Robots in the session.
+    #[arg(long, env = "CPML_ROBOTS")]
+    robots: Option<usize>,
+    /// Point codec.
+    #[arg(long, env = "CPML_AGENT_CODEC", value_enum)]
+    codec: Option<CodecName>,
+    /// Key expression prefix.
+    #[arg(long, env = "CPML_KEY_PREFIX")]
+    key_prefix: Option<String>,
+    /// Wall-clock time (Unix ns) of session time 0.
+    #[arg(long, env = "CPML_SESSION_EPOCH_UNIX_NS", allow_hyphen_values = true)]
+    session_epoch_unix_ns: Option<i64>,
+    /// Stop after this many seconds.
+    #[arg(long, env = "CPML_AGENT_DURATION_S")]
+    duration_s: Option<f64>,
+    /// Clock offset of this agent, milliseconds (±500).
+    #[arg(long, env = "CPML_AGENT_CLOCK_OFFSET_MS", allow_hyphen_values = true)]
+    clock_offset_ms: Option<f64>,
+    /// Clock drift of this agent, ppm (±100).
+    #[arg(long, env = "CPML_AGENT_CLOCK_DRIFT_PPM", allow_hyphen_values = true)]
+    clock_drift_ppm: Option<f64>,
+    /// Print the effective configuration as TOML and exit.
+    #[arg(long)]
+    print_config: bool,
+    #[command(flatten)]
+    endpoint: EndpointArgs,
+}
+
+impl Cli {
+    /// The file's settings with every given flag over them.
+    fn into_config(self) -> anyhow::Result<(AgentConfig, bool)> {
+        let mut c = match &self.config {
+            Some(path) => AgentConfig::from_file(path)?,
+            None => AgentConfig::default(),
+        };
+        macro_rules! over {
+            ($($field:ident),*) => { $( if let Some(v) = self.$field { c.$field = v; } )* };
+        }
+        over!(id, layout, scenario, seed, robots, codec, key_prefix, session_epoch_unix_ns);
+        if self.duration_s.is_some() {
+            c.duration_s = self.duration_s;
+        }
+        if let Some(ms) = self.clock_offset_ms {
+            c.clock.offset_ns = (ms * 1e6).round() as i64;
+        }
+        if let Some(ppm) = self.clock_drift_ppm {
+            c.clock.drift_ppm = ppm;
+        }
+        c.zenoh = c.zenoh.overridden_by(self.endpoint);
+        Ok((c, self.print_config))
+    }
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = tokio::signal::ctrl_c();
+    #[cfg(unix)]
+    {
+        let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(s) => s,
+            Err(_) => return std::future::pending().await,
+        };
+        tokio::select! { _ = ctrl_c => {}, _ = term.recv() => {} }
+    }
+    #[cfg(not(unix))]
+    let _ = ctrl_c.await;
+    tracing::info!("shutting down");
+}
+
+async fn run() -> anyhow::Result<()> {
+    let (config, print) = Cli::parse().into_config()?;
+    if print {
+        print!("{}", toml::to_string_pretty(&config).context("serialising the configuration")?);
+        return Ok(());
+    }
+    config.session_spec()?; // fail before opening a session
+    let zenoh_config = config.zenoh.to_zenoh_config()?;
+    let zenoh = zenoh::open(zenoh_config).await.map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))?;
+    let report = robot_agent::agent::run(&config, &zenoh, shutdown_signal()).await?;
+    zenoh.close().await.map_err(|e| anyhow::anyhow!("closing the zenoh session: {e}"))?;
+    tracing::info!(?report, "done");
+    Ok(())
+}
+
+#[tokio::main]
+async fn main() -> ExitCode {
+    cpml_endpoint::init_tracing();
+    match run().await {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("robot-agent: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}

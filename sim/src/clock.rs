@@ -1,0 +1,88 @@
+//! An agent's local clock: the true time plus an offset and a linear drift.
+
+use serde::{Deserialize, Serialize};
+
+/// Largest offset the configuration accepts, ns (SPEC §3: ±0.5 s).
+pub const MAX_OFFSET_NS: i64 = 500_000_000;
+/// Largest drift the configuration accepts, ppm (SPEC §3: ±100 ppm).
+pub const MAX_DRIFT_PPM: f64 = 100.0;
+
+/// `local = true + offset + drift · (true − epoch)`; at `epoch` the clocks differ by `offset`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ClockModel {
+    /// Offset at the epoch, ns.
+    pub offset_ns: i64,
+    /// Rate error, parts per million (positive: the local clock runs fast).
+    pub drift_ppm: f64,
+    /// True time at which the offset holds exactly, ns. The live agent reads 0 as "my start
+    /// time", so drift accumulates from when the agent starts, not from 1970.
+    pub epoch_ns: i64,
+}
+
+impl Default for ClockModel {
+    fn default() -> Self {
+        ClockModel { offset_ns: 0, drift_ppm: 0.0, epoch_ns: 0 }
+    }
+}
+
+/// A clock setting outside what the model supports.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ClockError {
+    /// |offset| > 0.5 s.
+    #[error("clock.offset_ns = {0} is outside ±{MAX_OFFSET_NS} ns")]
+    Offset(i64),
+    /// |drift| > 100 ppm or not finite.
+    #[error("clock.drift_ppm = {0} is outside ±{MAX_DRIFT_PPM} ppm")]
+    Drift(f64),
+}
+
+impl ClockModel {
+    /// Checks the configured ranges.
+    pub fn validate(&self) -> Result<(), ClockError> {
+        if self.offset_ns.abs() > MAX_OFFSET_NS {
+            return Err(ClockError::Offset(self.offset_ns));
+        }
+        if !self.drift_ppm.is_finite() || self.drift_ppm.abs() > MAX_DRIFT_PPM {
+            return Err(ClockError::Drift(self.drift_ppm));
+        }
+        Ok(())
+    }
+
+    /// Local reading at true time `true_ns`.
+    pub fn local_ns(&self, true_ns: i64) -> i64 {
+        let elapsed = (true_ns - self.epoch_ns) as f64;
+        true_ns + self.offset_ns + (elapsed * self.drift_ppm * 1e-6).round() as i64
+    }
+
+    /// True time at which the local clock reads `local_ns` (inverse of [`ClockModel::local_ns`]).
+    pub fn true_ns(&self, local_ns: i64) -> i64 {
+        let rate = 1.0 + self.drift_ppm * 1e-6;
+        let since_epoch = (local_ns - self.offset_ns - self.epoch_ns) as f64 / rate;
+        self.epoch_ns + since_epoch.round() as i64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn offset_and_drift_accumulate_as_configured() {
+        let c = ClockModel { offset_ns: -300_000_000, drift_ppm: 50.0, epoch_ns: 1_000_000_000 };
+        assert_eq!(c.local_ns(1_000_000_000), 700_000_000);
+        // 10 s later the clock has gained 50 ppm × 10 s = 0.5 ms
+        assert_eq!(c.local_ns(11_000_000_000), 11_000_000_000 - 300_000_000 + 500_000);
+        for t in [0i64, 1_000_000_000, 123_456_789_012] {
+            assert!((c.true_ns(c.local_ns(t)) - t).abs() <= 1);
+        }
+    }
+
+    #[test]
+    fn out_of_range_settings_name_the_field() {
+        let e = ClockModel { offset_ns: 600_000_000, ..Default::default() }.validate().unwrap_err();
+        assert!(e.to_string().contains("clock.offset_ns"));
+        let e = ClockModel { drift_ppm: f64::NAN, ..Default::default() }.validate().unwrap_err();
+        assert!(e.to_string().contains("clock.drift_ppm"));
+    }
+}
