@@ -323,13 +323,18 @@ fn points_from_deltas(n: usize, deltas: &[u64]) -> Result<Vec<RadarPoint>, Codec
             prev = v;
         }
     }
-    Ok(q.iter().map(|q| point_from(std::array::from_fn(|k| (f64::from(q[k]) * STEP[k]) as f32))).collect())
+    Ok(q.iter()
+        .map(|q| point_from(std::array::from_fn(|k| (f64::from(q[k]) * STEP[k]) as f32)))
+        .collect())
 }
 
 fn check_payload_count(payload: &[u8], pos: &mut usize, declared: usize) -> Result<(), CodecError> {
     let found = get_varint(payload, pos, 10, "point count")?;
     if found != declared as u64 {
-        return Err(CodecError::CountMismatch { declared, found: usize::try_from(found).unwrap_or(usize::MAX) });
+        return Err(CodecError::CountMismatch {
+            declared,
+            found: usize::try_from(found).unwrap_or(usize::MAX),
+        });
     }
     Ok(())
 }
@@ -398,7 +403,9 @@ fn rice_cost(column: &[u64], k: u32) -> u64 {
 fn rice_parameter(column: &[u64]) -> u32 {
     let mean = column.iter().sum::<u64>() / column.len().max(1) as u64;
     let k0 = 63 - mean.max(1).leading_zeros();
-    (k0.saturating_sub(1)..=(k0 + 1).min(RICE_RAW_BITS - 1)).min_by_key(|&k| rice_cost(column, k)).unwrap_or(0)
+    (k0.saturating_sub(1)..=(k0 + 1).min(RICE_RAW_BITS - 1))
+        .min_by_key(|&k| rice_cost(column, k))
+        .unwrap_or(0)
 }
 
 /// LSB-first bit writer.
@@ -438,7 +445,9 @@ impl BitReader<'_> {
     /// Tops the window up to at least 57 bits, or to the end of the input.
     fn refill(&mut self) {
         while self.bits <= 56 {
-            let Some(&b) = self.buf.get(self.pos) else { break };
+            let Some(&b) = self.buf.get(self.pos) else {
+                break;
+            };
             self.acc |= u64::from(b) << self.bits;
             self.bits += 8;
             self.pos += 1;
@@ -494,7 +503,11 @@ fn encode_rice(points: &[RadarPoint]) -> Result<Vec<u8>, CodecError> {
     if n == 0 {
         return Ok(header);
     }
-    let mut w = BitWriter { out: header, acc: 0, bits: 0 };
+    let mut w = BitWriter {
+        out: header,
+        acc: 0,
+        bits: 0,
+    };
     let params: Vec<u32> = deltas.chunks_exact(n).map(rice_parameter).collect();
     for &k in &params {
         w.put(u64::from(k), 8);
@@ -518,9 +531,18 @@ fn decode_rice(payload: &[u8], declared: usize) -> Result<Vec<RadarPoint>, Codec
     let mut pos = 0;
     check_payload_count(payload, &mut pos, declared)?;
     if declared == 0 {
-        return if pos == payload.len() { Ok(Vec::new()) } else { Err(CodecError::Corrupt("trailing bytes")) };
+        return if pos == payload.len() {
+            Ok(Vec::new())
+        } else {
+            Err(CodecError::Corrupt("trailing bytes"))
+        };
     }
-    let mut r = BitReader { buf: &payload[pos..], pos: 0, acc: 0, bits: 0 };
+    let mut r = BitReader {
+        buf: &payload[pos..],
+        pos: 0,
+        acc: 0,
+        bits: 0,
+    };
     let mut params = [0u32; 6];
     for k in params.iter_mut() {
         *k = r.get(8)? as u32;
@@ -532,7 +554,11 @@ fn decode_rice(payload: &[u8], declared: usize) -> Result<Vec<RadarPoint>, Codec
     for &k in &params {
         for _ in 0..declared {
             let q = r.unary(RICE_ESCAPE as u32)?;
-            deltas.push(if q < RICE_ESCAPE { (q << k) | r.get(k)? } else { r.get(RICE_RAW_BITS)? });
+            deltas.push(if q < RICE_ESCAPE {
+                (q << k) | r.get(k)?
+            } else {
+                r.get(RICE_RAW_BITS)?
+            });
         }
     }
     if !r.at_clean_end() {

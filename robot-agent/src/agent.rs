@@ -61,14 +61,24 @@ pub struct AgentReport {
 
 /// Wall-clock time, ns since the Unix epoch (the "true" time the simulated clocks drift from).
 pub fn unix_now_ns() -> i64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos() as i64).unwrap_or(0)
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_nanos() as i64)
+        .unwrap_or(0)
 }
 
 /// Runs the agent on `zenoh` until the configured duration has passed or `shutdown` completes.
-pub async fn run(config: &AgentConfig, zenoh: &zenoh::Session, shutdown: impl Future<Output = ()>) -> Result<AgentReport, AgentError> {
+pub async fn run(
+    config: &AgentConfig,
+    zenoh: &zenoh::Session,
+    shutdown: impl Future<Output = ()>,
+) -> Result<AgentReport, AgentError> {
     let spec = config.session_spec()?;
     let session = Session::new(spec)?;
-    let keys = Keys::new(&config.key_prefix).map_err(|e| ConfigError::Invalid { field: "key_prefix", message: e.to_string() })?;
+    let keys = Keys::new(&config.key_prefix).map_err(|e| ConfigError::Invalid {
+        field: "key_prefix",
+        message: e.to_string(),
+    })?;
     let id = config.id;
     let codec: PointCodec = config.codec.into();
     let epoch = config.session_epoch_unix_ns;
@@ -102,7 +112,11 @@ pub async fn run(config: &AgentConfig, zenoh: &zenoh::Session, shutdown: impl Fu
             .await
             .map_err(zerr)?
     };
-    let token = zenoh.liveliness().declare_token(keys.alive_robot(id)).await.map_err(zerr)?;
+    let token = zenoh
+        .liveliness()
+        .declare_token(keys.alive_robot(id))
+        .await
+        .map_err(zerr)?;
 
     // one (monotonic, wall) pair maps every session time to an Instant to sleep until
     let (base_instant, base_wall_ns) = (Instant::now(), unix_now_ns());
@@ -121,39 +135,47 @@ pub async fn run(config: &AgentConfig, zenoh: &zenoh::Session, shutdown: impl Fu
         "agent started at session time {start_s:.3} s"
     );
 
-    let mut report = AgentReport { robot_id: id, ..Default::default() };
+    let mut report = AgentReport {
+        robot_id: id,
+        ..Default::default()
+    };
     let (mut radar_seq, mut pose_seq) = (0u64, 0u64);
     tokio::pin!(shutdown);
     for (t_s, event) in session.timeline(id, start_s, end_s) {
         let due = instant_of(t_s);
-        tokio::select! {
-            _ = tokio::time::sleep_until(due) => {}
-            _ = &mut shutdown => break,
-        }
-        report.max_lateness = report.max_lateness.max(Instant::now().saturating_duration_since(due));
-        let (bytes, publisher) = match event {
-            Event::Radar(k) => match radar_message(&session, &clock, epoch, id, k, radar_seq, codec) {
-                Ok(frame) => {
-                    radar_seq += 1;
-                    report.radar_frames += 1;
-                    report.radar_points += u64::from(frame.point_count);
-                    let bytes = wire::encode(&frame);
-                    report.radar_bytes += bytes.len() as u64;
-                    (bytes, &radar_pub)
+        // build the message before it is due, so the wait absorbs the simulation time
+        let (bytes, publisher, precise) = match event {
+            Event::Radar(k) => {
+                match radar_message(&session, &clock, epoch, id, k, radar_seq, codec) {
+                    Ok(frame) => {
+                        radar_seq += 1;
+                        report.radar_frames += 1;
+                        report.radar_points += u64::from(frame.point_count);
+                        let bytes = wire::encode(&frame);
+                        report.radar_bytes += bytes.len() as u64;
+                        (bytes, &radar_pub, true)
+                    }
+                    Err(e) => {
+                        report.encode_errors += 1;
+                        tracing::warn!(robot = id, frame = k, "radar frame not encodable: {e}");
+                        continue;
+                    }
                 }
-                Err(e) => {
-                    report.encode_errors += 1;
-                    tracing::warn!(robot = id, frame = k, "radar frame not encodable: {e}");
-                    continue;
-                }
-            },
+            }
             Event::Pose(k) => {
                 let pose = pose_message(&session, &clock, epoch, id, k, pose_seq);
                 pose_seq += 1;
                 report.poses += 1;
-                (wire::encode(&pose), &pose_pub)
+                (wire::encode(&pose), &pose_pub, false)
             }
         };
+        tokio::select! {
+            _ = wait_until(due, precise) => {}
+            _ = &mut shutdown => break,
+        }
+        report.max_lateness = report
+            .max_lateness
+            .max(Instant::now().saturating_duration_since(due));
         if let Err(e) = publisher.put(bytes).await {
             report.publish_errors += 1;
             tracing::warn!(robot = id, "publish failed: {e}");
@@ -176,15 +198,43 @@ pub async fn run(config: &AgentConfig, zenoh: &zenoh::Session, shutdown: impl Fu
     Ok(report)
 }
 
+/// How long before a precise deadline the timer hands over to yielding: tokio's timer wheel
+/// has 1 ms ticks and rounds up, so a plain sleep is up to a tick late.
+const SPIN_MARGIN: Duration = Duration::from_micros(1200);
+
+/// Sleeps until `due`; when `precise`, sleeps to just before it and yields until it passes,
+/// so radar frames leave within microseconds of their capture time.
+async fn wait_until(due: Instant, precise: bool) {
+    if !precise {
+        return tokio::time::sleep_until(due).await;
+    }
+    if let Some(early) = due.checked_sub(SPIN_MARGIN) {
+        tokio::time::sleep_until(early).await;
+    }
+    while Instant::now() < due {
+        tokio::task::yield_now().await;
+    }
+}
+
 /// NTP-style: stamp t2 on arrival and t3 just before replying, both in the agent's clock.
-fn answer_clock_sync(id: u32, clock: &ClockModel, query: &zenoh::query::Query, replies: &AtomicU64, rejected: &AtomicU64) {
+fn answer_clock_sync(
+    id: u32,
+    clock: &ClockModel,
+    query: &zenoh::query::Query,
+    replies: &AtomicU64,
+    rejected: &AtomicU64,
+) {
     let t2 = clock.local_ns(unix_now_ns());
-    let request = query.payload().map(|p| p.to_bytes()).ok_or("missing payload").and_then(|b| {
-        wire::decode_clock_request(&b).map_err(|e| {
-            tracing::debug!(robot = id, "clock-sync request rejected: {e}");
-            "malformed ClockSyncRequest"
-        })
-    });
+    let request = query
+        .payload()
+        .map(|p| p.to_bytes())
+        .ok_or("missing payload")
+        .and_then(|b| {
+            wire::decode_clock_request(&b).map_err(|e| {
+                tracing::debug!(robot = id, "clock-sync request rejected: {e}");
+                "malformed ClockSyncRequest"
+            })
+        });
     let result = match request {
         Ok(req) => {
             let t3 = clock.local_ns(unix_now_ns());
@@ -195,7 +245,9 @@ fn answer_clock_sync(id: u32, clock: &ClockModel, query: &zenoh::query::Query, r
                 robot_transmit_ns: t3,
             };
             replies.fetch_add(1, Ordering::Relaxed);
-            query.reply(query.key_expr().clone(), wire::encode(&resp)).wait()
+            query
+                .reply(query.key_expr().clone(), wire::encode(&resp))
+                .wait()
         }
         Err(why) => {
             rejected.fetch_add(1, Ordering::Relaxed);

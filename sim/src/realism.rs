@@ -29,7 +29,13 @@ pub struct ThresholdFilters {
 
 impl Default for ThresholdFilters {
     fn default() -> Self {
-        ThresholdFilters { x_m: (-10.0, 10.5), y_m: (-5.0, 6.0), min_snr_db: 5.0, z_m: (0.05, 2.5), fov_deg: 60.0 }
+        ThresholdFilters {
+            x_m: (-10.0, 10.5),
+            y_m: (-5.0, 6.0),
+            min_snr_db: 5.0,
+            z_m: (0.05, 2.5),
+            fov_deg: 60.0,
+        }
     }
 }
 
@@ -37,7 +43,8 @@ impl ThresholdFilters {
     /// Whether point `i` of `frame` passes every filter.
     pub fn keeps(&self, frame: &SimulatedFrame, i: usize) -> bool {
         let p = &frame.detections.points[i];
-        let g = frame.sensor_pose * Point3::new(f64::from(p.x_m), f64::from(p.y_m), f64::from(p.z_m));
+        let g =
+            frame.sensor_pose * Point3::new(f64::from(p.x_m), f64::from(p.y_m), f64::from(p.z_m));
         let az = f64::from(p.y_m).atan2(f64::from(p.x_m)).to_degrees();
         f64::from(p.snr_db) >= self.min_snr_db
             && (self.x_m.0..=self.x_m.1).contains(&g.x)
@@ -72,7 +79,8 @@ pub struct RealismReport {
     pub filters: ThresholdFilters,
 }
 
-fn percentile(sorted: &[f64], q: f64) -> f64 {
+/// Linear-interpolated quantile `q` ∈ [0, 1] of an ascending slice (0 when empty).
+pub fn percentile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
         return 0.0;
     }
@@ -83,7 +91,10 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
 
 impl RealismReport {
     /// Summarises `frames` with `filters`.
-    pub fn from_frames<'a>(frames: impl IntoIterator<Item = &'a SimulatedFrame>, filters: ThresholdFilters) -> Self {
+    pub fn from_frames<'a>(
+        frames: impl IntoIterator<Item = &'a SimulatedFrame>,
+        filters: ThresholdFilters,
+    ) -> Self {
         let mut counts = Vec::new();
         let mut filtered_counts = Vec::new();
         let mut raw: BTreeMap<SourceKind, usize> = BTreeMap::new();
@@ -105,8 +116,16 @@ impl RealismReport {
         filtered_counts.sort_by(f64::total_cmp);
         let shares = |m: &BTreeMap<SourceKind, usize>| {
             let total = m.values().sum::<usize>().max(1) as f64;
-            let share = SourceKind::ALL.iter().map(|k| (k.name(), *m.get(k).unwrap_or(&0) as f64 / total)).collect();
-            let real = m.iter().filter(|(k, _)| k.is_real_object()).map(|(_, v)| *v).sum::<usize>() as f64 / total;
+            let share = SourceKind::ALL
+                .iter()
+                .map(|k| (k.name(), *m.get(k).unwrap_or(&0) as f64 / total))
+                .collect();
+            let real = m
+                .iter()
+                .filter(|(k, _)| k.is_real_object())
+                .map(|(_, v)| *v)
+                .sum::<usize>() as f64
+                / total;
             (share, real)
         };
         let (raw_share, raw_real_share) = shares(&raw);
@@ -148,7 +167,13 @@ impl std::fmt::Display for RealismReport {
         )?;
         writeln!(f, "{:<16} {:>8} {:>15}", "source", "raw", "after filters")?;
         for (name, raw) in &self.raw_share {
-            writeln!(f, "{:<16} {:>7.1}% {:>14.1}%", name, raw * 100.0, self.filtered_share[name] * 100.0)?;
+            writeln!(
+                f,
+                "{:<16} {:>7.1}% {:>14.1}%",
+                name,
+                raw * 100.0,
+                self.filtered_share[name] * 100.0
+            )?;
         }
         writeln!(
             f,

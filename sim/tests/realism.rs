@@ -5,7 +5,12 @@ use cpml_sim::{RealismReport, Session, SessionSpec, SourceKind};
 use cpml_world::{Layout, Scenario};
 
 fn session(layout: &str, scenario: Scenario, seed: u64) -> Session {
-    Session::new(SessionSpec::new(Layout::load(layout).unwrap(), scenario, seed)).unwrap()
+    Session::new(SessionSpec::new(
+        Layout::load(layout).unwrap(),
+        scenario,
+        seed,
+    ))
+    .unwrap()
 }
 
 #[test]
@@ -22,11 +27,23 @@ fn realism_report_is_in_the_thesis_range() {
     }
     let r = RealismReport::from_frames(&frames, Default::default());
     println!("{r}");
-    assert!((30.0..=150.0).contains(&r.points_median), "median {}", r.points_median);
+    assert!(
+        (30.0..=150.0).contains(&r.points_median),
+        "median {}",
+        r.points_median
+    );
     assert!(r.points_p95 <= 300.0, "p95 {}", r.points_p95);
-    assert!((0.5..=0.75).contains(&r.filtered_real_share), "real share after filters {}", r.filtered_real_share);
+    assert!(
+        (0.5..=0.75).contains(&r.filtered_real_share),
+        "real share after filters {}",
+        r.filtered_real_share
+    );
     for kind in SourceKind::ALL {
-        assert!(r.raw_share[kind.name()] > 0.0, "{} never occurs", kind.name());
+        assert!(
+            r.raw_share[kind.name()] > 0.0,
+            "{} never occurs",
+            kind.name()
+        );
     }
 }
 
@@ -52,7 +69,7 @@ fn other_robot_is_seen_and_moving_targets_have_doppler() {
     let s = session("layout3", Scenario::Diagonal, 5);
     let seen = (0..1800).step_by(5).filter(|&k| {
         let f = s.radar_frame(1, k);
-        f.detections.truth.iter().any(|t| *t == cpml_sim::PointTruth::Robot(2))
+        f.detections.truth.contains(&cpml_sim::PointTruth::Robot(2))
     });
     assert!(seen.count() > 5, "robot 2 is never detected by robot 1");
 }

@@ -41,13 +41,13 @@ impl Prism {
         }
     }
 
-    fn to_local(&self, p: Point2<f64>) -> Vector2<f64> {
+    fn to_local(self, p: Point2<f64>) -> Vector2<f64> {
         let (s, c) = self.yaw_rad.sin_cos();
         let d = p - self.center;
         Vector2::new(c * d.x + s * d.y, -s * d.x + c * d.y)
     }
 
-    fn to_global_dir(&self, v: Vector2<f64>) -> Vector2<f64> {
+    fn to_global_dir(self, v: Vector2<f64>) -> Vector2<f64> {
         let (s, c) = self.yaw_rad.sin_cos();
         Vector2::new(c * v.x - s * v.y, s * v.x + c * v.y)
     }

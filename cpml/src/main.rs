@@ -1,0 +1,44 @@
+//! `cpml`: the user-facing command line.
+//!
+//! - `cpml demo`: the embedded demo: two robot agents and an observer in one process over
+//!   real Zenoh sessions on loopback, with live progress and a summary.
+//! - `cpml sim-report`: how realistic the simulated radar is (points per frame, sources).
+
+mod demo;
+mod sim_report;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// CPML: collaborative perception among warehouse robots over Zenoh.
+#[derive(Debug, Parser)]
+#[command(version, propagate_version = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run the embedded demo: two agents and an observer in one process over Zenoh on loopback.
+    Demo(demo::DemoArgs),
+    /// Report simulator realism: points per frame and where points come from.
+    SimReport(sim_report::SimReportArgs),
+}
+
+#[tokio::main]
+async fn main() -> ExitCode {
+    cpml_endpoint::init_tracing();
+    let result = match Cli::parse().command {
+        Command::Demo(args) => demo::run(args).await,
+        Command::SimReport(args) => sim_report::run(args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("cpml: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}
