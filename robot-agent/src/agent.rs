@@ -18,7 +18,7 @@ use cpml_proto::wire;
 use cpml_sim::{ClockModel, Event, Session};
 
 use crate::config::{AgentConfig, ConfigError};
-use crate::messages::{pose_message, radar_message, seconds_to_ns};
+use crate::messages::{seconds_to_ns, MessageBuilder};
 
 /// Why the agent stopped with an error.
 #[derive(Debug, thiserror::Error)]
@@ -135,6 +135,11 @@ pub async fn run(
         "agent started at session time {start_s:.3} s"
     );
 
+    let build = MessageBuilder {
+        session: &session,
+        clock,
+        epoch_unix_ns: epoch,
+    };
     let mut report = AgentReport {
         robot_id: id,
         ..Default::default()
@@ -145,25 +150,23 @@ pub async fn run(
         let due = instant_of(t_s);
         // build the message before it is due, so the wait absorbs the simulation time
         let (bytes, publisher, precise) = match event {
-            Event::Radar(k) => {
-                match radar_message(&session, &clock, epoch, id, k, radar_seq, codec) {
-                    Ok(frame) => {
-                        radar_seq += 1;
-                        report.radar_frames += 1;
-                        report.radar_points += u64::from(frame.point_count);
-                        let bytes = wire::encode(&frame);
-                        report.radar_bytes += bytes.len() as u64;
-                        (bytes, &radar_pub, true)
-                    }
-                    Err(e) => {
-                        report.encode_errors += 1;
-                        tracing::warn!(robot = id, frame = k, "radar frame not encodable: {e}");
-                        continue;
-                    }
+            Event::Radar(k) => match build.radar(id, k, radar_seq, codec) {
+                Ok(frame) => {
+                    radar_seq += 1;
+                    report.radar_frames += 1;
+                    report.radar_points += u64::from(frame.point_count);
+                    let bytes = wire::encode(&frame);
+                    report.radar_bytes += bytes.len() as u64;
+                    (bytes, &radar_pub, true)
                 }
-            }
+                Err(e) => {
+                    report.encode_errors += 1;
+                    tracing::warn!(robot = id, frame = k, "radar frame not encodable: {e}");
+                    continue;
+                }
+            },
             Event::Pose(k) => {
-                let pose = pose_message(&session, &clock, epoch, id, k, pose_seq);
+                let pose = build.pose(id, k, pose_seq);
                 pose_seq += 1;
                 report.poses += 1;
                 (wire::encode(&pose), &pose_pub, false)

@@ -1,71 +1,74 @@
 //! Pure builders of the agent's wire messages from the simulation: no I/O, no clock. The live
 //! agent and any offline user (dataset builder, tests) produce the same bytes from the same
-//! (session, robot, index, sequence number, clock).
+//! (session, clock, robot, index, sequence number).
 
 use cpml_proto::codec::CodecError;
 use cpml_proto::v1::{self, PointCodec, PoseSource};
 use cpml_proto::wire;
 use cpml_sim::{ClockModel, PoseSourceKind, Session};
 
-/// Radar frame `index` of `robot_id`, stamped in the agent's clock, as a protobuf message.
-///
-/// `epoch_unix_ns` is the wall time of session time 0.
-pub fn radar_message(
-    session: &Session,
-    clock: &ClockModel,
-    epoch_unix_ns: i64,
-    robot_id: u32,
-    index: u64,
-    seq: u64,
-    codec: PointCodec,
-) -> Result<v1::RadarFrame, CodecError> {
-    let frame = session.radar_frame(robot_id, index);
-    let stamp = clock.local_ns(epoch_unix_ns + seconds_to_ns(frame.time_s));
-    let mount = session.spec().robot.radar_mount;
-    let mount = v1::RadarMount {
-        x_m: mount.x_m as f32,
-        y_m: mount.y_m as f32,
-        z_m: mount.z_m as f32,
-        yaw_rad: mount.yaw_rad as f32,
-    };
-    // the sensor's frame counter is 32 bits wide and wraps
-    wire::radar_frame(
-        wire::header(robot_id, seq, stamp),
-        Some(mount),
-        index as u32,
-        &frame.detections.points,
-        codec,
-    )
+/// Builds one session's messages as an agent with `clock` would stamp them.
+#[derive(Debug, Clone, Copy)]
+pub struct MessageBuilder<'a> {
+    /// The simulated session.
+    pub session: &'a Session,
+    /// The agent's clock.
+    pub clock: ClockModel,
+    /// Wall time (Unix ns) of session time 0.
+    pub epoch_unix_ns: i64,
 }
 
-/// Pose sample `index` of `robot_id`, stamped in the agent's clock.
-pub fn pose_message(
-    session: &Session,
-    clock: &ClockModel,
-    epoch_unix_ns: i64,
-    robot_id: u32,
-    index: u64,
-    seq: u64,
-) -> v1::Pose {
-    let p = session.pose_sample(robot_id, index);
-    let q = p.orientation.quaternion();
-    v1::Pose {
-        header: Some(wire::header(
-            robot_id,
-            seq,
-            clock.local_ns(epoch_unix_ns + seconds_to_ns(p.time_s)),
-        )),
-        x_m: p.position.x,
-        y_m: p.position.y,
-        z_m: p.position.z,
-        qw: q.w,
-        qx: q.i,
-        qy: q.j,
-        qz: q.k,
-        source: match p.source {
-            PoseSourceKind::Mocap => PoseSource::Mocap,
-            PoseSourceKind::Odometry => PoseSource::Odometry,
-        } as i32,
+impl MessageBuilder<'_> {
+    /// Session time `t_s` in the agent's clock, ns.
+    pub fn stamp(&self, t_s: f64) -> i64 {
+        self.clock.local_ns(self.epoch_unix_ns + seconds_to_ns(t_s))
+    }
+
+    /// Radar frame `index` of `robot_id` as a protobuf message.
+    pub fn radar(
+        &self,
+        robot_id: u32,
+        index: u64,
+        seq: u64,
+        codec: PointCodec,
+    ) -> Result<v1::RadarFrame, CodecError> {
+        let frame = self.session.radar_frame(robot_id, index);
+        let m = self.session.spec().robot.radar_mount;
+        let mount = v1::RadarMount {
+            x_m: m.x_m as f32,
+            y_m: m.y_m as f32,
+            z_m: m.z_m as f32,
+            yaw_rad: m.yaw_rad as f32,
+        };
+        let header = wire::header(robot_id, seq, self.stamp(frame.time_s));
+        // the sensor's frame counter is 32 bits wide and wraps
+        wire::radar_frame(
+            header,
+            Some(mount),
+            index as u32,
+            &frame.detections.points,
+            codec,
+        )
+    }
+
+    /// Pose sample `index` of `robot_id` as a protobuf message.
+    pub fn pose(&self, robot_id: u32, index: u64, seq: u64) -> v1::Pose {
+        let p = self.session.pose_sample(robot_id, index);
+        let q = p.orientation.quaternion();
+        v1::Pose {
+            header: Some(wire::header(robot_id, seq, self.stamp(p.time_s))),
+            x_m: p.position.x,
+            y_m: p.position.y,
+            z_m: p.position.z,
+            qw: q.w,
+            qx: q.i,
+            qy: q.j,
+            qz: q.k,
+            source: match p.source {
+                PoseSourceKind::Mocap => PoseSource::Mocap,
+                PoseSourceKind::Odometry => PoseSource::Odometry,
+            } as i32,
+        }
     }
 }
 
@@ -93,8 +96,13 @@ mod tests {
             drift_ppm: 0.0,
             epoch_ns: 0,
         };
-        let a = radar_message(&session, &clock, 0, 2, 30, 5, PointCodec::QuantDeltaRice).unwrap();
-        let b = radar_message(&session, &clock, 0, 2, 30, 5, PointCodec::QuantDeltaRice).unwrap();
+        let build = MessageBuilder {
+            session: &session,
+            clock,
+            epoch_unix_ns: 0,
+        };
+        let a = build.radar(2, 30, 5, PointCodec::QuantDeltaRice).unwrap();
+        let b = build.radar(2, 30, 5, PointCodec::QuantDeltaRice).unwrap();
         assert_eq!(wire::encode(&a), wire::encode(&b), "byte-identical");
         let h = a.header.unwrap();
         assert_eq!((h.robot_id, h.seq), (2, 5));
@@ -102,7 +110,11 @@ mod tests {
             h.source_timestamp_ns,
             200_000_000 + seconds_to_ns(session.frame_time_s(2, 30))
         );
-        let p = pose_message(&session, &clock, 1_000, 1, 200, 0);
+        let later = MessageBuilder {
+            epoch_unix_ns: 1_000,
+            ..build
+        };
+        let p = later.pose(1, 200, 0);
         assert_eq!(
             p.header.unwrap().source_timestamp_ns,
             1_000 + 200_000_000 + 1_000_000_000
