@@ -177,46 +177,61 @@ impl FilterChain {
 
     /// Filters one fused cycle's points in place; returns how many each filter removed, in order.
     pub fn apply(&mut self, points: &mut Vec<FusedPoint>) -> Vec<(&'static str, usize)> {
+        let (kept, removed) = self.select(points);
+        *points = kept.iter().map(|&i| points[i as usize]).collect();
+        removed
+    }
+
+    /// Runs the chain over `points` and returns the indices that pass (ascending) and how many
+    /// each filter removed, in order. Callers keep per-point data aligned by index.
+    pub fn select(&mut self, points: &[FusedPoint]) -> (Vec<u32>, Vec<(&'static str, usize)>) {
+        let mut kept: Vec<u32> = (0..points.len() as u32).collect();
         let mut removed = Vec::with_capacity(self.filters.len());
+        let at = |i: &u32| &points[*i as usize];
         for f in &self.filters {
-            let before = points.len();
+            let before = kept.len();
             match *f {
                 Filter::ArenaBox {
                     x_min_m,
                     x_max_m,
                     y_min_m,
                     y_max_m,
-                } => points.retain(|p| {
+                } => kept.retain(|i| {
+                    let p = at(i);
                     let (x, y) = (f64::from(p.global.x), f64::from(p.global.y));
                     (x_min_m..=x_max_m).contains(&x) && (y_min_m..=y_max_m).contains(&y)
                 }),
-                Filter::Snr { min_db } => points.retain(|p| f64::from(p.snr_db) >= min_db),
+                Filter::Snr { min_db } => kept.retain(|i| f64::from(at(i).snr_db) >= min_db),
                 Filter::Height { min_m, max_m } => {
-                    points.retain(|p| (min_m..=max_m).contains(&f64::from(p.global.z)))
+                    kept.retain(|i| (min_m..=max_m).contains(&f64::from(at(i).global.z)))
                 }
                 Filter::FieldOfView { half_angle_deg } => {
                     let limit = half_angle_deg.to_radians();
-                    points.retain(|p| f64::from(p.azimuth_rad).abs() <= limit)
+                    kept.retain(|i| f64::from(at(i).azimuth_rad).abs() <= limit)
                 }
                 Filter::Outlier {
                     neighbours,
                     std_ratio,
-                } => remove_outliers(points, neighbours, std_ratio),
-                Filter::Temporal { radius_m, frames } => {
-                    temporal(&mut self.history, points, radius_m as f32, frames)
-                }
+                } => remove_outliers(points, &mut kept, neighbours, std_ratio),
+                Filter::Temporal { radius_m, frames } => temporal(
+                    &mut self.history,
+                    points,
+                    &mut kept,
+                    radius_m as f32,
+                    frames,
+                ),
             }
-            removed.push((f.name(), before - points.len()));
+            removed.push((f.name(), before - kept.len()));
         }
-        removed
+        (kept, removed)
     }
 }
 
-fn remove_outliers(points: &mut Vec<FusedPoint>, k: usize, std_ratio: f64) {
-    if points.len() <= k {
+fn remove_outliers(points: &[FusedPoint], kept: &mut Vec<u32>, k: usize, std_ratio: f64) {
+    if kept.len() <= k {
         return;
     }
-    let coords: Vec<Point3<f32>> = points.iter().map(|p| p.global).collect();
+    let coords: Vec<Point3<f32>> = kept.iter().map(|i| points[*i as usize].global).collect();
     let tree = KdTree::new(&coords);
     let mean_d: Vec<f64> = (0..coords.len())
         .map(|i| {
@@ -228,26 +243,29 @@ fn remove_outliers(points: &mut Vec<FusedPoint>, k: usize, std_ratio: f64) {
     let mu = mean_d.iter().sum::<f64>() / n;
     let sigma = (mean_d.iter().map(|d| (d - mu).powi(2)).sum::<f64>() / n).sqrt();
     let limit = mu + std_ratio * sigma;
-    let mut i = 0;
-    points.retain(|_| {
-        let keep = mean_d[i] <= limit;
-        i += 1;
+    let mut j = 0;
+    kept.retain(|_| {
+        let keep = mean_d[j] <= limit;
+        j += 1;
         keep
     });
 }
 
 fn temporal(
     history: &mut BTreeMap<u32, VecDeque<Vec<Point3<f32>>>>,
-    points: &mut Vec<FusedPoint>,
+    points: &[FusedPoint],
+    kept: &mut Vec<u32>,
     radius: f32,
     frames: usize,
 ) {
     let r2 = radius * radius;
     let mut current: BTreeMap<u32, Vec<Point3<f32>>> = BTreeMap::new();
-    for p in points.iter() {
+    for i in kept.iter() {
+        let p = &points[*i as usize];
         current.entry(p.robot_id).or_default().push(p.global);
     }
-    points.retain(|p| {
+    kept.retain(|i| {
+        let p = &points[*i as usize];
         // a robot without history yet keeps everything: nothing to be consistent with
         history.get(&p.robot_id).is_none_or(|h| {
             h.is_empty()

@@ -221,7 +221,7 @@ impl GraphBuilder {
                 }
             })
             .collect();
-        nodes.sort_by(|a, b| a.voxel.cmp(&b.voxel));
+        nodes.sort_by_key(|n| n.voxel);
         self.fill_features(&mut nodes);
         nodes
     }
@@ -283,7 +283,7 @@ impl GraphBuilder {
                     cb.cmp(&ca).then(a.voxel.cmp(&b.voxel))
                 });
                 frame.truncate(room);
-                frame.sort_by(|a, b| a.voxel.cmp(&b.voxel));
+                frame.sort_by_key(|n| n.voxel);
             }
             chosen.extend(frame.into_iter().map(|n| (-(offset as i8), n)));
         }

@@ -10,6 +10,7 @@
 //! - [`filters`]: arena box, SNR, height, FoV, statistical outliers (k-d tree), temporal.
 //! - [`labels`]: geometric ground truth, classes 0–4.
 //! - [`graph`]: voxel graphs with collaborative features and temporal windows.
+//! - [`server`]: all of the above as one sans-IO state machine fed with wire messages.
 //!
 //! ```
 //! use fusion_core::graph::{GraphBuilder, GraphConfig, LabelledPoint};
@@ -29,4 +30,5 @@ pub mod labels;
 pub mod pairing;
 pub mod point;
 pub mod pose_history;
+pub mod server;
 pub mod transform;

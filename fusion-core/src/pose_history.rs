@@ -41,7 +41,13 @@ pub struct PoseHistory {
     samples: VecDeque<(i64, Isometry3<f64>)>,
     capacity: usize,
     lookup: PoseLookup,
+    max_extrapolation_ns: i64,
 }
+
+/// How far past the newest pose a query may extrapolate by default: a radar frame usually
+/// arrives before the pose that follows its capture time, and waiting for it would add up to
+/// a pose period of latency; over 25 ms a robot at 0.8 m/s is extrapolated to millimetres.
+pub const DEFAULT_MAX_EXTRAPOLATION_NS: i64 = 25_000_000;
 
 impl PoseHistory {
     /// Keeps up to `capacity` poses (e.g. 10 s at 200 Hz = 2000).
@@ -50,7 +56,14 @@ impl PoseHistory {
             samples: VecDeque::with_capacity(capacity.min(4096)),
             capacity: capacity.max(2),
             lookup,
+            max_extrapolation_ns: DEFAULT_MAX_EXTRAPOLATION_NS,
         }
+    }
+
+    /// Sets how far past the newest pose queries may extrapolate (0: never).
+    pub fn with_max_extrapolation_ns(mut self, ns: i64) -> Self {
+        self.max_extrapolation_ns = ns.max(0);
+        self
     }
 
     /// Inserts a pose at server time `t_ns`, keeping time order; a pose at an existing time
@@ -89,12 +102,21 @@ impl PoseHistory {
             PoseLookup::Grid { step_ns } => (t_ns as f64 / step_ns as f64).round() as i64 * step_ns,
         };
         let (first, last) = self.span().ok_or(PoseError::Empty)?;
-        if t < first || t > last {
+        if t < first || t > last + self.max_extrapolation_ns {
             return Err(PoseError::OutOfSpan {
                 t_ns,
                 first_ns: first,
                 last_ns: last,
             });
+        }
+        if t > last {
+            // constant velocity from the last two poses
+            let n = self.samples.len();
+            if n < 2 {
+                return Ok(self.samples[n - 1].1);
+            }
+            let ((ta, a), (tb, b)) = (self.samples[n - 2], self.samples[n - 1]);
+            return Ok(interpolate(&a, &b, (t - ta) as f64 / (tb - ta) as f64));
         }
         let i = self.samples.partition_point(|(ts, _)| *ts <= t);
         let (ta, a) = self.samples[i - 1];
@@ -129,7 +151,7 @@ mod tests {
 
     #[test]
     fn interpolates_position_and_yaw_at_the_exact_time() {
-        let mut h = PoseHistory::new(100, PoseLookup::Exact);
+        let mut h = PoseHistory::new(100, PoseLookup::Exact).with_max_extrapolation_ns(0);
         h.insert(0, pose(0.0, 0.0));
         h.insert(1_000, pose(1.0, FRAC_PI_2));
         let p = h.pose_at(250).unwrap();
@@ -156,6 +178,21 @@ mod tests {
         h.insert(40, pose(4.0, 0.0));
         assert_eq!(h.span(), Some((20, 40)), "capacity drops the oldest");
         assert!((h.pose_at(35).unwrap().translation.x - 3.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn extrapolates_a_little_past_the_newest_pose() {
+        let mut h = PoseHistory::new(10, PoseLookup::Exact).with_max_extrapolation_ns(500);
+        h.insert(0, pose(0.0, 0.0));
+        h.insert(1_000, pose(1.0, 0.2));
+        let p = h.pose_at(1_400).unwrap();
+        assert!((p.translation.x - 1.4).abs() < 1e-12);
+        assert!((p.rotation.euler_angles().2 - 0.28).abs() < 1e-9);
+        assert!(matches!(h.pose_at(1_501), Err(PoseError::OutOfSpan { .. })));
+        assert!(
+            matches!(h.pose_at(-1), Err(PoseError::OutOfSpan { .. })),
+            "never before the first"
+        );
     }
 
     #[test]

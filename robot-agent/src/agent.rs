@@ -1,6 +1,6 @@
 //! The live agent: a thin async shell that maps wall time to session time, sleeps until each
-//! event of the robot's timeline, and publishes what the pure builders in [`crate::messages`]
-//! produce. It also answers the server's clock-sync requests and holds the robot's liveliness
+//! event of the robot's timeline, and publishes what [`cpml_sim::MessageBuilder`]
+//! produces. It also answers the server's clock-sync requests and holds the robot's liveliness
 //! token while it runs.
 
 use std::future::Future;
@@ -18,7 +18,7 @@ use cpml_proto::wire;
 use cpml_sim::{ClockModel, Event, Session};
 
 use crate::config::{AgentConfig, ConfigError};
-use crate::messages::{seconds_to_ns, MessageBuilder};
+use cpml_sim::messages::{seconds_to_ns, MessageBuilder};
 
 /// Why the agent stopped with an error.
 #[derive(Debug, thiserror::Error)]

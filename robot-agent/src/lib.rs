@@ -1,8 +1,6 @@
 //! The CPML robot agent: one robot's simulated radar, pose and clock, published over Zenoh.
 //!
 //! - [`config`]: the agent's settings (TOML file, flags, environment).
-//! - [`messages`]: pure builders of the wire messages from the simulation, for live and
-//!   offline use alike.
 //! - [`agent`]: the async shell that publishes in real time, answers clock-sync requests and
 //!   holds the liveliness token.
 //!
@@ -19,4 +17,3 @@
 
 pub mod agent;
 pub mod config;
-pub mod messages;

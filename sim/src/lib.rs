@@ -19,6 +19,7 @@
 #![deny(missing_docs)]
 
 pub mod clock;
+pub mod messages;
 pub mod pose;
 pub mod radar;
 pub mod realism;
@@ -26,6 +27,7 @@ mod rng;
 pub mod session;
 
 pub use clock::ClockModel;
+pub use messages::MessageBuilder;
 pub use pose::{PoseConfig, PoseSourceKind};
 pub use radar::{PointTruth, RadarConfig, SourceKind};
 pub use realism::RealismReport;

@@ -109,6 +109,9 @@ pub struct RadarConfig {
     pub noise_floor_db: f64,
     /// Detection cap per frame (the chip's object limit).
     pub max_points: usize,
+    /// Backscatter of vertical faces falls as cos^n of the incidence angle (flat walls and
+    /// metal faces are specular: n = 4); floor and ceiling are diffuse (n = 2).
+    pub incidence_exponent: f64,
     /// Radar cross-sections.
     pub rcs: RcsTable,
 }
@@ -128,16 +131,17 @@ impl Default for RadarConfig {
             rays_per_frame: 180,
             snr_at_1m_db: 50.0,
             pfa: 0.1,
-            false_alarms_per_frame: 10.0,
+            false_alarms_per_frame: 30.0,
             mirror_ghost_probability: 0.6,
-            range_ghost_probability: 0.6,
+            range_ghost_probability: 0.5,
             multipath_loss_db: 4.0,
-            sidelobe_probability: 0.6,
+            sidelobe_probability: 0.1,
             sidelobe_min_snr_db: 15.0,
             sidelobe_level_db: -13.0,
             self_reflection_probability: 0.3,
             noise_floor_db: 50.0,
             max_points: cpml_proto::MAX_POINTS,
+            incidence_exponent: 4.0,
             rcs: RcsTable::default(),
         }
     }
@@ -178,6 +182,7 @@ impl RadarConfig {
             ("rcs.klt_m2", self.rcs.klt_m2),
             ("rcs.floor_m2", self.rcs.floor_m2),
             ("rcs.ceiling_m2", self.rcs.ceiling_m2),
+            ("incidence_exponent", self.incidence_exponent),
         ];
         for (field, v) in positive {
             if !(v.is_finite() && v > 0.0) {
@@ -605,7 +610,12 @@ impl Scene<'_> {
             Surface::Floor => (rcs.floor_m2, PointTruth::Clutter, Vector3::zeros()),
             Surface::Ceiling => (rcs.ceiling_m2, PointTruth::Clutter, Vector3::zeros()),
         };
-        let gain = (cos_inc * cos_inc).max(1e-3);
+        // vertical faces are specular; floor and ceiling scatter diffusely (cos²)
+        let exponent = match surface {
+            Surface::Floor | Surface::Ceiling => 2.0,
+            _ => self.cfg.incidence_exponent,
+        };
+        let gain = cos_inc.powf(exponent).max(1e-3);
         let mean_snr_db = self.cfg.snr_at_1m_db + to_db(sigma * gain) - 40.0 * range_m.log10()
             + self.pattern_db(az, el);
         let snr_db = self.detect(mean_snr_db, rng)?;
@@ -629,7 +639,7 @@ impl Scene<'_> {
     /// Mirror ghosts across a wall or a long workstation face, and range-extended copies.
     fn multipath(&self, real: &Return, rng: &mut ChaCha8Rng, out: &mut Vec<Return>) {
         if rng.random::<f64>() < self.cfg.range_ghost_probability {
-            let extra = rng.random_range(0.3..2.0);
+            let extra = rng.random_range(0.8..3.0);
             let range_m = real.range_m + extra;
             let loss = self.cfg.multipath_loss_db + 40.0 * (range_m / real.range_m).log10();
             if range_m <= self.cfg.max_range_m {
@@ -708,7 +718,7 @@ impl Scene<'_> {
         {
             return;
         }
-        let offset = rng.random_range(1.0..2.0) * self.cfg.azimuth_resolution_deg.to_radians();
+        let offset = rng.random_range(1.5..3.0) * self.cfg.azimuth_resolution_deg.to_radians();
         let az = if rng.random::<bool>() {
             ret.az + offset
         } else {

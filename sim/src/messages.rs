@@ -1,11 +1,11 @@
-//! Pure builders of the agent's wire messages from the simulation: no I/O, no clock. The live
-//! agent and any offline user (dataset builder, tests) produce the same bytes from the same
+//! Pure builders of a simulated robot's wire messages: no I/O, no clock. The live agent and
+//! offline users (dataset builder, virtual-time tests) produce the same bytes from the same
 //! (session, clock, robot, index, sequence number).
 
+use crate::{ClockModel, PoseSourceKind, Session};
 use cpml_proto::codec::CodecError;
 use cpml_proto::v1::{self, PointCodec, PoseSource};
 use cpml_proto::wire;
-use cpml_sim::{ClockModel, PoseSourceKind, Session};
 
 /// Builds one session's messages as an agent with `clock` would stamp them.
 #[derive(Debug, Clone, Copy)]
@@ -80,7 +80,7 @@ pub fn seconds_to_ns(t_s: f64) -> i64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use cpml_sim::SessionSpec;
+    use crate::SessionSpec;
     use cpml_world::{Layout, Scenario};
 
     #[test]

@@ -1,0 +1,612 @@
+//! The fusion server as a state machine: decoded, validated messages in; fusion cycles out.
+//!
+//! Inputs are `handle_*(now, …)` with the server's own clock reading `now` (ns); outputs are
+//! [`FusionServer::poll_cycle`] and [`FusionServer::poll_timeout`]. It never reads a clock and
+//! never does I/O, so the Zenoh shell, the offline dataset builder and virtual-time tests drive
+//! the same code. Every rejected input is counted by kind and changes no state.
+
+use std::collections::{BTreeMap, VecDeque};
+
+use nalgebra::{Isometry3, Point3};
+use serde::Serialize;
+
+use cpml_proto::codec::RadarPoint;
+use cpml_proto::wire::{self, WireError};
+use cpml_world::{Layout, RobotSpec};
+
+use crate::clock_sync::{ClockEstimate, ClockSync, ClockSyncConfig, Exchange};
+use crate::filters::{thesis_filters, Filter, FilterChain};
+use crate::graph::{Graph, GraphBuilder, GraphConfig, LabelledPoint};
+use crate::labels::{Class, Labeller, LabellerConfig, PointLabel};
+use crate::pairing::{FusionSet, Pairer, PairingConfig, PairingStats};
+use crate::point::FusedPoint;
+use crate::pose_history::{PoseHistory, PoseLookup};
+use crate::transform::{self, AxisMap};
+
+/// Everything the server needs to know.
+#[derive(Debug, Clone)]
+pub struct ServerConfig {
+    /// Robots the server accepts; others are rejected as `unknown_robot`.
+    pub robots: Vec<u32>,
+    /// The layout (labelling, arena origin).
+    pub layout: Layout,
+    /// Robot geometry (labelling; mount when a frame carries none).
+    pub robot: RobotSpec,
+    /// Pairing.
+    pub pairing: PairingConfig,
+    /// Filters in order.
+    pub filters: Vec<Filter>,
+    /// Labeller margins.
+    pub labeller: LabellerConfig,
+    /// Graph settings.
+    pub graph: GraphConfig,
+    /// Poses kept per robot.
+    pub pose_history: usize,
+    /// Pose lookup (exact or grid).
+    pub pose_lookup: PoseLookup,
+    /// Per-robot axis maps of the pose source.
+    pub axis_maps: BTreeMap<u32, AxisMap>,
+    /// Clock estimation.
+    pub clock_sync: ClockSyncConfig,
+}
+
+impl ServerConfig {
+    /// Thesis defaults for `robots` on `layout`.
+    pub fn new(layout: Layout, robots: Vec<u32>) -> Self {
+        let a = layout.arena;
+        ServerConfig {
+            robots,
+            layout,
+            robot: RobotSpec::default(),
+            pairing: PairingConfig::default(),
+            filters: thesis_filters(),
+            labeller: LabellerConfig::default(),
+            graph: GraphConfig {
+                origin_xy_m: [a.x_min_m, a.y_min_m],
+                ..GraphConfig::default()
+            },
+            pose_history: 2000,
+            pose_lookup: PoseLookup::Exact,
+            axis_maps: BTreeMap::new(),
+            clock_sync: ClockSyncConfig::default(),
+        }
+    }
+}
+
+/// Why an input was rejected. [`Rejection::kind`] names the counter.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Rejection {
+    /// Not a valid message.
+    #[error(transparent)]
+    Wire(#[from] WireError),
+    /// A robot the server does not serve.
+    #[error("robot {0} is not served here")]
+    UnknownRobot(u32),
+    /// The header's robot id differs from the key's.
+    #[error("header says robot {header} but the key says robot {key}")]
+    KeyMismatch {
+        /// From the header.
+        header: u32,
+        /// From the key.
+        key: u32,
+    },
+    /// A sequence number this stream already sent.
+    #[error("duplicate sequence number {0}")]
+    DuplicateSeq(u64),
+    /// A timestamp not after the stream's previous one.
+    #[error("timestamp {now_ns} ns is not after the previous {prev_ns} ns")]
+    TimestampBackwards {
+        /// This message's.
+        now_ns: i64,
+        /// The previous message's.
+        prev_ns: i64,
+    },
+    /// No clock estimate for the robot yet, so its timestamps cannot be mapped.
+    #[error("robot {0}'s clock is not synchronised yet")]
+    Unsynchronised(u32),
+}
+
+impl Rejection {
+    /// Counter name.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Rejection::Wire(e) => e.kind(),
+            Rejection::UnknownRobot(_) => "unknown_robot",
+            Rejection::KeyMismatch { .. } => "key_mismatch",
+            Rejection::DuplicateSeq(_) => "duplicate_seq",
+            Rejection::TimestampBackwards { .. } => "timestamp_backwards",
+            Rejection::Unsynchronised(_) => "unsynchronised",
+        }
+    }
+}
+
+/// Pipeline stages timed by a [`Stopwatch`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Stage {
+    /// Pose lookup and sensor → global.
+    Transform,
+    /// The filter chain.
+    Filters,
+    /// Ground-truth labels.
+    Labels,
+    /// Voxel graph.
+    Graph,
+}
+
+/// Receives the end of each stage; the shell passes a real clock, tests pass `()`.
+pub trait Stopwatch {
+    /// `stage` just finished.
+    fn lap(&mut self, stage: Stage);
+}
+
+impl Stopwatch for () {
+    fn lap(&mut self, _: Stage) {}
+}
+
+/// A decoded radar frame waiting for its partners.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PendingFrame {
+    /// Sequence number.
+    pub seq: u64,
+    /// Capture time in the robot's clock.
+    pub source_timestamp_ns: i64,
+    /// Sensor → body.
+    pub mount: Isometry3<f64>,
+    /// Points, sensor frame.
+    pub points: Vec<RadarPoint>,
+}
+
+/// One source frame of a cycle.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CycleSource {
+    /// Robot.
+    pub robot_id: u32,
+    /// Its sequence number.
+    pub seq: u64,
+    /// Capture time, robot clock.
+    pub source_timestamp_ns: i64,
+    /// Capture time, server clock.
+    pub server_timestamp_ns: i64,
+    /// When it arrived, server clock.
+    pub received_ns: i64,
+    /// Points in the frame.
+    pub points: usize,
+}
+
+/// What one fusion cycle produced.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Cycle {
+    /// Cycle counter.
+    pub index: u64,
+    /// Contributing frames (those with a pose).
+    pub sources: Vec<CycleSource>,
+    /// Only one robot contributed.
+    pub single_robot: bool,
+    /// The anchor frame arrived late.
+    pub late: bool,
+    /// How long the anchor waited for partners, ns.
+    pub sync_wait_ns: i64,
+    /// Points after filtering, global frame, with their labels.
+    pub points: Vec<FusedPoint>,
+    /// Class of each kept point.
+    pub labels: Vec<Class>,
+    /// Points each filter removed, in order.
+    pub removed: Vec<(&'static str, usize)>,
+    /// Points removed as self-detections.
+    pub self_detections: usize,
+    /// The voxel graph.
+    pub graph: Graph,
+}
+
+/// Counters, for the stats queryable and reports.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct ServerCounters {
+    /// Radar frames accepted.
+    pub radar_frames: u64,
+    /// Poses accepted.
+    pub poses: u64,
+    /// Clock-sync exchanges used.
+    pub clock_exchanges: u64,
+    /// Rejected inputs by kind.
+    pub rejected: BTreeMap<&'static str, u64>,
+    /// Sequence numbers skipped (messages lost upstream), by stream.
+    pub seq_gaps: BTreeMap<&'static str, u64>,
+    /// Frames without a pose at their time (not fused).
+    pub out_of_span: u64,
+    /// Fusion cycles produced.
+    pub cycles: u64,
+    /// Points removed per filter.
+    pub filter_removed: BTreeMap<&'static str, u64>,
+    /// Points removed as self-detections.
+    pub self_detections: u64,
+    /// Kept points per class id.
+    pub class_points: [u64; 5],
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+enum StreamKind {
+    Radar,
+    Pose,
+}
+
+#[derive(Debug, Default, Clone, Copy)]
+struct StreamState {
+    last_seq: Option<u64>,
+    last_stamp_ns: Option<i64>,
+}
+
+/// The server state machine.
+#[derive(Debug)]
+pub struct FusionServer {
+    config: ServerConfig,
+    clocks: BTreeMap<u32, ClockSync>,
+    poses: BTreeMap<u32, PoseHistory>,
+    streams: BTreeMap<(u32, StreamKind), StreamState>,
+    pairer: Pairer<PendingFrame>,
+    filters: FilterChain,
+    labeller: Labeller,
+    graphs: GraphBuilder,
+    counters: ServerCounters,
+    cycles: u64,
+    ready: VecDeque<FusionSet<PendingFrame>>,
+}
+
+impl FusionServer {
+    /// A server for `config`; fails when a filter is invalid (the message names it).
+    pub fn new(config: ServerConfig) -> Result<Self, String> {
+        if config.robots.is_empty() {
+            return Err("robots: at least one robot is needed".into());
+        }
+        let filters = FilterChain::new(config.filters.clone())?;
+        let labeller = Labeller::new(config.layout.clone(), config.robot, config.labeller);
+        let graphs = GraphBuilder::new(config.graph, config.robots.len());
+        let mut pairer = Pairer::new(config.pairing);
+        for &r in &config.robots {
+            pairer.add_robot(r);
+        }
+        Ok(FusionServer {
+            clocks: config
+                .robots
+                .iter()
+                .map(|&r| (r, ClockSync::new(config.clock_sync)))
+                .collect(),
+            poses: config
+                .robots
+                .iter()
+                .map(|&r| (r, PoseHistory::new(config.pose_history, config.pose_lookup)))
+                .collect(),
+            streams: BTreeMap::new(),
+            pairer,
+            filters,
+            labeller,
+            graphs,
+            counters: ServerCounters::default(),
+            cycles: 0,
+            ready: VecDeque::new(),
+            config,
+        })
+    }
+
+    /// Counters so far.
+    pub fn counters(&self) -> &ServerCounters {
+        &self.counters
+    }
+
+    /// Pairing counters.
+    pub fn pairing(&self) -> PairingStats {
+        self.pairer.stats()
+    }
+
+    /// The clock estimate of `robot`.
+    pub fn clock_estimate(&self, robot: u32) -> Option<&ClockEstimate> {
+        self.clocks.get(&robot)?.estimate()
+    }
+
+    /// Robots served.
+    pub fn robots(&self) -> &[u32] {
+        &self.config.robots
+    }
+
+    /// Features per graph node.
+    pub fn num_features(&self) -> usize {
+        self.graphs.num_features()
+    }
+
+    fn reject(&mut self, r: Rejection) -> Rejection {
+        *self.counters.rejected.entry(r.kind()).or_default() += 1;
+        r
+    }
+
+    /// A completed clock-sync exchange with `robot` (t4 = the server's receive time).
+    pub fn handle_clock_exchange(&mut self, robot: u32, exchange: Exchange) {
+        if let Some(c) = self.clocks.get_mut(&robot) {
+            if c.handle_exchange(exchange) {
+                self.counters.clock_exchanges += 1;
+            }
+        }
+    }
+
+    /// Checks header, robot, key, sequence and timestamp; returns the robot's server time of
+    /// the message. Rejections change no state.
+    fn admit(
+        &mut self,
+        key_robot: Option<u32>,
+        header: Option<&cpml_proto::v1::Header>,
+        kind: StreamKind,
+    ) -> Result<(u32, u64, i64, i64), Rejection> {
+        let h = header.ok_or(Rejection::Wire(WireError::MissingHeader))?;
+        let robot = h.robot_id;
+        if !self.config.robots.contains(&robot) {
+            return Err(Rejection::UnknownRobot(robot));
+        }
+        if let Some(k) = key_robot.filter(|k| *k != robot) {
+            return Err(Rejection::KeyMismatch {
+                header: robot,
+                key: k,
+            });
+        }
+        let state = self
+            .streams
+            .get(&(robot, kind))
+            .copied()
+            .unwrap_or_default();
+        if state.last_seq.is_some_and(|s| h.seq <= s) {
+            return Err(Rejection::DuplicateSeq(h.seq));
+        }
+        if let Some(prev) = state.last_stamp_ns.filter(|p| h.source_timestamp_ns <= *p) {
+            return Err(Rejection::TimestampBackwards {
+                now_ns: h.source_timestamp_ns,
+                prev_ns: prev,
+            });
+        }
+        let clock = self
+            .clocks
+            .get(&robot)
+            .and_then(ClockSync::estimate)
+            .ok_or(Rejection::Unsynchronised(robot))?;
+        let server_ns = clock.to_server_ns(h.source_timestamp_ns);
+        Ok((robot, h.seq, h.source_timestamp_ns, server_ns))
+    }
+
+    fn commit(&mut self, robot: u32, kind: StreamKind, seq: u64, stamp_ns: i64) {
+        let s = self.streams.entry((robot, kind)).or_default();
+        if let Some(last) = s.last_seq {
+            let gap = seq - last - 1;
+            if gap > 0 {
+                let name = if kind == StreamKind::Radar {
+                    "radar"
+                } else {
+                    "pose"
+                };
+                *self.counters.seq_gaps.entry(name).or_default() += gap;
+            }
+        }
+        s.last_seq = Some(seq);
+        s.last_stamp_ns = Some(stamp_ns);
+    }
+
+    /// A pose message that arrived at `now_ns` on a key naming `key_robot`.
+    pub fn handle_pose(
+        &mut self,
+        _now_ns: i64,
+        key_robot: Option<u32>,
+        bytes: &[u8],
+    ) -> Result<(), Rejection> {
+        let pose = wire::decode_pose(bytes).map_err(|e| self.reject(e.into()))?;
+        let (robot, seq, stamp, server_ns) = self
+            .admit(key_robot, pose.header.as_ref(), StreamKind::Pose)
+            .map_err(|e| self.reject(e))?;
+        let mut body = transform::body_pose(
+            pose.x_m, pose.y_m, pose.z_m, pose.qw, pose.qx, pose.qy, pose.qz,
+        );
+        if let Some(map) = self.config.axis_maps.get(&robot) {
+            body = map.apply(&body);
+        }
+        self.commit(robot, StreamKind::Pose, seq, stamp);
+        if let Some(h) = self.poses.get_mut(&robot) {
+            h.insert(server_ns, body);
+        }
+        self.counters.poses += 1;
+        Ok(())
+    }
+
+    /// A radar frame that arrived at `now_ns` on a key naming `key_robot`.
+    pub fn handle_radar(
+        &mut self,
+        now_ns: i64,
+        key_robot: Option<u32>,
+        bytes: &[u8],
+    ) -> Result<(), Rejection> {
+        let (frame, points) = wire::decode_radar_frame(bytes).map_err(|e| self.reject(e.into()))?;
+        let (robot, seq, stamp, server_ns) = self
+            .admit(key_robot, frame.header.as_ref(), StreamKind::Radar)
+            .map_err(|e| self.reject(e))?;
+        self.commit(robot, StreamKind::Radar, seq, stamp);
+        let mount = match frame.mount {
+            Some(m) => cpml_world::RadarMount {
+                x_m: m.x_m.into(),
+                y_m: m.y_m.into(),
+                z_m: m.z_m.into(),
+                yaw_rad: m.yaw_rad.into(),
+            },
+            None => self.config.robot.radar_mount,
+        }
+        .isometry();
+        self.counters.radar_frames += 1;
+        self.pairer.handle_frame(
+            now_ns,
+            robot,
+            server_ns,
+            PendingFrame {
+                seq,
+                source_timestamp_ns: stamp,
+                mount,
+                points,
+            },
+        );
+        self.collect();
+        Ok(())
+    }
+
+    /// Lets waiting frames pass their pairing deadline.
+    pub fn handle_timeout(&mut self, now_ns: i64) {
+        self.pairer.handle_timeout(now_ns);
+        self.collect();
+    }
+
+    /// Stops waiting for `robot` (its liveliness token vanished).
+    pub fn handle_robot_gone(&mut self, now_ns: i64, robot: u32) {
+        self.pairer.remove_robot(now_ns, robot);
+        self.collect();
+    }
+
+    /// A robot (back) in service: partners wait for it again.
+    pub fn handle_robot_alive(&mut self, robot: u32) {
+        if self.config.robots.contains(&robot) {
+            self.pairer.add_robot(robot);
+        }
+    }
+
+    /// When [`FusionServer::handle_timeout`] must be called next.
+    pub fn poll_timeout(&self) -> Option<i64> {
+        self.pairer.poll_timeout()
+    }
+
+    fn collect(&mut self) {
+        while let Some(set) = self.pairer.poll_fused() {
+            self.ready.push_back(set);
+        }
+    }
+
+    /// Processes the next ready fusion set into a cycle.
+    pub fn poll_cycle(&mut self, watch: &mut impl Stopwatch) -> Option<Cycle> {
+        loop {
+            let set = self.ready.pop_front()?;
+            if let Some(cycle) = self.process(set, watch) {
+                return Some(cycle);
+            }
+        }
+    }
+
+    fn slot(&self, robot: u32) -> usize {
+        self.config
+            .robots
+            .iter()
+            .position(|r| *r == robot)
+            .unwrap_or(0)
+    }
+
+    fn process(
+        &mut self,
+        set: FusionSet<PendingFrame>,
+        watch: &mut impl Stopwatch,
+    ) -> Option<Cycle> {
+        let mut sources = Vec::new();
+        let mut points: Vec<FusedPoint> = Vec::new();
+        let mut frame_of_point: Vec<(u32, i64)> = Vec::new();
+        for m in &set.members {
+            let Ok(body) = self
+                .poses
+                .get(&m.robot_id)
+                .map_or(Err(()), |h| h.pose_at(m.t_ns).map_err(|_| ()))
+            else {
+                self.counters.out_of_span += 1;
+                continue;
+            };
+            let frame = &m.item;
+            for p in &frame.points {
+                let local = Point3::new(f64::from(p.x_m), f64::from(p.y_m), f64::from(p.z_m));
+                let g = transform::to_global(local, &frame.mount, &body);
+                points.push(FusedPoint {
+                    global: g.cast::<f32>(),
+                    robot_id: m.robot_id,
+                    azimuth_rad: p.y_m.atan2(p.x_m),
+                    snr_db: p.snr_db,
+                    doppler_mps: p.doppler_mps,
+                });
+                frame_of_point.push((m.robot_id, m.t_ns));
+            }
+            sources.push(CycleSource {
+                robot_id: m.robot_id,
+                seq: frame.seq,
+                source_timestamp_ns: frame.source_timestamp_ns,
+                server_timestamp_ns: m.t_ns,
+                received_ns: m.arrived_ns,
+                points: frame.points.len(),
+            });
+        }
+        if sources.is_empty() {
+            return None;
+        }
+        watch.lap(Stage::Transform);
+
+        let (kept, removed) = self.filters.select(&points);
+        for (name, n) in &removed {
+            *self.counters.filter_removed.entry(name).or_default() += *n as u64;
+        }
+        watch.lap(Stage::Filters);
+
+        // every robot's body at each contributing frame's time
+        let times: Vec<i64> = sources.iter().map(|s| s.server_timestamp_ns).collect();
+        let bodies: BTreeMap<i64, Vec<(u32, Isometry3<f64>)>> = times
+            .iter()
+            .map(|&t| {
+                (
+                    t,
+                    self.poses
+                        .iter()
+                        .filter_map(|(&r, h)| h.pose_at(t).ok().map(|b| (r, b)))
+                        .collect(),
+                )
+            })
+            .collect();
+        let mut out_points = Vec::with_capacity(kept.len());
+        let mut labels = Vec::with_capacity(kept.len());
+        let mut self_detections = 0;
+        for &i in &kept {
+            let p = points[i as usize];
+            let (robot, t) = frame_of_point[i as usize];
+            match self
+                .labeller
+                .label(&p.global.cast::<f64>(), robot, &bodies[&t])
+            {
+                PointLabel::SelfDetection => self_detections += 1,
+                PointLabel::Class(c) => {
+                    out_points.push(p);
+                    labels.push(c);
+                    self.counters.class_points[c as usize] += 1;
+                }
+            }
+        }
+        self.counters.self_detections += self_detections as u64;
+        watch.lap(Stage::Labels);
+
+        let labelled: Vec<LabelledPoint> = out_points
+            .iter()
+            .zip(&labels)
+            .map(|(p, c)| LabelledPoint {
+                global: p.global,
+                robot_slot: self.slot(p.robot_id),
+                class: *c,
+            })
+            .collect();
+        let graph = self.graphs.push_frame(&labelled);
+        watch.lap(Stage::Graph);
+
+        self.cycles += 1;
+        self.counters.cycles += 1;
+        Some(Cycle {
+            index: self.cycles - 1,
+            single_robot: sources.len() == 1,
+            sources,
+            late: set.late,
+            sync_wait_ns: set.sync_wait_ns,
+            points: out_points,
+            labels,
+            removed,
+            self_detections,
+            graph,
+        })
+    }
+}
