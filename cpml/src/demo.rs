@@ -42,12 +42,7 @@ pub struct DemoArgs {
     #[arg(long, value_enum, default_value = "quant-delta-rice")]
     codec: CodecName,
     /// Endpoints the demo listens on, so other Zenoh programs can join (comma-separated).
-    #[arg(
-        short = 'l',
-        long,
-        default_value = "tcp/127.0.0.1:7447",
-        value_delimiter = ','
-    )]
+    #[arg(short = 'l', long, default_value = "tcp/127.0.0.1:7447", value_delimiter = ',')]
     listen: Vec<String>,
     /// Also write the summary as JSON (fields documented in README.md).
     #[arg(long, value_name = "FILE")]
@@ -152,10 +147,7 @@ fn observe(
 }
 
 pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
-    anyhow::ensure!(
-        args.seconds.is_finite() && args.seconds > 0.0,
-        "--seconds must be a positive number"
-    );
+    anyhow::ensure!(args.seconds.is_finite() && args.seconds > 0.0, "--seconds must be a positive number");
     let keys = Keys::default();
     let hub_args = EndpointArgs {
         mode: Some(Mode::Peer),
@@ -169,22 +161,8 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
 
     let epoch = unix_now_ns();
     let clocks: BTreeMap<u32, ClockModel> = BTreeMap::from([
-        (
-            1,
-            ClockModel {
-                offset_ns: 300_000_000,
-                drift_ppm: 50.0,
-                epoch_ns: epoch,
-            },
-        ),
-        (
-            2,
-            ClockModel {
-                offset_ns: -200_000_000,
-                drift_ppm: -30.0,
-                epoch_ns: epoch,
-            },
-        ),
+        (1, ClockModel { offset_ns: 300_000_000, drift_ppm: 50.0, epoch_ns: epoch }),
+        (2, ClockModel { offset_ns: -200_000_000, drift_ppm: -30.0, epoch_ns: epoch }),
     ]);
     let configs: Vec<AgentConfig> = clocks
         .iter()
@@ -212,14 +190,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         subscribers.push(
             hub.declare_subscriber(key)
                 .callback(move |s| {
-                    observe(
-                        &observed,
-                        &clocks,
-                        &k,
-                        s.key_expr().as_str(),
-                        &s.payload().to_bytes(),
-                        radar,
-                    )
+                    observe(&observed, &clocks, &k, s.key_expr().as_str(), &s.payload().to_bytes(), radar)
                 })
                 .await
                 .map_err(|e| anyhow::anyhow!("subscribing: {e}"))?,
@@ -235,16 +206,10 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
             no_multicast_scouting: true,
             ..Default::default()
         };
-        let s = zenoh::open(a.to_zenoh_config()?)
-            .await
-            .map_err(|e| anyhow::anyhow!("agent session: {e}"))?;
+        let s = zenoh::open(a.to_zenoh_config()?).await.map_err(|e| anyhow::anyhow!("agent session: {e}"))?;
         let deadline = Instant::now() + Duration::from_secs(5);
         while !s.info().peers_zid().await.any(|z| z == hub.zid()) {
-            anyhow::ensure!(
-                Instant::now() < deadline,
-                "agent session did not connect to {}",
-                connect[0]
-            );
+            anyhow::ensure!(Instant::now() < deadline, "agent session did not connect to {}", connect[0]);
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
         sessions.push(s);
@@ -269,9 +234,8 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         args.seconds,
         args.listen.join(",")
     );
-    let bar = ProgressBar::new((args.seconds * 10.0) as u64).with_style(
-        ProgressStyle::with_template("{bar:30} {elapsed:>4} {msg}").context("progress style")?,
-    );
+    let bar = ProgressBar::new((args.seconds * 10.0) as u64)
+        .with_style(ProgressStyle::with_template("{bar:30} {elapsed:>4} {msg}").context("progress style")?);
     let started = Instant::now();
     let progress = {
         let (observed, bar) = (observed.clone(), bar.clone());
@@ -280,10 +244,8 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
                 tokio::time::sleep(Duration::from_millis(200)).await;
                 bar.set_position((started.elapsed().as_secs_f64() * 10.0) as u64);
                 let o = observed.lock().unwrap_or_else(|p| p.into_inner());
-                let msg: Vec<String> = o
-                    .iter()
-                    .map(|(id, s)| format!("robot {id}: {} frames {} poses", s.radar, s.poses))
-                    .collect();
+                let msg: Vec<String> =
+                    o.iter().map(|(id, s)| format!("robot {id}: {} frames {} poses", s.radar, s.poses)).collect();
                 bar.set_message(msg.join(" | "));
             }
         }
@@ -303,12 +265,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     bar.finish_and_clear();
     drop(subscribers);
 
-    let summary = summarise(
-        &args,
-        &clocks,
-        &reports,
-        &observed.lock().unwrap_or_else(|p| p.into_inner()),
-    );
+    let summary = summarise(&args, &clocks, &reports, &observed.lock().unwrap_or_else(|p| p.into_inner()));
     print_summary(&summary);
     if let Some(path) = &args.json {
         std::fs::write(path, serde_json::to_string_pretty(&summary)?)
@@ -316,13 +273,9 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         println!("summary written to {}", path.display());
     }
     for s in sessions {
-        s.close()
-            .await
-            .map_err(|e| anyhow::anyhow!("closing: {e}"))?;
+        s.close().await.map_err(|e| anyhow::anyhow!("closing: {e}"))?;
     }
-    hub.close()
-        .await
-        .map_err(|e| anyhow::anyhow!("closing: {e}"))?;
+    hub.close().await.map_err(|e| anyhow::anyhow!("closing: {e}"))?;
     Ok(())
 }
 
@@ -352,11 +305,7 @@ fn summarise(
                 decode_errors: o.decode_errors,
                 points_per_frame: o.points as f64 / frames,
                 bytes_per_frame: o.radar_bytes as f64 / frames,
-                compression_vs_raw_f32: if o.radar_bytes > 0 {
-                    raw_bytes / o.radar_bytes as f64
-                } else {
-                    0.0
-                },
+                compression_vs_raw_f32: if o.radar_bytes > 0 { raw_bytes / o.radar_bytes as f64 } else { 0.0 },
                 agent_to_observer_latency_ms: LatencyMs {
                     p50: percentile(&lat, 0.5),
                     p99: percentile(&lat, 0.99),
@@ -382,14 +331,7 @@ fn summarise(
 fn print_summary(s: &DemoSummary) {
     println!(
         "{:<6} {:>16} {:>16} {:>5} {:>7} {:>9} {:>8} {:>22}",
-        "robot",
-        "radar sent/recv",
-        "poses sent/recv",
-        "gaps",
-        "pts/fr",
-        "bytes/fr",
-        "ratio",
-        "latency p50/p99/max ms"
+        "robot", "radar sent/recv", "poses sent/recv", "gaps", "pts/fr", "bytes/fr", "ratio", "latency p50/p99/max ms"
     );
     for r in &s.robots {
         println!(

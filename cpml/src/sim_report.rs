@@ -29,24 +29,13 @@ pub struct SimReportArgs {
 }
 
 pub fn run(args: SimReportArgs) -> anyhow::Result<()> {
-    anyhow::ensure!(
-        args.seconds.is_finite() && args.seconds > 0.0,
-        "--seconds must be a positive number"
-    );
-    let layouts: Vec<String> = if args.layout.is_empty() {
-        Layout::builtin_names().map(str::to_owned).collect()
-    } else {
-        args.layout.clone()
-    };
-    let scenarios = if args.scenario.is_empty() {
-        Scenario::ALL.to_vec()
-    } else {
-        args.scenario.clone()
-    };
+    anyhow::ensure!(args.seconds.is_finite() && args.seconds > 0.0, "--seconds must be a positive number");
+    let layouts: Vec<String> =
+        if args.layout.is_empty() { Layout::builtin_names().map(str::to_owned).collect() } else { args.layout.clone() };
+    let scenarios = if args.scenario.is_empty() { Scenario::ALL.to_vec() } else { args.scenario.clone() };
     let sessions = layouts.len() * scenarios.len();
     let bar = ProgressBar::new(sessions as u64).with_style(
-        ProgressStyle::with_template("{bar:30} {pos}/{len} sessions {msg} [{elapsed}]")
-            .context("progress style")?,
+        ProgressStyle::with_template("{bar:30} {pos}/{len} sessions {msg} [{elapsed}]").context("progress style")?,
     );
     let mut frames: Vec<SimulatedFrame> = Vec::new();
     let mut i = 0u64;
@@ -73,7 +62,9 @@ pub fn run(args: SimReportArgs) -> anyhow::Result<()> {
         args.seconds
     );
     print!("{report}");
-    println!("(threshold filters of SPEC §5.3: arena box, SNR ≥ 5 dB, height 0.05–2.5 m, FoV ±60°; no outlier removal)");
+    println!(
+        "(threshold filters of SPEC §5.3: arena box, SNR ≥ 5 dB, height 0.05–2.5 m, FoV ±60°; no outlier removal)"
+    );
     if let Some(path) = &args.json {
         let text = serde_json::to_string_pretty(&report)?;
         std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?;

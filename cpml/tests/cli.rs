@@ -12,20 +12,11 @@ fn demo_runs_and_writes_a_complete_summary() {
     std::fs::create_dir_all(&dir).unwrap();
     let json = dir.join("summary.json");
     let listen = cpml_tests::free_tcp_endpoint();
-    let out = cpml()
-        .args(["demo", "--seconds", "2", "--listen", &listen, "--json"])
-        .arg(&json)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "demo failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let out = cpml().args(["demo", "--seconds", "2", "--listen", &listen, "--json"]).arg(&json).output().unwrap();
+    assert!(out.status.success(), "demo failed: {}", String::from_utf8_lossy(&out.stderr));
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("radar sent/recv"), "{stdout}");
-    let summary: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     let robots = summary["robots"].as_array().unwrap();
     assert_eq!(robots.len(), 2);
     for r in robots {
@@ -45,49 +36,26 @@ fn demo_runs_and_writes_a_complete_summary() {
 fn sim_report_prints_shares_and_json() {
     let json = std::env::temp_dir().join(format!("cpml-report-{}.json", std::process::id()));
     let out = cpml()
-        .args([
-            "sim-report",
-            "--layout",
-            "layout2",
-            "--scenario",
-            "random",
-            "--seconds",
-            "2",
-            "--json",
-        ])
+        .args(["sim-report", "--layout", "layout2", "--scenario", "random", "--seconds", "2", "--json"])
         .arg(&json)
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        stdout.contains("real objects") && stdout.contains("ghost"),
-        "{stdout}"
-    );
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert!(stdout.contains("real objects") && stdout.contains("ghost"), "{stdout}");
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(report["frames"].as_u64().unwrap(), 2 * 60);
     std::fs::remove_file(&json).unwrap();
 }
 
 #[test]
 fn bad_arguments_fail_with_a_clear_message() {
-    let out = cpml()
-        .args(["sim-report", "--layout", "nowhere", "--seconds", "1"])
-        .output()
-        .unwrap();
+    let out = cpml().args(["sim-report", "--layout", "nowhere", "--seconds", "1"]).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("unknown layout \"nowhere\""));
     let out = cpml().args(["demo", "--seconds", "-1"]).output().unwrap();
     assert!(!out.status.success());
-    let out = cpml()
-        .args(["demo", "--seconds", "1", "--listen", "bogus"])
-        .output()
-        .unwrap();
+    let out = cpml().args(["demo", "--seconds", "1", "--listen", "bogus"]).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(
         String::from_utf8_lossy(&out.stderr).contains("listen = bogus"),

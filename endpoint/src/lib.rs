@@ -53,22 +53,10 @@ pub struct EndpointArgs {
     #[arg(short = 'm', long, env = "CPML_MODE", value_enum)]
     pub mode: Option<Mode>,
     /// Endpoint to connect to, e.g. `tcp/127.0.0.1:7447` (repeatable; comma-separated in the env).
-    #[arg(
-        short = 'e',
-        long = "connect",
-        env = "CPML_CONNECT",
-        value_delimiter = ',',
-        value_name = "ENDPOINT"
-    )]
+    #[arg(short = 'e', long = "connect", env = "CPML_CONNECT", value_delimiter = ',', value_name = "ENDPOINT")]
     pub connect: Vec<String>,
     /// Endpoint to listen on, e.g. `tcp/0.0.0.0:7447` (repeatable; comma-separated in the env).
-    #[arg(
-        short = 'l',
-        long = "listen",
-        env = "CPML_LISTEN",
-        value_delimiter = ',',
-        value_name = "ENDPOINT"
-    )]
+    #[arg(short = 'l', long = "listen", env = "CPML_LISTEN", value_delimiter = ',', value_name = "ENDPOINT")]
     pub listen: Vec<String>,
     /// Disable multicast scouting (peers then find each other only through --connect/--listen).
     #[arg(long, env = "CPML_NO_MULTICAST_SCOUTING")]
@@ -104,9 +92,7 @@ fn check_endpoint(field: &str, e: &str) -> Result<(), EndpointError> {
         value: e.to_owned(),
         message: message.to_owned(),
     };
-    let (proto, addr) = e
-        .split_once('/')
-        .ok_or_else(|| bad("expected PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447"))?;
+    let (proto, addr) = e.split_once('/').ok_or_else(|| bad("expected PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447"))?;
     if !["tcp", "udp"].contains(&proto) {
         return Err(bad("this build supports the tcp and udp transports"));
     }
@@ -122,22 +108,10 @@ impl EndpointArgs {
     pub fn overridden_by(self, cli: EndpointArgs) -> EndpointArgs {
         EndpointArgs {
             zenoh_config: cli.zenoh_config.or(self.zenoh_config),
-            cfg: if cli.cfg.is_empty() {
-                self.cfg
-            } else {
-                cli.cfg
-            },
+            cfg: if cli.cfg.is_empty() { self.cfg } else { cli.cfg },
             mode: cli.mode.or(self.mode),
-            connect: if cli.connect.is_empty() {
-                self.connect
-            } else {
-                cli.connect
-            },
-            listen: if cli.listen.is_empty() {
-                self.listen
-            } else {
-                cli.listen
-            },
+            connect: if cli.connect.is_empty() { self.connect } else { cli.connect },
+            listen: if cli.listen.is_empty() { self.listen } else { cli.listen },
             no_multicast_scouting: cli.no_multicast_scouting || self.no_multicast_scouting,
         }
     }
@@ -145,22 +119,16 @@ impl EndpointArgs {
     /// Builds the Zenoh configuration; errors name the offending flag or key.
     pub fn to_zenoh_config(&self) -> Result<zenoh::Config, EndpointError> {
         let mut config = match &self.zenoh_config {
-            Some(path) => {
-                zenoh::Config::from_file(path).map_err(|e| EndpointError::ConfigFile {
-                    path: path.display().to_string(),
-                    message: e.to_string(),
-                })?
-            }
+            Some(path) => zenoh::Config::from_file(path)
+                .map_err(|e| EndpointError::ConfigFile { path: path.display().to_string(), message: e.to_string() })?,
             None => zenoh::Config::default(),
         };
         let mut set = |field: &str, key: &str, value: String| {
-            config
-                .insert_json5(key, &value)
-                .map_err(|e| EndpointError::Field {
-                    field: field.to_owned(),
-                    value,
-                    message: e.to_string(),
-                })
+            config.insert_json5(key, &value).map_err(|e| EndpointError::Field {
+                field: field.to_owned(),
+                value,
+                message: e.to_string(),
+            })
         };
         if let Some(mode) = self.mode {
             set("mode", "mode", format!("\"{}\"", mode.as_str()))?;
@@ -179,11 +147,7 @@ impl EndpointArgs {
             }
         }
         if self.no_multicast_scouting {
-            set(
-                "no_multicast_scouting",
-                "scouting/multicast/enabled",
-                "false".to_owned(),
-            )?;
+            set("no_multicast_scouting", "scouting/multicast/enabled", "false".to_owned())?;
         }
         for kv in &self.cfg {
             let (key, value) = kv.split_once(':').ok_or_else(|| EndpointError::Field {
@@ -199,13 +163,9 @@ impl EndpointArgs {
 
 /// Logs to stderr through `tracing`, filtered by `RUST_LOG` (default: `info`, zenoh at `warn`).
 pub fn init_tracing() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
-        tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=warn")
-    });
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .try_init();
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=warn"));
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
 }
 
 #[cfg(test)]
@@ -214,15 +174,9 @@ mod tests {
 
     #[test]
     fn cli_overrides_file_and_lists_replace() {
-        let file = EndpointArgs {
-            mode: Some(Mode::Client),
-            connect: vec!["tcp/10.0.0.1:7447".into()],
-            ..Default::default()
-        };
-        let cli = EndpointArgs {
-            connect: vec!["tcp/127.0.0.1:7447".into()],
-            ..Default::default()
-        };
+        let file =
+            EndpointArgs { mode: Some(Mode::Client), connect: vec!["tcp/10.0.0.1:7447".into()], ..Default::default() };
+        let cli = EndpointArgs { connect: vec!["tcp/127.0.0.1:7447".into()], ..Default::default() };
         let merged = file.overridden_by(cli);
         assert_eq!(merged.mode, Some(Mode::Client));
         assert_eq!(merged.connect, vec!["tcp/127.0.0.1:7447".to_owned()]);
@@ -230,33 +184,17 @@ mod tests {
 
     #[test]
     fn bad_endpoints_and_overrides_name_the_field() {
-        let e = EndpointArgs {
-            connect: vec!["127.0.0.1:7447".into()],
-            ..Default::default()
-        }
-        .to_zenoh_config()
-        .unwrap_err();
+        let e = EndpointArgs { connect: vec!["127.0.0.1:7447".into()], ..Default::default() }
+            .to_zenoh_config()
+            .unwrap_err();
         assert!(e.to_string().starts_with("connect = 127.0.0.1:7447"), "{e}");
-        let e = EndpointArgs {
-            listen: vec!["quic/127.0.0.1:7447".into()],
-            ..Default::default()
-        }
-        .to_zenoh_config()
-        .unwrap_err();
+        let e = EndpointArgs { listen: vec!["quic/127.0.0.1:7447".into()], ..Default::default() }
+            .to_zenoh_config()
+            .unwrap_err();
         assert!(e.to_string().starts_with("listen"), "{e}");
-        let e = EndpointArgs {
-            cfg: vec!["no/such/key:1".into()],
-            ..Default::default()
-        }
-        .to_zenoh_config()
-        .unwrap_err();
+        let e = EndpointArgs { cfg: vec!["no/such/key:1".into()], ..Default::default() }.to_zenoh_config().unwrap_err();
         assert!(e.to_string().starts_with("cfg no/such/key"), "{e}");
-        let e = EndpointArgs {
-            cfg: vec!["novalue".into()],
-            ..Default::default()
-        }
-        .to_zenoh_config()
-        .unwrap_err();
+        let e = EndpointArgs { cfg: vec!["novalue".into()], ..Default::default() }.to_zenoh_config().unwrap_err();
         assert!(e.to_string().contains("KEY:VALUE"), "{e}");
     }
 

@@ -49,10 +49,7 @@ pub struct ClockSyncConfig {
 
 impl Default for ClockSyncConfig {
     fn default() -> Self {
-        ClockSyncConfig {
-            window: 64,
-            keep_fraction: 0.5,
-        }
+        ClockSyncConfig { window: 64, keep_fraction: 0.5 }
     }
 }
 
@@ -99,11 +96,7 @@ pub struct ClockSync {
 impl ClockSync {
     /// An estimator with no exchanges yet.
     pub fn new(config: ClockSyncConfig) -> Self {
-        ClockSync {
-            config,
-            exchanges: VecDeque::with_capacity(config.window),
-            estimate: None,
-        }
+        ClockSync { config, exchanges: VecDeque::with_capacity(config.window), estimate: None }
     }
 
     /// Adds an exchange and refits. Exchanges with a negative round trip (impossible unless a
@@ -128,15 +121,11 @@ impl ClockSync {
     fn fit(&self) -> Option<ClockEstimate> {
         let mut by_rtt: Vec<&Exchange> = self.exchanges.iter().collect();
         by_rtt.sort_by_key(|e| e.rtt_ns());
-        let keep = ((by_rtt.len() as f64 * self.config.keep_fraction).ceil() as usize)
-            .clamp(1, by_rtt.len());
+        let keep = ((by_rtt.len() as f64 * self.config.keep_fraction).ceil() as usize).clamp(1, by_rtt.len());
         let chosen = &by_rtt[..keep];
         let min_rtt_ns = chosen.first()?.rtt_ns();
         let reference_ns = self.exchanges.back()?.midpoint_ns();
-        let xs: Vec<f64> = chosen
-            .iter()
-            .map(|e| (e.midpoint_ns() - reference_ns) as f64)
-            .collect();
+        let xs: Vec<f64> = chosen.iter().map(|e| (e.midpoint_ns() - reference_ns) as f64).collect();
         let ys: Vec<f64> = chosen.iter().map(|e| e.offset_ns()).collect();
         let n = xs.len() as f64;
         let (mx, my) = (xs.iter().sum::<f64>() / n, ys.iter().sum::<f64>() / n);
@@ -144,19 +133,10 @@ impl ClockSync {
         let sxy: f64 = xs.iter().zip(&ys).map(|(x, y)| (x - mx) * (y - my)).sum();
         // a drift needs time spread: below 1 s of spread, fit the offset alone
         let spread_s = sxx.sqrt() / 1e9 / n.sqrt();
-        let slope = if chosen.len() >= 3 && spread_s > 0.2 {
-            sxy / sxx
-        } else {
-            0.0
-        };
+        let slope = if chosen.len() >= 3 && spread_s > 0.2 { sxy / sxx } else { 0.0 };
         let offset_ns = my - slope * mx;
-        let residual_ns = (xs
-            .iter()
-            .zip(&ys)
-            .map(|(x, y)| (y - (offset_ns + slope * x)).powi(2))
-            .sum::<f64>()
-            / n)
-            .sqrt();
+        let residual_ns =
+            (xs.iter().zip(&ys).map(|(x, y)| (y - (offset_ns + slope * x)).powi(2)).sum::<f64>() / n).sqrt();
         Some(ClockEstimate {
             offset_ns,
             drift_ppm: slope * 1e6,
@@ -178,12 +158,7 @@ mod tests {
         let t2 = robot(t1 + up_ns);
         let t3 = t2 + 20_000; // 20 µs turnaround
         let server_t3 = t1 + up_ns + 20_000;
-        Exchange {
-            t1,
-            t2,
-            t3,
-            t4: server_t3 + down_ns,
-        }
+        Exchange { t1, t2, t3, t4: server_t3 + down_ns }
     }
 
     #[test]
@@ -195,10 +170,7 @@ mod tests {
         }
         let e = c.estimate().unwrap();
         let truth_at = |s: i64| 300e6 + 50e-6 * s as f64;
-        assert!(
-            (e.offset_at(5_000_000_000) - truth_at(5_000_000_000)).abs() < 2_000.0,
-            "{e:?}"
-        );
+        assert!((e.offset_at(5_000_000_000) - truth_at(5_000_000_000)).abs() < 2_000.0, "{e:?}");
         assert!((e.drift_ppm - 50.0).abs() < 1.0, "{e:?}");
         let robot = (5_000_000_000.0 + truth_at(5_000_000_000)) as i64;
         assert!((e.to_server_ns(robot) - 5_000_000_000).abs() < 2_000);
@@ -220,12 +192,7 @@ mod tests {
     #[test]
     fn impossible_exchanges_are_ignored() {
         let mut c = ClockSync::new(ClockSyncConfig::default());
-        assert!(!c.handle_exchange(Exchange {
-            t1: 10,
-            t2: 0,
-            t3: 100,
-            t4: 20
-        }));
+        assert!(!c.handle_exchange(Exchange { t1: 10, t2: 0, t3: 100, t4: 20 }));
         assert!(c.estimate().is_none());
     }
 }

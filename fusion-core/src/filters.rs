@@ -77,12 +77,7 @@ impl Filter {
         let bad = |field: &str, why: &str| Err(format!("filter {}: {field} {why}", self.name()));
         let finite = |v: f64| v.is_finite();
         match *self {
-            Filter::ArenaBox {
-                x_min_m,
-                x_max_m,
-                y_min_m,
-                y_max_m,
-            } => {
+            Filter::ArenaBox { x_min_m, x_max_m, y_min_m, y_max_m } => {
                 if !(finite(x_min_m) && finite(x_max_m) && x_min_m < x_max_m) {
                     return bad("x_min_m/x_max_m", "must be finite with min < max");
                 }
@@ -91,20 +86,13 @@ impl Filter {
                 }
             }
             Filter::Snr { min_db } if !finite(min_db) => return bad("min_db", "must be finite"),
-            Filter::Height { min_m, max_m }
-                if !(finite(min_m) && finite(max_m) && min_m < max_m) =>
-            {
+            Filter::Height { min_m, max_m } if !(finite(min_m) && finite(max_m) && min_m < max_m) => {
                 return bad("min_m/max_m", "must be finite with min < max")
             }
-            Filter::FieldOfView { half_angle_deg }
-                if !(half_angle_deg > 0.0 && half_angle_deg <= 180.0) =>
-            {
+            Filter::FieldOfView { half_angle_deg } if !(half_angle_deg > 0.0 && half_angle_deg <= 180.0) => {
                 return bad("half_angle_deg", "must be in (0, 180]")
             }
-            Filter::Outlier {
-                neighbours,
-                std_ratio,
-            } => {
+            Filter::Outlier { neighbours, std_ratio } => {
                 if neighbours == 0 || neighbours > 100 {
                     return bad("neighbours", "must be in 1..=100");
                 }
@@ -130,24 +118,11 @@ impl Filter {
 /// outlier removal with k = 20 and 3σ.
 pub fn thesis_filters() -> Vec<Filter> {
     vec![
-        Filter::ArenaBox {
-            x_min_m: -10.0,
-            x_max_m: 10.5,
-            y_min_m: -5.0,
-            y_max_m: 6.0,
-        },
+        Filter::ArenaBox { x_min_m: -10.0, x_max_m: 10.5, y_min_m: -5.0, y_max_m: 6.0 },
         Filter::Snr { min_db: 5.0 },
-        Filter::Height {
-            min_m: 0.05,
-            max_m: 2.5,
-        },
-        Filter::FieldOfView {
-            half_angle_deg: 60.0,
-        },
-        Filter::Outlier {
-            neighbours: 20,
-            std_ratio: 3.0,
-        },
+        Filter::Height { min_m: 0.05, max_m: 2.5 },
+        Filter::FieldOfView { half_angle_deg: 60.0 },
+        Filter::Outlier { neighbours: 20, std_ratio: 3.0 },
     ]
 }
 
@@ -164,10 +139,7 @@ impl FilterChain {
         for f in &filters {
             f.validate()?;
         }
-        Ok(FilterChain {
-            filters,
-            history: BTreeMap::new(),
-        })
+        Ok(FilterChain { filters, history: BTreeMap::new() })
     }
 
     /// The filters.
@@ -191,12 +163,7 @@ impl FilterChain {
         for f in &self.filters {
             let before = kept.len();
             match *f {
-                Filter::ArenaBox {
-                    x_min_m,
-                    x_max_m,
-                    y_min_m,
-                    y_max_m,
-                } => kept.retain(|i| {
+                Filter::ArenaBox { x_min_m, x_max_m, y_min_m, y_max_m } => kept.retain(|i| {
                     let p = at(i);
                     let (x, y) = (f64::from(p.global.x), f64::from(p.global.y));
                     (x_min_m..=x_max_m).contains(&x) && (y_min_m..=y_max_m).contains(&y)
@@ -209,17 +176,10 @@ impl FilterChain {
                     let limit = half_angle_deg.to_radians();
                     kept.retain(|i| f64::from(at(i).azimuth_rad).abs() <= limit)
                 }
-                Filter::Outlier {
-                    neighbours,
-                    std_ratio,
-                } => remove_outliers(points, &mut kept, neighbours, std_ratio),
-                Filter::Temporal { radius_m, frames } => temporal(
-                    &mut self.history,
-                    points,
-                    &mut kept,
-                    radius_m as f32,
-                    frames,
-                ),
+                Filter::Outlier { neighbours, std_ratio } => remove_outliers(points, &mut kept, neighbours, std_ratio),
+                Filter::Temporal { radius_m, frames } => {
+                    temporal(&mut self.history, points, &mut kept, radius_m as f32, frames)
+                }
             }
             removed.push((f.name(), before - kept.len()));
         }
@@ -267,12 +227,9 @@ fn temporal(
     kept.retain(|i| {
         let p = &points[*i as usize];
         // a robot without history yet keeps everything: nothing to be consistent with
-        history.get(&p.robot_id).is_none_or(|h| {
-            h.is_empty()
-                || h.iter()
-                    .flatten()
-                    .any(|q| (q - p.global).norm_squared() <= r2)
-        })
+        history
+            .get(&p.robot_id)
+            .is_none_or(|h| h.is_empty() || h.iter().flatten().any(|q| (q - p.global).norm_squared() <= r2))
     });
     for (robot, cloud) in current {
         let h = history.entry(robot).or_default();
@@ -305,34 +262,19 @@ mod tests {
 
     #[test]
     fn threshold_filters_keep_their_ranges() {
-        let pts = vec![
-            p(0.0, 0.0, 1.0, 10.0, 0.0),
-            p(11.0, 0.0, 1.0, 10.0, 0.0),
-            p(0.0, -5.5, 1.0, 10.0, 0.0),
-        ];
+        let pts = vec![p(0.0, 0.0, 1.0, 10.0, 0.0), p(11.0, 0.0, 1.0, 10.0, 0.0), p(0.0, -5.5, 1.0, 10.0, 0.0)];
         let (kept, removed) = run(thesis_filters()[0].clone(), pts);
         assert_eq!((kept.len(), removed), (1, 2));
-        let (kept, removed) = run(
-            Filter::Snr { min_db: 5.0 },
-            vec![p(0.0, 0.0, 1.0, 4.9, 0.0), p(0.0, 0.0, 1.0, 5.0, 0.0)],
-        );
+        let (kept, removed) =
+            run(Filter::Snr { min_db: 5.0 }, vec![p(0.0, 0.0, 1.0, 4.9, 0.0), p(0.0, 0.0, 1.0, 5.0, 0.0)]);
         assert_eq!((kept[0].snr_db, removed), (5.0, 1));
         let (_, removed) = run(
-            Filter::Height {
-                min_m: 0.05,
-                max_m: 2.5,
-            },
-            vec![
-                p(0.0, 0.0, 0.01, 9.0, 0.0),
-                p(0.0, 0.0, 2.6, 9.0, 0.0),
-                p(0.0, 0.0, 1.0, 9.0, 0.0),
-            ],
+            Filter::Height { min_m: 0.05, max_m: 2.5 },
+            vec![p(0.0, 0.0, 0.01, 9.0, 0.0), p(0.0, 0.0, 2.6, 9.0, 0.0), p(0.0, 0.0, 1.0, 9.0, 0.0)],
         );
         assert_eq!(removed, 2);
         let (_, removed) = run(
-            Filter::FieldOfView {
-                half_angle_deg: 60.0,
-            },
+            Filter::FieldOfView { half_angle_deg: 60.0 },
             vec![p(0.0, 0.0, 1.0, 9.0, 59.0), p(0.0, 0.0, 1.0, 9.0, -61.0)],
         );
         assert_eq!(removed, 1);
@@ -340,33 +282,15 @@ mod tests {
 
     #[test]
     fn outlier_removal_drops_the_isolated_point() {
-        let mut pts: Vec<FusedPoint> = (0..60)
-            .map(|i| {
-                p(
-                    (i % 10) as f32 * 0.05,
-                    (i / 10) as f32 * 0.05,
-                    0.5,
-                    9.0,
-                    0.0,
-                )
-            })
-            .collect();
+        let mut pts: Vec<FusedPoint> =
+            (0..60).map(|i| p((i % 10) as f32 * 0.05, (i / 10) as f32 * 0.05, 0.5, 9.0, 0.0)).collect();
         pts.push(p(5.0, 5.0, 0.5, 9.0, 0.0));
-        let (kept, removed) = run(
-            Filter::Outlier {
-                neighbours: 20,
-                std_ratio: 3.0,
-            },
-            pts,
-        );
+        let (kept, removed) = run(Filter::Outlier { neighbours: 20, std_ratio: 3.0 }, pts);
         assert_eq!(removed, 1);
         assert!(kept.iter().all(|q| q.global.x < 1.0));
         // too few points to judge: all kept
         let (_, removed) = run(
-            Filter::Outlier {
-                neighbours: 20,
-                std_ratio: 3.0,
-            },
+            Filter::Outlier { neighbours: 20, std_ratio: 3.0 },
             vec![p(0.0, 0.0, 0.5, 9.0, 0.0), p(9.0, 0.0, 0.5, 9.0, 0.0)],
         );
         assert_eq!(removed, 0);
@@ -374,11 +298,7 @@ mod tests {
 
     #[test]
     fn temporal_filter_needs_support_in_earlier_frames() {
-        let mut chain = FilterChain::new(vec![Filter::Temporal {
-            radius_m: 0.2,
-            frames: 2,
-        }])
-        .unwrap();
+        let mut chain = FilterChain::new(vec![Filter::Temporal { radius_m: 0.2, frames: 2 }]).unwrap();
         let mut first = vec![p(1.0, 1.0, 0.5, 9.0, 0.0)];
         assert_eq!(chain.apply(&mut first)[0].1, 0, "no history: kept");
         let mut second = vec![p(1.1, 1.0, 0.5, 9.0, 0.0), p(3.0, 3.0, 0.5, 9.0, 0.0)];
@@ -388,17 +308,9 @@ mod tests {
 
     #[test]
     fn invalid_parameters_name_the_filter_and_field() {
-        let e = FilterChain::new(vec![Filter::Height {
-            min_m: 2.0,
-            max_m: 1.0,
-        }])
-        .unwrap_err();
+        let e = FilterChain::new(vec![Filter::Height { min_m: 2.0, max_m: 1.0 }]).unwrap_err();
         assert!(e.contains("height") && e.contains("min_m"), "{e}");
-        let e = FilterChain::new(vec![Filter::Outlier {
-            neighbours: 0,
-            std_ratio: 3.0,
-        }])
-        .unwrap_err();
+        let e = FilterChain::new(vec![Filter::Outlier { neighbours: 0, std_ratio: 3.0 }]).unwrap_err();
         assert!(e.contains("neighbours"), "{e}");
     }
 }

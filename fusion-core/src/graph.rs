@@ -37,18 +37,14 @@ pub struct GraphConfig {
     pub max_nodes: usize,
     /// Frames per graph: 1 (T1), 3 (T3) or 5 (T5).
     pub window: usize,
-    /// Arena origin subtracted for features 9–11 (x_min, y_min).
-    pub origin_xy_m: [f64; 2],
+    /// Arena origin subtracted for features 9–11 (x_min, y_min); unset: the layout's (the
+    /// server fills it in), or the thesis arena's (−11.1, −4.42) for a bare builder.
+    pub origin_xy_m: Option<[f64; 2]>,
 }
 
 impl Default for GraphConfig {
     fn default() -> Self {
-        GraphConfig {
-            voxel_m: 0.1,
-            max_nodes: 500,
-            window: 1,
-            origin_xy_m: [-11.1, -4.42],
-        }
+        GraphConfig { voxel_m: 0.1, max_nodes: 500, window: 1, origin_xy_m: None }
     }
 }
 
@@ -136,11 +132,7 @@ pub struct GraphBuilder {
 impl GraphBuilder {
     /// A builder for sessions of `robots` robots.
     pub fn new(config: GraphConfig, robots: usize) -> Self {
-        GraphBuilder {
-            config,
-            robots: robots.max(1),
-            history: VecDeque::new(),
-        }
+        GraphBuilder { config, robots: robots.max(1), history: VecDeque::new() }
     }
 
     /// Features per node for this configuration.
@@ -179,11 +171,7 @@ impl GraphBuilder {
         let mut voxels: HashMap<[i32; 3], Acc> = HashMap::with_capacity(points.len());
         for p in points {
             let g = p.global.cast::<f64>();
-            let key = [
-                (g.x * inv).floor() as i32,
-                (g.y * inv).floor() as i32,
-                (g.z * inv).floor() as i32,
-            ];
+            let key = [(g.x * inv).floor() as i32, (g.y * inv).floor() as i32, (g.z * inv).floor() as i32];
             let acc = voxels.entry(key).or_insert_with(|| Acc {
                 sum: Vector3::zeros(),
                 n: 0,
@@ -239,17 +227,14 @@ impl GraphBuilder {
             mean += n.centroid;
         }
         mean /= nodes.len() as f64;
-        let origin = Vector3::new(self.config.origin_xy_m[0], self.config.origin_xy_m[1], 0.0);
+        let [ox, oy] = self.config.origin_xy_m.unwrap_or([-11.1, -4.42]);
+        let origin = Vector3::new(ox, oy, 0.0);
         for n in nodes.iter_mut() {
             let c = n.centroid;
             let mut f = Vec::with_capacity(self.num_features());
             for k in 0..3 {
                 let span = hi[k] - lo[k];
-                f.push(if span > 1e-9 {
-                    ((c[k] - lo[k]) / span) as f32
-                } else {
-                    0.5
-                });
+                f.push(if span > 1e-9 { ((c[k] - lo[k]) / span) as f32 } else { 0.5 });
             }
             f.extend(c.iter().map(|v| *v as f32));
             f.extend((c - mean).iter().map(|v| *v as f32));
@@ -258,11 +243,7 @@ impl GraphBuilder {
             f.extend(n.counts.iter().map(|v| *v as f32));
             let total: u32 = n.counts.iter().sum();
             let min = n.counts.iter().copied().min().unwrap_or(0);
-            f.push(if total > 1 {
-                min as f32 / total as f32
-            } else {
-                0.0
-            });
+            f.push(if total > 1 { min as f32 / total as f32 } else { 0.0 });
             n.features = f;
         }
     }
@@ -322,11 +303,7 @@ mod tests {
     use super::*;
 
     fn lp(x: f32, y: f32, z: f32, slot: usize, class: Class) -> LabelledPoint {
-        LabelledPoint {
-            global: Point3::new(x, y, z),
-            robot_slot: slot,
-            class,
-        }
+        LabelledPoint { global: Point3::new(x, y, z), robot_slot: slot, class }
     }
 
     #[test]
@@ -351,21 +328,11 @@ mod tests {
         for (k, e) in expect.iter().enumerate() {
             assert!((f0[k] - e).abs() < 1e-5, "feature {k}: {} vs {e}", f0[k]);
         }
-        assert!(
-            (f0[12] - (0.515f32.powi(2) + 0.01f32.powi(2) + 0.02f32.powi(2)).sqrt()).abs() < 1e-5
-        );
-        assert_eq!(
-            &f0[13..16],
-            &[1.0, 1.0, 0.5],
-            "counts and collaboration score"
-        );
+        assert!((f0[12] - (0.515f32.powi(2) + 0.01f32.powi(2) + 0.02f32.powi(2)).sqrt()).abs() < 1e-5);
+        assert_eq!(&f0[13..16], &[1.0, 1.0, 0.5], "counts and collaboration score");
         let f1 = g.features(1);
         assert_eq!(&f1[0..3], &[1.0, 1.0, 1.0]);
-        assert_eq!(
-            &f1[13..16],
-            &[1.0, 0.0, 0.0],
-            "one robot, one point: score 0"
-        );
+        assert_eq!(&f1[13..16], &[1.0, 0.0, 0.0], "one robot, one point: score 0");
         assert_eq!(g.y, vec![1, 0]);
         assert_eq!(g.class, vec![Class::Workstation as u8, 0]);
         assert_eq!(g.edge_index(), vec![[0, 1], [1, 0]]);
@@ -374,10 +341,7 @@ mod tests {
     #[test]
     fn majority_vote_ties_are_occupied() {
         let mut b = GraphBuilder::new(GraphConfig::default(), 2);
-        let g = b.push_frame(&[
-            lp(0.01, 0.01, 0.5, 0, Class::Boundary),
-            lp(0.02, 0.02, 0.5, 1, Class::Unknown),
-        ]);
+        let g = b.push_frame(&[lp(0.01, 0.01, 0.5, 0, Class::Boundary), lp(0.02, 0.02, 0.5, 1, Class::Unknown)]);
         assert_eq!((g.y[0], g.class[0]), (1, Class::Boundary as u8));
         let g = b.push_frame(&[
             lp(0.01, 0.01, 0.5, 0, Class::Boundary),
@@ -389,21 +353,12 @@ mod tests {
 
     #[test]
     fn temporal_window_carries_offsets_and_current_nodes_first() {
-        let mut b = GraphBuilder::new(
-            GraphConfig {
-                window: 3,
-                ..Default::default()
-            },
-            2,
-        );
+        let mut b = GraphBuilder::new(GraphConfig { window: 3, ..Default::default() }, 2);
         assert!(!b.window_full());
         b.push_frame(&[lp(0.0, 0.0, 0.5, 0, Class::Unknown)]);
         b.push_frame(&[lp(1.0, 0.0, 0.5, 0, Class::Unknown)]);
         assert!(b.window_full());
-        let g = b.push_frame(&[
-            lp(2.0, 0.0, 0.5, 1, Class::Robot),
-            lp(2.5, 0.0, 0.5, 1, Class::Robot),
-        ]);
+        let g = b.push_frame(&[lp(2.0, 0.0, 0.5, 1, Class::Robot), lp(2.5, 0.0, 0.5, 1, Class::Robot)]);
         assert_eq!(g.num_features, 17);
         assert_eq!(g.frame_offset, vec![0, 0, -1, -2]);
         assert_eq!(g.current_nodes, 2);
@@ -413,13 +368,7 @@ mod tests {
 
     #[test]
     fn node_cap_keeps_the_densest_voxels_deterministically() {
-        let mut b = GraphBuilder::new(
-            GraphConfig {
-                max_nodes: 3,
-                ..Default::default()
-            },
-            2,
-        );
+        let mut b = GraphBuilder::new(GraphConfig { max_nodes: 3, ..Default::default() }, 2);
         let mut pts = Vec::new();
         for (i, n) in [1usize, 4, 2, 3, 1].iter().enumerate() {
             for _ in 0..*n {
@@ -427,10 +376,7 @@ mod tests {
             }
         }
         let g = b.push_frame(&pts);
-        assert_eq!(
-            g.voxel.iter().map(|v| v[0]).collect::<Vec<_>>(),
-            vec![10, 20, 30]
-        );
+        assert_eq!(g.voxel.iter().map(|v| v[0]).collect::<Vec<_>>(), vec![10, 20, 30]);
     }
 
     #[test]

@@ -43,14 +43,7 @@ impl<'a> KdTree<'a> {
     pub fn nearest_excluding(&self, query: usize, k: usize) -> Vec<(f32, u32)> {
         let mut heap = BinaryHeap::with_capacity(k + 1);
         if k > 0 {
-            self.search(
-                &self.order,
-                0,
-                &self.points[query],
-                query as u32,
-                k,
-                &mut heap,
-            );
+            self.search(&self.order, 0, &self.points[query], query as u32, k, &mut heap);
         }
         let mut out: Vec<(f32, u32)> = heap.into_iter().map(|Candidate(d, i)| (d, i)).collect();
         out.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
@@ -83,11 +76,8 @@ impl<'a> KdTree<'a> {
         }
         let axis = depth % 3;
         let diff = q[axis] - p[axis];
-        let (near, far) = if diff < 0.0 {
-            (&nodes[..mid], &nodes[mid + 1..])
-        } else {
-            (&nodes[mid + 1..], &nodes[..mid])
-        };
+        let (near, far) =
+            if diff < 0.0 { (&nodes[..mid], &nodes[mid + 1..]) } else { (&nodes[mid + 1..], &nodes[..mid]) };
         self.search(near, depth + 1, q, skip, k, heap);
         if heap.len() < k || heap.peek().is_some_and(|w| diff * diff < w.0) {
             self.search(far, depth + 1, q, skip, k, heap);
@@ -101,9 +91,7 @@ fn build(points: &[Point3<f32>], nodes: &mut [u32], depth: usize) {
     }
     let axis = depth % 3;
     let mid = nodes.len() / 2;
-    nodes.select_nth_unstable_by(mid, |a, b| {
-        points[*a as usize][axis].total_cmp(&points[*b as usize][axis])
-    });
+    nodes.select_nth_unstable_by(mid, |a, b| points[*a as usize][axis].total_cmp(&points[*b as usize][axis]));
     let (left, right) = nodes.split_at_mut(mid);
     build(points, left, depth + 1);
     build(points, &mut right[1..], depth + 1);
@@ -118,13 +106,7 @@ mod tests {
     fn matches_brute_force() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         let points: Vec<Point3<f32>> = (0..400)
-            .map(|_| {
-                Point3::new(
-                    rng.random_range(-5.0..5.0),
-                    rng.random_range(-5.0..5.0),
-                    rng.random_range(0.0..2.0),
-                )
-            })
+            .map(|_| Point3::new(rng.random_range(-5.0..5.0), rng.random_range(-5.0..5.0), rng.random_range(0.0..2.0)))
             .collect();
         let tree = KdTree::new(&points);
         for q in (0..400).step_by(7) {

@@ -24,13 +24,7 @@ pub enum Class {
 
 impl Class {
     /// All classes by id.
-    pub const ALL: [Class; 5] = [
-        Class::Unknown,
-        Class::Workstation,
-        Class::Robot,
-        Class::Boundary,
-        Class::Klt,
-    ];
+    pub const ALL: [Class; 5] = [Class::Unknown, Class::Workstation, Class::Robot, Class::Boundary, Class::Klt];
 
     /// Snake-case name.
     pub fn name(self) -> &'static str {
@@ -105,27 +99,14 @@ impl Labeller {
     /// A labeller for `layout` and robots of shape `robot`.
     pub fn new(layout: Layout, robot: RobotSpec, config: LabellerConfig) -> Self {
         let a = &layout.arena;
-        let boundary = config
-            .boundary
-            .unwrap_or([a.x_min_m, a.x_max_m, a.y_min_m, a.y_max_m]);
-        Labeller {
-            layout,
-            robot,
-            config,
-            boundary,
-        }
+        let boundary = config.boundary.unwrap_or([a.x_min_m, a.x_max_m, a.y_min_m, a.y_max_m]);
+        Labeller { layout, robot, config, boundary }
     }
 
     fn robot_prism(&self, body: &Isometry3<f64>) -> Prism {
         let (_, _, yaw) = body.rotation.euler_angles();
         let c = body.translation.vector;
-        Prism::new(
-            Point2::new(c.x, c.y),
-            self.robot.length_m,
-            self.robot.width_m,
-            yaw,
-            self.robot.height_m,
-        )
+        Prism::new(Point2::new(c.x, c.y), self.robot.length_m, self.robot.width_m, yaw, self.robot.height_m)
     }
 
     fn near(&self, prism: &Prism, p: &Point3<f64>, margin: f64) -> bool {
@@ -136,10 +117,8 @@ impl Labeller {
         let [x0, x1, y0, y1] = self.boundary;
         let dx = (p.x - x0).abs().min((p.x - x1).abs());
         let dy = (p.y - y0).abs().min((p.y - y1).abs());
-        let within_y =
-            p.y >= y0 - self.config.edge_margin_m && p.y <= y1 + self.config.edge_margin_m;
-        let within_x =
-            p.x >= x0 - self.config.edge_margin_m && p.x <= x1 + self.config.edge_margin_m;
+        let within_y = p.y >= y0 - self.config.edge_margin_m && p.y <= y1 + self.config.edge_margin_m;
+        let within_x = p.x >= x0 - self.config.edge_margin_m && p.x <= x1 + self.config.edge_margin_m;
         (dx <= self.config.edge_margin_m && within_y)
             || (dy <= self.config.edge_margin_m && within_x)
             || dx.hypot(dy) <= self.config.corner_margin_m
@@ -148,43 +127,24 @@ impl Labeller {
     /// Labels global point `p` measured by `sensing_robot`; `bodies` are every robot's body
     /// poses at the frame's time (the sensing robot's included). First match wins:
     /// self-detection, workstation, robot, boundary, KLT.
-    pub fn label(
-        &self,
-        p: &Point3<f64>,
-        sensing_robot: u32,
-        bodies: &[(u32, Isometry3<f64>)],
-    ) -> PointLabel {
+    pub fn label(&self, p: &Point3<f64>, sensing_robot: u32, bodies: &[(u32, Isometry3<f64>)]) -> PointLabel {
         for (id, body) in bodies {
-            if *id == sensing_robot
-                && self.near(&self.robot_prism(body), p, self.config.self_margin_m)
-            {
+            if *id == sensing_robot && self.near(&self.robot_prism(body), p, self.config.self_margin_m) {
                 return PointLabel::SelfDetection;
             }
         }
-        if self
-            .layout
-            .workstations
-            .iter()
-            .any(|w| self.near(w, p, self.config.workstation_margin_m))
-        {
+        if self.layout.workstations.iter().any(|w| self.near(w, p, self.config.workstation_margin_m)) {
             return PointLabel::Class(Class::Workstation);
         }
         for (id, body) in bodies {
-            if *id != sensing_robot
-                && self.near(&self.robot_prism(body), p, self.config.robot_margin_m)
-            {
+            if *id != sensing_robot && self.near(&self.robot_prism(body), p, self.config.robot_margin_m) {
                 return PointLabel::Class(Class::Robot);
             }
         }
         if self.near_boundary(p.xy()) {
             return PointLabel::Class(Class::Boundary);
         }
-        if self
-            .layout
-            .klt_stacks
-            .iter()
-            .any(|k| self.near(k, p, self.config.klt_margin_m))
-        {
+        if self.layout.klt_stacks.iter().any(|k| self.near(k, p, self.config.klt_margin_m)) {
             return PointLabel::Class(Class::Klt);
         }
         PointLabel::Class(Class::Unknown)
@@ -197,11 +157,8 @@ mod tests {
     use nalgebra::{Translation3, UnitQuaternion};
 
     fn labeller() -> Labeller {
-        let layout = Layout::from_toml(
-            "name='t'\n[[workstation]]\nx_m=0.0\ny_m=0.0\n[[klt]]\nx_m=5.0\ny_m=0.0\n",
-            "t",
-        )
-        .unwrap();
+        let layout =
+            Layout::from_toml("name='t'\n[[workstation]]\nx_m=0.0\ny_m=0.0\n[[klt]]\nx_m=5.0\ny_m=0.0\n", "t").unwrap();
         Labeller::new(layout, RobotSpec::default(), LabellerConfig::default())
     }
 
@@ -214,43 +171,15 @@ mod tests {
         let l = labeller();
         let bodies = [(1, body(-3.0, 0.0)), (2, body(3.0, 2.0))];
         let at = |x, y, z| l.label(&Point3::new(x, y, z), 1, &bodies);
-        assert_eq!(
-            at(0.69, 0.0, 0.5),
-            PointLabel::Class(Class::Workstation),
-            "0.19 m from the 1.0 m side's end"
-        );
+        assert_eq!(at(0.69, 0.0, 0.5), PointLabel::Class(Class::Workstation), "0.19 m from the 1.0 m side's end");
         assert_eq!(at(0.71, 0.0, 0.5), PointLabel::Class(Class::Unknown));
-        assert_eq!(
-            at(0.0, 0.0, 1.5),
-            PointLabel::Class(Class::Unknown),
-            "well above the top"
-        );
-        assert_eq!(
-            at(3.27, 2.0, 0.2),
-            PointLabel::Class(Class::Robot),
-            "0.11 m from robot 2"
-        );
+        assert_eq!(at(0.0, 0.0, 1.5), PointLabel::Class(Class::Unknown), "well above the top");
+        assert_eq!(at(3.27, 2.0, 0.2), PointLabel::Class(Class::Robot), "0.11 m from robot 2");
         assert_eq!(at(-2.9, 0.0, 0.2), PointLabel::SelfDetection);
-        assert_eq!(
-            at(9.4, 0.0, 1.0),
-            PointLabel::Class(Class::Boundary),
-            "0.2 m from the east wall"
-        );
-        assert_eq!(
-            at(9.7, 0.0, 1.0),
-            PointLabel::Class(Class::Boundary),
-            "just beyond the wall"
-        );
-        assert_eq!(
-            at(9.8, 5.77, 1.0),
-            PointLabel::Class(Class::Boundary),
-            "beyond the corner, 0.34 m from it"
-        );
-        assert_eq!(
-            at(9.9, 5.8, 1.0),
-            PointLabel::Class(Class::Unknown),
-            "0.42 m from the corner"
-        );
+        assert_eq!(at(9.4, 0.0, 1.0), PointLabel::Class(Class::Boundary), "0.2 m from the east wall");
+        assert_eq!(at(9.7, 0.0, 1.0), PointLabel::Class(Class::Boundary), "just beyond the wall");
+        assert_eq!(at(9.8, 5.77, 1.0), PointLabel::Class(Class::Boundary), "beyond the corner, 0.34 m from it");
+        assert_eq!(at(9.9, 5.8, 1.0), PointLabel::Class(Class::Unknown), "0.42 m from the corner");
         assert_eq!(at(5.3, 0.0, 0.2), PointLabel::Class(Class::Klt));
         assert_eq!(at(2.0, 2.0, 1.0), PointLabel::Class(Class::Unknown));
     }
@@ -260,27 +189,15 @@ mod tests {
         // a robot parked beside the workstation: points in both margins are "workstation"
         let l = labeller();
         let bodies = [(1, body(-3.0, 0.0)), (2, body(0.0, 0.55))];
-        assert_eq!(
-            l.label(&Point3::new(0.0, 0.4, 0.2), 1, &bodies),
-            PointLabel::Class(Class::Workstation)
-        );
+        assert_eq!(l.label(&Point3::new(0.0, 0.4, 0.2), 1, &bodies), PointLabel::Class(Class::Workstation));
     }
 
     #[test]
     fn thesis_boundary_is_a_setting() {
         let layout = Layout::from_toml("name='t'\n", "t").unwrap();
-        let thesis = LabellerConfig {
-            boundary: Some([-9.1, 10.2, -4.42, 5.5]),
-            ..Default::default()
-        };
+        let thesis = LabellerConfig { boundary: Some([-9.1, 10.2, -4.42, 5.5]), ..Default::default() };
         let l = Labeller::new(layout, RobotSpec::default(), thesis);
-        assert_eq!(
-            l.label(&Point3::new(10.0, 0.0, 1.0), 1, &[]),
-            PointLabel::Class(Class::Boundary)
-        );
-        assert_eq!(
-            l.label(&Point3::new(9.5, 0.0, 1.0), 1, &[]),
-            PointLabel::Class(Class::Unknown)
-        );
+        assert_eq!(l.label(&Point3::new(10.0, 0.0, 1.0), 1, &[]), PointLabel::Class(Class::Boundary));
+        assert_eq!(l.label(&Point3::new(9.5, 0.0, 1.0), 1, &[]), PointLabel::Class(Class::Unknown));
     }
 }

@@ -17,7 +17,8 @@ use std::collections::{BTreeMap, VecDeque};
 use serde::Serialize;
 
 /// What to do with a frame no partner joined.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum UnpairedPolicy {
     /// Fuse it alone (flagged single-robot).
     FuseAlone,
@@ -38,11 +39,7 @@ pub struct PairingConfig {
 
 impl Default for PairingConfig {
     fn default() -> Self {
-        PairingConfig {
-            window_ns: 500_000_000,
-            deadline_ns: 50_000_000,
-            unpaired: UnpairedPolicy::FuseAlone,
-        }
+        PairingConfig { window_ns: 500_000_000, deadline_ns: 50_000_000, unpaired: UnpairedPolicy::FuseAlone }
     }
 }
 
@@ -185,12 +182,7 @@ impl<T> Pairer<T> {
     pub fn handle_frame(&mut self, now_ns: i64, robot_id: u32, t_ns: i64, item: T) {
         self.stats.frames += 1;
         self.add_robot(robot_id);
-        let member = Member {
-            robot_id,
-            t_ns,
-            arrived_ns: now_ns,
-            item,
-        };
+        let member = Member { robot_id, t_ns, arrived_ns: now_ns, item };
         let Some(q) = self.robots.get_mut(&robot_id) else {
             return;
         };
@@ -225,29 +217,18 @@ impl<T> Pairer<T> {
 
     /// When [`Pairer::handle_timeout`] must be called next, if a frame is waiting.
     pub fn poll_timeout(&self) -> Option<i64> {
-        self.oldest()
-            .map(|(_, m)| m.arrived_ns + self.config.deadline_ns)
+        self.oldest().map(|(_, m)| m.arrived_ns + self.config.deadline_ns)
     }
 
     fn oldest(&self) -> Option<(u32, &Member<T>)> {
-        self.robots
-            .iter()
-            .filter_map(|(&id, q)| q.pending.front().map(|m| (id, m)))
-            .min_by_key(|(id, m)| (m.t_ns, *id))
+        self.robots.iter().filter_map(|(&id, q)| q.pending.front().map(|m| (id, m))).min_by_key(|(id, m)| (m.t_ns, *id))
     }
 
     fn process(&mut self, now_ns: i64) {
         while let Some((r, anchor)) = self.oldest() {
-            let (t, waited_out) = (
-                anchor.t_ns,
-                now_ns >= anchor.arrived_ns + self.config.deadline_ns,
-            );
+            let (t, waited_out) = (anchor.t_ns, now_ns >= anchor.arrived_ns + self.config.deadline_ns);
             let rq = &self.robots[&r];
-            let next_r = rq
-                .pending
-                .get(1)
-                .map(|m| m.t_ns)
-                .or_else(|| rq.predicted_next());
+            let next_r = rq.pending.get(1).map(|m| m.t_ns).or_else(|| rq.predicted_next());
             let mut partners = Vec::new();
             let mut wait = false;
             for (&s, q) in self.robots.iter().filter(|(&s, _)| s != r) {
@@ -260,9 +241,7 @@ impl<T> Pairer<T> {
                         None => wait = true,
                     },
                     None => {
-                        let hopeless = q
-                            .predicted_next()
-                            .is_some_and(|p| p - t > self.config.window_ns);
+                        let hopeless = q.predicted_next().is_some_and(|p| p - t > self.config.window_ns);
                         if !hopeless && !waited_out {
                             wait = true;
                         }
@@ -298,12 +277,7 @@ impl<T> Pairer<T> {
         } else {
             self.stats.single_sets += 1;
         }
-        self.out.push_back(FusionSet {
-            members,
-            anchor_robot,
-            sync_wait_ns,
-            late,
-        });
+        self.out.push_back(FusionSet { members, anchor_robot, sync_wait_ns, late });
     }
 }
 
@@ -315,11 +289,7 @@ mod tests {
 
     /// Feeds frames (robot, capture ms, arrival ms) in arrival order, ticking timeouts, and
     /// returns the sets as (robot, capture ms) lists.
-    fn run(
-        config: PairingConfig,
-        frames: &[(u32, i64, i64)],
-        until_ms: i64,
-    ) -> (Vec<Vec<(u32, i64)>>, PairingStats) {
+    fn run(config: PairingConfig, frames: &[(u32, i64, i64)], until_ms: i64) -> (Vec<Vec<(u32, i64)>>, PairingStats) {
         let mut p = Pairer::new(config);
         p.add_robot(1);
         p.add_robot(2);
@@ -336,12 +306,7 @@ mod tests {
             }
             p.handle_timeout(now);
             while let Some(s) = p.poll_fused() {
-                out.push(
-                    s.members
-                        .iter()
-                        .map(|m| (m.robot_id, m.t_ns / MS))
-                        .collect(),
-                );
+                out.push(s.members.iter().map(|m| (m.robot_id, m.t_ns / MS)).collect());
             }
             now += MS;
         }
@@ -349,14 +314,7 @@ mod tests {
     }
 
     fn two_robots(phase_ms: i64, n: i64) -> Vec<(u32, i64, i64)> {
-        (0..n)
-            .flat_map(|k| {
-                [
-                    (1, 33 * k, 33 * k + 1),
-                    (2, 33 * k + phase_ms, 33 * k + phase_ms + 1),
-                ]
-            })
-            .collect()
+        (0..n).flat_map(|k| [(1, 33 * k, 33 * k + 1), (2, 33 * k + phase_ms, 33 * k + phase_ms + 1)]).collect()
     }
 
     #[test]
@@ -376,18 +334,10 @@ mod tests {
         assert_eq!(sets[0], vec![(1, 0)], "the very first frame has no partner");
         for s in &sets[1..sets.len() - 1] {
             assert_eq!(s.len(), 2, "{s:?}");
-            assert_eq!(
-                s[0].1 - s[1].1,
-                8,
-                "robot 1's frame 8 ms after robot 2's: {s:?}"
-            );
+            assert_eq!(s[0].1 - s[1].1, 8, "robot 1's frame 8 ms after robot 2's: {s:?}");
         }
         assert_eq!(stats.frames, 40);
-        assert_eq!(
-            stats.paired_frames + stats.single_sets,
-            40,
-            "every frame accounted for"
-        );
+        assert_eq!(stats.paired_frames + stats.single_sets, 40, "every frame accounted for");
     }
 
     #[test]
@@ -415,10 +365,7 @@ mod tests {
 
     #[test]
     fn a_silent_robot_costs_one_deadline_then_frames_pass_alone() {
-        let mut p: Pairer<()> = Pairer::new(PairingConfig {
-            deadline_ns: 40 * MS,
-            ..Default::default()
-        });
+        let mut p: Pairer<()> = Pairer::new(PairingConfig { deadline_ns: 40 * MS, ..Default::default() });
         p.add_robot(2); // expected but silent
         p.handle_frame(MS, 1, 0, ());
         assert!(p.poll_fused().is_none(), "waits for robot 2");
@@ -429,10 +376,7 @@ mod tests {
         assert_eq!(s.sync_wait_ns, 40 * MS);
         p.remove_robot(42 * MS, 2);
         p.handle_frame(60 * MS, 1, 33 * MS, ());
-        assert!(
-            p.poll_fused().is_some(),
-            "no waiting once robot 2 is known gone"
-        );
+        assert!(p.poll_fused().is_some(), "no waiting once robot 2 is known gone");
     }
 
     #[test]
@@ -449,11 +393,7 @@ mod tests {
     #[test]
     fn drop_policy_counts_unpaired_frames() {
         let frames: Vec<_> = (0..5).map(|k| (1u32, 33 * k, 33 * k + 1)).collect();
-        let config = PairingConfig {
-            unpaired: UnpairedPolicy::Drop,
-            deadline_ns: 10 * MS,
-            ..Default::default()
-        };
+        let config = PairingConfig { unpaired: UnpairedPolicy::Drop, deadline_ns: 10 * MS, ..Default::default() };
         let mut p: Pairer<()> = Pairer::new(config);
         p.add_robot(2);
         for (r, t, a) in frames {

@@ -103,11 +103,7 @@ impl PoseHistory {
         };
         let (first, last) = self.span().ok_or(PoseError::Empty)?;
         if t < first || t > last + self.max_extrapolation_ns {
-            return Err(PoseError::OutOfSpan {
-                t_ns,
-                first_ns: first,
-                last_ns: last,
-            });
+            return Err(PoseError::OutOfSpan { t_ns, first_ns: first, last_ns: last });
         }
         if t > last {
             // constant velocity from the last two poses
@@ -130,10 +126,7 @@ impl PoseHistory {
 /// Pose between `a` (s = 0) and `b` (s = 1): lerp of position, slerp of orientation.
 pub fn interpolate(a: &Isometry3<f64>, b: &Isometry3<f64>, s: f64) -> Isometry3<f64> {
     let p: Vector3<f64> = a.translation.vector.lerp(&b.translation.vector, s);
-    let q: UnitQuaternion<f64> = a
-        .rotation
-        .try_slerp(&b.rotation, s, 1e-9)
-        .unwrap_or(a.rotation);
+    let q: UnitQuaternion<f64> = a.rotation.try_slerp(&b.rotation, s, 1e-9).unwrap_or(a.rotation);
     Isometry3::from_parts(Translation3::from(p), q)
 }
 
@@ -143,10 +136,7 @@ mod tests {
     use std::f64::consts::FRAC_PI_2;
 
     fn pose(x: f64, yaw: f64) -> Isometry3<f64> {
-        Isometry3::from_parts(
-            Translation3::new(x, 2.0 * x, 0.0),
-            UnitQuaternion::from_euler_angles(0.0, 0.0, yaw),
-        )
+        Isometry3::from_parts(Translation3::new(x, 2.0 * x, 0.0), UnitQuaternion::from_euler_angles(0.0, 0.0, yaw))
     }
 
     #[test]
@@ -158,14 +148,7 @@ mod tests {
         assert!((p.translation.vector - Vector3::new(0.25, 0.5, 0.0)).norm() < 1e-12);
         assert!((p.rotation.euler_angles().2 - FRAC_PI_2 / 4.0).abs() < 1e-9);
         assert_eq!(h.pose_at(1_000).unwrap(), pose(1.0, FRAC_PI_2));
-        assert_eq!(
-            h.pose_at(1_001),
-            Err(PoseError::OutOfSpan {
-                t_ns: 1_001,
-                first_ns: 0,
-                last_ns: 1_000
-            })
-        );
+        assert_eq!(h.pose_at(1_001), Err(PoseError::OutOfSpan { t_ns: 1_001, first_ns: 0, last_ns: 1_000 }));
     }
 
     #[test]
@@ -189,10 +172,7 @@ mod tests {
         assert!((p.translation.x - 1.4).abs() < 1e-12);
         assert!((p.rotation.euler_angles().2 - 0.28).abs() < 1e-9);
         assert!(matches!(h.pose_at(1_501), Err(PoseError::OutOfSpan { .. })));
-        assert!(
-            matches!(h.pose_at(-1), Err(PoseError::OutOfSpan { .. })),
-            "never before the first"
-        );
+        assert!(matches!(h.pose_at(-1), Err(PoseError::OutOfSpan { .. })), "never before the first");
     }
 
     #[test]
@@ -200,14 +180,8 @@ mod tests {
         let mut h = PoseHistory::new(10, PoseLookup::Grid { step_ns: 25 });
         h.insert(0, pose(0.0, 0.0));
         h.insert(100, pose(1.0, 0.0));
-        assert!(
-            (h.pose_at(37).unwrap().translation.x - 0.25).abs() < 1e-12,
-            "37 → 25"
-        );
-        assert!(
-            (h.pose_at(38).unwrap().translation.x - 0.5).abs() < 1e-12,
-            "38 → 50"
-        );
+        assert!((h.pose_at(37).unwrap().translation.x - 0.25).abs() < 1e-12, "37 → 25");
+        assert!((h.pose_at(38).unwrap().translation.x - 0.5).abs() < 1e-12, "38 → 50");
     }
 
     #[test]

@@ -61,10 +61,7 @@ impl ServerConfig {
             pairing: PairingConfig::default(),
             filters: thesis_filters(),
             labeller: LabellerConfig::default(),
-            graph: GraphConfig {
-                origin_xy_m: [a.x_min_m, a.y_min_m],
-                ..GraphConfig::default()
-            },
+            graph: GraphConfig { origin_xy_m: Some([a.x_min_m, a.y_min_m]), ..GraphConfig::default() },
             pose_history: 2000,
             pose_lookup: PoseLookup::Exact,
             axis_maps: BTreeMap::new(),
@@ -260,17 +257,21 @@ impl FusionServer {
         }
         let filters = FilterChain::new(config.filters.clone())?;
         let labeller = Labeller::new(config.layout.clone(), config.robot, config.labeller);
-        let graphs = GraphBuilder::new(config.graph, config.robots.len());
+        let a = config.layout.arena;
+        let graph = GraphConfig { origin_xy_m: config.graph.origin_xy_m.or(Some([a.x_min_m, a.y_min_m])), ..config.graph };
+        if !(graph.voxel_m.is_finite() && graph.voxel_m > 0.0) {
+            return Err(format!("graph.voxel_m = {}: must be positive", graph.voxel_m));
+        }
+        if graph.max_nodes == 0 || !(1..=16).contains(&graph.window) {
+            return Err("graph: max_nodes must be ≥ 1 and window in 1..=16".into());
+        }
+        let graphs = GraphBuilder::new(graph, config.robots.len());
         let mut pairer = Pairer::new(config.pairing);
         for &r in &config.robots {
             pairer.add_robot(r);
         }
         Ok(FusionServer {
-            clocks: config
-                .robots
-                .iter()
-                .map(|&r| (r, ClockSync::new(config.clock_sync)))
-                .collect(),
+            clocks: config.robots.iter().map(|&r| (r, ClockSync::new(config.clock_sync))).collect(),
             poses: config
                 .robots
                 .iter()
@@ -341,30 +342,16 @@ impl FusionServer {
             return Err(Rejection::UnknownRobot(robot));
         }
         if let Some(k) = key_robot.filter(|k| *k != robot) {
-            return Err(Rejection::KeyMismatch {
-                header: robot,
-                key: k,
-            });
+            return Err(Rejection::KeyMismatch { header: robot, key: k });
         }
-        let state = self
-            .streams
-            .get(&(robot, kind))
-            .copied()
-            .unwrap_or_default();
+        let state = self.streams.get(&(robot, kind)).copied().unwrap_or_default();
         if state.last_seq.is_some_and(|s| h.seq <= s) {
             return Err(Rejection::DuplicateSeq(h.seq));
         }
         if let Some(prev) = state.last_stamp_ns.filter(|p| h.source_timestamp_ns <= *p) {
-            return Err(Rejection::TimestampBackwards {
-                now_ns: h.source_timestamp_ns,
-                prev_ns: prev,
-            });
+            return Err(Rejection::TimestampBackwards { now_ns: h.source_timestamp_ns, prev_ns: prev });
         }
-        let clock = self
-            .clocks
-            .get(&robot)
-            .and_then(ClockSync::estimate)
-            .ok_or(Rejection::Unsynchronised(robot))?;
+        let clock = self.clocks.get(&robot).and_then(ClockSync::estimate).ok_or(Rejection::Unsynchronised(robot))?;
         let server_ns = clock.to_server_ns(h.source_timestamp_ns);
         Ok((robot, h.seq, h.source_timestamp_ns, server_ns))
     }
@@ -374,11 +361,7 @@ impl FusionServer {
         if let Some(last) = s.last_seq {
             let gap = seq - last - 1;
             if gap > 0 {
-                let name = if kind == StreamKind::Radar {
-                    "radar"
-                } else {
-                    "pose"
-                };
+                let name = if kind == StreamKind::Radar { "radar" } else { "pose" };
                 *self.counters.seq_gaps.entry(name).or_default() += gap;
             }
         }
@@ -387,19 +370,11 @@ impl FusionServer {
     }
 
     /// A pose message that arrived at `now_ns` on a key naming `key_robot`.
-    pub fn handle_pose(
-        &mut self,
-        _now_ns: i64,
-        key_robot: Option<u32>,
-        bytes: &[u8],
-    ) -> Result<(), Rejection> {
+    pub fn handle_pose(&mut self, _now_ns: i64, key_robot: Option<u32>, bytes: &[u8]) -> Result<(), Rejection> {
         let pose = wire::decode_pose(bytes).map_err(|e| self.reject(e.into()))?;
-        let (robot, seq, stamp, server_ns) = self
-            .admit(key_robot, pose.header.as_ref(), StreamKind::Pose)
-            .map_err(|e| self.reject(e))?;
-        let mut body = transform::body_pose(
-            pose.x_m, pose.y_m, pose.z_m, pose.qw, pose.qx, pose.qy, pose.qz,
-        );
+        let (robot, seq, stamp, server_ns) =
+            self.admit(key_robot, pose.header.as_ref(), StreamKind::Pose).map_err(|e| self.reject(e))?;
+        let mut body = transform::body_pose(pose.x_m, pose.y_m, pose.z_m, pose.qw, pose.qx, pose.qy, pose.qz);
         if let Some(map) = self.config.axis_maps.get(&robot) {
             body = map.apply(&body);
         }
@@ -412,16 +387,10 @@ impl FusionServer {
     }
 
     /// A radar frame that arrived at `now_ns` on a key naming `key_robot`.
-    pub fn handle_radar(
-        &mut self,
-        now_ns: i64,
-        key_robot: Option<u32>,
-        bytes: &[u8],
-    ) -> Result<(), Rejection> {
+    pub fn handle_radar(&mut self, now_ns: i64, key_robot: Option<u32>, bytes: &[u8]) -> Result<(), Rejection> {
         let (frame, points) = wire::decode_radar_frame(bytes).map_err(|e| self.reject(e.into()))?;
-        let (robot, seq, stamp, server_ns) = self
-            .admit(key_robot, frame.header.as_ref(), StreamKind::Radar)
-            .map_err(|e| self.reject(e))?;
+        let (robot, seq, stamp, server_ns) =
+            self.admit(key_robot, frame.header.as_ref(), StreamKind::Radar).map_err(|e| self.reject(e))?;
         self.commit(robot, StreamKind::Radar, seq, stamp);
         let mount = match frame.mount {
             Some(m) => cpml_world::RadarMount {
@@ -438,12 +407,7 @@ impl FusionServer {
             now_ns,
             robot,
             server_ns,
-            PendingFrame {
-                seq,
-                source_timestamp_ns: stamp,
-                mount,
-                points,
-            },
+            PendingFrame { seq, source_timestamp_ns: stamp, mount, points },
         );
         self.collect();
         Ok(())
@@ -490,27 +454,15 @@ impl FusionServer {
     }
 
     fn slot(&self, robot: u32) -> usize {
-        self.config
-            .robots
-            .iter()
-            .position(|r| *r == robot)
-            .unwrap_or(0)
+        self.config.robots.iter().position(|r| *r == robot).unwrap_or(0)
     }
 
-    fn process(
-        &mut self,
-        set: FusionSet<PendingFrame>,
-        watch: &mut impl Stopwatch,
-    ) -> Option<Cycle> {
+    fn process(&mut self, set: FusionSet<PendingFrame>, watch: &mut impl Stopwatch) -> Option<Cycle> {
         let mut sources = Vec::new();
         let mut points: Vec<FusedPoint> = Vec::new();
         let mut frame_of_point: Vec<(u32, i64)> = Vec::new();
         for m in &set.members {
-            let Ok(body) = self
-                .poses
-                .get(&m.robot_id)
-                .map_or(Err(()), |h| h.pose_at(m.t_ns).map_err(|_| ()))
-            else {
+            let Ok(body) = self.poses.get(&m.robot_id).map_or(Err(()), |h| h.pose_at(m.t_ns).map_err(|_| ())) else {
                 self.counters.out_of_span += 1;
                 continue;
             };
@@ -551,15 +503,7 @@ impl FusionServer {
         let times: Vec<i64> = sources.iter().map(|s| s.server_timestamp_ns).collect();
         let bodies: BTreeMap<i64, Vec<(u32, Isometry3<f64>)>> = times
             .iter()
-            .map(|&t| {
-                (
-                    t,
-                    self.poses
-                        .iter()
-                        .filter_map(|(&r, h)| h.pose_at(t).ok().map(|b| (r, b)))
-                        .collect(),
-                )
-            })
+            .map(|&t| (t, self.poses.iter().filter_map(|(&r, h)| h.pose_at(t).ok().map(|b| (r, b))).collect()))
             .collect();
         let mut out_points = Vec::with_capacity(kept.len());
         let mut labels = Vec::with_capacity(kept.len());
@@ -567,10 +511,7 @@ impl FusionServer {
         for &i in &kept {
             let p = points[i as usize];
             let (robot, t) = frame_of_point[i as usize];
-            match self
-                .labeller
-                .label(&p.global.cast::<f64>(), robot, &bodies[&t])
-            {
+            match self.labeller.label(&p.global.cast::<f64>(), robot, &bodies[&t]) {
                 PointLabel::SelfDetection => self_detections += 1,
                 PointLabel::Class(c) => {
                     out_points.push(p);
@@ -585,11 +526,7 @@ impl FusionServer {
         let labelled: Vec<LabelledPoint> = out_points
             .iter()
             .zip(&labels)
-            .map(|(p, c)| LabelledPoint {
-                global: p.global,
-                robot_slot: self.slot(p.robot_id),
-                class: *c,
-            })
+            .map(|(p, c)| LabelledPoint { global: p.global, robot_slot: self.slot(p.robot_id), class: *c })
             .collect();
         let graph = self.graphs.push_frame(&labelled);
         watch.lap(Stage::Graph);

@@ -13,18 +13,14 @@ pub struct AxisMap {
 
 impl Default for AxisMap {
     fn default() -> Self {
-        AxisMap {
-            matrix: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
-        }
+        AxisMap { matrix: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]] }
     }
 }
 
 impl AxisMap {
     /// The thesis's swap for two of its layouts: x = −y, y = −x.
     pub fn swap_negate_xy() -> Self {
-        AxisMap {
-            matrix: [[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]],
-        }
+        AxisMap { matrix: [[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]] }
     }
 
     fn m(&self) -> Matrix3<f64> {
@@ -34,8 +30,7 @@ impl AxisMap {
     /// Whether the matrix is a signed permutation (orthogonal, entries 0 / ±1).
     pub fn is_signed_permutation(&self) -> bool {
         let m = self.m();
-        m.iter().all(|v| *v == 0.0 || v.abs() == 1.0)
-            && (m * m.transpose() - Matrix3::identity()).norm() < 1e-12
+        m.iter().all(|v| *v == 0.0 || v.abs() == 1.0) && (m * m.transpose() - Matrix3::identity()).norm() < 1e-12
     }
 
     /// The source pose in arena coordinates. The position maps by `M`; the body's forward
@@ -61,11 +56,7 @@ pub fn body_pose(x: f64, y: f64, z: f64, qw: f64, qx: f64, qy: f64, qz: f64) -> 
 }
 
 /// Sensor-frame points to the global frame through the mount and the body pose.
-pub fn to_global(
-    local: Point3<f64>,
-    sensor_to_body: &Isometry3<f64>,
-    body_to_global: &Isometry3<f64>,
-) -> Point3<f64> {
+pub fn to_global(local: Point3<f64>, sensor_to_body: &Isometry3<f64>, body_to_global: &Isometry3<f64>) -> Point3<f64> {
     body_to_global * (sensor_to_body * local)
 }
 
@@ -78,10 +69,7 @@ mod tests {
     #[test]
     fn hand_computed_transform_with_yaw() {
         // sensor 0.12 m ahead of the body, 0.2 m up; robot at (2, 1) facing +y (yaw 90°)
-        let mount = Isometry3::from_parts(
-            Translation3::new(0.12, 0.0, 0.2),
-            UnitQuaternion::identity(),
-        );
+        let mount = Isometry3::from_parts(Translation3::new(0.12, 0.0, 0.2), UnitQuaternion::identity());
         let body = Isometry3::from_parts(
             Translation3::new(2.0, 1.0, 0.0),
             UnitQuaternion::from_axis_angle(&Vector3::z_axis(), FRAC_PI_2),
@@ -111,13 +99,9 @@ mod tests {
     fn axis_swap_maps_source_poses_into_the_arena() {
         let swap = AxisMap::swap_negate_xy();
         assert!(swap.is_signed_permutation());
-        assert!(!AxisMap {
-            matrix: [[2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
-        }
-        .is_signed_permutation());
+        assert!(!AxisMap { matrix: [[2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]] }.is_signed_permutation());
         // a source pose at (1, 2) facing source +x
-        let src =
-            Isometry3::from_parts(Translation3::new(1.0, 2.0, 0.0), UnitQuaternion::identity());
+        let src = Isometry3::from_parts(Translation3::new(1.0, 2.0, 0.0), UnitQuaternion::identity());
         let a = swap.apply(&src);
         assert!((a.translation.vector - Vector3::new(-2.0, -1.0, 0.0)).norm() < 1e-12);
         // the robot faces source +x, which is arena −y; its left (source +y = arena −x)

@@ -36,11 +36,7 @@ fn run(session: &Session, clocks: &BTreeMap<u32, ClockModel>, seconds: f64, seed
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut delay = move || rng.random_range(200_000i64..800_000);
     let robots: Vec<u32> = session.robot_ids().collect();
-    let mut server = FusionServer::new(ServerConfig::new(
-        session.spec().layout.clone(),
-        robots.clone(),
-    ))
-    .unwrap();
+    let mut server = FusionServer::new(ServerConfig::new(session.spec().layout.clone(), robots.clone())).unwrap();
     let mut queue: BinaryHeap<Reverse<(i64, u64)>> = BinaryHeap::new();
     let mut payloads: BTreeMap<u64, Delivery> = BTreeMap::new();
     let mut n = 0u64;
@@ -51,11 +47,7 @@ fn run(session: &Session, clocks: &BTreeMap<u32, ClockModel>, seconds: f64, seed
     };
     for &id in &robots {
         let clock = clocks[&id];
-        let build = MessageBuilder {
-            session,
-            clock,
-            epoch_unix_ns: BASE_NS,
-        };
+        let build = MessageBuilder { session, clock, epoch_unix_ns: BASE_NS };
         let (mut radar_seq, mut pose_seq) = (0, 0);
         for (t_s, event) in session.timeline(id, 0.0, seconds) {
             let t = BASE_NS + (t_s * 1e9) as i64;
@@ -63,9 +55,7 @@ fn run(session: &Session, clocks: &BTreeMap<u32, ClockModel>, seconds: f64, seed
                 Event::Radar(k) => {
                     radar_seq += 1;
                     Delivery::Radar(wire::encode(
-                        &build
-                            .radar(id, k, radar_seq - 1, PointCodec::QuantDeltaRice)
-                            .unwrap(),
+                        &build.radar(id, k, radar_seq - 1, PointCodec::QuantDeltaRice).unwrap(),
                     ))
                 }
                 Event::Pose(k) => {
@@ -82,14 +72,7 @@ fn run(session: &Session, clocks: &BTreeMap<u32, ClockModel>, seconds: f64, seed
             let t2 = clock.local_ns(t1 + up);
             let t3 = t2 + 30_000;
             let t4 = t1 + up + 30_000 + down;
-            push(
-                &mut queue,
-                t4,
-                Delivery::Clock {
-                    robot: id,
-                    exchange: Exchange { t1, t2, t3, t4 },
-                },
-            );
+            push(&mut queue, t4, Delivery::Clock { robot: id, exchange: Exchange { t1, t2, t3, t4 } });
             t1 += 100_000_000;
         }
     }
@@ -115,9 +98,7 @@ fn run(session: &Session, clocks: &BTreeMap<u32, ClockModel>, seconds: f64, seed
                     Delivery::Radar(b) => {
                         let (f, _) = wire::decode_radar_frame(&b).unwrap();
                         let robot = f.header.unwrap().robot_id;
-                        server
-                            .handle_radar(a, keys.robot_id_of(&keys.radar(robot)), &b)
-                            .ok();
+                        server.handle_radar(a, keys.robot_id_of(&keys.radar(robot)), &b).ok();
                     }
                     Delivery::Pose(b) => {
                         server.handle_pose(a, None, &b).ok();
@@ -138,48 +119,23 @@ fn run(session: &Session, clocks: &BTreeMap<u32, ClockModel>, seconds: f64, seed
             cycles.push(c);
         }
     }
-    Run {
-        server,
-        cycles,
-        clock_error_ns,
-    }
+    Run { server, cycles, clock_error_ns }
 }
 
 fn clocks() -> BTreeMap<u32, ClockModel> {
     BTreeMap::from([
-        (
-            1,
-            ClockModel {
-                offset_ns: 300_000_000,
-                drift_ppm: 50.0,
-                epoch_ns: BASE_NS,
-            },
-        ),
-        (
-            2,
-            ClockModel {
-                offset_ns: -300_000_000,
-                drift_ppm: -50.0,
-                epoch_ns: BASE_NS,
-            },
-        ),
+        (1, ClockModel { offset_ns: 300_000_000, drift_ppm: 50.0, epoch_ns: BASE_NS }),
+        (2, ClockModel { offset_ns: -300_000_000, drift_ppm: -50.0, epoch_ns: BASE_NS }),
     ])
 }
 
 #[test]
 fn clocks_converge_and_pairing_finds_true_partners() {
-    let session = Session::new(SessionSpec::new(
-        Layout::load("layout1").unwrap(),
-        Scenario::HorizontalDiagonal,
-        4,
-    ))
-    .unwrap();
+    let session =
+        Session::new(SessionSpec::new(Layout::load("layout1").unwrap(), Scenario::HorizontalDiagonal, 4)).unwrap();
     let r = run(&session, &clocks(), 8.0, 1);
     for (robot, err) in &r.clock_error_ns {
-        assert!(
-            err.abs() <= 1_000_000.0,
-            "robot {robot}: clock error {err} ns after 8 s"
-        );
+        assert!(err.abs() <= 1_000_000.0, "robot {robot}: clock error {err} ns after 8 s");
     }
     let c = r.server.counters();
     assert!(c.rejected.is_empty(), "{:?}", c.rejected);
@@ -196,28 +152,18 @@ fn clocks_converge_and_pairing_finds_true_partners() {
         paired += 2;
         let (a, b) = (&cycle.sources[0], &cycle.sources[1]);
         let ta = true_time(a.robot_id, a.seq);
-        let nearest = (0..240u64).min_by(|&x, &y| {
-            (true_time(b.robot_id, x) - ta)
-                .abs()
-                .total_cmp(&(true_time(b.robot_id, y) - ta).abs())
-        });
+        let nearest = (0..240u64)
+            .min_by(|&x, &y| (true_time(b.robot_id, x) - ta).abs().total_cmp(&(true_time(b.robot_id, y) - ta).abs()));
         correct += usize::from(nearest == Some(b.seq));
     }
     assert_eq!(frames, 480, "every frame fused exactly once");
     let paired_share = paired as f64 / frames as f64;
     let correct_share = correct as f64 / (paired / 2) as f64;
-    println!(
-        "paired {paired_share:.4}, true partner {correct_share:.4}, cycles {}",
-        r.cycles.len()
-    );
+    println!("paired {paired_share:.4}, true partner {correct_share:.4}, cycles {}", r.cycles.len());
     assert!(paired_share >= 0.99, "paired share {paired_share}");
     assert!(correct_share >= 0.99, "true-partner share {correct_share}");
     let g = &r.cycles[100].graph;
-    assert!(
-        g.nodes() > 10 && g.num_features == 16,
-        "{} nodes",
-        g.nodes()
-    );
+    assert!(g.nodes() > 10 && g.num_features == 16, "{} nodes", g.nodes());
 }
 
 #[test]
@@ -237,21 +183,14 @@ fn labeller_agrees_with_simulator_truth() {
         let labeller = Labeller::new(layout, session.spec().robot, LabellerConfig::default());
         let mut filters = FilterChain::new(thesis_filters()).unwrap();
         for k in (0..900).step_by(3) {
-            let frames: Vec<_> = session
-                .robot_ids()
-                .map(|id| session.radar_frame(id, k))
-                .collect();
+            let frames: Vec<_> = session.robot_ids().map(|id| session.radar_frame(id, k)).collect();
             let t = frames[0].time_s;
-            let bodies: Vec<_> = session
-                .robot_ids()
-                .map(|id| (id, session.body_pose(id, t).isometry()))
-                .collect();
+            let bodies: Vec<_> = session.robot_ids().map(|id| (id, session.body_pose(id, t).isometry())).collect();
             let mut points = Vec::new();
             let mut truth = Vec::new();
             for f in &frames {
                 for (p, tr) in f.detections.points.iter().zip(&f.detections.truth) {
-                    let g = f.sensor_pose
-                        * Point3::new(f64::from(p.x_m), f64::from(p.y_m), f64::from(p.z_m));
+                    let g = f.sensor_pose * Point3::new(f64::from(p.x_m), f64::from(p.y_m), f64::from(p.z_m));
                     points.push(FusedPoint {
                         global: g.cast(),
                         robot_id: f.robot_id,
@@ -285,10 +224,7 @@ fn labeller_agrees_with_simulator_truth() {
     println!("labeller vs truth over {total} filtered points: agreement {share:.4}");
     println!("confusion (rows truth artefact/real, cols label unknown/occupied): {confusion:?}");
     for (k, (a, n)) in &by_kind {
-        println!(
-            "  {k:<16} {n:>7} points, agreement {:.3}",
-            *a as f64 / *n as f64
-        );
+        println!("  {k:<16} {n:>7} points, agreement {:.3}", *a as f64 / *n as f64);
     }
     let _ = SourceKind::ALL;
     assert!(share >= 0.95, "agreement {share}");

@@ -128,20 +128,14 @@ fn fields(p: &RadarPoint) -> [f32; 6] {
 
 fn check_count(count: usize) -> Result<(), CodecError> {
     if count > MAX_POINTS {
-        return Err(CodecError::TooManyPoints {
-            count,
-            max: MAX_POINTS,
-        });
+        return Err(CodecError::TooManyPoints { count, max: MAX_POINTS });
     }
     Ok(())
 }
 
 fn check_finite(index: usize, values: &[f32; 6]) -> Result<(), CodecError> {
     match values.iter().position(|v| !v.is_finite()) {
-        Some(f) => Err(CodecError::NonFinite {
-            index,
-            field: FIELDS[f],
-        }),
+        Some(f) => Err(CodecError::NonFinite { index, field: FIELDS[f] }),
         None => Ok(()),
     }
 }
@@ -159,11 +153,7 @@ pub fn encode(points: &[RadarPoint], codec: PointCodec) -> Result<Vec<u8>, Codec
 
 /// Decodes a payload that claims `declared_count` points. Never panics and never allocates more
 /// than the declared count (itself capped at [`MAX_POINTS`]) justifies.
-pub fn decode(
-    payload: &[u8],
-    codec: i32,
-    declared_count: usize,
-) -> Result<Vec<RadarPoint>, CodecError> {
+pub fn decode(payload: &[u8], codec: i32, declared_count: usize) -> Result<Vec<RadarPoint>, CodecError> {
     check_count(declared_count)?;
     match PointCodec::try_from(codec) {
         Ok(PointCodec::RawF32) => decode_raw(payload, declared_count),
@@ -207,14 +197,7 @@ fn decode_raw(payload: &[u8], count: usize) -> Result<Vec<RadarPoint>, CodecErro
 }
 
 fn point_from(v: [f32; 6]) -> RadarPoint {
-    RadarPoint {
-        x_m: v[0],
-        y_m: v[1],
-        z_m: v[2],
-        doppler_mps: v[3],
-        snr_db: v[4],
-        noise_db: v[5],
-    }
+    RadarPoint { x_m: v[0], y_m: v[1], z_m: v[2], doppler_mps: v[3], snr_db: v[4], noise_db: v[5] }
 }
 
 /// Fixed-point representation of one point.
@@ -227,10 +210,7 @@ fn quantise(index: usize, p: &RadarPoint) -> Result<Quantised, CodecError> {
     for k in 0..6 {
         let steps = (f64::from(values[k]) * PER_UNIT[k]).round();
         if steps.abs() > LIMIT[k] as f64 {
-            return Err(CodecError::OutOfRange {
-                index,
-                field: FIELDS[k],
-            });
+            return Err(CodecError::OutOfRange { index, field: FIELDS[k] });
         }
         q[k] = steps as i32;
     }
@@ -270,12 +250,7 @@ fn put_varint(out: &mut Vec<u8>, mut v: u64) {
 }
 
 /// Reads one LEB128 varint of at most `max_bytes` bytes from `buf[*pos..]`.
-fn get_varint(
-    buf: &[u8],
-    pos: &mut usize,
-    max_bytes: usize,
-    what: &'static str,
-) -> Result<u64, CodecError> {
+fn get_varint(buf: &[u8], pos: &mut usize, max_bytes: usize, what: &'static str) -> Result<u64, CodecError> {
     let mut v = 0u64;
     for i in 0..max_bytes {
         let b = *buf.get(*pos).ok_or(CodecError::Truncated(what))?;
@@ -323,18 +298,13 @@ fn points_from_deltas(n: usize, deltas: &[u64]) -> Result<Vec<RadarPoint>, Codec
             prev = v;
         }
     }
-    Ok(q.iter()
-        .map(|q| point_from(std::array::from_fn(|k| (f64::from(q[k]) * STEP[k]) as f32)))
-        .collect())
+    Ok(q.iter().map(|q| point_from(std::array::from_fn(|k| (f64::from(q[k]) * STEP[k]) as f32))).collect())
 }
 
 fn check_payload_count(payload: &[u8], pos: &mut usize, declared: usize) -> Result<(), CodecError> {
     let found = get_varint(payload, pos, 10, "point count")?;
     if found != declared as u64 {
-        return Err(CodecError::CountMismatch {
-            declared,
-            found: usize::try_from(found).unwrap_or(usize::MAX),
-        });
+        return Err(CodecError::CountMismatch { declared, found: usize::try_from(found).unwrap_or(usize::MAX) });
     }
     Ok(())
 }
@@ -403,9 +373,7 @@ fn rice_cost(column: &[u64], k: u32) -> u64 {
 fn rice_parameter(column: &[u64]) -> u32 {
     let mean = column.iter().sum::<u64>() / column.len().max(1) as u64;
     let k0 = 63 - mean.max(1).leading_zeros();
-    (k0.saturating_sub(1)..=(k0 + 1).min(RICE_RAW_BITS - 1))
-        .min_by_key(|&k| rice_cost(column, k))
-        .unwrap_or(0)
+    (k0.saturating_sub(1)..=(k0 + 1).min(RICE_RAW_BITS - 1)).min_by_key(|&k| rice_cost(column, k)).unwrap_or(0)
 }
 
 /// LSB-first bit writer.
@@ -503,11 +471,7 @@ fn encode_rice(points: &[RadarPoint]) -> Result<Vec<u8>, CodecError> {
     if n == 0 {
         return Ok(header);
     }
-    let mut w = BitWriter {
-        out: header,
-        acc: 0,
-        bits: 0,
-    };
+    let mut w = BitWriter { out: header, acc: 0, bits: 0 };
     let params: Vec<u32> = deltas.chunks_exact(n).map(rice_parameter).collect();
     for &k in &params {
         w.put(u64::from(k), 8);
@@ -531,18 +495,9 @@ fn decode_rice(payload: &[u8], declared: usize) -> Result<Vec<RadarPoint>, Codec
     let mut pos = 0;
     check_payload_count(payload, &mut pos, declared)?;
     if declared == 0 {
-        return if pos == payload.len() {
-            Ok(Vec::new())
-        } else {
-            Err(CodecError::Corrupt("trailing bytes"))
-        };
+        return if pos == payload.len() { Ok(Vec::new()) } else { Err(CodecError::Corrupt("trailing bytes")) };
     }
-    let mut r = BitReader {
-        buf: &payload[pos..],
-        pos: 0,
-        acc: 0,
-        bits: 0,
-    };
+    let mut r = BitReader { buf: &payload[pos..], pos: 0, acc: 0, bits: 0 };
     let mut params = [0u32; 6];
     for k in params.iter_mut() {
         *k = r.get(8)? as u32;
@@ -554,11 +509,7 @@ fn decode_rice(payload: &[u8], declared: usize) -> Result<Vec<RadarPoint>, Codec
     for &k in &params {
         for _ in 0..declared {
             let q = r.unary(RICE_ESCAPE as u32)?;
-            deltas.push(if q < RICE_ESCAPE {
-                (q << k) | r.get(k)?
-            } else {
-                r.get(RICE_RAW_BITS)?
-            });
+            deltas.push(if q < RICE_ESCAPE { (q << k) | r.get(k)? } else { r.get(RICE_RAW_BITS)? });
         }
     }
     if !r.at_clean_end() {
@@ -572,27 +523,12 @@ mod tests {
     use super::*;
 
     fn pt(x: f32, y: f32, z: f32) -> RadarPoint {
-        RadarPoint {
-            x_m: x,
-            y_m: y,
-            z_m: z,
-            doppler_mps: -0.27,
-            snr_db: 12.3,
-            noise_db: 48.1,
-        }
+        RadarPoint { x_m: x, y_m: y, z_m: z, doppler_mps: -0.27, snr_db: 12.3, noise_db: 48.1 }
     }
 
     #[test]
     fn zigzag_round_trips_extremes() {
-        for v in [
-            0i64,
-            1,
-            -1,
-            2_000_000,
-            -2_000_000,
-            i32::MAX as i64,
-            i32::MIN as i64,
-        ] {
+        for v in [0i64, 1, -1, 2_000_000, -2_000_000, i32::MAX as i64, i32::MIN as i64] {
             assert_eq!(unzigzag(zigzag(v)), v);
         }
     }
@@ -607,18 +543,12 @@ mod tests {
 
     #[test]
     fn quantised_round_trip_of_a_small_frame() {
-        let pts = vec![
-            pt(1.0, 2.0, 0.5),
-            pt(-3.25, 0.001, 1.9994),
-            pt(11.9, -6.0, 0.0),
-        ];
+        let pts = vec![pt(1.0, 2.0, 0.5), pt(-3.25, 0.001, 1.9994), pt(11.9, -6.0, 0.0)];
         let bytes = encode(&pts, PointCodec::QuantDeltaLz4).unwrap();
         let back = decode(&bytes, PointCodec::QuantDeltaLz4 as i32, 3).unwrap();
         assert_eq!(back.len(), 3);
         for p in &pts {
-            assert!(back
-                .iter()
-                .any(|b| (b.x_m - p.x_m).abs() <= 5e-4 && (b.z_m - p.z_m).abs() <= 5e-4));
+            assert!(back.iter().any(|b| (b.x_m - p.x_m).abs() <= 5e-4 && (b.z_m - p.z_m).abs() <= 5e-4));
         }
     }
 
@@ -628,35 +558,20 @@ mod tests {
         p.snr_db = f32::NAN;
         assert_eq!(
             encode(&[pt(0.0, 0.0, 0.0), p], PointCodec::QuantDeltaLz4),
-            Err(CodecError::NonFinite {
-                index: 1,
-                field: "snr_db"
-            })
+            Err(CodecError::NonFinite { index: 1, field: "snr_db" })
         );
         assert_eq!(
             encode(&[pt(2000.0, 0.0, 0.0)], PointCodec::QuantDeltaLz4),
-            Err(CodecError::OutOfRange {
-                index: 0,
-                field: "x_m"
-            })
+            Err(CodecError::OutOfRange { index: 0, field: "x_m" })
         );
-        assert_eq!(
-            encode(&[p], PointCodec::RawF32),
-            Err(CodecError::NonFinite {
-                index: 0,
-                field: "snr_db"
-            })
-        );
+        assert_eq!(encode(&[p], PointCodec::RawF32), Err(CodecError::NonFinite { index: 0, field: "snr_db" }));
     }
 
     #[test]
     fn decoder_rejects_counts_beyond_the_cap_before_reading() {
         assert_eq!(
             decode(&[], PointCodec::QuantDeltaLz4 as i32, 1_000_000),
-            Err(CodecError::TooManyPoints {
-                count: 1_000_000,
-                max: MAX_POINTS
-            })
+            Err(CodecError::TooManyPoints { count: 1_000_000, max: MAX_POINTS })
         );
     }
 
@@ -665,28 +580,16 @@ mod tests {
         let bytes = encode(&[pt(1.0, 1.0, 1.0)], PointCodec::QuantDeltaLz4).unwrap();
         assert_eq!(
             decode(&bytes, PointCodec::QuantDeltaLz4 as i32, 2),
-            Err(CodecError::CountMismatch {
-                declared: 2,
-                found: 1
-            })
+            Err(CodecError::CountMismatch { declared: 2, found: 1 })
         );
         assert_eq!(decode(&bytes, 99, 1), Err(CodecError::UnsupportedCodec(99)));
-        assert!(matches!(
-            decode(&bytes[..bytes.len() - 1], 2, 1),
-            Err(CodecError::Corrupt(_))
-        ));
+        assert!(matches!(decode(&bytes[..bytes.len() - 1], 2, 1), Err(CodecError::Corrupt(_))));
     }
 
     #[test]
     fn raw_decoder_rejects_nan_bytes() {
         let mut bytes = encode(&[pt(1.0, 1.0, 1.0)], PointCodec::RawF32).unwrap();
         bytes[8..12].copy_from_slice(&f32::INFINITY.to_le_bytes());
-        assert_eq!(
-            decode(&bytes, PointCodec::RawF32 as i32, 1),
-            Err(CodecError::NonFinite {
-                index: 0,
-                field: "z_m"
-            })
-        );
+        assert_eq!(decode(&bytes, PointCodec::RawF32 as i32, 1), Err(CodecError::NonFinite { index: 0, field: "z_m" }));
     }
 }

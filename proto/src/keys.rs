@@ -18,21 +18,14 @@ pub struct Keys {
 
 impl Default for Keys {
     fn default() -> Self {
-        Keys {
-            prefix: "cpml".to_owned(),
-        }
+        Keys { prefix: "cpml".to_owned() }
     }
 }
 
 impl Keys {
     /// Keys under `prefix`, e.g. `cpml` or `site3/cpml`: non-empty chunks, no wildcards.
     pub fn new(prefix: &str) -> Result<Self, PrefixError> {
-        let bad = |reason| {
-            Err(PrefixError {
-                prefix: prefix.to_owned(),
-                reason,
-            })
-        };
+        let bad = |reason| Err(PrefixError { prefix: prefix.to_owned(), reason });
         if prefix.is_empty() {
             return bad("it is empty");
         }
@@ -42,9 +35,7 @@ impl Keys {
         if prefix.contains(['*', '$', '?', '#']) {
             return bad("it contains a wildcard or reserved character (* $ ? #)");
         }
-        Ok(Keys {
-            prefix: prefix.to_owned(),
-        })
+        Ok(Keys { prefix: prefix.to_owned() })
     }
 
     /// The prefix itself.
@@ -88,6 +79,10 @@ impl Keys {
     pub fn occupancy_map(&self) -> String {
         format!("{}/occupancy/map", self.prefix)
     }
+    /// `<prefix>/server/graph`: per-cycle graph summaries.
+    pub fn server_graph(&self) -> String {
+        format!("{}/server/graph", self.prefix)
+    }
     /// `<prefix>/server/stats`.
     pub fn server_stats(&self) -> String {
         format!("{}/server/stats", self.prefix)
@@ -123,10 +118,7 @@ mod tests {
         assert_eq!(k.robot_id_of("cpml/alive/robot/3"), Some(3));
         assert_eq!(k.robot_id_of("cpml/robot/x/pose"), None);
         assert_eq!(k.robot_id_of("other/robot/1/pose"), None);
-        assert_eq!(
-            Keys::new("lab/cpml").unwrap().pose(1),
-            "lab/cpml/robot/1/pose"
-        );
+        assert_eq!(Keys::new("lab/cpml").unwrap().pose(1), "lab/cpml/robot/1/pose");
     }
 
     #[test]

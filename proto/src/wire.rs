@@ -8,9 +8,7 @@
 use prost::Message;
 
 use crate::codec::{self, CodecError, RadarPoint};
-use crate::v1::{
-    ClockSyncRequest, ClockSyncResponse, Header, PointCodec, Pose, RadarFrame, RadarMount,
-};
+use crate::v1::{ClockSyncRequest, ClockSyncResponse, Header, PointCodec, Pose, RadarFrame, RadarMount};
 use crate::SCHEMA_VERSION;
 
 /// Why a received message was rejected.
@@ -53,9 +51,7 @@ impl WireError {
             WireError::SchemaVersion { .. } => "schema_version",
             WireError::ReservedRobotId => "robot_id",
             WireError::Points(CodecError::TooManyPoints { .. }) => "too_many_points",
-            WireError::Points(CodecError::NonFinite { .. }) | WireError::NonFinite(_) => {
-                "non_finite"
-            }
+            WireError::Points(CodecError::NonFinite { .. }) | WireError::NonFinite(_) => "non_finite",
             WireError::Points(_) => "points",
             WireError::NotUnitQuaternion(_) => "quaternion",
         }
@@ -64,12 +60,7 @@ impl WireError {
 
 /// A header for this schema version.
 pub fn header(robot_id: u32, seq: u64, source_timestamp_ns: i64) -> Header {
-    Header {
-        schema_version: SCHEMA_VERSION,
-        robot_id,
-        seq,
-        source_timestamp_ns,
-    }
+    Header { schema_version: SCHEMA_VERSION, robot_id, seq, source_timestamp_ns }
 }
 
 /// Encodes any message to protobuf bytes.
@@ -98,10 +89,7 @@ pub fn radar_frame(
 fn check_header(header: Option<&Header>) -> Result<&Header, WireError> {
     let h = header.ok_or(WireError::MissingHeader)?;
     if h.schema_version != SCHEMA_VERSION {
-        return Err(WireError::SchemaVersion {
-            found: h.schema_version,
-            supported: SCHEMA_VERSION,
-        });
+        return Err(WireError::SchemaVersion { found: h.schema_version, supported: SCHEMA_VERSION });
     }
     Ok(h)
 }
@@ -127,12 +115,9 @@ pub fn decode_radar_frame(bytes: &[u8]) -> Result<(RadarFrame, Vec<RadarPoint>),
     let frame = RadarFrame::decode(bytes)?;
     check_robot_header(frame.header.as_ref())?;
     if let Some(m) = &frame.mount {
-        for (field, v) in [
-            ("mount.x_m", m.x_m),
-            ("mount.y_m", m.y_m),
-            ("mount.z_m", m.z_m),
-            ("mount.yaw_rad", m.yaw_rad),
-        ] {
+        for (field, v) in
+            [("mount.x_m", m.x_m), ("mount.y_m", m.y_m), ("mount.z_m", m.z_m), ("mount.yaw_rad", m.yaw_rad)]
+        {
             finite(field, f64::from(v))?;
         }
     }
@@ -155,8 +140,7 @@ pub fn decode_pose(bytes: &[u8]) -> Result<Pose, WireError> {
     ] {
         finite(field, v)?;
     }
-    let norm =
-        (pose.qw * pose.qw + pose.qx * pose.qx + pose.qy * pose.qy + pose.qz * pose.qz).sqrt();
+    let norm = (pose.qw * pose.qw + pose.qx * pose.qx + pose.qy * pose.qy + pose.qz * pose.qz).sqrt();
     if (norm - 1.0).abs() > 1e-3 {
         return Err(WireError::NotUnitQuaternion(norm));
     }
@@ -167,10 +151,7 @@ pub fn decode_pose(bytes: &[u8]) -> Result<Pose, WireError> {
 pub fn decode_clock_request(bytes: &[u8]) -> Result<ClockSyncRequest, WireError> {
     let req = ClockSyncRequest::decode(bytes)?;
     if req.schema_version != SCHEMA_VERSION {
-        return Err(WireError::SchemaVersion {
-            found: req.schema_version,
-            supported: SCHEMA_VERSION,
-        });
+        return Err(WireError::SchemaVersion { found: req.schema_version, supported: SCHEMA_VERSION });
     }
     Ok(req)
 }
@@ -209,55 +190,30 @@ mod tests {
 
     #[test]
     fn rejections_have_stable_kinds() {
-        assert_eq!(
-            decode_pose(&[0xff, 0xff, 0xff]).unwrap_err().kind(),
-            "decode"
-        );
-        assert_eq!(
-            decode_pose(&encode(&pose(0.5))).unwrap_err().kind(),
-            "quaternion"
-        );
-        assert_eq!(
-            decode_pose(&encode(&pose(f64::NAN))).unwrap_err(),
-            WireError::NonFinite("qw")
-        );
+        assert_eq!(decode_pose(&[0xff, 0xff, 0xff]).unwrap_err().kind(), "decode");
+        assert_eq!(decode_pose(&encode(&pose(0.5))).unwrap_err().kind(), "quaternion");
+        assert_eq!(decode_pose(&encode(&pose(f64::NAN))).unwrap_err(), WireError::NonFinite("qw"));
         let mut old = pose(1.0);
         old.header.as_mut().unwrap().schema_version = 0;
-        assert_eq!(
-            decode_pose(&encode(&old)).unwrap_err().kind(),
-            "schema_version"
-        );
+        assert_eq!(decode_pose(&encode(&old)).unwrap_err().kind(), "schema_version");
         let mut server = pose(1.0);
         server.header.as_mut().unwrap().robot_id = 0;
-        assert_eq!(
-            decode_pose(&encode(&server)).unwrap_err(),
-            WireError::ReservedRobotId
-        );
+        assert_eq!(decode_pose(&encode(&server)).unwrap_err(), WireError::ReservedRobotId);
         let mut bare = pose(1.0);
         bare.header = None;
-        assert_eq!(
-            decode_pose(&encode(&bare)).unwrap_err(),
-            WireError::MissingHeader
-        );
+        assert_eq!(decode_pose(&encode(&bare)).unwrap_err(), WireError::MissingHeader);
     }
 
     #[test]
     fn a_frame_claiming_a_million_points_is_rejected_by_kind() {
         let mut f = radar_frame(header(1, 0, 0), None, 0, &[], PointCodec::QuantDeltaLz4).unwrap();
         f.point_count = 1_000_000;
-        assert_eq!(
-            decode_radar_frame(&encode(&f)).unwrap_err().kind(),
-            "too_many_points"
-        );
+        assert_eq!(decode_radar_frame(&encode(&f)).unwrap_err().kind(), "too_many_points");
     }
 
     #[test]
     fn clock_messages_round_trip() {
-        let req = ClockSyncRequest {
-            schema_version: SCHEMA_VERSION,
-            seq: 3,
-            server_send_ns: -5,
-        };
+        let req = ClockSyncRequest { schema_version: SCHEMA_VERSION, seq: 3, server_send_ns: -5 };
         assert_eq!(decode_clock_request(&encode(&req)).unwrap(), req);
         let resp = ClockSyncResponse {
             header: Some(header(4, 3, 10)),

@@ -6,24 +6,9 @@ use cpml_proto::{wire, MAX_POINTS};
 use proptest::prelude::*;
 
 fn point() -> impl Strategy<Value = RadarPoint> {
-    (
-        -100.0f32..100.0,
-        -100.0f32..100.0,
-        -20.0f32..20.0,
-        -50.0f32..50.0,
-        -20.0f32..80.0,
-        0.0f32..120.0,
+    (-100.0f32..100.0, -100.0f32..100.0, -20.0f32..20.0, -50.0f32..50.0, -20.0f32..80.0, 0.0f32..120.0).prop_map(
+        |(x_m, y_m, z_m, doppler_mps, snr_db, noise_db)| RadarPoint { x_m, y_m, z_m, doppler_mps, snr_db, noise_db },
     )
-        .prop_map(
-            |(x_m, y_m, z_m, doppler_mps, snr_db, noise_db)| RadarPoint {
-                x_m,
-                y_m,
-                z_m,
-                doppler_mps,
-                snr_db,
-                noise_db,
-            },
-        )
 }
 
 fn frame() -> impl Strategy<Value = Vec<RadarPoint>> {

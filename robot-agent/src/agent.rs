@@ -61,10 +61,7 @@ pub struct AgentReport {
 
 /// Wall-clock time, ns since the Unix epoch (the "true" time the simulated clocks drift from).
 pub fn unix_now_ns() -> i64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_nanos() as i64)
-        .unwrap_or(0)
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos() as i64).unwrap_or(0)
 }
 
 /// Runs the agent on `zenoh` until the configured duration has passed or `shutdown` completes.
@@ -75,10 +72,8 @@ pub async fn run(
 ) -> Result<AgentReport, AgentError> {
     let spec = config.session_spec()?;
     let session = Session::new(spec)?;
-    let keys = Keys::new(&config.key_prefix).map_err(|e| ConfigError::Invalid {
-        field: "key_prefix",
-        message: e.to_string(),
-    })?;
+    let keys = Keys::new(&config.key_prefix)
+        .map_err(|e| ConfigError::Invalid { field: "key_prefix", message: e.to_string() })?;
     let id = config.id;
     let codec: PointCodec = config.codec.into();
     let epoch = config.session_epoch_unix_ns;
@@ -112,11 +107,7 @@ pub async fn run(
             .await
             .map_err(zerr)?
     };
-    let token = zenoh
-        .liveliness()
-        .declare_token(keys.alive_robot(id))
-        .await
-        .map_err(zerr)?;
+    let token = zenoh.liveliness().declare_token(keys.alive_robot(id)).await.map_err(zerr)?;
 
     // one (monotonic, wall) pair maps every session time to an Instant to sleep until
     let (base_instant, base_wall_ns) = (Instant::now(), unix_now_ns());
@@ -135,15 +126,8 @@ pub async fn run(
         "agent started at session time {start_s:.3} s"
     );
 
-    let build = MessageBuilder {
-        session: &session,
-        clock,
-        epoch_unix_ns: epoch,
-    };
-    let mut report = AgentReport {
-        robot_id: id,
-        ..Default::default()
-    };
+    let build = MessageBuilder { session: &session, clock, epoch_unix_ns: epoch };
+    let mut report = AgentReport { robot_id: id, ..Default::default() };
     let (mut radar_seq, mut pose_seq) = (0u64, 0u64);
     tokio::pin!(shutdown);
     for (t_s, event) in session.timeline(id, start_s, end_s) {
@@ -176,9 +160,7 @@ pub async fn run(
             _ = wait_until(due, precise) => {}
             _ = &mut shutdown => break,
         }
-        report.max_lateness = report
-            .max_lateness
-            .max(Instant::now().saturating_duration_since(due));
+        report.max_lateness = report.max_lateness.max(Instant::now().saturating_duration_since(due));
         if let Err(e) = publisher.put(bytes).await {
             report.publish_errors += 1;
             tracing::warn!(robot = id, "publish failed: {e}");
@@ -228,16 +210,12 @@ fn answer_clock_sync(
     rejected: &AtomicU64,
 ) {
     let t2 = clock.local_ns(unix_now_ns());
-    let request = query
-        .payload()
-        .map(|p| p.to_bytes())
-        .ok_or("missing payload")
-        .and_then(|b| {
-            wire::decode_clock_request(&b).map_err(|e| {
-                tracing::debug!(robot = id, "clock-sync request rejected: {e}");
-                "malformed ClockSyncRequest"
-            })
-        });
+    let request = query.payload().map(|p| p.to_bytes()).ok_or("missing payload").and_then(|b| {
+        wire::decode_clock_request(&b).map_err(|e| {
+            tracing::debug!(robot = id, "clock-sync request rejected: {e}");
+            "malformed ClockSyncRequest"
+        })
+    });
     let result = match request {
         Ok(req) => {
             let t3 = clock.local_ns(unix_now_ns());
@@ -248,9 +226,7 @@ fn answer_clock_sync(
                 robot_transmit_ns: t3,
             };
             replies.fetch_add(1, Ordering::Relaxed);
-            query
-                .reply(query.key_expr().clone(), wire::encode(&resp))
-                .wait()
+            query.reply(query.key_expr().clone(), wire::encode(&resp)).wait()
         }
         Err(why) => {
             rejected.fetch_add(1, Ordering::Relaxed);

@@ -121,51 +121,33 @@ pub enum ConfigError {
 impl AgentConfig {
     /// Reads a TOML file (missing fields take their defaults).
     pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
-            path: path.display().to_string(),
-            source,
-        })?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| ConfigError::Io { path: path.display().to_string(), source })?;
         Self::from_toml(&text, &path.display().to_string())
     }
 
     /// Parses TOML text; `origin` names it in errors.
     pub fn from_toml(text: &str, origin: &str) -> Result<Self, ConfigError> {
-        toml::from_str(text).map_err(|e| ConfigError::Parse {
-            path: origin.to_owned(),
-            message: e.to_string(),
-        })
+        toml::from_str(text).map_err(|e| ConfigError::Parse { path: origin.to_owned(), message: e.to_string() })
     }
 
     /// Checks everything and builds the session spec.
     pub fn session_spec(&self) -> Result<SessionSpec, ConfigError> {
         let invalid = |field, message: String| ConfigError::Invalid { field, message };
         if self.robots == 0 || self.robots > 64 {
-            return Err(invalid(
-                "robots",
-                format!("{} is not in 1..=64", self.robots),
-            ));
+            return Err(invalid("robots", format!("{} is not in 1..=64", self.robots)));
         }
         if self.id == 0 || self.id as usize > self.robots {
-            return Err(invalid(
-                "id",
-                format!("{} is not in 1..={} (robots)", self.id, self.robots),
-            ));
+            return Err(invalid("id", format!("{} is not in 1..={} (robots)", self.id, self.robots)));
         }
         Keys::new(&self.key_prefix).map_err(|e| invalid("key_prefix", e.to_string()))?;
         if let Some(d) = self.duration_s {
             if !(d.is_finite() && d > 0.0) {
-                return Err(invalid(
-                    "duration_s",
-                    format!("{d} must be a positive number of seconds"),
-                ));
+                return Err(invalid("duration_s", format!("{d} must be a positive number of seconds")));
             }
         }
-        self.clock
-            .validate()
-            .map_err(|e| invalid("clock", e.to_string()))?;
-        self.radar
-            .validate()
-            .map_err(|e| invalid("radar", e.to_string()))?;
+        self.clock.validate().map_err(|e| invalid("clock", e.to_string()))?;
+        self.radar.validate().map_err(|e| invalid("radar", e.to_string()))?;
         self.pose.validate().map_err(|e| invalid("pose", e))?;
         let layout = Layout::load(&self.layout).map_err(|e| invalid("layout", e.to_string()))?;
         Ok(SessionSpec {
@@ -186,11 +168,7 @@ mod tests {
 
     #[test]
     fn a_partial_file_takes_defaults() {
-        let c = AgentConfig::from_toml(
-            "id = 2\nscenario = 'random'\n[clock]\noffset_ns = 250000000\n",
-            "t",
-        )
-        .unwrap();
+        let c = AgentConfig::from_toml("id = 2\nscenario = 'random'\n[clock]\noffset_ns = 250000000\n", "t").unwrap();
         assert_eq!(c.id, 2);
         assert_eq!(c.scenario, Scenario::Random);
         assert_eq!(c.clock.offset_ns, 250_000_000);
@@ -204,35 +182,15 @@ mod tests {
         assert!(e.to_string().contains("idd"), "{e}");
         let e = AgentConfig::from_toml("scenario = 'sideways'\n", "agent.toml").unwrap_err();
         assert!(e.to_string().contains("scenario"), "{e}");
-        let e = AgentConfig {
-            id: 3,
-            ..Default::default()
-        }
-        .session_spec()
-        .unwrap_err();
+        let e = AgentConfig { id: 3, ..Default::default() }.session_spec().unwrap_err();
         assert!(e.to_string().starts_with("id:"), "{e}");
         let mut c = AgentConfig::default();
         c.radar.frame_rate_hz = -1.0;
-        assert!(c
-            .session_spec()
-            .unwrap_err()
-            .to_string()
-            .contains("radar.frame_rate_hz"));
-        let c = AgentConfig {
-            layout: "nowhere.toml".into(),
-            ..Default::default()
-        };
-        assert!(c
-            .session_spec()
-            .unwrap_err()
-            .to_string()
-            .starts_with("layout:"));
+        assert!(c.session_spec().unwrap_err().to_string().contains("radar.frame_rate_hz"));
+        let c = AgentConfig { layout: "nowhere.toml".into(), ..Default::default() };
+        assert!(c.session_spec().unwrap_err().to_string().starts_with("layout:"));
         let mut c = AgentConfig::default();
         c.clock.drift_ppm = 500.0;
-        assert!(c
-            .session_spec()
-            .unwrap_err()
-            .to_string()
-            .contains("clock.drift_ppm"));
+        assert!(c.session_spec().unwrap_err().to_string().contains("clock.drift_ppm"));
     }
 }

@@ -70,16 +70,7 @@ impl Cli {
         macro_rules! over {
             ($($field:ident),*) => { $( if let Some(v) = self.$field { c.$field = v; } )* };
         }
-        over!(
-            id,
-            layout,
-            scenario,
-            seed,
-            robots,
-            codec,
-            key_prefix,
-            session_epoch_unix_ns
-        );
+        over!(id, layout, scenario, seed, robots, codec, key_prefix, session_epoch_unix_ns);
         if self.duration_s.is_some() {
             c.duration_s = self.duration_s;
         }
@@ -98,11 +89,10 @@ async fn shutdown_signal() {
     let ctrl_c = tokio::signal::ctrl_c();
     #[cfg(unix)]
     {
-        let mut term =
-            match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-                Ok(s) => s,
-                Err(_) => return std::future::pending().await,
-            };
+        let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(s) => s,
+            Err(_) => return std::future::pending().await,
+        };
         tokio::select! { _ = ctrl_c => {}, _ = term.recv() => {} }
     }
     #[cfg(not(unix))]
@@ -113,22 +103,14 @@ async fn shutdown_signal() {
 async fn run() -> anyhow::Result<()> {
     let (config, print) = Cli::parse().into_config()?;
     if print {
-        print!(
-            "{}",
-            toml::to_string_pretty(&config).context("serialising the configuration")?
-        );
+        print!("{}", toml::to_string_pretty(&config).context("serialising the configuration")?);
         return Ok(());
     }
     config.session_spec()?; // fail before opening a session
     let zenoh_config = config.zenoh.to_zenoh_config()?;
-    let zenoh = zenoh::open(zenoh_config)
-        .await
-        .map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))?;
+    let zenoh = zenoh::open(zenoh_config).await.map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))?;
     let report = robot_agent::agent::run(&config, &zenoh, shutdown_signal()).await?;
-    zenoh
-        .close()
-        .await
-        .map_err(|e| anyhow::anyhow!("closing the zenoh session: {e}"))?;
+    zenoh.close().await.map_err(|e| anyhow::anyhow!("closing the zenoh session: {e}"))?;
     tracing::info!(?report, "done");
     Ok(())
 }

@@ -9,11 +9,8 @@ fn agent() -> Command {
 #[test]
 fn flags_and_env_override_the_file() {
     let path = std::env::temp_dir().join(format!("agent-{}.toml", std::process::id()));
-    std::fs::write(
-        &path,
-        "id = 2\nseed = 7\nscenario = 'vertical'\n[zenoh]\nconnect = ['tcp/127.0.0.1:7447']\n",
-    )
-    .unwrap();
+    std::fs::write(&path, "id = 2\nseed = 7\nscenario = 'vertical'\n[zenoh]\nconnect = ['tcp/127.0.0.1:7447']\n")
+        .unwrap();
     let out = agent()
         .arg("--config")
         .arg(&path)
@@ -21,11 +18,7 @@ fn flags_and_env_override_the_file() {
         .env("CPML_LAYOUT", "layout3")
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let printed = String::from_utf8_lossy(&out.stdout);
     for line in [
         "id = 2",
@@ -55,10 +48,7 @@ fn invalid_settings_exit_2_naming_the_field() {
     let out = agent().arg("--config").arg(&path).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("robot_id"));
-    let out = agent()
-        .args(["--id", "1", "--connect", "localhost"])
-        .output()
-        .unwrap();
+    let out = agent().args(["--id", "1", "--connect", "localhost"]).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("connect = localhost"));
     std::fs::remove_file(&path).unwrap();

@@ -5,12 +5,8 @@ use cpml_world::{Layout, Scenario};
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 
 fn bench(c: &mut Criterion) {
-    let session = Session::new(SessionSpec::new(
-        Layout::load("layout1").unwrap(),
-        Scenario::HorizontalDiagonal,
-        1,
-    ))
-    .unwrap();
+    let session =
+        Session::new(SessionSpec::new(Layout::load("layout1").unwrap(), Scenario::HorizontalDiagonal, 1)).unwrap();
     let mut k = 0u64;
     c.bench_function("radar_frame/layout1", |b| {
         b.iter(|| {

@@ -22,11 +22,7 @@ pub struct ClockModel {
 
 impl Default for ClockModel {
     fn default() -> Self {
-        ClockModel {
-            offset_ns: 0,
-            drift_ppm: 0.0,
-            epoch_ns: 0,
-        }
+        ClockModel { offset_ns: 0, drift_ppm: 0.0, epoch_ns: 0 }
     }
 }
 
@@ -73,17 +69,10 @@ mod tests {
 
     #[test]
     fn offset_and_drift_accumulate_as_configured() {
-        let c = ClockModel {
-            offset_ns: -300_000_000,
-            drift_ppm: 50.0,
-            epoch_ns: 1_000_000_000,
-        };
+        let c = ClockModel { offset_ns: -300_000_000, drift_ppm: 50.0, epoch_ns: 1_000_000_000 };
         assert_eq!(c.local_ns(1_000_000_000), 700_000_000);
         // 10 s later the clock has gained 50 ppm × 10 s = 0.5 ms
-        assert_eq!(
-            c.local_ns(11_000_000_000),
-            11_000_000_000 - 300_000_000 + 500_000
-        );
+        assert_eq!(c.local_ns(11_000_000_000), 11_000_000_000 - 300_000_000 + 500_000);
         for t in [0i64, 1_000_000_000, 123_456_789_012] {
             assert!((c.true_ns(c.local_ns(t)) - t).abs() <= 1);
         }
@@ -91,19 +80,9 @@ mod tests {
 
     #[test]
     fn out_of_range_settings_name_the_field() {
-        let e = ClockModel {
-            offset_ns: 600_000_000,
-            ..Default::default()
-        }
-        .validate()
-        .unwrap_err();
+        let e = ClockModel { offset_ns: 600_000_000, ..Default::default() }.validate().unwrap_err();
         assert!(e.to_string().contains("clock.offset_ns"));
-        let e = ClockModel {
-            drift_ppm: f64::NAN,
-            ..Default::default()
-        }
-        .validate()
-        .unwrap_err();
+        let e = ClockModel { drift_ppm: f64::NAN, ..Default::default() }.validate().unwrap_err();
         assert!(e.to_string().contains("clock.drift_ppm"));
     }
 }

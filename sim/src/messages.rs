@@ -25,30 +25,14 @@ impl MessageBuilder<'_> {
     }
 
     /// Radar frame `index` of `robot_id` as a protobuf message.
-    pub fn radar(
-        &self,
-        robot_id: u32,
-        index: u64,
-        seq: u64,
-        codec: PointCodec,
-    ) -> Result<v1::RadarFrame, CodecError> {
+    pub fn radar(&self, robot_id: u32, index: u64, seq: u64, codec: PointCodec) -> Result<v1::RadarFrame, CodecError> {
         let frame = self.session.radar_frame(robot_id, index);
         let m = self.session.spec().robot.radar_mount;
-        let mount = v1::RadarMount {
-            x_m: m.x_m as f32,
-            y_m: m.y_m as f32,
-            z_m: m.z_m as f32,
-            yaw_rad: m.yaw_rad as f32,
-        };
+        let mount =
+            v1::RadarMount { x_m: m.x_m as f32, y_m: m.y_m as f32, z_m: m.z_m as f32, yaw_rad: m.yaw_rad as f32 };
         let header = wire::header(robot_id, seq, self.stamp(frame.time_s));
         // the sensor's frame counter is 32 bits wide and wraps
-        wire::radar_frame(
-            header,
-            Some(mount),
-            index as u32,
-            &frame.detections.points,
-            codec,
-        )
+        wire::radar_frame(header, Some(mount), index as u32, &frame.detections.points, codec)
     }
 
     /// Pose sample `index` of `robot_id` as a protobuf message.
@@ -85,40 +69,18 @@ mod tests {
 
     #[test]
     fn messages_are_deterministic_and_stamped_in_the_agent_clock() {
-        let session = Session::new(SessionSpec::new(
-            Layout::load("layout1").unwrap(),
-            Scenario::Vertical,
-            9,
-        ))
-        .unwrap();
-        let clock = ClockModel {
-            offset_ns: 200_000_000,
-            drift_ppm: 0.0,
-            epoch_ns: 0,
-        };
-        let build = MessageBuilder {
-            session: &session,
-            clock,
-            epoch_unix_ns: 0,
-        };
+        let session = Session::new(SessionSpec::new(Layout::load("layout1").unwrap(), Scenario::Vertical, 9)).unwrap();
+        let clock = ClockModel { offset_ns: 200_000_000, drift_ppm: 0.0, epoch_ns: 0 };
+        let build = MessageBuilder { session: &session, clock, epoch_unix_ns: 0 };
         let a = build.radar(2, 30, 5, PointCodec::QuantDeltaRice).unwrap();
         let b = build.radar(2, 30, 5, PointCodec::QuantDeltaRice).unwrap();
         assert_eq!(wire::encode(&a), wire::encode(&b), "byte-identical");
         let h = a.header.unwrap();
         assert_eq!((h.robot_id, h.seq), (2, 5));
-        assert_eq!(
-            h.source_timestamp_ns,
-            200_000_000 + seconds_to_ns(session.frame_time_s(2, 30))
-        );
-        let later = MessageBuilder {
-            epoch_unix_ns: 1_000,
-            ..build
-        };
+        assert_eq!(h.source_timestamp_ns, 200_000_000 + seconds_to_ns(session.frame_time_s(2, 30)));
+        let later = MessageBuilder { epoch_unix_ns: 1_000, ..build };
         let p = later.pose(1, 200, 0);
-        assert_eq!(
-            p.header.unwrap().source_timestamp_ns,
-            1_000 + 200_000_000 + 1_000_000_000
-        );
+        assert_eq!(p.header.unwrap().source_timestamp_ns, 1_000 + 200_000_000 + 1_000_000_000);
         wire::decode_pose(&wire::encode(&p)).unwrap();
     }
 }

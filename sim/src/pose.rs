@@ -47,21 +47,13 @@ impl Default for PoseConfig {
 impl PoseConfig {
     /// Odometry-grade defaults: 2 mm white noise on top of the drift.
     pub fn odometry() -> Self {
-        PoseConfig {
-            source: PoseSourceKind::Odometry,
-            sigma_m: 2e-3,
-            sigma_yaw_deg: 0.2,
-            ..PoseConfig::default()
-        }
+        PoseConfig { source: PoseSourceKind::Odometry, sigma_m: 2e-3, sigma_yaw_deg: 0.2, ..PoseConfig::default() }
     }
 
     /// Checks ranges; the error names the field.
     pub fn validate(&self) -> Result<(), String> {
         if !(self.rate_hz.is_finite() && (1.0..=1000.0).contains(&self.rate_hz)) {
-            return Err(format!(
-                "pose.rate_hz = {}: must be in [1, 1000]",
-                self.rate_hz
-            ));
+            return Err(format!("pose.rate_hz = {}: must be in [1, 1000]", self.rate_hz));
         }
         for (field, v) in [
             ("sigma_m", self.sigma_m),
@@ -89,16 +81,12 @@ impl Wander {
     pub(crate) fn new(rng: &mut impl rand::Rng) -> Self {
         Wander {
             omega: [rng.random_range(0.02..0.08), rng.random_range(0.09..0.2)],
-            phase: [
-                rng.random_range(0.0..std::f64::consts::TAU),
-                rng.random_range(0.0..std::f64::consts::TAU),
-            ],
+            phase: [rng.random_range(0.0..std::f64::consts::TAU), rng.random_range(0.0..std::f64::consts::TAU)],
         }
     }
 
     /// Value in [-1, 1] at time `t_s`.
     pub(crate) fn at(&self, t_s: f64) -> f64 {
-        0.6 * (self.omega[0] * t_s + self.phase[0]).sin()
-            + 0.4 * (self.omega[1] * t_s + self.phase[1]).sin()
+        0.6 * (self.omega[0] * t_s + self.phase[0]).sin() + 0.4 * (self.omega[1] * t_s + self.phase[1]).sin()
     }
 }

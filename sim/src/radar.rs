@@ -50,14 +50,7 @@ pub struct RcsTable {
 
 impl Default for RcsTable {
     fn default() -> Self {
-        RcsTable {
-            workstation_m2: 1.0,
-            wall_m2: 0.3,
-            robot_m2: 0.5,
-            klt_m2: 0.15,
-            floor_m2: 1.5e-3,
-            ceiling_m2: 0.05,
-        }
+        RcsTable { workstation_m2: 1.0, wall_m2: 0.3, robot_m2: 0.5, klt_m2: 0.15, floor_m2: 1.5e-3, ceiling_m2: 0.05 }
     }
 }
 
@@ -162,13 +155,7 @@ pub struct RadarConfigError {
 impl RadarConfig {
     /// Checks every field; the error names the first bad one.
     pub fn validate(&self) -> Result<(), RadarConfigError> {
-        let err = |field, value: f64, reason| {
-            Err(RadarConfigError {
-                field,
-                value,
-                reason,
-            })
-        };
+        let err = |field, value: f64, reason| Err(RadarConfigError { field, value, reason });
         let positive = [
             ("frame_rate_hz", self.frame_rate_hz),
             ("max_range_m", self.max_range_m),
@@ -192,34 +179,22 @@ impl RadarConfig {
         if self.frame_rate_hz > 1000.0 {
             return err("frame_rate_hz", self.frame_rate_hz, "must be at most 1000");
         }
-        for (field, v, max) in [
-            ("azimuth_fov_deg", self.azimuth_fov_deg, 90.0),
-            ("elevation_fov_deg", self.elevation_fov_deg, 45.0),
-        ] {
+        for (field, v, max) in
+            [("azimuth_fov_deg", self.azimuth_fov_deg, 90.0), ("elevation_fov_deg", self.elevation_fov_deg, 45.0)]
+        {
             if !(v > 0.0 && v <= max) {
-                return err(
-                    field,
-                    v,
-                    "must be in (0, 90] (azimuth) or (0, 45] (elevation)",
-                );
+                return err(field, v, "must be in (0, 90] (azimuth) or (0, 45] (elevation)");
             }
         }
         if !(self.min_range_m >= 0.0 && self.min_range_m < self.max_range_m) {
-            return err(
-                "min_range_m",
-                self.min_range_m,
-                "must be in [0, max_range_m)",
-            );
+            return err("min_range_m", self.min_range_m, "must be in [0, max_range_m)");
         }
         for (field, v) in [
             ("pfa", self.pfa),
             ("mirror_ghost_probability", self.mirror_ghost_probability),
             ("range_ghost_probability", self.range_ghost_probability),
             ("sidelobe_probability", self.sidelobe_probability),
-            (
-                "self_reflection_probability",
-                self.self_reflection_probability,
-            ),
+            ("self_reflection_probability", self.self_reflection_probability),
         ] {
             if !(0.0..=1.0).contains(&v) {
                 return err(field, v, "must be a probability in [0, 1]");
@@ -229,11 +204,7 @@ impl RadarConfig {
             return err("pfa", self.pfa, "must be in (0, 1)");
         }
         if !(self.false_alarms_per_frame >= 0.0 && self.false_alarms_per_frame <= 500.0) {
-            return err(
-                "false_alarms_per_frame",
-                self.false_alarms_per_frame,
-                "must be in [0, 500]",
-            );
+            return err("false_alarms_per_frame", self.false_alarms_per_frame, "must be in [0, 500]");
         }
         for (field, v) in [
             ("snr_at_1m_db", self.snr_at_1m_db),
@@ -247,11 +218,7 @@ impl RadarConfig {
             }
         }
         if self.rays_per_frame > 20_000 {
-            return err(
-                "rays_per_frame",
-                f64::from(self.rays_per_frame),
-                "must be at most 20000",
-            );
+            return err("rays_per_frame", f64::from(self.rays_per_frame), "must be at most 20000");
         }
         if self.max_points == 0 || self.max_points > cpml_proto::MAX_POINTS {
             return err("max_points", self.max_points as f64, "must be in 1..=500");
@@ -360,10 +327,7 @@ impl SourceKind {
 
     /// Whether points of this kind come from a real object (the labeller should call them occupied).
     pub fn is_real_object(self) -> bool {
-        matches!(
-            self,
-            SourceKind::Workstation | SourceKind::Robot | SourceKind::Wall | SourceKind::Klt
-        )
+        matches!(self, SourceKind::Workstation | SourceKind::Robot | SourceKind::Wall | SourceKind::Klt)
     }
 }
 
@@ -441,13 +405,7 @@ pub fn simulate(
     others: &[MovingObstacle],
     rng: &mut ChaCha8Rng,
 ) -> Detections {
-    let scene = Scene {
-        cfg,
-        layout,
-        sensor,
-        others,
-        threshold: -cfg.pfa.ln(),
-    };
+    let scene = Scene { cfg, layout, sensor, others, threshold: -cfg.pfa.ln() };
     let mut returns: Vec<Return> = Vec::with_capacity(cfg.rays_per_frame as usize + 32);
     let az_max = cfg.azimuth_fov_deg.to_radians();
     let el_max = cfg.elevation_fov_deg.to_radians();
@@ -471,14 +429,10 @@ pub fn simulate(
         returns.sort_by(|a, b| b.snr_db.total_cmp(&a.snr_db));
         returns.truncate(cfg.max_points);
     }
-    let mut measured: Vec<(f64, RadarPoint, PointTruth)> =
-        returns.iter().map(|r| scene.measure(r, rng)).collect();
+    let mut measured: Vec<(f64, RadarPoint, PointTruth)> = returns.iter().map(|r| scene.measure(r, rng)).collect();
     // the sensor reports objects in range order
     measured.sort_by(|a, b| a.0.total_cmp(&b.0));
-    Detections {
-        points: measured.iter().map(|m| m.1).collect(),
-        truth: measured.iter().map(|m| m.2).collect(),
-    }
+    Detections { points: measured.iter().map(|m| m.1).collect(), truth: measured.iter().map(|m| m.2).collect() }
 }
 
 struct Scene<'a> {
@@ -527,11 +481,7 @@ impl Scene<'_> {
         if d.z < 0.0 {
             offer(-h / d.z, -d.z, Surface::Floor);
         } else if d.z > 0.0 {
-            offer(
-                (self.layout.arena.ceiling_height_m - h) / d.z,
-                d.z,
-                Surface::Ceiling,
-            );
+            offer((self.layout.arena.ceiling_height_m - h) / d.z, d.z, Surface::Ceiling);
         }
         let mut prism_hit = |p: &Prism, s: Surface| {
             if let Some(hit) = p.ray_hit(o2, d2) {
@@ -552,11 +502,7 @@ impl Scene<'_> {
             let r = hit.range_m / ce;
             let z = h + r * d.z;
             if (0.0..=self.layout.arena.wall_height_m).contains(&z) {
-                offer(
-                    r,
-                    (ce * d2.dot(&hit.normal)).abs(),
-                    Surface::Static(StaticObject::Wall(wall)),
-                );
+                offer(r, (ce * d2.dot(&hit.normal)).abs(), Surface::Static(StaticObject::Wall(wall)));
             }
         }
         best
@@ -588,24 +534,14 @@ impl Scene<'_> {
         }
         let rcs = &self.cfg.rcs;
         let (sigma, truth, target_velocity) = match surface {
-            Surface::Static(s @ StaticObject::Wall(_)) => {
-                (rcs.wall_m2, PointTruth::Static(s.into()), Vector3::zeros())
+            Surface::Static(s @ StaticObject::Wall(_)) => (rcs.wall_m2, PointTruth::Static(s.into()), Vector3::zeros()),
+            Surface::Static(s @ StaticObject::Workstation(_)) => {
+                (rcs.workstation_m2, PointTruth::Static(s.into()), Vector3::zeros())
             }
-            Surface::Static(s @ StaticObject::Workstation(_)) => (
-                rcs.workstation_m2,
-                PointTruth::Static(s.into()),
-                Vector3::zeros(),
-            ),
-            Surface::Static(s @ StaticObject::Klt(_)) => {
-                (rcs.klt_m2, PointTruth::Static(s.into()), Vector3::zeros())
-            }
+            Surface::Static(s @ StaticObject::Klt(_)) => (rcs.klt_m2, PointTruth::Static(s.into()), Vector3::zeros()),
             Surface::Robot(i) => {
                 let o = &self.others[i];
-                (
-                    rcs.robot_m2,
-                    PointTruth::Robot(o.robot_id),
-                    Vector3::new(o.velocity.x, o.velocity.y, 0.0),
-                )
+                (rcs.robot_m2, PointTruth::Robot(o.robot_id), Vector3::new(o.velocity.x, o.velocity.y, 0.0))
             }
             Surface::Floor => (rcs.floor_m2, PointTruth::Clutter, Vector3::zeros()),
             Surface::Ceiling => (rcs.ceiling_m2, PointTruth::Clutter, Vector3::zeros()),
@@ -616,24 +552,16 @@ impl Scene<'_> {
             _ => self.cfg.incidence_exponent,
         };
         let gain = cos_inc.powf(exponent).max(1e-3);
-        let mean_snr_db = self.cfg.snr_at_1m_db + to_db(sigma * gain) - 40.0 * range_m.log10()
-            + self.pattern_db(az, el);
+        let mean_snr_db =
+            self.cfg.snr_at_1m_db + to_db(sigma * gain) - 40.0 * range_m.log10() + self.pattern_db(az, el);
         let snr_db = self.detect(mean_snr_db, rng)?;
         let u = self.direction(az, el);
         let radial_mps = (target_velocity - self.sensor.velocity).dot(&u);
-        Some(Return {
-            range_m,
-            az,
-            el,
-            snr_db,
-            radial_mps,
-            truth,
-        })
+        Some(Return { range_m, az, el, snr_db, radial_mps, truth })
     }
 
     fn within_fov(&self, az: f64, el: f64) -> bool {
-        az.abs() <= self.cfg.azimuth_fov_deg.to_radians()
-            && el.abs() <= self.cfg.elevation_fov_deg.to_radians()
+        az.abs() <= self.cfg.azimuth_fov_deg.to_radians() && el.abs() <= self.cfg.elevation_fov_deg.to_radians()
     }
 
     /// Mirror ghosts across a wall or a long workstation face, and range-extended copies.
@@ -644,12 +572,7 @@ impl Scene<'_> {
             let loss = self.cfg.multipath_loss_db + 40.0 * (range_m / real.range_m).log10();
             if range_m <= self.cfg.max_range_m {
                 if let Some(snr_db) = self.detect(real.snr_db - loss, rng) {
-                    out.push(Return {
-                        range_m,
-                        snr_db,
-                        truth: PointTruth::Ghost,
-                        ..*real
-                    });
+                    out.push(Return { range_m, snr_db, truth: PointTruth::Ghost, ..*real });
                 }
             }
         }
@@ -663,10 +586,7 @@ impl Scene<'_> {
         let walls = self.layout.arena.walls().map(|(_, a, n)| (a, n, None));
         let faces = self.layout.workstations.iter().flat_map(|w| {
             let f = w.faces();
-            [
-                (f[2].0, f[2].2, Some((f[2].0, f[2].1, w.height_m))),
-                (f[3].0, f[3].2, Some((f[3].0, f[3].1, w.height_m))),
-            ]
+            [(f[2].0, f[2].2, Some((f[2].0, f[2].1, w.height_m))), (f[3].0, f[3].2, Some((f[3].0, f[3].1, w.height_m)))]
         });
         let count = 4 + 2 * self.layout.workstations.len();
         let pick = rng.random_range(0..count);
@@ -701,44 +621,23 @@ impl Scene<'_> {
         }
         let loss = self.cfg.multipath_loss_db + 40.0 * (range_m / real.range_m).log10();
         if let Some(snr_db) = self.detect(real.snr_db - loss, rng) {
-            out.push(Return {
-                range_m,
-                az,
-                el,
-                snr_db,
-                radial_mps: real.radial_mps,
-                truth: PointTruth::Ghost,
-            });
+            out.push(Return { range_m, az, el, snr_db, radial_mps: real.radial_mps, truth: PointTruth::Ghost });
         }
     }
 
     fn side_lobe(&self, ret: &Return, rng: &mut ChaCha8Rng, out: &mut Vec<Return>) {
-        if ret.snr_db < self.cfg.sidelobe_min_snr_db
-            || rng.random::<f64>() >= self.cfg.sidelobe_probability
-        {
+        if ret.snr_db < self.cfg.sidelobe_min_snr_db || rng.random::<f64>() >= self.cfg.sidelobe_probability {
             return;
         }
         let offset = rng.random_range(1.5..3.0) * self.cfg.azimuth_resolution_deg.to_radians();
-        let az = if rng.random::<bool>() {
-            ret.az + offset
-        } else {
-            ret.az - offset
-        };
+        let az = if rng.random::<bool>() { ret.az + offset } else { ret.az - offset };
         // a side lobe beyond the field of view still shows at the edge of the angle spectrum
         let az_max = self.cfg.azimuth_fov_deg.to_radians() * 1.1;
         if az.abs() > az_max {
             return;
         }
-        if let Some(snr_db) = self.detect(
-            ret.snr_db + self.cfg.sidelobe_level_db + 2.0 * normal(rng),
-            rng,
-        ) {
-            out.push(Return {
-                az,
-                snr_db,
-                truth: PointTruth::SideLobe,
-                ..*ret
-            });
+        if let Some(snr_db) = self.detect(ret.snr_db + self.cfg.sidelobe_level_db + 2.0 * normal(rng), rng) {
+            out.push(Return { az, snr_db, truth: PointTruth::SideLobe, ..*ret });
         }
     }
 
@@ -771,8 +670,7 @@ impl Scene<'_> {
             return;
         }
         out.push(Return {
-            range_m: rng
-                .random_range(self.cfg.min_range_m..0.25f64.max(self.cfg.min_range_m + 0.01)),
+            range_m: rng.random_range(self.cfg.min_range_m..0.25f64.max(self.cfg.min_range_m + 0.01)),
             az: rng.random_range(-0.5..0.5),
             el: rng.random_range(-0.3..0.0),
             snr_db: 20.0 + 5.0 * normal(rng),
@@ -788,8 +686,8 @@ impl Scene<'_> {
         let root = (2.0 * snr).sqrt();
         let range = (r.range_m + normal(rng) * cfg.range_resolution_m / root).max(0.0);
         let az = r.az + normal(rng) * cfg.azimuth_resolution_deg.to_radians() / (1.6 * root);
-        let el = (r.el + normal(rng) * cfg.elevation_resolution_deg.to_radians() / (1.6 * root))
-            .clamp(-PI / 2.0, PI / 2.0);
+        let el =
+            (r.el + normal(rng) * cfg.elevation_resolution_deg.to_radians() / (1.6 * root)).clamp(-PI / 2.0, PI / 2.0);
         let doppler = r.radial_mps + normal(rng) * cfg.doppler_resolution_mps / root;
         let doppler = (doppler / cfg.doppler_resolution_mps).round() * cfg.doppler_resolution_mps;
         let (se, ce) = el.sin_cos();

@@ -29,13 +29,7 @@ pub struct ThresholdFilters {
 
 impl Default for ThresholdFilters {
     fn default() -> Self {
-        ThresholdFilters {
-            x_m: (-10.0, 10.5),
-            y_m: (-5.0, 6.0),
-            min_snr_db: 5.0,
-            z_m: (0.05, 2.5),
-            fov_deg: 60.0,
-        }
+        ThresholdFilters { x_m: (-10.0, 10.5), y_m: (-5.0, 6.0), min_snr_db: 5.0, z_m: (0.05, 2.5), fov_deg: 60.0 }
     }
 }
 
@@ -43,8 +37,7 @@ impl ThresholdFilters {
     /// Whether point `i` of `frame` passes every filter.
     pub fn keeps(&self, frame: &SimulatedFrame, i: usize) -> bool {
         let p = &frame.detections.points[i];
-        let g =
-            frame.sensor_pose * Point3::new(f64::from(p.x_m), f64::from(p.y_m), f64::from(p.z_m));
+        let g = frame.sensor_pose * Point3::new(f64::from(p.x_m), f64::from(p.y_m), f64::from(p.z_m));
         let az = f64::from(p.y_m).atan2(f64::from(p.x_m)).to_degrees();
         f64::from(p.snr_db) >= self.min_snr_db
             && (self.x_m.0..=self.x_m.1).contains(&g.x)
@@ -91,10 +84,7 @@ pub fn percentile(sorted: &[f64], q: f64) -> f64 {
 
 impl RealismReport {
     /// Summarises `frames` with `filters`.
-    pub fn from_frames<'a>(
-        frames: impl IntoIterator<Item = &'a SimulatedFrame>,
-        filters: ThresholdFilters,
-    ) -> Self {
+    pub fn from_frames<'a>(frames: impl IntoIterator<Item = &'a SimulatedFrame>, filters: ThresholdFilters) -> Self {
         let mut counts = Vec::new();
         let mut filtered_counts = Vec::new();
         let mut raw: BTreeMap<SourceKind, usize> = BTreeMap::new();
@@ -116,16 +106,8 @@ impl RealismReport {
         filtered_counts.sort_by(f64::total_cmp);
         let shares = |m: &BTreeMap<SourceKind, usize>| {
             let total = m.values().sum::<usize>().max(1) as f64;
-            let share = SourceKind::ALL
-                .iter()
-                .map(|k| (k.name(), *m.get(k).unwrap_or(&0) as f64 / total))
-                .collect();
-            let real = m
-                .iter()
-                .filter(|(k, _)| k.is_real_object())
-                .map(|(_, v)| *v)
-                .sum::<usize>() as f64
-                / total;
+            let share = SourceKind::ALL.iter().map(|k| (k.name(), *m.get(k).unwrap_or(&0) as f64 / total)).collect();
+            let real = m.iter().filter(|(k, _)| k.is_real_object()).map(|(_, v)| *v).sum::<usize>() as f64 / total;
             (share, real)
         };
         let (raw_share, raw_real_share) = shares(&raw);
@@ -167,13 +149,7 @@ impl std::fmt::Display for RealismReport {
         )?;
         writeln!(f, "{:<16} {:>8} {:>15}", "source", "raw", "after filters")?;
         for (name, raw) in &self.raw_share {
-            writeln!(
-                f,
-                "{:<16} {:>7.1}% {:>14.1}%",
-                name,
-                raw * 100.0,
-                self.filtered_share[name] * 100.0
-            )?;
+            writeln!(f, "{:<16} {:>7.1}% {:>14.1}%", name, raw * 100.0, self.filtered_share[name] * 100.0)?;
         }
         writeln!(
             f,

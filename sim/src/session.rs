@@ -10,9 +10,7 @@ use cpml_world::planner::PlanError;
 use cpml_world::{scenario, BodyPose, Layout, RobotSpec, Scenario, Trajectory};
 
 use crate::pose::{PoseConfig, PoseSourceKind, Wander};
-use crate::radar::{
-    self, Detections, MovingObstacle, PointTruth, RadarConfig, RadarConfigError, SensorState,
-};
+use crate::radar::{self, Detections, MovingObstacle, PointTruth, RadarConfig, RadarConfigError, SensorState};
 use crate::rng::{rng_for, Stream};
 
 /// Why a session could not be set up.
@@ -120,35 +118,18 @@ impl Session {
         }
         spec.radar.validate()?;
         spec.pose.validate().map_err(SimError::Pose)?;
-        let trajectories = scenario::plan(
-            &spec.layout,
-            spec.scenario,
-            spec.robots,
-            spec.seed,
-            &spec.robot,
-        )?;
+        let trajectories = scenario::plan(&spec.layout, spec.scenario, spec.robots, spec.seed, &spec.robot)?;
         let ids = 1..=spec.robots as u32;
         let period = spec.radar.frame_period_s();
-        let radar_phase_s = ids
-            .clone()
-            .map(|id| rng_for(spec.seed, id, Stream::Phase, 0).random_range(0.0..period))
-            .collect();
+        let radar_phase_s =
+            ids.clone().map(|id| rng_for(spec.seed, id, Stream::Phase, 0).random_range(0.0..period)).collect();
         let odometry = ids
             .map(|id| {
                 let mut rng = rng_for(spec.seed, id, Stream::Odometry, 0);
-                [
-                    Wander::new(&mut rng),
-                    Wander::new(&mut rng),
-                    Wander::new(&mut rng),
-                ]
+                [Wander::new(&mut rng), Wander::new(&mut rng), Wander::new(&mut rng)]
             })
             .collect();
-        Ok(Session {
-            spec,
-            trajectories,
-            radar_phase_s,
-            odometry,
-        })
+        Ok(Session { spec, trajectories, radar_phase_s, odometry })
     }
 
     /// The spec this session was made from.
@@ -183,8 +164,7 @@ impl Session {
     /// True body velocity, m/s.
     pub fn body_velocity(&self, robot_id: u32, t_s: f64) -> Vector2<f64> {
         let t = self.trajectory(robot_id);
-        (t.pose_at(t_s + VELOCITY_DT_S).position - t.pose_at(t_s - VELOCITY_DT_S).position)
-            / (2.0 * VELOCITY_DT_S)
+        (t.pose_at(t_s + VELOCITY_DT_S).position - t.pose_at(t_s - VELOCITY_DT_S).position) / (2.0 * VELOCITY_DT_S)
     }
 
     /// True sensor → global transform at `t_s`.
@@ -199,8 +179,7 @@ impl Session {
 
     /// Index of the first radar frame captured at or after `t_s` (0 for t ≤ 0).
     pub fn first_frame_at_or_after(&self, robot_id: u32, t_s: f64) -> u64 {
-        let k = ((t_s - self.radar_phase_s[self.slot(robot_id)]) * self.spec.radar.frame_rate_hz)
-            .ceil();
+        let k = ((t_s - self.radar_phase_s[self.slot(robot_id)]) * self.spec.radar.frame_rate_hz).ceil();
         if k > 0.0 {
             k as u64
         } else {
@@ -227,21 +206,11 @@ impl Session {
     pub fn radar_frame(&self, robot_id: u32, index: u64) -> SimulatedFrame {
         let time_s = self.frame_time_s(robot_id, index);
         let sensor_pose = self.sensor_pose(robot_id, time_s);
-        let ahead = self
-            .sensor_pose(robot_id, time_s + VELOCITY_DT_S)
-            .translation
-            .vector;
-        let behind = self
-            .sensor_pose(robot_id, time_s - VELOCITY_DT_S)
-            .translation
-            .vector;
+        let ahead = self.sensor_pose(robot_id, time_s + VELOCITY_DT_S).translation.vector;
+        let behind = self.sensor_pose(robot_id, time_s - VELOCITY_DT_S).translation.vector;
         let velocity: Vector3<f64> = (ahead - behind) / (2.0 * VELOCITY_DT_S);
         let (_, _, yaw_rad) = sensor_pose.rotation.euler_angles();
-        let sensor = SensorState {
-            pose: sensor_pose,
-            yaw_rad,
-            velocity,
-        };
+        let sensor = SensorState { pose: sensor_pose, yaw_rad, velocity };
         let spec = &self.spec.robot;
         let others: Vec<MovingObstacle> = self
             .robot_ids()
@@ -250,32 +219,14 @@ impl Session {
                 let p = self.body_pose(id, time_s);
                 MovingObstacle {
                     robot_id: id,
-                    prism: Prism::new(
-                        p.position,
-                        spec.length_m,
-                        spec.width_m,
-                        p.yaw_rad,
-                        spec.height_m,
-                    ),
+                    prism: Prism::new(p.position, spec.length_m, spec.width_m, p.yaw_rad, spec.height_m),
                     velocity: self.body_velocity(id, time_s),
                 }
             })
             .collect();
         let mut rng = rng_for(self.spec.seed, robot_id, Stream::Radar, index);
-        let detections = radar::simulate(
-            &self.spec.radar,
-            &self.spec.layout,
-            &sensor,
-            &others,
-            &mut rng,
-        );
-        SimulatedFrame {
-            robot_id,
-            index,
-            time_s,
-            sensor_pose,
-            detections,
-        }
+        let detections = radar::simulate(&self.spec.radar, &self.spec.layout, &sensor, &others, &mut rng);
+        SimulatedFrame { robot_id, index, time_s, sensor_pose, detections }
     }
 
     /// Pose sample `index` of `robot_id`, with the configured noise.
@@ -285,11 +236,7 @@ impl Session {
         let truth = self.body_pose(robot_id, time_s);
         let mut rng = rng_for(self.spec.seed, robot_id, Stream::Pose, index);
         let mut n = || -> f64 { StandardNormal.sample(&mut rng) };
-        let (mut dx, mut dy, mut dyaw) = (
-            n() * cfg.sigma_m,
-            n() * cfg.sigma_m,
-            n() * cfg.sigma_yaw_deg.to_radians(),
-        );
+        let (mut dx, mut dy, mut dyaw) = (n() * cfg.sigma_m, n() * cfg.sigma_m, n() * cfg.sigma_yaw_deg.to_radians());
         let dz = n() * cfg.sigma_m;
         if cfg.source == PoseSourceKind::Odometry {
             let w = &self.odometry[self.slot(robot_id)];
@@ -323,9 +270,7 @@ impl Session {
     }
 
     /// How many points of each truth a frame holds; convenience for reports and tests.
-    pub fn truth_counts(
-        frame: &SimulatedFrame,
-    ) -> std::collections::BTreeMap<crate::radar::SourceKind, usize> {
+    pub fn truth_counts(frame: &SimulatedFrame) -> std::collections::BTreeMap<crate::radar::SourceKind, usize> {
         let mut m = std::collections::BTreeMap::new();
         for t in &frame.detections.truth {
             *m.entry(PointTruth::kind(*t)).or_insert(0) += 1;
@@ -363,11 +308,7 @@ impl Timeline<'_> {
     fn peek(&self) -> Option<(f64, Event)> {
         let tr = self.session.frame_time_s(self.robot_id, self.next_radar);
         let tp = self.session.pose_time_s(self.next_pose);
-        let (t, e) = if tp <= tr {
-            (tp, Event::Pose(self.next_pose))
-        } else {
-            (tr, Event::Radar(self.next_radar))
-        };
+        let (t, e) = if tp <= tr { (tp, Event::Pose(self.next_pose)) } else { (tr, Event::Radar(self.next_radar)) };
         (t < self.to_s).then_some((t, e))
     }
 }

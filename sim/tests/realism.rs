@@ -5,12 +5,7 @@ use cpml_sim::{RealismReport, Session, SessionSpec, SourceKind};
 use cpml_world::{Layout, Scenario};
 
 fn session(layout: &str, scenario: Scenario, seed: u64) -> Session {
-    Session::new(SessionSpec::new(
-        Layout::load(layout).unwrap(),
-        scenario,
-        seed,
-    ))
-    .unwrap()
+    Session::new(SessionSpec::new(Layout::load(layout).unwrap(), scenario, seed)).unwrap()
 }
 
 #[test]
@@ -27,23 +22,11 @@ fn realism_report_is_in_the_thesis_range() {
     }
     let r = RealismReport::from_frames(&frames, Default::default());
     println!("{r}");
-    assert!(
-        (30.0..=150.0).contains(&r.points_median),
-        "median {}",
-        r.points_median
-    );
+    assert!((30.0..=150.0).contains(&r.points_median), "median {}", r.points_median);
     assert!(r.points_p95 <= 300.0, "p95 {}", r.points_p95);
-    assert!(
-        (0.5..=0.75).contains(&r.filtered_real_share),
-        "real share after filters {}",
-        r.filtered_real_share
-    );
+    assert!((0.5..=0.75).contains(&r.filtered_real_share), "real share after filters {}", r.filtered_real_share);
     for kind in SourceKind::ALL {
-        assert!(
-            r.raw_share[kind.name()] > 0.0,
-            "{} never occurs",
-            kind.name()
-        );
+        assert!(r.raw_share[kind.name()] > 0.0, "{} never occurs", kind.name());
     }
 }
 

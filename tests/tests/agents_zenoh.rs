@@ -59,25 +59,12 @@ async fn two_agents_publish_decodable_gapless_streams() {
         subscribers.push(
             observer
                 .declare_subscriber(keys.all_robots(kind))
-                .callback(move |s| {
-                    record(
-                        &streams,
-                        &k,
-                        s.key_expr().as_str(),
-                        &s.payload().to_bytes(),
-                        kind,
-                    )
-                })
+                .callback(move |s| record(&streams, &k, s.key_expr().as_str(), &s.payload().to_bytes(), kind))
                 .await
                 .unwrap(),
         );
     }
-    let alive = observer
-        .liveliness()
-        .declare_subscriber(keys.alive_robots())
-        .history(true)
-        .await
-        .unwrap();
+    let alive = observer.liveliness().declare_subscriber(keys.alive_robots()).history(true).await.unwrap();
 
     // agents join through the observer's endpoint; wait until both sessions see it
     let mut sessions = Vec::new();
@@ -97,12 +84,7 @@ async fn two_agents_publish_decodable_gapless_streams() {
     let configs: Vec<AgentConfig> = [(1u32, 300_000_000i64, 50.0), (2, -300_000_000, -50.0)]
         .into_iter()
         .map(|(id, offset_ns, drift_ppm)| {
-            let mut c = AgentConfig {
-                id,
-                duration_s: Some(3.0),
-                session_epoch_unix_ns: epoch,
-                ..Default::default()
-            };
+            let mut c = AgentConfig { id, duration_s: Some(3.0), session_epoch_unix_ns: epoch, ..Default::default() };
             c.clock.offset_ns = offset_ns;
             c.clock.drift_ppm = drift_ppm;
             c
@@ -113,40 +95,20 @@ async fn two_agents_publish_decodable_gapless_streams() {
     let probe = async {
         tokio::time::sleep(Duration::from_millis(500)).await;
         let t1 = unix_now_ns();
-        let req = ClockSyncRequest {
-            schema_version: SCHEMA_VERSION,
-            seq: 1,
-            server_send_ns: t1,
-        };
-        let replies = observer
-            .get(keys.clock(1))
-            .payload(wire::encode(&req))
-            .timeout(Duration::from_secs(2))
-            .await
-            .unwrap();
+        let req = ClockSyncRequest { schema_version: SCHEMA_VERSION, seq: 1, server_send_ns: t1 };
+        let replies =
+            observer.get(keys.clock(1)).payload(wire::encode(&req)).timeout(Duration::from_secs(2)).await.unwrap();
         let reply = replies.recv_async().await.expect("a clock-sync reply");
         let t4 = unix_now_ns();
-        let resp =
-            wire::decode_clock_response(&reply.result().expect("ok reply").payload().to_bytes())
-                .unwrap();
+        let resp = wire::decode_clock_response(&reply.result().expect("ok reply").payload().to_bytes()).unwrap();
         assert_eq!(resp.server_send_ns, t1);
         let offset = ((resp.robot_receive_ns - t1) + (resp.robot_transmit_ns - t4)) / 2;
         let rtt = (t4 - t1) - (resp.robot_transmit_ns - resp.robot_receive_ns);
-        assert!(
-            (offset - 300_000_000).abs() < 5_000_000 + rtt,
-            "offset estimate {offset} ns (rtt {rtt} ns)"
-        );
-        let bad = observer
-            .get(keys.clock(2))
-            .payload(vec![0xffu8, 0x01])
-            .timeout(Duration::from_secs(2))
-            .await
-            .unwrap();
+        assert!((offset - 300_000_000).abs() < 5_000_000 + rtt, "offset estimate {offset} ns (rtt {rtt} ns)");
+        let bad =
+            observer.get(keys.clock(2)).payload(vec![0xffu8, 0x01]).timeout(Duration::from_secs(2)).await.unwrap();
         let bad = bad.recv_async().await.expect("an error reply");
-        assert!(
-            bad.result().is_err(),
-            "malformed request must get an error reply"
-        );
+        assert!(bad.result().is_err(), "malformed request must get an error reply");
     };
     let (first, second, ()) = tokio::join!(
         agent::run(&configs[0], &sessions[0], std::future::pending()),
@@ -162,36 +124,18 @@ async fn two_agents_publish_decodable_gapless_streams() {
         assert_eq!(report.publish_errors, 0);
         assert_eq!(report.clock_replies, u64::from(id == 1));
         assert_eq!(report.clock_rejected, u64::from(id == 2));
-        assert!(
-            (85..=95).contains(&report.radar_frames),
-            "robot {id}: {} radar frames in 3 s",
-            report.radar_frames
-        );
-        assert!(
-            (580..=620).contains(&report.poses),
-            "robot {id}: {} poses in 3 s",
-            report.poses
-        );
+        assert!((85..=95).contains(&report.radar_frames), "robot {id}: {} radar frames in 3 s", report.radar_frames);
+        assert!((580..=620).contains(&report.poses), "robot {id}: {} poses in 3 s", report.poses);
         for (kind, sent) in [("radar", report.radar_frames), ("pose", report.poses)] {
             let s = &streams[&(id, kind)];
             assert!(s.errors.is_empty(), "robot {id} {kind}: {:?}", s.errors);
-            assert_eq!(
-                s.seqs,
-                (0..sent).collect::<Vec<_>>(),
-                "robot {id} {kind}: every message, in order, no gaps"
-            );
-            assert!(
-                s.stamps.windows(2).all(|w| w[1] > w[0]),
-                "robot {id} {kind}: timestamps must increase"
-            );
+            assert_eq!(s.seqs, (0..sent).collect::<Vec<_>>(), "robot {id} {kind}: every message, in order, no gaps");
+            assert!(s.stamps.windows(2).all(|w| w[1] > w[0]), "robot {id} {kind}: timestamps must increase");
         }
         // stamps are in the agent's clock: ±0.3 s away from the wall clock
         let first = streams[&(id, "radar")].stamps[0];
         let expected = if id == 1 { 300_000_000 } else { -300_000_000 };
-        assert!(
-            (first - epoch - expected).abs() < 100_000_000,
-            "robot {id} clock offset not applied"
-        );
+        assert!((first - epoch - expected).abs() < 100_000_000, "robot {id} clock offset not applied");
     }
 
     let mut events = Vec::new();
@@ -199,14 +143,8 @@ async fn two_agents_publish_decodable_gapless_streams() {
         events.push((keys.robot_id_of(s.key_expr().as_str()).unwrap(), s.kind()));
     }
     for id in [1, 2] {
-        assert!(
-            events.contains(&(id, SampleKind::Put)),
-            "token of robot {id} appeared: {events:?}"
-        );
-        assert!(
-            events.contains(&(id, SampleKind::Delete)),
-            "token of robot {id} disappeared: {events:?}"
-        );
+        assert!(events.contains(&(id, SampleKind::Put)), "token of robot {id} appeared: {events:?}");
+        assert!(events.contains(&(id, SampleKind::Delete)), "token of robot {id} disappeared: {events:?}");
     }
     drop(subscribers);
 }

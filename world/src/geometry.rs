@@ -26,19 +26,8 @@ pub struct RayHit {
 
 impl Prism {
     /// A prism from footprint size (full length × width) and pose.
-    pub fn new(
-        center: Point2<f64>,
-        length_m: f64,
-        width_m: f64,
-        yaw_rad: f64,
-        height_m: f64,
-    ) -> Self {
-        Prism {
-            center,
-            half_extents: Vector2::new(length_m / 2.0, width_m / 2.0),
-            yaw_rad,
-            height_m,
-        }
+    pub fn new(center: Point2<f64>, length_m: f64, width_m: f64, yaw_rad: f64, height_m: f64) -> Self {
+        Prism { center, half_extents: Vector2::new(length_m / 2.0, width_m / 2.0), yaw_rad, height_m }
     }
 
     fn to_local(self, p: Point2<f64>) -> Vector2<f64> {
@@ -95,10 +84,7 @@ impl Prism {
         if t_enter > t_exit || t_enter < 0.0 {
             return None;
         }
-        Some(RayHit {
-            range_m: t_enter,
-            normal: self.to_global_dir(normal),
-        })
+        Some(RayHit { range_m: t_enter, normal: self.to_global_dir(normal) })
     }
 
     /// The four footprint edges as (start, end, outward normal), global frame.
@@ -144,17 +130,9 @@ mod tests {
         let hit = b.ray_hit(Point2::origin(), Vector2::new(1.0, 0.0)).unwrap();
         assert!((hit.range_m - 4.5).abs() < 1e-12);
         assert!((hit.normal - Vector2::new(-1.0, 0.0)).norm() < 1e-12);
-        assert!(b
-            .ray_hit(Point2::origin(), Vector2::new(-1.0, 0.0))
-            .is_none());
-        assert!(b
-            .ray_hit(Point2::origin(), Vector2::new(0.0, 1.0))
-            .is_none());
-        assert!(
-            b.ray_hit(Point2::new(5.0, 0.0), Vector2::new(1.0, 0.0))
-                .is_none(),
-            "inside"
-        );
+        assert!(b.ray_hit(Point2::origin(), Vector2::new(-1.0, 0.0)).is_none());
+        assert!(b.ray_hit(Point2::origin(), Vector2::new(0.0, 1.0)).is_none());
+        assert!(b.ray_hit(Point2::new(5.0, 0.0), Vector2::new(1.0, 0.0)).is_none(), "inside");
     }
 
     #[test]
@@ -164,20 +142,14 @@ mod tests {
         assert!(b.contains(Point2::new(0.0, 0.45)));
         assert!(!b.contains(Point2::new(0.45, 0.0)));
         assert!((b.distance(Point2::new(1.325, 0.0)) - 1.0).abs() < 1e-12);
-        let hit = b
-            .ray_hit(Point2::new(0.0, -3.0), Vector2::new(0.0, 1.0))
-            .unwrap();
+        let hit = b.ray_hit(Point2::new(0.0, -3.0), Vector2::new(0.0, 1.0)).unwrap();
         assert!((hit.range_m - 2.5).abs() < 1e-12);
         assert!((hit.normal - Vector2::new(0.0, -1.0)).norm() < 1e-9);
     }
 
     #[test]
     fn mirror_and_wrap() {
-        let m = mirror(
-            Point2::new(1.0, 2.0),
-            Point2::new(3.0, 0.0),
-            Vector2::new(1.0, 0.0),
-        );
+        let m = mirror(Point2::new(1.0, 2.0), Point2::new(3.0, 0.0), Vector2::new(1.0, 0.0));
         assert!((m - Point2::new(5.0, 2.0)).norm() < 1e-12);
         assert!((wrap_angle(3.0 * std::f64::consts::PI) - std::f64::consts::PI).abs() < 1e-12);
         assert!((wrap_angle(-0.5) + 0.5).abs() < 1e-12);

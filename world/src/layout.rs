@@ -68,40 +68,17 @@ impl Arena {
 
     /// Distance from an inside point to the nearest wall.
     pub fn wall_distance(&self, p: Point2<f64>) -> f64 {
-        (p.x - self.x_min_m)
-            .min(self.x_max_m - p.x)
-            .min(p.y - self.y_min_m)
-            .min(self.y_max_m - p.y)
+        (p.x - self.x_min_m).min(self.x_max_m - p.x).min(p.y - self.y_min_m).min(self.y_max_m - p.y)
     }
 
     /// Where a ray from inside the arena meets a wall: (wall index 0..4 = W, E, S, N, hit).
     pub fn ray_exit(&self, origin: Point2<f64>, dir: Vector2<f64>) -> Option<(u8, RayHit)> {
         let mut best: Option<(u8, RayHit)> = None;
         let candidates = [
-            (
-                0u8,
-                dir.x < 0.0,
-                (self.x_min_m - origin.x) / dir.x,
-                Vector2::new(1.0, 0.0),
-            ),
-            (
-                1,
-                dir.x > 0.0,
-                (self.x_max_m - origin.x) / dir.x,
-                Vector2::new(-1.0, 0.0),
-            ),
-            (
-                2,
-                dir.y < 0.0,
-                (self.y_min_m - origin.y) / dir.y,
-                Vector2::new(0.0, 1.0),
-            ),
-            (
-                3,
-                dir.y > 0.0,
-                (self.y_max_m - origin.y) / dir.y,
-                Vector2::new(0.0, -1.0),
-            ),
+            (0u8, dir.x < 0.0, (self.x_min_m - origin.x) / dir.x, Vector2::new(1.0, 0.0)),
+            (1, dir.x > 0.0, (self.x_max_m - origin.x) / dir.x, Vector2::new(-1.0, 0.0)),
+            (2, dir.y < 0.0, (self.y_min_m - origin.y) / dir.y, Vector2::new(0.0, 1.0)),
+            (3, dir.y > 0.0, (self.y_max_m - origin.y) / dir.y, Vector2::new(0.0, -1.0)),
         ];
         for (wall, facing, t, normal) in candidates {
             if facing && t >= 0.0 && best.is_none_or(|(_, b)| t < b.range_m) {
@@ -239,45 +216,26 @@ impl Layout {
         if !path.exists() {
             return Err(LayoutError::Unknown(name_or_path.to_owned()));
         }
-        let text = std::fs::read_to_string(path).map_err(|source| LayoutError::Io {
-            path: name_or_path.to_owned(),
-            source,
-        })?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| LayoutError::Io { path: name_or_path.to_owned(), source })?;
         Layout::from_toml(&text, name_or_path)
     }
 
     /// Parses and validates layout TOML; `origin` names it in errors.
     pub fn from_toml(text: &str, origin: &str) -> Result<Layout, LayoutError> {
-        let file: LayoutFile = toml::from_str(text).map_err(|e| LayoutError::Parse {
-            origin: origin.to_owned(),
-            message: e.to_string(),
-        })?;
-        let invalid = |field: String, reason: String| LayoutError::Invalid {
-            origin: origin.to_owned(),
-            field,
-            reason,
-        };
+        let file: LayoutFile = toml::from_str(text)
+            .map_err(|e| LayoutError::Parse { origin: origin.to_owned(), message: e.to_string() })?;
+        let invalid = |field: String, reason: String| LayoutError::Invalid { origin: origin.to_owned(), field, reason };
         let arena = file.arena.unwrap_or_default();
         if !(arena.x_max_m - arena.x_min_m >= 2.0 && arena.y_max_m - arena.y_min_m >= 2.0) {
-            return Err(invalid(
-                "arena".into(),
-                "must be at least 2 m × 2 m with min < max".into(),
-            ));
+            return Err(invalid("arena".into(), "must be at least 2 m × 2 m with min < max".into()));
         }
         if !(arena.wall_height_m > 0.0 && arena.ceiling_height_m >= arena.wall_height_m) {
-            return Err(invalid(
-                "arena.ceiling_height_m".into(),
-                "must be ≥ wall_height_m > 0".into(),
-            ));
+            return Err(invalid("arena.ceiling_height_m".into(), "must be ≥ wall_height_m > 0".into()));
         }
         let place = |kind: &str, i: usize, p: &Placement, length: f64, width: f64, height: f64| {
             let field = |f: &str| format!("{kind}[{i}].{f}");
-            for (f, v) in [
-                ("x_m", p.x_m),
-                ("y_m", p.y_m),
-                ("yaw_deg", p.yaw_deg),
-                ("height_m", height),
-            ] {
+            for (f, v) in [("x_m", p.x_m), ("y_m", p.y_m), ("yaw_deg", p.yaw_deg), ("height_m", height)] {
                 if !v.is_finite() {
                     return Err(invalid(field(f), "must be a finite number".into()));
                 }
@@ -285,22 +243,10 @@ impl Layout {
             if height <= 0.0 {
                 return Err(invalid(field("height_m"), "must be positive".into()));
             }
-            let prism = Prism::new(
-                Point2::new(p.x_m, p.y_m),
-                length,
-                width,
-                p.yaw_deg.to_radians(),
-                height,
-            );
-            let inside = prism
-                .faces()
-                .iter()
-                .all(|(a, _, _)| arena.contains(*a, 0.0));
+            let prism = Prism::new(Point2::new(p.x_m, p.y_m), length, width, p.yaw_deg.to_radians(), height);
+            let inside = prism.faces().iter().all(|(a, _, _)| arena.contains(*a, 0.0));
             if !inside {
-                return Err(invalid(
-                    field("x_m"),
-                    "the footprint reaches outside the arena".into(),
-                ));
+                return Err(invalid(field("x_m"), "the footprint reaches outside the arena".into()));
             }
             Ok(prism)
         };
@@ -310,20 +256,10 @@ impl Layout {
             .enumerate()
             .map(|(i, p)| {
                 if p.boxes.is_some() {
-                    return Err(invalid(
-                        format!("workstation[{i}].boxes"),
-                        "only KLT stacks have boxes".into(),
-                    ));
+                    return Err(invalid(format!("workstation[{i}].boxes"), "only KLT stacks have boxes".into()));
                 }
                 let h = p.height_m.unwrap_or(WORKSTATION_HEIGHT_M);
-                place(
-                    "workstation",
-                    i,
-                    p,
-                    WORKSTATION_LENGTH_M,
-                    WORKSTATION_WIDTH_M,
-                    h,
-                )
+                place("workstation", i, p, WORKSTATION_LENGTH_M, WORKSTATION_WIDTH_M, h)
             })
             .collect::<Result<Vec<_>, _>>()?;
         let klt_stacks = file
@@ -332,54 +268,28 @@ impl Layout {
             .enumerate()
             .map(|(i, p)| {
                 if p.height_m.is_some() {
-                    return Err(invalid(
-                        format!("klt[{i}].height_m"),
-                        "a KLT stack's height is boxes × 0.3 m".into(),
-                    ));
+                    return Err(invalid(format!("klt[{i}].height_m"), "a KLT stack's height is boxes × 0.3 m".into()));
                 }
                 let boxes = p.boxes.unwrap_or(1);
                 if boxes == 0 || boxes > 8 {
                     return Err(invalid(format!("klt[{i}].boxes"), "must be 1..=8".into()));
                 }
-                place(
-                    "klt",
-                    i,
-                    p,
-                    KLT_LENGTH_M,
-                    KLT_WIDTH_M,
-                    f64::from(boxes) * KLT_HEIGHT_M,
-                )
+                place("klt", i, p, KLT_LENGTH_M, KLT_WIDTH_M, f64::from(boxes) * KLT_HEIGHT_M)
             })
             .collect::<Result<Vec<_>, _>>()?;
-        Ok(Layout {
-            name: file.name,
-            description: file.description,
-            arena,
-            workstations,
-            klt_stacks,
-        })
+        Ok(Layout { name: file.name, description: file.description, arena, workstations, klt_stacks })
     }
 
     /// Every static prism with its id (workstations then KLT stacks).
     pub fn obstacles(&self) -> impl Iterator<Item = (StaticObject, &Prism)> {
-        let ws = self
-            .workstations
-            .iter()
-            .enumerate()
-            .map(|(i, p)| (StaticObject::Workstation(i as u16), p));
-        let klt = self
-            .klt_stacks
-            .iter()
-            .enumerate()
-            .map(|(i, p)| (StaticObject::Klt(i as u16), p));
+        let ws = self.workstations.iter().enumerate().map(|(i, p)| (StaticObject::Workstation(i as u16), p));
+        let klt = self.klt_stacks.iter().enumerate().map(|(i, p)| (StaticObject::Klt(i as u16), p));
         ws.chain(klt)
     }
 
     /// Smallest distance from `p` to any obstacle footprint or wall.
     pub fn clearance(&self, p: Point2<f64>) -> f64 {
-        self.obstacles()
-            .map(|(_, o)| o.distance(p))
-            .fold(self.arena.wall_distance(p), f64::min)
+        self.obstacles().map(|(_, o)| o.distance(p)).fold(self.arena.wall_distance(p), f64::min)
     }
 }
 
@@ -398,30 +308,19 @@ mod tests {
 
     #[test]
     fn errors_name_the_field() {
-        let e =
-            Layout::from_toml("name='x'\n[[workstation]]\nx_m=50.0\ny_m=0.0\n", "t").unwrap_err();
+        let e = Layout::from_toml("name='x'\n[[workstation]]\nx_m=50.0\ny_m=0.0\n", "t").unwrap_err();
         assert!(e.to_string().contains("workstation[0].x_m"), "{e}");
-        let e =
-            Layout::from_toml("name='x'\n[[klt]]\nx_m=0.0\ny_m=0.0\nboxes=0\n", "t").unwrap_err();
+        let e = Layout::from_toml("name='x'\n[[klt]]\nx_m=0.0\ny_m=0.0\nboxes=0\n", "t").unwrap_err();
         assert!(e.to_string().contains("klt[0].boxes"), "{e}");
-        let e = Layout::from_toml(
-            "name='x'\n[[workstation]]\nx_m=0.0\ny_m=0.0\ncolour=1\n",
-            "t",
-        )
-        .unwrap_err();
+        let e = Layout::from_toml("name='x'\n[[workstation]]\nx_m=0.0\ny_m=0.0\ncolour=1\n", "t").unwrap_err();
         assert!(e.to_string().contains("colour"), "{e}");
-        assert!(matches!(
-            Layout::load("no-such-layout"),
-            Err(LayoutError::Unknown(_))
-        ));
+        assert!(matches!(Layout::load("no-such-layout"), Err(LayoutError::Unknown(_))));
     }
 
     #[test]
     fn ray_from_the_centre_meets_the_east_wall() {
         let a = Arena::default();
-        let (wall, hit) = a
-            .ray_exit(Point2::new(0.0, 0.0), Vector2::new(1.0, 0.0))
-            .unwrap();
+        let (wall, hit) = a.ray_exit(Point2::new(0.0, 0.0), Vector2::new(1.0, 0.0)).unwrap();
         assert_eq!(wall, 1);
         assert!((hit.range_m - 9.6).abs() < 1e-12);
     }

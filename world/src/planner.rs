@@ -45,26 +45,15 @@ impl<'a> GridPlanner<'a> {
         let a = &layout.arena;
         let nx = ((a.x_max_m - a.x_min_m) / CELL_M).floor() as usize;
         let ny = ((a.y_max_m - a.y_min_m) / CELL_M).floor() as usize;
-        let mut planner = GridPlanner {
-            layout,
-            clearance_m,
-            nx,
-            ny,
-            free: Vec::new(),
-        };
-        planner.free = (0..nx * ny)
-            .map(|c| planner.is_free(planner.centre(c)))
-            .collect();
+        let mut planner = GridPlanner { layout, clearance_m, nx, ny, free: Vec::new() };
+        planner.free = (0..nx * ny).map(|c| planner.is_free(planner.centre(c))).collect();
         planner
     }
 
     fn centre(&self, cell: usize) -> Point2<f64> {
         let a = &self.layout.arena;
         let (ix, iy) = (cell % self.nx, cell / self.nx);
-        Point2::new(
-            a.x_min_m + (ix as f64 + 0.5) * CELL_M,
-            a.y_min_m + (iy as f64 + 0.5) * CELL_M,
-        )
+        Point2::new(a.x_min_m + (ix as f64 + 0.5) * CELL_M, a.y_min_m + (iy as f64 + 0.5) * CELL_M)
     }
 
     fn cell_of(&self, p: Point2<f64>) -> usize {
@@ -76,8 +65,7 @@ impl<'a> GridPlanner<'a> {
 
     /// Whether a robot centred at `p` keeps its clearance.
     pub fn is_free(&self, p: Point2<f64>) -> bool {
-        self.layout.clearance(p) >= self.clearance_m
-            && self.layout.arena.contains(p, self.clearance_m)
+        self.layout.clearance(p) >= self.clearance_m && self.layout.arena.contains(p, self.clearance_m)
     }
 
     fn segment_free(&self, a: Point2<f64>, b: Point2<f64>) -> bool {
@@ -110,16 +98,8 @@ impl<'a> GridPlanner<'a> {
 
     fn neighbours(&self, c: usize) -> impl Iterator<Item = (usize, u32)> + '_ {
         let (x, y) = ((c % self.nx) as i64, (c / self.nx) as i64);
-        const STEPS: [(i64, i64, u32); 8] = [
-            (1, 0, 10),
-            (-1, 0, 10),
-            (0, 1, 10),
-            (0, -1, 10),
-            (1, 1, 14),
-            (1, -1, 14),
-            (-1, 1, 14),
-            (-1, -1, 14),
-        ];
+        const STEPS: [(i64, i64, u32); 8] =
+            [(1, 0, 10), (-1, 0, 10), (0, 1, 10), (0, -1, 10), (1, 1, 14), (1, -1, 14), (-1, 1, 14), (-1, -1, 14)];
         STEPS.iter().filter_map(move |&(dx, dy, cost)| {
             let (nx, ny) = (x + dx, y + dy);
             (nx >= 0 && ny >= 0 && nx < self.nx as i64 && ny < self.ny as i64)
@@ -178,10 +158,7 @@ impl<'a> GridPlanner<'a> {
     pub fn plan_loop(&self, goals: &[Point2<f64>]) -> Result<Vec<Point2<f64>>, PlanError> {
         let cells = goals
             .iter()
-            .map(|g| {
-                self.nearest_free(*g)
-                    .ok_or_else(|| PlanError::NoFreeSpace(self.layout.name.clone()))
-            })
+            .map(|g| self.nearest_free(*g).ok_or_else(|| PlanError::NoFreeSpace(self.layout.name.clone())))
             .collect::<Result<Vec<_>, _>>()?;
         let mut polyline: Vec<Point2<f64>> = Vec::new();
         for k in 0..cells.len() {
@@ -189,10 +166,7 @@ impl<'a> GridPlanner<'a> {
             if a == b {
                 continue;
             }
-            let leg = self.astar(a, b).ok_or(PlanError::Unreachable {
-                from: self.centre(a),
-                to: self.centre(b),
-            })?;
+            let leg = self.astar(a, b).ok_or(PlanError::Unreachable { from: self.centre(a), to: self.centre(b) })?;
             let leg = self.string_pull(&leg);
             let skip = usize::from(!polyline.is_empty());
             polyline.extend_from_slice(&leg[skip..]);

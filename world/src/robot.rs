@@ -33,12 +33,7 @@ pub struct RadarMount {
 
 impl Default for RadarMount {
     fn default() -> Self {
-        RadarMount {
-            x_m: 0.12,
-            y_m: 0.0,
-            z_m: 0.20,
-            yaw_rad: 0.0,
-        }
+        RadarMount { x_m: 0.12, y_m: 0.0, z_m: 0.20, yaw_rad: 0.0 }
     }
 }
 
@@ -54,12 +49,7 @@ impl RadarMount {
 
 impl Default for RobotSpec {
     fn default() -> Self {
-        RobotSpec {
-            length_m: 0.32,
-            width_m: 0.24,
-            height_m: 0.27,
-            radar_mount: RadarMount::default(),
-        }
+        RobotSpec { length_m: 0.32, width_m: 0.24, height_m: 0.27, radar_mount: RadarMount::default() }
     }
 }
 

@@ -96,10 +96,7 @@ pub struct UnknownScenario(pub String);
 impl FromStr for Scenario {
     type Err = UnknownScenario;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Scenario::ALL
-            .into_iter()
-            .find(|sc| sc.name() == s)
-            .ok_or_else(|| UnknownScenario(s.to_owned()))
+        Scenario::ALL.into_iter().find(|sc| sc.name() == s).ok_or_else(|| UnknownScenario(s.to_owned()))
     }
 }
 
@@ -137,23 +134,11 @@ pub fn plan(
         let (goals, speed, offset_m) = match pattern {
             Pattern::Horizontal => {
                 let lane = y0 + (i as f64 + 0.5) * (y1 - y0) / robots as f64;
-                (
-                    vec![Point2::new(x0, lane), Point2::new(x1, lane)],
-                    speed,
-                    0.0,
-                )
+                (vec![Point2::new(x0, lane), Point2::new(x1, lane)], speed, 0.0)
             }
             Pattern::Diagonal => {
-                let (from, to) = if i % 2 == 0 {
-                    ((x0, y0), (x1, y1))
-                } else {
-                    ((x0, y1), (x1, y0))
-                };
-                (
-                    vec![Point2::new(from.0, from.1), Point2::new(to.0, to.1)],
-                    speed,
-                    0.0,
-                )
+                let (from, to) = if i % 2 == 0 { ((x0, y0), (x1, y1)) } else { ((x0, y1), (x1, y0)) };
+                (vec![Point2::new(from.0, from.1), Point2::new(to.0, to.1)], speed, 0.0)
             }
             Pattern::Vertical => {
                 let rider = vertical_riders;
@@ -167,9 +152,7 @@ pub fn plan(
                 (loop_goals, shared_speed, -(rider as f64) * VERTICAL_GAP_M)
             }
             Pattern::Random => {
-                let goals = (0..10)
-                    .map(|_| Point2::new(rng.random_range(x0..x1), rng.random_range(y0..y1)))
-                    .collect();
+                let goals = (0..10).map(|_| Point2::new(rng.random_range(x0..x1), rng.random_range(y0..y1))).collect();
                 (goals, speed, 0.0)
             }
         };

@@ -50,12 +50,7 @@ impl Trajectory {
             s += (waypoints[(k + 1) % n] - waypoints[k]).norm();
             cumulative_m.push(s);
         }
-        Trajectory {
-            waypoints,
-            cumulative_m,
-            speed_mps,
-            offset_m,
-        }
+        Trajectory { waypoints, cumulative_m, speed_mps, offset_m }
     }
 
     /// The waypoints of the loop.
@@ -90,15 +85,8 @@ impl Trajectory {
             return self.waypoints[0];
         }
         let s = s.rem_euclid(len);
-        let k = self
-            .cumulative_m
-            .partition_point(|&c| c <= s)
-            .saturating_sub(1)
-            .min(self.waypoints.len() - 1);
-        let (a, b) = (
-            self.waypoints[k],
-            self.waypoints[(k + 1) % self.waypoints.len()],
-        );
+        let k = self.cumulative_m.partition_point(|&c| c <= s).saturating_sub(1).min(self.waypoints.len() - 1);
+        let (a, b) = (self.waypoints[k], self.waypoints[(k + 1) % self.waypoints.len()]);
         let seg = self.cumulative_m[k + 1] - self.cumulative_m[k];
         if seg < 1e-12 {
             return a;
@@ -110,13 +98,8 @@ impl Trajectory {
     pub fn pose_at(&self, t_s: f64) -> BodyPose {
         let s = self.offset_m + self.speed_mps * t_s;
         let position = self.point_at_arc(s);
-        let ahead: Vector2<f64> =
-            self.point_at_arc(s + HEADING_WINDOW_M) - self.point_at_arc(s - HEADING_WINDOW_M);
-        let yaw_rad = if ahead.norm() > 1e-9 {
-            ahead.y.atan2(ahead.x)
-        } else {
-            0.0
-        };
+        let ahead: Vector2<f64> = self.point_at_arc(s + HEADING_WINDOW_M) - self.point_at_arc(s - HEADING_WINDOW_M);
+        let yaw_rad = if ahead.norm() > 1e-9 { ahead.y.atan2(ahead.x) } else { 0.0 };
         BodyPose { position, yaw_rad }
     }
 }
@@ -127,12 +110,7 @@ mod tests {
 
     #[test]
     fn square_loop_positions_and_heading() {
-        let sq = vec![
-            Point2::new(0.0, 0.0),
-            Point2::new(2.0, 0.0),
-            Point2::new(2.0, 2.0),
-            Point2::new(0.0, 2.0),
-        ];
+        let sq = vec![Point2::new(0.0, 0.0), Point2::new(2.0, 0.0), Point2::new(2.0, 2.0), Point2::new(0.0, 2.0)];
         let t = Trajectory::new(sq, 0.5, 0.0);
         assert!((t.length_m() - 8.0).abs() < 1e-12);
         let p = t.pose_at(2.0); // 1 m along the first side
@@ -142,10 +120,7 @@ mod tests {
         assert!((q.position - Point2::new(2.0, 1.0)).norm() < 1e-12);
         assert!((q.yaw_rad - std::f64::consts::FRAC_PI_2).abs() < 1e-9);
         let lap = t.pose_at(16.0);
-        assert!(
-            (lap.position - Point2::new(0.0, 0.0)).norm() < 1e-9,
-            "one lap returns to the start"
-        );
+        assert!((lap.position - Point2::new(0.0, 0.0)).norm() < 1e-9, "one lap returns to the start");
         // at a corner the heading is half-way between the sides
         let corner = t.pose_at(4.0);
         assert!((corner.yaw_rad - std::f64::consts::FRAC_PI_4).abs() < 1e-9);

@@ -11,16 +11,9 @@ fn trajectories_never_touch_obstacles_and_are_deterministic() {
         for sc in Scenario::ALL {
             for seed in [1u64, 2, 3] {
                 let plan = scenario::plan(&layout, sc, 2, seed, &robot).unwrap();
-                assert_eq!(
-                    plan,
-                    scenario::plan(&layout, sc, 2, seed, &robot).unwrap(),
-                    "{name}/{sc}/{seed}"
-                );
+                assert_eq!(plan, scenario::plan(&layout, sc, 2, seed, &robot).unwrap(), "{name}/{sc}/{seed}");
                 for (r, t) in plan.iter().enumerate() {
-                    assert!(
-                        t.length_m() > 2.0,
-                        "{name}/{sc}/{seed} robot {r} barely moves"
-                    );
+                    assert!(t.length_m() > 2.0, "{name}/{sc}/{seed} robot {r} barely moves");
                     assert!((0.2..=0.8).contains(&t.speed_mps()));
                     let mut s = 0.0;
                     while s < t.length_m() {
@@ -60,10 +53,7 @@ fn robots_keep_apart_in_most_scenarios() {
             }
         }
     }
-    assert!(
-        close * 1000 < total,
-        "robots overlap in {close} of {total} samples"
-    );
+    assert!(close * 1000 < total, "robots overlap in {close} of {total} samples");
 }
 
 #[test]
@@ -71,9 +61,5 @@ fn scenario_names_round_trip() {
     for sc in Scenario::ALL {
         assert_eq!(sc.name().parse::<Scenario>().unwrap(), sc);
     }
-    assert!("sideways"
-        .parse::<Scenario>()
-        .unwrap_err()
-        .to_string()
-        .contains("horizontal-diagonal"));
+    assert!("sideways".parse::<Scenario>().unwrap_err().to_string().contains("horizontal-diagonal"));
 }
