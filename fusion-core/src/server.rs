@@ -227,6 +227,12 @@ enum StreamKind {
     Pose,
 }
 
+/// Messages kept per robot while its clock is not yet estimated (≈ 1 s of radar and poses).
+const UNSYNCED_CAPACITY: usize = 256;
+
+/// A message held until its robot's clock is known: (arrival, key robot, radar?, bytes).
+type Held = (i64, Option<u32>, bool, Vec<u8>);
+
 #[derive(Debug, Default, Clone, Copy)]
 struct StreamState {
     last_seq: Option<u64>,
@@ -247,6 +253,7 @@ pub struct FusionServer {
     counters: ServerCounters,
     cycles: u64,
     ready: VecDeque<FusionSet<PendingFrame>>,
+    unsynced: BTreeMap<u32, VecDeque<Held>>,
 }
 
 impl FusionServer {
@@ -258,7 +265,8 @@ impl FusionServer {
         let filters = FilterChain::new(config.filters.clone())?;
         let labeller = Labeller::new(config.layout.clone(), config.robot, config.labeller);
         let a = config.layout.arena;
-        let graph = GraphConfig { origin_xy_m: config.graph.origin_xy_m.or(Some([a.x_min_m, a.y_min_m])), ..config.graph };
+        let graph =
+            GraphConfig { origin_xy_m: config.graph.origin_xy_m.or(Some([a.x_min_m, a.y_min_m])), ..config.graph };
         if !(graph.voxel_m.is_finite() && graph.voxel_m > 0.0) {
             return Err(format!("graph.voxel_m = {}: must be positive", graph.voxel_m));
         }
@@ -285,6 +293,7 @@ impl FusionServer {
             counters: ServerCounters::default(),
             cycles: 0,
             ready: VecDeque::new(),
+            unsynced: BTreeMap::new(),
             config,
         })
     }
@@ -319,13 +328,34 @@ impl FusionServer {
         r
     }
 
-    /// A completed clock-sync exchange with `robot` (t4 = the server's receive time).
+    /// A completed clock-sync exchange with `robot` (t4 = the server's receive time). The
+    /// robot's first estimate releases the messages held while its clock was unknown.
     pub fn handle_clock_exchange(&mut self, robot: u32, exchange: Exchange) {
         if let Some(c) = self.clocks.get_mut(&robot) {
             if c.handle_exchange(exchange) {
                 self.counters.clock_exchanges += 1;
             }
         }
+        if self.clock_estimate(robot).is_some() {
+            for (now_ns, key_robot, radar, bytes) in self.unsynced.remove(&robot).unwrap_or_default() {
+                // their rejections are counted inside; nothing more to do with them here
+                let _ = if radar {
+                    self.handle_radar(now_ns, key_robot, &bytes)
+                } else {
+                    self.handle_pose(now_ns, key_robot, &bytes)
+                };
+            }
+        }
+    }
+
+    /// Holds a message whose robot has no clock estimate yet; counts it when the hold is full.
+    fn hold(&mut self, robot: u32, held: Held) -> Result<(), Rejection> {
+        let q = self.unsynced.entry(robot).or_default();
+        if q.len() >= UNSYNCED_CAPACITY {
+            return Err(self.reject(Rejection::Unsynchronised(robot)));
+        }
+        q.push_back(held);
+        Ok(())
     }
 
     /// Checks header, robot, key, sequence and timestamp; returns the robot's server time of
@@ -370,10 +400,13 @@ impl FusionServer {
     }
 
     /// A pose message that arrived at `now_ns` on a key naming `key_robot`.
-    pub fn handle_pose(&mut self, _now_ns: i64, key_robot: Option<u32>, bytes: &[u8]) -> Result<(), Rejection> {
+    pub fn handle_pose(&mut self, now_ns: i64, key_robot: Option<u32>, bytes: &[u8]) -> Result<(), Rejection> {
         let pose = wire::decode_pose(bytes).map_err(|e| self.reject(e.into()))?;
-        let (robot, seq, stamp, server_ns) =
-            self.admit(key_robot, pose.header.as_ref(), StreamKind::Pose).map_err(|e| self.reject(e))?;
+        let (robot, seq, stamp, server_ns) = match self.admit(key_robot, pose.header.as_ref(), StreamKind::Pose) {
+            Ok(a) => a,
+            Err(Rejection::Unsynchronised(r)) => return self.hold(r, (now_ns, key_robot, false, bytes.to_vec())),
+            Err(e) => return Err(self.reject(e)),
+        };
         let mut body = transform::body_pose(pose.x_m, pose.y_m, pose.z_m, pose.qw, pose.qx, pose.qy, pose.qz);
         if let Some(map) = self.config.axis_maps.get(&robot) {
             body = map.apply(&body);
@@ -389,8 +422,11 @@ impl FusionServer {
     /// A radar frame that arrived at `now_ns` on a key naming `key_robot`.
     pub fn handle_radar(&mut self, now_ns: i64, key_robot: Option<u32>, bytes: &[u8]) -> Result<(), Rejection> {
         let (frame, points) = wire::decode_radar_frame(bytes).map_err(|e| self.reject(e.into()))?;
-        let (robot, seq, stamp, server_ns) =
-            self.admit(key_robot, frame.header.as_ref(), StreamKind::Radar).map_err(|e| self.reject(e))?;
+        let (robot, seq, stamp, server_ns) = match self.admit(key_robot, frame.header.as_ref(), StreamKind::Radar) {
+            Ok(a) => a,
+            Err(Rejection::Unsynchronised(r)) => return self.hold(r, (now_ns, key_robot, true, bytes.to_vec())),
+            Err(e) => return Err(self.reject(e)),
+        };
         self.commit(robot, StreamKind::Radar, seq, stamp);
         let mount = match frame.mount {
             Some(m) => cpml_world::RadarMount {

@@ -22,6 +22,18 @@ pub fn loopback_peer(listen: &[String], connect: &[String]) -> EndpointArgs {
     }
 }
 
+/// Opens a peer session connected to `hub` and waits until the hub is among its peers.
+pub async fn join(hub_endpoint: &str, hub: &zenoh::Session) -> zenoh::Session {
+    let s = open(&loopback_peer(&[], &[hub_endpoint.to_owned()])).await;
+    for _ in 0..250 {
+        if s.info().peers_zid().await.any(|z| z == hub.zid()) {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+    s
+}
+
 /// Opens a Zenoh session from endpoint args.
 pub async fn open(args: &EndpointArgs) -> zenoh::Session {
     let config = args.to_zenoh_config().expect("valid endpoint config");

@@ -1,0 +1,174 @@
+//! The server's configuration: a TOML file, then flags and `CPML_SERVER_*` / `CPML_*`
+//! environment variables over it. Errors name the field.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use cpml_endpoint::EndpointArgs;
+use cpml_proto::keys::Keys;
+use cpml_world::{Layout, RobotSpec};
+use fusion_core::filters::{thesis_filters, Filter};
+use fusion_core::graph::GraphConfig;
+use fusion_core::labels::LabellerConfig;
+use fusion_core::pairing::{PairingConfig, UnpairedPolicy};
+use fusion_core::server::ServerConfig;
+
+/// Everything the fusion server reads from its file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FusionServerConfig {
+    /// Robot ids served.
+    pub robots: Vec<u32>,
+    /// Layout: layout1..3 or a layout TOML file (labelling and the arena origin).
+    pub layout: String,
+    /// Key expression prefix.
+    pub key_prefix: String,
+    /// Largest capture-time difference of paired frames, ms (δt; thesis 500).
+    pub pairing_window_ms: f64,
+    /// Longest a frame waits for partners, ms.
+    pub fusion_deadline_ms: f64,
+    /// Frames without partner: fuse-alone or drop.
+    pub unpaired: UnpairedPolicy,
+    /// Clock-sync exchanges per robot, one every this many ms.
+    pub clock_sync_interval_ms: f64,
+    /// Filters in order (thesis chain by default).
+    pub filters: Vec<Filter>,
+    /// Labeller margins.
+    pub labeller: LabellerConfig,
+    /// Graph settings.
+    pub graph: GraphConfig,
+    /// Robot geometry.
+    pub robot: RobotSpec,
+    /// Zenoh endpoint.
+    pub zenoh: EndpointArgs,
+}
+
+impl Default for FusionServerConfig {
+    fn default() -> Self {
+        FusionServerConfig {
+            robots: vec![1, 2],
+            layout: "layout1".into(),
+            key_prefix: "cpml".into(),
+            pairing_window_ms: 500.0,
+            fusion_deadline_ms: 50.0,
+            unpaired: UnpairedPolicy::FuseAlone,
+            clock_sync_interval_ms: 100.0,
+            filters: thesis_filters(),
+            labeller: LabellerConfig::default(),
+            graph: GraphConfig::default(),
+            robot: RobotSpec::default(),
+            zenoh: EndpointArgs::default(),
+        }
+    }
+}
+
+/// A configuration the server cannot run with.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// Unreadable file.
+    #[error("reading {path}: {source}")]
+    Io {
+        /// Path.
+        path: String,
+        /// Cause.
+        source: std::io::Error,
+    },
+    /// Invalid TOML, wrong type or unknown field.
+    #[error("{path}: {message}")]
+    Parse {
+        /// Path.
+        path: String,
+        /// The parser's message.
+        message: String,
+    },
+    /// A value out of range.
+    #[error("{field}: {message}")]
+    Invalid {
+        /// Field.
+        field: &'static str,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+impl FusionServerConfig {
+    /// Reads a TOML file.
+    pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| ConfigError::Io { path: path.display().to_string(), source })?;
+        toml::from_str(&text)
+            .map_err(|e| ConfigError::Parse { path: path.display().to_string(), message: e.to_string() })
+    }
+
+    /// The keys.
+    pub fn keys(&self) -> Result<Keys, ConfigError> {
+        Keys::new(&self.key_prefix).map_err(|e| ConfigError::Invalid { field: "key_prefix", message: e.to_string() })
+    }
+
+    /// Validates and builds the core's configuration.
+    pub fn core_config(&self) -> Result<ServerConfig, ConfigError> {
+        let invalid = |field, message: String| ConfigError::Invalid { field, message };
+        if self.robots.is_empty() || self.robots.contains(&0) {
+            return Err(invalid("robots", "need at least one robot id, none of them 0".into()));
+        }
+        self.keys()?;
+        for (field, v) in [
+            ("pairing_window_ms", self.pairing_window_ms),
+            ("fusion_deadline_ms", self.fusion_deadline_ms),
+            ("clock_sync_interval_ms", self.clock_sync_interval_ms),
+        ] {
+            if !(v.is_finite() && v > 0.0 && v <= 60_000.0) {
+                return Err(invalid(field, format!("{v} must be in (0, 60000] ms")));
+            }
+        }
+        let layout = Layout::load(&self.layout).map_err(|e| invalid("layout", e.to_string()))?;
+        let mut robots = self.robots.clone();
+        robots.sort_unstable();
+        robots.dedup();
+        let mut core = ServerConfig::new(layout, robots);
+        core.robot = self.robot;
+        core.pairing = PairingConfig {
+            window_ns: (self.pairing_window_ms * 1e6) as i64,
+            deadline_ns: (self.fusion_deadline_ms * 1e6) as i64,
+            unpaired: self.unpaired,
+        };
+        core.filters = self.filters.clone();
+        core.labeller = self.labeller;
+        core.graph = self.graph;
+        for f in &core.filters {
+            f.validate().map_err(|e| invalid("filters", e))?;
+        }
+        Ok(core)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn filters_and_policies_parse_from_toml() {
+        let c: FusionServerConfig = toml::from_str(
+            "robots = [1, 2, 3]\nunpaired = 'drop'\n[[filters]]\nkind = 'snr'\nmin_db = 6.0\n[[filters]]\nkind = 'outlier'\nneighbours = 10\nstd_ratio = 2.0\n",
+        )
+        .unwrap();
+        let core = c.core_config().unwrap();
+        assert_eq!(core.robots, vec![1, 2, 3]);
+        assert_eq!(core.pairing.unpaired, UnpairedPolicy::Drop);
+        assert_eq!(core.filters, vec![Filter::Snr { min_db: 6.0 }, Filter::Outlier { neighbours: 10, std_ratio: 2.0 }]);
+    }
+
+    #[test]
+    fn bad_values_name_the_field() {
+        let e = toml::from_str::<FusionServerConfig>("[[filters]]\nkind = 'sharpen'\n").unwrap_err();
+        assert!(e.to_string().contains("sharpen"), "{e}");
+        let c = FusionServerConfig { fusion_deadline_ms: -1.0, ..Default::default() };
+        assert!(c.core_config().unwrap_err().to_string().starts_with("fusion_deadline_ms"));
+        let c = FusionServerConfig { filters: vec![Filter::Height { min_m: 3.0, max_m: 1.0 }], ..Default::default() };
+        let e = c.core_config().unwrap_err().to_string();
+        assert!(e.starts_with("filters") && e.contains("min_m"), "{e}");
+        let c = FusionServerConfig { robots: vec![], ..Default::default() };
+        assert!(c.core_config().unwrap_err().to_string().starts_with("robots"));
+    }
+}

@@ -1,0 +1,10 @@
+//! The CPML fusion server: the Zenoh shell around [`fusion_core::server::FusionServer`].
+//!
+//! - [`config`]: settings (TOML file, flags, environment).
+//! - [`shell`]: subscribes to every robot's radar and pose, runs clock sync against each
+//!   agent's queryable, feeds the core, publishes a `GraphSummary` per fusion cycle on
+//!   `<prefix>/server/graph`, answers `<prefix>/server/stats` and holds `<prefix>/alive/server`.
+#![deny(missing_docs)]
+
+pub mod config;
+pub mod shell;

@@ -1,0 +1,105 @@
+//! `fusion-server`: fuses the robots' radar frames into voxel graphs and serves statistics.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::Parser;
+
+use cpml_endpoint::EndpointArgs;
+use fusion_server::config::FusionServerConfig;
+
+/// CPML fusion server: subscribes to <prefix>/robot/*/radar and /pose, estimates each robot's
+/// clock, pairs, filters, labels and builds voxel graphs; publishes <prefix>/server/graph and
+/// answers <prefix>/server/stats.
+///
+/// Settings come from --config (TOML), then flags, then their environment variables.
+#[derive(Debug, Parser)]
+#[command(version)]
+struct Cli {
+    /// Server config file (TOML); see fusion-server/server.example.toml.
+    #[arg(long, env = "CPML_SERVER_CONFIG", value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Robot ids served (comma-separated).
+    #[arg(long, env = "CPML_ROBOT_IDS", value_delimiter = ',')]
+    robots: Vec<u32>,
+    /// Layout: layout1, layout2, layout3 or a layout TOML file.
+    #[arg(long, env = "CPML_LAYOUT")]
+    layout: Option<String>,
+    /// Key expression prefix.
+    #[arg(long, env = "CPML_KEY_PREFIX")]
+    key_prefix: Option<String>,
+    /// Pairing window δt, ms.
+    #[arg(long, env = "CPML_PAIRING_WINDOW_MS")]
+    pairing_window_ms: Option<f64>,
+    /// Fusion deadline, ms.
+    #[arg(long, env = "CPML_FUSION_DEADLINE_MS")]
+    fusion_deadline_ms: Option<f64>,
+    /// Print the effective configuration as TOML and exit.
+    #[arg(long)]
+    print_config: bool,
+    #[command(flatten)]
+    endpoint: EndpointArgs,
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = tokio::signal::ctrl_c();
+    #[cfg(unix)]
+    {
+        let Ok(mut term) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) else {
+            return std::future::pending().await;
+        };
+        tokio::select! { _ = ctrl_c => {}, _ = term.recv() => {} }
+    }
+    #[cfg(not(unix))]
+    let _ = ctrl_c.await;
+    tracing::info!("shutting down");
+}
+
+async fn run() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    let mut config = match &cli.config {
+        Some(path) => FusionServerConfig::from_file(path)?,
+        None => FusionServerConfig::default(),
+    };
+    if !cli.robots.is_empty() {
+        config.robots = cli.robots;
+    }
+    if let Some(v) = cli.layout {
+        config.layout = v;
+    }
+    if let Some(v) = cli.key_prefix {
+        config.key_prefix = v;
+    }
+    if let Some(v) = cli.pairing_window_ms {
+        config.pairing_window_ms = v;
+    }
+    if let Some(v) = cli.fusion_deadline_ms {
+        config.fusion_deadline_ms = v;
+    }
+    config.zenoh = config.zenoh.overridden_by(cli.endpoint);
+    if cli.print_config {
+        print!("{}", toml::to_string_pretty(&config).context("serialising the configuration")?);
+        return Ok(());
+    }
+    config.core_config()?;
+    let zenoh = zenoh::open(config.zenoh.to_zenoh_config()?)
+        .await
+        .map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))?;
+    let report = fusion_server::shell::run(&config, &zenoh, shutdown_signal()).await?;
+    zenoh.close().await.map_err(|e| anyhow::anyhow!("closing the zenoh session: {e}"))?;
+    tracing::info!(cycles = report.counters.cycles, rejected = ?report.counters.rejected, "done");
+    Ok(())
+}
+
+#[tokio::main]
+async fn main() -> ExitCode {
+    cpml_endpoint::init_tracing();
+    match run().await {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("fusion-server: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}

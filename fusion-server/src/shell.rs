@@ -1,0 +1,421 @@
+//! The live server: a thin async shell around [`fusion_core::server::FusionServer`].
+//!
+//! One task owns the core. Zenoh callbacks (radar, pose, liveliness, stats queries) and the
+//! clock-sync task only send [`Input`]s into a bounded channel; the task feeds them to the core
+//! with the server clock's `now`, sleeps until the core's `poll_timeout`, publishes a
+//! `GraphSummary` per fusion cycle and answers stats queries. A full channel drops the input
+//! and counts it (`overload`), so a flood cannot grow memory.
+
+use std::collections::BTreeMap;
+use std::future::Future;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use tokio::sync::mpsc;
+use tokio::time::Instant;
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::sample::SampleKind;
+
+use cpml_proto::v1::{self, ClockSyncRequest};
+use cpml_proto::{wire, SCHEMA_VERSION};
+use fusion_core::clock_sync::Exchange;
+use fusion_core::server::{Cycle, FusionServer, ServerCounters, Stage, Stopwatch};
+use fusion_core::stats::{LatencyStats, Percentiles};
+
+use crate::config::{ConfigError, FusionServerConfig};
+
+/// Samples kept per latency (memory stays flat).
+const LATENCY_WINDOW: usize = 8192;
+/// Inputs buffered between Zenoh and the core.
+const CHANNEL_CAPACITY: usize = 4096;
+
+/// Why the server stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum ServerError {
+    /// Invalid configuration.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    /// The core refused the configuration.
+    #[error("{0}")]
+    Core(String),
+    /// Zenoh refused a declaration.
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+}
+
+/// What reaches the core task.
+enum Input {
+    Radar { now_ns: i64, key_robot: Option<u32>, bytes: Vec<u8> },
+    Pose { now_ns: i64, key_robot: Option<u32>, bytes: Vec<u8> },
+    Clock { robot: u32, exchange: Exchange },
+    Alive { robot: u32, alive: bool },
+    Stats(zenoh::query::Query),
+}
+
+/// What the server did, returned when it stops.
+#[derive(Debug, Clone, Default)]
+pub struct ServerReport {
+    /// The core's counters.
+    pub counters: ServerCounters,
+    /// Pairing counters.
+    pub pairing: fusion_core::pairing::PairingStats,
+    /// Latency percentiles by name (stages, agent_to_server, sync_wait, end_to_end).
+    pub latency: BTreeMap<&'static str, Percentiles>,
+    /// Final clock estimates: robot → (offset ns at stop, drift ppm, residual ns).
+    pub clocks: BTreeMap<u32, (f64, f64, f64)>,
+    /// Inputs dropped because the core could not keep up.
+    pub overload: u64,
+    /// Clock-sync requests that got no valid answer.
+    pub clock_failures: u64,
+    /// Graph summaries published.
+    pub published: u64,
+    /// Nodes per cycle (current frame), for reports.
+    pub nodes: Vec<u32>,
+}
+
+/// Wall-clock time, ns since the Unix epoch: the server clock.
+pub fn unix_now_ns() -> i64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos() as i64).unwrap_or(0)
+}
+
+/// Times the core's stages with the real clock.
+struct StageTimer<'a> {
+    last: std::time::Instant,
+    latency: &'a mut BTreeMap<&'static str, LatencyStats>,
+    total_ns: i64,
+}
+
+impl Stopwatch for StageTimer<'_> {
+    fn lap(&mut self, stage: Stage) {
+        let now = std::time::Instant::now();
+        let ns = (now - self.last).as_nanos() as i64;
+        self.last = now;
+        self.total_ns += ns;
+        let name = match stage {
+            Stage::Transform => "transform",
+            Stage::Filters => "filters",
+            Stage::Labels => "labels",
+            Stage::Graph => "graph",
+        };
+        record(self.latency, name, ns);
+    }
+}
+
+fn record(latency: &mut BTreeMap<&'static str, LatencyStats>, name: &'static str, ns: i64) {
+    latency.entry(name).or_insert_with(|| LatencyStats::new(LATENCY_WINDOW)).record(ns);
+}
+
+/// Runs the server on `zenoh` until `shutdown` completes.
+pub async fn run(
+    config: &FusionServerConfig,
+    zenoh: &zenoh::Session,
+    shutdown: impl Future<Output = ()>,
+) -> Result<ServerReport, ServerError> {
+    let core_config = config.core_config()?;
+    let keys = config.keys()?;
+    let robots = core_config.robots.clone();
+    let mut core = FusionServer::new(core_config).map_err(ServerError::Core)?;
+    let zerr = |e: zenoh::Error| ServerError::Zenoh(e.to_string());
+    let (tx, mut rx) = mpsc::channel::<Input>(CHANNEL_CAPACITY);
+    let overload = Arc::new(AtomicU64::new(0));
+
+    let mut subscribers = Vec::new();
+    for radar in [true, false] {
+        let (tx, overload, k) = (tx.clone(), overload.clone(), keys.clone());
+        let key = keys.all_robots(if radar { "radar" } else { "pose" });
+        subscribers.push(
+            zenoh
+                .declare_subscriber(key)
+                .callback(move |s| {
+                    let (now_ns, key_robot, bytes) =
+                        (unix_now_ns(), k.robot_id_of(s.key_expr().as_str()), s.payload().to_bytes().into_owned());
+                    let input = if radar {
+                        Input::Radar { now_ns, key_robot, bytes }
+                    } else {
+                        Input::Pose { now_ns, key_robot, bytes }
+                    };
+                    if tx.try_send(input).is_err() {
+                        overload.fetch_add(1, Ordering::Relaxed);
+                    }
+                })
+                .await
+                .map_err(zerr)?,
+        );
+    }
+    let alive = {
+        let (tx, k) = (tx.clone(), keys.clone());
+        zenoh
+            .liveliness()
+            .declare_subscriber(keys.alive_robots())
+            .history(true)
+            .callback(move |s| {
+                if let Some(robot) = k.robot_id_of(s.key_expr().as_str()) {
+                    let _ = tx.try_send(Input::Alive { robot, alive: s.kind() == SampleKind::Put });
+                }
+            })
+            .await
+            .map_err(zerr)?
+    };
+    let stats_queryable = {
+        let tx = tx.clone();
+        zenoh
+            .declare_queryable(keys.server_stats())
+            .callback(move |q| {
+                let _ = tx.try_send(Input::Stats(q));
+            })
+            .await
+            .map_err(zerr)?
+    };
+    let graph_pub = zenoh
+        .declare_publisher(keys.server_graph())
+        .priority(Priority::DataHigh)
+        .congestion_control(CongestionControl::Drop)
+        .express(true)
+        .await
+        .map_err(zerr)?;
+    let token = zenoh.liveliness().declare_token(keys.alive_server()).await.map_err(zerr)?;
+
+    let clock_failures = Arc::new(AtomicU64::new(0));
+    let interval = Duration::from_secs_f64(config.clock_sync_interval_ms / 1e3);
+    let sync_task = tokio::spawn(clock_sync_loop(
+        zenoh.clone(),
+        keys.clone(),
+        robots.clone(),
+        interval,
+        tx.clone(),
+        clock_failures.clone(),
+    ));
+    drop(tx);
+    tracing::info!(robots = ?robots, stats = %keys.server_stats(), graphs = %keys.server_graph(), "fusion server started");
+
+    let started = unix_now_ns();
+    let mut latency: BTreeMap<&'static str, LatencyStats> = BTreeMap::new();
+    let mut report = ServerReport::default();
+    let (base_instant, base_ns) = (Instant::now(), unix_now_ns());
+    let instant_of = |t_ns: i64| base_instant + Duration::from_nanos((t_ns - base_ns).max(0) as u64);
+    tokio::pin!(shutdown);
+    loop {
+        let deadline = core.poll_timeout().map(instant_of);
+        tokio::select! {
+            input = rx.recv() => match input {
+                Some(Input::Radar { now_ns, key_robot, bytes }) => {
+                    if let Err(e) = core.handle_radar(now_ns, key_robot, &bytes) {
+                        tracing::debug!("radar frame rejected: {e}");
+                    }
+                }
+                Some(Input::Pose { now_ns, key_robot, bytes }) => {
+                    if let Err(e) = core.handle_pose(now_ns, key_robot, &bytes) {
+                        tracing::debug!("pose rejected: {e}");
+                    }
+                }
+                Some(Input::Clock { robot, exchange }) => core.handle_clock_exchange(robot, exchange),
+                Some(Input::Alive { robot, alive: true }) => core.handle_robot_alive(robot),
+                Some(Input::Alive { robot, alive: false }) => {
+                    tracing::info!(robot, "robot gone: fusing the others without waiting for it");
+                    core.handle_robot_gone(unix_now_ns(), robot);
+                }
+                Some(Input::Stats(q)) => {
+                    let stats = stats_message(&core, &latency, started, overload.load(Ordering::Relaxed));
+                    if let Err(e) = q.reply(q.key_expr().clone(), wire::encode(&stats)).await {
+                        tracing::debug!("stats reply failed: {e}");
+                    }
+                }
+                None => break,
+            },
+            _ = async { match deadline { Some(d) => tokio::time::sleep_until(d).await, None => std::future::pending().await } } => {
+                core.handle_timeout(unix_now_ns());
+            }
+            _ = &mut shutdown => break,
+        }
+        loop {
+            let mut timer = StageTimer { last: std::time::Instant::now(), latency: &mut latency, total_ns: 0 };
+            let Some(cycle) = core.poll_cycle(&mut timer) else { break };
+            let preprocessing_ns = timer.total_ns;
+            record(&mut latency, "preprocessing", preprocessing_ns);
+            let summary = summary_message(&cycle, preprocessing_ns);
+            let published = unix_now_ns();
+            if let Some(newest) = cycle.sources.iter().map(|s| s.server_timestamp_ns).max() {
+                record(&mut latency, "end_to_end", published - newest);
+            }
+            for s in &cycle.sources {
+                record(&mut latency, "agent_to_server", s.received_ns - s.server_timestamp_ns);
+            }
+            record(&mut latency, "sync_wait", cycle.sync_wait_ns);
+            report.nodes.push(cycle.graph.current_nodes as u32);
+            if report.nodes.len() > 100_000 {
+                report.nodes.drain(..50_000);
+            }
+            match graph_pub.put(wire::encode(&summary)).await {
+                Ok(()) => report.published += 1,
+                Err(e) => tracing::warn!("publishing a graph summary failed: {e}"),
+            }
+        }
+    }
+
+    sync_task.abort();
+    token.undeclare().await.map_err(zerr)?;
+    drop((subscribers, alive, stats_queryable));
+    report.counters = core.counters().clone();
+    report.pairing = core.pairing();
+    report.latency = latency.iter().map(|(k, v)| (*k, v.percentiles())).collect();
+    let now = unix_now_ns();
+    report.clocks = robots
+        .iter()
+        .filter_map(|r| core.clock_estimate(*r).map(|e| (*r, (e.offset_at(now), e.drift_ppm, e.residual_ns))))
+        .collect();
+    report.overload = overload.load(Ordering::Relaxed);
+    report.clock_failures = clock_failures.load(Ordering::Relaxed);
+    tracing::info!(cycles = report.counters.cycles, published = report.published, "fusion server stopped");
+    Ok(report)
+}
+
+/// Every `interval`, one NTP-style exchange with each robot's clock queryable.
+async fn clock_sync_loop(
+    zenoh: zenoh::Session,
+    keys: cpml_proto::keys::Keys,
+    robots: Vec<u32>,
+    interval: Duration,
+    tx: mpsc::Sender<Input>,
+    failures: Arc<AtomicU64>,
+) {
+    let mut seq = 0u64;
+    let mut tick = tokio::time::interval(interval);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tick.tick().await;
+        for &robot in &robots {
+            seq += 1;
+            let t1 = unix_now_ns();
+            let request = ClockSyncRequest { schema_version: SCHEMA_VERSION, seq, server_send_ns: t1 };
+            let exchange = async {
+                let replies =
+                    zenoh.get(keys.clock(robot)).payload(wire::encode(&request)).timeout(interval).await.ok()?;
+                let reply = replies.recv_async().await.ok()?;
+                let t4 = unix_now_ns();
+                let resp = wire::decode_clock_response(&reply.result().ok()?.payload().to_bytes()).ok()?;
+                (resp.server_send_ns == t1 && resp.header.as_ref()?.robot_id == robot).then_some(Exchange {
+                    t1,
+                    t2: resp.robot_receive_ns,
+                    t3: resp.robot_transmit_ns,
+                    t4,
+                })
+            };
+            match exchange.await {
+                Some(exchange) => {
+                    if tx.send(Input::Clock { robot, exchange }).await.is_err() {
+                        return;
+                    }
+                }
+                None => {
+                    failures.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        }
+    }
+}
+
+fn summary_message(cycle: &Cycle, preprocessing_ns: i64) -> v1::GraphSummary {
+    let newest = cycle.sources.iter().max_by_key(|s| s.server_timestamp_ns);
+    let mut class_points = vec![0u32; 5];
+    for c in &cycle.labels {
+        class_points[*c as usize] += 1;
+    }
+    v1::GraphSummary {
+        header: Some(wire::header(0, cycle.index, unix_now_ns())),
+        fusion_cycle: cycle.index,
+        sources: cycle
+            .sources
+            .iter()
+            .map(|s| v1::SourceFrame { robot_id: s.robot_id, seq: s.seq, source_timestamp_ns: s.source_timestamp_ns })
+            .collect(),
+        single_robot: cycle.single_robot,
+        nodes: cycle.graph.nodes() as u32,
+        current_nodes: cycle.graph.current_nodes as u32,
+        edges: cycle.graph.edges() as u64,
+        features: cycle.graph.num_features as u32,
+        points: cycle.points.len() as u32,
+        class_points,
+        latency: Some(v1::LatencyBreakdown {
+            sensor_timestamp_ns: newest.map_or(0, |s| s.server_timestamp_ns),
+            received_ns: newest.map_or(0, |s| s.received_ns),
+            sync_wait_ns: cycle.sync_wait_ns.max(0) as u64,
+            preprocessing_ns: preprocessing_ns.max(0) as u64,
+            inference_ns: 0,
+            published_ns: unix_now_ns(),
+        }),
+    }
+}
+
+fn stats_message(
+    core: &FusionServer,
+    latency: &BTreeMap<&'static str, LatencyStats>,
+    started: i64,
+    overload: u64,
+) -> v1::ServerStats {
+    let c = core.counters();
+    let p = core.pairing();
+    let mut counters: std::collections::HashMap<String, u64> = [
+        ("radar_frames", c.radar_frames),
+        ("poses", c.poses),
+        ("clock_exchanges", c.clock_exchanges),
+        ("cycles", c.cycles),
+        ("paired_sets", p.paired_sets),
+        ("paired_frames", p.paired_frames),
+        ("single_sets", p.single_sets),
+        ("late", p.late),
+        ("pairing_duplicates", p.duplicates),
+        ("dropped_unpaired", p.dropped),
+        ("out_of_span", c.out_of_span),
+        ("self_detections", c.self_detections),
+        ("overload", overload),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_owned(), v))
+    .collect();
+    for (stream, gaps) in &c.seq_gaps {
+        counters.insert(format!("seq_gaps_{stream}"), *gaps);
+    }
+    for (filter, n) in &c.filter_removed {
+        counters.insert(format!("removed_{filter}"), *n);
+    }
+    for (class, n) in fusion_core::labels::Class::ALL.iter().zip(c.class_points) {
+        counters.insert(format!("points_{}", class.name()), n);
+    }
+    let now = unix_now_ns();
+    v1::ServerStats {
+        header: Some(wire::header(0, 0, now)),
+        uptime_ns: (now - started).max(0) as u64,
+        counters,
+        rejected: c.rejected.iter().map(|(k, v)| ((*k).to_owned(), *v)).collect(),
+        latency: latency
+            .iter()
+            .map(|(stage, s)| {
+                let p = s.percentiles();
+                v1::LatencySummary {
+                    stage: (*stage).to_owned(),
+                    count: p.count,
+                    p50_ns: p.p50_ns,
+                    p90_ns: p.p90_ns,
+                    p99_ns: p.p99_ns,
+                    p999_ns: p.p999_ns,
+                    max_ns: p.max_ns,
+                }
+            })
+            .collect(),
+        clocks: core
+            .robots()
+            .iter()
+            .filter_map(|&r| {
+                core.clock_estimate(r).map(|e| v1::ClockStatus {
+                    robot_id: r,
+                    offset_ns: e.offset_at(now),
+                    drift_ppm: e.drift_ppm,
+                    residual_ns: e.residual_ns,
+                    min_rtt_ns: e.min_rtt_ns,
+                    samples: e.samples as u32,
+                })
+            })
+            .collect(),
+    }
+}

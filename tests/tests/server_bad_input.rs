@@ -1,0 +1,122 @@
+//! Hostile inputs on the real keys while the server fuses two live agents: each is rejected
+//! and counted by kind, and fusion goes on.
+
+use std::time::Duration;
+
+use cpml_proto::codec::RadarPoint;
+use cpml_proto::keys::Keys;
+use cpml_proto::v1::{self, PointCodec};
+use cpml_proto::wire;
+use cpml_tests::{free_tcp_endpoint, join, loopback_peer, open};
+use fusion_server::config::FusionServerConfig;
+use prost::Message;
+use robot_agent::agent::{self, unix_now_ns};
+use robot_agent::config::AgentConfig;
+
+async fn stats(session: &zenoh::Session, keys: &Keys) -> v1::ServerStats {
+    let replies = session.get(keys.server_stats()).timeout(Duration::from_secs(2)).await.unwrap();
+    let reply = replies.recv_async().await.expect("stats reply");
+    v1::ServerStats::decode(&*reply.result().expect("ok").payload().to_bytes()).unwrap()
+}
+
+fn frame(robot: u32, seq: u64, stamp: i64, points: &[RadarPoint], codec: PointCodec) -> v1::RadarFrame {
+    wire::radar_frame(wire::header(robot, seq, stamp), None, 0, points, codec).unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn hostile_messages_are_counted_and_fusion_continues() {
+    let keys = Keys::default();
+    let endpoint = free_tcp_endpoint();
+    let hub = open(&loopback_peer(std::slice::from_ref(&endpoint), &[])).await;
+    let server_session = join(&endpoint, &hub).await;
+    let agents = [join(&endpoint, &hub).await, join(&endpoint, &hub).await];
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(async move {
+        let config = FusionServerConfig::default();
+        let r = fusion_server::shell::run(&config, &server_session, async {
+            let _ = stop_rx.await;
+        })
+        .await;
+        (r, server_session)
+    });
+    tokio::time::sleep(Duration::from_millis(500)).await;
+
+    let epoch = unix_now_ns();
+    let configs: Vec<AgentConfig> = [1u32, 2]
+        .map(|id| AgentConfig { id, duration_s: Some(6.0), session_epoch_unix_ns: epoch, ..Default::default() })
+        .into();
+    let attack = async {
+        tokio::time::sleep(Duration::from_secs(2)).await;
+        let before = stats(&hub, &keys).await;
+        let good = [RadarPoint { x_m: 2.0, y_m: 0.0, z_m: 0.3, doppler_mps: 0.0, snr_db: 12.0, noise_db: 50.0 }];
+        let mut nan = good;
+        nan[0].y_m = f32::NAN;
+        let raw_nan = {
+            let mut f = frame(1, 1 << 40, unix_now_ns(), &good, PointCodec::RawF32);
+            let mut bytes = f.points.to_vec();
+            bytes[4..8].copy_from_slice(&f32::NAN.to_le_bytes());
+            f.points = bytes.into();
+            f
+        };
+        let mut huge = frame(1, 1 << 41, unix_now_ns(), &good, PointCodec::QuantDeltaRice);
+        huge.point_count = 1_000_000;
+        let mut old_schema = frame(1, 1 << 42, unix_now_ns(), &good, PointCodec::QuantDeltaRice);
+        old_schema.header.as_mut().unwrap().schema_version = 99;
+        let attacks: Vec<(String, Vec<u8>)> = vec![
+            (keys.radar(1), vec![0xde, 0xad, 0xbe, 0xef, 0x01]),
+            (keys.pose(2), b"not a pose at all".to_vec()),
+            (keys.radar(1), wire::encode(&old_schema)),
+            (keys.radar(1), wire::encode(&raw_nan)),
+            (keys.radar(1), wire::encode(&huge)),
+            (keys.radar(9), wire::encode(&frame(9, 0, unix_now_ns(), &good, PointCodec::QuantDeltaRice))),
+            (keys.radar(2), wire::encode(&frame(1, 1 << 43, unix_now_ns(), &good, PointCodec::QuantDeltaRice))),
+            // a huge sequence number with a stamp from 1970: timestamps going backwards
+            (keys.radar(1), wire::encode(&frame(1, 1 << 44, 1_000, &good, PointCodec::QuantDeltaRice))),
+            // robot 1's first sequence number again
+            (keys.radar(1), wire::encode(&frame(1, 0, unix_now_ns(), &good, PointCodec::QuantDeltaRice))),
+        ];
+        let publisher = open(&loopback_peer(&[], std::slice::from_ref(&endpoint))).await;
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        for _ in 0..3 {
+            for (key, bytes) in &attacks {
+                publisher.put(key.as_str(), bytes.clone()).await.unwrap();
+            }
+        }
+        let _ = nan;
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        publisher.close().await.unwrap();
+        before
+    };
+    let (a, b, before) = tokio::join!(
+        agent::run(&configs[0], &agents[0], std::future::pending()),
+        agent::run(&configs[1], &agents[1], std::future::pending()),
+        attack
+    );
+    a.unwrap();
+    b.unwrap();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let after = stats(&hub, &keys).await;
+    let _ = stop_tx.send(());
+    let (report, _s) = server.await.unwrap();
+    report.expect("the server ran to the end");
+
+    println!("rejected: {:?}", after.rejected);
+    for kind in [
+        "decode",
+        "schema_version",
+        "non_finite",
+        "too_many_points",
+        "unknown_robot",
+        "key_mismatch",
+        "timestamp_backwards",
+        "duplicate_seq",
+    ] {
+        let n = after.rejected.get(kind).copied().unwrap_or(0);
+        let expected = if kind == "decode" { 6 } else { 3 };
+        assert_eq!(n, expected, "{kind}: {:?}", after.rejected);
+    }
+    let cycles_before = before.counters["cycles"];
+    let cycles_after = after.counters["cycles"];
+    assert!(cycles_after > cycles_before + 80, "fusion went on: {cycles_before} → {cycles_after}");
+    assert!(after.counters["paired_frames"] as f64 >= 0.98 * after.counters["radar_frames"] as f64);
+}

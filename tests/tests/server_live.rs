@@ -1,0 +1,96 @@
+//! Two agents and the fusion server over real Zenoh sessions on loopback: frames arrive, pair,
+//! clocks are estimated, latency stays low, and the stats queryable tells it all.
+
+use std::time::Duration;
+
+use cpml_proto::keys::Keys;
+use cpml_proto::v1;
+use cpml_tests::{free_tcp_endpoint, join, loopback_peer, open};
+use fusion_server::config::FusionServerConfig;
+use prost::Message;
+use robot_agent::agent::{self, unix_now_ns};
+use robot_agent::config::AgentConfig;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn agents_to_server_fuse_pair_and_report() {
+    let keys = Keys::default();
+    let endpoint = free_tcp_endpoint();
+    let hub = open(&loopback_peer(std::slice::from_ref(&endpoint), &[])).await;
+    let server_session = join(&endpoint, &hub).await;
+    let agents = [join(&endpoint, &hub).await, join(&endpoint, &hub).await];
+    let summaries = hub.declare_subscriber(keys.server_graph()).await.unwrap();
+
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let server_config = FusionServerConfig::default();
+    let server = tokio::spawn(async move {
+        let r = fusion_server::shell::run(&server_config, &server_session, async {
+            let _ = stop_rx.await;
+        })
+        .await;
+        (r, server_session)
+    });
+    tokio::time::sleep(Duration::from_millis(500)).await; // subscriptions and first clock syncs
+
+    let epoch = unix_now_ns();
+    let configs: Vec<AgentConfig> = [(1u32, 300_000_000i64, 50.0), (2, -300_000_000, -50.0)]
+        .into_iter()
+        .map(|(id, offset_ns, drift_ppm)| {
+            let mut c = AgentConfig { id, duration_s: Some(6.0), session_epoch_unix_ns: epoch, ..Default::default() };
+            c.clock.offset_ns = offset_ns;
+            c.clock.drift_ppm = drift_ppm;
+            c.clock.epoch_ns = epoch;
+            c
+        })
+        .collect();
+    let (a, b) = tokio::join!(
+        agent::run(&configs[0], &agents[0], std::future::pending()),
+        agent::run(&configs[1], &agents[1], std::future::pending())
+    );
+    let sent = a.unwrap().radar_frames + b.unwrap().radar_frames;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+
+    // the stats queryable, decoded like any client would
+    let replies = hub.get(keys.server_stats()).timeout(Duration::from_secs(2)).await.unwrap();
+    let reply = replies.recv_async().await.expect("stats reply");
+    let stats = v1::ServerStats::decode(&*reply.result().expect("ok").payload().to_bytes()).unwrap();
+    let _ = stop_tx.send(());
+    let (report, _s) = server.await.unwrap();
+    let report = report.unwrap();
+
+    let received = stats.counters["radar_frames"];
+    let paired = stats.counters["paired_frames"];
+    println!("sent {sent}, received {received}, paired {paired}, rejected {:?}", stats.rejected);
+    assert!(stats.rejected.is_empty(), "{:?}", stats.rejected);
+    assert!(received as f64 >= 0.99 * sent as f64, "received {received} of {sent}");
+    assert!(paired as f64 >= 0.99 * received as f64, "paired {paired} of {received}");
+    for clock in &stats.clocks {
+        let truth = &configs[clock.robot_id as usize - 1].clock;
+        let now = unix_now_ns();
+        let true_offset = (truth.local_ns(now) - now) as f64;
+        assert!(
+            (clock.offset_ns - true_offset).abs() < 1_000_000.0,
+            "robot {}: offset error {} ns",
+            clock.robot_id,
+            clock.offset_ns - true_offset
+        );
+    }
+    let lat =
+        |stage: &str| stats.latency.iter().find(|l| l.stage == stage).unwrap_or_else(|| panic!("no {stage} latency"));
+    let a2s = lat("agent_to_server");
+    println!(
+        "agent_to_server p50 {} µs p99 {} µs; end_to_end p99 {} µs; preprocessing p50 {} µs",
+        a2s.p50_ns / 1000,
+        a2s.p99_ns / 1000,
+        lat("end_to_end").p99_ns / 1000,
+        lat("preprocessing").p50_ns / 1000
+    );
+    // the budget is 2 ms at p99; the test allows for a loaded CI machine
+    assert!(a2s.p99_ns < 10_000_000, "agent → server p99 {} µs", a2s.p99_ns / 1000);
+    let mut n = 0;
+    while let Ok(Some(s)) = summaries.try_recv() {
+        let g = v1::GraphSummary::decode(&*s.payload().to_bytes()).unwrap();
+        assert!(g.features == 16 && u64::from(g.nodes) * u64::from(g.nodes.saturating_sub(1)) == g.edges);
+        n += 1;
+    }
+    assert!(n as u64 >= report.published.saturating_sub(5) && n > 100, "{n} summaries received");
+}
