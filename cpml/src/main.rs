@@ -3,7 +3,9 @@
 //! - `cpml demo`: the embedded demo: two robot agents and an observer in one process over
 //!   real Zenoh sessions on loopback, with live progress and a summary.
 //! - `cpml sim-report`: how realistic the simulated radar is (points per frame, sources).
+//! - `cpml dataset build`: graph datasets from a protocol, through the fusion core.
 
+mod dataset_cmd;
 mod demo;
 mod sim_report;
 
@@ -25,6 +27,9 @@ enum Command {
     Demo(demo::DemoArgs),
     /// Report simulator realism: points per frame and where points come from.
     SimReport(sim_report::SimReportArgs),
+    /// Build graph datasets from a protocol through the fusion core, in virtual time.
+    #[command(subcommand)]
+    Dataset(dataset_cmd::DatasetCommand),
 }
 
 #[tokio::main]
@@ -33,6 +38,7 @@ async fn main() -> ExitCode {
     let result = match Cli::parse().command {
         Command::Demo(args) => demo::run(args).await,
         Command::SimReport(args) => sim_report::run(args),
+        Command::Dataset(cmd) => dataset_cmd::run(cmd),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

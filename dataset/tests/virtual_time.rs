@@ -1,126 +1,16 @@
 //! Simulator → wire bytes → simulated network → fusion core, in virtual time (no sleeping).
 //! Checks clock estimation, true-partner pairing and the labeller against simulator truth.
 
-use std::cmp::Reverse;
-use std::collections::{BTreeMap, BinaryHeap};
+use std::collections::BTreeMap;
 
-use cpml_proto::v1::PointCodec;
-use cpml_proto::wire;
-use cpml_sim::{ClockModel, Event, MessageBuilder, Session, SessionSpec, SourceKind};
+use cpml_sim::{ClockModel, Session, SessionSpec};
 use cpml_world::{Layout, Scenario};
-use fusion_core::clock_sync::Exchange;
+use dataset::replay::{replay, ReplayConfig, BASE_NS};
 use fusion_core::filters::{thesis_filters, FilterChain};
 use fusion_core::labels::{Class, Labeller, LabellerConfig, PointLabel};
 use fusion_core::point::FusedPoint;
-use fusion_core::server::{FusionServer, ServerConfig};
+use fusion_core::server::ServerConfig;
 use nalgebra::Point3;
-use rand::{Rng, SeedableRng};
-
-/// Server clock = true time, offset so that session time 0 is far from 0 ns.
-const BASE_NS: i64 = 1_000_000_000_000;
-
-enum Delivery {
-    Radar(Vec<u8>),
-    Pose(Vec<u8>),
-    Clock { robot: u32, exchange: Exchange },
-}
-
-struct Run {
-    server: FusionServer,
-    cycles: Vec<fusion_core::server::Cycle>,
-    clock_error_ns: BTreeMap<u32, f64>,
-}
-
-/// Runs `seconds` of `session` through the core with one-way delays of 0.2–0.8 ms.
-fn run(session: &Session, clocks: &BTreeMap<u32, ClockModel>, seconds: f64, seed: u64) -> Run {
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let mut delay = move || rng.random_range(200_000i64..800_000);
-    let robots: Vec<u32> = session.robot_ids().collect();
-    let mut server = FusionServer::new(ServerConfig::new(session.spec().layout.clone(), robots.clone())).unwrap();
-    let mut queue: BinaryHeap<Reverse<(i64, u64)>> = BinaryHeap::new();
-    let mut payloads: BTreeMap<u64, Delivery> = BTreeMap::new();
-    let mut n = 0u64;
-    let mut push = |queue: &mut BinaryHeap<Reverse<(i64, u64)>>, at: i64, d: Delivery| {
-        payloads.insert(n, d);
-        queue.push(Reverse((at, n)));
-        n += 1;
-    };
-    for &id in &robots {
-        let clock = clocks[&id];
-        let build = MessageBuilder { session, clock, epoch_unix_ns: BASE_NS };
-        let (mut radar_seq, mut pose_seq) = (0, 0);
-        for (t_s, event) in session.timeline(id, 0.0, seconds) {
-            let t = BASE_NS + (t_s * 1e9) as i64;
-            let d = match event {
-                Event::Radar(k) => {
-                    radar_seq += 1;
-                    Delivery::Radar(wire::encode(
-                        &build.radar(id, k, radar_seq - 1, PointCodec::QuantDeltaRice).unwrap(),
-                    ))
-                }
-                Event::Pose(k) => {
-                    pose_seq += 1;
-                    Delivery::Pose(wire::encode(&build.pose(id, k, pose_seq - 1)))
-                }
-            };
-            push(&mut queue, t + delay(), d);
-        }
-        // clock sync every 100 ms, starting before the first frame
-        let mut t1 = BASE_NS - 300_000_000;
-        while t1 < BASE_NS + (seconds * 1e9) as i64 {
-            let (up, down) = (delay(), delay());
-            let t2 = clock.local_ns(t1 + up);
-            let t3 = t2 + 30_000;
-            let t4 = t1 + up + 30_000 + down;
-            push(&mut queue, t4, Delivery::Clock { robot: id, exchange: Exchange { t1, t2, t3, t4 } });
-            t1 += 100_000_000;
-        }
-    }
-    let mut cycles = Vec::new();
-    let mut clock_error_ns = BTreeMap::new();
-    let keys = cpml_proto::keys::Keys::default();
-    loop {
-        let next = queue.peek().map(|Reverse((t, _))| *t);
-        let timeout = server.poll_timeout();
-        let now = match (next, timeout) {
-            (None, None) => break,
-            (Some(a), Some(b)) if b < a => {
-                server.handle_timeout(b);
-                b
-            }
-            (None, Some(b)) => {
-                server.handle_timeout(b);
-                b
-            }
-            (Some(a), _) => {
-                let Reverse((_, i)) = queue.pop().unwrap();
-                match payloads.remove(&i).unwrap() {
-                    Delivery::Radar(b) => {
-                        let (f, _) = wire::decode_radar_frame(&b).unwrap();
-                        let robot = f.header.unwrap().robot_id;
-                        server.handle_radar(a, keys.robot_id_of(&keys.radar(robot)), &b).ok();
-                    }
-                    Delivery::Pose(b) => {
-                        server.handle_pose(a, None, &b).ok();
-                    }
-                    Delivery::Clock { robot, exchange } => {
-                        server.handle_clock_exchange(robot, exchange);
-                        if let Some(e) = server.clock_estimate(robot) {
-                            let truth = clocks[&robot].local_ns(a);
-                            clock_error_ns.insert(robot, (e.to_server_ns(truth) - a) as f64);
-                        }
-                    }
-                }
-                a
-            }
-        };
-        let _ = now;
-        while let Some(c) = server.poll_cycle(&mut ()) {
-            cycles.push(c);
-        }
-    }
-    Run { server, cycles, clock_error_ns }
-}
 
 fn clocks() -> BTreeMap<u32, ClockModel> {
     BTreeMap::from([
@@ -133,18 +23,21 @@ fn clocks() -> BTreeMap<u32, ClockModel> {
 fn clocks_converge_and_pairing_finds_true_partners() {
     let session =
         Session::new(SessionSpec::new(Layout::load("layout1").unwrap(), Scenario::HorizontalDiagonal, 4)).unwrap();
-    let r = run(&session, &clocks(), 8.0, 1);
-    for (robot, err) in &r.clock_error_ns {
+    let config = ReplayConfig { seconds: 8.0, clocks: clocks(), ..ReplayConfig::default() };
+    let mut cycles = Vec::new();
+    let server_config = ServerConfig::new(session.spec().layout.clone(), vec![1, 2]);
+    let outcome = replay(&session, server_config, &config, |c| cycles.push(c)).unwrap();
+    for (robot, err) in &outcome.clock_error_ns {
         assert!(err.abs() <= 1_000_000.0, "robot {robot}: clock error {err} ns after 8 s");
     }
-    let c = r.server.counters();
+    let c = outcome.server.counters();
     assert!(c.rejected.is_empty(), "{:?}", c.rejected);
     assert_eq!(c.radar_frames, 2 * 240);
 
     // the true partner of a frame: the other robot's frame nearest in true capture time
     let true_time = |robot: u32, seq: u64| session.frame_time_s(robot, seq);
     let (mut paired, mut correct, mut frames) = (0, 0, 0);
-    for cycle in &r.cycles {
+    for cycle in &cycles {
         frames += cycle.sources.len();
         if cycle.sources.len() != 2 {
             continue;
@@ -159,10 +52,10 @@ fn clocks_converge_and_pairing_finds_true_partners() {
     assert_eq!(frames, 480, "every frame fused exactly once");
     let paired_share = paired as f64 / frames as f64;
     let correct_share = correct as f64 / (paired / 2) as f64;
-    println!("paired {paired_share:.4}, true partner {correct_share:.4}, cycles {}", r.cycles.len());
+    println!("paired {paired_share:.4}, true partner {correct_share:.4}, cycles {}", cycles.len());
     assert!(paired_share >= 0.99, "paired share {paired_share}");
     assert!(correct_share >= 0.99, "true-partner share {correct_share}");
-    let g = &r.cycles[100].graph;
+    let g = &cycles[100].graph;
     assert!(g.nodes() > 10 && g.num_features == 16, "{} nodes", g.nodes());
 }
 
@@ -226,6 +119,5 @@ fn labeller_agrees_with_simulator_truth() {
     for (k, (a, n)) in &by_kind {
         println!("  {k:<16} {n:>7} points, agreement {:.3}", *a as f64 / *n as f64);
     }
-    let _ = SourceKind::ALL;
     assert!(share >= 0.95, "agreement {share}");
 }

@@ -1,0 +1,98 @@
+//! `cpml dataset build`: simulates a protocol's sessions, replays them through the fusion core
+//! in virtual time and writes the graphs (format: docs/dataset.md).
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use dataset::builder::{build, BuildOptions, Progress};
+use dataset::protocol::Protocol;
+
+/// `cpml dataset …`
+#[derive(Debug, clap::Subcommand)]
+pub enum DatasetCommand {
+    /// Build a dataset.
+    Build(BuildArgs),
+}
+
+/// Arguments of `cpml dataset build`.
+#[derive(Debug, clap::Args)]
+pub struct BuildArgs {
+    /// Output directory.
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Protocol: `thesis` (the shipped 34 sessions) or a protocol TOML file.
+    #[arg(long, default_value = "thesis")]
+    protocol: String,
+    /// Frames per graph: 1 (T1), 3 (T3) or 5 (T5).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=16))]
+    window: u8,
+    /// Seconds per session (overrides the protocol).
+    #[arg(long)]
+    seconds: Option<f64>,
+    /// Only the first N sessions of the protocol.
+    #[arg(long)]
+    sessions: Option<usize>,
+}
+
+pub fn run(cmd: DatasetCommand) -> anyhow::Result<()> {
+    let DatasetCommand::Build(args) = cmd;
+    let mut protocol = Protocol::load(&args.protocol).map_err(anyhow::Error::msg)?;
+    if let Some(n) = args.sessions {
+        protocol.sessions.truncate(n);
+    }
+    if let Some(s) = args.seconds {
+        anyhow::ensure!(s.is_finite() && s > 0.0, "--seconds must be positive");
+    }
+    let seconds_total: f64 =
+        protocol.sessions.iter().map(|s| args.seconds.or(s.seconds).unwrap_or(protocol.seconds)).sum();
+    let expected_cycles = (seconds_total * 30.0) as u64;
+    let bar = ProgressBar::new(expected_cycles).with_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} cycles {msg} [{elapsed} / {eta}]")
+            .context("progress style")?,
+    );
+    let mut done_before = 0u64;
+    let mut in_session = 0u64;
+    let options =
+        BuildOptions { protocol, window: usize::from(args.window), seconds: args.seconds, out: args.out.clone() };
+    let manifest = build(&options, |p| match p {
+        Progress::Session(i, n, id) => {
+            done_before += in_session;
+            in_session = 0;
+            bar.set_message(format!("session {}/{n} {id}", i + 1));
+        }
+        Progress::Cycles(c) => {
+            in_session = c;
+            bar.set_position(done_before + c);
+        }
+    })?;
+    bar.finish_and_clear();
+    println!(
+        "dataset {} (T{}) in {}: {} sessions, built in {:.1} s, {} features, pos_weight {:.3}",
+        manifest.protocol,
+        manifest.window,
+        args.out.display(),
+        manifest.sessions.len(),
+        manifest.build_seconds,
+        manifest.num_features,
+        manifest.pos_weight
+    );
+    println!(
+        "{:<11} {:>7} {:>9} {:>9} {:>22} {:>7}",
+        "split", "graphs", "nodes", "occupied", "nodes p5/p50/p95/max", "capped"
+    );
+    for (split, s) in &manifest.splits {
+        let [p5, p50, p95, max] = s.nodes_p5_p50_p95_max;
+        println!(
+            "{:<11} {:>7} {:>9} {:>8.1}% {:>22} {:>7}",
+            format!("{split:?}").to_lowercase(),
+            s.graphs,
+            s.nodes,
+            100.0 * s.occupied_share(),
+            format!("{p5}/{p50}/{p95}/{max}"),
+            s.capped
+        );
+    }
+    Ok(())
+}

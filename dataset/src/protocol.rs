@@ -1,0 +1,133 @@
+//! The dataset protocol file: which sessions to simulate and how they split.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use cpml_world::Scenario;
+
+/// Which split a session belongs to (whole sessions, never frames).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Split {
+    /// Training.
+    Train,
+    /// Validation (early stopping, threshold tuning).
+    Validation,
+    /// Test (reported metrics only).
+    Test,
+}
+
+/// One session of the protocol.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SessionEntry {
+    /// Unique id, used as the file name.
+    pub id: String,
+    /// Layout name or file.
+    pub layout: String,
+    /// Scenario.
+    pub scenario: Scenario,
+    /// Session seed.
+    pub seed: u64,
+    /// Split.
+    pub split: Split,
+    /// Seconds, overriding the protocol's.
+    #[serde(default)]
+    pub seconds: Option<f64>,
+}
+
+/// A protocol: sessions and their split.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Protocol {
+    /// Name.
+    pub name: String,
+    /// Seconds per session.
+    pub seconds: f64,
+    /// Sessions.
+    #[serde(rename = "session")]
+    pub sessions: Vec<SessionEntry>,
+}
+
+/// The thesis protocol shipped in `datasets/thesis-protocol.toml`.
+pub const THESIS_PROTOCOL: &str = include_str!("../../datasets/thesis-protocol.toml");
+
+impl Protocol {
+    /// Parses protocol TOML; errors name the field; ids must be unique file-safe names.
+    pub fn from_toml(text: &str, origin: &str) -> Result<Protocol, String> {
+        let p: Protocol = toml::from_str(text).map_err(|e| format!("{origin}: {e}"))?;
+        if !(p.seconds.is_finite() && p.seconds > 0.0) {
+            return Err(format!("{origin}: seconds = {} must be positive", p.seconds));
+        }
+        let mut seen = std::collections::BTreeSet::new();
+        for (i, s) in p.sessions.iter().enumerate() {
+            if s.id.is_empty() || !s.id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
+                return Err(format!("{origin}: session[{i}].id {:?} must be letters, digits, - or _", s.id));
+            }
+            if !seen.insert(&s.id) {
+                return Err(format!("{origin}: session[{i}].id {:?} appears twice", s.id));
+            }
+            if let Some(sec) = s.seconds.filter(|v| !(v.is_finite() && *v > 0.0)) {
+                return Err(format!("{origin}: session[{i}].seconds = {sec} must be positive"));
+            }
+        }
+        Ok(p)
+    }
+
+    /// Reads a protocol file, or the shipped thesis protocol for `thesis`.
+    pub fn load(name_or_path: &str) -> Result<Protocol, String> {
+        if name_or_path == "thesis" {
+            return Protocol::from_toml(THESIS_PROTOCOL, "thesis-protocol.toml");
+        }
+        let text =
+            std::fs::read_to_string(Path::new(name_or_path)).map_err(|e| format!("reading {name_or_path}: {e}"))?;
+        Protocol::from_toml(&text, name_or_path)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn thesis_protocol_has_the_thesis_split() {
+        let p = Protocol::load("thesis").unwrap();
+        assert_eq!(p.sessions.len(), 34);
+        let count =
+            |layout: &str, split: Split| p.sessions.iter().filter(|s| s.layout == layout && s.split == split).count();
+        assert_eq!(
+            [count("layout1", Split::Train), count("layout2", Split::Train), count("layout3", Split::Train)],
+            [14, 6, 2]
+        );
+        assert_eq!(
+            [
+                count("layout1", Split::Validation),
+                count("layout2", Split::Validation),
+                count("layout3", Split::Validation)
+            ],
+            [3, 1, 1]
+        );
+        assert_eq!(
+            [count("layout1", Split::Test), count("layout2", Split::Test), count("layout3", Split::Test)],
+            [3, 2, 2]
+        );
+    }
+
+    #[test]
+    fn bad_protocols_name_the_problem() {
+        let base = "name='x'\nseconds=1.0\n";
+        let e = Protocol::from_toml(
+            &format!("{base}[[session]]\nid='a b'\nlayout='layout1'\nscenario='random'\nseed=1\nsplit='train'\n"),
+            "p",
+        )
+        .unwrap_err();
+        assert!(e.contains("session[0].id"), "{e}");
+        let e = Protocol::from_toml(
+            &format!("{base}[[session]]\nid='a'\nlayout='layout1'\nscenario='random'\nseed=1\nsplit='holdout'\n"),
+            "p",
+        )
+        .unwrap_err();
+        assert!(e.contains("holdout"), "{e}");
+    }
+}

@@ -1,0 +1,43 @@
+//! Building a small dataset and reading it back.
+
+use dataset::builder::{build, read_manifest, read_session, BuildOptions, Progress};
+use dataset::protocol::{Protocol, Split};
+
+#[test]
+fn a_small_dataset_builds_and_reads_back() {
+    let protocol = Protocol::from_toml(
+        "name = 'mini'\nseconds = 2.0\n\
+         [[session]]\nid = 'a'\nlayout = 'layout1'\nscenario = 'horizontal'\nseed = 1\nsplit = 'train'\n\
+         [[session]]\nid = 'b'\nlayout = 'layout3'\nscenario = 'random'\nseed = 2\nsplit = 'test'\nseconds = 1.0\n",
+        "mini",
+    )
+    .unwrap();
+    let out = std::env::temp_dir().join(format!("cpml-dataset-{}", std::process::id()));
+    let mut sessions_seen = 0;
+    let manifest = build(&BuildOptions { protocol, window: 3, seconds: None, out: out.clone() }, |p| {
+        if let Progress::Session(..) = p {
+            sessions_seen += 1;
+        }
+    })
+    .unwrap();
+    assert_eq!(sessions_seen, 2);
+    assert_eq!((manifest.window, manifest.num_features, manifest.feature_names.len()), (3, 17, 17));
+    let back = read_manifest(&out).unwrap();
+    assert_eq!(back, manifest);
+    let a = read_session(&out, &back.sessions[0]).unwrap();
+    // 2 s at 30 Hz ≈ 60 cycles, the first window − 1 trimmed
+    assert!((55..=60).contains(&a.graphs.len()), "{} graphs", a.graphs.len());
+    assert_eq!(back.sessions[1].seconds, 1.0);
+    assert!(a.graphs.iter().all(|g| g.num_features == 17 && g.current_nodes <= g.nodes() && g.nodes() <= 500));
+    assert!(a.graphs.iter().any(|g| g.frame_offset.contains(&-2)), "older frames are in the window");
+    let train = &back.splits[&Split::Train];
+    assert_eq!(train.nodes_p5_p50_p95_max, back.sessions[0].stats.nodes_p5_p50_p95_max, "one training session");
+    assert!(train.occupied_share() > 0.3 && train.occupied_share() < 0.95, "{}", train.occupied_share());
+    assert!(back.pos_weight > 0.0);
+    assert!(out.join("protocol.toml").exists());
+    // a damaged file is an error, not a panic
+    let f = out.join(&back.sessions[1].file);
+    std::fs::write(&f, b"\x01\x02").unwrap();
+    assert!(read_session(&out, &back.sessions[1]).is_err());
+    std::fs::remove_dir_all(&out).unwrap();
+}
