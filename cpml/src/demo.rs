@@ -1,32 +1,35 @@
-//! `cpml demo`: the embedded demo. One process: a Zenoh peer that listens on `--listen` (so
-//! other programs can join), two robot agents on their own Zenoh sessions, and an observer
-//! that decodes every message and measures agent → observer latency.
-//!
-//! The fusion server joins this demo in a later stage; until then the demo shows the robot
-//! side end to end and says so.
+//! `cpml demo`: the embedded demo. One process, real Zenoh sessions on loopback: the fusion
+//! server (its session listens on `--listen`, so other programs can join the running system)
+//! and two robot agents with drifting clocks, each on its own session. Live progress comes
+//! from the server's stats queryable, over Zenoh like any client would ask; the summary adds
+//! the server's final report; `--json` writes it, `--png` draws the biggest fused frame.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::sync::{Arc, Mutex};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
+use prost::Message;
 use serde::Serialize;
 
 use cpml_endpoint::{EndpointArgs, Mode};
 use cpml_proto::keys::Keys;
-use cpml_proto::wire;
-use cpml_sim::realism::percentile;
+use cpml_proto::v1;
 use cpml_sim::ClockModel;
-use cpml_world::Scenario;
+use cpml_world::{Layout, Scenario};
+use fusion_core::labels::Class;
+use fusion_server::config::FusionServerConfig;
+use fusion_server::shell::{self, ServerReport};
 use robot_agent::agent::{self, unix_now_ns, AgentReport};
 use robot_agent::config::{AgentConfig, CodecName};
 
 /// Arguments of `cpml demo`.
 #[derive(Debug, clap::Args)]
 pub struct DemoArgs {
-    /// How long to run, seconds.
+    /// How long the agents run, seconds.
     #[arg(long, default_value_t = 20.0)]
     seconds: f64,
     /// Layout: layout1, layout2, layout3 or a layout TOML file.
@@ -41,33 +44,27 @@ pub struct DemoArgs {
     /// Point codec the agents use.
     #[arg(long, value_enum, default_value = "quant-delta-rice")]
     codec: CodecName,
-    /// Endpoints the demo listens on, so other Zenoh programs can join (comma-separated).
+    /// Endpoints the server's session listens on, so other Zenoh programs can join (comma-separated).
     #[arg(short = 'l', long, default_value = "tcp/127.0.0.1:7447", value_delimiter = ',')]
     listen: Vec<String>,
     /// Also write the summary as JSON (fields documented in README.md).
     #[arg(long, value_name = "FILE")]
     json: Option<PathBuf>,
+    /// Draw the fused frame with the most voxels (points by label and its voxel graph).
+    #[arg(long, value_name = "FILE", default_value = "cpml-demo-frame.png")]
+    png: PathBuf,
+    /// Do not draw the PNG.
+    #[arg(long)]
+    no_png: bool,
 }
 
-/// Per-robot counters of the observer.
-#[derive(Debug, Default)]
-struct Observed {
-    radar: u64,
-    poses: u64,
-    points: u64,
-    radar_bytes: u64,
-    seq_gaps: u64,
-    decode_errors: u64,
-    next_radar_seq: Option<u64>,
-    latency_ms: Vec<f64>,
-}
-
-/// Latency percentiles, milliseconds.
+/// Percentiles in microseconds.
 #[derive(Debug, Serialize)]
-pub struct LatencyMs {
+pub struct LatencyUs {
     p50: f64,
     p99: f64,
     max: f64,
+    count: u64,
 }
 
 /// One robot's line of the summary.
@@ -75,18 +72,13 @@ pub struct LatencyMs {
 pub struct RobotSummary {
     id: u32,
     radar_sent: u64,
-    radar_received: u64,
     pose_sent: u64,
-    pose_received: u64,
-    seq_gaps: u64,
-    decode_errors: u64,
     points_per_frame: f64,
     bytes_per_frame: f64,
-    compression_vs_raw_f32: f64,
-    agent_to_observer_latency_ms: LatencyMs,
     max_publish_lateness_ms: f64,
     clock_offset_ms: f64,
     clock_drift_ppm: f64,
+    clock_estimate_error_us: Option<f64>,
 }
 
 /// The demo summary (also written by `--json`).
@@ -99,65 +91,80 @@ pub struct DemoSummary {
     codec: CodecName,
     listen: Vec<String>,
     robots: Vec<RobotSummary>,
+    radar_sent: u64,
+    radar_received: u64,
+    paired_frames: u64,
+    single_robot_cycles: u64,
+    late_frames: u64,
+    out_of_span: u64,
+    cycles: u64,
+    graph_summaries_seen_over_zenoh: u64,
+    rejected: BTreeMap<String, u64>,
+    latency_us: BTreeMap<String, LatencyUs>,
+    points_removed: BTreeMap<String, u64>,
+    class_share: BTreeMap<String, f64>,
+    graph_nodes_p50_p95_max: [u32; 3],
+    rss_mib_after_2s: Option<f64>,
+    rss_mib_at_end: Option<f64>,
+    png: Option<PathBuf>,
 }
 
-fn observe(
-    observed: &Mutex<BTreeMap<u32, Observed>>,
-    clocks: &BTreeMap<u32, ClockModel>,
-    keys: &Keys,
-    key: &str,
-    payload: &[u8],
-    radar: bool,
-) {
-    let received_ns = unix_now_ns();
-    let Some(id) = keys.robot_id_of(key) else {
-        return;
-    };
-    let mut all = observed.lock().unwrap_or_else(|p| p.into_inner());
-    let o = all.entry(id).or_default();
-    let header = if radar {
-        wire::decode_radar_frame(payload).map(|(f, pts)| {
-            o.radar += 1;
-            o.points += pts.len() as u64;
-            o.radar_bytes += payload.len() as u64;
-            f.header
-        })
-    } else {
-        wire::decode_pose(payload).map(|p| {
-            o.poses += 1;
-            p.header
-        })
-    };
-    match header {
-        Ok(Some(h)) => {
-            if radar {
-                if let Some(expected) = o.next_radar_seq {
-                    o.seq_gaps += h.seq.saturating_sub(expected);
-                }
-                o.next_radar_seq = Some(h.seq + 1);
-                // the demo knows each agent's clock, so it can measure true latency
-                if let Some(clock) = clocks.get(&id) {
-                    let captured = clock.true_ns(h.source_timestamp_ns);
-                    o.latency_ms.push((received_ns - captured) as f64 / 1e6);
-                }
-            }
-        }
-        _ => o.decode_errors += 1,
+fn rss_mib() -> Option<f64> {
+    let statm = std::fs::read_to_string("/proc/self/statm").ok()?;
+    let pages: f64 = statm.split_whitespace().nth(1)?.parse().ok()?;
+    Some(pages * 4096.0 / (1024.0 * 1024.0))
+}
+
+async fn stats(session: &zenoh::Session, keys: &Keys) -> Option<v1::ServerStats> {
+    let replies = session.get(keys.server_stats()).timeout(Duration::from_millis(500)).await.ok()?;
+    let reply = replies.recv_async().await.ok()?;
+    v1::ServerStats::decode(&*reply.result().ok()?.payload().to_bytes()).ok()
+}
+
+fn peer(listen: &[String], connect: &[String]) -> EndpointArgs {
+    EndpointArgs {
+        mode: Some(Mode::Peer),
+        listen: listen.to_vec(),
+        connect: connect.to_vec(),
+        no_multicast_scouting: true,
+        ..Default::default()
     }
 }
 
 pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.seconds.is_finite() && args.seconds > 0.0, "--seconds must be a positive number");
     let keys = Keys::default();
-    let hub_args = EndpointArgs {
-        mode: Some(Mode::Peer),
-        listen: args.listen.clone(),
-        no_multicast_scouting: true,
-        ..Default::default()
-    };
-    let hub = zenoh::open(hub_args.to_zenoh_config()?)
+    let layout = Layout::load(&args.layout)?;
+    let server_config = FusionServerConfig { layout: args.layout.clone(), ..Default::default() };
+    server_config.core_config()?;
+
+    let hub = zenoh::open(peer(&args.listen, &[]).to_zenoh_config()?)
         .await
         .map_err(|e| anyhow::anyhow!("listening on {}: {e}", args.listen.join(",")))?;
+    let observer = zenoh::open(peer(&[], &args.listen[..1]).to_zenoh_config()?)
+        .await
+        .map_err(|e| anyhow::anyhow!("observer session: {e}"))?;
+    let seen = Arc::new(AtomicU64::new(0));
+    let summaries = {
+        let seen = seen.clone();
+        observer
+            .declare_subscriber(keys.server_graph())
+            .callback(move |s| {
+                if v1::GraphSummary::decode(&*s.payload().to_bytes()).is_ok() {
+                    seen.fetch_add(1, Ordering::Relaxed);
+                }
+            })
+            .await
+            .map_err(|e| anyhow::anyhow!("subscribing: {e}"))?
+    };
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let stop = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
+        let _ = rx.wait_for(|&s| s).await;
+    };
+    let server = {
+        let (hub, config, rx) = (hub.clone(), server_config.clone(), stop_rx.clone());
+        tokio::spawn(async move { shell::run(&config, &hub, stop(rx)).await })
+    };
 
     let epoch = unix_now_ns();
     let clocks: BTreeMap<u32, ClockModel> = BTreeMap::from([
@@ -178,56 +185,29 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
             ..AgentConfig::default()
         })
         .collect();
+    let mut sessions = Vec::new();
     for c in &configs {
         c.session_spec()?;
-    }
-
-    let observed: Arc<Mutex<BTreeMap<u32, Observed>>> = Arc::default();
-    let mut subscribers = Vec::new();
-    for radar in [true, false] {
-        let (observed, clocks, k) = (observed.clone(), clocks.clone(), keys.clone());
-        let key = keys.all_robots(if radar { "radar" } else { "pose" });
-        subscribers.push(
-            hub.declare_subscriber(key)
-                .callback(move |s| {
-                    observe(&observed, &clocks, &k, s.key_expr().as_str(), &s.payload().to_bytes(), radar)
-                })
-                .await
-                .map_err(|e| anyhow::anyhow!("subscribing: {e}"))?,
-        );
-    }
-
-    let connect = vec![args.listen[0].clone()];
-    let mut sessions = Vec::new();
-    for _ in &configs {
-        let a = EndpointArgs {
-            mode: Some(Mode::Peer),
-            connect: connect.clone(),
-            no_multicast_scouting: true,
-            ..Default::default()
-        };
-        let s = zenoh::open(a.to_zenoh_config()?).await.map_err(|e| anyhow::anyhow!("agent session: {e}"))?;
+        let s = zenoh::open(peer(&[], &args.listen[..1]).to_zenoh_config()?)
+            .await
+            .map_err(|e| anyhow::anyhow!("agent session: {e}"))?;
         let deadline = Instant::now() + Duration::from_secs(5);
         while !s.info().peers_zid().await.any(|z| z == hub.zid()) {
-            anyhow::ensure!(Instant::now() < deadline, "agent session did not connect to {}", connect[0]);
+            anyhow::ensure!(Instant::now() < deadline, "agent session did not connect to {}", args.listen[0]);
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
         sessions.push(s);
     }
-    tokio::time::sleep(Duration::from_millis(300)).await; // let subscriptions propagate
-
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let stop = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
-        let _ = rx.wait_for(|&s| s).await;
-    };
+    tokio::time::sleep(Duration::from_millis(300)).await; // declarations propagate
+    let stop_on_ctrl_c = stop_tx.clone();
     tokio::spawn(async move {
         if tokio::signal::ctrl_c().await.is_ok() {
-            let _ = stop_tx.send(true);
+            let _ = stop_on_ctrl_c.send(true);
         }
     });
 
     println!(
-        "cpml demo: 2 robots on {} / {} (seed {}), {} s; listening on {} (robot side only: the fusion server arrives in a later stage)",
+        "cpml demo: fusion server + 2 robots on {} / {} (seed {}), {} s; other programs can join at {}",
         args.layout,
         args.scenario,
         args.seed,
@@ -237,86 +217,126 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     let bar = ProgressBar::new((args.seconds * 10.0) as u64)
         .with_style(ProgressStyle::with_template("{bar:30} {elapsed:>4} {msg}").context("progress style")?);
     let started = Instant::now();
-    let progress = {
-        let (observed, bar) = (observed.clone(), bar.clone());
-        async move {
-            loop {
-                tokio::time::sleep(Duration::from_millis(200)).await;
-                bar.set_position((started.elapsed().as_secs_f64() * 10.0) as u64);
-                let o = observed.lock().unwrap_or_else(|p| p.into_inner());
-                let msg: Vec<String> =
-                    o.iter().map(|(id, s)| format!("robot {id}: {} frames {} poses", s.radar, s.poses)).collect();
-                bar.set_message(msg.join(" | "));
+    let mut rss_after_2s = None;
+    let progress = async {
+        loop {
+            tokio::time::sleep(Duration::from_millis(500)).await;
+            bar.set_position((started.elapsed().as_secs_f64() * 10.0) as u64);
+            if rss_after_2s.is_none() && started.elapsed() > Duration::from_secs(2) {
+                rss_after_2s = rss_mib();
+            }
+            if let Some(s) = stats(&observer, &keys).await {
+                let c = |k: &str| s.counters.get(k).copied().unwrap_or(0);
+                let e2e = s.latency.iter().find(|l| l.stage == "end_to_end").map_or(0, |l| l.p50_ns / 1000);
+                bar.set_message(format!(
+                    "frames {} · paired {} · cycles {} · rejected {} · end-to-end p50 {e2e} µs",
+                    c("radar_frames"),
+                    c("paired_frames"),
+                    c("cycles"),
+                    s.rejected.values().sum::<u64>()
+                ));
             }
         }
     };
+    // each agent on its own task, as if it were its own process
+    let tasks: Vec<_> = configs
+        .iter()
+        .cloned()
+        .zip(sessions.iter().cloned())
+        .map(|(c, s)| {
+            let rx = stop_rx.clone();
+            tokio::spawn(async move { agent::run(&c, &s, stop(rx)).await })
+        })
+        .collect();
     let run_agents = async {
-        tokio::join!(
-            agent::run(&configs[0], &sessions[0], stop(stop_rx.clone())),
-            agent::run(&configs[1], &sessions[1], stop(stop_rx.clone())),
-        )
+        let mut reports = Vec::new();
+        for t in tasks {
+            reports.push(t.await);
+        }
+        reports
     };
-    let (r1, r2) = tokio::select! {
+    let results = tokio::select! {
         r = run_agents => r,
         _ = progress => unreachable!("the progress loop never ends"),
     };
-    let reports: [AgentReport; 2] = [r1?, r2?];
-    tokio::time::sleep(Duration::from_millis(200)).await; // in-flight messages
+    let mut agents: Vec<AgentReport> = Vec::new();
+    for r in results {
+        agents.push(r.context("agent task")??);
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await; // the last frames' deadlines
+    let _ = stop_tx.send(true);
+    let report = server.await.context("server task")??;
     bar.finish_and_clear();
-    drop(subscribers);
+    let rss_end = rss_mib();
+    let seen_over_zenoh = seen.load(Ordering::Relaxed);
 
-    let summary = summarise(&args, &clocks, &reports, &observed.lock().unwrap_or_else(|p| p.into_inner()));
+    let png = if args.no_png {
+        None
+    } else if let Some(cycle) = &report.snapshot {
+        crate::plot::fused_frame_png(&args.png, &layout, cycle)?;
+        Some(args.png.clone())
+    } else {
+        None
+    };
+    let summary = summarise(&args, &clocks, &agents, &report, seen_over_zenoh, rss_after_2s, rss_end, png);
     print_summary(&summary);
     if let Some(path) = &args.json {
         std::fs::write(path, serde_json::to_string_pretty(&summary)?)
             .with_context(|| format!("writing {}", path.display()))?;
         println!("summary written to {}", path.display());
     }
+    drop(summaries);
     for s in sessions {
         s.close().await.map_err(|e| anyhow::anyhow!("closing: {e}"))?;
     }
+    observer.close().await.map_err(|e| anyhow::anyhow!("closing: {e}"))?;
     hub.close().await.map_err(|e| anyhow::anyhow!("closing: {e}"))?;
     Ok(())
 }
 
+#[allow(clippy::too_many_arguments)]
 fn summarise(
     args: &DemoArgs,
     clocks: &BTreeMap<u32, ClockModel>,
-    reports: &[AgentReport],
-    observed: &BTreeMap<u32, Observed>,
+    agents: &[AgentReport],
+    report: &ServerReport,
+    seen: u64,
+    rss_after_2s: Option<f64>,
+    rss_end: Option<f64>,
+    png: Option<PathBuf>,
 ) -> DemoSummary {
-    let empty = Observed::default();
-    let robots = reports
+    let now = unix_now_ns();
+    let robots = agents
         .iter()
         .map(|r| {
-            let o = observed.get(&r.robot_id).unwrap_or(&empty);
-            let mut lat = o.latency_ms.clone();
-            lat.sort_by(f64::total_cmp);
-            let frames = o.radar.max(1) as f64;
-            let raw_bytes = o.points as f64 * 24.0;
             let clock = clocks.get(&r.robot_id).copied().unwrap_or_default();
+            let frames = r.radar_frames.max(1) as f64;
             RobotSummary {
                 id: r.robot_id,
                 radar_sent: r.radar_frames,
-                radar_received: o.radar,
                 pose_sent: r.poses,
-                pose_received: o.poses,
-                seq_gaps: o.seq_gaps,
-                decode_errors: o.decode_errors,
-                points_per_frame: o.points as f64 / frames,
-                bytes_per_frame: o.radar_bytes as f64 / frames,
-                compression_vs_raw_f32: if o.radar_bytes > 0 { raw_bytes / o.radar_bytes as f64 } else { 0.0 },
-                agent_to_observer_latency_ms: LatencyMs {
-                    p50: percentile(&lat, 0.5),
-                    p99: percentile(&lat, 0.99),
-                    max: lat.last().copied().unwrap_or(0.0),
-                },
+                points_per_frame: r.radar_points as f64 / frames,
+                bytes_per_frame: r.radar_bytes as f64 / frames,
                 max_publish_lateness_ms: r.max_lateness.as_secs_f64() * 1e3,
                 clock_offset_ms: clock.offset_ns as f64 / 1e6,
                 clock_drift_ppm: clock.drift_ppm,
+                clock_estimate_error_us: report
+                    .clocks
+                    .get(&r.robot_id)
+                    .map(|(offset, _, _)| (offset - (clock.local_ns(now) - now) as f64) / 1e3),
             }
         })
         .collect();
+    let c = &report.counters;
+    let kept: u64 = c.class_points.iter().sum();
+    let mut nodes = report.nodes.clone();
+    nodes.sort_unstable();
+    let at = |q: f64| {
+        nodes.get(((q * nodes.len() as f64) as usize).min(nodes.len().saturating_sub(1))).copied().unwrap_or(0)
+    };
+    let mut points_removed: BTreeMap<String, u64> =
+        c.filter_removed.iter().map(|(k, v)| ((*k).to_owned(), *v)).collect();
+    points_removed.insert("self_detection".into(), c.self_detections);
     DemoSummary {
         seconds: args.seconds,
         layout: args.layout.clone(),
@@ -325,30 +345,81 @@ fn summarise(
         codec: args.codec,
         listen: args.listen.clone(),
         robots,
+        radar_sent: agents.iter().map(|a| a.radar_frames).sum(),
+        radar_received: c.radar_frames,
+        paired_frames: report.pairing.paired_frames,
+        single_robot_cycles: report.pairing.single_sets,
+        late_frames: report.pairing.late,
+        out_of_span: c.out_of_span,
+        cycles: c.cycles,
+        graph_summaries_seen_over_zenoh: seen,
+        rejected: c.rejected.iter().map(|(k, v)| ((*k).to_owned(), *v)).collect(),
+        latency_us: report
+            .latency
+            .iter()
+            .map(|(k, p)| {
+                let us = |ns: u64| ns as f64 / 1e3;
+                ((*k).to_owned(), LatencyUs { p50: us(p.p50_ns), p99: us(p.p99_ns), max: us(p.max_ns), count: p.count })
+            })
+            .collect(),
+        points_removed,
+        class_share: Class::ALL
+            .iter()
+            .map(|cl| (cl.name().to_owned(), c.class_points[*cl as usize] as f64 / kept.max(1) as f64))
+            .collect(),
+        graph_nodes_p50_p95_max: [at(0.5), at(0.95), nodes.last().copied().unwrap_or(0)],
+        rss_mib_after_2s: rss_after_2s,
+        rss_mib_at_end: rss_end,
+        png,
     }
 }
 
 fn print_summary(s: &DemoSummary) {
     println!(
-        "{:<6} {:>16} {:>16} {:>5} {:>7} {:>9} {:>8} {:>22}",
-        "robot", "radar sent/recv", "poses sent/recv", "gaps", "pts/fr", "bytes/fr", "ratio", "latency p50/p99/max ms"
+        "{:<6} {:>11} {:>10} {:>8} {:>10} {:>12} {:>22}",
+        "robot", "radar sent", "poses sent", "pts/fr", "bytes/fr", "lateness ms", "clock est. error µs"
     );
     for r in &s.robots {
         println!(
-            "{:<6} {:>16} {:>16} {:>5} {:>7.1} {:>9.0} {:>7.2}x {:>22}",
+            "{:<6} {:>11} {:>10} {:>8.1} {:>10.0} {:>12.3} {:>22}",
             r.id,
-            format!("{}/{}", r.radar_sent, r.radar_received),
-            format!("{}/{}", r.pose_sent, r.pose_received),
-            r.seq_gaps,
+            r.radar_sent,
+            r.pose_sent,
             r.points_per_frame,
             r.bytes_per_frame,
-            r.compression_vs_raw_f32,
-            format!(
-                "{:.3}/{:.3}/{:.3}",
-                r.agent_to_observer_latency_ms.p50,
-                r.agent_to_observer_latency_ms.p99,
-                r.agent_to_observer_latency_ms.max
-            ),
+            r.max_publish_lateness_ms,
+            r.clock_estimate_error_us.map_or("-".into(), |e| format!("{e:.1}"))
         );
+    }
+    println!(
+        "server: {} of {} frames received, {} paired ({:.2} %), {} cycles ({} single-robot, {} late, {} without pose), rejected {:?}",
+        s.radar_received,
+        s.radar_sent,
+        s.paired_frames,
+        100.0 * s.paired_frames as f64 / s.radar_received.max(1) as f64,
+        s.cycles,
+        s.single_robot_cycles,
+        s.late_frames,
+        s.out_of_span,
+        s.rejected
+    );
+    println!("{:<16} {:>10} {:>10} {:>10}", "latency µs", "p50", "p99", "max");
+    for (stage, l) in &s.latency_us {
+        println!("{stage:<16} {:>10.1} {:>10.1} {:>10.1}", l.p50, l.p99, l.max);
+    }
+    let removed: Vec<String> = s.points_removed.iter().map(|(k, v)| format!("{k} {v}")).collect();
+    println!("points removed: {}", removed.join(", "));
+    let shares: Vec<String> = s.class_share.iter().map(|(k, v)| format!("{k} {:.1} %", v * 100.0)).collect();
+    println!("kept points by class: {}", shares.join(", "));
+    let [p50, p95, max] = s.graph_nodes_p50_p95_max;
+    println!(
+        "graph nodes per cycle: p50 {p50}, p95 {p95}, max {max}; graph summaries seen over Zenoh: {}",
+        s.graph_summaries_seen_over_zenoh
+    );
+    if let (Some(a), Some(b)) = (s.rss_mib_after_2s, s.rss_mib_at_end) {
+        println!("resident memory: {a:.1} MiB after 2 s, {b:.1} MiB at the end");
+    }
+    if let Some(p) = &s.png {
+        println!("fused frame drawn to {}", p.display());
     }
 }

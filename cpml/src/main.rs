@@ -7,6 +7,7 @@
 
 mod dataset_cmd;
 mod demo;
+mod plot;
 mod sim_report;
 
 use std::process::ExitCode;

@@ -10,25 +10,35 @@ fn cpml() -> Command {
 fn demo_runs_and_writes_a_complete_summary() {
     let dir = std::env::temp_dir().join(format!("cpml-demo-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let json = dir.join("summary.json");
+    let (json, png) = (dir.join("summary.json"), dir.join("frame.png"));
     let listen = cpml_tests::free_tcp_endpoint();
-    let out = cpml().args(["demo", "--seconds", "2", "--listen", &listen, "--json"]).arg(&json).output().unwrap();
+    let out = cpml()
+        .args(["demo", "--seconds", "3", "--listen", &listen, "--json"])
+        .arg(&json)
+        .arg("--png")
+        .arg(&png)
+        .output()
+        .unwrap();
     assert!(out.status.success(), "demo failed: {}", String::from_utf8_lossy(&out.stderr));
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(stdout.contains("radar sent/recv"), "{stdout}");
-    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
-    let robots = summary["robots"].as_array().unwrap();
-    assert_eq!(robots.len(), 2);
-    for r in robots {
-        let sent = r["radar_sent"].as_u64().unwrap();
-        assert!((55..=65).contains(&sent), "{r}");
-        assert_eq!(r["radar_received"], r["radar_sent"], "{r}");
-        assert_eq!(r["pose_received"], r["pose_sent"], "{r}");
-        assert_eq!(r["seq_gaps"], 0);
-        assert_eq!(r["decode_errors"], 0);
-        assert!(r["compression_vs_raw_f32"].as_f64().unwrap() > 2.5, "{r}");
-        assert!(r["agent_to_observer_latency_ms"]["p50"].as_f64().unwrap() > 0.0);
+    assert!(stdout.contains("frames received") && stdout.contains("preprocessing"), "{stdout}");
+    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(s["robots"].as_array().unwrap().len(), 2);
+    let sent = s["radar_sent"].as_u64().unwrap();
+    assert!((175..=185).contains(&sent), "{s}");
+    assert_eq!(s["radar_received"], s["radar_sent"], "{s}");
+    assert!(s["paired_frames"].as_u64().unwrap() as f64 >= 0.97 * sent as f64, "{s}");
+    assert!(s["rejected"].as_object().unwrap().is_empty(), "{s}");
+    assert!(s["graph_summaries_seen_over_zenoh"].as_u64().unwrap() >= s["cycles"].as_u64().unwrap() - 2, "{s}");
+    for stage in ["agent_to_server", "transform", "filters", "labels", "graph", "preprocessing", "end_to_end"] {
+        assert!(s["latency_us"][stage]["p50"].as_f64().unwrap() > 0.0, "{stage}: {s}");
     }
+    for r in s["robots"].as_array().unwrap() {
+        assert!(r["clock_estimate_error_us"].as_f64().unwrap().abs() < 1000.0, "{r}");
+    }
+    let bytes = std::fs::read(&png).unwrap();
+    assert_eq!(&bytes[1..4], b"PNG", "a PNG file");
+    assert!(bytes.len() > 10_000, "a real picture, {} bytes", bytes.len());
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

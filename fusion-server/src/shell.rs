@@ -72,6 +72,8 @@ pub struct ServerReport {
     pub published: u64,
     /// Nodes per cycle (current frame), for reports.
     pub nodes: Vec<u32>,
+    /// The multi-robot cycle with the most current-frame nodes, for pictures.
+    pub snapshot: Option<Cycle>,
 }
 
 /// Wall-clock time, ns since the Unix epoch: the server clock.
@@ -243,6 +245,11 @@ pub async fn run(
             }
             record(&mut latency, "sync_wait", cycle.sync_wait_ns);
             report.nodes.push(cycle.graph.current_nodes as u32);
+            if !cycle.single_robot
+                && report.snapshot.as_ref().is_none_or(|s| cycle.graph.current_nodes > s.graph.current_nodes)
+            {
+                report.snapshot = Some(cycle.clone());
+            }
             if report.nodes.len() > 100_000 {
                 report.nodes.drain(..50_000);
             }

@@ -32,6 +32,9 @@ pub enum AgentError {
     /// Zenoh refused a declaration.
     #[error("zenoh: {0}")]
     Zenoh(String),
+    /// The planning task died.
+    #[error("trajectory planning task: {0}")]
+    Task(String),
 }
 
 /// What the agent did, returned when it stops.
@@ -71,7 +74,10 @@ pub async fn run(
     shutdown: impl Future<Output = ()>,
 ) -> Result<AgentReport, AgentError> {
     let spec = config.session_spec()?;
-    let session = Session::new(spec)?;
+    // planning is CPU work: keep it off the runtime's workers, which other agents share
+    let session = tokio::task::spawn_blocking(move || Session::new(spec))
+        .await
+        .map_err(|e| AgentError::Task(e.to_string()))??;
     let keys = Keys::new(&config.key_prefix)
         .map_err(|e| ConfigError::Invalid { field: "key_prefix", message: e.to_string() })?;
     let id = config.id;

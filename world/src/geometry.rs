@@ -87,6 +87,12 @@ impl Prism {
         Some(RayHit { range_m: t_enter, normal: self.to_global_dir(normal) })
     }
 
+    /// The four footprint corners, counter-clockwise, global frame.
+    pub fn corners(&self) -> [Point2<f64>; 4] {
+        let (hx, hy) = (self.half_extents.x, self.half_extents.y);
+        [(hx, hy), (-hx, hy), (-hx, -hy), (hx, -hy)].map(|(x, y)| self.center + self.to_global_dir(Vector2::new(x, y)))
+    }
+
     /// The four footprint edges as (start, end, outward normal), global frame.
     pub fn faces(&self) -> [(Point2<f64>, Point2<f64>, Vector2<f64>); 4] {
         let (hx, hy) = (self.half_extents.x, self.half_extents.y);
