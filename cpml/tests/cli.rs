@@ -73,3 +73,21 @@ fn bad_arguments_fail_with_a_clear_message() {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+#[test]
+fn demo_memory_stays_flat_over_a_minute() {
+    let json = std::env::temp_dir().join(format!("cpml-soak-{}.json", std::process::id()));
+    let listen = cpml_tests::free_tcp_endpoint();
+    let out = cpml()
+        .args(["demo", "--seconds", "60", "--no-png", "--listen", &listen, "--json"])
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let (early, end) = (s["rss_mib_after_2s"].as_f64().unwrap(), s["rss_mib_at_end"].as_f64().unwrap());
+    println!("resident memory {early:.1} MiB after 2 s, {end:.1} MiB after 60 s");
+    assert!(end - early < 4.0, "memory grew from {early:.1} to {end:.1} MiB");
+    assert_eq!(s["radar_received"], s["radar_sent"]);
+    std::fs::remove_file(&json).unwrap();
+}

@@ -23,16 +23,16 @@ fn clocks() -> BTreeMap<u32, ClockModel> {
 fn clocks_converge_and_pairing_finds_true_partners() {
     let session =
         Session::new(SessionSpec::new(Layout::load("layout1").unwrap(), Scenario::HorizontalDiagonal, 4)).unwrap();
-    let config = ReplayConfig { seconds: 8.0, clocks: clocks(), ..ReplayConfig::default() };
+    let config = ReplayConfig { seconds: 5.0, clocks: clocks(), ..ReplayConfig::default() };
     let mut cycles = Vec::new();
     let server_config = ServerConfig::new(session.spec().layout.clone(), vec![1, 2]);
     let outcome = replay(&session, server_config, &config, |c| cycles.push(c)).unwrap();
     for (robot, err) in &outcome.clock_error_ns {
-        assert!(err.abs() <= 1_000_000.0, "robot {robot}: clock error {err} ns after 8 s");
+        assert!(err.abs() <= 1_000_000.0, "robot {robot}: clock error {err} ns after 5 s");
     }
     let c = outcome.server.counters();
     assert!(c.rejected.is_empty(), "{:?}", c.rejected);
-    assert_eq!(c.radar_frames, 2 * 240);
+    assert_eq!(c.radar_frames, 2 * 150);
 
     // the true partner of a frame: the other robot's frame nearest in true capture time
     let true_time = |robot: u32, seq: u64| session.frame_time_s(robot, seq);
@@ -45,11 +45,11 @@ fn clocks_converge_and_pairing_finds_true_partners() {
         paired += 2;
         let (a, b) = (&cycle.sources[0], &cycle.sources[1]);
         let ta = true_time(a.robot_id, a.seq);
-        let nearest = (0..240u64)
+        let nearest = (0..150u64)
             .min_by(|&x, &y| (true_time(b.robot_id, x) - ta).abs().total_cmp(&(true_time(b.robot_id, y) - ta).abs()));
         correct += usize::from(nearest == Some(b.seq));
     }
-    assert_eq!(frames, 480, "every frame fused exactly once");
+    assert_eq!(frames, 300, "every frame fused exactly once");
     let paired_share = paired as f64 / frames as f64;
     let correct_share = correct as f64 / (paired / 2) as f64;
     println!("paired {paired_share:.4}, true partner {correct_share:.4}, cycles {}", cycles.len());

@@ -1,6 +1,7 @@
 //! The server's configuration: a TOML file, then flags and `CPML_SERVER_*` / `CPML_*`
 //! environment variables over it. Errors name the field.
 
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
@@ -13,6 +14,7 @@ use fusion_core::graph::GraphConfig;
 use fusion_core::labels::LabellerConfig;
 use fusion_core::pairing::{PairingConfig, UnpairedPolicy};
 use fusion_core::server::ServerConfig;
+use fusion_core::transform::AxisMap;
 
 /// Everything the fusion server reads from its file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -40,6 +42,9 @@ pub struct FusionServerConfig {
     pub graph: GraphConfig,
     /// Robot geometry.
     pub robot: RobotSpec,
+    /// Per-robot axis maps of the pose source, keyed by robot id (e.g. `[axis_maps.2]
+    /// matrix = [[0, -1, 0], [-1, 0, 0], [0, 0, 1]]` for a source reporting x = −y, y = −x).
+    pub axis_maps: BTreeMap<String, AxisMap>,
     /// Zenoh endpoint.
     pub zenoh: EndpointArgs,
 }
@@ -58,6 +63,7 @@ impl Default for FusionServerConfig {
             labeller: LabellerConfig::default(),
             graph: GraphConfig::default(),
             robot: RobotSpec::default(),
+            axis_maps: BTreeMap::new(),
             zenoh: EndpointArgs::default(),
         }
     }
@@ -139,6 +145,16 @@ impl FusionServerConfig {
         for f in &core.filters {
             f.validate().map_err(|e| invalid("filters", e))?;
         }
+        for (id, map) in &self.axis_maps {
+            let robot: u32 = id.parse().map_err(|_| invalid("axis_maps", format!("key {id:?} is not a robot id")))?;
+            if !core.robots.contains(&robot) {
+                return Err(invalid("axis_maps", format!("robot {robot} is not in robots")));
+            }
+            if !map.is_signed_permutation() {
+                return Err(invalid("axis_maps", format!("robot {robot}: the matrix must be a signed permutation")));
+            }
+            core.axis_maps.insert(robot, *map);
+        }
         Ok(core)
     }
 }
@@ -168,6 +184,12 @@ mod tests {
         let c = FusionServerConfig { filters: vec![Filter::Height { min_m: 3.0, max_m: 1.0 }], ..Default::default() };
         let e = c.core_config().unwrap_err().to_string();
         assert!(e.starts_with("filters") && e.contains("min_m"), "{e}");
+        let c: FusionServerConfig =
+            toml::from_str("[axis_maps.2]\nmatrix = [[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]\n").unwrap();
+        assert_eq!(c.core_config().unwrap().axis_maps[&2], AxisMap::swap_negate_xy());
+        let c: FusionServerConfig =
+            toml::from_str("[axis_maps.7]\nmatrix = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]\n").unwrap();
+        assert!(c.core_config().unwrap_err().to_string().contains("robot 7"));
         let c = FusionServerConfig { robots: vec![], ..Default::default() };
         assert!(c.core_config().unwrap_err().to_string().starts_with("robots"));
     }
