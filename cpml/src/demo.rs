@@ -15,7 +15,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use prost::Message;
 use serde::Serialize;
 
-use cpml_endpoint::{EndpointArgs, Mode};
+use cpml_endpoint::EndpointArgs;
 use cpml_proto::keys::Keys;
 use cpml_proto::v1;
 use cpml_sim::ClockModel;
@@ -121,16 +121,6 @@ async fn stats(session: &zenoh::Session, keys: &Keys) -> Option<v1::ServerStats>
     v1::ServerStats::decode(&*reply.result().ok()?.payload().to_bytes()).ok()
 }
 
-fn peer(listen: &[String], connect: &[String]) -> EndpointArgs {
-    EndpointArgs {
-        mode: Some(Mode::Peer),
-        listen: listen.to_vec(),
-        connect: connect.to_vec(),
-        no_multicast_scouting: true,
-        ..Default::default()
-    }
-}
-
 pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.seconds.is_finite() && args.seconds > 0.0, "--seconds must be a positive number");
     let keys = Keys::default();
@@ -138,10 +128,10 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     let server_config = FusionServerConfig { layout: args.layout.clone(), ..Default::default() };
     server_config.core_config()?;
 
-    let hub = zenoh::open(peer(&args.listen, &[]).to_zenoh_config()?)
+    let hub = zenoh::open(EndpointArgs::peer(&args.listen, &[]).to_zenoh_config()?)
         .await
         .map_err(|e| anyhow::anyhow!("listening on {}: {e}", args.listen.join(",")))?;
-    let observer = zenoh::open(peer(&[], &args.listen[..1]).to_zenoh_config()?)
+    let observer = zenoh::open(EndpointArgs::peer(&[], &args.listen[..1]).to_zenoh_config()?)
         .await
         .map_err(|e| anyhow::anyhow!("observer session: {e}"))?;
     let seen = Arc::new(AtomicU64::new(0));
@@ -188,7 +178,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     let mut sessions = Vec::new();
     for c in &configs {
         c.session_spec()?;
-        let s = zenoh::open(peer(&[], &args.listen[..1]).to_zenoh_config()?)
+        let s = zenoh::open(EndpointArgs::peer(&[], &args.listen[..1]).to_zenoh_config()?)
             .await
             .map_err(|e| anyhow::anyhow!("agent session: {e}"))?;
         let deadline = Instant::now() + Duration::from_secs(5);

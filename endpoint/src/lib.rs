@@ -161,6 +161,77 @@ impl EndpointArgs {
     }
 }
 
+impl EndpointArgs {
+    /// A peer that finds others only through `listen` / `connect` (no multicast scouting):
+    /// what in-process demos and loopback tests use.
+    pub fn peer(listen: &[String], connect: &[String]) -> Self {
+        EndpointArgs {
+            mode: Some(Mode::Peer),
+            listen: listen.to_vec(),
+            connect: connect.to_vec(),
+            no_multicast_scouting: true,
+            ..Default::default()
+        }
+    }
+}
+
+/// A configuration file or value a binary cannot run with.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("reading {path}: {source}")]
+    Io {
+        /// Path.
+        path: String,
+        /// Cause.
+        source: std::io::Error,
+    },
+    /// Invalid TOML, a field of the wrong type or an unknown field.
+    #[error("{path}: {message}")]
+    Parse {
+        /// Path (or another name for the text).
+        path: String,
+        /// The parser's message (names the field and line).
+        message: String,
+    },
+    /// A value out of range.
+    #[error("{field}: {message}")]
+    Invalid {
+        /// Field name.
+        field: &'static str,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+/// Parses TOML text into a binary's config; `origin` names it in errors.
+pub fn config_from_toml<T: serde::de::DeserializeOwned>(text: &str, origin: &str) -> Result<T, ConfigError> {
+    toml::from_str(text).map_err(|e| ConfigError::Parse { path: origin.to_owned(), message: e.to_string() })
+}
+
+/// Reads a binary's TOML config file.
+pub fn config_from_file<T: serde::de::DeserializeOwned>(path: &std::path::Path) -> Result<T, ConfigError> {
+    let text =
+        std::fs::read_to_string(path).map_err(|source| ConfigError::Io { path: path.display().to_string(), source })?;
+    config_from_toml(&text, &path.display().to_string())
+}
+
+/// Completes on SIGINT (Ctrl-C) or SIGTERM: the binaries' shutdown future.
+pub async fn shutdown_signal() {
+    let ctrl_c = tokio::signal::ctrl_c();
+    #[cfg(unix)]
+    {
+        let Ok(mut term) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) else {
+            let _ = ctrl_c.await;
+            return;
+        };
+        tokio::select! { _ = ctrl_c => {}, _ = term.recv() => {} }
+    }
+    #[cfg(not(unix))]
+    let _ = ctrl_c.await;
+    tracing::info!("shutting down");
+}
+
 /// Logs to stderr through `tracing`, filtered by `RUST_LOG` (default: `info`, zenoh at `warn`).
 pub fn init_tracing() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()

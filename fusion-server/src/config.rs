@@ -69,42 +69,12 @@ impl Default for FusionServerConfig {
     }
 }
 
-/// A configuration the server cannot run with.
-#[derive(Debug, thiserror::Error)]
-pub enum ConfigError {
-    /// Unreadable file.
-    #[error("reading {path}: {source}")]
-    Io {
-        /// Path.
-        path: String,
-        /// Cause.
-        source: std::io::Error,
-    },
-    /// Invalid TOML, wrong type or unknown field.
-    #[error("{path}: {message}")]
-    Parse {
-        /// Path.
-        path: String,
-        /// The parser's message.
-        message: String,
-    },
-    /// A value out of range.
-    #[error("{field}: {message}")]
-    Invalid {
-        /// Field.
-        field: &'static str,
-        /// What is wrong.
-        message: String,
-    },
-}
+pub use cpml_endpoint::ConfigError;
 
 impl FusionServerConfig {
     /// Reads a TOML file.
     pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| ConfigError::Io { path: path.display().to_string(), source })?;
-        toml::from_str(&text)
-            .map_err(|e| ConfigError::Parse { path: path.display().to_string(), message: e.to_string() })
+        cpml_endpoint::config_from_file(path)
     }
 
     /// The keys.

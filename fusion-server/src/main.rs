@@ -42,20 +42,6 @@ struct Cli {
     endpoint: EndpointArgs,
 }
 
-async fn shutdown_signal() {
-    let ctrl_c = tokio::signal::ctrl_c();
-    #[cfg(unix)]
-    {
-        let Ok(mut term) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) else {
-            return std::future::pending().await;
-        };
-        tokio::select! { _ = ctrl_c => {}, _ = term.recv() => {} }
-    }
-    #[cfg(not(unix))]
-    let _ = ctrl_c.await;
-    tracing::info!("shutting down");
-}
-
 async fn run() -> anyhow::Result<()> {
     let cli = Cli::parse();
     let mut config = match &cli.config {
@@ -86,7 +72,7 @@ async fn run() -> anyhow::Result<()> {
     let zenoh = zenoh::open(config.zenoh.to_zenoh_config()?)
         .await
         .map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))?;
-    let report = fusion_server::shell::run(&config, &zenoh, shutdown_signal()).await?;
+    let report = fusion_server::shell::run(&config, &zenoh, cpml_endpoint::shutdown_signal()).await?;
     zenoh.close().await.map_err(|e| anyhow::anyhow!("closing the zenoh session: {e}"))?;
     tracing::info!(cycles = report.counters.cycles, rejected = ?report.counters.rejected, "done");
     Ok(())

@@ -89,46 +89,17 @@ impl Default for AgentConfig {
     }
 }
 
-/// A configuration the agent cannot run with.
-#[derive(Debug, thiserror::Error)]
-pub enum ConfigError {
-    /// The file could not be read.
-    #[error("reading {path}: {source}")]
-    Io {
-        /// Path.
-        path: String,
-        /// Cause.
-        source: std::io::Error,
-    },
-    /// Invalid TOML or a field of the wrong type / unknown field.
-    #[error("{path}: {message}")]
-    Parse {
-        /// Path.
-        path: String,
-        /// The parser's message (names the field).
-        message: String,
-    },
-    /// A field's value is out of range.
-    #[error("{field}: {message}")]
-    Invalid {
-        /// Field name.
-        field: &'static str,
-        /// What is wrong.
-        message: String,
-    },
-}
+pub use cpml_endpoint::ConfigError;
 
 impl AgentConfig {
     /// Reads a TOML file (missing fields take their defaults).
     pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| ConfigError::Io { path: path.display().to_string(), source })?;
-        Self::from_toml(&text, &path.display().to_string())
+        cpml_endpoint::config_from_file(path)
     }
 
     /// Parses TOML text; `origin` names it in errors.
     pub fn from_toml(text: &str, origin: &str) -> Result<Self, ConfigError> {
-        toml::from_str(text).map_err(|e| ConfigError::Parse { path: origin.to_owned(), message: e.to_string() })
+        cpml_endpoint::config_from_toml(text, origin)
     }
 
     /// Checks everything and builds the session spec.

@@ -85,21 +85,6 @@ impl Cli {
     }
 }
 
-async fn shutdown_signal() {
-    let ctrl_c = tokio::signal::ctrl_c();
-    #[cfg(unix)]
-    {
-        let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(s) => s,
-            Err(_) => return std::future::pending().await,
-        };
-        tokio::select! { _ = ctrl_c => {}, _ = term.recv() => {} }
-    }
-    #[cfg(not(unix))]
-    let _ = ctrl_c.await;
-    tracing::info!("shutting down");
-}
-
 async fn run() -> anyhow::Result<()> {
     let (config, print) = Cli::parse().into_config()?;
     if print {
@@ -109,7 +94,7 @@ async fn run() -> anyhow::Result<()> {
     config.session_spec()?; // fail before opening a session
     let zenoh_config = config.zenoh.to_zenoh_config()?;
     let zenoh = zenoh::open(zenoh_config).await.map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))?;
-    let report = robot_agent::agent::run(&config, &zenoh, shutdown_signal()).await?;
+    let report = robot_agent::agent::run(&config, &zenoh, cpml_endpoint::shutdown_signal()).await?;
     zenoh.close().await.map_err(|e| anyhow::anyhow!("closing the zenoh session: {e}"))?;
     tracing::info!(?report, "done");
     Ok(())

@@ -2,7 +2,7 @@
 //! each other only through explicit endpoints (no multicast), on free ports.
 #![deny(missing_docs)]
 
-use cpml_endpoint::{EndpointArgs, Mode};
+use cpml_endpoint::EndpointArgs;
 
 /// A TCP endpoint on a currently free loopback port.
 pub fn free_tcp_endpoint() -> String {
@@ -11,20 +11,9 @@ pub fn free_tcp_endpoint() -> String {
     format!("tcp/127.0.0.1:{port}")
 }
 
-/// Endpoint args for a peer on loopback that listens on `listen` and connects to `connect`.
-pub fn loopback_peer(listen: &[String], connect: &[String]) -> EndpointArgs {
-    EndpointArgs {
-        mode: Some(Mode::Peer),
-        listen: listen.to_vec(),
-        connect: connect.to_vec(),
-        no_multicast_scouting: true,
-        ..Default::default()
-    }
-}
-
 /// Opens a peer session connected to `hub` and waits until the hub is among its peers.
 pub async fn join(hub_endpoint: &str, hub: &zenoh::Session) -> zenoh::Session {
-    let s = open(&loopback_peer(&[], &[hub_endpoint.to_owned()])).await;
+    let s = open(&EndpointArgs::peer(&[], &[hub_endpoint.to_owned()])).await;
     for _ in 0..250 {
         if s.info().peers_zid().await.any(|z| z == hub.zid()) {
             break;

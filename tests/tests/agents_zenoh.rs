@@ -9,7 +9,7 @@ use std::time::Duration;
 use cpml_proto::keys::Keys;
 use cpml_proto::v1::ClockSyncRequest;
 use cpml_proto::{wire, SCHEMA_VERSION};
-use cpml_tests::{free_tcp_endpoint, loopback_peer, open};
+use cpml_tests::{free_tcp_endpoint, open};
 use robot_agent::agent::{self, unix_now_ns};
 use robot_agent::config::AgentConfig;
 use zenoh::sample::SampleKind;
@@ -49,7 +49,7 @@ fn record(streams: &Streams, keys: &Keys, key: &str, payload: &[u8], kind: &'sta
 async fn two_agents_publish_decodable_gapless_streams() {
     let keys = Keys::default();
     let hub = free_tcp_endpoint();
-    let observer = open(&loopback_peer(std::slice::from_ref(&hub), &[])).await;
+    let observer = open(&cpml_endpoint::EndpointArgs::peer(std::slice::from_ref(&hub), &[])).await;
 
     let streams: Streams = Arc::default();
     let mut subscribers = Vec::new();
@@ -69,7 +69,7 @@ async fn two_agents_publish_decodable_gapless_streams() {
     // agents join through the observer's endpoint; wait until both sessions see it
     let mut sessions = Vec::new();
     for _ in 0..2 {
-        let s = open(&loopback_peer(&[], std::slice::from_ref(&hub))).await;
+        let s = open(&cpml_endpoint::EndpointArgs::peer(&[], std::slice::from_ref(&hub))).await;
         for _ in 0..100 {
             if s.info().peers_zid().await.any(|z| z == observer.zid()) {
                 break;

@@ -7,7 +7,7 @@ use cpml_proto::codec::RadarPoint;
 use cpml_proto::keys::Keys;
 use cpml_proto::v1::{self, PointCodec};
 use cpml_proto::wire;
-use cpml_tests::{free_tcp_endpoint, join, loopback_peer, open};
+use cpml_tests::{free_tcp_endpoint, join, open};
 use fusion_server::config::FusionServerConfig;
 use prost::Message;
 use robot_agent::agent::{self, unix_now_ns};
@@ -27,7 +27,7 @@ fn frame(robot: u32, seq: u64, stamp: i64, points: &[RadarPoint], codec: PointCo
 async fn hostile_messages_are_counted_and_fusion_continues() {
     let keys = Keys::default();
     let endpoint = free_tcp_endpoint();
-    let hub = open(&loopback_peer(std::slice::from_ref(&endpoint), &[])).await;
+    let hub = open(&cpml_endpoint::EndpointArgs::peer(std::slice::from_ref(&endpoint), &[])).await;
     let server_session = join(&endpoint, &hub).await;
     let agents = [join(&endpoint, &hub).await, join(&endpoint, &hub).await];
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
@@ -75,7 +75,7 @@ async fn hostile_messages_are_counted_and_fusion_continues() {
             // robot 1's first sequence number again
             (keys.radar(1), wire::encode(&frame(1, 0, unix_now_ns(), &good, PointCodec::QuantDeltaRice))),
         ];
-        let publisher = open(&loopback_peer(&[], std::slice::from_ref(&endpoint))).await;
+        let publisher = open(&cpml_endpoint::EndpointArgs::peer(&[], std::slice::from_ref(&endpoint))).await;
         tokio::time::sleep(Duration::from_millis(300)).await;
         for _ in 0..3 {
             for (key, bytes) in &attacks {

@@ -5,7 +5,7 @@ use std::time::Duration;
 
 use cpml_proto::keys::Keys;
 use cpml_proto::v1;
-use cpml_tests::{free_tcp_endpoint, join, loopback_peer, open};
+use cpml_tests::{free_tcp_endpoint, join, open};
 use fusion_server::config::FusionServerConfig;
 use prost::Message;
 use robot_agent::agent::{self, unix_now_ns};
@@ -15,7 +15,7 @@ use robot_agent::config::AgentConfig;
 async fn agents_to_server_fuse_pair_and_report() {
     let keys = Keys::default();
     let endpoint = free_tcp_endpoint();
-    let hub = open(&loopback_peer(std::slice::from_ref(&endpoint), &[])).await;
+    let hub = open(&cpml_endpoint::EndpointArgs::peer(std::slice::from_ref(&endpoint), &[])).await;
     let server_session = join(&endpoint, &hub).await;
     let agents = [join(&endpoint, &hub).await, join(&endpoint, &hub).await];
     let summaries = hub.declare_subscriber(keys.server_graph()).await.unwrap();
