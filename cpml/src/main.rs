@@ -41,11 +41,5 @@ async fn main() -> ExitCode {
         Command::SimReport(args) => sim_report::run(args),
         Command::Dataset(cmd) => dataset_cmd::run(cmd),
     };
-    match result {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("cpml: {e:#}");
-            ExitCode::from(2)
-        }
-    }
+    cpml_endpoint::exit_code("cpml", result)
 }

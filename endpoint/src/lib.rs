@@ -232,6 +232,17 @@ pub async fn shutdown_signal() {
     tracing::info!("shutting down");
 }
 
+/// A binary's exit: success, or the error with its causes (`{:#}`) on stderr and exit code 2.
+pub fn exit_code<E: std::fmt::Display>(program: &str, result: Result<(), E>) -> std::process::ExitCode {
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("{program}: {e:#}");
+            std::process::ExitCode::from(2)
+        }
+    }
+}
+
 /// Logs to stderr through `tracing`, filtered by `RUST_LOG` (default: `info`, zenoh at `warn`).
 pub fn init_tracing() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()

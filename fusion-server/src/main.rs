@@ -81,11 +81,5 @@ async fn run() -> anyhow::Result<()> {
 #[tokio::main]
 async fn main() -> ExitCode {
     cpml_endpoint::init_tracing();
-    match run().await {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("fusion-server: {e:#}");
-            ExitCode::from(2)
-        }
-    }
+    cpml_endpoint::exit_code("fusion-server", run().await)
 }

@@ -103,11 +103,5 @@ async fn run() -> anyhow::Result<()> {
 #[tokio::main]
 async fn main() -> ExitCode {
     cpml_endpoint::init_tracing();
-    match run().await {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("robot-agent: {e:#}");
-            ExitCode::from(2)
-        }
-    }
+    cpml_endpoint::exit_code("robot-agent", run().await)
 }
