@@ -583,3 +583,61 @@ impl FusionServer {
         })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cpml_proto::v1::{PointCodec, Pose};
+
+    fn server() -> FusionServer {
+        FusionServer::new(ServerConfig::new(Layout::load("layout1").unwrap(), vec![1, 2])).unwrap()
+    }
+
+    fn pose(robot: u32, seq: u64, stamp_ns: i64) -> Vec<u8> {
+        let p = Pose { header: Some(wire::header(robot, seq, stamp_ns)), qw: 1.0, ..Default::default() };
+        wire::encode(&p)
+    }
+
+    fn radar(robot: u32, seq: u64, stamp_ns: i64) -> Vec<u8> {
+        let pts = [RadarPoint { x_m: 3.0, y_m: 0.2, z_m: 0.4, doppler_mps: 0.0, snr_db: 20.0, noise_db: 50.0 }];
+        wire::encode(&wire::radar_frame(wire::header(robot, seq, stamp_ns), None, 0, &pts, PointCodec::QuantDeltaRice).unwrap())
+    }
+
+    #[test]
+    fn messages_before_the_first_clock_estimate_are_held_then_replayed() {
+        let mut s = server();
+        for k in 0..3 {
+            s.handle_pose(1_000 + k, None, &pose(1, k as u64, 10_000_000 * k)).unwrap();
+        }
+        s.handle_radar(2_000, None, &radar(1, 0, 5_000_000)).unwrap();
+        assert_eq!((s.counters().poses, s.counters().radar_frames), (0, 0), "held, not yet accepted");
+        assert!(s.counters().rejected.is_empty());
+        // robot clock = server clock: the estimate releases everything, in arrival order
+        s.handle_clock_exchange(1, Exchange { t1: 0, t2: 100, t3: 200, t4: 300 });
+        assert_eq!((s.counters().poses, s.counters().radar_frames), (3, 1));
+        assert!(s.counters().rejected.is_empty(), "{:?}", s.counters().rejected);
+    }
+
+    #[test]
+    fn the_hold_is_bounded_and_counts_what_it_cannot_keep() {
+        let mut s = server();
+        for k in 0..(UNSYNCED_CAPACITY as u64 + 10) {
+            s.handle_pose(k as i64, None, &pose(2, k, k as i64 * 5_000_000)).ok();
+        }
+        assert_eq!(s.counters().rejected.get("unsynchronised"), Some(&10));
+    }
+
+    #[test]
+    fn rejections_change_no_state() {
+        let mut s = server();
+        s.handle_clock_exchange(1, Exchange { t1: 0, t2: 100, t3: 200, t4: 300 });
+        s.handle_pose(0, None, &pose(1, 5, 1_000_000)).unwrap();
+        // an older stamp with a newer seq is rejected; the stream's state stays at seq 5
+        assert_eq!(s.handle_pose(0, None, &pose(1, 9, 10)).unwrap_err().kind(), "timestamp_backwards");
+        s.handle_pose(0, None, &pose(1, 6, 2_000_000)).unwrap();
+        assert!(s.counters().seq_gaps.is_empty(), "seq 6 follows 5: the rejected 9 left no trace");
+        assert_eq!(s.handle_pose(0, Some(2), &pose(1, 7, 3_000_000)).unwrap_err().kind(), "key_mismatch");
+        assert_eq!(s.handle_radar(0, None, &radar(3, 0, 0)).unwrap_err().kind(), "unknown_robot");
+        assert_eq!(s.counters().poses, 2);
+    }
+}
