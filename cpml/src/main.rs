@@ -4,11 +4,13 @@
 //!   real Zenoh sessions on loopback, with live progress and a summary.
 //! - `cpml sim-report`: how realistic the simulated radar is (points per frame, sources).
 //! - `cpml dataset build`: graph datasets from a protocol, through the fusion core.
+//! - `cpml stats`: a running server's statistics, over Zenoh.
 
 mod dataset_cmd;
 mod demo;
 mod plot;
 mod sim_report;
+mod stats_cmd;
 
 use std::process::ExitCode;
 
@@ -28,6 +30,8 @@ enum Command {
     Demo(demo::DemoArgs),
     /// Report simulator realism: points per frame and where points come from.
     SimReport(sim_report::SimReportArgs),
+    /// Ask a running fusion server for its statistics (counters, rejections, latency, clocks).
+    Stats(stats_cmd::StatsArgs),
     /// Build graph datasets from a protocol through the fusion core, in virtual time.
     #[command(subcommand)]
     Dataset(dataset_cmd::DatasetCommand),
@@ -40,6 +44,7 @@ async fn main() -> ExitCode {
         Command::Demo(args) => demo::run(args).await,
         Command::SimReport(args) => sim_report::run(args),
         Command::Dataset(cmd) => dataset_cmd::run(cmd),
+        Command::Stats(args) => stats_cmd::run(args).await,
     };
     cpml_endpoint::exit_code("cpml", result)
 }

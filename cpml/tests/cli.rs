@@ -91,3 +91,14 @@ fn demo_memory_stays_flat_over_a_minute() {
     assert_eq!(s["radar_received"], s["radar_sent"]);
     std::fs::remove_file(&json).unwrap();
 }
+
+#[test]
+fn stats_without_a_server_fails_clearly() {
+    let hub = cpml_tests::free_tcp_endpoint();
+    // a peer that listens but serves no stats: the query times out with a clear message
+    let out =
+        cpml().args(["stats", "--listen", &hub, "--no-multicast-scouting", "--timeout-ms", "300"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("no fusion server answered on cpml/server/stats"), "{err}");
+}

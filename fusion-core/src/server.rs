@@ -600,7 +600,9 @@ mod tests {
 
     fn radar(robot: u32, seq: u64, stamp_ns: i64) -> Vec<u8> {
         let pts = [RadarPoint { x_m: 3.0, y_m: 0.2, z_m: 0.4, doppler_mps: 0.0, snr_db: 20.0, noise_db: 50.0 }];
-        wire::encode(&wire::radar_frame(wire::header(robot, seq, stamp_ns), None, 0, &pts, PointCodec::QuantDeltaRice).unwrap())
+        wire::encode(
+            &wire::radar_frame(wire::header(robot, seq, stamp_ns), None, 0, &pts, PointCodec::QuantDeltaRice).unwrap(),
+        )
     }
 
     #[test]

@@ -1,0 +1,96 @@
+//! `cpml stats`: asks a running fusion server for its statistics over Zenoh and prints them.
+
+use std::time::Duration;
+
+use prost::Message;
+
+use cpml_endpoint::EndpointArgs;
+use cpml_proto::keys::Keys;
+use cpml_proto::v1;
+
+/// Arguments of `cpml stats`.
+#[derive(Debug, clap::Args)]
+pub struct StatsArgs {
+    /// Key expression prefix.
+    #[arg(long, default_value = "cpml")]
+    key_prefix: String,
+    /// How long to wait for the server, milliseconds.
+    #[arg(long, default_value_t = 2000)]
+    timeout_ms: u64,
+    /// Print the reply as JSON instead of tables.
+    #[arg(long)]
+    json: bool,
+    #[command(flatten)]
+    endpoint: EndpointArgs,
+}
+
+pub async fn run(args: StatsArgs) -> anyhow::Result<()> {
+    let keys = Keys::new(&args.key_prefix)?;
+    let zenoh = zenoh::open(args.endpoint.to_zenoh_config()?)
+        .await
+        .map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))?;
+    let replies = zenoh
+        .get(keys.server_stats())
+        .timeout(Duration::from_millis(args.timeout_ms))
+        .await
+        .map_err(|e| anyhow::anyhow!("querying {}: {e}", keys.server_stats()))?;
+    let reply = replies.recv_async().await.map_err(|_| {
+        anyhow::anyhow!("no fusion server answered on {} within {} ms", keys.server_stats(), args.timeout_ms)
+    })?;
+    let sample = reply
+        .result()
+        .map_err(|e| anyhow::anyhow!("the server replied with an error: {:?}", e.payload().try_to_string()))?;
+    let stats = v1::ServerStats::decode(&*sample.payload().to_bytes())?;
+    zenoh.close().await.map_err(|e| anyhow::anyhow!("closing: {e}"))?;
+    if args.json {
+        let value = serde_json::json!({
+            "uptime_s": stats.uptime_ns as f64 / 1e9,
+            "counters": stats.counters,
+            "rejected": stats.rejected,
+            "latency": stats.latency.iter().map(|l| serde_json::json!({
+                "stage": l.stage, "count": l.count, "p50_ns": l.p50_ns, "p90_ns": l.p90_ns,
+                "p99_ns": l.p99_ns, "p999_ns": l.p999_ns, "max_ns": l.max_ns,
+            })).collect::<Vec<_>>(),
+            "clocks": stats.clocks.iter().map(|c| serde_json::json!({
+                "robot_id": c.robot_id, "offset_ns": c.offset_ns, "drift_ppm": c.drift_ppm,
+                "residual_ns": c.residual_ns, "min_rtt_ns": c.min_rtt_ns, "samples": c.samples,
+            })).collect::<Vec<_>>(),
+        });
+        println!("{}", serde_json::to_string_pretty(&value)?);
+        return Ok(());
+    }
+    println!("fusion server up {:.1} s", stats.uptime_ns as f64 / 1e9);
+    let mut counters: Vec<_> = stats.counters.iter().collect();
+    counters.sort();
+    for (k, v) in counters {
+        println!("  {k:<24} {v}");
+    }
+    let mut rejected: Vec<_> = stats.rejected.iter().collect();
+    rejected.sort();
+    println!("rejected: {}", if rejected.is_empty() { "none".to_owned() } else { format!("{rejected:?}") });
+    println!("{:<16} {:>9} {:>10} {:>10} {:>10} {:>10}", "latency µs", "count", "p50", "p99", "p99.9", "max");
+    for l in &stats.latency {
+        let us = |ns: u64| ns as f64 / 1e3;
+        println!(
+            "{:<16} {:>9} {:>10.1} {:>10.1} {:>10.1} {:>10.1}",
+            l.stage,
+            l.count,
+            us(l.p50_ns),
+            us(l.p99_ns),
+            us(l.p999_ns),
+            us(l.max_ns)
+        );
+    }
+    for c in &stats.clocks {
+        println!(
+            "robot {} clock: offset {:+.3} ms, drift {:+.2} ppm, residual {:.1} µs, min rtt {:.1} µs ({} exchanges)",
+            c.robot_id,
+            c.offset_ns / 1e6,
+            c.drift_ppm,
+            c.residual_ns / 1e3,
+            c.min_rtt_ns as f64 / 1e3,
+            c.samples
+        );
+    }
+    Ok(())
+}
