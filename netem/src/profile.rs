@@ -1,0 +1,242 @@
+//! What one direction of a link does to packets. Data (TOML), validated with errors that name
+//! the field. Semantics follow Linux `tc netem` where it has them; differences are noted.
+
+use serde::{Deserialize, Serialize};
+
+/// Distribution of the jitter added to the base delay.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum JitterDistribution {
+    /// No jitter.
+    #[default]
+    None,
+    /// delay + jitter·N(0, 1).
+    Normal,
+    /// Uniform on [delay − jitter, delay + jitter] (netem's `uniform`: sd = jitter/√3).
+    Uniform,
+    /// delay + jitter·X, X a standardised Pareto with α = 3 (mean 0, sd 1, heavy right tail).
+    Pareto,
+    /// delay + jitter·X, X = (0.25·N + 0.75·Pareto) rescaled to sd 1 (netem's `paretonormal` mix).
+    ParetoNormal,
+}
+
+/// Jitter settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct Jitter {
+    /// Distribution.
+    pub distribution: JitterDistribution,
+    /// Scale (σ for the standardised distributions, half-width for uniform), ms.
+    pub jitter_ms: f64,
+    /// Correlation of successive draws, [0, 1): X_t = ρ·X_{t−1} + √(1−ρ²)·X_new. Unlike
+    /// netem's (which shrinks the spread as ρ grows), this keeps the configured spread.
+    pub correlation: f64,
+}
+
+/// Loss model.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[serde(tag = "model", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum Loss {
+    /// No random loss.
+    #[default]
+    None,
+    /// Each packet is lost with probability `p`.
+    Bernoulli {
+        /// Loss probability.
+        p: f64,
+    },
+    /// Gilbert–Elliott with netem's `gemodel p r 1-h 1-k` meaning, in continuous time: the
+    /// chain steps once per `slot_ms` whether or not packets flow, so the loss pattern does
+    /// not depend on the traffic.
+    GilbertElliott {
+        /// P(good → bad) per slot.
+        p: f64,
+        /// P(bad → good) per slot.
+        r: f64,
+        /// Loss probability in the bad state (netem `1-h`, default 1).
+        #[serde(default = "one")]
+        one_minus_h: f64,
+        /// Loss probability in the good state (netem `1-k`, default 0).
+        #[serde(default)]
+        one_minus_k: f64,
+        /// Slot length, ms (default 1).
+        #[serde(default = "one")]
+        slot_ms: f64,
+    },
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+/// A scheduled blackout: nothing gets through from `start_ms` for `duration_ms`, repeating
+/// every `period_ms` if set (times since the link started).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Outage {
+    /// Start, ms.
+    pub start_ms: f64,
+    /// Length, ms.
+    pub duration_ms: f64,
+    /// Repetition period, ms.
+    #[serde(default)]
+    pub period_ms: Option<f64>,
+}
+
+/// One direction of a link.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DirectionProfile {
+    /// Base one-way delay, ms.
+    pub delay_ms: f64,
+    /// Jitter.
+    pub jitter: Jitter,
+    /// Random loss.
+    pub loss: Loss,
+    /// Serialisation rate, Mbit/s (unset: unlimited).
+    pub rate_mbps: Option<f64>,
+    /// Byte limit of the queue in front of the rate limiter; beyond it packets are tail-dropped.
+    pub queue_bytes: usize,
+    /// Probability that a packet is delivered twice.
+    pub duplicate: f64,
+    /// Whether packets may overtake each other (with jitter); otherwise order is preserved.
+    pub reorder: bool,
+    /// Scheduled blackouts.
+    pub outages: Vec<Outage>,
+}
+
+impl Default for DirectionProfile {
+    fn default() -> Self {
+        DirectionProfile {
+            delay_ms: 0.0,
+            jitter: Jitter::default(),
+            loss: Loss::None,
+            rate_mbps: None,
+            queue_bytes: 1 << 20,
+            duplicate: 0.0,
+            reorder: false,
+            outages: Vec::new(),
+        }
+    }
+}
+
+/// An invalid profile value.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field} = {value}: {reason}")]
+pub struct ProfileError {
+    /// The field, e.g. `loss.p`.
+    pub field: String,
+    /// The value as written.
+    pub value: String,
+    /// The valid range.
+    pub reason: &'static str,
+}
+
+fn check(ok: bool, field: &str, value: impl std::fmt::Display, reason: &'static str) -> Result<(), ProfileError> {
+    if ok {
+        Ok(())
+    } else {
+        Err(ProfileError { field: field.to_owned(), value: value.to_string(), reason })
+    }
+}
+
+fn probability(field: &str, v: f64) -> Result<(), ProfileError> {
+    check((0.0..=1.0).contains(&v), field, v, "must be a probability in [0, 1]")
+}
+
+impl DirectionProfile {
+    /// Parses a profile from TOML.
+    pub fn from_toml(text: &str) -> Result<Self, String> {
+        let p: DirectionProfile = toml::from_str(text).map_err(|e| e.to_string())?;
+        p.validate().map_err(|e| e.to_string())?;
+        Ok(p)
+    }
+
+    /// Checks every field; the error names the first bad one.
+    pub fn validate(&self) -> Result<(), ProfileError> {
+        check(
+            self.delay_ms.is_finite() && self.delay_ms >= 0.0,
+            "delay_ms",
+            self.delay_ms,
+            "must be a non-negative number of ms",
+        )?;
+        let j = &self.jitter;
+        check(
+            j.jitter_ms.is_finite() && j.jitter_ms >= 0.0,
+            "jitter.jitter_ms",
+            j.jitter_ms,
+            "must be a non-negative number of ms",
+        )?;
+        check((0.0..1.0).contains(&j.correlation), "jitter.correlation", j.correlation, "must be in [0, 1)")?;
+        match self.loss {
+            Loss::None => {}
+            Loss::Bernoulli { p } => probability("loss.p", p)?,
+            Loss::GilbertElliott { p, r, one_minus_h, one_minus_k, slot_ms } => {
+                probability("loss.p", p)?;
+                probability("loss.r", r)?;
+                check(r > 0.0 || p == 0.0, "loss.r", r, "must be positive when p > 0 (the bad state must end)")?;
+                probability("loss.one_minus_h", one_minus_h)?;
+                probability("loss.one_minus_k", one_minus_k)?;
+                check(
+                    slot_ms.is_finite() && slot_ms > 0.0,
+                    "loss.slot_ms",
+                    slot_ms,
+                    "must be a positive number of ms",
+                )?;
+            }
+        }
+        if let Some(rate) = self.rate_mbps {
+            check(rate.is_finite() && rate > 0.0, "rate_mbps", rate, "must be a positive number of Mbit/s")?;
+        }
+        check(self.queue_bytes > 0, "queue_bytes", self.queue_bytes, "must be positive")?;
+        probability("duplicate", self.duplicate)?;
+        for (i, o) in self.outages.iter().enumerate() {
+            let f = |name: &str| format!("outages[{i}].{name}");
+            check(
+                o.start_ms.is_finite() && o.start_ms >= 0.0,
+                &f("start_ms"),
+                o.start_ms,
+                "must be a non-negative number of ms",
+            )?;
+            check(
+                o.duration_ms.is_finite() && o.duration_ms > 0.0,
+                &f("duration_ms"),
+                o.duration_ms,
+                "must be a positive number of ms",
+            )?;
+            if let Some(period) = o.period_ms {
+                check(
+                    period.is_finite() && period > o.duration_ms,
+                    &f("period_ms"),
+                    period,
+                    "must be longer than duration_ms",
+                )?;
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn toml_profiles_parse_and_bad_values_name_the_field() {
+        let p = DirectionProfile::from_toml(
+            "delay_ms = 0.5\nrate_mbps = 100.0\n[jitter]\ndistribution = 'pareto-normal'\njitter_ms = 0.1\n[loss]\nmodel = 'gilbert-elliott'\np = 0.01\nr = 0.3\n",
+        )
+        .unwrap();
+        assert_eq!(p.loss, Loss::GilbertElliott { p: 0.01, r: 0.3, one_minus_h: 1.0, one_minus_k: 0.0, slot_ms: 1.0 });
+        for (text, field) in [
+            ("delay_ms = -1.0", "delay_ms"),
+            ("[loss]\nmodel = 'bernoulli'\np = 1.5", "loss.p"),
+            ("[jitter]\ndistribution = 'lognormal'", "lognormal"),
+            ("[[outages]]\nstart_ms = 0.0\nduration_ms = 5.0\nperiod_ms = 2.0", "outages[0].period_ms"),
+            ("rate_mbps = 0.0", "rate_mbps"),
+        ] {
+            let e = DirectionProfile::from_toml(text).unwrap_err();
+            assert!(e.contains(field), "{text}: {e}");
+        }
+    }
+}
