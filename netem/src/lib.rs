@@ -18,3 +18,4 @@
 
 pub mod link;
 pub mod profile;
+pub mod profiles;

@@ -2,8 +2,9 @@
 //! out, `poll_timeout()` for the next delivery. It never reads a clock; all randomness comes
 //! from its seed, so the same packets at the same times give the same outcome.
 //!
-//! Order of effects for a sent packet: outage → random loss → queue (tail drop) → rate
-//! limiter (serialisation) → delay + jitter → optional order preservation → delivery; a
+//! Order of effects for a sent packet: outage → random (channel) loss → queue (tail drop) →
+//! rate limiter (serialisation) → HARQ per transport block (retransmission delay, or loss when
+//! a block fails every attempt) → delay + jitter → optional order preservation → delivery; a
 //! duplicate takes its own delay draw.
 
 use std::cmp::Reverse;
@@ -51,6 +52,10 @@ pub struct LinkStats {
     pub outage_drops: u64,
     /// Extra copies scheduled.
     pub duplicated: u64,
+    /// Datagrams lost because a block failed every HARQ attempt.
+    pub harq_losses: u64,
+    /// HARQ retransmissions made.
+    pub harq_retransmissions: u64,
     /// Bytes sent in.
     pub bytes_sent: u64,
 }
@@ -155,12 +160,16 @@ impl Link {
     }
 
     fn jitter_ns(&mut self) -> f64 {
-        let j = self.profile.jitter;
+        let j = &self.profile.jitter;
         let x = match j.distribution {
             JitterDistribution::None => return 0.0,
             JitterDistribution::Uniform => return self.rng.random_range(-1.0..=1.0) * j.jitter_ms * 1e6,
             JitterDistribution::Normal => StandardNormal.sample(&mut self.rng),
             JitterDistribution::Pareto => pareto_std(&mut self.rng),
+            JitterDistribution::Table => {
+                let t = &self.profile.jitter.table;
+                f64::from(t[self.rng.random_range(0..t.len())]) / 8192.0
+            }
             JitterDistribution::ParetoNormal => {
                 let n: f64 = StandardNormal.sample(&mut self.rng);
                 (0.25 * n + 0.75 * pareto_std(&mut self.rng)) / (0.25f64.powi(2) + 0.75f64.powi(2)).sqrt()
@@ -219,6 +228,24 @@ impl Link {
                 done
             }
         };
+        // the radio: every transport block must get through, HARQ retrying failed attempts
+        let mut harq_extra_ns = 0i64;
+        if let Some(h) = self.profile.harq {
+            let blocks = self.profile.mtu_bytes.map_or(1, |m| size.div_ceil(m));
+            for _ in 0..blocks {
+                let mut attempt = 0;
+                while self.rng.random::<f64>() < h.bler {
+                    attempt += 1;
+                    if attempt > h.max_retransmissions {
+                        self.stats.harq_losses += 1;
+                        return Fate::Lost;
+                    }
+                }
+                harq_extra_ns = harq_extra_ns.max((f64::from(attempt) * h.retransmission_rtt_ms * 1e6).round() as i64);
+                self.stats.harq_retransmissions += u64::from(attempt);
+            }
+        }
+        let departed = departed + harq_extra_ns;
         let at = self.delivery_time(departed);
         if self.profile.duplicate > 0.0 && self.rng.random::<f64>() < self.profile.duplicate {
             self.stats.duplicated += 1;

@@ -18,10 +18,13 @@ pub enum JitterDistribution {
     Pareto,
     /// delay + jitter·X, X = (0.25·N + 0.75·Pareto) rescaled to sd 1 (netem's `paretonormal` mix).
     ParetoNormal,
+    /// delay + jitter·X, X drawn from an empirical table in the kernel netem `.dist` format
+    /// (integers scaled by 8192, e.g. iproute2's `normal.dist`); see `jitter.table_file`.
+    Table,
 }
 
 /// Jitter settings.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
 pub struct Jitter {
     /// Distribution.
@@ -31,6 +34,26 @@ pub struct Jitter {
     /// Correlation of successive draws, [0, 1): X_t = ρ·X_{t−1} + √(1−ρ²)·X_new. Unlike
     /// netem's (which shrinks the spread as ρ grows), this keeps the configured spread.
     pub correlation: f64,
+    /// For `table`: the `.dist` file, relative to the profile file.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub table_file: Option<String>,
+    /// For `table`: the loaded values (scaled by 8192), filled by [`DirectionProfile::load_table`].
+    #[serde(skip)]
+    pub table: Vec<i16>,
+}
+
+/// HARQ-style retransmission of transport blocks, as a radio MAC does: each attempt fails with
+/// `bler`; a failed block is retried after `retransmission_rtt_ms`, at most
+/// `max_retransmissions` times, then lost. Residual block loss is bler^(K+1).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Harq {
+    /// Block error rate of one attempt.
+    pub bler: f64,
+    /// Retransmissions after the first attempt (K).
+    pub max_retransmissions: u32,
+    /// Time from a failed attempt to its retransmission, ms.
+    pub retransmission_rtt_ms: f64,
 }
 
 /// Loss model.
@@ -97,6 +120,11 @@ pub struct DirectionProfile {
     pub rate_mbps: Option<f64>,
     /// Byte limit of the queue in front of the rate limiter; beyond it packets are tail-dropped.
     pub queue_bytes: usize,
+    /// Transport block size, bytes: a datagram is carried in ⌈size / mtu⌉ blocks and is
+    /// delivered only if all of them are (unset: one block).
+    pub mtu_bytes: Option<usize>,
+    /// HARQ retransmissions per block (unset: none).
+    pub harq: Option<Harq>,
     /// Probability that a packet is delivered twice.
     pub duplicate: f64,
     /// Whether packets may overtake each other (with jitter); otherwise order is preserved.
@@ -113,6 +141,8 @@ impl Default for DirectionProfile {
             loss: Loss::None,
             rate_mbps: None,
             queue_bytes: 1 << 20,
+            mtu_bytes: None,
+            harq: None,
             duplicate: 0.0,
             reorder: false,
             outages: Vec::new(),
@@ -152,6 +182,27 @@ impl DirectionProfile {
         Ok(p)
     }
 
+    /// Reads a profile file: TOML, with `jitter.table_file` resolved next to it.
+    pub fn load(path: &std::path::Path) -> Result<Self, String> {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("reading {}: {e}", path.display()))?;
+        let mut p: DirectionProfile = toml::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+        p.load_table(path.parent().unwrap_or(std::path::Path::new(".")))?;
+        p.validate().map_err(|e| format!("{}: {e}", path.display()))?;
+        Ok(p)
+    }
+
+    /// Loads `jitter.table_file` (relative to `base`) into `jitter.table`.
+    pub fn load_table(&mut self, base: &std::path::Path) -> Result<(), String> {
+        if let Some(file) = &self.jitter.table_file {
+            let path = base.join(file);
+            let text =
+                std::fs::read_to_string(&path).map_err(|e| format!("jitter.table_file {}: {e}", path.display()))?;
+            self.jitter.table =
+                parse_dist_table(&text).map_err(|e| format!("jitter.table_file {}: {e}", path.display()))?;
+        }
+        Ok(())
+    }
+
     /// Checks every field; the error names the first bad one.
     pub fn validate(&self) -> Result<(), ProfileError> {
         check(
@@ -168,6 +219,32 @@ impl DirectionProfile {
             "must be a non-negative number of ms",
         )?;
         check((0.0..1.0).contains(&j.correlation), "jitter.correlation", j.correlation, "must be in [0, 1)")?;
+        if j.distribution == JitterDistribution::Table {
+            check(
+                !j.table.is_empty(),
+                "jitter.table_file",
+                j.table_file.as_deref().unwrap_or("(unset)"),
+                "the table distribution needs a loaded .dist table",
+            )?;
+        }
+        if let Some(mtu) = self.mtu_bytes {
+            check((16..=1 << 20).contains(&mtu), "mtu_bytes", mtu, "must be in 16..=1048576")?;
+        }
+        if let Some(h) = self.harq {
+            probability("harq.bler", h.bler)?;
+            check(
+                h.max_retransmissions <= 32,
+                "harq.max_retransmissions",
+                h.max_retransmissions,
+                "must be at most 32",
+            )?;
+            check(
+                h.retransmission_rtt_ms.is_finite() && h.retransmission_rtt_ms >= 0.0,
+                "harq.retransmission_rtt_ms",
+                h.retransmission_rtt_ms,
+                "must be a non-negative number of ms",
+            )?;
+        }
         match self.loss {
             Loss::None => {}
             Loss::Bernoulli { p } => probability("loss.p", p)?,
@@ -217,9 +294,38 @@ impl DirectionProfile {
     }
 }
 
+/// Parses a kernel netem distribution table: whitespace-separated integers (the standardised
+/// distribution's values × 8192), `#` comments. iproute2 ships `normal.dist`, `pareto.dist`,
+/// `paretonormal.dist`; `maketable` makes one from measured delays.
+pub fn parse_dist_table(text: &str) -> Result<Vec<i16>, String> {
+    let mut values = Vec::new();
+    for (n, line) in text.lines().enumerate() {
+        let line = line.split('#').next().unwrap_or("");
+        for word in line.split_whitespace() {
+            let v: i16 = word.parse().map_err(|_| format!("line {}: {word:?} is not a 16-bit integer", n + 1))?;
+            values.push(v);
+        }
+    }
+    if values.is_empty() {
+        return Err("no values".into());
+    }
+    if values.len() > 1 << 16 {
+        return Err(format!("{} values; at most 65536", values.len()));
+    }
+    Ok(values)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn dist_tables_parse_and_refuse_garbage() {
+        assert_eq!(parse_dist_table("# normal\n-8192 0 8192\n  4096\n").unwrap(), vec![-8192, 0, 8192, 4096]);
+        assert!(parse_dist_table("1 2 x").unwrap_err().contains("line 1"));
+        assert!(parse_dist_table("# empty\n").is_err());
+        assert!(parse_dist_table("40000").is_err());
+    }
 
     #[test]
     fn toml_profiles_parse_and_bad_values_name_the_field() {

@@ -101,7 +101,7 @@ fn delay_mean_and_spread_per_distribution() {
         (JitterDistribution::Pareto, 0.2),
         (JitterDistribution::ParetoNormal, 0.2),
     ] {
-        let d = delays_ms(Jitter { distribution, jitter_ms: 0.2, correlation: 0.0 });
+        let d = delays_ms(Jitter { distribution, jitter_ms: 0.2, correlation: 0.0, ..Default::default() });
         let (m, s) = mean_sd(&d);
         assert!(within(m, 1.0, 0.05), "{distribution:?}: mean {m}");
         assert!(within(s, sd, 0.05), "{distribution:?}: sd {s} vs {sd}");
@@ -112,7 +112,12 @@ fn delay_mean_and_spread_per_distribution() {
 
 #[test]
 fn correlated_jitter_keeps_its_spread() {
-    let d = delays_ms(Jitter { distribution: JitterDistribution::Normal, jitter_ms: 0.2, correlation: 0.9 });
+    let d = delays_ms(Jitter {
+        distribution: JitterDistribution::Normal,
+        jitter_ms: 0.2,
+        correlation: 0.9,
+        ..Default::default()
+    });
     let (m, s) = mean_sd(&d);
     assert!(within(m, 1.0, 0.05) && within(s, 0.2, 0.05), "mean {m}, sd {s}");
     let lag1 = d.windows(2).map(|w| (w[0] - m) * (w[1] - m)).sum::<f64>() / (d.len() as f64 * s * s);
@@ -172,7 +177,12 @@ fn outages_duplicates_and_ordering() {
 
     // jitter larger than the spacing: order kept unless reordering is allowed
     for reorder in [false, true] {
-        let jitter = Jitter { distribution: JitterDistribution::Uniform, jitter_ms: 1.0, correlation: 0.0 };
+        let jitter = Jitter {
+            distribution: JitterDistribution::Uniform,
+            jitter_ms: 1.0,
+            correlation: 0.0,
+            ..Default::default()
+        };
         let profile = DirectionProfile { delay_ms: 2.0, jitter, reorder, ..Default::default() };
         let mut link = Link::new(profile, 9).unwrap();
         let mut got = Vec::new();
@@ -192,7 +202,12 @@ fn outages_duplicates_and_ordering() {
 fn the_same_seed_gives_the_same_fates() {
     let profile = DirectionProfile {
         delay_ms: 1.0,
-        jitter: Jitter { distribution: JitterDistribution::Pareto, jitter_ms: 0.3, correlation: 0.2 },
+        jitter: Jitter {
+            distribution: JitterDistribution::Pareto,
+            jitter_ms: 0.3,
+            correlation: 0.2,
+            ..Default::default()
+        },
         loss: Loss::GilbertElliott { p: 0.02, r: 0.3, one_minus_h: 0.8, one_minus_k: 0.001, slot_ms: 1.0 },
         ..Default::default()
     };
@@ -213,4 +228,67 @@ fn runtime_reconfiguration_takes_effect_and_refuses_bad_values() {
     assert_eq!(link.profile().delay_ms, 1.0, "the last good profile stays");
     link.set_profile(DirectionProfile { delay_ms: 5.0, ..Default::default() }).unwrap();
     assert_eq!(link.send(10 * MS, packet(10)), Fate::Scheduled(15 * MS));
+}
+
+#[test]
+fn harq_residual_loss_and_latency_follow_bler() {
+    use netem::profile::Harq;
+    let (bler, k, rtt_ms) = (0.1, 2u32, 1.0);
+    let profile = DirectionProfile {
+        harq: Some(Harq { bler, max_retransmissions: k, retransmission_rtt_ms: rtt_ms }),
+        reorder: true,
+        ..Default::default()
+    };
+    let n = 1_000_000;
+    let (fates, link) = run(profile, n, 100_000, 100, 14);
+    let residual = link.stats().harq_losses as f64 / n as f64;
+    assert!(within(residual, bler.powi(k as i32 + 1), 0.05), "residual {residual} vs {}", bler.powi(k as i32 + 1));
+    // latency: attempt j succeeds with (1 − bler)·bler^j and costs j round trips
+    let extra: Vec<i64> = fates
+        .iter()
+        .enumerate()
+        .filter_map(|(i, f)| match f {
+            Fate::Scheduled(at) => Some(at - i as i64 * 100_000),
+            _ => None,
+        })
+        .collect();
+    for j in 0..=k as i64 {
+        let share = extra.iter().filter(|e| **e == j * MS).count() as f64 / n as f64;
+        let expected = (1.0 - bler) * bler.powi(j as i32);
+        assert!(within(share, expected, 0.05), "attempt {j}: {share} vs {expected}");
+    }
+    // four blocks per datagram: all must pass
+    let profile = DirectionProfile {
+        mtu_bytes: Some(100),
+        harq: Some(Harq { bler: 0.2, max_retransmissions: 1, retransmission_rtt_ms: 0.5 }),
+        ..Default::default()
+    };
+    let (_, link) = run(profile, 1_000_000, 100_000, 400, 15);
+    let datagram_loss = link.stats().harq_losses as f64 / 1e6;
+    let expected = 1.0 - (1.0 - 0.2f64.powi(2)).powi(4);
+    assert!(within(datagram_loss, expected, 0.05), "{datagram_loss} vs {expected}");
+}
+
+#[test]
+fn empirical_tables_shape_the_delay() {
+    // a two-point table: ±1 (× 8192) with equal weight → jitter exactly ±σ
+    let mut profile = DirectionProfile { delay_ms: 2.0, reorder: true, ..Default::default() };
+    profile.jitter.distribution = JitterDistribution::Table;
+    profile.jitter.jitter_ms = 0.5;
+    profile.jitter.table = netem::profile::parse_dist_table("-8192 8192").unwrap();
+    let (fates, _) = run(profile, 1_000_000, 100_000, 100, 16);
+    let d: Vec<f64> = fates
+        .iter()
+        .enumerate()
+        .filter_map(|(i, f)| match f {
+            Fate::Scheduled(at) => Some((at - i as i64 * 100_000) as f64 / 1e6),
+            _ => None,
+        })
+        .collect();
+    assert!(d.iter().all(|x| (x - 1.5).abs() < 1e-9 || (x - 2.5).abs() < 1e-9));
+    let high = d.iter().filter(|x| **x > 2.0).count() as f64 / d.len() as f64;
+    assert!(within(high, 0.5, 0.01), "{high}");
+    let mut missing = DirectionProfile::default();
+    missing.jitter.distribution = JitterDistribution::Table;
+    assert_eq!(missing.validate().unwrap_err().field, "jitter.table_file");
 }

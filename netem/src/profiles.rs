@@ -1,0 +1,106 @@
+//! Named link profiles: both directions of a link, as data files users copy and edit
+//! (`netem/profiles/*.toml`, each with its sources in comments).
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::profile::DirectionProfile;
+
+/// A link: uplink (robot → server) and downlink.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LinkProfile {
+    /// Short name.
+    pub name: String,
+    /// What it stands for.
+    #[serde(default)]
+    pub description: String,
+    /// Robot → server.
+    #[serde(default)]
+    pub uplink: DirectionProfile,
+    /// Server → robot.
+    #[serde(default)]
+    pub downlink: DirectionProfile,
+}
+
+const BUILTIN: [(&str, &str); 7] = [
+    ("ideal", include_str!("../profiles/ideal.toml")),
+    ("6g-hrllc", include_str!("../profiles/6g-hrllc.toml")),
+    ("5g-urllc", include_str!("../profiles/5g-urllc.toml")),
+    ("5g-embb", include_str!("../profiles/5g-embb.toml")),
+    ("wifi6", include_str!("../profiles/wifi6.toml")),
+    ("wifi6-congested", include_str!("../profiles/wifi6-congested.toml")),
+    ("lte", include_str!("../profiles/lte.toml")),
+];
+
+impl LinkProfile {
+    /// Names of the shipped profiles.
+    pub fn builtin_names() -> impl Iterator<Item = &'static str> {
+        BUILTIN.iter().map(|(n, _)| *n)
+    }
+
+    /// Parses and validates link-profile TOML; errors name the direction and field.
+    pub fn from_toml(text: &str, origin: &str, base: &Path) -> Result<LinkProfile, String> {
+        let mut p: LinkProfile = toml::from_str(text).map_err(|e| format!("{origin}: {e}"))?;
+        for (dir, d) in [("uplink", &mut p.uplink), ("downlink", &mut p.downlink)] {
+            d.load_table(base).map_err(|e| format!("{origin}: {dir}.{e}"))?;
+            d.validate().map_err(|e| format!("{origin}: {dir}.{e}"))?;
+        }
+        Ok(p)
+    }
+
+    /// A shipped profile by name, or a profile file by path.
+    pub fn load(name_or_path: &str) -> Result<LinkProfile, String> {
+        if let Some((_, text)) = BUILTIN.iter().find(|(n, _)| *n == name_or_path) {
+            return LinkProfile::from_toml(text, name_or_path, Path::new("."));
+        }
+        let path = Path::new(name_or_path);
+        let text = std::fs::read_to_string(path).map_err(|e| {
+            format!(
+                "unknown profile {name_or_path:?} ({e}); shipped: {}",
+                Self::builtin_names().collect::<Vec<_>>().join(", ")
+            )
+        })?;
+        LinkProfile::from_toml(&text, name_or_path, path.parent().unwrap_or(Path::new(".")))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::link::{Fate, Link, Packet};
+
+    /// Residual loss and the 99.999th-percentile one-way delay (ms) of 200-byte datagrams.
+    fn measure(d: &DirectionProfile) -> (f64, f64) {
+        let mut link = Link::new(d.clone(), 1).unwrap();
+        let n = 200_000usize;
+        let mut delays: Vec<i64> = Vec::with_capacity(n);
+        let mut lost = 0;
+        for i in 0..n {
+            let now = i as i64 * 1_000_000;
+            match link.send(now, Packet { bytes: vec![0; 200] }) {
+                Fate::Scheduled(at) => delays.push(at - now),
+                _ => lost += 1,
+            }
+            while link.poll_transmit(now).is_some() {}
+        }
+        delays.sort_unstable();
+        (lost as f64 / n as f64, delays[(delays.len() as f64 * 0.99999) as usize - 1] as f64 / 1e6)
+    }
+
+    #[test]
+    fn shipped_profiles_load_and_rank_as_their_sources_say() {
+        for name in LinkProfile::builtin_names() {
+            let p = LinkProfile::load(name).unwrap();
+            assert_eq!(p.name, name);
+        }
+        let (loss_6g, p_6g) = measure(&LinkProfile::load("6g-hrllc").unwrap().uplink);
+        let (loss_urllc, p_urllc) = measure(&LinkProfile::load("5g-urllc").unwrap().uplink);
+        let (_, p_lte) = measure(&LinkProfile::load("lte").unwrap().uplink);
+        assert!(loss_6g == 0.0 && p_6g < 0.3, "6g: loss {loss_6g}, p99.999 {p_6g} ms");
+        assert!(loss_urllc < 1e-4 && p_urllc <= 1.0 + 0.25, "urllc: loss {loss_urllc}, p99.999 {p_urllc} ms");
+        assert!(p_lte > 10.0 * p_urllc, "lte p99.999 {p_lte} ms");
+        assert!(LinkProfile::load("7g").unwrap_err().contains("5g-urllc"));
+    }
+}
