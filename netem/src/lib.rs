@@ -10,7 +10,7 @@
 //! use netem::link::{Fate, Link, Packet};
 //! use netem::profile::DirectionProfile;
 //! let mut link = Link::new(DirectionProfile { delay_ms: 0.5, ..Default::default() }, 7).unwrap();
-//! assert_eq!(link.send(0, Packet { bytes: vec![1, 2, 3] }), Fate::Scheduled(500_000));
+//! assert_eq!(link.send(0, Packet { bytes: vec![1, 2, 3], flow: 0 }), Fate::Scheduled(500_000));
 //! assert!(link.poll_transmit(499_999).is_none());
 //! assert_eq!(link.poll_transmit(500_000).unwrap().bytes, vec![1, 2, 3]);
 //! ```
@@ -19,3 +19,4 @@
 pub mod link;
 pub mod profile;
 pub mod profiles;
+pub mod udp;

@@ -17,11 +17,13 @@ use serde::Serialize;
 
 use crate::profile::{DirectionProfile, JitterDistribution, Loss, ProfileError};
 
-/// A packet in flight: opaque bytes.
-#[derive(Debug, Clone, PartialEq, Eq)]
+/// A packet in flight: opaque bytes and the flow it belongs to (front-ends use it to route).
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
 pub struct Packet {
     /// The datagram.
     pub bytes: Vec<u8>,
+    /// Flow id (e.g. which client a UDP proxy forwards for).
+    pub flow: u32,
 }
 
 /// What happened to a sent packet.

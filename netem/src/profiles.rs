@@ -79,7 +79,7 @@ mod tests {
         let mut lost = 0;
         for i in 0..n {
             let now = i as i64 * 1_000_000;
-            match link.send(now, Packet { bytes: vec![0; 200] }) {
+            match link.send(now, Packet { bytes: vec![0; 200], flow: 0 }) {
                 Fate::Scheduled(at) => delays.push(at - now),
                 _ => lost += 1,
             }

@@ -6,7 +6,7 @@ use netem::profile::{DirectionProfile, Jitter, JitterDistribution, Loss, Outage}
 const MS: i64 = 1_000_000;
 
 fn packet(bytes: usize) -> Packet {
-    Packet { bytes: vec![0; bytes] }
+    Packet { bytes: vec![0; bytes], flow: 0 }
 }
 
 /// Sends `n` packets every `spacing_ns`, draining as it goes; returns each packet's fate.
@@ -188,7 +188,7 @@ fn outages_duplicates_and_ordering() {
         let mut got = Vec::new();
         for i in 0..20_000u32 {
             let now = i64::from(i) * MS / 10;
-            link.send(now, Packet { bytes: i.to_le_bytes().to_vec() });
+            link.send(now, Packet { bytes: i.to_le_bytes().to_vec(), flow: 0 });
             while let Some(p) = link.poll_transmit(now) {
                 got.push(u32::from_le_bytes([p.bytes[0], p.bytes[1], p.bytes[2], p.bytes[3]]));
             }
