@@ -19,4 +19,5 @@
 pub mod link;
 pub mod profile;
 pub mod profiles;
+#[cfg(target_os = "linux")]
 pub mod udp;

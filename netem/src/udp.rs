@@ -1,52 +1,78 @@
 //! A UDP datagram proxy that puts a [`Link`] on each direction of the path between clients
 //! and an upstream address (Zenoh's `udp/` transport runs through it unchanged).
 //!
-//! Threads, no async runtime: a receiver per socket timestamps every datagram and hands it to
-//! its direction's scheduler; each scheduler owns its `Link` and delivers with a
-//! high-resolution wait (`recv_timeout` until 200 µs before the due time, then spinning),
-//! because an async timer wheel's 1 ms ticks cannot emulate 0.1 ms links. Each client address
-//! gets its own upstream socket, so the upstream's replies find their way back.
+//! One thread per direction, no async runtime: it owns its `Link` and its input sockets and
+//! sleeps in `ppoll` (nanosecond timeout, 1 ns timer slack) until the next delivery or arrival,
+//! so a datagram crosses no thread hand-off and a 0.1 ms link is emulated to microseconds —
+//! an async timer wheel's 1 ms ticks could not. Each client address gets its own upstream
+//! socket, so the upstream's replies find their way back. Linux (ppoll, prctl).
 
 use std::collections::HashMap;
 use std::io;
 use std::net::{SocketAddr, UdpSocket};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender, TryRecvError};
+use std::sync::mpsc::{self, Receiver, Sender};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use crate::link::{Link, LinkStats, Packet};
 use crate::profile::{DirectionProfile, ProfileError};
 
-/// Below this, the scheduler spins instead of sleeping (with 1 ns timer slack the kernel wakes
-/// a sleeper within a few µs, so the spin covers only the wake-up latency).
-const SPIN_NS: i64 = 20_000;
-
-/// Asks the kernel to wake this thread's timed sleeps as exactly as it can (the default
-/// 50 µs timer slack would be half a 6G link's delay).
-pub fn precise_timers_for_this_thread() {
-    #[cfg(target_os = "linux")]
-    // SAFETY: PR_SET_TIMERSLACK takes one integer argument and affects only the calling thread.
-    unsafe {
-        libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong, 0, 0, 0);
-    }
-}
 /// Largest datagram carried.
 const MAX_DATAGRAM: usize = 65_536;
+/// How close to a due delivery the thread stops sleeping and polls instead.
+const SPIN_NS: i64 = 50_000;
 
-enum Input {
-    Datagram { at_ns: i64, flow: u32, bytes: Vec<u8> },
+enum Control {
     Profile(Box<DirectionProfile>),
+    Flow(u32, Arc<UdpSocket>),
     Stop,
 }
 
 /// Where a direction's scheduler sends what its link delivers.
 type Deliver = Box<dyn FnMut(Packet) + Send>;
 
-fn scheduler(mut link: Link, epoch: Instant, rx: Receiver<Input>, mut deliver: Deliver, stats: Arc<Mutex<LinkStats>>) {
+/// Asks the kernel to wake this thread's timed waits as exactly as it can (the default 50 µs
+/// timer slack would be half a 6G link's delay).
+pub fn precise_timers_for_this_thread() {
+    // SAFETY: PR_SET_TIMERSLACK takes one integer argument and affects only the calling thread.
+    unsafe {
+        libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong, 0, 0, 0);
+    }
+}
+
+/// Waits until one of `socks` is readable or `timeout_ns` passes (`ppoll`: ns resolution).
+fn wait_readable(socks: &[&UdpSocket], timeout_ns: Option<i64>) -> Vec<bool> {
+    use std::os::fd::AsRawFd;
+    let mut fds: Vec<libc::pollfd> =
+        socks.iter().map(|s| libc::pollfd { fd: s.as_raw_fd(), events: libc::POLLIN, revents: 0 }).collect();
+    let ts = timeout_ns.map(|t| {
+        let t = t.max(0);
+        libc::timespec { tv_sec: (t / 1_000_000_000) as libc::time_t, tv_nsec: (t % 1_000_000_000) as libc::c_long }
+    });
+    let ts_ptr = ts.as_ref().map_or(std::ptr::null(), |t| t as *const libc::timespec);
+    // SAFETY: `fds` is a valid array of `fds.len()` pollfds and `ts_ptr` is null or valid.
+    let n = unsafe { libc::ppoll(fds.as_mut_ptr(), fds.len() as libc::nfds_t, ts_ptr, std::ptr::null()) };
+    if n <= 0 {
+        return vec![false; fds.len()];
+    }
+    fds.iter().map(|f| f.revents & libc::POLLIN != 0).collect()
+}
+
+/// One direction: a single thread owns the link and its input sockets, sleeping in `ppoll`
+/// until the next delivery or arrival, so a datagram passes no thread hand-off.
+fn direction(
+    mut link: Link,
+    epoch: Instant,
+    inbox: Inbox,
+    mut inputs: Vec<(u32, Arc<UdpSocket>)>,
+    mut deliver: Deliver,
+    stats: Arc<Mutex<LinkStats>>,
+    flow_of: impl Fn(SocketAddr) -> u32,
+) {
     precise_timers_for_this_thread();
     let now = || epoch.elapsed().as_nanos() as i64;
+    let mut buf = vec![0u8; MAX_DATAGRAM];
     loop {
         let t = now();
         while let Some(p) = link.poll_transmit(t) {
@@ -55,34 +81,65 @@ fn scheduler(mut link: Link, epoch: Instant, rx: Receiver<Input>, mut deliver: D
         if let Ok(mut s) = stats.lock() {
             *s = link.stats();
         }
-        let wait = link.poll_timeout().map(|due| due - now());
-        let input = match wait {
-            Some(w) if w <= SPIN_NS => match rx.try_recv() {
-                Ok(i) => i,
-                Err(TryRecvError::Empty) => {
-                    std::hint::spin_loop();
-                    continue;
+        // close to a due delivery, look for arrivals without sleeping: a timed wake-up costs
+        // tens of µs on a busy machine, more than the spin
+        let timeout = link
+            .poll_timeout()
+            .map(|due| due - now())
+            .map(|w| if w <= SPIN_NS { 0 } else { w - SPIN_NS })
+            .or(Some(50_000_000));
+        let mut socks: Vec<&UdpSocket> = inputs.iter().map(|(_, s)| s.as_ref()).collect();
+        socks.push(&inbox.wake);
+        let ready = wait_readable(&socks, timeout);
+        for (i, (flow, sock)) in inputs.iter().enumerate() {
+            if !ready[i] {
+                continue;
+            }
+            while let Ok((n, from)) = sock.recv_from(&mut buf) {
+                let flow = if *flow == u32::MAX { flow_of(from) } else { *flow };
+                link.send(now(), Packet { bytes: buf[..n].to_vec(), flow });
+            }
+        }
+        if ready[ready.len() - 1] {
+            while inbox.wake.recv(&mut buf).is_ok() {}
+            while let Ok(c) = inbox.control.try_recv() {
+                match c {
+                    Control::Profile(p) => {
+                        // validated by the caller; a refusal here keeps the last good profile
+                        let _ = link.set_profile(*p);
+                    }
+                    Control::Flow(flow, sock) => inputs.push((flow, sock)),
+                    Control::Stop => return,
                 }
-                Err(TryRecvError::Disconnected) => return,
-            },
-            w => {
-                let sleep = w.map_or(Duration::from_millis(50), |w| Duration::from_nanos((w - SPIN_NS) as u64));
-                match rx.recv_timeout(sleep) {
-                    Ok(i) => i,
-                    Err(RecvTimeoutError::Timeout) => continue,
-                    Err(RecvTimeoutError::Disconnected) => return,
-                }
             }
-        };
-        match input {
-            Input::Datagram { at_ns, flow, bytes } => {
-                link.send(at_ns, Packet { bytes, flow });
-            }
-            Input::Profile(p) => {
-                // validated by the caller; a refusal here keeps the last good profile
-                let _ = link.set_profile(*p);
-            }
-            Input::Stop => return,
+        }
+    }
+}
+
+/// A socket pair to wake a direction's `ppoll` (the receiving end is non-blocking).
+fn wake_pair() -> io::Result<(UdpSocket, UdpSocket)> {
+    let rx = UdpSocket::bind(("127.0.0.1", 0))?;
+    rx.set_nonblocking(true)?;
+    let tx = UdpSocket::bind(("127.0.0.1", 0))?;
+    tx.connect(rx.local_addr()?)?;
+    Ok((tx, rx))
+}
+
+/// The receiving side of a direction's control: messages, and the socket that wakes `ppoll`.
+struct Inbox {
+    wake: UdpSocket,
+    control: Receiver<Control>,
+}
+
+struct Waker {
+    tx: Sender<Control>,
+    wake: UdpSocket,
+}
+
+impl Waker {
+    fn send(&self, c: Control) {
+        if self.tx.send(c).is_ok() {
+            let _ = self.wake.send(&[1]);
         }
     }
 }
@@ -90,10 +147,9 @@ fn scheduler(mut link: Link, epoch: Instant, rx: Receiver<Input>, mut deliver: D
 /// A running proxy.
 pub struct UdpProxy {
     local: SocketAddr,
-    up_tx: Sender<Input>,
-    down_tx: Sender<Input>,
+    up: Arc<Waker>,
+    down: Arc<Waker>,
     stats: [Arc<Mutex<LinkStats>>; 2],
-    stop: Arc<AtomicBool>,
     threads: Vec<JoinHandle<()>>,
 }
 
@@ -111,42 +167,23 @@ impl UdpProxy {
         let up_link = Link::new(uplink, seed).map_err(invalid)?;
         let down_link = Link::new(downlink, seed.wrapping_add(1)).map_err(invalid)?;
         let client_sock = Arc::new(UdpSocket::bind(listen)?);
-        client_sock.set_read_timeout(Some(Duration::from_millis(100)))?;
+        client_sock.set_nonblocking(true)?;
         let local = client_sock.local_addr()?;
         let epoch = Instant::now();
-        let stop = Arc::new(AtomicBool::new(false));
-        let (up_tx, up_rx) = mpsc::channel::<Input>();
-        let (down_tx, down_rx) = mpsc::channel::<Input>();
         let flows: Arc<Mutex<Vec<SocketAddr>>> = Arc::default();
         let stats = [Arc::new(Mutex::new(LinkStats::default())), Arc::new(Mutex::new(LinkStats::default()))];
+        let (up_wake_tx, up_wake_rx) = wake_pair()?;
+        let (down_wake_tx, down_wake_rx) = wake_pair()?;
+        let (up_ctl_tx, up_ctl_rx) = mpsc::channel();
+        let (down_ctl_tx, down_ctl_rx) = mpsc::channel();
+        let up = Arc::new(Waker { tx: up_ctl_tx, wake: up_wake_tx });
+        let down = Arc::new(Waker { tx: down_ctl_tx, wake: down_wake_tx });
         let mut threads = Vec::new();
 
-        // clients → uplink scheduler
+        // uplink: client socket in, one upstream socket per client flow out
         {
-            let (sock, tx, flows, stop) = (client_sock.clone(), up_tx.clone(), flows.clone(), stop.clone());
-            threads.push(std::thread::Builder::new().name("netem-udp-rx-client".into()).spawn(move || {
-                let mut buf = vec![0u8; MAX_DATAGRAM];
-                let mut index: HashMap<SocketAddr, u32> = HashMap::new();
-                while !stop.load(Ordering::Relaxed) {
-                    let Ok((n, from)) = sock.recv_from(&mut buf) else { continue };
-                    let at_ns = epoch.elapsed().as_nanos() as i64;
-                    let flow = *index.entry(from).or_insert_with(|| {
-                        let mut f = flows.lock().unwrap_or_else(|p| p.into_inner());
-                        f.push(from);
-                        (f.len() - 1) as u32
-                    });
-                    if tx.send(Input::Datagram { at_ns, flow, bytes: buf[..n].to_vec() }).is_err() {
-                        return;
-                    }
-                }
-            })?);
-        }
-
-        // uplink scheduler → one upstream socket per flow (each with a receiver feeding the downlink)
-        {
-            let (down_tx, stop, stats) = (down_tx.clone(), stop.clone(), stats[0].clone());
+            let (down, stats, flows) = (down.clone(), stats[0].clone(), flows.clone());
             let mut upstream_socks: HashMap<u32, Arc<UdpSocket>> = HashMap::new();
-            let mut spawned: Vec<JoinHandle<()>> = Vec::new();
             let deliver: Deliver = Box::new(move |p: Packet| {
                 let sock = match upstream_socks.get(&p.flow) {
                     Some(s) => s.clone(),
@@ -155,40 +192,43 @@ impl UdpProxy {
                         else {
                             return;
                         };
-                        if s.connect(upstream).is_err() || s.set_read_timeout(Some(Duration::from_millis(100))).is_err()
-                        {
+                        if s.connect(upstream).is_err() || s.set_nonblocking(true).is_err() {
                             return;
                         }
                         let s = Arc::new(s);
-                        let (rs, tx, stop, flow) = (s.clone(), down_tx.clone(), stop.clone(), p.flow);
-                        if let Ok(h) =
-                            std::thread::Builder::new().name("netem-udp-rx-upstream".into()).spawn(move || {
-                                let mut buf = vec![0u8; MAX_DATAGRAM];
-                                while !stop.load(Ordering::Relaxed) {
-                                    let Ok(n) = rs.recv(&mut buf) else { continue };
-                                    let at_ns = epoch.elapsed().as_nanos() as i64;
-                                    if tx.send(Input::Datagram { at_ns, flow, bytes: buf[..n].to_vec() }).is_err() {
-                                        return;
-                                    }
-                                }
-                            })
-                        {
-                            spawned.push(h);
-                        }
+                        // the downlink reads the upstream's replies from this socket
+                        down.send(Control::Flow(p.flow, s.clone()));
                         upstream_socks.insert(p.flow, s.clone());
                         s
                     }
                 };
                 let _ = sock.send(&p.bytes);
             });
-            threads.push(
-                std::thread::Builder::new()
-                    .name("netem-udp-uplink".into())
-                    .spawn(move || scheduler(up_link, epoch, up_rx, deliver, stats))?,
-            );
+            let flow_of = move |from: SocketAddr| {
+                let mut f = flows.lock().unwrap_or_else(|p| p.into_inner());
+                match f.iter().position(|a| *a == from) {
+                    Some(i) => i as u32,
+                    None => {
+                        f.push(from);
+                        (f.len() - 1) as u32
+                    }
+                }
+            };
+            let inputs = vec![(u32::MAX, client_sock.clone())];
+            threads.push(std::thread::Builder::new().name("netem-udp-uplink".into()).spawn(move || {
+                direction(
+                    up_link,
+                    epoch,
+                    Inbox { wake: up_wake_rx, control: up_ctl_rx },
+                    inputs,
+                    deliver,
+                    stats,
+                    flow_of,
+                )
+            })?);
         }
 
-        // downlink scheduler → the client socket
+        // downlink: upstream sockets in (added as flows appear), the client socket out
         {
             let (sock, flows, stats) = (client_sock, flows, stats[1].clone());
             let deliver: Deliver = Box::new(move |p: Packet| {
@@ -197,13 +237,19 @@ impl UdpProxy {
                     let _ = sock.send_to(&p.bytes, to);
                 }
             });
-            threads.push(
-                std::thread::Builder::new()
-                    .name("netem-udp-downlink".into())
-                    .spawn(move || scheduler(down_link, epoch, down_rx, deliver, stats))?,
-            );
+            threads.push(std::thread::Builder::new().name("netem-udp-downlink".into()).spawn(move || {
+                direction(
+                    down_link,
+                    epoch,
+                    Inbox { wake: down_wake_rx, control: down_ctl_rx },
+                    Vec::new(),
+                    deliver,
+                    stats,
+                    |_| 0,
+                )
+            })?);
         }
-        Ok(UdpProxy { local, up_tx, down_tx, stats, stop, threads })
+        Ok(UdpProxy { local, up, down, stats, threads })
     }
 
     /// The address clients send to.
@@ -215,8 +261,8 @@ impl UdpProxy {
     pub fn set_profiles(&self, uplink: DirectionProfile, downlink: DirectionProfile) -> Result<(), ProfileError> {
         uplink.validate()?;
         downlink.validate()?;
-        let _ = self.up_tx.send(Input::Profile(Box::new(uplink)));
-        let _ = self.down_tx.send(Input::Profile(Box::new(downlink)));
+        self.up.send(Control::Profile(Box::new(uplink)));
+        self.down.send(Control::Profile(Box::new(downlink)));
         Ok(())
     }
 
@@ -232,9 +278,8 @@ impl UdpProxy {
     }
 
     fn shutdown(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        let _ = self.up_tx.send(Input::Stop);
-        let _ = self.down_tx.send(Input::Stop);
+        self.up.send(Control::Stop);
+        self.down.send(Control::Stop);
         for t in self.threads.drain(..) {
             let _ = t.join();
         }
