@@ -26,7 +26,9 @@ fn demo_runs_and_writes_a_complete_summary() {
     assert_eq!(s["robots"].as_array().unwrap().len(), 2);
     let sent = s["radar_sent"].as_u64().unwrap();
     assert!((175..=185).contains(&sent), "{s}");
-    assert_eq!(s["radar_received"], s["radar_sent"], "{s}");
+    // radar publishers drop rather than queue under congestion (freshness first): allow a
+    // frame or two on a loaded machine; the server counts any gap
+    assert!(s["radar_received"].as_u64().unwrap() as f64 >= 0.99 * sent as f64, "{s}");
     assert!(s["paired_frames"].as_u64().unwrap() as f64 >= 0.97 * sent as f64, "{s}");
     assert!(s["rejected"].as_object().unwrap().is_empty(), "{s}");
     assert!(s["graph_summaries_seen_over_zenoh"].as_u64().unwrap() >= s["cycles"].as_u64().unwrap() - 2, "{s}");
@@ -88,7 +90,8 @@ fn demo_memory_stays_flat_over_a_minute() {
     let (early, end) = (s["rss_mib_after_2s"].as_f64().unwrap(), s["rss_mib_at_end"].as_f64().unwrap());
     println!("resident memory {early:.1} MiB after 2 s, {end:.1} MiB after 60 s");
     assert!(end - early < 4.0, "memory grew from {early:.1} to {end:.1} MiB");
-    assert_eq!(s["radar_received"], s["radar_sent"]);
+    let (sent, received) = (s["radar_sent"].as_u64().unwrap(), s["radar_received"].as_u64().unwrap());
+    assert!(received as f64 >= 0.995 * sent as f64, "received {received} of {sent}");
     std::fs::remove_file(&json).unwrap();
 }
 

@@ -117,7 +117,7 @@ pub async fn run(
     let core_config = config.core_config()?;
     let keys = config.keys()?;
     let robots = core_config.robots.clone();
-    let mut core = FusionServer::new(core_config).map_err(ServerError::Core)?;
+    let core = FusionServer::new(core_config).map_err(ServerError::Core)?;
     let zerr = |e: zenoh::Error| ServerError::Zenoh(e.to_string());
     let (tx, mut rx) = mpsc::channel::<Input>(CHANNEL_CAPACITY);
     let overload = Arc::new(AtomicU64::new(0));
@@ -192,58 +192,107 @@ pub async fn run(
     tracing::info!(robots = ?robots, stats = %keys.server_stats(), graphs = %keys.server_graph(), "fusion server started");
 
     let started = unix_now_ns();
-    let mut latency: BTreeMap<&'static str, LatencyStats> = BTreeMap::new();
-    let mut report = ServerReport::default();
     let (base_instant, base_ns) = (Instant::now(), unix_now_ns());
     let instant_of = |t_ns: i64| base_instant + Duration::from_nanos((t_ns - base_ns).max(0) as u64);
     tokio::pin!(shutdown);
+    let mut state =
+        State { core, latency: BTreeMap::new(), report: ServerReport::default(), started, overload: overload.clone() };
     loop {
-        let deadline = core.poll_timeout().map(instant_of);
+        let deadline = state.core.poll_timeout().map(instant_of);
         tokio::select! {
             input = rx.recv() => match input {
-                Some(Input::Radar { now_ns, key_robot, bytes }) => {
-                    if let Err(e) = core.handle_radar(now_ns, key_robot, &bytes) {
-                        tracing::debug!("radar frame rejected: {e}");
-                    }
-                }
-                Some(Input::Pose { now_ns, key_robot, bytes }) => {
-                    if let Err(e) = core.handle_pose(now_ns, key_robot, &bytes) {
-                        tracing::debug!("pose rejected: {e}");
-                    }
-                }
-                Some(Input::Clock { robot, exchange }) => core.handle_clock_exchange(robot, exchange),
-                Some(Input::Alive { robot, alive: true }) => core.handle_robot_alive(robot),
-                Some(Input::Alive { robot, alive: false }) => {
-                    tracing::info!(robot, "robot gone: fusing the others without waiting for it");
-                    core.handle_robot_gone(unix_now_ns(), robot);
-                }
-                Some(Input::Stats(q)) => {
-                    let stats = stats_message(&core, &latency, started, overload.load(Ordering::Relaxed));
-                    if let Err(e) = q.reply(q.key_expr().clone(), wire::encode(&stats)).await {
-                        tracing::debug!("stats reply failed: {e}");
-                    }
-                }
+                Some(input) => state.handle(input).await,
                 None => break,
             },
             _ = async { match deadline { Some(d) => tokio::time::sleep_until(d).await, None => std::future::pending().await } } => {
-                core.handle_timeout(unix_now_ns());
+                state.core.handle_timeout(unix_now_ns());
             }
             _ = &mut shutdown => break,
         }
+        state.publish_cycles(&graph_pub).await;
+    }
+
+    // shutdown: take no new inputs, process what is queued, let waiting frames pass their
+    // deadline, publish the last cycles — nothing accepted is lost
+    sync_task.abort();
+    drop((subscribers, alive, stats_queryable));
+    while let Ok(input) = rx.try_recv() {
+        state.handle(input).await;
+    }
+    state.core.handle_timeout(unix_now_ns() + (config.fusion_deadline_ms * 1e6) as i64);
+    state.publish_cycles(&graph_pub).await;
+    token.undeclare().await.map_err(zerr)?;
+    let State { core, latency, mut report, .. } = state;
+    report.counters = core.counters().clone();
+    report.pairing = core.pairing();
+    report.latency = latency.iter().map(|(k, v)| (*k, v.percentiles())).collect();
+    let now = unix_now_ns();
+    report.clocks = robots
+        .iter()
+        .filter_map(|r| core.clock_estimate(*r).map(|e| (*r, (e.offset_at(now), e.drift_ppm, e.residual_ns))))
+        .collect();
+    report.overload = overload.load(Ordering::Relaxed);
+    report.clock_failures = clock_failures.load(Ordering::Relaxed);
+    tracing::info!(cycles = report.counters.cycles, published = report.published, "fusion server stopped");
+    Ok(report)
+}
+
+/// What the core task owns.
+struct State {
+    core: FusionServer,
+    latency: BTreeMap<&'static str, LatencyStats>,
+    report: ServerReport,
+    started: i64,
+    overload: Arc<AtomicU64>,
+}
+
+impl State {
+    async fn handle(&mut self, input: Input) {
+        let core = &mut self.core;
+        match input {
+            Input::Radar { now_ns, key_robot, bytes } => {
+                if let Err(e) = core.handle_radar(now_ns, key_robot, &bytes) {
+                    tracing::debug!("radar frame rejected: {e}");
+                }
+            }
+            Input::Pose { now_ns, key_robot, bytes } => {
+                if let Err(e) = core.handle_pose(now_ns, key_robot, &bytes) {
+                    tracing::debug!("pose rejected: {e}");
+                }
+            }
+            Input::Clock { robot, exchange } => core.handle_clock_exchange(robot, exchange),
+            Input::Alive { robot, alive: true } => core.handle_robot_alive(robot),
+            Input::Alive { robot, alive: false } => {
+                tracing::info!(robot, "robot gone: fusing the others without waiting for it");
+                core.handle_robot_gone(unix_now_ns(), robot);
+            }
+            Input::Stats(q) => {
+                let stats = stats_message(core, &self.latency, self.started, self.overload.load(Ordering::Relaxed));
+                if let Err(e) = q.reply(q.key_expr().clone(), wire::encode(&stats)).await {
+                    tracing::debug!("stats reply failed: {e}");
+                }
+            }
+        }
+    }
+
+    /// Processes every ready fusion set and publishes its summary.
+    async fn publish_cycles(&mut self, graph_pub: &zenoh::pubsub::Publisher<'_>) {
         loop {
-            let mut timer = StageTimer { last: std::time::Instant::now(), latency: &mut latency, total_ns: 0 };
-            let Some(cycle) = core.poll_cycle(&mut timer) else { break };
+            let mut timer = StageTimer { last: std::time::Instant::now(), latency: &mut self.latency, total_ns: 0 };
+            let Some(cycle) = self.core.poll_cycle(&mut timer) else { break };
             let preprocessing_ns = timer.total_ns;
-            record(&mut latency, "preprocessing", preprocessing_ns);
+            let latency = &mut self.latency;
+            record(latency, "preprocessing", preprocessing_ns);
             let summary = summary_message(&cycle, preprocessing_ns);
             let published = unix_now_ns();
             if let Some(newest) = cycle.sources.iter().map(|s| s.server_timestamp_ns).max() {
-                record(&mut latency, "end_to_end", published - newest);
+                record(latency, "end_to_end", published - newest);
             }
             for s in &cycle.sources {
-                record(&mut latency, "agent_to_server", s.received_ns - s.server_timestamp_ns);
+                record(latency, "agent_to_server", s.received_ns - s.server_timestamp_ns);
             }
-            record(&mut latency, "sync_wait", cycle.sync_wait_ns);
+            record(latency, "sync_wait", cycle.sync_wait_ns);
+            let report = &mut self.report;
             report.nodes.push(cycle.graph.current_nodes as u32);
             if !cycle.single_robot
                 && report.snapshot.as_ref().is_none_or(|s| cycle.graph.current_nodes > s.graph.current_nodes)
@@ -259,22 +308,6 @@ pub async fn run(
             }
         }
     }
-
-    sync_task.abort();
-    token.undeclare().await.map_err(zerr)?;
-    drop((subscribers, alive, stats_queryable));
-    report.counters = core.counters().clone();
-    report.pairing = core.pairing();
-    report.latency = latency.iter().map(|(k, v)| (*k, v.percentiles())).collect();
-    let now = unix_now_ns();
-    report.clocks = robots
-        .iter()
-        .filter_map(|r| core.clock_estimate(*r).map(|e| (*r, (e.offset_at(now), e.drift_ppm, e.residual_ns))))
-        .collect();
-    report.overload = overload.load(Ordering::Relaxed);
-    report.clock_failures = clock_failures.load(Ordering::Relaxed);
-    tracing::info!(cycles = report.counters.cycles, published = report.published, "fusion server stopped");
-    Ok(report)
 }
 
 /// Every `interval`, one NTP-style exchange with each robot's clock queryable.
