@@ -115,12 +115,6 @@ fn rss_mib() -> Option<f64> {
     Some(pages * 4096.0 / (1024.0 * 1024.0))
 }
 
-async fn stats(session: &zenoh::Session, keys: &Keys) -> Option<v1::ServerStats> {
-    let replies = session.get(keys.server_stats()).timeout(Duration::from_millis(500)).await.ok()?;
-    let reply = replies.recv_async().await.ok()?;
-    v1::ServerStats::decode(&*reply.result().ok()?.payload().to_bytes()).ok()
-}
-
 pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.seconds.is_finite() && args.seconds > 0.0, "--seconds must be a positive number");
     let keys = Keys::default();
@@ -215,7 +209,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
             if rss_after_2s.is_none() && started.elapsed() > Duration::from_secs(2) {
                 rss_after_2s = rss_mib();
             }
-            if let Some(s) = stats(&observer, &keys).await {
+            if let Ok(s) = fusion_server::client::query_stats(&observer, &keys, Duration::from_millis(500)).await {
                 let c = |k: &str| s.counters.get(k).copied().unwrap_or(0);
                 let e2e = s.latency.iter().find(|l| l.stage == "end_to_end").map_or(0, |l| l.p50_ns / 1000);
                 bar.set_message(format!(
@@ -321,9 +315,7 @@ fn summarise(
     let kept: u64 = c.class_points.iter().sum();
     let mut nodes = report.nodes.clone();
     nodes.sort_unstable();
-    let at = |q: f64| {
-        nodes.get(((q * nodes.len() as f64) as usize).min(nodes.len().saturating_sub(1))).copied().unwrap_or(0)
-    };
+    let at = |q| fusion_core::stats::quantile_floor(&nodes, q).unwrap_or(0);
     let mut points_removed: BTreeMap<String, u64> =
         c.filter_removed.iter().map(|(k, v)| ((*k).to_owned(), *v)).collect();
     points_removed.insert("self_detection".into(), c.self_detections);
@@ -357,7 +349,7 @@ fn summarise(
             .iter()
             .map(|cl| (cl.name().to_owned(), c.class_points[*cl as usize] as f64 / kept.max(1) as f64))
             .collect(),
-        graph_nodes_p50_p95_max: [at(0.5), at(0.95), nodes.last().copied().unwrap_or(0)],
+        graph_nodes_p50_p95_max: [at(0.5), at(0.95), at(1.0)],
         rss_mib_after_2s: rss_after_2s,
         rss_mib_at_end: rss_end,
         png,

@@ -2,11 +2,8 @@
 
 use std::time::Duration;
 
-use prost::Message;
-
 use cpml_endpoint::EndpointArgs;
 use cpml_proto::keys::Keys;
-use cpml_proto::v1;
 
 /// Arguments of `cpml stats`.
 #[derive(Debug, clap::Args)]
@@ -29,18 +26,7 @@ pub async fn run(args: StatsArgs) -> anyhow::Result<()> {
     let zenoh = zenoh::open(args.endpoint.to_zenoh_config()?)
         .await
         .map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))?;
-    let replies = zenoh
-        .get(keys.server_stats())
-        .timeout(Duration::from_millis(args.timeout_ms))
-        .await
-        .map_err(|e| anyhow::anyhow!("querying {}: {e}", keys.server_stats()))?;
-    let reply = replies.recv_async().await.map_err(|_| {
-        anyhow::anyhow!("no fusion server answered on {} within {} ms", keys.server_stats(), args.timeout_ms)
-    })?;
-    let sample = reply
-        .result()
-        .map_err(|e| anyhow::anyhow!("the server replied with an error: {:?}", e.payload().try_to_string()))?;
-    let stats = v1::ServerStats::decode(&*sample.payload().to_bytes())?;
+    let stats = fusion_server::client::query_stats(&zenoh, &keys, Duration::from_millis(args.timeout_ms)).await?;
     zenoh.close().await.map_err(|e| anyhow::anyhow!("closing: {e}"))?;
     if args.json {
         let value = serde_json::json!({

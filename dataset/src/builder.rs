@@ -19,6 +19,7 @@ use cpml_sim::{ClockModel, Session, SessionSpec};
 use cpml_world::Layout;
 use fusion_core::graph::{Graph, GraphConfig};
 use fusion_core::server::ServerConfig;
+use fusion_core::stats::quantile_floor;
 
 use crate::protocol::{Protocol, Split};
 use crate::replay::{replay, ReplayConfig, BASE_NS};
@@ -97,10 +98,8 @@ impl GraphStats {
 
 fn size_percentiles(mut sizes: Vec<usize>) -> [usize; 4] {
     sizes.sort_unstable();
-    let at = |q: f64| {
-        sizes.get(((q * sizes.len() as f64) as usize).min(sizes.len().saturating_sub(1))).copied().unwrap_or(0)
-    };
-    [at(0.05), at(0.5), at(0.95), sizes.last().copied().unwrap_or(0)]
+    let at = |q| quantile_floor(&sizes, q).unwrap_or(0);
+    [at(0.05), at(0.5), at(0.95), at(1.0)]
 }
 
 /// One session's entry in the manifest.

@@ -11,7 +11,6 @@ use std::collections::{BTreeMap, BinaryHeap};
 
 use rand::{Rng, SeedableRng};
 
-use cpml_proto::keys::Keys;
 use cpml_proto::v1::PointCodec;
 use cpml_proto::wire;
 use cpml_sim::{ClockModel, Event, MessageBuilder, Session};
@@ -78,7 +77,6 @@ pub fn replay(
     let (lo, hi) = config.delay_ns;
     let mut delay = move || if hi > lo { rng.random_range(lo..hi) } else { lo };
     let mut server = FusionServer::new(server_config)?;
-    let keys = Keys::default();
     let mut queue: BinaryHeap<Reverse<(i64, u64)>> = BinaryHeap::new();
     let mut payloads: BTreeMap<u64, Delivery> = BTreeMap::new();
     let mut next_id = 0u64;
@@ -137,10 +135,10 @@ pub fn replay(
             if let Some(Reverse((_, i))) = queue.pop() {
                 match payloads.remove(&i) {
                     Some(Delivery::Radar(id, bytes)) => {
-                        let _ = server.handle_radar(at, keys.robot_id_of(&keys.radar(id)), &bytes);
+                        let _ = server.handle_radar(at, Some(id), &bytes);
                     }
                     Some(Delivery::Pose(id, bytes)) => {
-                        let _ = server.handle_pose(at, keys.robot_id_of(&keys.pose(id)), &bytes);
+                        let _ = server.handle_pose(at, Some(id), &bytes);
                     }
                     Some(Delivery::Clock(id, exchange)) => {
                         server.handle_clock_exchange(id, exchange);

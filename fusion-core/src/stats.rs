@@ -2,6 +2,11 @@
 
 use std::collections::VecDeque;
 
+/// The element at rank ⌊q·n⌋ of an ascending slice (the last for q = 1), or `None` when empty.
+pub fn quantile_floor<T: Copy>(sorted: &[T], q: f64) -> Option<T> {
+    sorted.get(((q * sorted.len() as f64) as usize).min(sorted.len().checked_sub(1)?)).copied()
+}
+
 /// Percentiles of one latency, ns.
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
 pub struct Percentiles {

@@ -18,7 +18,7 @@ use serde::Serialize;
 use crate::profile::{DirectionProfile, JitterDistribution, Loss, ProfileError};
 
 /// A packet in flight: opaque bytes and the flow it belongs to (front-ends use it to route).
-#[derive(Debug, Clone, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Default)]
 pub struct Packet {
     /// The datagram.
     pub bytes: Vec<u8>,
@@ -83,8 +83,8 @@ pub struct Link {
     backlog: VecDeque<(i64, usize)>,
     busy_until_ns: i64,
     last_delivery_ns: i64,
-    out: BinaryHeap<Reverse<(i64, u64)>>,
-    packets: std::collections::HashMap<u64, Packet>,
+    /// Scheduled packets by (due time, send order): the order decides ties, never the packet.
+    out: BinaryHeap<Reverse<(i64, u64, Packet)>>,
     next_id: u64,
     stats: LinkStats,
 }
@@ -104,7 +104,6 @@ impl Link {
             busy_until_ns: i64::MIN,
             last_delivery_ns: i64::MIN,
             out: BinaryHeap::new(),
-            packets: std::collections::HashMap::new(),
             next_id: 0,
             stats: LinkStats::default(),
         })
@@ -183,8 +182,7 @@ impl Link {
     }
 
     fn schedule(&mut self, at_ns: i64, packet: Packet) {
-        self.out.push(Reverse((at_ns, self.next_id)));
-        self.packets.insert(self.next_id, packet);
+        self.out.push(Reverse((at_ns, self.next_id, packet)));
         self.next_id += 1;
     }
 
@@ -260,17 +258,16 @@ impl Link {
 
     /// When the next packet is due, if any.
     pub fn poll_timeout(&self) -> Option<i64> {
-        self.out.peek().map(|Reverse((t, _))| *t)
+        self.out.peek().map(|Reverse((t, _, _))| *t)
     }
 
     /// The next packet due at or before `now_ns`.
     pub fn poll_transmit(&mut self, now_ns: i64) -> Option<Packet> {
-        let Reverse((t, id)) = *self.out.peek()?;
-        if t > now_ns {
+        if self.out.peek()?.0 .0 > now_ns {
             return None;
         }
-        self.out.pop();
+        let Reverse((_, _, packet)) = self.out.pop()?;
         self.stats.delivered += 1;
-        self.packets.remove(&id)
+        Some(packet)
     }
 }

@@ -73,7 +73,7 @@ pub struct RealismReport {
 }
 
 /// Linear-interpolated quantile `q` ∈ [0, 1] of an ascending slice (0 when empty).
-pub fn percentile(sorted: &[f64], q: f64) -> f64 {
+fn percentile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
         return 0.0;
     }

@@ -9,14 +9,11 @@ use cpml_proto::v1::{self, PointCodec};
 use cpml_proto::wire;
 use cpml_tests::{free_tcp_endpoint, join, open};
 use fusion_server::config::FusionServerConfig;
-use prost::Message;
 use robot_agent::agent::{self, unix_now_ns};
 use robot_agent::config::AgentConfig;
 
 async fn stats(session: &zenoh::Session, keys: &Keys) -> v1::ServerStats {
-    let replies = session.get(keys.server_stats()).timeout(Duration::from_secs(2)).await.unwrap();
-    let reply = replies.recv_async().await.expect("stats reply");
-    v1::ServerStats::decode(&*reply.result().expect("ok").payload().to_bytes()).unwrap()
+    fusion_server::client::query_stats(session, keys, Duration::from_secs(2)).await.expect("stats reply")
 }
 
 fn frame(robot: u32, seq: u64, stamp: i64, points: &[RadarPoint], codec: PointCodec) -> v1::RadarFrame {

@@ -50,9 +50,7 @@ async fn agents_to_server_fuse_pair_and_report() {
     tokio::time::sleep(Duration::from_millis(300)).await;
 
     // the stats queryable, decoded like any client would
-    let replies = hub.get(keys.server_stats()).timeout(Duration::from_secs(2)).await.unwrap();
-    let reply = replies.recv_async().await.expect("stats reply");
-    let stats = v1::ServerStats::decode(&*reply.result().expect("ok").payload().to_bytes()).unwrap();
+    let stats = fusion_server::client::query_stats(&hub, &keys, Duration::from_secs(2)).await.expect("stats reply");
     let _ = stop_tx.send(());
     let (report, _s) = server.await.unwrap();
     let report = report.unwrap();
