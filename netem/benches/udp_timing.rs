@@ -24,7 +24,7 @@ fn one_way_us(delay_ms: f64, rate: f64, count: usize) -> Vec<f64> {
     let sender = {
         let target = proxy.local_addr();
         std::thread::spawn(move || {
-            netem::udp::precise_timers_for_this_thread();
+            netem::sched::precise_timers_for_this_thread();
             let s = UdpSocket::bind("127.0.0.1:0").unwrap();
             let gap = Duration::from_secs_f64(1.0 / rate);
             for i in 0..count {

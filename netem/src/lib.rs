@@ -4,7 +4,11 @@
 //! [`link::Link`] is one direction of a link as a sans-IO state machine: `send(now, packet)`,
 //! `poll_transmit(now)`, `poll_timeout()`. It never reads a clock and draws all randomness from
 //! its seed, so statistical tests run millions of packets in simulated time. [`profile`] holds
-//! the settings as data (TOML) with field-naming validation.
+//! the settings as data (TOML) with field-naming validation, [`profiles`] the shipped links.
+//! [`stream::StreamLink`] turns a link into a TCP-like byte stream (loss becomes retransmission
+//! delay). The front-ends put links on real traffic: `udp::UdpProxy` (datagrams),
+//! `tcp::TcpProxy` (streams), `proxy::Proxy` (either), with a high-resolution scheduler
+//! (`sched`).
 //!
 //! ```
 //! use netem::link::{Fate, Link, Packet};
@@ -19,5 +23,12 @@
 pub mod link;
 pub mod profile;
 pub mod profiles;
+#[cfg(target_os = "linux")]
+pub mod proxy;
+#[cfg(target_os = "linux")]
+pub mod sched;
+pub mod stream;
+#[cfg(target_os = "linux")]
+pub mod tcp;
 #[cfg(target_os = "linux")]
 pub mod udp;

@@ -40,7 +40,7 @@ pub enum Fate {
 }
 
 /// Counters of one link direction.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, serde::Deserialize)]
 pub struct LinkStats {
     /// Packets sent into the link.
     pub sent: u64,
@@ -60,6 +60,20 @@ pub struct LinkStats {
     pub harq_retransmissions: u64,
     /// Bytes sent in.
     pub bytes_sent: u64,
+}
+
+impl std::ops::AddAssign for LinkStats {
+    fn add_assign(&mut self, o: LinkStats) {
+        self.sent += o.sent;
+        self.delivered += o.delivered;
+        self.lost += o.lost;
+        self.queue_drops += o.queue_drops;
+        self.outage_drops += o.outage_drops;
+        self.duplicated += o.duplicated;
+        self.harq_losses += o.harq_losses;
+        self.harq_retransmissions += o.harq_retransmissions;
+        self.bytes_sent += o.bytes_sent;
+    }
 }
 
 /// Standardised Pareto draw, α = 3: mean 0, sd 1.

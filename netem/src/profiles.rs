@@ -22,6 +22,10 @@ pub struct LinkProfile {
     /// Server → robot.
     #[serde(default)]
     pub downlink: DirectionProfile,
+    /// TCP front-end only: the first retransmission timeout, ms (unset: one round trip + 1 ms,
+    /// see `stream::StreamLink`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub retransmit_ms: Option<f64>,
 }
 
 const BUILTIN: [(&str, &str); 7] = [
@@ -46,6 +50,11 @@ impl LinkProfile {
         for (dir, d) in [("uplink", &mut p.uplink), ("downlink", &mut p.downlink)] {
             d.load_table(base).map_err(|e| format!("{origin}: {dir}.{e}"))?;
             d.validate().map_err(|e| format!("{origin}: {dir}.{e}"))?;
+        }
+        if let Some(rto) = p.retransmit_ms {
+            if !(rto.is_finite() && rto > 0.0) {
+                return Err(format!("{origin}: retransmit_ms = {rto}: must be a positive number of ms"));
+            }
         }
         Ok(p)
     }

@@ -2,14 +2,14 @@
 //! and an upstream address (Zenoh's `udp/` transport runs through it unchanged).
 //!
 //! One thread per direction, no async runtime: it owns its `Link` and its input sockets and
-//! sleeps in `ppoll` (nanosecond timeout, 1 ns timer slack) until the next delivery or arrival,
-//! so a datagram crosses no thread hand-off and a 0.1 ms link is emulated to microseconds —
-//! an async timer wheel's 1 ms ticks could not. Each client address gets its own upstream
-//! socket, so the upstream's replies find their way back. Linux (ppoll, prctl).
+//! sleeps in `ppoll` ([`crate::sched`]) until the next delivery or arrival, so a datagram
+//! crosses no thread hand-off and a 0.1 ms link is emulated to microseconds. Each client
+//! address gets its own upstream socket, so the upstream's replies find their way back.
 
 use std::collections::HashMap;
 use std::io;
 use std::net::{SocketAddr, UdpSocket};
+use std::os::fd::AsRawFd;
 use std::sync::mpsc::{self, Receiver, Sender};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
@@ -17,11 +17,10 @@ use std::time::Instant;
 
 use crate::link::{Link, LinkStats, Packet};
 use crate::profile::{DirectionProfile, ProfileError};
+use crate::sched::{precise_timers_for_this_thread, wait_ns, wait_readable};
 
 /// Largest datagram carried.
 const MAX_DATAGRAM: usize = 65_536;
-/// How close to a due delivery the thread stops sleeping and polls instead.
-const SPIN_NS: i64 = 50_000;
 
 enum Control {
     Profile(Box<DirectionProfile>),
@@ -31,33 +30,6 @@ enum Control {
 
 /// Where a direction's scheduler sends what its link delivers.
 type Deliver = Box<dyn FnMut(Packet) + Send>;
-
-/// Asks the kernel to wake this thread's timed waits as exactly as it can (the default 50 µs
-/// timer slack would be half a 6G link's delay).
-pub fn precise_timers_for_this_thread() {
-    // SAFETY: PR_SET_TIMERSLACK takes one integer argument and affects only the calling thread.
-    unsafe {
-        libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong, 0, 0, 0);
-    }
-}
-
-/// Waits until one of `socks` is readable or `timeout_ns` passes (`ppoll`: ns resolution).
-fn wait_readable(socks: &[&UdpSocket], timeout_ns: Option<i64>) -> Vec<bool> {
-    use std::os::fd::AsRawFd;
-    let mut fds: Vec<libc::pollfd> =
-        socks.iter().map(|s| libc::pollfd { fd: s.as_raw_fd(), events: libc::POLLIN, revents: 0 }).collect();
-    let ts = timeout_ns.map(|t| {
-        let t = t.max(0);
-        libc::timespec { tv_sec: (t / 1_000_000_000) as libc::time_t, tv_nsec: (t % 1_000_000_000) as libc::c_long }
-    });
-    let ts_ptr = ts.as_ref().map_or(std::ptr::null(), |t| t as *const libc::timespec);
-    // SAFETY: `fds` is a valid array of `fds.len()` pollfds and `ts_ptr` is null or valid.
-    let n = unsafe { libc::ppoll(fds.as_mut_ptr(), fds.len() as libc::nfds_t, ts_ptr, std::ptr::null()) };
-    if n <= 0 {
-        return vec![false; fds.len()];
-    }
-    fds.iter().map(|f| f.revents & libc::POLLIN != 0).collect()
-}
 
 /// One direction: a single thread owns the link and its input sockets, sleeping in `ppoll`
 /// until the next delivery or arrival, so a datagram passes no thread hand-off.
@@ -81,16 +53,9 @@ fn direction(
         if let Ok(mut s) = stats.lock() {
             *s = link.stats();
         }
-        // close to a due delivery, look for arrivals without sleeping: a timed wake-up costs
-        // tens of µs on a busy machine, more than the spin
-        let timeout = link
-            .poll_timeout()
-            .map(|due| due - now())
-            .map(|w| if w <= SPIN_NS { 0 } else { w - SPIN_NS })
-            .or(Some(50_000_000));
-        let mut socks: Vec<&UdpSocket> = inputs.iter().map(|(_, s)| s.as_ref()).collect();
-        socks.push(&inbox.wake);
-        let ready = wait_readable(&socks, timeout);
+        let mut fds: Vec<_> = inputs.iter().map(|(_, s)| s.as_raw_fd()).collect();
+        fds.push(inbox.wake.as_raw_fd());
+        let ready = wait_readable(&fds, wait_ns(link.poll_timeout(), now()));
         for (i, (flow, sock)) in inputs.iter().enumerate() {
             if !ready[i] {
                 continue;
@@ -147,6 +112,7 @@ impl Waker {
 /// A running proxy.
 pub struct UdpProxy {
     local: SocketAddr,
+    flows: Arc<Mutex<Vec<SocketAddr>>>,
     up: Arc<Waker>,
     down: Arc<Waker>,
     stats: [Arc<Mutex<LinkStats>>; 2],
@@ -230,7 +196,7 @@ impl UdpProxy {
 
         // downlink: upstream sockets in (added as flows appear), the client socket out
         {
-            let (sock, flows, stats) = (client_sock, flows, stats[1].clone());
+            let (sock, flows, stats) = (client_sock, flows.clone(), stats[1].clone());
             let deliver: Deliver = Box::new(move |p: Packet| {
                 let to = flows.lock().unwrap_or_else(|p| p.into_inner()).get(p.flow as usize).copied();
                 if let Some(to) = to {
@@ -249,12 +215,17 @@ impl UdpProxy {
                 )
             })?);
         }
-        Ok(UdpProxy { local, up, down, stats, threads })
+        Ok(UdpProxy { local, flows, up, down, stats, threads })
     }
 
     /// The address clients send to.
     pub fn local_addr(&self) -> SocketAddr {
         self.local
+    }
+
+    /// Client addresses seen.
+    pub fn clients(&self) -> usize {
+        self.flows.lock().unwrap_or_else(|p| p.into_inner()).len()
     }
 
     /// Replaces both directions' profiles; an invalid one is refused and nothing changes.
