@@ -59,10 +59,16 @@ impl LinkProfile {
         Ok(p)
     }
 
+    /// A shipped profile by name (`None` if there is none of that name).
+    pub fn shipped(name: &str) -> Option<LinkProfile> {
+        let (_, text) = BUILTIN.iter().find(|(n, _)| *n == name)?;
+        LinkProfile::from_toml(text, name, Path::new(".")).ok()
+    }
+
     /// A shipped profile by name, or a profile file by path.
     pub fn load(name_or_path: &str) -> Result<LinkProfile, String> {
-        if let Some((_, text)) = BUILTIN.iter().find(|(n, _)| *n == name_or_path) {
-            return LinkProfile::from_toml(text, name_or_path, Path::new("."));
+        if let Some(p) = LinkProfile::shipped(name_or_path) {
+            return Ok(p);
         }
         let path = Path::new(name_or_path);
         let text = std::fs::read_to_string(path).map_err(|e| {
