@@ -5,12 +5,18 @@
 //! - `cpml sim-report`: how realistic the simulated radar is (points per frame, sources).
 //! - `cpml dataset build`: graph datasets from a protocol, through the fusion core.
 //! - `cpml stats`: a running server's statistics, over Zenoh.
+//! - `cpml netem`: a running system's emulated links (status, profile changes), over Zenoh.
+//! - `cpml sweep`: the live system under each network condition of a grid, with a report.
 
+mod client_args;
 mod dataset_cmd;
 mod demo;
+mod netem_cmd;
 mod plot;
 mod sim_report;
 mod stats_cmd;
+mod sweep;
+mod sweep_metrics;
 
 use std::process::ExitCode;
 
@@ -35,16 +41,29 @@ enum Command {
     /// Build graph datasets from a protocol through the fusion core, in virtual time.
     #[command(subcommand)]
     Dataset(dataset_cmd::DatasetCommand),
+    /// Inspect and reconfigure a running system's emulated links.
+    #[command(subcommand)]
+    Netem(netem_cmd::NetemCommand),
+    /// Run the live system under each network condition of a grid and report latency,
+    /// delivery, pairing, deadline misses and age of information (CSV, JSON, plots).
+    Sweep(sweep::SweepArgs),
 }
 
 #[tokio::main]
 async fn main() -> ExitCode {
-    cpml_endpoint::init_tracing();
-    let result = match Cli::parse().command {
+    let cli = Cli::parse();
+    match cli.command {
+        // many components log in one process: keep the progress readable
+        Command::Sweep(_) => cpml_endpoint::init_tracing_with_default("warn,zenoh=error,zenoh_transport=error"),
+        _ => cpml_endpoint::init_tracing(),
+    }
+    let result = match cli.command {
         Command::Demo(args) => demo::run(args).await,
         Command::SimReport(args) => sim_report::run(args),
         Command::Dataset(cmd) => dataset_cmd::run(cmd),
         Command::Stats(args) => stats_cmd::run(args).await,
+        Command::Netem(cmd) => netem_cmd::run(cmd).await,
+        Command::Sweep(args) => sweep::run(args).await,
     };
     cpml_endpoint::exit_code("cpml", result)
 }

@@ -1,33 +1,24 @@
 //! `cpml stats`: asks a running fusion server for its statistics over Zenoh and prints them.
 
-use std::time::Duration;
+use anyhow::Context;
 
-use cpml_endpoint::EndpointArgs;
-use cpml_proto::keys::Keys;
+use crate::client_args::{close, ClientArgs};
 
 /// Arguments of `cpml stats`.
 #[derive(Debug, clap::Args)]
 pub struct StatsArgs {
-    /// Key expression prefix.
-    #[arg(long, default_value = "cpml")]
-    key_prefix: String,
-    /// How long to wait for the server, milliseconds.
-    #[arg(long, default_value_t = 2000)]
-    timeout_ms: u64,
     /// Print the reply as JSON instead of tables.
     #[arg(long)]
     json: bool,
     #[command(flatten)]
-    endpoint: EndpointArgs,
+    client: ClientArgs,
 }
 
 pub async fn run(args: StatsArgs) -> anyhow::Result<()> {
-    let keys = Keys::new(&args.key_prefix)?;
-    let zenoh = zenoh::open(args.endpoint.to_zenoh_config()?)
-        .await
-        .map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))?;
-    let stats = fusion_server::client::query_stats(&zenoh, &keys, Duration::from_millis(args.timeout_ms)).await?;
-    zenoh.close().await.map_err(|e| anyhow::anyhow!("closing: {e}"))?;
+    let (keys, zenoh, timeout) = args.client.open().await?;
+    let stats = fusion_server::client::query_stats(&zenoh, &keys, timeout).await;
+    close(zenoh).await?;
+    let stats = stats.context("asking the fusion server for its statistics")?;
     if args.json {
         let value = serde_json::json!({
             "uptime_s": stats.uptime_ns as f64 / 1e9,

@@ -103,5 +103,63 @@ fn stats_without_a_server_fails_clearly() {
         cpml().args(["stats", "--listen", &hub, "--no-multicast-scouting", "--timeout-ms", "300"]).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("no fusion server answered on cpml/server/stats"), "{err}");
+    assert!(err.contains("fusion server") && err.contains("nobody answered on cpml/server/stats"), "{err}");
+}
+
+/// A small real sweep: a lossy UDP grid point and a TCP one, with every output file written
+/// and the loss visible where it should be (UDP loses frames; TCP delivers them late).
+#[test]
+fn sweep_writes_csv_json_and_plots_that_show_the_loss() {
+    let dir = std::env::temp_dir().join(format!("cpml-sweep-{}", std::process::id()));
+    let out = cpml()
+        .args(["sweep", "--profiles", "ideal", "--transports", "udp,tcp", "--loss", "0.2"])
+        .args(["--seconds", "3", "--warmup-s", "0.5", "--model-messages", "20000", "--out"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "sweep failed: {}", String::from_utf8_lossy(&out.stderr));
+    let csv = std::fs::read_to_string(dir.join("sweep.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 3, "{csv}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("sweep.json")).unwrap()).unwrap();
+    let points = report["points"].as_array().unwrap();
+    let delivery = |i: usize| points[i]["live"]["radar_delivery"]["ratio"].as_f64().unwrap();
+    assert_eq!(points[0]["condition"]["transport"], "udp");
+    assert!((0.7..0.9).contains(&delivery(0)), "udp delivery {} under 20 % loss", delivery(0));
+    assert!(delivery(1) > 0.99, "tcp re-sends: delivery {}", delivery(1));
+    let model_loss = points[0]["model"]["loss"].as_f64().unwrap();
+    assert!((model_loss - 0.2).abs() < 0.02, "{model_loss}");
+    for png in ["uplink-latency-ccdf.png", "end-to-end-latency.png", "deadline-miss.png"] {
+        let bytes = std::fs::read(dir.join(png)).unwrap();
+        assert!(bytes.starts_with(b"\x89PNG") && bytes.len() > 10_000, "{png}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn netem_commands_fail_clearly() {
+    let out = cpml().args(["netem", "set", "--link", "robot1", "7g"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown profile \"7g\""));
+    let hub = cpml_tests::free_tcp_endpoint();
+    let out = cpml()
+        .args([
+            "netem",
+            "status",
+            "--link",
+            "robot1",
+            "--listen",
+            &hub,
+            "--no-multicast-scouting",
+            "--timeout-ms",
+            "300",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("nobody answered on cpml/netem/robot1/stats"));
+    let out = cpml().args(["sweep", "--seconds", "0"]).output().unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--seconds"));
+    let out = cpml().args(["sweep", "--loss", "1.5"]).output().unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("uplink.loss.p"), "{}", String::from_utf8_lossy(&out.stderr));
 }

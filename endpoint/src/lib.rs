@@ -247,8 +247,14 @@ pub fn exit_code<E: std::fmt::Display>(program: &str, result: Result<(), E>) -> 
 
 /// Logs to stderr through `tracing`, filtered by `RUST_LOG` (default: `info`, zenoh at `warn`).
 pub fn init_tracing() {
+    init_tracing_with_default("info,zenoh=warn,zenoh_transport=warn");
+}
+
+/// Like [`init_tracing`] with another filter when `RUST_LOG` is unset (e.g. `warn` for a
+/// command whose progress bar would drown in its components' logs).
+pub fn init_tracing_with_default(filter: &str) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=warn"));
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(filter));
     let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
 }
 

@@ -43,3 +43,106 @@ pub fn wait_readable(fds: &[RawFd], timeout_ns: i64) -> Vec<bool> {
     }
     polls.iter().map(|p| p.revents & (libc::POLLIN | libc::POLLHUP | libc::POLLERR) != 0).collect()
 }
+
+/// Nanoseconds on `CLOCK_REALTIME` (what kernel receive timestamps use).
+fn realtime_ns() -> i64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: `ts` is a valid timespec to write into.
+    unsafe { libc::clock_gettime(libc::CLOCK_REALTIME, &mut ts) };
+    timespec_ns(&ts)
+}
+
+/// A timespec in ns (`time_t` is not 64 bits everywhere, hence the casts).
+#[allow(clippy::unnecessary_cast)]
+fn timespec_ns(ts: &libc::timespec) -> i64 {
+    ts.tv_sec as i64 * 1_000_000_000 + ts.tv_nsec as i64
+}
+
+/// Maps kernel receive timestamps onto a thread's monotonic epoch, so a datagram's time in
+/// the link starts when the kernel queued it, not when the proxy thread woke up to read it
+/// (tens of µs on a busy machine — a 6G link's budget). Like Linux netem, which stamps at
+/// enqueue.
+#[derive(Debug, Clone, Copy)]
+pub struct ArrivalClock {
+    realtime_minus_epoch_ns: i64,
+}
+
+impl ArrivalClock {
+    /// Calibrated now against `epoch_now_ns` (the caller's monotonic clock read now).
+    pub fn new(epoch_now_ns: i64) -> Self {
+        ArrivalClock { realtime_minus_epoch_ns: realtime_ns() - epoch_now_ns }
+    }
+
+    /// The epoch time of a kernel timestamp, never later than `epoch_now_ns`.
+    pub fn arrival(&self, kernel_realtime_ns: Option<i64>, epoch_now_ns: i64) -> i64 {
+        kernel_realtime_ns.map_or(epoch_now_ns, |t| (t - self.realtime_minus_epoch_ns).min(epoch_now_ns))
+    }
+}
+
+/// Asks the kernel to stamp each datagram received on `fd` (`SO_TIMESTAMPNS`).
+pub fn enable_receive_timestamps(fd: RawFd) {
+    let on: libc::c_int = 1;
+    // SAFETY: a valid socket fd and a c_int option value of the right size.
+    unsafe {
+        libc::setsockopt(
+            fd,
+            libc::SOL_SOCKET,
+            libc::SO_TIMESTAMPNS,
+            &on as *const libc::c_int as *const libc::c_void,
+            std::mem::size_of::<libc::c_int>() as libc::socklen_t,
+        );
+    }
+}
+
+/// Receives one datagram (non-blocking socket) with its sender and kernel receive time
+/// (`CLOCK_REALTIME` ns, if the socket has timestamps enabled).
+pub fn recv_stamped(fd: RawFd, buf: &mut [u8]) -> std::io::Result<(usize, std::net::SocketAddr, Option<i64>)> {
+    use std::net::{Ipv4Addr, Ipv6Addr, SocketAddr, SocketAddrV4, SocketAddrV6};
+    // SAFETY: zeroed sockaddr_storage / msghdr are valid initial values; every pointer stored
+    // in `msg` points to a live local buffer of the length given, for the duration of the call.
+    unsafe {
+        let mut addr: libc::sockaddr_storage = std::mem::zeroed();
+        let mut control = [0u64; 16]; // 128 bytes, aligned for cmsghdr
+        let mut iov = libc::iovec { iov_base: buf.as_mut_ptr() as *mut libc::c_void, iov_len: buf.len() };
+        let mut msg: libc::msghdr = std::mem::zeroed();
+        msg.msg_name = &mut addr as *mut libc::sockaddr_storage as *mut libc::c_void;
+        msg.msg_namelen = std::mem::size_of::<libc::sockaddr_storage>() as libc::socklen_t;
+        msg.msg_iov = &mut iov;
+        msg.msg_iovlen = 1;
+        msg.msg_control = control.as_mut_ptr() as *mut libc::c_void;
+        msg.msg_controllen = std::mem::size_of_val(&control) as _;
+        let n = libc::recvmsg(fd, &mut msg, libc::MSG_DONTWAIT);
+        if n < 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        let mut stamp = None;
+        let mut c = libc::CMSG_FIRSTHDR(&msg);
+        while !c.is_null() {
+            if (*c).cmsg_level == libc::SOL_SOCKET && (*c).cmsg_type == libc::SCM_TIMESTAMPNS {
+                let ts = std::ptr::read_unaligned(libc::CMSG_DATA(c) as *const libc::timespec);
+                stamp = Some(timespec_ns(&ts));
+            }
+            c = libc::CMSG_NXTHDR(&msg, c);
+        }
+        let from = match i32::from(addr.ss_family) {
+            libc::AF_INET => {
+                let a = &*(&addr as *const libc::sockaddr_storage as *const libc::sockaddr_in);
+                SocketAddr::V4(SocketAddrV4::new(
+                    Ipv4Addr::from(u32::from_be(a.sin_addr.s_addr)),
+                    u16::from_be(a.sin_port),
+                ))
+            }
+            libc::AF_INET6 => {
+                let a = &*(&addr as *const libc::sockaddr_storage as *const libc::sockaddr_in6);
+                SocketAddr::V6(SocketAddrV6::new(
+                    Ipv6Addr::from(a.sin6_addr.s6_addr),
+                    u16::from_be(a.sin6_port),
+                    a.sin6_flowinfo,
+                    a.sin6_scope_id,
+                ))
+            }
+            _ => return Err(std::io::Error::new(std::io::ErrorKind::InvalidData, "unknown address family")),
+        };
+        Ok((n as usize, from, stamp))
+    }
+}

@@ -17,7 +17,9 @@ use std::time::Instant;
 
 use crate::link::{Link, LinkStats, Packet};
 use crate::profile::{DirectionProfile, ProfileError};
-use crate::sched::{precise_timers_for_this_thread, wait_ns, wait_readable};
+use crate::sched::{
+    enable_receive_timestamps, precise_timers_for_this_thread, recv_stamped, wait_ns, wait_readable, ArrivalClock,
+};
 
 /// Largest datagram carried.
 const MAX_DATAGRAM: usize = 65_536;
@@ -44,6 +46,10 @@ fn direction(
 ) {
     precise_timers_for_this_thread();
     let now = || epoch.elapsed().as_nanos() as i64;
+    let clock = ArrivalClock::new(now());
+    for (_, s) in &inputs {
+        enable_receive_timestamps(s.as_raw_fd());
+    }
     let mut buf = vec![0u8; MAX_DATAGRAM];
     loop {
         let t = now();
@@ -60,9 +66,9 @@ fn direction(
             if !ready[i] {
                 continue;
             }
-            while let Ok((n, from)) = sock.recv_from(&mut buf) {
+            while let Ok((n, from, stamp)) = recv_stamped(sock.as_raw_fd(), &mut buf) {
                 let flow = if *flow == u32::MAX { flow_of(from) } else { *flow };
-                link.send(now(), Packet { bytes: buf[..n].to_vec(), flow });
+                link.send(clock.arrival(stamp, now()), Packet { bytes: buf[..n].to_vec(), flow });
             }
         }
         if ready[ready.len() - 1] {
@@ -73,7 +79,10 @@ fn direction(
                         // validated by the caller; a refusal here keeps the last good profile
                         let _ = link.set_profile(*p);
                     }
-                    Control::Flow(flow, sock) => inputs.push((flow, sock)),
+                    Control::Flow(flow, sock) => {
+                        enable_receive_timestamps(sock.as_raw_fd());
+                        inputs.push((flow, sock));
+                    }
                     Control::Stop => return,
                 }
             }

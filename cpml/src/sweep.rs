@@ -1,0 +1,611 @@
+//! `cpml sweep`: the live system (two agents → one netem link each → fusion server) under each
+//! network condition of a grid, with a report.
+//!
+//! Every point gets a fresh system: a server session listening on TCP and UDP, one netem link
+//! per robot (started ideal so the sessions connect, then switched to the point's profile over
+//! Zenoh, as a deployed system would be), and agents whose clocks are exact, so sensor time is
+//! comparable with arrival time without the clock estimator's error. An observer on the
+//! server's session records every radar frame, pose and cycle summary with its arrival time;
+//! [`crate::sweep_metrics`] turns that into the figures. Points run one after another.
+
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+use prost::Message;
+use serde::Serialize;
+
+use cpml_endpoint::EndpointArgs;
+use cpml_proto::keys::Keys;
+use cpml_proto::v1;
+use cpml_world::Scenario;
+use fusion_server::config::FusionServerConfig;
+use netem::profile::Loss;
+use netem::profiles::LinkProfile;
+use netem::proxy::Transport;
+use netem::stream::StreamLink;
+use netem_node::config::LinkConfig;
+use netem_node::control::{self, LinkService, NetemStatus};
+use robot_agent::agent::{self, unix_now_ns};
+use robot_agent::config::AgentConfig;
+
+use crate::sweep_metrics::{measure, model_latency, Arrival, CycleSeen, LatencyMs, Observation, PointMetrics};
+
+/// Arguments of `cpml sweep`.
+#[derive(Debug, clap::Args)]
+pub struct SweepArgs {
+    /// Link profiles (shipped names or files), comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "ideal,6g-hrllc,5g-urllc,5g-embb,wifi6,wifi6-congested,lte")]
+    profiles: Vec<String>,
+    /// Transports, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "udp,tcp")]
+    transports: Vec<Transport>,
+    /// Grid over the uplink base delay, ms (replaces each profile's), comma-separated.
+    #[arg(long, value_delimiter = ',')]
+    delay_ms: Vec<f64>,
+    /// Grid over uplink Bernoulli loss (replaces each profile's loss model), comma-separated.
+    #[arg(long, value_delimiter = ',')]
+    loss: Vec<f64>,
+    /// Measured seconds per point.
+    #[arg(long, default_value_t = 10.0)]
+    seconds: f64,
+    /// Seconds at each point's start left out of the figures.
+    #[arg(long, default_value_t = 1.0)]
+    warmup_s: f64,
+    /// Deadline budgets, ms, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "1,10,25,50")]
+    budgets_ms: Vec<f64>,
+    /// Layout.
+    #[arg(long, default_value = "layout1")]
+    layout: String,
+    /// Motion scenario.
+    #[arg(long, default_value = "horizontal-diagonal")]
+    scenario: Scenario,
+    /// Session and link seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Simulated messages per point for the link model's own tail (p99.999).
+    #[arg(long, default_value_t = 1_000_000)]
+    model_messages: usize,
+    /// Output directory (sweep.csv, sweep.json, PNG plots).
+    #[arg(long, default_value = "sweep-results")]
+    out: PathBuf,
+}
+
+/// One point of the grid.
+#[derive(Debug, Clone, Serialize)]
+pub struct Condition {
+    /// Profile name.
+    pub profile: String,
+    /// Transport.
+    pub transport: Transport,
+    /// Uplink delay override, ms.
+    pub delay_ms: Option<f64>,
+    /// Uplink loss override.
+    pub loss: Option<f64>,
+}
+
+impl Condition {
+    /// A short label without the transport, e.g. `wifi6` or `wifi6 d5 l0.01`.
+    pub fn label(&self) -> String {
+        let mut s = self.profile.clone();
+        if let Some(d) = self.delay_ms {
+            s += &format!(" d{d}");
+        }
+        if let Some(l) = self.loss {
+            s += &format!(" l{l}");
+        }
+        s
+    }
+}
+
+/// The link model's own latency for the point's radar frames, simulated.
+#[derive(Debug, Clone, Serialize)]
+pub struct ModelTail {
+    /// Messages simulated.
+    pub messages: usize,
+    /// One-way latency.
+    pub latency: LatencyMs,
+    /// Loss ratio (UDP; 0 for TCP, which re-sends).
+    pub loss: f64,
+}
+
+/// One point's result.
+#[derive(Debug, Clone, Serialize)]
+pub struct PointResult {
+    /// The condition.
+    pub condition: Condition,
+    /// What the live run measured.
+    pub live: PointMetrics,
+    /// The link model's tail for this traffic.
+    pub model: ModelTail,
+    /// The links' own counters at the end (robot 1, robot 2).
+    pub links: Vec<NetemStatus>,
+    /// Occupancy F1 against ground truth (needs the GNN; not yet measured).
+    pub occupancy_f1: Option<f64>,
+    /// Sorted uplink radar latencies, ms, thinned to ≤ 400 points, for CDF plots.
+    pub uplink_cdf_ms: Vec<f64>,
+}
+
+/// The whole sweep (sweep.json).
+#[derive(Debug, Serialize)]
+pub struct SweepReport {
+    /// When it ran (Unix s).
+    pub unix_time_s: i64,
+    /// Measured seconds per point.
+    pub seconds: f64,
+    /// Budgets, ms.
+    pub budgets_ms: Vec<f64>,
+    /// Layout and scenario.
+    pub layout: String,
+    /// Scenario.
+    pub scenario: String,
+    /// Points.
+    pub points: Vec<PointResult>,
+}
+
+fn grid(args: &SweepArgs) -> anyhow::Result<Vec<(Condition, LinkProfile)>> {
+    let delays: Vec<Option<f64>> =
+        if args.delay_ms.is_empty() { vec![None] } else { args.delay_ms.iter().copied().map(Some).collect() };
+    let losses: Vec<Option<f64>> =
+        if args.loss.is_empty() { vec![None] } else { args.loss.iter().copied().map(Some).collect() };
+    let mut points = Vec::new();
+    for name in &args.profiles {
+        let base = LinkProfile::load(name).map_err(anyhow::Error::msg).context("--profiles")?;
+        for &transport in &args.transports {
+            for &delay_ms in &delays {
+                for &loss in &losses {
+                    let mut p = base.clone();
+                    if let Some(d) = delay_ms {
+                        p.uplink.delay_ms = d;
+                    }
+                    if let Some(l) = loss {
+                        p.uplink.loss = Loss::Bernoulli { p: l };
+                    }
+                    p.uplink.validate().map_err(|e| anyhow::anyhow!("--delay-ms / --loss: uplink.{e}"))?;
+                    let condition = Condition { profile: base.name.clone(), transport, delay_ms, loss };
+                    points.push((condition, p));
+                }
+            }
+        }
+    }
+    Ok(points)
+}
+
+fn thin(sorted: &[f64], max: usize) -> Vec<f64> {
+    if sorted.len() <= max {
+        return sorted.to_vec();
+    }
+    (0..max).map(|i| sorted[i * (sorted.len() - 1) / (max - 1)]).collect()
+}
+
+pub async fn run(args: SweepArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(args.seconds.is_finite() && args.seconds > 0.0, "--seconds must be a positive number");
+    anyhow::ensure!(args.warmup_s.is_finite() && args.warmup_s >= 0.0, "--warmup-s must be a non-negative number");
+    anyhow::ensure!(
+        !args.budgets_ms.is_empty() && args.budgets_ms.iter().all(|b| b.is_finite() && *b > 0.0),
+        "--budgets-ms must be positive numbers"
+    );
+    anyhow::ensure!(args.model_messages >= 1000, "--model-messages must be at least 1000");
+    cpml_world::Layout::load(&args.layout)?;
+    let points = grid(&args)?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let per_point_s = args.seconds + args.warmup_s + 3.0;
+    println!(
+        "cpml sweep: {} points × {:.0} s (about {:.0} min); results in {}",
+        points.len(),
+        args.seconds + args.warmup_s,
+        points.len() as f64 * per_point_s / 60.0,
+        args.out.display()
+    );
+    let bar = ProgressBar::new(points.len() as u64 * 100).with_style(
+        ProgressStyle::with_template("{bar:30} {pos:>5}/{len} {elapsed:>4} eta {eta} {msg}")
+            .context("progress style")?,
+    );
+    let mut results = Vec::new();
+    for (i, (condition, profile)) in points.iter().enumerate() {
+        bar.set_message(format!("{} over {}", condition.label(), condition.transport));
+        let r = run_point(&args, condition, profile, &bar, i as u64 * 100)
+            .await
+            .with_context(|| format!("point {} over {}", condition.label(), condition.transport))?;
+        if bar.is_hidden() {
+            println!("{}", one_line(&r)); // no terminal: plain lines for logs
+        } else {
+            bar.println(one_line(&r));
+        }
+        results.push(r);
+        bar.set_position((i as u64 + 1) * 100);
+    }
+    bar.finish_and_clear();
+    let report = SweepReport {
+        unix_time_s: unix_now_ns() / 1_000_000_000,
+        seconds: args.seconds,
+        budgets_ms: args.budgets_ms.clone(),
+        layout: args.layout.clone(),
+        scenario: args.scenario.to_string(),
+        points: results,
+    };
+    let json = args.out.join("sweep.json");
+    std::fs::write(&json, serde_json::to_string_pretty(&report)?)
+        .with_context(|| format!("writing {}", json.display()))?;
+    let csv = args.out.join("sweep.csv");
+    std::fs::write(&csv, to_csv(&report)).with_context(|| format!("writing {}", csv.display()))?;
+    let pngs = crate::plot::sweep_plots(&args.out, &report)?;
+    print_table(&report);
+    println!("wrote {}, {} and {}", csv.display(), json.display(), pngs.join(", "));
+    Ok(())
+}
+
+fn ms(v: Option<f64>) -> String {
+    v.map_or("-".into(), |v| format!("{v:.3}"))
+}
+
+fn one_line(r: &PointResult) -> String {
+    let m = &r.live;
+    format!(
+        "{:<24} {:<3} delivery {:.4} paired {:.3} uplink p50/p99 {}/{} ms e2e p99 {} ms",
+        r.condition.label(),
+        r.condition.transport,
+        m.radar_delivery.ratio,
+        m.pairing_success,
+        ms(m.uplink_radar.p50),
+        ms(m.uplink_radar.p99),
+        ms(m.end_to_end.p99)
+    )
+}
+
+/// The CSV columns, one row per point.
+fn to_csv(report: &SweepReport) -> String {
+    let budgets: Vec<String> = report.budgets_ms.iter().map(|b| format!("{b}ms")).collect();
+    let mut header = vec![
+        "profile",
+        "transport",
+        "uplink_delay_ms_override",
+        "uplink_loss_override",
+        "radar_sent",
+        "radar_received",
+        "delivery_ratio",
+        "pose_delivery_ratio",
+        "pairing_success",
+        "uplink_p50_ms",
+        "uplink_p99_ms",
+        "uplink_p99_9_ms",
+        "uplink_max_ms",
+        "pose_uplink_p99_ms",
+        "pose_uplink_p99_9_ms",
+        "e2e_p50_ms",
+        "e2e_p99_ms",
+        "e2e_p99_9_ms",
+        "e2e_max_ms",
+        "e2e_newest_p50_ms",
+        "e2e_newest_p99_ms",
+        "aoi_mean_ms",
+        "aoi_p99_ms",
+        "model_uplink_p99_ms",
+        "model_uplink_p99_999_ms",
+        "model_loss",
+        "occupancy_f1",
+    ]
+    .into_iter()
+    .map(String::from)
+    .collect::<Vec<_>>();
+    header.extend(budgets.iter().map(|b| format!("deadline_miss_{b}")));
+    let mut out = header.join(",") + "\n";
+    let o = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v}"));
+    for p in &report.points {
+        let m = &p.live;
+        let mut row = vec![
+            p.condition.profile.clone(),
+            p.condition.transport.to_string(),
+            o(p.condition.delay_ms),
+            o(p.condition.loss),
+            m.radar_delivery.sent.to_string(),
+            m.radar_delivery.received.to_string(),
+            format!("{}", m.radar_delivery.ratio),
+            format!("{}", m.pose_delivery.ratio),
+            format!("{}", m.pairing_success),
+            o(m.uplink_radar.p50),
+            o(m.uplink_radar.p99),
+            o(m.uplink_radar.p99_9),
+            o(m.uplink_radar.max),
+            o(m.uplink_pose.p99),
+            o(m.uplink_pose.p99_9),
+            o(m.end_to_end.p50),
+            o(m.end_to_end.p99),
+            o(m.end_to_end.p99_9),
+            o(m.end_to_end.max),
+            o(m.end_to_end_newest.p50),
+            o(m.end_to_end_newest.p99),
+            o(m.aoi_mean_ms),
+            o(m.aoi_p99_ms),
+            o(p.model.latency.p99),
+            o(p.model.latency.p99_999),
+            format!("{}", p.model.loss),
+            o(p.occupancy_f1),
+        ];
+        row.extend(budgets.iter().map(|b| format!("{}", m.deadline_miss.get(b).copied().unwrap_or(f64::NAN))));
+        out += &(row.join(",") + "\n");
+    }
+    out
+}
+
+fn print_table(report: &SweepReport) {
+    print!(
+        "{:<24} {:<4} {:>9} {:>7} {:>9} {:>9} {:>9} {:>10} {:>9} {:>9} {:>13}",
+        "condition",
+        "tr",
+        "delivery",
+        "paired",
+        "up p50",
+        "up p99",
+        "e2e p99",
+        "newest p99",
+        "AoI mean",
+        "AoI p99",
+        "model p99.999"
+    );
+    for b in &report.budgets_ms {
+        print!(" {:>9}", format!("miss {b}"));
+    }
+    println!();
+    for p in &report.points {
+        let m = &p.live;
+        print!(
+            "{:<24} {:<4} {:>9.5} {:>7.3} {:>9} {:>9} {:>9} {:>10} {:>9} {:>9} {:>13}",
+            p.condition.label(),
+            p.condition.transport.as_str(),
+            m.radar_delivery.ratio,
+            m.pairing_success,
+            ms(m.uplink_radar.p50),
+            ms(m.uplink_radar.p99),
+            ms(m.end_to_end.p99),
+            ms(m.end_to_end_newest.p99),
+            ms(m.aoi_mean_ms),
+            ms(m.aoi_p99_ms),
+            ms(p.model.latency.p99_999)
+        );
+        for b in &report.budgets_ms {
+            print!(" {:>9.5}", m.deadline_miss.get(&format!("{b}ms")).copied().unwrap_or(f64::NAN));
+        }
+        println!();
+    }
+    println!(
+        "(ms; uplink and e2e per radar frame, e2e including the wait for the partner frame; newest = per cycle from \
+         its newest frame; model = the link model alone, simulated; miss = frames not fused within the budget)"
+    );
+}
+
+fn zenoh_err(what: &'static str) -> impl Fn(zenoh::Error) -> anyhow::Error {
+    move |e| anyhow::anyhow!("{what}: {e}")
+}
+
+/// Where an observer callback files what it sees.
+type Sink<T> = Arc<Mutex<Vec<T>>>;
+
+fn push<T>(sink: &Sink<T>, v: T) {
+    sink.lock().unwrap_or_else(|p| p.into_inner()).push(v);
+}
+
+fn take<T>(sink: &Sink<T>) -> Vec<T> {
+    std::mem::take(&mut *sink.lock().unwrap_or_else(|p| p.into_inner()))
+}
+
+async fn run_point(
+    args: &SweepArgs,
+    condition: &Condition,
+    profile: &LinkProfile,
+    bar: &ProgressBar,
+    bar_base: u64,
+) -> anyhow::Result<PointResult> {
+    let keys = Keys::default();
+    let port = std::net::UdpSocket::bind("127.0.0.1:0")?.local_addr()?.port();
+    let (tcp, udp) = (format!("tcp/127.0.0.1:{port}"), format!("udp/127.0.0.1:{port}"));
+    let hub = zenoh::open(EndpointArgs::peer(&[tcp.clone(), udp], &[]).to_zenoh_config()?)
+        .await
+        .map_err(zenoh_err("server session"))?;
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
+        let _ = rx.wait_for(|s| *s).await;
+    };
+    let server = {
+        let config = FusionServerConfig { layout: args.layout.clone(), ..Default::default() };
+        let (hub, rx) = (hub.clone(), stop_rx.clone());
+        tokio::spawn(async move { fusion_server::shell::run(&config, &hub, stopped(rx)).await })
+    };
+
+    // the observer, on the server's side of the links
+    let radar: Sink<Arrival> = Arc::default();
+    let poses: Sink<Arrival> = Arc::default();
+    let cycles: Sink<CycleSeen> = Arc::default();
+    let arrival = |h: Option<&v1::Header>, bytes: usize| {
+        h.map(|h| Arrival {
+            robot: h.robot_id,
+            seq: h.seq,
+            stamp_ns: h.source_timestamp_ns,
+            received_ns: unix_now_ns(),
+            bytes,
+        })
+    };
+    let mut subs = Vec::new();
+    for (stream, sink) in [("radar", radar.clone()), ("pose", poses.clone())] {
+        let sub = hub
+            .declare_subscriber(keys.all_robots(stream))
+            .callback(move |s| {
+                let bytes = s.payload().to_bytes();
+                let header = if stream == "radar" {
+                    v1::RadarFrame::decode(&*bytes).ok().and_then(|f| f.header)
+                } else {
+                    v1::Pose::decode(&*bytes).ok().and_then(|p| p.header)
+                };
+                if let Some(a) = arrival(header.as_ref(), bytes.len()) {
+                    push(&sink, a);
+                }
+            })
+            .await
+            .map_err(zenoh_err("subscribing"))?;
+        subs.push(sub);
+    }
+    let graph_sink = cycles.clone();
+    let graph_sub = hub
+        .declare_subscriber(keys.server_graph())
+        .callback(move |s| {
+            let received_ns = unix_now_ns();
+            if let Ok(g) = v1::GraphSummary::decode(&*s.payload().to_bytes()) {
+                push(
+                    &graph_sink,
+                    CycleSeen {
+                        published_ns: g.latency.map_or(received_ns, |l| l.published_ns),
+                        received_ns,
+                        single_robot: g.single_robot,
+                        sources: g.sources.iter().map(|f| (f.robot_id, f.seq, f.source_timestamp_ns)).collect(),
+                    },
+                );
+            }
+        })
+        .await
+        .map_err(zenoh_err("subscribing"))?;
+
+    // one link per robot, controlled over Zenoh from the hub like any client would
+    let mut links = Vec::new();
+    for id in 1..=2u32 {
+        let config = LinkConfig {
+            name: format!("robot{id}"),
+            transport: condition.transport,
+            listen: "127.0.0.1:0".into(),
+            upstream: format!("127.0.0.1:{port}"),
+            profile: "ideal".into(),
+            seed: args.seed.wrapping_mul(1000).wrapping_add(u64::from(id)),
+        };
+        links.push(Arc::new(LinkService::start(config.resolve(0)?).context("starting a link")?));
+    }
+    let control_session = zenoh::open(EndpointArgs::peer(&[], std::slice::from_ref(&tcp)).to_zenoh_config()?)
+        .await
+        .map_err(zenoh_err("control session"))?;
+    let control = {
+        let (links, keys, rx, s) = (links.clone(), keys.clone(), stop_rx.clone(), control_session.clone());
+        tokio::spawn(async move { control::serve(&s, &keys, &links, stopped(rx)).await })
+    };
+    let mut agent_sessions = Vec::new();
+    for l in &links {
+        let endpoint = format!("{}/{}", condition.transport, l.local_addr());
+        let s = zenoh::open(EndpointArgs::peer(&[], &[endpoint]).to_zenoh_config()?)
+            .await
+            .map_err(zenoh_err("agent session"))?;
+        agent_sessions.push(s);
+    }
+    for s in agent_sessions.iter().chain([&control_session]) {
+        let deadline = tokio::time::Instant::now() + Duration::from_secs(5);
+        while !s.info().peers_zid().await.any(|z| z == hub.zid()) {
+            anyhow::ensure!(tokio::time::Instant::now() < deadline, "a session did not connect to the server");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+
+    let epoch = unix_now_ns();
+    let run_s = args.warmup_s + args.seconds;
+    let agents: Vec<_> = agent_sessions
+        .iter()
+        .cloned()
+        .enumerate()
+        .map(|(i, session)| {
+            let c = AgentConfig {
+                id: i as u32 + 1,
+                layout: args.layout.clone(),
+                scenario: args.scenario,
+                seed: args.seed,
+                session_epoch_unix_ns: epoch,
+                duration_s: Some(run_s),
+                ..Default::default()
+            };
+            tokio::spawn(async move { agent::run(&c, &session, std::future::pending()).await })
+        })
+        .collect();
+    // the server holds a robot's messages until it knows its clock: switch the links once
+    // both clocks are estimated (over the ideal links), within the warm-up
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(5);
+    loop {
+        let known = fusion_server::client::query_stats(&hub, &keys, Duration::from_millis(500))
+            .await
+            .map(|s| s.clocks.len())
+            .unwrap_or(0);
+        if known >= 2 {
+            break;
+        }
+        anyhow::ensure!(tokio::time::Instant::now() < deadline, "the server did not estimate both clocks in 5 s");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let message = toml::to_string(profile).context("serialising the profile")?;
+    for l in &links {
+        control::set_profile(&hub, &keys, l.name(), &message, Duration::from_secs(2))
+            .await
+            .with_context(|| format!("setting link {}'s profile over Zenoh", l.name()))?;
+    }
+    let switched = unix_now_ns();
+    let window_start = (epoch + (args.warmup_s * 1e9) as i64).max(switched + 100_000_000);
+    let window_end = epoch + (run_s * 1e9) as i64;
+    anyhow::ensure!(window_end > window_start, "no measurement window left: raise --seconds or --warmup-s");
+    let ticker = async {
+        loop {
+            tokio::time::sleep(Duration::from_millis(250)).await;
+            let f = ((unix_now_ns() - epoch) as f64 / (run_s * 1e9)).clamp(0.0, 1.0);
+            bar.set_position(bar_base + (f * 95.0) as u64);
+        }
+    };
+    let wait_agents = async {
+        let mut out = Vec::new();
+        for a in agents {
+            out.push(a.await);
+        }
+        out
+    };
+    let reports = tokio::select! { r = wait_agents => r, _ = ticker => unreachable!("the ticker never ends") };
+    for r in reports {
+        r.context("agent task")??;
+    }
+    tokio::time::sleep(Duration::from_millis(500)).await; // the last frames' deadlines
+    let mut statuses = Vec::new();
+    for l in &links {
+        statuses.push(control::status(&hub, &keys, l.name(), Duration::from_secs(2)).await?);
+    }
+    let _ = stop_tx.send(true);
+    server.await.context("server task")??;
+    control.await.context("control task")??;
+    drop((subs, graph_sub));
+    for s in agent_sessions.into_iter().chain([control_session, hub]) {
+        s.close().await.map_err(zenoh_err("closing a session"))?;
+    }
+    drop(links); // stops the proxies
+
+    let obs = Observation {
+        window_ns: (window_start, window_end),
+        clock_offset_ns: Default::default(), // the agents' clocks are exact
+        radar: take(&radar),
+        poses: take(&poses),
+        cycles: take(&cycles),
+    };
+    let live = measure(&obs, &args.budgets_ms);
+    let mut uplink: Vec<f64> = obs
+        .radar
+        .iter()
+        .filter(|a| (window_start..window_end).contains(&a.stamp_ns))
+        .map(|a| (a.received_ns - a.stamp_ns) as f64 / 1e6)
+        .collect();
+    uplink.sort_by(f64::total_cmp);
+    let tcp_rto = (condition.transport == Transport::Tcp).then(|| {
+        profile.retransmit_ms.unwrap_or_else(|| StreamLink::default_retransmit_ms(&profile.uplink, &profile.downlink))
+    });
+    let bytes = live.radar_bytes_mean.round().max(1.0) as usize;
+    let (latency, loss) = model_latency(&profile.uplink, tcp_rto, bytes, 33_333_333, args.model_messages, args.seed)
+        .map_err(anyhow::Error::msg)?;
+    Ok(PointResult {
+        condition: condition.clone(),
+        live,
+        model: ModelTail { messages: args.model_messages, latency, loss },
+        links: statuses,
+        occupancy_f1: None,
+        uplink_cdf_ms: thin(&uplink, 400),
+    })
+}

@@ -1,0 +1,355 @@
+//! What a sweep point measured, turned into the study's figures. Pure: the observation is what
+//! a Zenoh client on the server's side saw (radar frames and poses with their arrival times,
+//! fusion-cycle summaries), so the same code serves an in-process system and a deployed one.
+
+use std::collections::{BTreeMap, HashMap};
+
+use serde::Serialize;
+
+use netem::link::{Link, Packet};
+use netem::profile::DirectionProfile;
+use netem::stream::StreamLink;
+
+/// A message seen arriving.
+#[derive(Debug, Clone, Copy)]
+pub struct Arrival {
+    /// Robot id.
+    pub robot: u32,
+    /// Sequence number.
+    pub seq: u64,
+    /// Sensor time, robot clock, ns.
+    pub stamp_ns: i64,
+    /// Arrival time, observer clock, ns.
+    pub received_ns: i64,
+    /// Payload size.
+    pub bytes: usize,
+}
+
+/// A fusion cycle's summary as seen by the observer.
+#[derive(Debug, Clone)]
+pub struct CycleSeen {
+    /// When the server published it (server clock).
+    pub published_ns: i64,
+    /// When the observer got it.
+    pub received_ns: i64,
+    /// Whether it fused a single robot's frame.
+    pub single_robot: bool,
+    /// Its frames: (robot, seq, sensor time in the robot's clock).
+    pub sources: Vec<(u32, u64, i64)>,
+}
+
+/// Everything one point observed.
+#[derive(Debug, Default)]
+pub struct Observation {
+    /// Frames whose sensor time (server clock) falls in [start, end) count.
+    pub window_ns: (i64, i64),
+    /// Robot clock minus observer/server clock, ns (0 for the in-process sweep's ideal clocks).
+    pub clock_offset_ns: BTreeMap<u32, i64>,
+    /// Radar frames.
+    pub radar: Vec<Arrival>,
+    /// Poses.
+    pub poses: Vec<Arrival>,
+    /// Cycle summaries.
+    pub cycles: Vec<CycleSeen>,
+}
+
+/// Latency percentiles, ms; a tail quantile q is given only when the sample has at least one
+/// value beyond it (n·(1 − q) ≥ 1).
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct LatencyMs {
+    /// Samples.
+    pub n: usize,
+    /// Median.
+    pub p50: Option<f64>,
+    /// 90th percentile.
+    pub p90: Option<f64>,
+    /// 99th.
+    pub p99: Option<f64>,
+    /// 99.9th.
+    pub p99_9: Option<f64>,
+    /// 99.99th.
+    pub p99_99: Option<f64>,
+    /// 99.999th.
+    pub p99_999: Option<f64>,
+    /// Largest.
+    pub max: Option<f64>,
+}
+
+impl LatencyMs {
+    /// From samples in ns (sorted in place).
+    pub fn of(samples_ns: &mut [i64]) -> LatencyMs {
+        samples_ns.sort_unstable();
+        let n = samples_ns.len();
+        let q = |q: f64| {
+            (n > 0 && n as f64 * (1.0 - q) >= 1.0 - 1e-9)
+                .then(|| fusion_core::stats::quantile_floor(samples_ns, q).map(|v| v as f64 / 1e6))
+                .flatten()
+        };
+        LatencyMs {
+            n,
+            p50: q(0.5),
+            p90: q(0.9),
+            p99: q(0.99),
+            p99_9: q(0.999),
+            p99_99: q(0.9999),
+            p99_999: q(0.99999),
+            max: samples_ns.last().map(|v| *v as f64 / 1e6),
+        }
+    }
+}
+
+/// Delivery of one stream in the window.
+#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
+pub struct Delivery {
+    /// Messages the robots sent (from their sequence numbers).
+    pub sent: u64,
+    /// Messages that arrived.
+    pub received: u64,
+    /// received / sent.
+    pub ratio: f64,
+}
+
+/// The study's figures for one point.
+#[derive(Debug, Clone, Serialize)]
+pub struct PointMetrics {
+    /// Radar frame delivery.
+    pub radar_delivery: Delivery,
+    /// Pose delivery.
+    pub pose_delivery: Delivery,
+    /// Fraction of sent radar frames that took part in a multi-robot fusion cycle.
+    pub pairing_success: f64,
+    /// Radar frame uplink latency: sensor time → arrival at the server side.
+    pub uplink_radar: LatencyMs,
+    /// Pose uplink latency.
+    pub uplink_pose: LatencyMs,
+    /// Per fused frame: its sensor time → fused output published. For the older frame of a
+    /// pair this includes waiting for the partner (the robots' radars are not in phase).
+    pub end_to_end: LatencyMs,
+    /// Per cycle: the newest contributing frame's sensor time → published (the network and
+    /// processing part; the server's own `end_to_end`).
+    pub end_to_end_newest: LatencyMs,
+    /// Per budget (ms): fraction of sent frames not fused within it (lost ones count).
+    pub deadline_miss: BTreeMap<String, f64>,
+    /// Age of the newest fused sensor data at the observer, sampled every ms: mean.
+    pub aoi_mean_ms: Option<f64>,
+    /// ... and 99th percentile.
+    pub aoi_p99_ms: Option<f64>,
+    /// Mean radar message size, bytes.
+    pub radar_bytes_mean: f64,
+}
+
+/// Sent and received of one stream: per robot, the sequence range of arrivals in the window.
+fn delivery(arrivals: &[&Arrival]) -> Delivery {
+    let mut range: HashMap<u32, (u64, u64, u64)> = HashMap::new();
+    for a in arrivals {
+        let e = range.entry(a.robot).or_insert((a.seq, a.seq, 0));
+        e.0 = e.0.min(a.seq);
+        e.1 = e.1.max(a.seq);
+        e.2 += 1;
+    }
+    let sent: u64 = range.values().map(|(lo, hi, _)| hi - lo + 1).sum();
+    let received: u64 = range.values().map(|(_, _, n)| n).sum();
+    Delivery { sent, received, ratio: if sent == 0 { 0.0 } else { received as f64 / sent as f64 } }
+}
+
+/// The figures of `obs` for deadlines `budgets_ms`.
+pub fn measure(obs: &Observation, budgets_ms: &[f64]) -> PointMetrics {
+    let offset = |robot: u32| obs.clock_offset_ns.get(&robot).copied().unwrap_or(0);
+    let server_stamp = |a: &Arrival| a.stamp_ns - offset(a.robot);
+    let (start, end) = obs.window_ns;
+    let in_window = |t: i64| (start..end).contains(&t);
+    let radar: Vec<&Arrival> = obs.radar.iter().filter(|a| in_window(server_stamp(a))).collect();
+    let poses: Vec<&Arrival> = obs.poses.iter().filter(|a| in_window(server_stamp(a))).collect();
+    let uplink = |v: &[&Arrival]| {
+        let mut s: Vec<i64> = v.iter().map(|a| a.received_ns - server_stamp(a)).collect();
+        LatencyMs::of(&mut s)
+    };
+    let radar_delivery = delivery(&radar);
+
+    // each frame's first fusion (a frame is fused once; the earliest publication counts)
+    let mut fused: HashMap<(u32, u64), (i64, bool)> = HashMap::new();
+    for c in &obs.cycles {
+        for &(robot, seq, stamp) in &c.sources {
+            if !in_window(stamp - offset(robot)) {
+                continue;
+            }
+            let latency = c.published_ns - (stamp - offset(robot));
+            let e = fused.entry((robot, seq)).or_insert((latency, !c.single_robot));
+            if latency < e.0 {
+                *e = (latency, !c.single_robot);
+            }
+        }
+    }
+    let mut e2e: Vec<i64> = fused.values().map(|(l, _)| *l).collect();
+    let mut newest_e2e: Vec<i64> = obs
+        .cycles
+        .iter()
+        .filter_map(|c| c.sources.iter().map(|(r, _, s)| s - offset(*r)).max().map(|g| (c.published_ns, g)))
+        .filter(|(_, g)| in_window(*g))
+        .map(|(p, g)| p - g)
+        .collect();
+    let paired = fused.values().filter(|(_, p)| *p).count() as f64;
+    let sent = radar_delivery.sent.max(fused.len() as u64) as f64;
+    let deadline_miss = budgets_ms
+        .iter()
+        .map(|b| {
+            let within = e2e.iter().filter(|l| (**l as f64) <= b * 1e6).count() as f64;
+            (format!("{b}ms"), if sent > 0.0 { 1.0 - within / sent } else { 1.0 })
+        })
+        .collect();
+
+    // age of information: the observer's view of the newest fused sensor time
+    let mut updates: Vec<(i64, i64)> = obs
+        .cycles
+        .iter()
+        .filter_map(|c| c.sources.iter().map(|(r, _, s)| s - offset(*r)).max().map(|g| (c.received_ns, g)))
+        .collect();
+    updates.sort_unstable();
+    let mut ages = Vec::new();
+    let (mut newest, mut next) = (None::<i64>, 0);
+    let mut t = start;
+    while t < end {
+        while next < updates.len() && updates[next].0 <= t {
+            newest = Some(newest.map_or(updates[next].1, |n: i64| n.max(updates[next].1)));
+            next += 1;
+        }
+        if let Some(g) = newest {
+            ages.push(t - g);
+        }
+        t += 1_000_000;
+    }
+    let aoi = LatencyMs::of(&mut ages);
+    let aoi_mean_ms = (!ages.is_empty()).then(|| ages.iter().map(|a| *a as f64).sum::<f64>() / ages.len() as f64 / 1e6);
+    PointMetrics {
+        radar_delivery,
+        pose_delivery: delivery(&poses),
+        pairing_success: if sent > 0.0 { paired / sent } else { 0.0 },
+        uplink_radar: uplink(&radar),
+        uplink_pose: uplink(&poses),
+        end_to_end: LatencyMs::of(&mut e2e),
+        end_to_end_newest: LatencyMs::of(&mut newest_e2e),
+        deadline_miss,
+        aoi_mean_ms,
+        aoi_p99_ms: aoi.p99,
+        radar_bytes_mean: radar.iter().map(|a| a.bytes as f64).sum::<f64>() / radar.len().max(1) as f64,
+    }
+}
+
+/// The link model's own one-way latency for `n` messages of `bytes` every `period_ns`, in
+/// simulated time: the tail (p99.999) a short live run cannot sample. TCP through a
+/// [`StreamLink`] (lost segments re-sent); UDP loses them. Returns (latency, loss ratio).
+pub fn model_latency(
+    profile: &DirectionProfile,
+    tcp_retransmit_ms: Option<f64>,
+    bytes: usize,
+    period_ns: i64,
+    n: usize,
+    seed: u64,
+) -> Result<(LatencyMs, f64), String> {
+    let mut delays = Vec::with_capacity(n);
+    let mut lost = 0usize;
+    match tcp_retransmit_ms {
+        Some(rto) => {
+            let mut s = StreamLink::new(profile.clone(), seed, rto).map_err(|e| e.to_string())?;
+            for i in 0..n {
+                let now = i as i64 * period_ns;
+                let segments = bytes.div_ceil(netem::tcp::SEGMENT_BYTES).max(1);
+                let mut last = now;
+                for k in 0..segments {
+                    let size = (bytes - k * netem::tcp::SEGMENT_BYTES).min(netem::tcp::SEGMENT_BYTES);
+                    last = s.send(now, vec![0; size.max(1)]);
+                }
+                delays.push(last - now);
+                while s.poll_transmit(now).is_some() {}
+            }
+        }
+        None => {
+            let mut link = Link::new(profile.clone(), seed).map_err(|e| e.to_string())?;
+            for i in 0..n {
+                let now = i as i64 * period_ns;
+                match link.send(now, Packet { bytes: vec![0; bytes.max(1)], flow: 0 }) {
+                    netem::link::Fate::Scheduled(at) => delays.push(at - now),
+                    _ => lost += 1,
+                }
+                while link.poll_transmit(now).is_some() {}
+            }
+        }
+    }
+    Ok((LatencyMs::of(&mut delays), lost as f64 / n.max(1) as f64))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn arrival(robot: u32, seq: u64, stamp_ms: i64, latency_ms: i64) -> Arrival {
+        Arrival {
+            robot,
+            seq,
+            stamp_ns: stamp_ms * 1_000_000,
+            received_ns: (stamp_ms + latency_ms) * 1_000_000,
+            bytes: 100,
+        }
+    }
+
+    #[test]
+    fn percentiles_only_where_the_sample_allows() {
+        let mut v: Vec<i64> = (1..=1000).map(|i| i * 1_000_000).collect();
+        let l = LatencyMs::of(&mut v);
+        assert_eq!((l.p50, l.p99, l.p99_9, l.p99_99), (Some(501.0), Some(991.0), Some(1000.0), None));
+        assert_eq!(LatencyMs::of(&mut []).max, None);
+    }
+
+    /// Hand-built: robot 1 sends seq 0..=9 every 10 ms, seq 3 is lost; each frame arrives
+    /// 2 ms later; frames are fused in pairs with robot 2's, published 5 ms after the newer
+    /// sensor time; seq 9 of robot 1 is fused alone 30 ms late.
+    #[test]
+    fn delivery_pairing_deadlines_and_age_of_information() {
+        let mut obs = Observation { window_ns: (0, 100_000_000), ..Default::default() };
+        for seq in 0..10u64 {
+            let t = seq as i64 * 10;
+            if seq != 3 {
+                obs.radar.push(arrival(1, seq, t, 2));
+            }
+            obs.radar.push(arrival(2, seq, t, 2));
+            let sources = if seq == 3 {
+                vec![(2, seq, t * 1_000_000)]
+            } else {
+                vec![(1, seq, t * 1_000_000), (2, seq, t * 1_000_000)]
+            };
+            let (published, single) =
+                if seq == 9 { ((t + 30) * 1_000_000, false) } else { ((t + 5) * 1_000_000, seq == 3) };
+            obs.cycles.push(CycleSeen {
+                published_ns: published,
+                received_ns: published,
+                single_robot: single,
+                sources,
+            });
+        }
+        let m = measure(&obs, &[1.0, 10.0, 50.0]);
+        assert_eq!(m.radar_delivery, Delivery { sent: 20, received: 19, ratio: 0.95 });
+        assert_eq!(m.uplink_radar.p50, Some(2.0));
+        // 18 paired frames (seq 3 of robot 2 went alone, seq 3 of robot 1 never arrived)
+        assert!((m.pairing_success - 18.0 / 20.0).abs() < 1e-12);
+        assert_eq!(m.deadline_miss["1ms"], 1.0);
+        // within 10 ms: 19 fused minus the two frames of seq 9 (30 ms)
+        assert!((m.deadline_miss["10ms"] - (1.0 - 17.0 / 20.0)).abs() < 1e-12);
+        assert!((m.deadline_miss["50ms"] - 1.0 / 20.0).abs() < 1e-12);
+        // the age runs 5 → 15 ms between updates every 10 ms: mean ≈ 10 ms
+        let aoi = m.aoi_mean_ms.unwrap();
+        assert!((9.0..12.0).contains(&aoi), "{aoi}");
+    }
+
+    #[test]
+    fn the_model_tail_follows_the_profile() {
+        let p = DirectionProfile { delay_ms: 1.0, ..Default::default() };
+        let (l, loss) = model_latency(&p, None, 2000, 33_000_000, 1000, 1).unwrap();
+        assert_eq!((l.p50, l.max, loss), (Some(1.0), Some(1.0), 0.0));
+        let lossy = DirectionProfile { loss: netem::profile::Loss::Bernoulli { p: 0.1 }, ..p };
+        let (_, loss) = model_latency(&lossy, None, 2000, 33_000_000, 10_000, 1).unwrap();
+        assert!((loss - 0.1).abs() < 0.02);
+        let (l, loss) = model_latency(&lossy, Some(4.0), 2000, 33_000_000, 10_000, 1).unwrap();
+        assert_eq!(loss, 0.0, "TCP turns loss into delay");
+        assert!(l.p99.unwrap() >= 5.0);
+    }
+}
