@@ -56,6 +56,13 @@ pub struct DemoArgs {
     /// Do not draw the PNG.
     #[arg(long)]
     no_png: bool,
+    /// Put each robot behind an emulated link with this profile (a shipped name such as
+    /// 5g-urllc, or a profile file); controllable while the demo runs (`cpml netem`).
+    #[arg(long, value_name = "PROFILE")]
+    link_profile: Option<String>,
+    /// Transport of the emulated links.
+    #[arg(long, default_value = "udp")]
+    link_transport: netem::proxy::Transport,
 }
 
 /// Percentiles in microseconds.
@@ -104,6 +111,7 @@ pub struct DemoSummary {
     points_removed: BTreeMap<String, u64>,
     class_share: BTreeMap<String, f64>,
     graph_nodes_p50_p95_max: [u32; 3],
+    links: Vec<netem_node::control::NetemStatus>,
     rss_mib_after_2s: Option<f64>,
     rss_mib_at_end: Option<f64>,
     png: Option<PathBuf>,
@@ -121,8 +129,27 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     let layout = Layout::load(&args.layout)?;
     let server_config = FusionServerConfig { layout: args.layout.clone(), ..Default::default() };
     server_config.core_config()?;
+    let link_profile = args
+        .link_profile
+        .as_deref()
+        .map(netem::profiles::LinkProfile::load)
+        .transpose()
+        .map_err(|e| anyhow::anyhow!("--link-profile: {e}"))?;
+    // with emulated links, the server also listens on the links' transport at the same address
+    let mut listen = args.listen.clone();
+    let upstream = match &link_profile {
+        Some(_) => {
+            let host_port = args.listen[0].split_once('/').map(|(_, a)| a.to_owned()).context("--listen")?;
+            let endpoint = format!("{}/{host_port}", args.link_transport);
+            if !listen.contains(&endpoint) {
+                listen.push(endpoint);
+            }
+            Some(host_port)
+        }
+        None => None,
+    };
 
-    let hub = zenoh::open(EndpointArgs::peer(&args.listen, &[]).to_zenoh_config()?)
+    let hub = zenoh::open(EndpointArgs::peer(&listen, &[]).to_zenoh_config()?)
         .await
         .map_err(|e| anyhow::anyhow!("listening on {}: {e}", args.listen.join(",")))?;
     let observer = zenoh::open(EndpointArgs::peer(&[], &args.listen[..1]).to_zenoh_config()?)
@@ -169,10 +196,34 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
             ..AgentConfig::default()
         })
         .collect();
+    let mut links = Vec::new();
+    if let (Some(profile), Some(upstream)) = (&link_profile, &upstream) {
+        for c in &configs {
+            let config = netem_node::config::LinkConfig {
+                name: format!("robot{}", c.id),
+                transport: args.link_transport,
+                listen: "127.0.0.1:0".into(),
+                upstream: upstream.clone(),
+                profile: "ideal".into(),
+                seed: args.seed.wrapping_add(u64::from(c.id)),
+            };
+            let mut resolved = config.resolve(0)?;
+            resolved.profile = profile.clone();
+            links.push(Arc::new(netem_node::control::LinkService::start(resolved).context("starting a link")?));
+        }
+    }
+    let link_control = {
+        let (links, keys, rx, observer) = (links.clone(), keys.clone(), stop_rx.clone(), observer.clone());
+        tokio::spawn(async move { netem_node::control::serve(&observer, &keys, &links, stop(rx)).await })
+    };
     let mut sessions = Vec::new();
-    for c in &configs {
+    for (i, c) in configs.iter().enumerate() {
         c.session_spec()?;
-        let s = zenoh::open(EndpointArgs::peer(&[], &args.listen[..1]).to_zenoh_config()?)
+        let connect = match links.get(i) {
+            Some(l) => vec![format!("{}/{}", args.link_transport, l.local_addr())],
+            None => args.listen[..1].to_vec(),
+        };
+        let s = zenoh::open(EndpointArgs::peer(&[], &connect).to_zenoh_config()?)
             .await
             .map_err(|e| anyhow::anyhow!("agent session: {e}"))?;
         let deadline = Instant::now() + Duration::from_secs(5);
@@ -196,8 +247,19 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         args.scenario,
         args.seed,
         args.seconds,
-        args.listen.join(",")
+        listen.join(",")
     );
+    for l in &links {
+        println!(
+            "  robot link {}: {} over {} at {} (change it: cpml netem set --link {} PROFILE --connect {})",
+            l.name(),
+            l.profile().name,
+            args.link_transport,
+            l.local_addr(),
+            l.name(),
+            args.listen[0]
+        );
+    }
     let bar = ProgressBar::new((args.seconds * 10.0) as u64)
         .with_style(ProgressStyle::with_template("{bar:30} {elapsed:>4} {msg}").context("progress style")?);
     let started = Instant::now();
@@ -250,6 +312,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     tokio::time::sleep(Duration::from_millis(200)).await; // the last frames' deadlines
     let _ = stop_tx.send(true);
     let report = server.await.context("server task")??;
+    link_control.await.context("link control task")??;
     bar.finish_and_clear();
     let rss_end = rss_mib();
     let seen_over_zenoh = seen.load(Ordering::Relaxed);
@@ -262,7 +325,8 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     } else {
         None
     };
-    let summary = summarise(&args, &clocks, &agents, &report, seen_over_zenoh, rss_after_2s, rss_end, png);
+    let mut summary = summarise(&args, &clocks, &agents, &report, seen_over_zenoh, rss_after_2s, rss_end, png);
+    summary.links = links.iter().map(|l| l.status()).collect();
     print_summary(&summary);
     if let Some(path) = &args.json {
         std::fs::write(path, serde_json::to_string_pretty(&summary)?)
@@ -350,6 +414,7 @@ fn summarise(
             .map(|cl| (cl.name().to_owned(), c.class_points[*cl as usize] as f64 / kept.max(1) as f64))
             .collect(),
         graph_nodes_p50_p95_max: [at(0.5), at(0.95), at(1.0)],
+        links: Vec::new(),
         rss_mib_after_2s: rss_after_2s,
         rss_mib_at_end: rss_end,
         png,
@@ -400,6 +465,21 @@ fn print_summary(s: &DemoSummary) {
     );
     if let (Some(a), Some(b)) = (s.rss_mib_after_2s, s.rss_mib_at_end) {
         println!("resident memory: {a:.1} MiB after 2 s, {b:.1} MiB at the end");
+    }
+    for l in &s.links {
+        let (up, down) = (&l.stats.uplink.link, &l.stats.downlink.link);
+        println!(
+            "link {} ({}, {}): uplink {} sent / {} delivered / {} lost, downlink {} / {} / {}",
+            l.link,
+            l.transport,
+            l.profile,
+            up.sent,
+            up.delivered,
+            up.lost + up.harq_losses,
+            down.sent,
+            down.delivered,
+            down.lost + down.harq_losses
+        );
     }
     if let Some(p) = &s.png {
         println!("fused frame drawn to {}", p.display());

@@ -232,9 +232,11 @@ pub async fn run(args: SweepArgs) -> anyhow::Result<()> {
         .with_context(|| format!("writing {}", json.display()))?;
     let csv = args.out.join("sweep.csv");
     std::fs::write(&csv, to_csv(&report)).with_context(|| format!("writing {}", csv.display()))?;
+    let md = args.out.join("sweep.md");
+    std::fs::write(&md, to_markdown(&report)).with_context(|| format!("writing {}", md.display()))?;
     let pngs = crate::plot::sweep_plots(&args.out, &report)?;
     print_table(&report);
-    println!("wrote {}, {} and {}", csv.display(), json.display(), pngs.join(", "));
+    println!("wrote {}, {}, {} and {}", csv.display(), json.display(), md.display(), pngs.join(", "));
     Ok(())
 }
 
@@ -329,6 +331,43 @@ fn to_csv(report: &SweepReport) -> String {
         out += &(row.join(",") + "\n");
     }
     out
+}
+
+/// The headline table as Markdown (sweep.md), for docs and reports.
+fn to_markdown(report: &SweepReport) -> String {
+    let f = |v: Option<f64>, digits: usize| v.map_or("–".to_owned(), |v| format!("{v:.digits$}"));
+    let mut s = String::from(
+        "| profile | transport | delivery | paired | uplink p50 ms | uplink p99 ms | e2e newest p99 ms | e2e per frame p99 ms | AoI mean ms | AoI p99 ms | model uplink p99.999 ms | model loss |",
+    );
+    for b in &report.budgets_ms {
+        s += &format!(" miss {b} ms |");
+    }
+    s += "\n|";
+    s += &" --- |".repeat(12 + report.budgets_ms.len());
+    s += "\n";
+    for p in &report.points {
+        let m = &p.live;
+        s += &format!(
+            "| {} | {} | {:.4} | {:.3} | {} | {} | {} | {} | {} | {} | {} | {:.1e} |",
+            p.condition.label(),
+            p.condition.transport,
+            m.radar_delivery.ratio,
+            m.pairing_success,
+            f(m.uplink_radar.p50, 2),
+            f(m.uplink_radar.p99, 2),
+            f(m.end_to_end_newest.p99, 2),
+            f(m.end_to_end.p99, 2),
+            f(m.aoi_mean_ms, 1),
+            f(m.aoi_p99_ms, 1),
+            f(p.model.latency.p99_999, 2),
+            p.model.loss
+        );
+        for b in &report.budgets_ms {
+            s += &format!(" {:.3} |", m.deadline_miss.get(&format!("{b}ms")).copied().unwrap_or(f64::NAN));
+        }
+        s += "\n";
+    }
+    s
 }
 
 fn print_table(report: &SweepReport) {

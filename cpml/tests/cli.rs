@@ -163,3 +163,31 @@ fn netem_commands_fail_clearly() {
     let out = cpml().args(["sweep", "--loss", "1.5"]).output().unwrap();
     assert!(String::from_utf8_lossy(&out.stderr).contains("uplink.loss.p"), "{}", String::from_utf8_lossy(&out.stderr));
 }
+
+#[test]
+fn demo_through_emulated_links_reports_them() {
+    let dir = std::env::temp_dir().join(format!("cpml-demo-links-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let json = dir.join("summary.json");
+    let listen = cpml_tests::free_tcp_endpoint();
+    let out = cpml()
+        .args(["demo", "--seconds", "3", "--no-png", "--listen", &listen, "--link-profile", "lte", "--link-transport"])
+        .args(["tcp", "--json"])
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "demo failed: {}", String::from_utf8_lossy(&out.stderr));
+    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let links = s["links"].as_array().unwrap();
+    assert_eq!(links.len(), 2);
+    for l in links {
+        assert_eq!((l["profile"].as_str(), l["transport"].as_str()), (Some("lte"), Some("tcp")));
+        assert!(l["stats"]["uplink"]["stream"]["segments"].as_u64().unwrap() > 500, "{l}");
+    }
+    // LTE's 10 ms uplink shows in the server's measurement
+    let p50 = s["latency_us"]["agent_to_server"]["p50"].as_f64().unwrap();
+    assert!(p50 > 9_000.0, "agent → server p50 {p50} µs over lte");
+    let out = cpml().args(["demo", "--seconds", "1", "--link-profile", "7g"]).output().unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--link-profile"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
