@@ -19,7 +19,7 @@ use cpml_endpoint::EndpointArgs;
 use cpml_proto::keys::Keys;
 use cpml_proto::v1;
 use cpml_sim::ClockModel;
-use cpml_world::{Layout, Scenario};
+use cpml_world::Layout;
 use fusion_core::labels::Class;
 use fusion_server::config::FusionServerConfig;
 use fusion_server::shell::{self, ServerReport};
@@ -32,15 +32,8 @@ pub struct DemoArgs {
     /// How long the agents run, seconds.
     #[arg(long, default_value_t = 20.0)]
     seconds: f64,
-    /// Layout: layout1, layout2, layout3 or a layout TOML file.
-    #[arg(long, default_value = "layout1")]
-    layout: String,
-    /// Motion scenario.
-    #[arg(long, default_value = "horizontal-diagonal")]
-    scenario: Scenario,
-    /// Session seed.
-    #[arg(long, default_value_t = 1)]
-    seed: u64,
+    #[command(flatten)]
+    session: crate::session_args::SessionArgs,
     /// Point codec the agents use.
     #[arg(long, value_enum, default_value = "quant-delta-rice")]
     codec: CodecName,
@@ -126,8 +119,8 @@ fn rss_mib() -> Option<f64> {
 pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.seconds.is_finite() && args.seconds > 0.0, "--seconds must be a positive number");
     let keys = Keys::default();
-    let layout = Layout::load(&args.layout)?;
-    let server_config = FusionServerConfig { layout: args.layout.clone(), ..Default::default() };
+    let layout = Layout::load(&args.session.layout)?;
+    let server_config = FusionServerConfig { layout: args.session.layout.clone(), ..Default::default() };
     server_config.core_config()?;
     let link_profile = args
         .link_profile
@@ -184,17 +177,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     ]);
     let configs: Vec<AgentConfig> = clocks
         .iter()
-        .map(|(&id, &clock)| AgentConfig {
-            id,
-            layout: args.layout.clone(),
-            scenario: args.scenario,
-            seed: args.seed,
-            codec: args.codec,
-            session_epoch_unix_ns: epoch,
-            duration_s: Some(args.seconds),
-            clock,
-            ..AgentConfig::default()
-        })
+        .map(|(&id, &clock)| AgentConfig { codec: args.codec, clock, ..args.session.agent(id, epoch, args.seconds) })
         .collect();
     let mut links = Vec::new();
     if let (Some(profile), Some(upstream)) = (&link_profile, &upstream) {
@@ -205,7 +188,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
                 listen: "127.0.0.1:0".into(),
                 upstream: upstream.clone(),
                 profile: "ideal".into(),
-                seed: args.seed.wrapping_add(u64::from(c.id)),
+                seed: args.session.seed.wrapping_add(u64::from(c.id)),
             };
             let mut resolved = config.resolve(0)?;
             resolved.profile = profile.clone();
@@ -243,9 +226,9 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
 
     println!(
         "cpml demo: fusion server + 2 robots on {} / {} (seed {}), {} s; other programs can join at {}",
-        args.layout,
-        args.scenario,
-        args.seed,
+        args.session.layout,
+        args.session.scenario,
+        args.session.seed,
         args.seconds,
         listen.join(",")
     );
@@ -385,9 +368,9 @@ fn summarise(
     points_removed.insert("self_detection".into(), c.self_detections);
     DemoSummary {
         seconds: args.seconds,
-        layout: args.layout.clone(),
-        scenario: args.scenario.to_string(),
-        seed: args.seed,
+        layout: args.session.layout.clone(),
+        scenario: args.session.scenario.to_string(),
+        seed: args.session.seed,
         codec: args.codec,
         listen: args.listen.clone(),
         robots,

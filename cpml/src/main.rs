@@ -13,6 +13,7 @@ mod dataset_cmd;
 mod demo;
 mod netem_cmd;
 mod plot;
+mod session_args;
 mod sim_report;
 mod stats_cmd;
 mod sweep;

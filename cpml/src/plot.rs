@@ -10,6 +10,7 @@ use plotters::prelude::*;
 use cpml_world::Layout;
 use fusion_core::labels::Class;
 use fusion_core::server::Cycle;
+use netem::proxy::Transport;
 
 static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
 static REGISTER: Once = Once::new();
@@ -138,14 +139,33 @@ const PALETTE: [RGBColor; 8] = [
 ];
 
 type PlotResult = Result<(), Box<dyn std::error::Error>>;
+type Panel<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
+
+/// One PNG with a panel per transport, side by side; `draw` fills each panel.
+fn transport_panels(
+    path: &Path,
+    transports: &[Transport],
+    mut draw: impl FnMut(&Panel<'_>, Transport) -> PlotResult,
+) -> anyhow::Result<String> {
+    let mut result = || -> PlotResult {
+        let root = BitMapBackend::new(path, (760 * transports.len().max(1) as u32, 560)).into_drawing_area();
+        root.fill(&WHITE)?;
+        for (area, t) in root.split_evenly((1, transports.len().max(1))).iter().zip(transports) {
+            draw(area, *t)?;
+        }
+        root.present()?;
+        Ok(())
+    };
+    result().map_err(|e| anyhow!("{e}")).with_context(|| format!("drawing {}", path.display()))?;
+    Ok(path.display().to_string())
+}
 
 /// The sweep's figures, one panel per transport: the uplink latency distribution (as a
 /// complementary CDF, so tails show), end-to-end latency percentiles against the budgets, and
 /// deadline-miss ratios. Returns the files written.
 pub fn sweep_plots(dir: &Path, report: &crate::sweep::SweepReport) -> anyhow::Result<Vec<String>> {
     ensure_font()?;
-    let mut transports: Vec<_> = report.points.iter().map(|p| p.condition.transport).collect();
-    transports.dedup();
+    let mut transports: Vec<Transport> = report.points.iter().map(|p| p.condition.transport).collect();
     transports.sort();
     transports.dedup();
     let mut labels: Vec<String> = Vec::new();
@@ -154,150 +174,109 @@ pub fn sweep_plots(dir: &Path, report: &crate::sweep::SweepReport) -> anyhow::Re
             labels.push(p.condition.label());
         }
     }
-    let colour = |label: &str| PALETTE[labels.iter().position(|l| l == label).unwrap_or(0) % PALETTE.len()];
-    let panel_w = 760u32;
-    let width = panel_w * transports.len().max(1) as u32;
+    let x_of = |p: &crate::sweep::PointResult| labels.iter().position(|l| *l == p.condition.label());
+    let on = |t: Transport| report.points.iter().filter(move |p| p.condition.transport == t);
+    let x_range = -0.5f64..labels.len() as f64 - 0.5;
+    let label_of = |x: &f64| labels.get(x.round().max(0.0) as usize).cloned().unwrap_or_default();
     let mut written = Vec::new();
 
     // 1. uplink latency CCDF
-    let path = dir.join("uplink-latency-ccdf.png");
-    let draw = || -> PlotResult {
-        let root = BitMapBackend::new(&path, (width, 560)).into_drawing_area();
-        root.fill(&WHITE)?;
-        let panels = root.split_evenly((1, transports.len().max(1)));
-        let max_ms = report.points.iter().flat_map(|p| p.uplink_cdf_ms.last()).fold(1.0f64, |a, b| a.max(*b));
-        for (area, t) in panels.iter().zip(&transports) {
-            let mut chart = ChartBuilder::on(area)
-                .caption(format!("uplink latency, radar frames over {t}: P(latency > x)"), ("sans-serif", 18))
-                .margin(12)
-                .x_label_area_size(36)
-                .y_label_area_size(56)
-                .build_cartesian_2d((0.01f64..max_ms * 1.5).log_scale(), (1e-3f64..1.0).log_scale())?;
-            chart.configure_mesh().x_desc("one-way latency [ms]").y_desc("complementary CDF").draw()?;
-            for p in report.points.iter().filter(|p| p.condition.transport == *t) {
-                let v = &p.uplink_cdf_ms;
-                let n = v.len() as f64;
-                let c = colour(&p.condition.label());
-                let pts: Vec<(f64, f64)> =
-                    v.iter().enumerate().map(|(i, x)| (x.max(0.01), (1.0 - i as f64 / n).max(1e-3))).collect();
-                chart
-                    .draw_series(LineSeries::new(pts, c.stroke_width(2)))?
-                    .label(p.condition.label())
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
-            }
-            chart.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
+    let max_ms = report.points.iter().flat_map(|p| p.uplink_cdf_ms.last()).fold(1.0f64, |a, b| a.max(*b));
+    written.push(transport_panels(&dir.join("uplink-latency-ccdf.png"), &transports, |area, t| {
+        let mut chart = ChartBuilder::on(area)
+            .caption(format!("uplink latency, radar frames over {t}: P(latency > x)"), ("sans-serif", 18))
+            .margin(12)
+            .x_label_area_size(36)
+            .y_label_area_size(56)
+            .build_cartesian_2d((0.01f64..max_ms * 1.5).log_scale(), (1e-3f64..1.0).log_scale())?;
+        chart.configure_mesh().x_desc("one-way latency [ms]").y_desc("complementary CDF").draw()?;
+        for p in on(t) {
+            let v = &p.uplink_cdf_ms;
+            let n = v.len() as f64;
+            let c = PALETTE[x_of(p).unwrap_or(0) % PALETTE.len()];
+            let pts: Vec<(f64, f64)> =
+                v.iter().enumerate().map(|(i, x)| (x.max(0.01), (1.0 - i as f64 / n).max(1e-3))).collect();
+            chart
+                .draw_series(LineSeries::new(pts, c.stroke_width(2)))?
+                .label(p.condition.label())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
         }
-        root.present()?;
+        chart.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
         Ok(())
-    };
-    draw().map_err(|e| anyhow!("{e}")).with_context(|| format!("drawing {}", path.display()))?;
-    written.push(path.display().to_string());
+    })?);
 
     // 2. end-to-end percentiles by condition, with the budgets as horizontal lines
-    let path = dir.join("end-to-end-latency.png");
-    let x_range = -0.5f64..labels.len() as f64 - 0.5;
-    let label_of = |x: &f64| labels.get(x.round().max(0.0) as usize).cloned().unwrap_or_default();
-    let draw = || -> PlotResult {
-        let root = BitMapBackend::new(&path, (width, 560)).into_drawing_area();
-        root.fill(&WHITE)?;
-        let panels = root.split_evenly((1, transports.len().max(1)));
-        let top = report
-            .points
-            .iter()
-            .filter_map(|p| p.live.end_to_end.max)
-            .chain(report.budgets_ms.iter().copied())
-            .fold(1.0f64, f64::max);
-        for (area, t) in panels.iter().zip(&transports) {
-            let mut chart = ChartBuilder::on(area)
-                .caption(format!("end-to-end latency per fused frame over {t}"), ("sans-serif", 18))
-                .margin(12)
-                .x_label_area_size(40)
-                .y_label_area_size(56)
-                .build_cartesian_2d(x_range.clone(), (0.05f64..top * 2.0).log_scale())?;
-            chart
-                .configure_mesh()
-                .x_labels(labels.len())
-                .x_label_formatter(&label_of)
-                .x_label_style(("sans-serif", 12))
-                .y_desc("sensor time → fused output [ms]")
-                .draw()?;
-            for b in &report.budgets_ms {
-                chart.draw_series(LineSeries::new(
-                    [(x_range.start, *b), (x_range.end, *b)],
-                    RGBColor(200, 0, 0).mix(0.4).stroke_width(1),
-                ))?;
-            }
-            type Quantile = fn(&crate::sweep_metrics::LatencyMs) -> Option<f64>;
-            let series: [(&str, Quantile, RGBColor); 3] =
-                [("p50", |l| l.p50, PALETTE[0]), ("p99", |l| l.p99, PALETTE[1]), ("max", |l| l.max, PALETTE[3])];
-            for (name, get, c) in series {
-                let pts: Vec<(f64, f64)> = report
-                    .points
-                    .iter()
-                    .filter(|p| p.condition.transport == *t)
-                    .filter_map(|p| {
-                        let x = labels.iter().position(|l| *l == p.condition.label())? as f64;
-                        get(&p.live.end_to_end).map(|y| (x, y.max(0.05)))
-                    })
-                    .collect();
-                chart
-                    .draw_series(pts.iter().map(|p| Circle::new(*p, 5, c.filled())))?
-                    .label(name)
-                    .legend(move |(x, y)| Circle::new((x + 9, y), 5, c.filled()));
-            }
-            chart.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
+    let top = report
+        .points
+        .iter()
+        .filter_map(|p| p.live.end_to_end.max)
+        .chain(report.budgets_ms.iter().copied())
+        .fold(1.0f64, f64::max);
+    written.push(transport_panels(&dir.join("end-to-end-latency.png"), &transports, |area, t| {
+        let mut chart = ChartBuilder::on(area)
+            .caption(format!("end-to-end latency per fused frame over {t}"), ("sans-serif", 18))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(56)
+            .build_cartesian_2d(x_range.clone(), (0.05f64..top * 2.0).log_scale())?;
+        chart
+            .configure_mesh()
+            .x_labels(labels.len())
+            .x_label_formatter(&label_of)
+            .x_label_style(("sans-serif", 12))
+            .y_desc("sensor time → fused output [ms]")
+            .draw()?;
+        for b in &report.budgets_ms {
+            chart.draw_series(LineSeries::new(
+                [(x_range.start, *b), (x_range.end, *b)],
+                RGBColor(200, 0, 0).mix(0.4).stroke_width(1),
+            ))?;
         }
-        root.present()?;
+        type Quantile = fn(&crate::sweep_metrics::LatencyMs) -> Option<f64>;
+        let series: [(&str, Quantile, RGBColor); 3] =
+            [("p50", |l| l.p50, PALETTE[0]), ("p99", |l| l.p99, PALETTE[1]), ("max", |l| l.max, PALETTE[3])];
+        for (name, get, c) in series {
+            let pts: Vec<(f64, f64)> =
+                on(t).filter_map(|p| Some((x_of(p)? as f64, get(&p.live.end_to_end)?.max(0.05)))).collect();
+            chart
+                .draw_series(pts.iter().map(|p| Circle::new(*p, 5, c.filled())))?
+                .label(name)
+                .legend(move |(x, y)| Circle::new((x + 9, y), 5, c.filled()));
+        }
+        chart.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
         Ok(())
-    };
-    draw().map_err(|e| anyhow!("{e}")).with_context(|| format!("drawing {}", path.display()))?;
-    written.push(path.display().to_string());
+    })?);
 
     // 3. deadline-miss ratio per budget (0 is drawn at the floor)
-    let path = dir.join("deadline-miss.png");
     const FLOOR: f64 = 1e-4;
-    let draw = || -> PlotResult {
-        let root = BitMapBackend::new(&path, (width, 560)).into_drawing_area();
-        root.fill(&WHITE)?;
-        let panels = root.split_evenly((1, transports.len().max(1)));
-        for (area, t) in panels.iter().zip(&transports) {
-            let mut chart = ChartBuilder::on(area)
-                .caption(format!("deadline-miss ratio over {t} (0 drawn at 1e-4)"), ("sans-serif", 18))
-                .margin(12)
-                .x_label_area_size(40)
-                .y_label_area_size(56)
-                .build_cartesian_2d(x_range.clone(), (FLOOR * 0.8..1.2f64).log_scale())?;
+    written.push(transport_panels(&dir.join("deadline-miss.png"), &transports, |area, t| {
+        let mut chart = ChartBuilder::on(area)
+            .caption(format!("deadline-miss ratio over {t} (0 drawn at 1e-4)"), ("sans-serif", 18))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(56)
+            .build_cartesian_2d(x_range.clone(), (FLOOR * 0.8..1.2f64).log_scale())?;
+        chart
+            .configure_mesh()
+            .x_labels(labels.len())
+            .x_label_formatter(&label_of)
+            .x_label_style(("sans-serif", 12))
+            .y_desc("frames not fused within the budget")
+            .draw()?;
+        for (k, b) in report.budgets_ms.iter().enumerate() {
+            let c = PALETTE[k % PALETTE.len()];
+            let key = format!("{b}ms");
+            let shift = (k as f64 - (report.budgets_ms.len() as f64 - 1.0) / 2.0) * 0.12;
+            let pts: Vec<(f64, f64)> = on(t)
+                .filter_map(|p| Some((x_of(p)? as f64 + shift, p.live.deadline_miss.get(&key)?.max(FLOOR))))
+                .collect();
             chart
-                .configure_mesh()
-                .x_labels(labels.len())
-                .x_label_formatter(&label_of)
-                .x_label_style(("sans-serif", 12))
-                .y_desc("frames not fused within the budget")
-                .draw()?;
-            for (k, b) in report.budgets_ms.iter().enumerate() {
-                let c = PALETTE[k % PALETTE.len()];
-                let key = format!("{b}ms");
-                let shift = (k as f64 - (report.budgets_ms.len() as f64 - 1.0) / 2.0) * 0.12;
-                let pts: Vec<(f64, f64)> = report
-                    .points
-                    .iter()
-                    .filter(|p| p.condition.transport == *t)
-                    .filter_map(|p| {
-                        let x = labels.iter().position(|l| *l == p.condition.label())? as f64 + shift;
-                        Some((x, p.live.deadline_miss.get(&key)?.max(FLOOR)))
-                    })
-                    .collect();
-                chart
-                    .draw_series(pts.iter().map(|p| Rectangle::new([(p.0 - 0.05, FLOOR * 0.8), *p], c.filled())))?
-                    .label(format!("budget {b} ms"))
-                    .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], c.filled()));
-            }
-            chart.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
+                .draw_series(pts.iter().map(|p| Rectangle::new([(p.0 - 0.05, FLOOR * 0.8), *p], c.filled())))?
+                .label(format!("budget {b} ms"))
+                .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], c.filled()));
         }
-        root.present()?;
+        chart.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
         Ok(())
-    };
-    draw().map_err(|e| anyhow!("{e}")).with_context(|| format!("drawing {}", path.display()))?;
-    written.push(path.display().to_string());
+    })?);
     Ok(written)
 }

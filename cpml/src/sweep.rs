@@ -20,7 +20,6 @@ use serde::Serialize;
 use cpml_endpoint::EndpointArgs;
 use cpml_proto::keys::Keys;
 use cpml_proto::v1;
-use cpml_world::Scenario;
 use fusion_server::config::FusionServerConfig;
 use netem::profile::Loss;
 use netem::profiles::LinkProfile;
@@ -29,7 +28,6 @@ use netem::stream::StreamLink;
 use netem_node::config::LinkConfig;
 use netem_node::control::{self, LinkService, NetemStatus};
 use robot_agent::agent::{self, unix_now_ns};
-use robot_agent::config::AgentConfig;
 
 use crate::sweep_metrics::{measure, model_latency, Arrival, CycleSeen, LatencyMs, Observation, PointMetrics};
 
@@ -57,15 +55,9 @@ pub struct SweepArgs {
     /// Deadline budgets, ms, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1,10,25,50")]
     budgets_ms: Vec<f64>,
-    /// Layout.
-    #[arg(long, default_value = "layout1")]
-    layout: String,
-    /// Motion scenario.
-    #[arg(long, default_value = "horizontal-diagonal")]
-    scenario: Scenario,
-    /// Session and link seed.
-    #[arg(long, default_value_t = 1)]
-    seed: u64,
+    /// Layout, scenario and seed (also the links' seed).
+    #[command(flatten)]
+    session: crate::session_args::SessionArgs,
     /// Simulated messages per point for the link model's own tail (p99.999).
     #[arg(long, default_value_t = 1_000_000)]
     model_messages: usize,
@@ -189,7 +181,7 @@ pub async fn run(args: SweepArgs) -> anyhow::Result<()> {
         "--budgets-ms must be positive numbers"
     );
     anyhow::ensure!(args.model_messages >= 1000, "--model-messages must be at least 1000");
-    cpml_world::Layout::load(&args.layout)?;
+    cpml_world::Layout::load(&args.session.layout)?;
     let points = grid(&args)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let per_point_s = args.seconds + args.warmup_s + 3.0;
@@ -223,8 +215,8 @@ pub async fn run(args: SweepArgs) -> anyhow::Result<()> {
         unix_time_s: unix_now_ns() / 1_000_000_000,
         seconds: args.seconds,
         budgets_ms: args.budgets_ms.clone(),
-        layout: args.layout.clone(),
-        scenario: args.scenario.to_string(),
+        layout: args.session.layout.clone(),
+        scenario: args.session.scenario.to_string(),
         points: results,
     };
     let json = args.out.join("sweep.json");
@@ -449,7 +441,7 @@ async fn run_point(
         let _ = rx.wait_for(|s| *s).await;
     };
     let server = {
-        let config = FusionServerConfig { layout: args.layout.clone(), ..Default::default() };
+        let config = FusionServerConfig { layout: args.session.layout.clone(), ..Default::default() };
         let (hub, rx) = (hub.clone(), stop_rx.clone());
         tokio::spawn(async move { fusion_server::shell::run(&config, &hub, stopped(rx)).await })
     };
@@ -515,7 +507,7 @@ async fn run_point(
             listen: "127.0.0.1:0".into(),
             upstream: format!("127.0.0.1:{port}"),
             profile: "ideal".into(),
-            seed: args.seed.wrapping_mul(1000).wrapping_add(u64::from(id)),
+            seed: args.session.seed.wrapping_mul(1000).wrapping_add(u64::from(id)),
         };
         links.push(Arc::new(LinkService::start(config.resolve(0)?).context("starting a link")?));
     }
@@ -550,15 +542,7 @@ async fn run_point(
         .cloned()
         .enumerate()
         .map(|(i, session)| {
-            let c = AgentConfig {
-                id: i as u32 + 1,
-                layout: args.layout.clone(),
-                scenario: args.scenario,
-                seed: args.seed,
-                session_epoch_unix_ns: epoch,
-                duration_s: Some(run_s),
-                ..Default::default()
-            };
+            let c = args.session.agent(i as u32 + 1, epoch, run_s);
             tokio::spawn(async move { agent::run(&c, &session, std::future::pending()).await })
         })
         .collect();
@@ -637,8 +621,9 @@ async fn run_point(
         profile.retransmit_ms.unwrap_or_else(|| StreamLink::default_retransmit_ms(&profile.uplink, &profile.downlink))
     });
     let bytes = live.radar_bytes_mean.round().max(1.0) as usize;
-    let (latency, loss) = model_latency(&profile.uplink, tcp_rto, bytes, 33_333_333, args.model_messages, args.seed)
-        .map_err(anyhow::Error::msg)?;
+    let (latency, loss) =
+        model_latency(&profile.uplink, tcp_rto, bytes, 33_333_333, args.model_messages, args.session.seed)
+            .map_err(anyhow::Error::msg)?;
     Ok(PointResult {
         condition: condition.clone(),
         live,
