@@ -1,14 +1,19 @@
 //! Timing accuracy of the UDP proxy on loopback: delivered one-way delay minus the configured
 //! delay at 0.1, 1 and 10 ms and up to 10 K datagrams/s (goal |p99 error| ≤ 50 µs), the
 //! overhead of the ideal profile (goal ≤ 30 µs p50) and sustained throughput (goal ≥ 50 K
-//! datagrams/s). Prints a table; run with `cargo bench -p netem --bench udp_timing`.
+//! datagrams/s); and the TCP proxy's one-way delay for a message stream, clean and lossy.
+//! Prints tables; run with `cargo bench -p netem --bench proxy_timing`.
 
 use std::net::UdpSocket;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use netem::profile::DirectionProfile;
+use std::io::{Read, Write};
+use std::net::{TcpListener, TcpStream};
+
+use netem::profile::{DirectionProfile, Loss};
+use netem::tcp::TcpProxy;
 use netem::udp::UdpProxy;
 
 /// Sends `count` datagrams at `rate` per second through a proxy with `delay_ms` and returns
@@ -52,6 +57,44 @@ fn one_way_us(delay_ms: f64, rate: f64, count: usize) -> Vec<f64> {
         }
     }
     sender.join().unwrap();
+    proxy.stop();
+    delays
+}
+
+/// Sends `count` 200-byte messages at `rate` per second over one TCP connection through a
+/// proxy with `uplink`; the one-way delays (µs) at the sink.
+fn tcp_one_way_us(uplink: DirectionProfile, rate: f64, count: usize) -> Vec<f64> {
+    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+    let upstream = listener.local_addr().unwrap();
+    let proxy = TcpProxy::start("127.0.0.1:0".parse().unwrap(), upstream, uplink, DirectionProfile::default(), None, 1)
+        .unwrap();
+    let epoch = Instant::now();
+    let target = proxy.local_addr();
+    let sender = std::thread::spawn(move || {
+        netem::sched::precise_timers_for_this_thread();
+        let mut s = TcpStream::connect(target).unwrap();
+        s.set_nodelay(true).unwrap();
+        let gap = Duration::from_secs_f64(1.0 / rate);
+        for i in 0..count {
+            let due = epoch + gap * i as u32;
+            if let Some(wait) = due.checked_duration_since(Instant::now()) {
+                std::thread::sleep(wait);
+            }
+            let mut msg = [0u8; 200];
+            msg[..8].copy_from_slice(&(epoch.elapsed().as_nanos() as u64).to_le_bytes());
+            s.write_all(&msg).unwrap();
+        }
+        s
+    });
+    let (mut sink, _) = listener.accept().unwrap();
+    let mut delays = Vec::with_capacity(count);
+    let mut msg = [0u8; 200];
+    for _ in 0..count {
+        sink.read_exact(&mut msg).unwrap();
+        let sent = u64::from_le_bytes(msg[..8].try_into().unwrap());
+        delays.push((epoch.elapsed().as_nanos() as u64 - sent) as f64 / 1e3);
+    }
+    drop(sender.join().unwrap());
     proxy.stop();
     delays
 }
@@ -139,4 +182,16 @@ fn main() {
     let sent = sender.join().unwrap();
     proxy.stop();
     println!("throughput: {:.0} datagrams/s delivered ({sent} offered in 2 s)", got as f64 / 2.0);
+
+    println!();
+    println!("{:<34} {:>10} {:>10} {:>10}", "TCP proxy, 200-byte messages, 1 K/s", "p50 µs", "p99 µs", "max µs");
+    let lossy = DirectionProfile { delay_ms: 1.0, loss: Loss::Bernoulli { p: 0.01 }, ..Default::default() };
+    for (name, profile) in [
+        ("ideal", DirectionProfile::default()),
+        ("1 ms delay", DirectionProfile { delay_ms: 1.0, ..Default::default() }),
+        ("1 ms delay, 1 % loss (re-sent)", lossy),
+    ] {
+        let mut d = tcp_one_way_us(profile, 1_000.0, 5_000);
+        println!("{name:<34} {:>10.1} {:>10.1} {:>10.1}", pct(&mut d, 0.5), pct(&mut d, 0.99), pct(&mut d, 1.0));
+    }
 }
