@@ -202,13 +202,12 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     let mut sessions = Vec::new();
     for (i, c) in configs.iter().enumerate() {
         c.session_spec()?;
-        let connect = match links.get(i) {
-            Some(l) => vec![format!("{}/{}", args.link_transport, l.local_addr())],
-            None => args.listen[..1].to_vec(),
+        // behind a link, a client: its traffic cannot go around the link to other peers
+        let endpoint = match links.get(i) {
+            Some(l) => EndpointArgs::client(&[format!("{}/{}", args.link_transport, l.local_addr())]),
+            None => EndpointArgs::peer(&[], &args.listen[..1]),
         };
-        let s = zenoh::open(EndpointArgs::peer(&[], &connect).to_zenoh_config()?)
-            .await
-            .map_err(|e| anyhow::anyhow!("agent session: {e}"))?;
+        let s = zenoh::open(endpoint.to_zenoh_config()?).await.map_err(|e| anyhow::anyhow!("agent session: {e}"))?;
         let deadline = Instant::now() + Duration::from_secs(5);
         while !s.info().peers_zid().await.any(|z| z == hub.zid()) {
             anyhow::ensure!(Instant::now() < deadline, "agent session did not connect to {}", args.listen[0]);

@@ -8,6 +8,7 @@
 //! server's session records every radar frame, pose and cycle summary with its arrival time;
 //! [`crate::sweep_metrics`] turns that into the figures. Points run one after another.
 
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -64,6 +65,16 @@ pub struct SweepArgs {
     /// Output directory (sweep.csv, sweep.json, PNG plots).
     #[arg(long, default_value = "sweep-results")]
     out: PathBuf,
+    /// Drive a deployed system (netem links, server, agents already running) over Zenoh
+    /// instead of starting one per point: set each link's profile, observe, read the stats.
+    #[arg(long)]
+    deployed: bool,
+    /// With --deployed: the links to reconfigure (names in the netem service's config).
+    #[arg(long, value_delimiter = ',', default_value = "robot1,robot2")]
+    links: Vec<String>,
+    /// With --deployed: how to reach the system.
+    #[command(flatten)]
+    client: crate::client_args::ClientArgs,
 }
 
 /// One point of the grid.
@@ -182,7 +193,11 @@ pub async fn run(args: SweepArgs) -> anyhow::Result<()> {
     );
     anyhow::ensure!(args.model_messages >= 1000, "--model-messages must be at least 1000");
     cpml_world::Layout::load(&args.session.layout)?;
-    let points = grid(&args)?;
+    let mut points = grid(&args)?;
+    if args.deployed {
+        // the deployment fixes the transport: one point per profile
+        points.dedup_by(|a, b| a.0.label() == b.0.label());
+    }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let per_point_s = args.seconds + args.warmup_s + 3.0;
     println!(
@@ -196,12 +211,48 @@ pub async fn run(args: SweepArgs) -> anyhow::Result<()> {
         ProgressStyle::with_template("{bar:30} {pos:>5}/{len} {elapsed:>4} eta {eta} {msg}")
             .context("progress style")?,
     );
+    // a deployed system: one session, the links' transports are what they are
+    let deployed = match args.deployed {
+        false => None,
+        true => {
+            let (keys, session, timeout) = args.client.open().await?;
+            // a new session learns the system's queryables a moment after it connects: retry
+            // for the timeout before calling a link or the server missing
+            let deadline = tokio::time::Instant::now() + timeout;
+            let retry = Duration::from_millis(250);
+            let mut transport = None;
+            for l in &args.links {
+                let status = loop {
+                    match control::status(&session, &keys, l, retry).await {
+                        Ok(s) => break s,
+                        Err(_) if tokio::time::Instant::now() < deadline => {}
+                        Err(e) => return Err(e).context("--links"),
+                    }
+                };
+                transport = Some(status.transport);
+            }
+            while let Err(e) = fusion_server::client::query_stats(&session, &keys, retry).await {
+                anyhow::ensure!(tokio::time::Instant::now() < deadline, "the deployed server: {e}");
+            }
+            let observer = Observer::declare(&session, &keys).await?;
+            Some((session, observer, transport.context("--links is empty")?))
+        }
+    };
     let mut results = Vec::new();
     for (i, (condition, profile)) in points.iter().enumerate() {
+        let mut condition = condition.clone();
+        if let Some((_, _, transport)) = &deployed {
+            condition.transport = *transport;
+        }
         bar.set_message(format!("{} over {}", condition.label(), condition.transport));
-        let r = run_point(&args, condition, profile, &bar, i as u64 * 100)
-            .await
-            .with_context(|| format!("point {} over {}", condition.label(), condition.transport))?;
+        let base = i as u64 * 100;
+        let r = match &deployed {
+            Some((session, observer, _)) => {
+                run_deployed_point(&args, session, observer, &condition, profile, &bar, base).await
+            }
+            None => run_point(&args, &condition, profile, &bar, base).await,
+        }
+        .with_context(|| format!("point {} over {}", condition.label(), condition.transport))?;
         if bar.is_hidden() {
             println!("{}", one_line(&r)); // no terminal: plain lines for logs
         } else {
@@ -211,6 +262,10 @@ pub async fn run(args: SweepArgs) -> anyhow::Result<()> {
         bar.set_position((i as u64 + 1) * 100);
     }
     bar.finish_and_clear();
+    if let Some((session, observer, _)) = deployed {
+        drop(observer);
+        crate::client_args::close(session).await?;
+    }
     let report = SweepReport {
         unix_time_s: unix_now_ns() / 1_000_000_000,
         seconds: args.seconds,
@@ -423,6 +478,177 @@ fn take<T>(sink: &Sink<T>) -> Vec<T> {
     std::mem::take(&mut *sink.lock().unwrap_or_else(|p| p.into_inner()))
 }
 
+/// Records every radar frame, pose and cycle summary a session sees, with arrival times.
+struct Observer {
+    radar: Sink<Arrival>,
+    poses: Sink<Arrival>,
+    cycles: Sink<CycleSeen>,
+    _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
+}
+
+impl Observer {
+    async fn declare(session: &zenoh::Session, keys: &Keys) -> anyhow::Result<Observer> {
+        let (radar, poses, cycles): (Sink<Arrival>, Sink<Arrival>, Sink<CycleSeen>) = Default::default();
+        let mut subscribers = Vec::new();
+        for (stream, sink) in [("radar", radar.clone()), ("pose", poses.clone())] {
+            let sub = session
+                .declare_subscriber(keys.all_robots(stream))
+                .callback(move |s| {
+                    let received_ns = unix_now_ns();
+                    let bytes = s.payload().to_bytes();
+                    let header = if stream == "radar" {
+                        v1::RadarFrame::decode(&*bytes).ok().and_then(|f| f.header)
+                    } else {
+                        v1::Pose::decode(&*bytes).ok().and_then(|p| p.header)
+                    };
+                    if let Some(h) = header {
+                        let (robot, seq, stamp_ns) = (h.robot_id, h.seq, h.source_timestamp_ns);
+                        push(&sink, Arrival { robot, seq, stamp_ns, received_ns, bytes: bytes.len() });
+                    }
+                })
+                .await
+                .map_err(zenoh_err("subscribing"))?;
+            subscribers.push(sub);
+        }
+        let sink = cycles.clone();
+        let sub = session
+            .declare_subscriber(keys.server_graph())
+            .callback(move |s| {
+                let received_ns = unix_now_ns();
+                if let Ok(g) = v1::GraphSummary::decode(&*s.payload().to_bytes()) {
+                    push(
+                        &sink,
+                        CycleSeen {
+                            published_ns: g.latency.map_or(received_ns, |l| l.published_ns),
+                            received_ns,
+                            single_robot: g.single_robot,
+                            sources: g.sources.iter().map(|f| (f.robot_id, f.seq, f.source_timestamp_ns)).collect(),
+                        },
+                    );
+                }
+            })
+            .await
+            .map_err(zenoh_err("subscribing"))?;
+        subscribers.push(sub);
+        Ok(Observer { radar, poses, cycles, _subscribers: subscribers })
+    }
+
+    /// Forgets what was seen so far.
+    fn clear(&self) {
+        drop((take(&self.radar), take(&self.poses), take(&self.cycles)));
+    }
+
+    /// What was seen, for frames whose sensor time (server clock) is in `window_ns`.
+    fn observation(&self, window_ns: (i64, i64), clock_offset_ns: BTreeMap<u32, i64>) -> Observation {
+        Observation {
+            window_ns,
+            clock_offset_ns,
+            radar: take(&self.radar),
+            poses: take(&self.poses),
+            cycles: take(&self.cycles),
+        }
+    }
+}
+
+/// Sets `profile` on every link in `links` over Zenoh.
+async fn apply_profile(
+    session: &zenoh::Session,
+    keys: &Keys,
+    links: &[String],
+    profile: &LinkProfile,
+) -> anyhow::Result<()> {
+    let message = toml::to_string(profile).context("serialising the profile")?;
+    for l in links {
+        control::set_profile(session, keys, l, &message, Duration::from_secs(2))
+            .await
+            .with_context(|| format!("setting link {l}'s profile over Zenoh"))?;
+    }
+    Ok(())
+}
+
+/// The figures of one point from what the observer saw.
+fn point_result(
+    args: &SweepArgs,
+    condition: &Condition,
+    profile: &LinkProfile,
+    obs: &Observation,
+    links: Vec<NetemStatus>,
+) -> anyhow::Result<PointResult> {
+    let live = measure(obs, &args.budgets_ms);
+    let (start, end) = obs.window_ns;
+    let offset = |robot: u32| obs.clock_offset_ns.get(&robot).copied().unwrap_or(0);
+    let mut uplink: Vec<f64> = obs
+        .radar
+        .iter()
+        .filter(|a| (start..end).contains(&(a.stamp_ns - offset(a.robot))))
+        .map(|a| (a.received_ns - (a.stamp_ns - offset(a.robot))) as f64 / 1e6)
+        .collect();
+    uplink.sort_by(f64::total_cmp);
+    let tcp_rto = (condition.transport == Transport::Tcp).then(|| {
+        profile.retransmit_ms.unwrap_or_else(|| StreamLink::default_retransmit_ms(&profile.uplink, &profile.downlink))
+    });
+    let bytes = live.radar_bytes_mean.round().max(1.0) as usize;
+    let (latency, loss) =
+        model_latency(&profile.uplink, tcp_rto, bytes, 33_333_333, args.model_messages, args.session.seed)
+            .map_err(anyhow::Error::msg)?;
+    Ok(PointResult {
+        condition: condition.clone(),
+        live,
+        model: ModelTail { messages: args.model_messages, latency, loss },
+        links,
+        occupancy_f1: None,
+        uplink_cdf_ms: thin(&uplink, 400),
+    })
+}
+
+/// Shows a point's progress on the bar until cancelled.
+async fn tick(bar: &ProgressBar, bar_base: u64, start_ns: i64, total_s: f64) {
+    loop {
+        tokio::time::sleep(Duration::from_millis(250)).await;
+        let f = ((unix_now_ns() - start_ns) as f64 / (total_s * 1e9)).clamp(0.0, 1.0);
+        bar.set_position(bar_base + (f * 95.0) as u64);
+    }
+}
+
+/// One point against a deployed system, over Zenoh alone: set the links' profile, wait the
+/// warm-up, observe, read the links' status. The clock offsets come from the server's stats.
+async fn run_deployed_point(
+    args: &SweepArgs,
+    session: &zenoh::Session,
+    observer: &Observer,
+    condition: &Condition,
+    profile: &LinkProfile,
+    bar: &ProgressBar,
+    bar_base: u64,
+) -> anyhow::Result<PointResult> {
+    let keys = Keys::new(&args.client.key_prefix)?;
+    let timeout = Duration::from_millis(args.client.timeout_ms);
+    apply_profile(session, &keys, &args.links, profile).await?;
+    let started = unix_now_ns();
+    let observe = async {
+        tokio::time::sleep(Duration::from_secs_f64(args.warmup_s)).await;
+        observer.clear();
+        let t0 = unix_now_ns();
+        tokio::time::sleep(Duration::from_secs_f64(args.seconds)).await;
+        let t1 = unix_now_ns();
+        tokio::time::sleep(Duration::from_millis(500)).await; // in-window frames still on their way
+        (t0, t1)
+    };
+    let (t0, t1) = tokio::select! {
+        w = observe => w,
+        _ = tick(bar, bar_base, started, args.warmup_s + args.seconds + 0.5) => unreachable!("the ticker never ends"),
+    };
+    let stats = fusion_server::client::query_stats(session, &keys, timeout).await.context("the server's clocks")?;
+    let offsets = stats.clocks.iter().map(|c| (c.robot_id, c.offset_ns.round() as i64)).collect();
+    let mut links = Vec::new();
+    for l in &args.links {
+        links.push(control::status(session, &keys, l, timeout).await?);
+    }
+    // window in server time: what the robots stamped between t0 and t1
+    point_result(args, condition, profile, &observer.observation((t0, t1), offsets), links)
+}
+
+/// One point in process: a fresh server, links and agents.
 async fn run_point(
     args: &SweepArgs,
     condition: &Condition,
@@ -445,58 +671,7 @@ async fn run_point(
         let (hub, rx) = (hub.clone(), stop_rx.clone());
         tokio::spawn(async move { fusion_server::shell::run(&config, &hub, stopped(rx)).await })
     };
-
-    // the observer, on the server's side of the links
-    let radar: Sink<Arrival> = Arc::default();
-    let poses: Sink<Arrival> = Arc::default();
-    let cycles: Sink<CycleSeen> = Arc::default();
-    let arrival = |h: Option<&v1::Header>, bytes: usize| {
-        h.map(|h| Arrival {
-            robot: h.robot_id,
-            seq: h.seq,
-            stamp_ns: h.source_timestamp_ns,
-            received_ns: unix_now_ns(),
-            bytes,
-        })
-    };
-    let mut subs = Vec::new();
-    for (stream, sink) in [("radar", radar.clone()), ("pose", poses.clone())] {
-        let sub = hub
-            .declare_subscriber(keys.all_robots(stream))
-            .callback(move |s| {
-                let bytes = s.payload().to_bytes();
-                let header = if stream == "radar" {
-                    v1::RadarFrame::decode(&*bytes).ok().and_then(|f| f.header)
-                } else {
-                    v1::Pose::decode(&*bytes).ok().and_then(|p| p.header)
-                };
-                if let Some(a) = arrival(header.as_ref(), bytes.len()) {
-                    push(&sink, a);
-                }
-            })
-            .await
-            .map_err(zenoh_err("subscribing"))?;
-        subs.push(sub);
-    }
-    let graph_sink = cycles.clone();
-    let graph_sub = hub
-        .declare_subscriber(keys.server_graph())
-        .callback(move |s| {
-            let received_ns = unix_now_ns();
-            if let Ok(g) = v1::GraphSummary::decode(&*s.payload().to_bytes()) {
-                push(
-                    &graph_sink,
-                    CycleSeen {
-                        published_ns: g.latency.map_or(received_ns, |l| l.published_ns),
-                        received_ns,
-                        single_robot: g.single_robot,
-                        sources: g.sources.iter().map(|f| (f.robot_id, f.seq, f.source_timestamp_ns)).collect(),
-                    },
-                );
-            }
-        })
-        .await
-        .map_err(zenoh_err("subscribing"))?;
+    let observer = Observer::declare(&hub, &keys).await?; // on the server's side of the links
 
     // one link per robot, controlled over Zenoh from the hub like any client would
     let mut links = Vec::new();
@@ -511,6 +686,7 @@ async fn run_point(
         };
         links.push(Arc::new(LinkService::start(config.resolve(0)?).context("starting a link")?));
     }
+    let link_names: Vec<String> = links.iter().map(|l| l.name().to_owned()).collect();
     let control_session = zenoh::open(EndpointArgs::peer(&[], std::slice::from_ref(&tcp)).to_zenoh_config()?)
         .await
         .map_err(zenoh_err("control session"))?;
@@ -521,7 +697,7 @@ async fn run_point(
     let mut agent_sessions = Vec::new();
     for l in &links {
         let endpoint = format!("{}/{}", condition.transport, l.local_addr());
-        let s = zenoh::open(EndpointArgs::peer(&[], &[endpoint]).to_zenoh_config()?)
+        let s = zenoh::open(EndpointArgs::client(&[endpoint]).to_zenoh_config()?)
             .await
             .map_err(zenoh_err("agent session"))?;
         agent_sessions.push(s);
@@ -560,23 +736,11 @@ async fn run_point(
         anyhow::ensure!(tokio::time::Instant::now() < deadline, "the server did not estimate both clocks in 5 s");
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
-    let message = toml::to_string(profile).context("serialising the profile")?;
-    for l in &links {
-        control::set_profile(&hub, &keys, l.name(), &message, Duration::from_secs(2))
-            .await
-            .with_context(|| format!("setting link {}'s profile over Zenoh", l.name()))?;
-    }
+    apply_profile(&hub, &keys, &link_names, profile).await?;
     let switched = unix_now_ns();
     let window_start = (epoch + (args.warmup_s * 1e9) as i64).max(switched + 100_000_000);
     let window_end = epoch + (run_s * 1e9) as i64;
     anyhow::ensure!(window_end > window_start, "no measurement window left: raise --seconds or --warmup-s");
-    let ticker = async {
-        loop {
-            tokio::time::sleep(Duration::from_millis(250)).await;
-            let f = ((unix_now_ns() - epoch) as f64 / (run_s * 1e9)).clamp(0.0, 1.0);
-            bar.set_position(bar_base + (f * 95.0) as u64);
-        }
-    };
     let wait_agents = async {
         let mut out = Vec::new();
         for a in agents {
@@ -584,52 +748,27 @@ async fn run_point(
         }
         out
     };
-    let reports = tokio::select! { r = wait_agents => r, _ = ticker => unreachable!("the ticker never ends") };
+    let reports = tokio::select! {
+        r = wait_agents => r,
+        _ = tick(bar, bar_base, epoch, run_s) => unreachable!("the ticker never ends"),
+    };
     for r in reports {
         r.context("agent task")??;
     }
     tokio::time::sleep(Duration::from_millis(500)).await; // the last frames' deadlines
     let mut statuses = Vec::new();
-    for l in &links {
-        statuses.push(control::status(&hub, &keys, l.name(), Duration::from_secs(2)).await?);
+    for l in &link_names {
+        statuses.push(control::status(&hub, &keys, l, Duration::from_secs(2)).await?);
     }
     let _ = stop_tx.send(true);
     server.await.context("server task")??;
     control.await.context("control task")??;
-    drop((subs, graph_sub));
+    // the agents' clocks are exact: no offsets
+    let obs = observer.observation((window_start, window_end), BTreeMap::new());
+    drop(observer);
     for s in agent_sessions.into_iter().chain([control_session, hub]) {
         s.close().await.map_err(zenoh_err("closing a session"))?;
     }
     drop(links); // stops the proxies
-
-    let obs = Observation {
-        window_ns: (window_start, window_end),
-        clock_offset_ns: Default::default(), // the agents' clocks are exact
-        radar: take(&radar),
-        poses: take(&poses),
-        cycles: take(&cycles),
-    };
-    let live = measure(&obs, &args.budgets_ms);
-    let mut uplink: Vec<f64> = obs
-        .radar
-        .iter()
-        .filter(|a| (window_start..window_end).contains(&a.stamp_ns))
-        .map(|a| (a.received_ns - a.stamp_ns) as f64 / 1e6)
-        .collect();
-    uplink.sort_by(f64::total_cmp);
-    let tcp_rto = (condition.transport == Transport::Tcp).then(|| {
-        profile.retransmit_ms.unwrap_or_else(|| StreamLink::default_retransmit_ms(&profile.uplink, &profile.downlink))
-    });
-    let bytes = live.radar_bytes_mean.round().max(1.0) as usize;
-    let (latency, loss) =
-        model_latency(&profile.uplink, tcp_rto, bytes, 33_333_333, args.model_messages, args.session.seed)
-            .map_err(anyhow::Error::msg)?;
-    Ok(PointResult {
-        condition: condition.clone(),
-        live,
-        model: ModelTail { messages: args.model_messages, latency, loss },
-        links: statuses,
-        occupancy_f1: None,
-        uplink_cdf_ms: thin(&uplink, 400),
-    })
+    point_result(args, condition, profile, &obs, statuses)
 }

@@ -191,3 +191,94 @@ fn demo_through_emulated_links_reports_them() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("--link-profile"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// `cpml sweep --deployed` against a running system it did not start (server, netem links and
+/// agents with offset clocks, here in this test's process), over Zenoh alone.
+#[test]
+fn sweep_drives_a_deployed_system_over_zenoh() {
+    use std::sync::Arc;
+    use std::time::Duration;
+
+    use cpml_endpoint::EndpointArgs;
+    use netem_node::control::{self, LinkService};
+
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    rt.block_on(async {
+        let keys = cpml_proto::keys::Keys::default();
+        let port = std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let tcp = format!("tcp/127.0.0.1:{port}");
+        let open = |listen: Vec<String>, connect: Vec<String>| async move {
+            zenoh::open(EndpointArgs::peer(&listen, &connect).to_zenoh_config().unwrap()).await.unwrap()
+        };
+        let hub = open(vec![tcp.clone(), format!("udp/127.0.0.1:{port}")], vec![]).await;
+        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
+            let _ = rx.wait_for(|s| *s).await;
+        };
+        let server = {
+            let (hub, rx) = (hub.clone(), stop_rx.clone());
+            let config = fusion_server::config::FusionServerConfig::default();
+            tokio::spawn(async move { fusion_server::shell::run(&config, &hub, stopped(rx)).await })
+        };
+        let links: Vec<Arc<LinkService>> = (1..=2)
+            .map(|id| {
+                let c = netem_node::config::LinkConfig {
+                    name: format!("robot{id}"),
+                    transport: netem::proxy::Transport::Udp,
+                    listen: "127.0.0.1:0".into(),
+                    upstream: format!("127.0.0.1:{port}"),
+                    profile: "ideal".into(),
+                    seed: id,
+                };
+                Arc::new(LinkService::start(c.resolve(0).unwrap()).unwrap())
+            })
+            .collect();
+        let control_session = open(vec![], vec![tcp.clone()]).await;
+        let control = {
+            let (links, keys, rx) = (links.clone(), keys.clone(), stop_rx.clone());
+            tokio::spawn(async move { control::serve(&control_session, &keys, &links, stopped(rx)).await })
+        };
+        let mut agents = Vec::new();
+        for (l, offset_ms) in links.iter().zip([250i64, -150]) {
+            let client = EndpointArgs::client(&[format!("udp/{}", l.local_addr())]);
+            let session = zenoh::open(client.to_zenoh_config().unwrap()).await.unwrap();
+            let mut c = robot_agent::config::AgentConfig { id: agents.len() as u32 + 1, ..Default::default() };
+            c.clock.offset_ns = offset_ms * 1_000_000;
+            let rx = stop_rx.clone();
+            agents.push(tokio::spawn(async move { robot_agent::agent::run(&c, &session, stopped(rx)).await }));
+        }
+        tokio::time::sleep(Duration::from_secs(2)).await; // connected, clocks estimated
+
+        let dir = std::env::temp_dir().join(format!("cpml-sweep-deployed-{}", std::process::id()));
+        let (tcp2, dir2) = (tcp.clone(), dir.clone());
+        let out = tokio::task::spawn_blocking(move || {
+            cpml()
+                .args(["sweep", "--deployed", "--connect", &tcp2, "--no-multicast-scouting", "--profiles", "ideal,lte"])
+                .args(["--seconds", "2", "--warmup-s", "0.5", "--model-messages", "20000", "--out"])
+                .arg(&dir2)
+                .output()
+        })
+        .await
+        .unwrap()
+        .unwrap();
+        let _ = stop_tx.send(true);
+        for a in agents {
+            a.await.unwrap().unwrap();
+        }
+        server.await.unwrap().unwrap();
+        control.await.unwrap().unwrap();
+        assert!(out.status.success(), "sweep failed: {}", String::from_utf8_lossy(&out.stderr));
+        let report: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("sweep.json")).unwrap()).unwrap();
+        let points = report["points"].as_array().unwrap();
+        assert_eq!(points.len(), 2);
+        let uplink_p50 = |i: usize| points[i]["live"]["uplink_radar"]["p50"].as_f64().unwrap();
+        // the robots' clocks are 250 ms and −150 ms off: the server's estimates correct them
+        assert!(uplink_p50(0) < 5.0, "ideal uplink p50 {} ms", uplink_p50(0));
+        assert!((9.0..20.0).contains(&uplink_p50(1)), "lte uplink p50 {} ms", uplink_p50(1));
+        assert!(points[1]["live"]["radar_delivery"]["ratio"].as_f64().unwrap() > 0.95);
+        assert_eq!(points[1]["links"][0]["profile"], "lte");
+        assert_eq!(points[1]["condition"]["transport"], "udp");
+        std::fs::remove_dir_all(&dir).unwrap();
+    });
+}

@@ -177,6 +177,20 @@ impl EndpointArgs {
     }
 }
 
+impl EndpointArgs {
+    /// A client of the session at `connect` (no multicast scouting). A client talks only
+    /// through the session it connects to, so a robot behind an emulated link cannot bypass
+    /// it by gossiping its way to other peers directly.
+    pub fn client(connect: &[String]) -> Self {
+        EndpointArgs {
+            mode: Some(Mode::Client),
+            connect: connect.to_vec(),
+            no_multicast_scouting: true,
+            ..Default::default()
+        }
+    }
+}
+
 /// A configuration file or value a binary cannot run with.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {

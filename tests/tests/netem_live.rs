@@ -65,7 +65,17 @@ async fn lossy_link_shows_in_server_counters_and_changes_at_run_time() {
     };
     let mut agents = Vec::new();
     for l in &links {
-        agents.push(join(&format!("udp/{}", l.local_addr()), &hub).await);
+        // clients: a robot's traffic goes through its link, never around it
+        let s = open(&EndpointArgs::client(&[format!("udp/{}", l.local_addr())])).await;
+        for _ in 0..250 {
+            if s.info().routers_zid().await.any(|z| z == hub.zid())
+                || s.info().peers_zid().await.any(|z| z == hub.zid())
+            {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        agents.push(s);
     }
     let user = join(&tcp, &hub).await; // a client driving the links, as the sweep or CLI would
     tokio::time::sleep(Duration::from_millis(500)).await;
