@@ -1,0 +1,681 @@
+//! GATv2 attention over a complete graph with self-loops, fused: scores, softmax over the
+//! sources, attention dropout and aggregation in one pass per target node, never materialising
+//! the N × N × H × C tensor a composed implementation builds (N = 500, H = 4, C = 16: 64 M
+//! values per layer). The backward pass recomputes the scores instead of storing them.
+//!
+//! For target i, head h (PyG `GATv2Conv`, every j including i):
+//! `s_ij = Σ_c att[h,c] · LeakyReLU(xl[j,h,c] + xr[i,h,c])`, `α_ij = softmax_j(s_ij)`,
+//! `out[i,h,:] = Σ_j dropout(α_ij) · xl[j,h,:]`.
+//! Work is split over target nodes (rayon); the dropout mask is a hash of (seed, i, j, h), so it
+//! needs no storage and backward sees the same mask.
+
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+/// The fused attention step (a candle `CustomOp3` on `xl [N,H,C]`, `xr [N,H,C]`, `att [H,C]`).
+#[derive(Debug, Clone, Copy)]
+pub struct CompleteGatv2 {
+    /// LeakyReLU slope for negative inputs (PyG default 0.2).
+    pub negative_slope: f64,
+    /// Attention dropout probability (training only).
+    pub dropout: f64,
+    /// Seed of the dropout mask; `None` disables dropout (inference).
+    pub seed: Option<u64>,
+}
+
+/// splitmix64: a well-mixed 64-bit hash, so masks look random whatever the indices.
+fn mix(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+impl CompleteGatv2 {
+    /// Inference: no dropout.
+    pub fn eval(negative_slope: f64) -> Self {
+        CompleteGatv2 { negative_slope, dropout: 0.0, seed: None }
+    }
+
+    /// Whether dropout keeps edge j → i at head h (`threshold` from [`Self::threshold`]).
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn kept(&self, seed: u64, threshold: u64, n: usize, heads: usize, i: usize, j: usize, h: usize) -> bool {
+        (mix(seed ^ mix(((i * n + j) * heads + h) as u64)) >> 11) >= threshold // 53 random bits
+    }
+
+    fn threshold(&self) -> u64 {
+        (self.dropout * (1u64 << 53) as f64) as u64
+    }
+
+    /// The dropout factor of edge j → i at head h: 0 (dropped) or 1/(1 − p) (kept).
+    pub fn keep_scale(&self, n: usize, heads: usize, i: usize, j: usize, h: usize) -> f64 {
+        match self.seed {
+            Some(seed) if self.dropout > 0.0 => {
+                if self.kept(seed, self.threshold(), n, heads, i, j, h) {
+                    1.0 / (1.0 - self.dropout)
+                } else {
+                    0.0
+                }
+            }
+            _ => 1.0,
+        }
+    }
+}
+
+/// What the kernels need of a float type.
+trait Real:
+    Copy
+    + Send
+    + Sync
+    + PartialOrd
+    + std::ops::Add<Output = Self>
+    + std::ops::Sub<Output = Self>
+    + std::ops::Mul<Output = Self>
+    + std::ops::Div<Output = Self>
+    + std::ops::AddAssign
+{
+    const ZERO: Self;
+    fn of(v: f64) -> Self;
+    fn exp(self) -> Self;
+    fn max(self, other: Self) -> Self;
+}
+
+impl Real for f32 {
+    const ZERO: Self = 0.0;
+    fn of(v: f64) -> Self {
+        v as f32
+    }
+    #[inline(always)]
+    /// Cephes-style `expf`: range reduction to [−ln2/2, ln2/2] and a degree-6 polynomial
+    /// (relative error ≈ 1e-7), branch-free so the softmax loop vectorises; libm's `expf` is
+    /// a call per element and was a third of the forward time at N = 500.
+    fn exp(self) -> Self {
+        // softmax arguments are ≤ 0; below −87.3 the result is 0 to within f32 anyway
+        #[allow(clippy::manual_clamp)] // clamp's NaN checks would stop vectorisation
+        let x = if self < -87.3 {
+            -87.3
+        } else if self > 88.3 {
+            88.3
+        } else {
+            self
+        };
+        let v = x * std::f32::consts::LOG2_E + 0.5;
+        let t = v as i32;
+        let fx = (t - i32::from((t as f32) > v)) as f32; // floor without SSE4.1
+        let r = x - fx * 0.693_359_4 - fx * -2.121_944_4e-4;
+        let z = r * r;
+        let y = (((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
+            + 0.166_666_65)
+            * r
+            + 0.5)
+            * z
+            + r
+            + 1.0;
+        y * f32::from_bits(((fx as i32 + 127) as u32) << 23)
+    }
+    fn max(self, other: Self) -> Self {
+        // no NaN handling: a plain compare lets the compiler emit `maxps`
+        if self > other {
+            self
+        } else {
+            other
+        }
+    }
+}
+
+impl Real for f64 {
+    const ZERO: Self = 0.0;
+    fn of(v: f64) -> Self {
+        v
+    }
+    fn exp(self) -> Self {
+        f64::exp(self)
+    }
+    fn max(self, other: Self) -> Self {
+        if self > other {
+            self
+        } else {
+            other
+        }
+    }
+}
+
+/// Lanes of the partial sums: independent accumulators let the compiler use SIMD for a
+/// reduction it may not reorder.
+const LANES: usize = 8;
+
+/// `Σ_k a[k] · b[k]`, in lanes.
+#[inline(always)]
+fn dot<T: Real>(a: &[T], b: &[T]) -> T {
+    let mut acc = [T::ZERO; LANES];
+    let chunks = a.len() / LANES * LANES;
+    for (ca, cb) in a[..chunks].chunks_exact(LANES).zip(b[..chunks].chunks_exact(LANES)) {
+        for l in 0..LANES {
+            acc[l] += ca[l] * cb[l];
+        }
+    }
+    let mut s = T::ZERO;
+    for k in chunks..a.len() {
+        s += a[k] * b[k];
+    }
+    acc.iter().fold(s, |x, y| x + *y)
+}
+
+/// `out[k] += w · x[k]`.
+#[inline(always)]
+fn axpy<T: Real>(out: &mut [T], w: T, x: &[T]) {
+    for (o, v) in out.iter_mut().zip(x) {
+        *o += w * *v;
+    }
+}
+
+/// Shapes and settings shared by forward and backward.
+#[derive(Clone, Copy)]
+struct Dims {
+    n: usize,
+    h: usize,
+    c: usize,
+}
+
+/// `xl [N,H,C]` → `[H,C,N]`: for a head and channel, all sources are contiguous, so the
+/// loops over sources vectorise without horizontal sums.
+fn transpose<T: Real>(xl: &[T], d: Dims) -> Vec<T> {
+    let mut t = vec![T::ZERO; xl.len()];
+    for j in 0..d.n {
+        for h in 0..d.h {
+            for k in 0..d.c {
+                t[(h * d.c + k) * d.n + j] = xl[(j * d.h + h) * d.c + k];
+            }
+        }
+    }
+    t
+}
+
+/// Softmax-normalised attention of target `i`, head `h` over all sources, into `alpha`
+/// (no dropout). `xt` is `xl` transposed to `[H,C,N]`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn attention_row<T: Real>(xt: &[T], xr: &[T], att: &[T], d: Dims, slope: T, i: usize, h: usize, alpha: &mut [T]) {
+    alpha.iter_mut().for_each(|a| *a = T::ZERO);
+    for k in 0..d.c {
+        let (b, w) = (xr[(i * d.h + h) * d.c + k], att[h * d.c + k]);
+        let col = &xt[(h * d.c + k) * d.n..][..d.n];
+        for (a, x) in alpha.iter_mut().zip(col) {
+            let z = *x + b;
+            *a += w * z.max(slope * z);
+        }
+    }
+    let max = alpha.iter().fold(alpha[0], |m, a| m.max(*a));
+    // separate passes: an element-wise loop vectorises, a running sum would not
+    for a in alpha.iter_mut() {
+        *a = (*a - max).exp();
+    }
+    let ones = [T::of(1.0); LANES];
+    let sum: T = alpha.chunks(LANES).map(|ch| dot(ch, &ones[..ch.len()])).fold(T::ZERO, |x, y| x + y);
+    let inv = T::of(1.0) / sum;
+    for a in alpha.iter_mut() {
+        *a = *a * inv;
+    }
+}
+
+/// Applies the dropout factors of row (i, h) to `alpha` in place.
+#[inline(always)]
+fn drop_row<T: Real>(op: &CompleteGatv2, d: Dims, i: usize, h: usize, alpha: &mut [T]) {
+    if let (Some(seed), true) = (op.seed, op.dropout > 0.0) {
+        let (threshold, scale) = (op.threshold(), T::of(1.0 / (1.0 - op.dropout)));
+        for (j, a) in alpha.iter_mut().enumerate() {
+            *a = if op.kept(seed, threshold, d.n, d.h, i, j, h) { *a * scale } else { T::ZERO };
+        }
+    }
+}
+
+fn forward<T: Real>(op: &CompleteGatv2, xl: &[T], xr: &[T], att: &[T], d: Dims) -> Vec<T> {
+    let hc = d.h * d.c;
+    let slope = T::of(op.negative_slope);
+    let xt = transpose(xl, d);
+    let mut out = vec![T::ZERO; d.n * hc];
+    let simd = Simd::detect();
+    out.par_chunks_mut(hc).enumerate().for_each_init(
+        || vec![T::ZERO; d.n],
+        |alpha, (i, row)| simd.run(|| forward_row(op, &xt, xr, att, d, slope, i, alpha, row)),
+    );
+    out
+}
+
+/// One target node's output row.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn forward_row<T: Real>(
+    op: &CompleteGatv2,
+    xt: &[T],
+    xr: &[T],
+    att: &[T],
+    d: Dims,
+    slope: T,
+    i: usize,
+    alpha: &mut [T],
+    row: &mut [T],
+) {
+    for h in 0..d.h {
+        attention_row(xt, xr, att, d, slope, i, h, alpha);
+        drop_row(op, d, i, h, alpha);
+        for k in 0..d.c {
+            row[h * d.c + k] = dot(alpha, &xt[(h * d.c + k) * d.n..][..d.n]);
+        }
+    }
+}
+
+/// One target node's contributions to the gradients.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn backward_row<T: Real>(
+    op: &CompleteGatv2,
+    xt: &[T],
+    xr: &[T],
+    att: &[T],
+    g: &[T],
+    d: Dims,
+    slope: T,
+    i: usize,
+    gr: &mut Grads<T>,
+) {
+    let hc = d.h * d.c;
+    for h in 0..d.h {
+        attention_row(xt, xr, att, d, slope, i, h, &mut gr.alpha);
+        let g_ih = &g[i * hc + h * d.c..][..d.c];
+        // through the aggregation: out = Σ_j a'_j xl_j with a' = alpha · keep
+        let mut dropped = gr.alpha.clone();
+        drop_row(op, d, i, h, &mut dropped);
+        gr.dalpha.iter_mut().for_each(|v| *v = T::ZERO);
+        for (k, g) in g_ih.iter().enumerate() {
+            let base = (h * d.c + k) * d.n;
+            axpy(&mut gr.dxt[base..][..d.n], *g, &dropped);
+            axpy(&mut gr.dalpha, *g, &xt[base..][..d.n]);
+        }
+        // d alpha = d a' · keep
+        drop_row(op, d, i, h, &mut gr.dalpha);
+        let weighted = dot(&gr.alpha, &gr.dalpha);
+        // through the softmax: ds = alpha (d alpha − Σ alpha d alpha), kept in dalpha
+        for (da, a) in gr.dalpha.iter_mut().zip(&gr.alpha) {
+            *da = *a * (*da - weighted);
+        }
+        // through the scores
+        for k in 0..d.c {
+            let base = (h * d.c + k) * d.n;
+            let (b, w) = (xr[(i * d.h + h) * d.c + k], att[h * d.c + k]);
+            let (datt, dxr) = score_grad(&mut gr.dxt[base..][..d.n], &xt[base..][..d.n], &gr.dalpha, b, w, slope);
+            gr.datt[h * d.c + k] += datt;
+            gr.dxr[(i * d.h + h) * d.c + k] += dxr;
+        }
+    }
+}
+
+/// Through `s_j += w · LeakyReLU(x_j + b)` for one channel: adds `ds_j · w · LeakyReLU'` to
+/// `dx`, returns (Σ ds_j · LeakyReLU, Σ ds_j · w · LeakyReLU') for `att` and `xr` — in lanes,
+/// so the two sums vectorise.
+#[inline(always)]
+fn score_grad<T: Real>(dx: &mut [T], x: &[T], ds: &[T], b: T, w: T, slope: T) -> (T, T) {
+    let (mut acc_att, mut acc_xr) = ([T::ZERO; LANES], [T::ZERO; LANES]);
+    let one = T::of(1.0);
+    let chunks = x.len() / LANES * LANES;
+    for ((dc, xc), sc) in
+        dx[..chunks].chunks_exact_mut(LANES).zip(x[..chunks].chunks_exact(LANES)).zip(ds[..chunks].chunks_exact(LANES))
+    {
+        for l in 0..LANES {
+            let z = xc[l] + b;
+            acc_att[l] += sc[l] * z.max(slope * z);
+            let dz = sc[l] * w * if z > T::ZERO { one } else { slope };
+            dc[l] += dz;
+            acc_xr[l] += dz;
+        }
+    }
+    let (mut tail_att, mut tail_xr) = (T::ZERO, T::ZERO);
+    for k in chunks..x.len() {
+        let z = x[k] + b;
+        tail_att += ds[k] * z.max(slope * z);
+        let dz = ds[k] * w * if z > T::ZERO { one } else { slope };
+        dx[k] += dz;
+        tail_xr += dz;
+    }
+    (acc_att.iter().fold(tail_att, |s, v| s + *v), acc_xr.iter().fold(tail_xr, |s, v| s + *v))
+}
+
+/// Which instruction set the kernels run with: the portable baseline, or AVX2 + FMA when the
+/// CPU has them (chosen at run time, so one binary serves every x86-64 machine).
+#[derive(Clone, Copy)]
+enum Simd {
+    Baseline,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+}
+
+impl Simd {
+    fn detect() -> Simd {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            return Simd::Avx2;
+        }
+        Simd::Baseline
+    }
+
+    /// Runs `f` (whose body is inlined) compiled for this instruction set.
+    #[inline(always)]
+    fn run<R>(self, f: impl FnOnce() -> R) -> R {
+        match self {
+            Simd::Baseline => f(),
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `detect` found AVX2 and FMA on this CPU.
+            Simd::Avx2 => unsafe { with_avx2(f) },
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn with_avx2<R>(f: impl FnOnce() -> R) -> R {
+    f()
+}
+
+/// Per-thread gradient accumulators of the backward pass.
+struct Grads<T> {
+    /// d xl, transposed `[H,C,N]`.
+    dxt: Vec<T>,
+    dxr: Vec<T>,
+    datt: Vec<T>,
+    alpha: Vec<T>,
+    dalpha: Vec<T>,
+}
+
+/// Gradients (xl, xr, att) from the output gradient `g`, recomputing the attention.
+fn backward<T: Real>(op: &CompleteGatv2, xl: &[T], xr: &[T], att: &[T], g: &[T], d: Dims) -> (Vec<T>, Vec<T>, Vec<T>) {
+    let hc = d.h * d.c;
+    let slope = T::of(op.negative_slope);
+    let xt = transpose(xl, d);
+    let simd = Simd::detect();
+    let zeros = || Grads {
+        dxt: vec![T::ZERO; d.n * hc],
+        dxr: vec![T::ZERO; d.n * hc],
+        datt: vec![T::ZERO; hc],
+        alpha: vec![T::ZERO; d.n],
+        dalpha: vec![T::ZERO; d.n],
+    };
+    let grads = (0..d.n)
+        .into_par_iter()
+        .fold(zeros, |mut gr, i| {
+            simd.run(|| backward_row(op, &xt, xr, att, g, d, slope, i, &mut gr));
+            gr
+        })
+        .reduce(zeros, |mut a, b| {
+            for (x, y) in [(&mut a.dxt, &b.dxt), (&mut a.dxr, &b.dxr), (&mut a.datt, &b.datt)] {
+                for (p, q) in x.iter_mut().zip(y) {
+                    *p += *q;
+                }
+            }
+            a
+        });
+    // d xl back from [H,C,N] to [N,H,C]
+    let mut dxl = vec![T::ZERO; d.n * hc];
+    for hk in 0..hc {
+        for j in 0..d.n {
+            dxl[j * hc + hk] = grads.dxt[hk * d.n + j];
+        }
+    }
+    (dxl, grads.dxr, grads.datt)
+}
+
+fn dims(l_xl: &Layout, l_xr: &Layout, l_att: &Layout) -> Result<Dims> {
+    let (n, h, c) = l_xl.shape().dims3()?;
+    if l_xr.shape().dims() != [n, h, c] || l_att.shape().dims() != [h, c] {
+        candle_core::bail!(
+            "complete-gatv2: shapes xl {:?}, xr {:?}, att {:?}; expected [N,H,C], [N,H,C], [H,C]",
+            l_xl.shape(),
+            l_xr.shape(),
+            l_att.shape()
+        );
+    }
+    for l in [l_xl, l_xr, l_att] {
+        if !l.is_contiguous() || l.start_offset() != 0 {
+            candle_core::bail!("complete-gatv2: inputs must be contiguous (call .contiguous())");
+        }
+    }
+    Ok(Dims { n, h, c })
+}
+
+impl CustomOp3 for CompleteGatv2 {
+    fn name(&self) -> &'static str {
+        "complete-gatv2"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let d = dims(l1, l2, l3)?;
+        let out = match (s1, s2, s3) {
+            (CpuStorage::F32(a), CpuStorage::F32(b), CpuStorage::F32(c)) => CpuStorage::F32(forward(self, a, b, c, d)),
+            (CpuStorage::F64(a), CpuStorage::F64(b), CpuStorage::F64(c)) => CpuStorage::F64(forward(self, a, b, c, d)),
+            _ => candle_core::bail!("complete-gatv2: f32 or f64 inputs of one type"),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        xl: &Tensor,
+        xr: &Tensor,
+        att: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (n, h, c) = xl.dims3()?;
+        let d = Dims { n, h, c };
+        let flat = |t: &Tensor| t.flatten_all();
+        let (dxl, dxr, datt) = match xl.dtype() {
+            candle_core::DType::F32 => {
+                let v = |t: &Tensor| flat(t)?.to_vec1::<f32>();
+                let (a, b, cc) = backward(self, &v(xl)?, &v(xr)?, &v(att)?, &v(grad)?, d);
+                (Tensor::new(a, xl.device())?, Tensor::new(b, xl.device())?, Tensor::new(cc, xl.device())?)
+            }
+            candle_core::DType::F64 => {
+                let v = |t: &Tensor| flat(t)?.to_vec1::<f64>();
+                let (a, b, cc) = backward(self, &v(xl)?, &v(xr)?, &v(att)?, &v(grad)?, d);
+                (Tensor::new(a, xl.device())?, Tensor::new(b, xl.device())?, Tensor::new(cc, xl.device())?)
+            }
+            other => candle_core::bail!("complete-gatv2: no backward for {other:?}"),
+        };
+        Ok((Some(dxl.reshape((n, h, c))?), Some(dxr.reshape((n, h, c))?), Some(datt.reshape((h, c))?)))
+    }
+}
+
+/// The fused attention: `xl`, `xr` `[N,H,C]`, `att` `[H,C]` → `[N,H,C]` (made contiguous here).
+pub fn complete_gatv2(xl: &Tensor, xr: &Tensor, att: &Tensor, op: CompleteGatv2) -> Result<Tensor> {
+    xl.contiguous()?.apply_op3(&xr.contiguous()?, &att.contiguous()?, op)
+}
+
+/// The same computation composed from candle ops (N × N × H × C intermediates): the reference
+/// the fused kernel is tested against. `mask`, if given, is the `[N,N,H]` dropout factor.
+pub fn complete_gatv2_composed(
+    xl: &Tensor,
+    xr: &Tensor,
+    att: &Tensor,
+    negative_slope: f64,
+    mask: Option<&Tensor>,
+) -> Result<Tensor> {
+    let (n, h, c) = xl.dims3()?;
+    let z = xl.unsqueeze(0)?.broadcast_add(&xr.unsqueeze(1)?)?; // [i, j, h, c]
+    let lrelu = candle_nn::ops::leaky_relu(&z, negative_slope)?;
+    let scores = lrelu.broadcast_mul(&att.reshape((1, 1, h, c))?)?.sum(3)?; // [i, j, h]
+    let mut alpha = candle_nn::ops::softmax(&scores, 1)?;
+    if let Some(m) = mask {
+        alpha = (alpha * m)?;
+    }
+    // out[i,h,:] = Σ_j alpha[i,j,h] xl[j,h,:]
+    let a = alpha.permute((2, 0, 1))?.contiguous()?; // [h, i, j]
+    let x = xl.permute((1, 0, 2))?.contiguous()?; // [h, j, c]
+    a.matmul(&x)?.permute((1, 0, 2))?.contiguous()?.reshape((n, h, c))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device, Var};
+    use rand::{Rng, SeedableRng};
+
+    fn random(shape: &[usize], seed: u64, dtype: DType) -> Tensor {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let n: usize = shape.iter().product();
+        let v: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).unwrap().to_dtype(dtype).unwrap()
+    }
+
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_dtype(DType::F64)
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap()
+    }
+
+    fn mask(op: &CompleteGatv2, n: usize, h: usize, dtype: DType) -> Tensor {
+        let mut v = Vec::with_capacity(n * n * h);
+        for i in 0..n {
+            for j in 0..n {
+                for hh in 0..h {
+                    v.push(op.keep_scale(n, h, i, j, hh));
+                }
+            }
+        }
+        Tensor::from_vec(v, (n, n, h), &Device::Cpu).unwrap().to_dtype(dtype).unwrap()
+    }
+
+    #[test]
+    fn forward_matches_the_composed_reference() {
+        let (n, h, c) = (37, 4, 16);
+        let (xl, xr, att) =
+            (random(&[n, h, c], 1, DType::F32), random(&[n, h, c], 2, DType::F32), random(&[h, c], 3, DType::F32));
+        let fused = complete_gatv2(&xl, &xr, &att, CompleteGatv2::eval(0.2)).unwrap();
+        let composed = complete_gatv2_composed(&xl, &xr, &att, 0.2, None).unwrap();
+        assert!(max_abs_diff(&fused, &composed) < 1e-5, "{}", max_abs_diff(&fused, &composed));
+        // with dropout: the same as the reference given the same mask
+        let op = CompleteGatv2 { negative_slope: 0.2, dropout: 0.2, seed: Some(9) };
+        let fused = complete_gatv2(&xl, &xr, &att, op).unwrap();
+        let composed = complete_gatv2_composed(&xl, &xr, &att, 0.2, Some(&mask(&op, n, h, DType::F32))).unwrap();
+        assert!(max_abs_diff(&fused, &composed) < 1e-5);
+    }
+
+    #[test]
+    fn dropout_masks_are_seeded_and_drop_the_right_share() {
+        let op = CompleteGatv2 { negative_slope: 0.2, dropout: 0.2, seed: Some(5) };
+        let m = mask(&op, 100, 4, DType::F64).flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        let dropped = m.iter().filter(|v| **v == 0.0).count() as f64 / m.len() as f64;
+        assert!((dropped - 0.2).abs() < 0.01, "{dropped}");
+        assert!(m.iter().all(|v| *v == 0.0 || (*v - 1.25).abs() < 1e-12));
+        let again = mask(&op, 100, 4, DType::F64).flatten_all().unwrap().to_vec1::<f64>().unwrap();
+        assert_eq!(m, again);
+        let other = mask(&CompleteGatv2 { seed: Some(6), ..op }, 100, 4, DType::F64)
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f64>()
+            .unwrap();
+        assert_ne!(m, other);
+    }
+
+    /// Gradients of a weighted sum of the output, fused vs composed (f64, with dropout).
+    #[test]
+    fn gradients_match_the_composed_reference() {
+        let (n, h, c) = (23, 3, 5);
+        let vars: Vec<Var> = [&[n, h, c][..], &[n, h, c], &[h, c]]
+            .iter()
+            .enumerate()
+            .map(|(k, s)| Var::from_tensor(&random(s, 10 + k as u64, DType::F64)).unwrap())
+            .collect();
+        let w = random(&[n, h, c], 20, DType::F64);
+        let op = CompleteGatv2 { negative_slope: 0.2, dropout: 0.3, seed: Some(4) };
+        let fused = complete_gatv2(vars[0].as_tensor(), vars[1].as_tensor(), vars[2].as_tensor(), op).unwrap();
+        let g1 = (fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let m = mask(&op, n, h, DType::F64);
+        let composed =
+            complete_gatv2_composed(vars[0].as_tensor(), vars[1].as_tensor(), vars[2].as_tensor(), 0.2, Some(&m))
+                .unwrap();
+        let g2 = (composed * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        for v in &vars {
+            let (a, b) = (g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap());
+            assert!(max_abs_diff(a, b) < 1e-10, "{}", max_abs_diff(a, b));
+        }
+    }
+
+    /// Analytic gradients against central differences (f64).
+    #[test]
+    fn gradients_match_finite_differences() {
+        let (n, h, c) = (6, 2, 3);
+        let inputs =
+            [random(&[n, h, c], 30, DType::F64), random(&[n, h, c], 31, DType::F64), random(&[h, c], 32, DType::F64)];
+        let w = random(&[n, h, c], 33, DType::F64);
+        let op = CompleteGatv2 { negative_slope: 0.2, dropout: 0.25, seed: Some(1) };
+        let loss = |t: &[Tensor]| -> f64 {
+            (complete_gatv2(&t[0], &t[1], &t[2], op).unwrap() * &w)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap()
+        };
+        let vars: Vec<Var> = inputs.iter().map(|t| Var::from_tensor(t).unwrap()).collect();
+        let out = complete_gatv2(vars[0].as_tensor(), vars[1].as_tensor(), vars[2].as_tensor(), op).unwrap();
+        let grads = (out * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let eps = 1e-6;
+        let mut worst = 0f64;
+        for (k, v) in vars.iter().enumerate() {
+            let analytic = grads.get(v.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+            let base = inputs[k].flatten_all().unwrap().to_vec1::<f64>().unwrap();
+            for (e, a) in analytic.iter().enumerate() {
+                let at = |delta: f64| {
+                    let mut x = base.clone();
+                    x[e] += delta;
+                    let mut t = inputs.clone();
+                    t[k] = Tensor::from_vec(x, inputs[k].shape(), &Device::Cpu).unwrap();
+                    loss(&t)
+                };
+                let numeric = (at(eps) - at(-eps)) / (2.0 * eps);
+                worst = worst.max((numeric - a).abs());
+            }
+        }
+        assert!(worst < 1e-6, "largest gradient error {worst}");
+    }
+
+    #[test]
+    fn bad_shapes_are_refused() {
+        let (xl, xr, att) =
+            (random(&[5, 2, 3], 1, DType::F32), random(&[5, 2, 4], 2, DType::F32), random(&[2, 3], 3, DType::F32));
+        assert!(complete_gatv2(&xl, &xr, &att, CompleteGatv2::eval(0.2)).unwrap_err().to_string().contains("shapes"));
+    }
+}
+
+#[cfg(test)]
+mod exp_tests {
+    use super::Real;
+
+    #[test]
+    fn fast_exp_is_accurate_over_the_softmax_range() {
+        let mut worst = 0f64;
+        for k in 0..=200_000 {
+            let x = -87.0 + 87.0 * f64::from(k) / 200_000.0 + if k % 2 == 0 { 0.0 } else { 1.0 };
+            let (fast, exact) = (f64::from(Real::exp(x as f32)), (x as f32 as f64).exp());
+            worst = worst.max(((fast - exact) / exact).abs());
+        }
+        assert!(worst < 3e-7, "relative error {worst}");
+    }
+}
