@@ -1,5 +1,56 @@
-//! CPML's graph neural networks in candle (issue 4, in progress): the fused GATv2 attention
-//! kernel for complete voxel graphs ([`attention`]).
+//! CPML's graph neural networks in candle (SPEC §6; issue 4, in progress).
+//!
+//! - [`attention`]: the fused GATv2 attention kernel for complete voxel graphs (a candle
+//!   `CustomOp3` with its own backward).
+//! - [`gatv2`]: the Standard and Complex GATv2 networks with PyTorch Geometric's parameter
+//!   names, loadable from `.safetensors`.
 #![deny(missing_docs)]
 
 pub mod attention;
+pub mod gatv2;
+
+/// Why a model could not be loaded or run.
+#[derive(Debug, thiserror::Error)]
+pub enum GnnError {
+    /// A model file is unreadable, or lacks or misshapes a tensor.
+    #[error("model {path}: {message}")]
+    Model {
+        /// The file.
+        path: String,
+        /// What was wrong (names the tensor).
+        message: String,
+    },
+    /// The input graph is unusable.
+    #[error("graph: {0}")]
+    Input(String),
+    /// A tensor operation failed.
+    #[error("tensor: {0}")]
+    Tensor(String),
+}
+
+impl GnnError {
+    fn candle(e: candle_core::Error) -> GnnError {
+        GnnError::Tensor(e.to_string())
+    }
+}
+
+/// Checks node features `x [N, F]`: two dimensions, `F == width`, N ≥ 1, every value finite.
+pub fn check_features(x: &candle_core::Tensor, width: usize) -> Result<(), GnnError> {
+    let (n, f) = x
+        .dims2()
+        .map_err(|_| GnnError::Input(format!("features of shape {:?}; expected [nodes, {width}]", x.dims())))?;
+    if f != width {
+        return Err(GnnError::Input(format!("nodes have {f} features; this model takes {width} features")));
+    }
+    if n == 0 {
+        return Err(GnnError::Input("no nodes: an empty graph has nothing to classify".into()));
+    }
+    let values = x
+        .to_dtype(candle_core::DType::F32)
+        .and_then(|t| t.flatten_all()?.to_vec1::<f32>())
+        .map_err(GnnError::candle)?;
+    if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+        return Err(GnnError::Input(format!("node {} feature {} is {}", i / f, i % f, values[i])));
+    }
+    Ok(())
+}

@@ -1,0 +1,363 @@
+//! The GATv2 networks of SPEC §6.1 (Standard and Complex), with PyTorch Geometric's parameter
+//! names and layouts so a state dict trained in PyG loads here and gives the same logits.
+//!
+//! Structure: `input_proj` Linear(in → hidden) · `layers` × [`convs.k` GATv2Conv(hidden, C,
+//! heads H, concat) → `norms.k` BatchNorm(hidden) → ELU → dropout] · (`layer_norm`, Complex
+//! only) · `head.0` Linear(hidden → head) → ReLU → Dropout(0.5) → `head.3` Linear(head → 1).
+//! Every graph is complete with self-loops, so the convolution is the fused
+//! [`crate::attention`] kernel.
+
+use candle_core::{DType, Device, Module, ModuleT, Tensor};
+use candle_nn::{BatchNorm, BatchNormConfig, Init, Linear, VarBuilder, VarMap};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::attention::{complete_gatv2, CompleteGatv2};
+use crate::GnnError;
+
+/// Sizes and regularisation of a GATv2 network.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Gatv2Config {
+    /// Input features per node (16 for T1, 17 for T3/T5).
+    pub in_features: usize,
+    /// Hidden width (= heads × channels).
+    pub hidden: usize,
+    /// Attention heads.
+    pub heads: usize,
+    /// GATv2 layers.
+    pub layers: usize,
+    /// Dropout on the attention coefficients.
+    pub attention_dropout: f64,
+    /// Dropout after each layer's activation.
+    pub layer_dropout: f64,
+    /// A per-node LayerNorm before the head.
+    pub layer_norm: bool,
+    /// Width of the head's hidden layer.
+    pub head_hidden: usize,
+    /// Dropout in the head.
+    pub head_dropout: f64,
+}
+
+impl Gatv2Config {
+    /// Standard GATv2: 64 wide, 4 heads × 16, 3 layers, attention dropout 0.2, head 128.
+    pub fn standard(in_features: usize) -> Self {
+        Gatv2Config {
+            in_features,
+            hidden: 64,
+            heads: 4,
+            layers: 3,
+            attention_dropout: 0.2,
+            layer_dropout: 0.0,
+            layer_norm: false,
+            head_hidden: 128,
+            head_dropout: 0.5,
+        }
+    }
+
+    /// Complex GATv2: 128 wide, 8 heads × 16, 4 layers, dropout 0.3, LayerNorm, head 256.
+    pub fn complex(in_features: usize) -> Self {
+        Gatv2Config {
+            in_features,
+            hidden: 128,
+            heads: 8,
+            layers: 4,
+            attention_dropout: 0.0,
+            layer_dropout: 0.3,
+            layer_norm: true,
+            head_hidden: 256,
+            head_dropout: 0.5,
+        }
+    }
+
+    fn channels(&self) -> usize {
+        self.hidden / self.heads
+    }
+}
+
+/// PyG `GATv2Conv(hidden, C, heads=H, concat=True, add_self_loops=True, share_weights=False)`:
+/// `lin_l`, `lin_r` (weight `[H·C, in]`, bias `[H·C]`), `att` `[1, H, C]`, `bias` `[H·C]`.
+#[derive(Debug, Clone)]
+pub struct Gatv2Conv {
+    lin_l: Linear,
+    lin_r: Linear,
+    att: Tensor,
+    bias: Tensor,
+    heads: usize,
+    channels: usize,
+}
+
+/// Glorot-uniform weights `[out, in]` and zero bias, as PyG initialises its linear layers.
+fn glorot_linear(inputs: usize, outputs: usize, vb: VarBuilder) -> candle_core::Result<Linear> {
+    let bound = (6.0 / (inputs + outputs) as f64).sqrt();
+    let w = vb.get_with_hints((outputs, inputs), "weight", Init::Uniform { lo: -bound, up: bound })?;
+    let b = vb.get_with_hints(outputs, "bias", Init::Const(0.0))?;
+    Ok(Linear::new(w, Some(b)))
+}
+
+impl Gatv2Conv {
+    fn new(inputs: usize, heads: usize, channels: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+        let hc = heads * channels;
+        let bound = (6.0 / (heads + channels) as f64).sqrt();
+        Ok(Gatv2Conv {
+            lin_l: glorot_linear(inputs, hc, vb.pp("lin_l"))?,
+            lin_r: glorot_linear(inputs, hc, vb.pp("lin_r"))?,
+            att: vb.get_with_hints((1, heads, channels), "att", Init::Uniform { lo: -bound, up: bound })?,
+            bias: vb.get_with_hints(hc, "bias", Init::Const(0.0))?,
+            heads,
+            channels,
+        })
+    }
+
+    /// `x [N, in]` → `[N, H·C]`; `attention` carries the dropout settings.
+    fn forward(&self, x: &Tensor, attention: CompleteGatv2) -> candle_core::Result<Tensor> {
+        let n = x.dim(0)?;
+        let xl = self.lin_l.forward(x)?.reshape((n, self.heads, self.channels))?;
+        let xr = self.lin_r.forward(x)?.reshape((n, self.heads, self.channels))?;
+        let att = self.att.reshape((self.heads, self.channels))?;
+        complete_gatv2(&xl, &xr, &att, attention)?.reshape((n, self.heads * self.channels))?.broadcast_add(&self.bias)
+    }
+}
+
+/// A per-node LayerNorm composed from differentiable ops (candle's fused one has no backward).
+#[derive(Debug, Clone)]
+struct NodeLayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl NodeLayerNorm {
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let mean = x.mean_keepdim(1)?;
+        let centred = x.broadcast_sub(&mean)?;
+        let var = centred.sqr()?.mean_keepdim(1)?;
+        centred.broadcast_div(&(var + 1e-5)?.sqrt()?)?.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
+    }
+}
+
+/// Training or inference, and where training's randomness comes from (candle's CPU RNG cannot
+/// be seeded, so dropout masks are drawn from this one).
+pub enum Pass<'a> {
+    /// Inference: no dropout, BatchNorm with running statistics.
+    Eval,
+    /// Training: dropout from `rng`, BatchNorm with batch statistics (updating the running ones).
+    Train(&'a mut ChaCha8Rng),
+}
+
+impl Pass<'_> {
+    fn train(&self) -> bool {
+        matches!(self, Pass::Train(_))
+    }
+
+    /// Inverted dropout with probability `p` (identity in inference).
+    fn dropout(&mut self, x: &Tensor, p: f64) -> candle_core::Result<Tensor> {
+        match self {
+            Pass::Train(rng) if p > 0.0 => {
+                let scale = 1.0 / (1.0 - p);
+                let mask: Vec<f32> =
+                    (0..x.elem_count()).map(|_| if rng.random::<f64>() < p { 0.0 } else { scale as f32 }).collect();
+                x.mul(&Tensor::from_vec(mask, x.shape(), x.device())?.to_dtype(x.dtype())?)
+            }
+            _ => Ok(x.clone()),
+        }
+    }
+
+    fn attention(&mut self, p: f64) -> CompleteGatv2 {
+        match self {
+            Pass::Train(rng) if p > 0.0 => CompleteGatv2 { negative_slope: 0.2, dropout: p, seed: Some(rng.random()) },
+            _ => CompleteGatv2::eval(0.2),
+        }
+    }
+}
+
+/// A GATv2 network (Standard or Complex, by its config).
+#[derive(Debug, Clone)]
+pub struct Gatv2Net {
+    config: Gatv2Config,
+    input_proj: Linear,
+    convs: Vec<Gatv2Conv>,
+    norms: Vec<BatchNorm>,
+    layer_norm: Option<NodeLayerNorm>,
+    head_hidden: Linear,
+    head_out: Linear,
+}
+
+impl Gatv2Net {
+    /// Builds the network on `vb` (fresh variables in a `VarMap`, or tensors from a file).
+    pub fn new(config: Gatv2Config, vb: VarBuilder) -> candle_core::Result<Self> {
+        let (hidden, heads) = (config.hidden, config.heads);
+        let mut convs = Vec::new();
+        let mut norms = Vec::new();
+        for k in 0..config.layers {
+            convs.push(Gatv2Conv::new(hidden, heads, config.channels(), vb.pp("convs").pp(k))?);
+            norms.push(candle_nn::batch_norm(hidden, BatchNormConfig::default(), vb.pp("norms").pp(k).pp("module"))?);
+        }
+        let layer_norm = if config.layer_norm {
+            let vb = vb.pp("layer_norm");
+            Some(NodeLayerNorm {
+                weight: vb.get_with_hints(hidden, "weight", Init::Const(1.0))?,
+                bias: vb.get_with_hints(hidden, "bias", Init::Const(0.0))?,
+            })
+        } else {
+            None
+        };
+        Ok(Gatv2Net {
+            config,
+            input_proj: glorot_linear(config.in_features, hidden, vb.pp("input_proj"))?,
+            convs,
+            norms,
+            layer_norm,
+            head_hidden: glorot_linear(hidden, config.head_hidden, vb.pp("head").pp(0))?,
+            head_out: glorot_linear(config.head_hidden, 1, vb.pp("head").pp(3))?,
+        })
+    }
+
+    /// A fresh network with its variables in `varmap`.
+    pub fn fresh(config: Gatv2Config, varmap: &VarMap, device: &Device) -> Result<Self, GnnError> {
+        Gatv2Net::new(config, VarBuilder::from_varmap(varmap, DType::F32, device)).map_err(GnnError::candle)
+    }
+
+    /// Loads a network from a `.safetensors` file with PyG's names (extra tensors, such as
+    /// PyG's `num_batches_tracked`, are ignored; a missing or misshaped one is an error).
+    pub fn load(config: Gatv2Config, path: &std::path::Path, device: &Device) -> Result<Self, GnnError> {
+        let bad = |e: candle_core::Error| GnnError::Model { path: path.display().to_string(), message: e.to_string() };
+        // SAFETY: the file is mapped read-only and not modified while the builder lives.
+        let vb = unsafe { VarBuilder::from_mmaped_safetensors(&[path], DType::F32, device) }.map_err(bad)?;
+        Gatv2Net::new(config, vb).map_err(bad)
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &Gatv2Config {
+        &self.config
+    }
+
+    /// Node features `x [N, in]` (N ≥ 1, finite) → one logit per node `[N]`.
+    pub fn forward(&self, x: &Tensor, mut pass: Pass<'_>) -> Result<Tensor, GnnError> {
+        crate::check_features(x, self.config.in_features)?;
+        let mut run = || -> candle_core::Result<Tensor> {
+            let mut h = self.input_proj.forward(x)?;
+            for (conv, norm) in self.convs.iter().zip(&self.norms) {
+                let attention = pass.attention(self.config.attention_dropout);
+                h = conv.forward(&h, attention)?;
+                h = norm.forward_t(&h, pass.train())?.elu(1.0)?;
+                h = pass.dropout(&h, self.config.layer_dropout)?;
+            }
+            if let Some(ln) = &self.layer_norm {
+                h = ln.forward(&h)?;
+            }
+            let h = self.head_hidden.forward(&h)?.relu()?;
+            let h = pass.dropout(&h, self.config.head_dropout)?;
+            self.head_out.forward(&h)?.squeeze(1)
+        };
+        run().map_err(GnnError::candle)
+    }
+}
+
+/// A seeded RNG for training passes.
+pub fn training_rng(seed: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn features(n: usize, f: usize, seed: u64) -> Tensor {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let v: Vec<f32> = (0..n * f).map(|_| rng.random_range(-1.0..1.0)).collect();
+        Tensor::from_vec(v, (n, f), &Device::Cpu).unwrap()
+    }
+
+    fn parameters(varmap: &VarMap) -> usize {
+        varmap
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|(name, _)| !name.contains("running_"))
+            .map(|(_, v)| v.as_tensor().elem_count())
+            .sum()
+    }
+
+    #[test]
+    fn parameter_counts_match_the_spec() {
+        for (config, expected) in [
+            (Gatv2Config::standard(16), 35_265),
+            (Gatv2Config::standard(17), 35_329),
+            (Gatv2Config::complex(17), 169_985),
+        ] {
+            let varmap = VarMap::new();
+            Gatv2Net::fresh(config, &varmap, &Device::Cpu).unwrap();
+            assert_eq!(parameters(&varmap), expected, "{config:?}");
+        }
+    }
+
+    #[test]
+    fn saved_models_reload_with_the_same_logits_and_pyg_names() {
+        let dir = std::env::temp_dir().join(format!("gnn-gatv2-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("m.safetensors");
+        let varmap = VarMap::new();
+        let config = Gatv2Config::standard(17);
+        let net = Gatv2Net::fresh(config, &varmap, &Device::Cpu).unwrap();
+        let x = features(40, 17, 1);
+        // one training pass moves the BatchNorm running statistics off their defaults
+        let mut rng = training_rng(3);
+        net.forward(&x, Pass::Train(&mut rng)).unwrap();
+        let before = net.forward(&x, Pass::Eval).unwrap();
+        varmap.save(&path).unwrap();
+        let names: Vec<String> = candle_core::safetensors::load(&path, &Device::Cpu).unwrap().into_keys().collect();
+        for name in
+            ["convs.2.att", "convs.0.lin_l.weight", "norms.1.module.running_var", "input_proj.bias", "head.3.weight"]
+        {
+            assert!(names.iter().any(|n| n == name), "{name} missing from {names:?}");
+        }
+        let loaded = Gatv2Net::load(config, &path, &Device::Cpu).unwrap();
+        let after = loaded.forward(&x, Pass::Eval).unwrap();
+        let diff = (before - after).unwrap().abs().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        assert_eq!(diff, 0.0);
+        // the wrong architecture for the file: a clear error naming the tensor
+        let e = Gatv2Net::load(Gatv2Config::complex(17), &path, &Device::Cpu).unwrap_err().to_string();
+        assert!(e.contains("m.safetensors") && e.contains("convs.0"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// candle drops gradients silently through ops without backward: check every parameter
+    /// of both architectures gets one.
+    #[test]
+    fn every_parameter_gets_a_gradient() {
+        for config in [Gatv2Config::standard(17), Gatv2Config::complex(17)] {
+            let varmap = VarMap::new();
+            let net = Gatv2Net::fresh(config, &varmap, &Device::Cpu).unwrap();
+            let logits = net.forward(&features(30, 17, 4), Pass::Train(&mut training_rng(1))).unwrap();
+            let grads = logits.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+            for (name, var) in varmap.data().lock().unwrap().iter() {
+                if name.contains("running_") {
+                    continue;
+                }
+                let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient"));
+                let norm = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+                assert!(norm > 0.0 && norm.is_finite(), "{name}: gradient norm {norm}");
+            }
+        }
+    }
+
+    #[test]
+    fn training_passes_are_seeded_and_bad_inputs_refused() {
+        let varmap = VarMap::new();
+        let net = Gatv2Net::fresh(Gatv2Config::standard(16), &varmap, &Device::Cpu).unwrap();
+        let x = features(25, 16, 2);
+        let a = net.forward(&x, Pass::Train(&mut training_rng(7))).unwrap().to_vec1::<f32>().unwrap();
+        let b = net.forward(&x, Pass::Train(&mut training_rng(7))).unwrap().to_vec1::<f32>().unwrap();
+        let c = net.forward(&x, Pass::Eval).unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(a, b, "same seed, same dropout");
+        assert_ne!(a, c);
+        assert_eq!(c.len(), 25);
+        assert!(net.forward(&features(5, 17, 1), Pass::Eval).unwrap_err().to_string().contains("17 features"));
+        let empty = Tensor::zeros((0, 16), DType::F32, &Device::Cpu).unwrap();
+        assert!(net.forward(&empty, Pass::Eval).unwrap_err().to_string().contains("no nodes"));
+        let mut v = vec![0f32; 3 * 16];
+        v[20] = f32::NAN;
+        let nan = Tensor::from_vec(v, (3, 16), &Device::Cpu).unwrap();
+        assert!(net.forward(&nan, Pass::Eval).unwrap_err().to_string().contains("node 1"));
+    }
+}
