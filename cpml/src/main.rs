@@ -5,12 +5,14 @@
 //! - `cpml sim-report`: how realistic the simulated radar is (points per frame, sources).
 //! - `cpml dataset build`: graph datasets from a protocol, through the fusion core.
 //! - `cpml stats`: a running server's statistics, over Zenoh.
+//! - `cpml infer`: one graph through a model file, logits as JSON.
 //! - `cpml netem`: a running system's emulated links (status, profile changes), over Zenoh.
 //! - `cpml sweep`: the live system under each network condition of a grid, with a report.
 
 mod client_args;
 mod dataset_cmd;
 mod demo;
+mod infer_cmd;
 mod netem_cmd;
 mod plot;
 mod session_args;
@@ -42,6 +44,8 @@ enum Command {
     /// Build graph datasets from a protocol through the fusion core, in virtual time.
     #[command(subcommand)]
     Dataset(dataset_cmd::DatasetCommand),
+    /// Run one graph through a model file and print its logits as JSON.
+    Infer(infer_cmd::InferArgs),
     /// Inspect and reconfigure a running system's emulated links.
     #[command(subcommand)]
     Netem(netem_cmd::NetemCommand),
@@ -64,6 +68,7 @@ async fn main() -> ExitCode {
         Command::Dataset(cmd) => dataset_cmd::run(cmd),
         Command::Stats(args) => stats_cmd::run(args).await,
         Command::Netem(cmd) => netem_cmd::run(cmd).await,
+        Command::Infer(args) => infer_cmd::run(args),
         Command::Sweep(args) => sweep::run(args).await,
     };
     cpml_endpoint::exit_code("cpml", result)

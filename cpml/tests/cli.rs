@@ -282,3 +282,64 @@ fn sweep_drives_a_deployed_system_over_zenoh() {
         std::fs::remove_dir_all(&dir).unwrap();
     });
 }
+
+/// `cpml infer` on a model file saved with PyG's names: the logits the library computes, and
+/// clear errors for bad graphs and bad model files.
+#[test]
+fn infer_prints_logits_and_refuses_bad_input() {
+    use candle_core::{Device, Tensor};
+    use gnn::gatv2::{Gatv2Config, Gatv2Net, Pass};
+
+    let dir = std::env::temp_dir().join(format!("cpml-infer-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let model = dir.join("standard-t3.safetensors");
+    let varmap = candle_nn::VarMap::new();
+    let net = Gatv2Net::fresh(Gatv2Config::standard(17), &varmap, &Device::Cpu).unwrap();
+    varmap.save(&model).unwrap();
+    let rows: Vec<Vec<f32>> = (0..12).map(|i| (0..17).map(|k| ((i * 17 + k) % 7) as f32 / 7.0).collect()).collect();
+    let graph = dir.join("graph.json");
+    std::fs::write(&graph, serde_json::json!({ "x": rows }).to_string()).unwrap();
+    let infer = |arch: &str, window: &str, model: &std::path::Path, graph: &std::path::Path| {
+        cpml()
+            .args(["infer", "--arch", arch, "--window", window, "--model"])
+            .arg(model)
+            .arg("--graph")
+            .arg(graph)
+            .output()
+            .unwrap()
+    };
+    let out = infer("standard-gatv2", "3", &model, &graph);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let printed: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let logits: Vec<f64> = printed["logits"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    let x = Tensor::from_vec(rows.concat(), (12, 17), &Device::Cpu).unwrap();
+    let expected = net.forward(&x, Pass::Eval).unwrap().to_vec1::<f32>().unwrap();
+    assert_eq!(logits.len(), 12);
+    for (a, b) in logits.iter().zip(&expected) {
+        assert!((a - f64::from(*b)).abs() < 1e-6, "{a} vs {b}");
+    }
+    let err = |out: std::process::Output| {
+        assert_eq!(out.status.code(), Some(2));
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    assert!(err(infer("standard-gatv2", "1", &model, &graph)).contains("16 features"), "T1 takes 16 features");
+    assert!(
+        err(infer("complex-gatv2", "3", &model, &graph)).contains("convs.0"),
+        "architecture mismatch names a tensor"
+    );
+    assert!(err(infer("ecc", "3", &model, &graph)).contains("not implemented"));
+    for (text, why) in [
+        (r#"{"x": []}"#, "no nodes"),
+        (r#"{"x": [[1, 2], [1]]}"#, "node 1 has 1 features"),
+        (r#"{"x": [[null]]}"#, "expected"),
+        (r#"{"nodes": 3}"#, "expected"),
+    ] {
+        std::fs::write(&graph, text).unwrap();
+        let e = err(infer("standard-gatv2", "3", &model, &graph));
+        assert!(e.contains(why), "{text}: {e}");
+    }
+    std::fs::write(&graph, serde_json::json!({ "x": rows }).to_string()).unwrap();
+    let e = err(infer("standard-gatv2", "3", &dir.join("missing.safetensors"), &graph));
+    assert!(e.contains("missing.safetensors"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

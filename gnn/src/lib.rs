@@ -39,11 +39,11 @@ pub fn check_features(x: &candle_core::Tensor, width: usize) -> Result<(), GnnEr
     let (n, f) = x
         .dims2()
         .map_err(|_| GnnError::Input(format!("features of shape {:?}; expected [nodes, {width}]", x.dims())))?;
-    if f != width {
-        return Err(GnnError::Input(format!("nodes have {f} features; this model takes {width} features")));
-    }
     if n == 0 {
         return Err(GnnError::Input("no nodes: an empty graph has nothing to classify".into()));
+    }
+    if f != width {
+        return Err(GnnError::Input(format!("nodes have {f} features; this model takes {width} features")));
     }
     let values = x
         .to_dtype(candle_core::DType::F32)

@@ -1,0 +1,86 @@
+"""CPML's three models in PyTorch Geometric, with the module names the Rust side loads.
+
+Train here, export with `export.py`, run in CPML (`cpml infer`, the fusion server). The Rust
+definitions are in `gnn/src/`; the state-dict names and shapes are listed in `docs/models.md`.
+Every graph is complete: each node attends to / receives from every other node (GATv2 adds the
+self-loops itself; ECC uses its root weight for the node itself).
+"""
+
+import torch
+import torch.nn.functional as F
+from torch.nn import Dropout, Linear, ModuleList, ReLU, Sequential
+from torch_geometric.nn import BatchNorm, GATv2Conv, NNConv
+
+
+def complete_edge_index(n: int) -> torch.Tensor:
+    """All ordered pairs (j → i), i ≠ j: the complete directed graph on n nodes."""
+    src = torch.arange(n).repeat_interleave(n)
+    dst = torch.arange(n).repeat(n)
+    keep = src != dst
+    return torch.stack([src[keep], dst[keep]])
+
+
+class Gatv2Net(torch.nn.Module):
+    """Standard GATv2 (hidden 64, 4 heads, 3 layers) or Complex GATv2 (128, 8, 4, LayerNorm)."""
+
+    def __init__(self, in_features, hidden, heads, layers, attention_dropout, layer_dropout, layer_norm,
+                 head_hidden, head_dropout=0.5):
+        super().__init__()
+        self.layer_dropout = layer_dropout
+        self.input_proj = Linear(in_features, hidden)
+        self.convs = ModuleList([
+            GATv2Conv(hidden, hidden // heads, heads=heads, concat=True, add_self_loops=True,
+                      negative_slope=0.2, dropout=attention_dropout)
+            for _ in range(layers)
+        ])
+        self.norms = ModuleList([BatchNorm(hidden) for _ in range(layers)])
+        self.layer_norm = torch.nn.LayerNorm(hidden, eps=1e-5) if layer_norm else None
+        self.head = Sequential(Linear(hidden, head_hidden), ReLU(), Dropout(head_dropout), Linear(head_hidden, 1))
+
+    def forward(self, x, edge_index):
+        h = self.input_proj(x)
+        for conv, norm in zip(self.convs, self.norms):
+            h = F.elu(norm(conv(h, edge_index)))
+            h = F.dropout(h, self.layer_dropout, self.training)
+        if self.layer_norm is not None:
+            h = self.layer_norm(h)
+        return self.head(h).squeeze(-1)
+
+
+class EccNet(torch.nn.Module):
+    """ECC: NNConv(64, 64, aggr='mean') with edge network Linear(128→32) → ReLU → Linear(32→64·64)
+    fed with [h_i ‖ h_j] (target ‖ source) of the layer's input."""
+
+    def __init__(self, in_features, hidden=64, layers=3, edge_hidden=32, layer_dropout=0.2, head_hidden=128):
+        super().__init__()
+        self.layer_dropout = layer_dropout
+        self.input_proj = Linear(in_features, hidden)
+        self.convs = ModuleList([
+            NNConv(hidden, hidden,
+                   Sequential(Linear(2 * hidden, edge_hidden), ReLU(), Linear(edge_hidden, hidden * hidden)),
+                   aggr="mean", root_weight=True, bias=True)
+            for _ in range(layers)
+        ])
+        self.norms = ModuleList([BatchNorm(hidden) for _ in range(layers)])
+        self.head = Sequential(Linear(hidden, head_hidden), ReLU(), Linear(head_hidden, 1))
+
+    def forward(self, x, edge_index):
+        h = self.input_proj(x)
+        src, dst = edge_index
+        for conv, norm in zip(self.convs, self.norms):
+            edge_attr = torch.cat([h[dst], h[src]], dim=-1)
+            h = F.relu(norm(conv(h, edge_index, edge_attr)))
+            h = F.dropout(h, self.layer_dropout, self.training)
+        return self.head(h).squeeze(-1)
+
+
+def build(arch: str, window: int) -> torch.nn.Module:
+    """The model for an architecture name and temporal window (T1: 16 features, T3/T5: 17)."""
+    features = 16 if window == 1 else 17
+    if arch == "standard-gatv2":
+        return Gatv2Net(features, 64, 4, 3, 0.2, 0.0, False, 128)
+    if arch == "complex-gatv2":
+        return Gatv2Net(features, 128, 8, 4, 0.0, 0.3, True, 256)
+    if arch == "ecc":
+        return EccNet(features)
+    raise ValueError(f"unknown architecture {arch!r}: standard-gatv2, complex-gatv2 or ecc")

@@ -1,0 +1,57 @@
+"""Export a PyG model's weights for CPML, with a test graph and the logits PyG computes for it.
+
+    pip install torch torch_geometric safetensors
+    python examples/pyg/export.py --arch standard-gatv2 --window 3 --out model.safetensors \
+        [--state trained.pt] [--graph graph.json --logits expected.json]
+
+Then `cpml infer --arch standard-gatv2 --window 3 --model model.safetensors --graph graph.json`
+prints the same logits (within 1e-4). Without `--state` the weights are the random
+initialisation (after one training-mode pass, so BatchNorm's running statistics are not the
+defaults), which is enough to check the loading.
+"""
+
+import argparse
+import json
+
+import torch
+from safetensors.torch import save_file
+
+from cpml_models import build, complete_edge_index
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--arch", required=True, choices=["standard-gatv2", "complex-gatv2", "ecc"])
+    p.add_argument("--window", type=int, default=3, choices=[1, 3, 5])
+    p.add_argument("--out", required=True)
+    p.add_argument("--state", help="a torch state dict (.pt) to export instead of fresh weights")
+    p.add_argument("--graph", default="graph.json")
+    p.add_argument("--logits", default="expected.json")
+    p.add_argument("--nodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=1)
+    a = p.parse_args()
+
+    torch.manual_seed(a.seed)
+    model = build(a.arch, a.window)
+    features = 16 if a.window == 1 else 17
+    x = torch.rand(a.nodes, features)
+    edge_index = complete_edge_index(a.nodes)
+    if a.state:
+        model.load_state_dict(torch.load(a.state))
+    else:
+        model.train()
+        model(x, edge_index)  # moves the running statistics
+    model.eval()
+    with torch.no_grad():
+        logits = model(x, edge_index)
+    # safetensors wants contiguous tensors; num_batches_tracked (int64) is kept, CPML ignores it
+    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, a.out)
+    with open(a.graph, "w") as f:
+        json.dump({"x": x.tolist()}, f)
+    with open(a.logits, "w") as f:
+        json.dump({"logits": logits.tolist()}, f)
+    print(f"wrote {a.out} ({sum(p.numel() for p in model.parameters())} parameters), {a.graph}, {a.logits}")
+
+
+if __name__ == "__main__":
+    main()
