@@ -54,9 +54,16 @@ enum Command {
     Sweep(sweep::SweepArgs),
 }
 
-#[tokio::main]
-async fn main() -> ExitCode {
-    let cli = Cli::parse();
+fn main() -> ExitCode {
+    gnn::fix_thread_count(); // before any thread exists: it sets an environment variable
+    let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+        Ok(rt) => rt,
+        Err(e) => return cpml_endpoint::exit_code("cpml", Err(anyhow::anyhow!("starting the async runtime: {e}"))),
+    };
+    runtime.block_on(run(Cli::parse()))
+}
+
+async fn run(cli: Cli) -> ExitCode {
     match cli.command {
         // many components log in one process: keep the progress readable
         Command::Sweep(_) => cpml_endpoint::init_tracing_with_default("warn,zenoh=error,zenoh_transport=error"),

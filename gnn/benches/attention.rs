@@ -13,6 +13,7 @@ fn inputs(n: usize) -> (Tensor, Tensor, Tensor) {
 }
 
 fn bench(c: &mut Criterion) {
+    gnn::fix_thread_count();
     let mut g = c.benchmark_group("gatv2_attention");
     g.sample_size(20);
     for n in [100, 500] {

@@ -8,6 +8,7 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use gnn::gatv2::{training_rng, Gatv2Config, Gatv2Net, Pass};
 
 fn bench(c: &mut Criterion) {
+    gnn::fix_thread_count();
     let dev = Device::Cpu;
     let mut g = c.benchmark_group("gatv2_models");
     g.sample_size(20);

@@ -9,6 +9,20 @@
 pub mod attention;
 pub mod gatv2;
 
+/// Fixes the thread count candle uses for matrix products, if the user has not.
+///
+/// Without `RAYON_NUM_THREADS`, candle counts the physical cores on every matrix product — on
+/// Linux by parsing `/proc/cpuinfo` — which was a fifth of a 100-node forward pass here, and
+/// on a 2-vCPU machine it settles on one thread. This sets it to the available parallelism.
+/// Call it at the start of `main`, before other threads exist (it sets an environment
+/// variable).
+pub fn fix_thread_count() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let n = std::thread::available_parallelism().map_or(1, |n| n.get());
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    }
+}
+
 /// Why a model could not be loaded or run.
 #[derive(Debug, thiserror::Error)]
 pub enum GnnError {
