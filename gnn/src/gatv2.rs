@@ -341,6 +341,42 @@ mod tests {
         }
     }
 
+    /// A few Adam steps on a learnable toy task (a node is positive when its first feature
+    /// exceeds the graph's mean of it: needs the graph context) cut the training loss, end to
+    /// end through the fused kernel's backward. (Training loss, not eval: with one graph per
+    /// step BatchNorm's batch statistics are per graph and its running statistics do not match
+    /// them yet — batching several graphs per step is what SPEC §6.2 asks for.)
+    #[test]
+    fn a_few_training_steps_learn_a_toy_task() {
+        use candle_nn::Optimizer;
+        let varmap = VarMap::new();
+        let net = Gatv2Net::fresh(Gatv2Config::standard(16), &varmap, &Device::Cpu).unwrap();
+        let graphs: Vec<(Tensor, Tensor)> = (0..8)
+            .map(|g| {
+                let x = features(40, 16, 100 + g);
+                let f0 = x.narrow(1, 0, 1).unwrap().squeeze(1).unwrap();
+                let mean = f0.mean_all().unwrap().to_scalar::<f32>().unwrap();
+                (x, f0.ge(mean).unwrap().to_dtype(DType::F32).unwrap())
+            })
+            .collect();
+        let params = candle_nn::ParamsAdamW { lr: 5e-3, weight_decay: 0.0, ..Default::default() };
+        let mut opt = candle_nn::AdamW::new(varmap.all_vars(), params).unwrap();
+        let mut rng = training_rng(11);
+        let mut epoch_loss = Vec::new();
+        for _ in 0..15 {
+            let mut total = 0.0;
+            for (x, y) in &graphs {
+                let logits = net.forward(x, Pass::Train(&mut rng)).unwrap();
+                let loss = crate::loss::bce_with_logits(&logits, y, 1.0).unwrap();
+                total += loss.to_scalar::<f32>().unwrap();
+                opt.backward_step(&loss).unwrap();
+            }
+            epoch_loss.push(total / graphs.len() as f32);
+        }
+        let (first, last) = (epoch_loss[0], epoch_loss[epoch_loss.len() - 1]);
+        assert!(last < 0.5 * first, "training loss by epoch {epoch_loss:?}");
+    }
+
     #[test]
     fn training_passes_are_seeded_and_bad_inputs_refused() {
         let varmap = VarMap::new();

@@ -4,10 +4,12 @@
 //!   `CustomOp3` with its own backward).
 //! - [`gatv2`]: the Standard and Complex GATv2 networks with PyTorch Geometric's parameter
 //!   names, loadable from `.safetensors`.
+//! - [`loss`]: stable BCE on logits with a positive-class weight.
 #![deny(missing_docs)]
 
 pub mod attention;
 pub mod gatv2;
+pub mod loss;
 
 /// Fixes the thread count candle uses for matrix products, if the user has not.
 ///
