@@ -192,15 +192,25 @@ fn transpose<T: Real>(xl: &[T], d: Dims) -> Vec<T> {
     t
 }
 
-/// Softmax-normalised attention of target `i`, head `h` over all sources, into `alpha`
-/// (no dropout). `xt` is `xl` transposed to `[H,C,N]`.
+/// Softmax-normalised attention of target `i`, head `h` over the sources `lo..lo + alpha.len()`
+/// (its graph), into `alpha` (no dropout). `xt` is `xl` transposed to `[H,C,N]`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
-fn attention_row<T: Real>(xt: &[T], xr: &[T], att: &[T], d: Dims, slope: T, i: usize, h: usize, alpha: &mut [T]) {
+fn attention_row<T: Real>(
+    xt: &[T],
+    xr: &[T],
+    att: &[T],
+    d: Dims,
+    slope: T,
+    i: usize,
+    h: usize,
+    lo: usize,
+    alpha: &mut [T],
+) {
     alpha.iter_mut().for_each(|a| *a = T::ZERO);
     for k in 0..d.c {
         let (b, w) = (xr[(i * d.h + h) * d.c + k], att[h * d.c + k]);
-        let col = &xt[(h * d.c + k) * d.n..][..d.n];
+        let col = &xt[(h * d.c + k) * d.n + lo..][..alpha.len()];
         for (a, x) in alpha.iter_mut().zip(col) {
             let z = *x + b;
             *a += w * z.max(slope * z);
@@ -219,18 +229,18 @@ fn attention_row<T: Real>(xt: &[T], xr: &[T], att: &[T], d: Dims, slope: T, i: u
     }
 }
 
-/// Applies the dropout factors of row (i, h) to `alpha` in place.
+/// Applies the dropout factors of row (i, h), sources from `lo`, to `alpha` in place.
 #[inline(always)]
-fn drop_row<T: Real>(op: &CompleteGatv2, d: Dims, i: usize, h: usize, alpha: &mut [T]) {
+fn drop_row<T: Real>(op: &CompleteGatv2, d: Dims, i: usize, h: usize, lo: usize, alpha: &mut [T]) {
     if let (Some(seed), true) = (op.seed, op.dropout > 0.0) {
         let (threshold, scale) = (op.threshold(), T::of(1.0 / (1.0 - op.dropout)));
         for (j, a) in alpha.iter_mut().enumerate() {
-            *a = if op.kept(seed, threshold, d.n, d.h, i, j, h) { *a * scale } else { T::ZERO };
+            *a = if op.kept(seed, threshold, d.n, d.h, i, lo + j, h) { *a * scale } else { T::ZERO };
         }
     }
 }
 
-fn forward<T: Real>(op: &CompleteGatv2, xl: &[T], xr: &[T], att: &[T], d: Dims) -> Vec<T> {
+fn forward<T: Real>(op: &CompleteGatv2, spans: &[(usize, usize)], xl: &[T], xr: &[T], att: &[T], d: Dims) -> Vec<T> {
     let hc = d.h * d.c;
     let slope = T::of(op.negative_slope);
     let xt = transpose(xl, d);
@@ -238,7 +248,10 @@ fn forward<T: Real>(op: &CompleteGatv2, xl: &[T], xr: &[T], att: &[T], d: Dims) 
     let simd = Simd::detect();
     out.par_chunks_mut(hc).enumerate().for_each_init(
         || vec![T::ZERO; d.n],
-        |alpha, (i, row)| simd.run(|| forward_row(op, &xt, xr, att, d, slope, i, alpha, row)),
+        |alpha, (i, row)| {
+            let (lo, hi) = spans[i];
+            simd.run(|| forward_row(op, &xt, xr, att, d, slope, i, lo, &mut alpha[..hi - lo], row))
+        },
     );
     out
 }
@@ -254,14 +267,15 @@ fn forward_row<T: Real>(
     d: Dims,
     slope: T,
     i: usize,
+    lo: usize,
     alpha: &mut [T],
     row: &mut [T],
 ) {
     for h in 0..d.h {
-        attention_row(xt, xr, att, d, slope, i, h, alpha);
-        drop_row(op, d, i, h, alpha);
+        attention_row(xt, xr, att, d, slope, i, h, lo, alpha);
+        drop_row(op, d, i, h, lo, alpha);
         for k in 0..d.c {
-            row[h * d.c + k] = dot(alpha, &xt[(h * d.c + k) * d.n..][..d.n]);
+            row[h * d.c + k] = dot(alpha, &xt[(h * d.c + k) * d.n + lo..][..alpha.len()]);
         }
     }
 }
@@ -278,33 +292,36 @@ fn backward_row<T: Real>(
     d: Dims,
     slope: T,
     i: usize,
+    (lo, hi): (usize, usize),
     gr: &mut Grads<T>,
 ) {
     let hc = d.h * d.c;
+    let len = hi - lo;
+    let (alpha, dalpha, dropped) = (&mut gr.alpha[..len], &mut gr.dalpha[..len], &mut gr.dropped[..len]);
     for h in 0..d.h {
-        attention_row(xt, xr, att, d, slope, i, h, &mut gr.alpha);
+        attention_row(xt, xr, att, d, slope, i, h, lo, alpha);
         let g_ih = &g[i * hc + h * d.c..][..d.c];
         // through the aggregation: out = Σ_j a'_j xl_j with a' = alpha · keep
-        let mut dropped = gr.alpha.clone();
-        drop_row(op, d, i, h, &mut dropped);
-        gr.dalpha.iter_mut().for_each(|v| *v = T::ZERO);
+        dropped.copy_from_slice(alpha);
+        drop_row(op, d, i, h, lo, dropped);
+        dalpha.iter_mut().for_each(|v| *v = T::ZERO);
         for (k, g) in g_ih.iter().enumerate() {
-            let base = (h * d.c + k) * d.n;
-            axpy(&mut gr.dxt[base..][..d.n], *g, &dropped);
-            axpy(&mut gr.dalpha, *g, &xt[base..][..d.n]);
+            let base = (h * d.c + k) * d.n + lo;
+            axpy(&mut gr.dxt[base..][..len], *g, dropped);
+            axpy(dalpha, *g, &xt[base..][..len]);
         }
         // d alpha = d a' · keep
-        drop_row(op, d, i, h, &mut gr.dalpha);
-        let weighted = dot(&gr.alpha, &gr.dalpha);
+        drop_row(op, d, i, h, lo, dalpha);
+        let weighted = dot(alpha, dalpha);
         // through the softmax: ds = alpha (d alpha − Σ alpha d alpha), kept in dalpha
-        for (da, a) in gr.dalpha.iter_mut().zip(&gr.alpha) {
+        for (da, a) in dalpha.iter_mut().zip(alpha.iter()) {
             *da = *a * (*da - weighted);
         }
         // through the scores
         for k in 0..d.c {
-            let base = (h * d.c + k) * d.n;
+            let base = (h * d.c + k) * d.n + lo;
             let (b, w) = (xr[(i * d.h + h) * d.c + k], att[h * d.c + k]);
-            let (datt, dxr) = score_grad(&mut gr.dxt[base..][..d.n], &xt[base..][..d.n], &gr.dalpha, b, w, slope);
+            let (datt, dxr) = score_grad(&mut gr.dxt[base..][..len], &xt[base..][..len], dalpha, b, w, slope);
             gr.datt[h * d.c + k] += datt;
             gr.dxr[(i * d.h + h) * d.c + k] += dxr;
         }
@@ -385,10 +402,20 @@ struct Grads<T> {
     datt: Vec<T>,
     alpha: Vec<T>,
     dalpha: Vec<T>,
+    dropped: Vec<T>,
 }
 
 /// Gradients (xl, xr, att) from the output gradient `g`, recomputing the attention.
-fn backward<T: Real>(op: &CompleteGatv2, xl: &[T], xr: &[T], att: &[T], g: &[T], d: Dims) -> (Vec<T>, Vec<T>, Vec<T>) {
+#[allow(clippy::too_many_arguments)]
+fn backward<T: Real>(
+    op: &CompleteGatv2,
+    spans: &[(usize, usize)],
+    xl: &[T],
+    xr: &[T],
+    att: &[T],
+    g: &[T],
+    d: Dims,
+) -> (Vec<T>, Vec<T>, Vec<T>) {
     let hc = d.h * d.c;
     let slope = T::of(op.negative_slope);
     let xt = transpose(xl, d);
@@ -399,11 +426,12 @@ fn backward<T: Real>(op: &CompleteGatv2, xl: &[T], xr: &[T], att: &[T], g: &[T],
         datt: vec![T::ZERO; hc],
         alpha: vec![T::ZERO; d.n],
         dalpha: vec![T::ZERO; d.n],
+        dropped: vec![T::ZERO; d.n],
     };
     let grads = (0..d.n)
         .into_par_iter()
         .fold(zeros, |mut gr, i| {
-            simd.run(|| backward_row(op, &xt, xr, att, g, d, slope, i, &mut gr));
+            simd.run(|| backward_row(op, &xt, xr, att, g, d, slope, i, spans[i], &mut gr));
             gr
         })
         .reduce(zeros, |mut a, b| {
@@ -435,14 +463,20 @@ fn dims(l_xl: &Layout, l_xr: &Layout, l_att: &Layout) -> Result<Dims> {
         );
     }
     for l in [l_xl, l_xr, l_att] {
-        if !l.is_contiguous() || l.start_offset() != 0 {
+        if !l.is_contiguous() {
             candle_core::bail!("complete-gatv2: inputs must be contiguous (call .contiguous())");
         }
     }
     Ok(Dims { n, h, c })
 }
 
-impl CustomOp3 for CompleteGatv2 {
+/// The op candle runs: the settings and, per node, the span of its graph in the batch.
+struct AttentionOp {
+    settings: CompleteGatv2,
+    spans: std::sync::Arc<Vec<(usize, usize)>>,
+}
+
+impl CustomOp3 for AttentionOp {
     fn name(&self) -> &'static str {
         "complete-gatv2"
     }
@@ -457,9 +491,19 @@ impl CustomOp3 for CompleteGatv2 {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let d = dims(l1, l2, l3)?;
+        if self.spans.len() != d.n {
+            candle_core::bail!("complete-gatv2: {} nodes but graph spans for {}", d.n, self.spans.len());
+        }
+        let (op, spans) = (&self.settings, &self.spans[..]);
+        // contiguous, but possibly a view into a larger buffer
+        let (o1, o2, o3) = (l1.start_offset(), l2.start_offset(), l3.start_offset());
         let out = match (s1, s2, s3) {
-            (CpuStorage::F32(a), CpuStorage::F32(b), CpuStorage::F32(c)) => CpuStorage::F32(forward(self, a, b, c, d)),
-            (CpuStorage::F64(a), CpuStorage::F64(b), CpuStorage::F64(c)) => CpuStorage::F64(forward(self, a, b, c, d)),
+            (CpuStorage::F32(a), CpuStorage::F32(b), CpuStorage::F32(c)) => {
+                CpuStorage::F32(forward(op, spans, &a[o1..], &b[o2..], &c[o3..], d))
+            }
+            (CpuStorage::F64(a), CpuStorage::F64(b), CpuStorage::F64(c)) => {
+                CpuStorage::F64(forward(op, spans, &a[o1..], &b[o2..], &c[o3..], d))
+            }
             _ => candle_core::bail!("complete-gatv2: f32 or f64 inputs of one type"),
         };
         Ok((out, l1.shape().clone()))
@@ -479,12 +523,12 @@ impl CustomOp3 for CompleteGatv2 {
         let (dxl, dxr, datt) = match xl.dtype() {
             candle_core::DType::F32 => {
                 let v = |t: &Tensor| flat(t)?.to_vec1::<f32>();
-                let (a, b, cc) = backward(self, &v(xl)?, &v(xr)?, &v(att)?, &v(grad)?, d);
+                let (a, b, cc) = backward(&self.settings, &self.spans, &v(xl)?, &v(xr)?, &v(att)?, &v(grad)?, d);
                 (Tensor::new(a, xl.device())?, Tensor::new(b, xl.device())?, Tensor::new(cc, xl.device())?)
             }
             candle_core::DType::F64 => {
                 let v = |t: &Tensor| flat(t)?.to_vec1::<f64>();
-                let (a, b, cc) = backward(self, &v(xl)?, &v(xr)?, &v(att)?, &v(grad)?, d);
+                let (a, b, cc) = backward(&self.settings, &self.spans, &v(xl)?, &v(xr)?, &v(att)?, &v(grad)?, d);
                 (Tensor::new(a, xl.device())?, Tensor::new(b, xl.device())?, Tensor::new(cc, xl.device())?)
             }
             other => candle_core::bail!("complete-gatv2: no backward for {other:?}"),
@@ -493,8 +537,31 @@ impl CustomOp3 for CompleteGatv2 {
     }
 }
 
-/// The fused attention: `xl`, `xr` `[N,H,C]`, `att` `[H,C]` → `[N,H,C]` (made contiguous here).
+/// The fused attention over one complete graph: `xl`, `xr` `[N,H,C]`, `att` `[H,C]` →
+/// `[N,H,C]` (made contiguous here).
 pub fn complete_gatv2(xl: &Tensor, xr: &Tensor, att: &Tensor, op: CompleteGatv2) -> Result<Tensor> {
+    let n = xl.dim(0)?;
+    batched_complete_gatv2(xl, xr, att, op, &[0, n])
+}
+
+/// The fused attention over a batch of complete graphs stacked along the node axis: graph g
+/// holds nodes `offsets[g]..offsets[g + 1]` and attends only within itself (`offsets` starts
+/// at 0, rises strictly and ends at N).
+pub fn batched_complete_gatv2(
+    xl: &Tensor,
+    xr: &Tensor,
+    att: &Tensor,
+    op: CompleteGatv2,
+    offsets: &[usize],
+) -> Result<Tensor> {
+    let n = xl.dim(0)?;
+    let valid = offsets.first() == Some(&0) && offsets.last() == Some(&n) && offsets.windows(2).all(|w| w[0] < w[1]);
+    if !valid {
+        candle_core::bail!("complete-gatv2: graph offsets {offsets:?} must start at 0, rise strictly and end at {n}");
+    }
+    let spans: Vec<(usize, usize)> =
+        offsets.windows(2).flat_map(|w| std::iter::repeat_n((w[0], w[1]), w[1] - w[0])).collect();
+    let op = AttentionOp { settings: op, spans: std::sync::Arc::new(spans) };
     xl.contiguous()?.apply_op3(&xr.contiguous()?, &att.contiguous()?, op)
 }
 
@@ -654,6 +721,40 @@ mod tests {
             }
         }
         assert!(worst < 1e-6, "largest gradient error {worst}");
+    }
+
+    /// A batch attends within each graph only: the same as running the graphs one by one,
+    /// forward and backward.
+    #[test]
+    fn batches_equal_their_graphs_run_alone() {
+        let (sizes, h, c) = ([7usize, 12, 5], 2, 4);
+        let n: usize = sizes.iter().sum();
+        let vars: Vec<Var> = [&[n, h, c][..], &[n, h, c], &[h, c]]
+            .iter()
+            .enumerate()
+            .map(|(k, s)| Var::from_tensor(&random(s, 40 + k as u64, DType::F64)).unwrap())
+            .collect();
+        let w = random(&[n, h, c], 50, DType::F64);
+        let op = CompleteGatv2::eval(0.2);
+        let (xl, xr, att) = (vars[0].as_tensor(), vars[1].as_tensor(), vars[2].as_tensor());
+        let batched = batched_complete_gatv2(xl, xr, att, op, &[0, 7, 19, 24]).unwrap();
+        let mut start = 0;
+        let mut alone = Vec::new();
+        for s in sizes {
+            let part = |t: &Tensor| t.narrow(0, start, s).unwrap();
+            alone.push(complete_gatv2(&part(xl), &part(xr), att, op).unwrap());
+            start += s;
+        }
+        let alone = Tensor::cat(&alone, 0).unwrap();
+        assert!(max_abs_diff(&batched, &alone) < 1e-12);
+        let g1 = (batched * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let g2 = (alone * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        for v in &vars {
+            assert!(max_abs_diff(g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap()) < 1e-12);
+        }
+        for bad in [&[0, 7, 7, 24][..], &[0, 30], &[1, 24], &[]] {
+            assert!(batched_complete_gatv2(xl, xr, att, op, bad).unwrap_err().to_string().contains("offsets"));
+        }
     }
 
     #[test]

@@ -12,7 +12,7 @@ use candle_nn::{BatchNorm, BatchNormConfig, Init, Linear, VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::attention::{complete_gatv2, CompleteGatv2};
+use crate::attention::{batched_complete_gatv2, CompleteGatv2};
 use crate::GnnError;
 
 /// Sizes and regularisation of a GATv2 network.
@@ -108,13 +108,16 @@ impl Gatv2Conv {
         })
     }
 
-    /// `x [N, in]` → `[N, H·C]`; `attention` carries the dropout settings.
-    fn forward(&self, x: &Tensor, attention: CompleteGatv2) -> candle_core::Result<Tensor> {
+    /// `x [N, in]` → `[N, H·C]` over the graphs delimited by `offsets`; `attention` carries
+    /// the dropout settings.
+    fn forward(&self, x: &Tensor, offsets: &[usize], attention: CompleteGatv2) -> candle_core::Result<Tensor> {
         let n = x.dim(0)?;
         let xl = self.lin_l.forward(x)?.reshape((n, self.heads, self.channels))?;
         let xr = self.lin_r.forward(x)?.reshape((n, self.heads, self.channels))?;
         let att = self.att.reshape((self.heads, self.channels))?;
-        complete_gatv2(&xl, &xr, &att, attention)?.reshape((n, self.heads * self.channels))?.broadcast_add(&self.bias)
+        batched_complete_gatv2(&xl, &xr, &att, attention, offsets)?
+            .reshape((n, self.heads * self.channels))?
+            .broadcast_add(&self.bias)
     }
 }
 
@@ -230,14 +233,22 @@ impl Gatv2Net {
         &self.config
     }
 
-    /// Node features `x [N, in]` (N ≥ 1, finite) → one logit per node `[N]`.
-    pub fn forward(&self, x: &Tensor, mut pass: Pass<'_>) -> Result<Tensor, GnnError> {
+    /// Node features `x [N, in]` of one graph (N ≥ 1, finite) → one logit per node `[N]`.
+    pub fn forward(&self, x: &Tensor, pass: Pass<'_>) -> Result<Tensor, GnnError> {
+        let n = x.dims().first().copied().unwrap_or(0);
+        self.forward_batch(x, &[0, n], pass)
+    }
+
+    /// A batch of graphs stacked along the node axis, graph g being nodes
+    /// `offsets[g]..offsets[g + 1]`: each graph is complete on its own, BatchNorm's statistics
+    /// are over the whole batch (as in PyG) → one logit per node.
+    pub fn forward_batch(&self, x: &Tensor, offsets: &[usize], mut pass: Pass<'_>) -> Result<Tensor, GnnError> {
         crate::check_features(x, self.config.in_features)?;
         let mut run = || -> candle_core::Result<Tensor> {
             let mut h = self.input_proj.forward(x)?;
             for (conv, norm) in self.convs.iter().zip(&self.norms) {
                 let attention = pass.attention(self.config.attention_dropout);
-                h = conv.forward(&h, attention)?;
+                h = conv.forward(&h, offsets, attention)?;
                 h = norm.forward_t(&h, pass.train())?.elu(1.0)?;
                 h = pass.dropout(&h, self.config.layer_dropout)?;
             }
@@ -341,11 +352,13 @@ mod tests {
         }
     }
 
-    /// A few Adam steps on a learnable toy task (a node is positive when its first feature
-    /// exceeds the graph's mean of it: needs the graph context) cut the training loss, end to
-    /// end through the fused kernel's backward. (Training loss, not eval: with one graph per
-    /// step BatchNorm's batch statistics are per graph and its running statistics do not match
-    /// them yet — batching several graphs per step is what SPEC §6.2 asks for.)
+    /// A few Adam steps on a toy task in batches of four graphs cut the loss in training and
+    /// in evaluation, end to end through the fused backward. The task is one these models can
+    /// learn: every node of a graph is positive when the graph's first feature is shifted up.
+    /// (They cannot learn "my feature exceeds my graph's mean": on a complete graph without
+    /// residual connections attention averages the node's own features away; and with one
+    /// graph per step BatchNorm's per-graph statistics do that subtraction for them in training
+    /// but not in evaluation.)
     #[test]
     fn a_few_training_steps_learn_a_toy_task() {
         use candle_nn::Optimizer;
@@ -353,28 +366,66 @@ mod tests {
         let net = Gatv2Net::fresh(Gatv2Config::standard(16), &varmap, &Device::Cpu).unwrap();
         let graphs: Vec<(Tensor, Tensor)> = (0..8)
             .map(|g| {
-                let x = features(40, 16, 100 + g);
-                let f0 = x.narrow(1, 0, 1).unwrap().squeeze(1).unwrap();
-                let mean = f0.mean_all().unwrap().to_scalar::<f32>().unwrap();
-                (x, f0.ge(mean).unwrap().to_dtype(DType::F32).unwrap())
+                let n = 30 + 5 * g as usize;
+                let up = g % 2 == 0;
+                let shift: Vec<f32> = (0..n * 16)
+                    .map(|k| {
+                        if k % 16 == 0 {
+                            if up {
+                                0.5
+                            } else {
+                                -0.5
+                            }
+                        } else {
+                            0.0
+                        }
+                    })
+                    .collect();
+                let x = (features(n, 16, 100 + g) + Tensor::from_vec(shift, (n, 16), &Device::Cpu).unwrap()).unwrap();
+                (x, Tensor::full(if up { 1f32 } else { 0.0 }, n, &Device::Cpu).unwrap())
+            })
+            .collect();
+        let batches: Vec<(Tensor, Tensor, Vec<usize>)> = graphs
+            .chunks(4)
+            .map(|chunk| {
+                let mut offsets = vec![0];
+                for (x, _) in chunk {
+                    offsets.push(offsets.last().unwrap() + x.dim(0).unwrap());
+                }
+                let xs: Vec<&Tensor> = chunk.iter().map(|(x, _)| x).collect();
+                let ys: Vec<&Tensor> = chunk.iter().map(|(_, y)| y).collect();
+                (Tensor::cat(&xs, 0).unwrap(), Tensor::cat(&ys, 0).unwrap(), offsets)
             })
             .collect();
         let params = candle_nn::ParamsAdamW { lr: 5e-3, weight_decay: 0.0, ..Default::default() };
         let mut opt = candle_nn::AdamW::new(varmap.all_vars(), params).unwrap();
         let mut rng = training_rng(11);
+        let eval_loss = |net: &Gatv2Net| -> f32 {
+            let losses: Vec<f32> = graphs
+                .iter()
+                .map(|(x, y)| {
+                    let l = net.forward(x, Pass::Eval).unwrap();
+                    crate::loss::bce_with_logits(&l, y, 1.0).unwrap().to_scalar::<f32>().unwrap()
+                })
+                .collect();
+            losses.iter().sum::<f32>() / losses.len() as f32
+        };
+        let before = eval_loss(&net);
         let mut epoch_loss = Vec::new();
-        for _ in 0..15 {
+        for _ in 0..40 {
             let mut total = 0.0;
-            for (x, y) in &graphs {
-                let logits = net.forward(x, Pass::Train(&mut rng)).unwrap();
+            for (x, y, offsets) in &batches {
+                let logits = net.forward_batch(x, offsets, Pass::Train(&mut rng)).unwrap();
                 let loss = crate::loss::bce_with_logits(&logits, y, 1.0).unwrap();
                 total += loss.to_scalar::<f32>().unwrap();
                 opt.backward_step(&loss).unwrap();
             }
-            epoch_loss.push(total / graphs.len() as f32);
+            epoch_loss.push(total / batches.len() as f32);
         }
         let (first, last) = (epoch_loss[0], epoch_loss[epoch_loss.len() - 1]);
         assert!(last < 0.5 * first, "training loss by epoch {epoch_loss:?}");
+        let after = eval_loss(&net);
+        assert!(after < 0.7 * before, "evaluation loss {before} → {after}");
     }
 
     #[test]
