@@ -192,140 +192,129 @@ fn transpose<T: Real>(xl: &[T], d: Dims) -> Vec<T> {
     t
 }
 
-/// Softmax-normalised attention of target `i`, head `h` over the sources `lo..lo + alpha.len()`
-/// (its graph), into `alpha` (no dropout). `xt` is `xl` transposed to `[H,C,N]`.
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn attention_row<T: Real>(
-    xt: &[T],
-    xr: &[T],
-    att: &[T],
+/// What every row of the kernel reads: the settings, each node's graph span, and the inputs
+/// with `xl` transposed to `[H,C,N]`, so for one head and channel all sources are contiguous.
+struct Kernel<'a, T> {
+    op: &'a CompleteGatv2,
+    spans: &'a [(usize, usize)],
+    xt: Vec<T>,
+    xr: &'a [T],
+    att: &'a [T],
     d: Dims,
     slope: T,
-    i: usize,
-    h: usize,
-    lo: usize,
-    alpha: &mut [T],
-) {
-    alpha.iter_mut().for_each(|a| *a = T::ZERO);
-    for k in 0..d.c {
-        let (b, w) = (xr[(i * d.h + h) * d.c + k], att[h * d.c + k]);
-        let col = &xt[(h * d.c + k) * d.n + lo..][..alpha.len()];
-        for (a, x) in alpha.iter_mut().zip(col) {
-            let z = *x + b;
-            *a += w * z.max(slope * z);
-        }
-    }
-    let max = alpha.iter().fold(alpha[0], |m, a| m.max(*a));
-    // separate passes: an element-wise loop vectorises, a running sum would not
-    for a in alpha.iter_mut() {
-        *a = (*a - max).exp();
-    }
-    let ones = [T::of(1.0); LANES];
-    let sum: T = alpha.chunks(LANES).map(|ch| dot(ch, &ones[..ch.len()])).fold(T::ZERO, |x, y| x + y);
-    let inv = T::of(1.0) / sum;
-    for a in alpha.iter_mut() {
-        *a = *a * inv;
-    }
 }
 
-/// Applies the dropout factors of row (i, h), sources from `lo`, to `alpha` in place.
-#[inline(always)]
-fn drop_row<T: Real>(op: &CompleteGatv2, d: Dims, i: usize, h: usize, lo: usize, alpha: &mut [T]) {
-    if let (Some(seed), true) = (op.seed, op.dropout > 0.0) {
-        let (threshold, scale) = (op.threshold(), T::of(1.0 / (1.0 - op.dropout)));
-        for (j, a) in alpha.iter_mut().enumerate() {
-            *a = if op.kept(seed, threshold, d.n, d.h, i, lo + j, h) { *a * scale } else { T::ZERO };
+impl<'a, T: Real> Kernel<'a, T> {
+    fn new(op: &'a CompleteGatv2, spans: &'a [(usize, usize)], xl: &[T], xr: &'a [T], att: &'a [T], d: Dims) -> Self {
+        Kernel { op, spans, xt: transpose(xl, d), xr, att, d, slope: T::of(op.negative_slope) }
+    }
+
+    /// Source `lo` of channel `k` of head `h` in `xt`.
+    #[inline(always)]
+    fn column(&self, h: usize, k: usize, lo: usize) -> usize {
+        (h * self.d.c + k) * self.d.n + lo
+    }
+
+    /// Softmax-normalised attention of target `i`, head `h` over the sources of its graph
+    /// (`lo..lo + alpha.len()`), into `alpha` (no dropout).
+    #[inline(always)]
+    fn attention_row(&self, i: usize, h: usize, lo: usize, alpha: &mut [T]) {
+        let d = self.d;
+        alpha.iter_mut().for_each(|a| *a = T::ZERO);
+        for k in 0..d.c {
+            let (b, w) = (self.xr[(i * d.h + h) * d.c + k], self.att[h * d.c + k]);
+            let col = &self.xt[self.column(h, k, lo)..][..alpha.len()];
+            for (a, x) in alpha.iter_mut().zip(col) {
+                let z = *x + b;
+                *a += w * z.max(self.slope * z);
+            }
+        }
+        let max = alpha.iter().fold(alpha[0], |m, a| m.max(*a));
+        // separate passes: an element-wise loop vectorises, a running sum would not
+        for a in alpha.iter_mut() {
+            *a = (*a - max).exp();
+        }
+        let ones = [T::of(1.0); LANES];
+        let sum: T = alpha.chunks(LANES).map(|ch| dot(ch, &ones[..ch.len()])).fold(T::ZERO, |x, y| x + y);
+        let inv = T::of(1.0) / sum;
+        for a in alpha.iter_mut() {
+            *a = *a * inv;
+        }
+    }
+
+    /// Applies the dropout factors of row (i, h), sources from `lo`, to `alpha` in place.
+    #[inline(always)]
+    fn drop_row(&self, i: usize, h: usize, lo: usize, alpha: &mut [T]) {
+        let (op, d) = (self.op, self.d);
+        if let (Some(seed), true) = (op.seed, op.dropout > 0.0) {
+            let (threshold, scale) = (op.threshold(), T::of(1.0 / (1.0 - op.dropout)));
+            for (j, a) in alpha.iter_mut().enumerate() {
+                *a = if op.kept(seed, threshold, d.n, d.h, i, lo + j, h) { *a * scale } else { T::ZERO };
+            }
+        }
+    }
+
+    /// Target node `i`'s output row; `buf` has room for N coefficients.
+    #[inline(always)]
+    fn forward_row(&self, i: usize, buf: &mut [T], row: &mut [T]) {
+        let (lo, hi) = self.spans[i];
+        let alpha = &mut buf[..hi - lo];
+        for h in 0..self.d.h {
+            self.attention_row(i, h, lo, alpha);
+            self.drop_row(i, h, lo, alpha);
+            for k in 0..self.d.c {
+                row[h * self.d.c + k] = dot(alpha, &self.xt[self.column(h, k, lo)..][..hi - lo]);
+            }
+        }
+    }
+
+    /// Target node `i`'s contributions to the gradients, from the output gradient `g`.
+    #[inline(always)]
+    fn backward_row(&self, i: usize, g: &[T], gr: &mut Grads<T>) {
+        let d = self.d;
+        let (lo, hi) = self.spans[i];
+        let len = hi - lo;
+        let (alpha, dalpha, dropped) = (&mut gr.alpha[..len], &mut gr.dalpha[..len], &mut gr.dropped[..len]);
+        for h in 0..d.h {
+            self.attention_row(i, h, lo, alpha);
+            let g_ih = &g[(i * d.h + h) * d.c..][..d.c];
+            // through the aggregation: out = Σ_j a'_j xl_j with a' = alpha · keep
+            dropped.copy_from_slice(alpha);
+            self.drop_row(i, h, lo, dropped);
+            dalpha.iter_mut().for_each(|v| *v = T::ZERO);
+            for (k, g) in g_ih.iter().enumerate() {
+                let base = self.column(h, k, lo);
+                axpy(&mut gr.dxt[base..][..len], *g, dropped);
+                axpy(dalpha, *g, &self.xt[base..][..len]);
+            }
+            // d alpha = d a' · keep
+            self.drop_row(i, h, lo, dalpha);
+            let weighted = dot(alpha, dalpha);
+            // through the softmax: ds = alpha (d alpha − Σ alpha d alpha), kept in dalpha
+            for (da, a) in dalpha.iter_mut().zip(alpha.iter()) {
+                *da = *a * (*da - weighted);
+            }
+            // through the scores
+            for k in 0..d.c {
+                let base = self.column(h, k, lo);
+                let (b, w) = (self.xr[(i * d.h + h) * d.c + k], self.att[h * d.c + k]);
+                let (datt, dxr) =
+                    score_grad(&mut gr.dxt[base..][..len], &self.xt[base..][..len], dalpha, b, w, self.slope);
+                gr.datt[h * d.c + k] += datt;
+                gr.dxr[(i * d.h + h) * d.c + k] += dxr;
+            }
         }
     }
 }
 
 fn forward<T: Real>(op: &CompleteGatv2, spans: &[(usize, usize)], xl: &[T], xr: &[T], att: &[T], d: Dims) -> Vec<T> {
-    let hc = d.h * d.c;
-    let slope = T::of(op.negative_slope);
-    let xt = transpose(xl, d);
-    let mut out = vec![T::ZERO; d.n * hc];
+    let kernel = Kernel::new(op, spans, xl, xr, att, d);
+    let mut out = vec![T::ZERO; d.n * d.h * d.c];
     let simd = Simd::detect();
-    out.par_chunks_mut(hc).enumerate().for_each_init(
-        || vec![T::ZERO; d.n],
-        |alpha, (i, row)| {
-            let (lo, hi) = spans[i];
-            simd.run(|| forward_row(op, &xt, xr, att, d, slope, i, lo, &mut alpha[..hi - lo], row))
-        },
-    );
+    out.par_chunks_mut(d.h * d.c)
+        .enumerate()
+        .for_each_init(|| vec![T::ZERO; d.n], |buf, (i, row)| simd.run(|| kernel.forward_row(i, buf, row)));
     out
-}
-
-/// One target node's output row.
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn forward_row<T: Real>(
-    op: &CompleteGatv2,
-    xt: &[T],
-    xr: &[T],
-    att: &[T],
-    d: Dims,
-    slope: T,
-    i: usize,
-    lo: usize,
-    alpha: &mut [T],
-    row: &mut [T],
-) {
-    for h in 0..d.h {
-        attention_row(xt, xr, att, d, slope, i, h, lo, alpha);
-        drop_row(op, d, i, h, lo, alpha);
-        for k in 0..d.c {
-            row[h * d.c + k] = dot(alpha, &xt[(h * d.c + k) * d.n + lo..][..alpha.len()]);
-        }
-    }
-}
-
-/// One target node's contributions to the gradients.
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn backward_row<T: Real>(
-    op: &CompleteGatv2,
-    xt: &[T],
-    xr: &[T],
-    att: &[T],
-    g: &[T],
-    d: Dims,
-    slope: T,
-    i: usize,
-    (lo, hi): (usize, usize),
-    gr: &mut Grads<T>,
-) {
-    let hc = d.h * d.c;
-    let len = hi - lo;
-    let (alpha, dalpha, dropped) = (&mut gr.alpha[..len], &mut gr.dalpha[..len], &mut gr.dropped[..len]);
-    for h in 0..d.h {
-        attention_row(xt, xr, att, d, slope, i, h, lo, alpha);
-        let g_ih = &g[i * hc + h * d.c..][..d.c];
-        // through the aggregation: out = Σ_j a'_j xl_j with a' = alpha · keep
-        dropped.copy_from_slice(alpha);
-        drop_row(op, d, i, h, lo, dropped);
-        dalpha.iter_mut().for_each(|v| *v = T::ZERO);
-        for (k, g) in g_ih.iter().enumerate() {
-            let base = (h * d.c + k) * d.n + lo;
-            axpy(&mut gr.dxt[base..][..len], *g, dropped);
-            axpy(dalpha, *g, &xt[base..][..len]);
-        }
-        // d alpha = d a' · keep
-        drop_row(op, d, i, h, lo, dalpha);
-        let weighted = dot(alpha, dalpha);
-        // through the softmax: ds = alpha (d alpha − Σ alpha d alpha), kept in dalpha
-        for (da, a) in dalpha.iter_mut().zip(alpha.iter()) {
-            *da = *a * (*da - weighted);
-        }
-        // through the scores
-        for k in 0..d.c {
-            let base = (h * d.c + k) * d.n + lo;
-            let (b, w) = (xr[(i * d.h + h) * d.c + k], att[h * d.c + k]);
-            let (datt, dxr) = score_grad(&mut gr.dxt[base..][..len], &xt[base..][..len], dalpha, b, w, slope);
-            gr.datt[h * d.c + k] += datt;
-            gr.dxr[(i * d.h + h) * d.c + k] += dxr;
-        }
-    }
 }
 
 /// Through `s_j += w · LeakyReLU(x_j + b)` for one channel: adds `ds_j · w · LeakyReLU'` to
@@ -406,7 +395,6 @@ struct Grads<T> {
 }
 
 /// Gradients (xl, xr, att) from the output gradient `g`, recomputing the attention.
-#[allow(clippy::too_many_arguments)]
 fn backward<T: Real>(
     op: &CompleteGatv2,
     spans: &[(usize, usize)],
@@ -417,8 +405,7 @@ fn backward<T: Real>(
     d: Dims,
 ) -> (Vec<T>, Vec<T>, Vec<T>) {
     let hc = d.h * d.c;
-    let slope = T::of(op.negative_slope);
-    let xt = transpose(xl, d);
+    let kernel = Kernel::new(op, spans, xl, xr, att, d);
     let simd = Simd::detect();
     let zeros = || Grads {
         dxt: vec![T::ZERO; d.n * hc],
@@ -431,7 +418,7 @@ fn backward<T: Real>(
     let grads = (0..d.n)
         .into_par_iter()
         .fold(zeros, |mut gr, i| {
-            simd.run(|| backward_row(op, &xt, xr, att, g, d, slope, i, spans[i], &mut gr));
+            simd.run(|| kernel.backward_row(i, g, &mut gr));
             gr
         })
         .reduce(zeros, |mut a, b| {
