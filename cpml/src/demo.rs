@@ -208,11 +208,11 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
             None => EndpointArgs::peer(&[], &args.listen[..1]),
         };
         let s = zenoh::open(endpoint.to_zenoh_config()?).await.map_err(|e| anyhow::anyhow!("agent session: {e}"))?;
-        let deadline = Instant::now() + Duration::from_secs(5);
-        while !s.info().peers_zid().await.any(|z| z == hub.zid()) {
-            anyhow::ensure!(Instant::now() < deadline, "agent session did not connect to {}", args.listen[0]);
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
+        anyhow::ensure!(
+            cpml_endpoint::wait_connected(&s, hub.zid(), Duration::from_secs(5)).await,
+            "agent session did not connect to {}",
+            args.listen[0]
+        );
         sessions.push(s);
     }
     tokio::time::sleep(Duration::from_millis(300)).await; // declarations propagate

@@ -61,12 +61,7 @@ fn print_status(s: &NetemStatus) {
 
 pub async fn run(cmd: NetemCommand) -> anyhow::Result<()> {
     match cmd {
-        NetemCommand::Profiles => {
-            for name in LinkProfile::builtin_names() {
-                let p = LinkProfile::load(name).map_err(anyhow::Error::msg)?;
-                println!("{name:<16} {}", p.description);
-            }
-        }
+        NetemCommand::Profiles => print!("{}", LinkProfile::shipped_summary()),
         NetemCommand::Status { link, json, client } => {
             let (keys, zenoh, timeout) = client.open().await?;
             let status = control::status(&zenoh, &keys, &link, timeout).await;

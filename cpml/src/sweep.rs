@@ -575,14 +575,7 @@ fn point_result(
     links: Vec<NetemStatus>,
 ) -> anyhow::Result<PointResult> {
     let live = measure(obs, &args.budgets_ms);
-    let (start, end) = obs.window_ns;
-    let offset = |robot: u32| obs.clock_offset_ns.get(&robot).copied().unwrap_or(0);
-    let mut uplink: Vec<f64> = obs
-        .radar
-        .iter()
-        .filter(|a| (start..end).contains(&(a.stamp_ns - offset(a.robot))))
-        .map(|a| (a.received_ns - (a.stamp_ns - offset(a.robot))) as f64 / 1e6)
-        .collect();
+    let mut uplink: Vec<f64> = obs.uplink_ns(&obs.radar).into_iter().map(|ns| ns as f64 / 1e6).collect();
     uplink.sort_by(f64::total_cmp);
     let tcp_rto = (condition.transport == Transport::Tcp).then(|| {
         profile.retransmit_ms.unwrap_or_else(|| StreamLink::default_retransmit_ms(&profile.uplink, &profile.downlink))
@@ -703,11 +696,8 @@ async fn run_point(
         agent_sessions.push(s);
     }
     for s in agent_sessions.iter().chain([&control_session]) {
-        let deadline = tokio::time::Instant::now() + Duration::from_secs(5);
-        while !s.info().peers_zid().await.any(|z| z == hub.zid()) {
-            anyhow::ensure!(tokio::time::Instant::now() < deadline, "a session did not connect to the server");
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
+        let connected = cpml_endpoint::wait_connected(s, hub.zid(), Duration::from_secs(5)).await;
+        anyhow::ensure!(connected, "a session did not connect to the server");
     }
     tokio::time::sleep(Duration::from_millis(300)).await;
 

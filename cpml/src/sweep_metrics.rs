@@ -53,6 +53,24 @@ pub struct Observation {
     pub cycles: Vec<CycleSeen>,
 }
 
+impl Observation {
+    /// An arrival's sensor time on the server's clock.
+    fn server_stamp(&self, a: &Arrival) -> i64 {
+        a.stamp_ns - self.clock_offset_ns.get(&a.robot).copied().unwrap_or(0)
+    }
+
+    /// The uplink latencies (sensor time → arrival, ns) of the `arrivals` in the window.
+    pub fn uplink_ns(&self, arrivals: &[Arrival]) -> Vec<i64> {
+        let (start, end) = self.window_ns;
+        arrivals
+            .iter()
+            .map(|a| (a.received_ns, self.server_stamp(a)))
+            .filter(|(_, s)| (start..end).contains(s))
+            .map(|(r, s)| r - s)
+            .collect()
+    }
+}
+
 /// Latency percentiles, ms; a tail quantile q is given only when the sample has at least one
 /// value beyond it (n·(1 − q) ≥ 1).
 #[derive(Debug, Clone, Default, Serialize, PartialEq)]
@@ -155,15 +173,11 @@ fn delivery(arrivals: &[&Arrival]) -> Delivery {
 /// The figures of `obs` for deadlines `budgets_ms`.
 pub fn measure(obs: &Observation, budgets_ms: &[f64]) -> PointMetrics {
     let offset = |robot: u32| obs.clock_offset_ns.get(&robot).copied().unwrap_or(0);
-    let server_stamp = |a: &Arrival| a.stamp_ns - offset(a.robot);
     let (start, end) = obs.window_ns;
     let in_window = |t: i64| (start..end).contains(&t);
-    let radar: Vec<&Arrival> = obs.radar.iter().filter(|a| in_window(server_stamp(a))).collect();
-    let poses: Vec<&Arrival> = obs.poses.iter().filter(|a| in_window(server_stamp(a))).collect();
-    let uplink = |v: &[&Arrival]| {
-        let mut s: Vec<i64> = v.iter().map(|a| a.received_ns - server_stamp(a)).collect();
-        LatencyMs::of(&mut s)
-    };
+    let radar: Vec<&Arrival> = obs.radar.iter().filter(|a| in_window(obs.server_stamp(a))).collect();
+    let poses: Vec<&Arrival> = obs.poses.iter().filter(|a| in_window(obs.server_stamp(a))).collect();
+    let uplink = |v: &[Arrival]| LatencyMs::of(&mut obs.uplink_ns(v));
     let radar_delivery = delivery(&radar);
 
     // each frame's first fusion (a frame is fused once; the earliest publication counts)
@@ -224,8 +238,8 @@ pub fn measure(obs: &Observation, budgets_ms: &[f64]) -> PointMetrics {
         radar_delivery,
         pose_delivery: delivery(&poses),
         pairing_success: if sent > 0.0 { paired / sent } else { 0.0 },
-        uplink_radar: uplink(&radar),
-        uplink_pose: uplink(&poses),
+        uplink_radar: uplink(&obs.radar),
+        uplink_pose: uplink(&obs.poses),
         end_to_end: LatencyMs::of(&mut e2e),
         end_to_end_newest: LatencyMs::of(&mut newest_e2e),
         deadline_miss,

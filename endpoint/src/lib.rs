@@ -191,6 +191,26 @@ impl EndpointArgs {
     }
 }
 
+/// Waits until `session` is connected to the session `zid` (as a peer or through it as a
+/// router), polling for at most `timeout`; whether it is.
+pub async fn wait_connected(
+    session: &zenoh::Session,
+    zid: zenoh::session::ZenohId,
+    timeout: std::time::Duration,
+) -> bool {
+    let deadline = tokio::time::Instant::now() + timeout;
+    loop {
+        let info = session.info();
+        if info.peers_zid().await.any(|z| z == zid) || info.routers_zid().await.any(|z| z == zid) {
+            return true;
+        }
+        if tokio::time::Instant::now() >= deadline {
+            return false;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+}
+
 /// A configuration file or value a binary cannot run with.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {

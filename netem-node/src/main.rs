@@ -89,10 +89,7 @@ impl Cli {
 async fn run() -> anyhow::Result<()> {
     let cli = Cli::parse();
     if cli.list_profiles {
-        for name in LinkProfile::builtin_names() {
-            let p = LinkProfile::load(name).map_err(anyhow::Error::msg)?;
-            println!("{name:<16} {}", p.description);
-        }
+        print!("{}", LinkProfile::shipped_summary());
         return Ok(());
     }
     let print = cli.print_config;

@@ -52,11 +52,18 @@ impl LinkProfile {
             d.validate().map_err(|e| format!("{origin}: {dir}.{e}"))?;
         }
         if let Some(rto) = p.retransmit_ms {
-            if !(rto.is_finite() && rto > 0.0) {
-                return Err(format!("{origin}: retransmit_ms = {rto}: must be a positive number of ms"));
-            }
+            crate::stream::check_retransmit_ms(rto).map_err(|e| format!("{origin}: {e}"))?;
         }
         Ok(p)
+    }
+
+    /// One line per shipped profile: its name and description.
+    pub fn shipped_summary() -> String {
+        BUILTIN
+            .iter()
+            .filter_map(|(name, _)| LinkProfile::shipped(name))
+            .map(|p| format!("{:<16} {}\n", p.name, p.description))
+            .collect()
     }
 
     /// A shipped profile by name (`None` if there is none of that name).

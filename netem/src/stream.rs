@@ -45,6 +45,19 @@ impl std::ops::AddAssign for StreamStats {
     }
 }
 
+/// Checks a retransmission timeout (`retransmit_ms`: a positive number of ms).
+pub fn check_retransmit_ms(retransmit_ms: f64) -> Result<(), ProfileError> {
+    if retransmit_ms.is_finite() && retransmit_ms > 0.0 {
+        Ok(())
+    } else {
+        Err(ProfileError {
+            field: "retransmit_ms".into(),
+            value: retransmit_ms.to_string(),
+            reason: "must be a positive number of ms",
+        })
+    }
+}
+
 /// One stream direction: segments in, the same bytes out in order, later.
 #[derive(Debug)]
 pub struct StreamLink {
@@ -58,13 +71,7 @@ pub struct StreamLink {
 impl StreamLink {
     /// A stream over `profile` with `seed`; `retransmit_ms` is the first retransmission timeout.
     pub fn new(profile: DirectionProfile, seed: u64, retransmit_ms: f64) -> Result<Self, ProfileError> {
-        if !(retransmit_ms.is_finite() && retransmit_ms > 0.0) {
-            return Err(ProfileError {
-                field: "retransmit_ms".into(),
-                value: retransmit_ms.to_string(),
-                reason: "must be a positive number of ms",
-            });
-        }
+        check_retransmit_ms(retransmit_ms)?;
         Ok(StreamLink {
             link: Link::new(Self::unordered(profile), seed)?,
             retransmit_ns: (retransmit_ms * 1e6) as i64,
@@ -86,8 +93,9 @@ impl StreamLink {
 
     /// Replaces the profile and the retransmission timeout (segments in flight keep their time).
     pub fn set_profile(&mut self, profile: DirectionProfile, retransmit_ms: f64) -> Result<(), ProfileError> {
+        check_retransmit_ms(retransmit_ms)?;
         self.link.set_profile(Self::unordered(profile))?;
-        self.retransmit_ns = (retransmit_ms.max(0.001) * 1e6) as i64;
+        self.retransmit_ns = (retransmit_ms * 1e6) as i64;
         Ok(())
     }
 

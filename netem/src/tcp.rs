@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 use crate::link::LinkStats;
 use crate::profile::{DirectionProfile, ProfileError};
 use crate::sched::{precise_timers_for_this_thread, wait_ns, wait_readable};
-use crate::stream::{StreamLink, StreamStats};
+use crate::stream::{check_retransmit_ms, StreamLink, StreamStats};
 
 /// Segment size: a TCP MSS on a 1500-byte path.
 pub const SEGMENT_BYTES: usize = 1448;
@@ -131,6 +131,20 @@ fn connect(client: TcpStream, upstream: SocketAddr, index: u64, seed: u64, share
     Ok(())
 }
 
+/// Validates both directions and the retransmission timeout (default: [`StreamLink`]'s for
+/// these delays); the timeout in force.
+fn resolved_retransmit_ms(
+    uplink: &DirectionProfile,
+    downlink: &DirectionProfile,
+    retransmit_ms: Option<f64>,
+) -> Result<f64, ProfileError> {
+    uplink.validate()?;
+    downlink.validate()?;
+    let rto = retransmit_ms.unwrap_or_else(|| StreamLink::default_retransmit_ms(uplink, downlink));
+    check_retransmit_ms(rto)?;
+    Ok(rto)
+}
+
 impl TcpProxy {
     /// Listens on `listen` for clients; each connection is forwarded to `upstream` with
     /// `uplink` on client → upstream and `downlink` back. `retransmit_ms`: see [`StreamLink`]
@@ -143,10 +157,8 @@ impl TcpProxy {
         retransmit_ms: Option<f64>,
         seed: u64,
     ) -> io::Result<TcpProxy> {
-        let invalid = |e: ProfileError| io::Error::new(io::ErrorKind::InvalidInput, e.to_string());
-        let rto = retransmit_ms.unwrap_or_else(|| StreamLink::default_retransmit_ms(&uplink, &downlink));
-        StreamLink::new(uplink.clone(), 0, rto).map_err(invalid)?;
-        StreamLink::new(downlink.clone(), 0, rto).map_err(invalid)?;
+        let rto = resolved_retransmit_ms(&uplink, &downlink, retransmit_ms)
+            .map_err(|e| io::Error::new(io::ErrorKind::InvalidInput, e.to_string()))?;
         let listener = TcpListener::bind(listen)?;
         let local = listener.local_addr()?;
         let shared = Arc::new(Shared {
@@ -189,9 +201,7 @@ impl TcpProxy {
         downlink: DirectionProfile,
         retransmit_ms: Option<f64>,
     ) -> Result<(), ProfileError> {
-        let rto = retransmit_ms.unwrap_or_else(|| StreamLink::default_retransmit_ms(&uplink, &downlink));
-        StreamLink::new(uplink.clone(), 0, rto)?;
-        StreamLink::new(downlink.clone(), 0, rto)?;
+        let rto = resolved_retransmit_ms(&uplink, &downlink, retransmit_ms)?;
         *lock(&self.shared.profiles) = Profiles { directions: [uplink, downlink], retransmit_ms: rto };
         self.shared.generation.fetch_add(1, Ordering::Release);
         Ok(())

@@ -11,15 +11,15 @@ pub fn free_tcp_endpoint() -> String {
     format!("tcp/127.0.0.1:{port}")
 }
 
-/// Opens a peer session connected to `hub` and waits until the hub is among its peers.
+/// Opens a peer session connected to `hub` and waits until it is connected.
 pub async fn join(hub_endpoint: &str, hub: &zenoh::Session) -> zenoh::Session {
-    let s = open(&EndpointArgs::peer(&[], &[hub_endpoint.to_owned()])).await;
-    for _ in 0..250 {
-        if s.info().peers_zid().await.any(|z| z == hub.zid()) {
-            break;
-        }
-        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
-    }
+    open_joined(&EndpointArgs::peer(&[], &[hub_endpoint.to_owned()]), hub).await
+}
+
+/// Opens a session from `args` and waits (up to 5 s) until it is connected to `hub`.
+pub async fn open_joined(args: &EndpointArgs, hub: &zenoh::Session) -> zenoh::Session {
+    let s = open(args).await;
+    cpml_endpoint::wait_connected(&s, hub.zid(), std::time::Duration::from_secs(5)).await;
     s
 }
 

@@ -9,7 +9,7 @@ use std::time::Duration;
 use cpml_proto::keys::Keys;
 use cpml_proto::v1::ClockSyncRequest;
 use cpml_proto::{wire, SCHEMA_VERSION};
-use cpml_tests::{free_tcp_endpoint, open};
+use cpml_tests::{free_tcp_endpoint, join, open};
 use robot_agent::agent::{self, unix_now_ns};
 use robot_agent::config::AgentConfig;
 use zenoh::sample::SampleKind;
@@ -69,14 +69,7 @@ async fn two_agents_publish_decodable_gapless_streams() {
     // agents join through the observer's endpoint; wait until both sessions see it
     let mut sessions = Vec::new();
     for _ in 0..2 {
-        let s = open(&cpml_endpoint::EndpointArgs::peer(&[], std::slice::from_ref(&hub))).await;
-        for _ in 0..100 {
-            if s.info().peers_zid().await.any(|z| z == observer.zid()) {
-                break;
-            }
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
-        sessions.push(s);
+        sessions.push(join(&hub, &observer).await);
     }
     tokio::time::sleep(Duration::from_millis(300)).await; // let declarations propagate
 

@@ -9,7 +9,7 @@ use std::time::Duration;
 
 use cpml_endpoint::EndpointArgs;
 use cpml_proto::keys::Keys;
-use cpml_tests::{join, open};
+use cpml_tests::{join, open, open_joined};
 use fusion_server::config::FusionServerConfig;
 use netem::proxy::Transport;
 use netem_node::config::LinkConfig;
@@ -66,16 +66,7 @@ async fn lossy_link_shows_in_server_counters_and_changes_at_run_time() {
     let mut agents = Vec::new();
     for l in &links {
         // clients: a robot's traffic goes through its link, never around it
-        let s = open(&EndpointArgs::client(&[format!("udp/{}", l.local_addr())])).await;
-        for _ in 0..250 {
-            if s.info().routers_zid().await.any(|z| z == hub.zid())
-                || s.info().peers_zid().await.any(|z| z == hub.zid())
-            {
-                break;
-            }
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
-        agents.push(s);
+        agents.push(open_joined(&EndpointArgs::client(&[format!("udp/{}", l.local_addr())]), &hub).await);
     }
     let user = join(&tcp, &hub).await; // a client driving the links, as the sweep or CLI would
     tokio::time::sleep(Duration::from_millis(500)).await;
