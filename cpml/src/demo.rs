@@ -56,6 +56,35 @@ pub struct DemoArgs {
     /// Transport of the emulated links.
     #[arg(long, default_value = "udp")]
     link_transport: netem::proxy::Transport,
+    /// Occupancy model file (.safetensors) instead of the shipped one.
+    #[arg(long, value_name = "FILE")]
+    model: Option<PathBuf>,
+    /// Architecture of --model.
+    #[arg(long, requires = "model", value_parser = clap::builder::ValueParser::new(|s: &str| s.parse::<gnn::Arch>()))]
+    model_arch: Option<gnn::Arch>,
+    /// Window of --model (the server builds graphs of this window).
+    #[arg(long, requires = "model")]
+    model_window: Option<usize>,
+    /// --model has residual GATv2 convolutions.
+    #[arg(long, requires = "model")]
+    model_residual: bool,
+    /// Run no model (graph summaries only).
+    #[arg(long, conflicts_with = "model")]
+    no_model: bool,
+}
+
+/// The demo's occupancy results.
+#[derive(Debug, Serialize)]
+pub struct OccupancySummary {
+    model: String,
+    frames_published: u64,
+    frames_seen_over_zenoh: u64,
+    inference_failures: u64,
+    /// Against the labeller's geometric ground truth, every current-frame voxel.
+    online: fusion_core::stats::Confusion,
+    precision: f64,
+    recall: f64,
+    f1: f64,
 }
 
 /// Percentiles in microseconds.
@@ -99,6 +128,7 @@ pub struct DemoSummary {
     out_of_span: u64,
     cycles: u64,
     graph_summaries_seen_over_zenoh: u64,
+    occupancy: Option<OccupancySummary>,
     rejected: BTreeMap<String, u64>,
     latency_us: BTreeMap<String, LatencyUs>,
     points_removed: BTreeMap<String, u64>,
@@ -120,8 +150,18 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.seconds.is_finite() && args.seconds > 0.0, "--seconds must be a positive number");
     let keys = Keys::default();
     let layout = Layout::load(&args.session.layout)?;
-    let server_config = FusionServerConfig { layout: args.session.layout.clone(), ..Default::default() };
-    server_config.core_config()?;
+    let mut server_config = FusionServerConfig { layout: args.session.layout.clone(), ..Default::default() };
+    if let Some(file) = &args.model {
+        let m = &mut server_config.model;
+        m.file = file.display().to_string();
+        m.arch = args.model_arch.context("--model needs --model-arch")?.name().to_owned();
+        m.window = args.model_window.context("--model needs --model-window")?;
+        m.residual = args.model_residual;
+        server_config.graph.window = m.window;
+    }
+    server_config.model.enabled = !args.no_model;
+    let core = server_config.core_config()?;
+    server_config.model.load(core.graph.window)?;
     let link_profile = args
         .link_profile
         .as_deref()
@@ -149,6 +189,19 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         .await
         .map_err(|e| anyhow::anyhow!("observer session: {e}"))?;
     let seen = Arc::new(AtomicU64::new(0));
+    let occupancy_seen = Arc::new(AtomicU64::new(0));
+    let occupancy_frames = {
+        let seen = occupancy_seen.clone();
+        observer
+            .declare_subscriber(keys.occupancy_frame())
+            .callback(move |s| {
+                if v1::OccupancyFrame::decode(&*s.payload().to_bytes()).is_ok() {
+                    seen.fetch_add(1, Ordering::Relaxed);
+                }
+            })
+            .await
+            .map_err(|e| anyhow::anyhow!("subscribing: {e}"))?
+    };
     let summaries = {
         let seen = seen.clone();
         observer
@@ -308,6 +361,16 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         None
     };
     let mut summary = summarise(&args, &clocks, &agents, &report, seen_over_zenoh, rss_after_2s, rss_end, png);
+    summary.occupancy = report.model.as_ref().map(|model| OccupancySummary {
+        model: model.clone(),
+        frames_published: report.occupancy_published,
+        frames_seen_over_zenoh: occupancy_seen.load(Ordering::Relaxed),
+        inference_failures: report.inference_failures,
+        online: report.online,
+        precision: report.online.precision(),
+        recall: report.online.recall(),
+        f1: report.online.f1(),
+    });
     summary.links = links.iter().map(|l| l.status()).collect();
     print_summary(&summary);
     if let Some(path) = &args.json {
@@ -315,7 +378,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
             .with_context(|| format!("writing {}", path.display()))?;
         println!("summary written to {}", path.display());
     }
-    drop(summaries);
+    drop((summaries, occupancy_frames));
     for s in sessions {
         s.close().await.map_err(|e| anyhow::anyhow!("closing: {e}"))?;
     }
@@ -381,6 +444,7 @@ fn summarise(
         out_of_span: c.out_of_span,
         cycles: c.cycles,
         graph_summaries_seen_over_zenoh: seen,
+        occupancy: None,
         rejected: c.rejected.iter().map(|(k, v)| ((*k).to_owned(), *v)).collect(),
         latency_us: report
             .latency
@@ -445,6 +509,19 @@ fn print_summary(s: &DemoSummary) {
         "graph nodes per cycle: p50 {p50}, p95 {p95}, max {max}; graph summaries seen over Zenoh: {}",
         s.graph_summaries_seen_over_zenoh
     );
+    if let Some(o) = &s.occupancy {
+        let l =
+            |k: &str| s.latency_us.get(k).map_or("-".into(), |l| format!("{:.2} / {:.2} ms", l.p50 / 1e3, l.p99 / 1e3));
+        println!(
+            "occupancy: {}: {} frames published, {} seen over Zenoh; online vs geometric ground truth: precision {:.3}, recall {:.3}, F1 {:.3}",
+            o.model, o.frames_published, o.frames_seen_over_zenoh, o.precision, o.recall, o.f1
+        );
+        println!(
+            "  inference p50 / p99 {}; end-to-end (sensor timestamp → occupancy published) p50 / p99 {}",
+            l("inference"),
+            l("end_to_end")
+        );
+    }
     if let (Some(a), Some(b)) = (s.rss_mib_after_2s, s.rss_mib_at_end) {
         println!("resident memory: {a:.1} MiB after 2 s, {b:.1} MiB at the end");
     }

@@ -6,28 +6,38 @@ use std::path::PathBuf;
 use anyhow::Context;
 use candle_core::{Device, Tensor};
 
-use gnn::gatv2::{Gatv2Config, Gatv2Net, Pass};
+use gnn::{Arch, Model, ModelSpec, Pass};
 
-/// The model architectures.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum Arch {
-    /// Standard GATv2 (SPEC §6.1).
-    StandardGatv2,
-    /// Complex GATv2.
-    ComplexGatv2,
-    /// Edge-conditioned convolution.
-    Ecc,
+/// Which model: architecture and temporal window (shared by `infer`, `train` and `eval`).
+#[derive(Debug, Clone, clap::Args)]
+pub struct ModelArgs {
+    /// Architecture: standard-gatv2, complex-gatv2, ecc (or the voxel-mlp baseline).
+    #[arg(long, value_parser = clap::builder::ValueParser::new(parse_arch))]
+    pub arch: Arch,
+    /// Temporal window the model is for: 1 (16 features) or 3 / 5 (17 features).
+    #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(["1", "3", "5"]))]
+    pub window: String,
+    /// GATv2 with residual convolutions (PyG `GATv2Conv(residual=True)`; not SPEC §6.1's
+    /// definition, see docs/models.md).
+    #[arg(long)]
+    pub residual: bool,
+}
+
+fn parse_arch(s: &str) -> Result<Arch, String> {
+    s.parse()
+}
+
+impl ModelArgs {
+    pub fn spec(&self) -> anyhow::Result<ModelSpec> {
+        Ok(ModelSpec::new(self.arch, self.window.parse()?)?.with_residual(self.residual)?)
+    }
 }
 
 /// Arguments of `cpml infer`.
 #[derive(Debug, clap::Args)]
 pub struct InferArgs {
-    /// Architecture of the model file.
-    #[arg(long, value_enum)]
-    arch: Arch,
-    /// Temporal window the model was trained for: 1 (16 features) or 3 / 5 (17 features).
-    #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(["1", "3", "5"]))]
-    window: String,
+    #[command(flatten)]
+    model_args: ModelArgs,
     /// Model weights (.safetensors, names as in docs/models.md).
     #[arg(long)]
     model: PathBuf,
@@ -58,17 +68,12 @@ fn read_graph(path: &std::path::Path) -> anyhow::Result<Tensor> {
 }
 
 pub fn run(args: InferArgs) -> anyhow::Result<()> {
-    let features = if args.window == "1" { 16 } else { 17 };
-    let config = match args.arch {
-        Arch::StandardGatv2 => Gatv2Config::standard(features),
-        Arch::ComplexGatv2 => Gatv2Config::complex(features),
-        Arch::Ecc => anyhow::bail!("--arch ecc: the ECC model is not implemented yet (docs/models.md)"),
-    };
+    let spec = args.model_args.spec()?;
     let x = read_graph(&args.graph)?;
     // the graph first: a T3 graph given to a T1 model is the graph's problem, not the file's
-    gnn::check_features(&x, features)
-        .with_context(|| format!("{} (--window {})", args.graph.display(), args.window))?;
-    let net = Gatv2Net::load(config, &args.model, &Device::Cpu)?;
+    gnn::check_features(&x, spec.in_features())
+        .with_context(|| format!("{} (--window {})", args.graph.display(), spec.window))?;
+    let net = Model::load(spec, &args.model, &Device::Cpu)?;
     let logits = net.forward(&x, Pass::Eval).with_context(|| format!("{}", args.graph.display()))?;
     println!("{}", serde_json::json!({ "logits": logits.to_vec1::<f32>()? }));
     Ok(())

@@ -5,6 +5,8 @@
 //! - `cpml sim-report`: how realistic the simulated radar is (points per frame, sources).
 //! - `cpml dataset build`: graph datasets from a protocol, through the fusion core.
 //! - `cpml stats`: a running server's statistics, over Zenoh.
+//! - `cpml train`: train a model on a dataset (report, plots, `.safetensors`).
+//! - `cpml eval`: trained runs and baselines on the test split (table, JSON, figure).
 //! - `cpml infer`: one graph through a model file, logits as JSON.
 //! - `cpml netem`: a running system's emulated links (status, profile changes), over Zenoh.
 //! - `cpml sweep`: the live system under each network condition of a grid, with a report.
@@ -13,6 +15,7 @@ mod client_args;
 mod dataset_cmd;
 mod demo;
 mod infer_cmd;
+mod model_plots;
 mod netem_cmd;
 mod plot;
 mod session_args;
@@ -20,6 +23,7 @@ mod sim_report;
 mod stats_cmd;
 mod sweep;
 mod sweep_metrics;
+mod train_cmd;
 
 use std::process::ExitCode;
 
@@ -44,6 +48,10 @@ enum Command {
     /// Build graph datasets from a protocol through the fusion core, in virtual time.
     #[command(subcommand)]
     Dataset(dataset_cmd::DatasetCommand),
+    /// Train a model on a dataset: progress, report.json, plots and model.safetensors.
+    Train(train_cmd::TrainArgs),
+    /// Evaluate training runs and the baselines on the test split (Markdown, JSON, figure).
+    Eval(train_cmd::EvalArgs),
     /// Run one graph through a model file and print its logits as JSON.
     Infer(infer_cmd::InferArgs),
     /// Inspect and reconfigure a running system's emulated links.
@@ -76,6 +84,8 @@ async fn run(cli: Cli) -> ExitCode {
         Command::Stats(args) => stats_cmd::run(args).await,
         Command::Netem(cmd) => netem_cmd::run(cmd).await,
         Command::Infer(args) => infer_cmd::run(args),
+        Command::Train(args) => train_cmd::run_train(args),
+        Command::Eval(args) => train_cmd::run_eval(args),
         Command::Sweep(args) => sweep::run(args).await,
     };
     cpml_endpoint::exit_code("cpml", result)

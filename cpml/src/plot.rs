@@ -26,7 +26,7 @@ fn class_colour(c: Class) -> RGBColor {
 }
 
 /// Registers the embedded font once (plotters draws text with it).
-fn ensure_font() -> anyhow::Result<()> {
+pub(crate) fn ensure_font() -> anyhow::Result<()> {
     let mut font_error = None;
     REGISTER.call_once(|| {
         if plotters::style::register_font("sans-serif", FontStyle::Normal, FONT).is_err() {
@@ -127,7 +127,7 @@ pub fn fused_frame_png(path: &Path, layout: &Layout, cycle: &Cycle) -> anyhow::R
     draw().map_err(|e| anyhow!("{e}")).with_context(|| format!("drawing {}", path.display()))
 }
 
-const PALETTE: [RGBColor; 8] = [
+pub(crate) const PALETTE: [RGBColor; 8] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),

@@ -288,7 +288,8 @@ fn sweep_drives_a_deployed_system_over_zenoh() {
 #[test]
 fn infer_prints_logits_and_refuses_bad_input() {
     use candle_core::{Device, Tensor};
-    use gnn::gatv2::{Gatv2Config, Gatv2Net, Pass};
+    use gnn::gatv2::{Gatv2Config, Gatv2Net};
+    use gnn::Pass;
 
     let dir = std::env::temp_dir().join(format!("cpml-infer-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -327,7 +328,7 @@ fn infer_prints_logits_and_refuses_bad_input() {
         err(infer("complex-gatv2", "3", &model, &graph)).contains("convs.0"),
         "architecture mismatch names a tensor"
     );
-    assert!(err(infer("ecc", "3", &model, &graph)).contains("not implemented"));
+    assert!(err(infer("ecc", "3", &model, &graph)).contains("convs.0.nn.0.weight"));
     for (text, why) in [
         (r#"{"x": []}"#, "no nodes"),
         (r#"{"x": [[1, 2], [1]]}"#, "node 1 has 1 features"),

@@ -93,3 +93,56 @@ mod tests {
         assert_eq!(s.percentiles().p50_ns, 7);
     }
 }
+
+/// Confusion counts, occupied = positive.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Confusion {
+    /// Unoccupied, predicted unoccupied.
+    pub tn: u64,
+    /// Unoccupied, predicted occupied.
+    pub fp: u64,
+    /// Occupied, predicted unoccupied.
+    pub fn_: u64,
+    /// Occupied, predicted occupied.
+    pub tp: u64,
+}
+
+impl Confusion {
+    /// Counts one prediction.
+    pub fn add(&mut self, truth: bool, predicted: bool) {
+        match (truth, predicted) {
+            (false, false) => self.tn += 1,
+            (false, true) => self.fp += 1,
+            (true, false) => self.fn_ += 1,
+            (true, true) => self.tp += 1,
+        }
+    }
+
+    fn ratio(a: u64, b: u64) -> f64 {
+        if b == 0 {
+            0.0
+        } else {
+            a as f64 / b as f64
+        }
+    }
+
+    /// (TP + TN) / all.
+    pub fn accuracy(&self) -> f64 {
+        Confusion::ratio(self.tp + self.tn, self.tp + self.tn + self.fp + self.fn_)
+    }
+
+    /// TP / (TP + FP) (0 when nothing is predicted occupied).
+    pub fn precision(&self) -> f64 {
+        Confusion::ratio(self.tp, self.tp + self.fp)
+    }
+
+    /// TP / (TP + FN).
+    pub fn recall(&self) -> f64 {
+        Confusion::ratio(self.tp, self.tp + self.fn_)
+    }
+
+    /// Harmonic mean of precision and recall.
+    pub fn f1(&self) -> f64 {
+        Confusion::ratio(2 * self.tp, 2 * self.tp + self.fp + self.fn_)
+    }
+}

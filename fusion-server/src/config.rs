@@ -45,6 +45,8 @@ pub struct FusionServerConfig {
     /// Per-robot axis maps of the pose source, keyed by robot id (e.g. `[axis_maps.2]
     /// matrix = [[0, -1, 0], [-1, 0, 0], [0, 0, 1]]` for a source reporting x = −y, y = −x).
     pub axis_maps: BTreeMap<String, AxisMap>,
+    /// The occupancy model run on every cycle (the shipped one by default).
+    pub model: crate::occupancy::ModelConfig,
     /// Zenoh endpoint.
     pub zenoh: EndpointArgs,
 }
@@ -64,6 +66,7 @@ impl Default for FusionServerConfig {
             graph: GraphConfig::default(),
             robot: RobotSpec::default(),
             axis_maps: BTreeMap::new(),
+            model: crate::occupancy::ModelConfig::default(),
             zenoh: EndpointArgs::default(),
         }
     }

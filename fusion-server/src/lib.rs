@@ -9,4 +9,5 @@
 
 pub mod client;
 pub mod config;
+pub mod occupancy;
 pub mod shell;

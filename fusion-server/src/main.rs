@@ -10,8 +10,8 @@ use cpml_endpoint::EndpointArgs;
 use fusion_server::config::FusionServerConfig;
 
 /// CPML fusion server: subscribes to <prefix>/robot/*/radar and /pose, estimates each robot's
-/// clock, pairs, filters, labels and builds voxel graphs; publishes <prefix>/server/graph and
-/// answers <prefix>/server/stats.
+/// clock, pairs, filters, labels and builds voxel graphs, runs the occupancy model; publishes
+/// <prefix>/server/graph and <prefix>/occupancy/frame and answers <prefix>/server/stats.
 ///
 /// Settings come from --config (TOML), then flags, then their environment variables.
 #[derive(Debug, Parser)]
@@ -35,6 +35,13 @@ struct Cli {
     /// Fusion deadline, ms.
     #[arg(long, env = "CPML_FUSION_DEADLINE_MS")]
     fusion_deadline_ms: Option<f64>,
+    /// Occupancy model file (.safetensors), or `shipped`; its architecture and window come
+    /// from the config's [model] table.
+    #[arg(long, env = "CPML_MODEL", value_name = "FILE")]
+    model: Option<String>,
+    /// Run no model: publish graph summaries only.
+    #[arg(long, env = "CPML_NO_MODEL")]
+    no_model: bool,
     /// Print the effective configuration as TOML and exit.
     #[arg(long)]
     print_config: bool,
@@ -63,12 +70,19 @@ async fn run() -> anyhow::Result<()> {
     if let Some(v) = cli.fusion_deadline_ms {
         config.fusion_deadline_ms = v;
     }
+    if let Some(v) = cli.model {
+        config.model.file = v;
+    }
+    if cli.no_model {
+        config.model.enabled = false;
+    }
     config.zenoh = config.zenoh.overridden_by(cli.endpoint);
     if cli.print_config {
         print!("{}", toml::to_string_pretty(&config).context("serialising the configuration")?);
         return Ok(());
     }
-    config.core_config()?;
+    let core = config.core_config()?;
+    config.model.load(core.graph.window)?; // a bad model file fails before Zenoh starts
     let zenoh = zenoh::open(config.zenoh.to_zenoh_config()?)
         .await
         .map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))?;
@@ -78,8 +92,14 @@ async fn run() -> anyhow::Result<()> {
     Ok(())
 }
 
-#[tokio::main]
-async fn main() -> ExitCode {
+fn main() -> ExitCode {
+    gnn::fix_thread_count(); // before any thread exists: it sets an environment variable
     cpml_endpoint::init_tracing();
-    cpml_endpoint::exit_code("fusion-server", run().await)
+    let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+        Ok(rt) => rt,
+        Err(e) => {
+            return cpml_endpoint::exit_code("fusion-server", Err(anyhow::anyhow!("starting the async runtime: {e}")))
+        }
+    };
+    cpml_endpoint::exit_code("fusion-server", runtime.block_on(run()))
 }

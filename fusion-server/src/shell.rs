@@ -74,6 +74,15 @@ pub struct ServerReport {
     pub nodes: Vec<u32>,
     /// The multi-robot cycle with the most current-frame nodes, for pictures.
     pub snapshot: Option<Cycle>,
+    /// The occupancy model's name, if one ran.
+    pub model: Option<String>,
+    /// Occupancy frames published.
+    pub occupancy_published: u64,
+    /// Cycles the model failed on (logged; the graph summary still went out).
+    pub inference_failures: u64,
+    /// The model's predictions against the labeller's geometric ground truth, current-frame
+    /// voxels of every cycle.
+    pub online: fusion_core::stats::Confusion,
 }
 
 /// Wall-clock time, ns since the Unix epoch: the server clock.
@@ -117,6 +126,8 @@ pub async fn run(
     let core_config = config.core_config()?;
     let keys = config.keys()?;
     let robots = core_config.robots.clone();
+    let model = config.model.load(core_config.graph.window)?;
+    let voxel_m = core_config.graph.voxel_m;
     let core = FusionServer::new(core_config).map_err(ServerError::Core)?;
     let zerr = |e: zenoh::Error| ServerError::Zenoh(e.to_string());
     let (tx, mut rx) = mpsc::channel::<Input>(CHANNEL_CAPACITY);
@@ -176,6 +187,13 @@ pub async fn run(
         .express(true)
         .await
         .map_err(zerr)?;
+    let occupancy_pub = zenoh
+        .declare_publisher(keys.occupancy_frame())
+        .priority(Priority::DataHigh)
+        .congestion_control(CongestionControl::Drop)
+        .express(true)
+        .await
+        .map_err(zerr)?;
     let token = zenoh.liveliness().declare_token(keys.alive_server()).await.map_err(zerr)?;
 
     let clock_failures = Arc::new(AtomicU64::new(0));
@@ -189,14 +207,31 @@ pub async fn run(
         clock_failures.clone(),
     ));
     drop(tx);
-    tracing::info!(robots = ?robots, stats = %keys.server_stats(), graphs = %keys.server_graph(), "fusion server started");
+    tracing::info!(
+        robots = ?robots,
+        stats = %keys.server_stats(),
+        graphs = %keys.server_graph(),
+        occupancy = %keys.occupancy_frame(),
+        model = model.as_ref().map_or("none", |m| m.name()),
+        "fusion server started"
+    );
 
     let started = unix_now_ns();
     let (base_instant, base_ns) = (Instant::now(), unix_now_ns());
     let instant_of = |t_ns: i64| base_instant + Duration::from_nanos((t_ns - base_ns).max(0) as u64);
     tokio::pin!(shutdown);
-    let mut state =
-        State { core, latency: BTreeMap::new(), report: ServerReport::default(), started, overload: overload.clone() };
+    let report = ServerReport { model: model.as_ref().map(|m| m.name().to_owned()), ..Default::default() };
+    let publishers = Publishers { graph: graph_pub, occupancy: occupancy_pub };
+    let mut state = State {
+        core,
+        model,
+        voxel_m,
+        robots: robots.clone(),
+        latency: BTreeMap::new(),
+        report,
+        started,
+        overload: overload.clone(),
+    };
     loop {
         let deadline = state.core.poll_timeout().map(instant_of);
         tokio::select! {
@@ -209,7 +244,7 @@ pub async fn run(
             }
             _ = &mut shutdown => break,
         }
-        state.publish_cycles(&graph_pub).await;
+        state.publish_cycles(&publishers).await;
     }
 
     // shutdown: take no new inputs, process what is queued, let waiting frames pass their
@@ -220,7 +255,7 @@ pub async fn run(
         state.handle(input).await;
     }
     state.core.handle_timeout(unix_now_ns() + (config.fusion_deadline_ms * 1e6) as i64);
-    state.publish_cycles(&graph_pub).await;
+    state.publish_cycles(&publishers).await;
     token.undeclare().await.map_err(zerr)?;
     let State { core, latency, mut report, .. } = state;
     report.counters = core.counters().clone();
@@ -237,9 +272,19 @@ pub async fn run(
     Ok(report)
 }
 
+/// Where cycles go out.
+struct Publishers<'a> {
+    graph: zenoh::pubsub::Publisher<'a>,
+    occupancy: zenoh::pubsub::Publisher<'a>,
+}
+
 /// What the core task owns.
 struct State {
     core: FusionServer,
+    model: Option<crate::occupancy::OccupancyModel>,
+    voxel_m: f64,
+    /// Robot ids in slot order (sorted), as the graph's per-robot features.
+    robots: Vec<u32>,
     latency: BTreeMap<&'static str, LatencyStats>,
     report: ServerReport,
     started: i64,
@@ -267,7 +312,8 @@ impl State {
                 core.handle_robot_gone(unix_now_ns(), robot);
             }
             Input::Stats(q) => {
-                let stats = stats_message(core, &self.latency, self.started, self.overload.load(Ordering::Relaxed));
+                let overload = self.overload.load(Ordering::Relaxed);
+                let stats = stats_message(core, &self.latency, &self.report, self.started, overload);
                 if let Err(e) = q.reply(q.key_expr().clone(), wire::encode(&stats)).await {
                     tracing::debug!("stats reply failed: {e}");
                 }
@@ -275,8 +321,10 @@ impl State {
         }
     }
 
-    /// Processes every ready fusion set and publishes its summary.
-    async fn publish_cycles(&mut self, graph_pub: &zenoh::pubsub::Publisher<'_>) {
+    /// Processes every ready fusion set: publishes its summary, runs the model and publishes
+    /// the occupancy frame. Inference runs here, on the core task: a cycle's frame goes out
+    /// before the next cycle starts, so frames stay in order and the latency is the real one.
+    async fn publish_cycles(&mut self, out: &Publishers<'_>) {
         loop {
             let mut timer = StageTimer { last: std::time::Instant::now(), latency: &mut self.latency, total_ns: 0 };
             let Some(cycle) = self.core.poll_cycle(&mut timer) else { break };
@@ -284,6 +332,42 @@ impl State {
             let latency = &mut self.latency;
             record(latency, "preprocessing", preprocessing_ns);
             let summary = summary_message(&cycle, preprocessing_ns);
+            match out.graph.put(wire::encode(&summary)).await {
+                Ok(()) => self.report.published += 1,
+                Err(e) => tracing::warn!("publishing a graph summary failed: {e}"),
+            }
+            let occupancy = self.model.as_ref().map(|model| {
+                let started = std::time::Instant::now();
+                let probabilities = model.probabilities(&cycle);
+                (model, probabilities, started.elapsed().as_nanos() as i64)
+            });
+            let report = &mut self.report;
+            match occupancy {
+                Some((model, Ok(probabilities), inference_ns)) => {
+                    record(latency, "inference", inference_ns);
+                    crate::occupancy::score(&mut report.online, &cycle, &probabilities, model.threshold());
+                    let timing =
+                        crate::occupancy::FrameTiming { preprocessing_ns, inference_ns, published_ns: unix_now_ns() };
+                    let frame = crate::occupancy::frame_message(
+                        &cycle,
+                        &probabilities,
+                        &self.robots,
+                        self.voxel_m,
+                        model,
+                        &timing,
+                    );
+                    match out.occupancy.put(wire::encode(&frame)).await {
+                        Ok(()) => report.occupancy_published += 1,
+                        Err(e) => tracing::warn!("publishing an occupancy frame failed: {e}"),
+                    }
+                }
+                Some((_, Err(e), _)) => {
+                    report.inference_failures += 1;
+                    tracing::warn!(cycle = cycle.index, "occupancy model failed: {e}");
+                }
+                None => {}
+            }
+            // sensor capture → the cycle's last output (occupancy when a model runs)
             let published = unix_now_ns();
             if let Some(newest) = cycle.sources.iter().map(|s| s.server_timestamp_ns).max() {
                 record(latency, "end_to_end", published - newest);
@@ -292,7 +376,6 @@ impl State {
                 record(latency, "agent_to_server", s.received_ns - s.server_timestamp_ns);
             }
             record(latency, "sync_wait", cycle.sync_wait_ns);
-            let report = &mut self.report;
             report.nodes.push(cycle.graph.current_nodes as u32);
             if !cycle.single_robot
                 && report.snapshot.as_ref().is_none_or(|s| cycle.graph.current_nodes > s.graph.current_nodes)
@@ -301,10 +384,6 @@ impl State {
             }
             if report.nodes.len() > 100_000 {
                 report.nodes.drain(..50_000);
-            }
-            match graph_pub.put(wire::encode(&summary)).await {
-                Ok(()) => report.published += 1,
-                Err(e) => tracing::warn!("publishing a graph summary failed: {e}"),
             }
         }
     }
@@ -390,6 +469,7 @@ fn summary_message(cycle: &Cycle, preprocessing_ns: i64) -> v1::GraphSummary {
 fn stats_message(
     core: &FusionServer,
     latency: &BTreeMap<&'static str, LatencyStats>,
+    report: &ServerReport,
     started: i64,
     overload: u64,
 ) -> v1::ServerStats {
@@ -409,6 +489,12 @@ fn stats_message(
         ("out_of_span", c.out_of_span),
         ("self_detections", c.self_detections),
         ("overload", overload),
+        ("occupancy_frames", report.occupancy_published),
+        ("inference_failures", report.inference_failures),
+        ("online_tp", report.online.tp),
+        ("online_fp", report.online.fp),
+        ("online_fn", report.online.fn_),
+        ("online_tn", report.online.tn),
     ]
     .into_iter()
     .map(|(k, v)| (k.to_owned(), v))

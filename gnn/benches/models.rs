@@ -5,7 +5,8 @@
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
 use criterion::{criterion_group, criterion_main, Criterion};
-use gnn::gatv2::{training_rng, Gatv2Config, Gatv2Net, Pass};
+use gnn::gatv2::{Gatv2Config, Gatv2Net};
+use gnn::{training_rng, Pass};
 
 fn bench(c: &mut Criterion) {
     gnn::fix_thread_count();

@@ -9,10 +9,10 @@
 
 use candle_core::{DType, Device, Module, ModuleT, Tensor};
 use candle_nn::{BatchNorm, BatchNormConfig, Init, Linear, VarBuilder, VarMap};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use rand::Rng;
 
 use crate::attention::{batched_complete_gatv2, CompleteGatv2};
+use crate::layers::{glorot_linear, Pass};
 use crate::GnnError;
 
 /// Sizes and regularisation of a GATv2 network.
@@ -36,6 +36,9 @@ pub struct Gatv2Config {
     pub head_hidden: usize,
     /// Dropout in the head.
     pub head_dropout: f64,
+    /// PyG's `GATv2Conv(..., residual=True)`: each conv adds `res(x)` (Linear without bias),
+    /// so a node keeps its own features through attention over a complete graph.
+    pub residual: bool,
 }
 
 impl Gatv2Config {
@@ -51,6 +54,7 @@ impl Gatv2Config {
             layer_norm: false,
             head_hidden: 128,
             head_dropout: 0.5,
+            residual: false,
         }
     }
 
@@ -66,7 +70,13 @@ impl Gatv2Config {
             layer_norm: true,
             head_hidden: 256,
             head_dropout: 0.5,
+            residual: false,
         }
+    }
+
+    /// The same network with residual convolutions.
+    pub fn with_residual(self, residual: bool) -> Self {
+        Gatv2Config { residual, ..self }
     }
 
     fn channels(&self) -> usize {
@@ -75,30 +85,32 @@ impl Gatv2Config {
 }
 
 /// PyG `GATv2Conv(hidden, C, heads=H, concat=True, add_self_loops=True, share_weights=False)`:
-/// `lin_l`, `lin_r` (weight `[H·C, in]`, bias `[H·C]`), `att` `[1, H, C]`, `bias` `[H·C]`.
+/// `lin_l`, `lin_r` (weight `[H·C, in]`, bias `[H·C]`), `att` `[1, H, C]`, `bias` `[H·C]`,
+/// and with `residual=True` `res` (weight `[H·C, in]`, no bias).
 #[derive(Debug, Clone)]
 pub struct Gatv2Conv {
     lin_l: Linear,
     lin_r: Linear,
+    res: Option<Linear>,
     att: Tensor,
     bias: Tensor,
     heads: usize,
     channels: usize,
 }
 
-/// Glorot-uniform weights `[out, in]` and zero bias, as PyG initialises its linear layers.
-fn glorot_linear(inputs: usize, outputs: usize, vb: VarBuilder) -> candle_core::Result<Linear> {
-    let bound = (6.0 / (inputs + outputs) as f64).sqrt();
-    let w = vb.get_with_hints((outputs, inputs), "weight", Init::Uniform { lo: -bound, up: bound })?;
-    let b = vb.get_with_hints(outputs, "bias", Init::Const(0.0))?;
-    Ok(Linear::new(w, Some(b)))
-}
-
 impl Gatv2Conv {
-    fn new(inputs: usize, heads: usize, channels: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+    fn new(inputs: usize, heads: usize, channels: usize, residual: bool, vb: VarBuilder) -> candle_core::Result<Self> {
         let hc = heads * channels;
         let bound = (6.0 / (heads + channels) as f64).sqrt();
+        let res = if residual {
+            let bound = (6.0 / (inputs + hc) as f64).sqrt();
+            let w = vb.get_with_hints((hc, inputs), "res.weight", Init::Uniform { lo: -bound, up: bound })?;
+            Some(Linear::new(w, None))
+        } else {
+            None
+        };
         Ok(Gatv2Conv {
+            res,
             lin_l: glorot_linear(inputs, hc, vb.pp("lin_l"))?,
             lin_r: glorot_linear(inputs, hc, vb.pp("lin_r"))?,
             att: vb.get_with_hints((1, heads, channels), "att", Init::Uniform { lo: -bound, up: bound })?,
@@ -115,9 +127,13 @@ impl Gatv2Conv {
         let xl = self.lin_l.forward(x)?.reshape((n, self.heads, self.channels))?;
         let xr = self.lin_r.forward(x)?.reshape((n, self.heads, self.channels))?;
         let att = self.att.reshape((self.heads, self.channels))?;
-        batched_complete_gatv2(&xl, &xr, &att, attention, offsets)?
+        let out = batched_complete_gatv2(&xl, &xr, &att, attention, offsets)?
             .reshape((n, self.heads * self.channels))?
-            .broadcast_add(&self.bias)
+            .broadcast_add(&self.bias)?;
+        match &self.res {
+            Some(res) => out + res.forward(x)?,
+            None => Ok(out),
+        }
     }
 }
 
@@ -134,41 +150,6 @@ impl NodeLayerNorm {
         let centred = x.broadcast_sub(&mean)?;
         let var = centred.sqr()?.mean_keepdim(1)?;
         centred.broadcast_div(&(var + 1e-5)?.sqrt()?)?.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
-    }
-}
-
-/// Training or inference, and where training's randomness comes from (candle's CPU RNG cannot
-/// be seeded, so dropout masks are drawn from this one).
-pub enum Pass<'a> {
-    /// Inference: no dropout, BatchNorm with running statistics.
-    Eval,
-    /// Training: dropout from `rng`, BatchNorm with batch statistics (updating the running ones).
-    Train(&'a mut ChaCha8Rng),
-}
-
-impl Pass<'_> {
-    fn train(&self) -> bool {
-        matches!(self, Pass::Train(_))
-    }
-
-    /// Inverted dropout with probability `p` (identity in inference).
-    fn dropout(&mut self, x: &Tensor, p: f64) -> candle_core::Result<Tensor> {
-        match self {
-            Pass::Train(rng) if p > 0.0 => {
-                let scale = 1.0 / (1.0 - p);
-                let mask: Vec<f32> =
-                    (0..x.elem_count()).map(|_| if rng.random::<f64>() < p { 0.0 } else { scale as f32 }).collect();
-                x.mul(&Tensor::from_vec(mask, x.shape(), x.device())?.to_dtype(x.dtype())?)
-            }
-            _ => Ok(x.clone()),
-        }
-    }
-
-    fn attention(&mut self, p: f64) -> CompleteGatv2 {
-        match self {
-            Pass::Train(rng) if p > 0.0 => CompleteGatv2 { negative_slope: 0.2, dropout: p, seed: Some(rng.random()) },
-            _ => CompleteGatv2::eval(0.2),
-        }
     }
 }
 
@@ -191,7 +172,7 @@ impl Gatv2Net {
         let mut convs = Vec::new();
         let mut norms = Vec::new();
         for k in 0..config.layers {
-            convs.push(Gatv2Conv::new(hidden, heads, config.channels(), vb.pp("convs").pp(k))?);
+            convs.push(Gatv2Conv::new(hidden, heads, config.channels(), config.residual, vb.pp("convs").pp(k))?);
             norms.push(candle_nn::batch_norm(hidden, BatchNormConfig::default(), vb.pp("norms").pp(k).pp("module"))?);
         }
         let layer_norm = if config.layer_norm {
@@ -219,13 +200,10 @@ impl Gatv2Net {
         Gatv2Net::new(config, VarBuilder::from_varmap(varmap, DType::F32, device)).map_err(GnnError::candle)
     }
 
-    /// Loads a network from a `.safetensors` file with PyG's names (extra tensors, such as
-    /// PyG's `num_batches_tracked`, are ignored; a missing or misshaped one is an error).
+    /// Loads a network from a `.safetensors` file with PyG's names (extra tensors are ignored; a
+    /// missing or misshaped one is an error naming it).
     pub fn load(config: Gatv2Config, path: &std::path::Path, device: &Device) -> Result<Self, GnnError> {
-        let bad = |e: candle_core::Error| GnnError::Model { path: path.display().to_string(), message: e.to_string() };
-        // SAFETY: the file is mapped read-only and not modified while the builder lives.
-        let vb = unsafe { VarBuilder::from_mmaped_safetensors(&[path], DType::F32, device) }.map_err(bad)?;
-        Gatv2Net::new(config, vb).map_err(bad)
+        crate::layers::load_safetensors(path, device, |vb| Gatv2Net::new(config, vb))
     }
 
     /// The configuration.
@@ -247,7 +225,7 @@ impl Gatv2Net {
         let mut run = || -> candle_core::Result<Tensor> {
             let mut h = self.input_proj.forward(x)?;
             for (conv, norm) in self.convs.iter().zip(&self.norms) {
-                let attention = pass.attention(self.config.attention_dropout);
+                let attention = attention_settings(&mut pass, self.config.attention_dropout);
                 h = conv.forward(&h, offsets, attention)?;
                 h = norm.forward_t(&h, pass.train())?.elu(1.0)?;
                 h = pass.dropout(&h, self.config.layer_dropout)?;
@@ -263,14 +241,20 @@ impl Gatv2Net {
     }
 }
 
-/// A seeded RNG for training passes.
-pub fn training_rng(seed: u64) -> ChaCha8Rng {
-    ChaCha8Rng::seed_from_u64(seed)
+/// The fused attention's settings for this pass: seeded dropout in training.
+fn attention_settings(pass: &mut Pass<'_>, p: f64) -> CompleteGatv2 {
+    match pass {
+        Pass::Train(rng) if p > 0.0 => CompleteGatv2 { negative_slope: 0.2, dropout: p, seed: Some(rng.random()) },
+        _ => CompleteGatv2::eval(0.2),
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::layers::training_rng;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
 
     fn features(n: usize, f: usize, seed: u64) -> Tensor {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);

@@ -4,12 +4,23 @@
 //!   `CustomOp3` with its own backward).
 //! - [`gatv2`]: the Standard and Complex GATv2 networks with PyTorch Geometric's parameter
 //!   names, loadable from `.safetensors`.
+//! - [`edge_conv`]: the fused ECC message step (no per-edge weight matrices).
+//! - [`ecc`]: the ECC network with PyG `NNConv` names.
+//! - [`model`]: one interface over the three (`Arch`, `ModelSpec`, `Model`).
 //! - [`loss`]: stable BCE on logits with a positive-class weight.
 #![deny(missing_docs)]
 
 pub mod attention;
+pub mod ecc;
+pub mod edge_conv;
 pub mod gatv2;
+mod kernels;
+pub mod layers;
 pub mod loss;
+pub mod model;
+
+pub use layers::{training_rng, Pass};
+pub use model::{Arch, Model, ModelSpec};
 
 /// Fixes the thread count candle uses for matrix products, if the user has not.
 ///

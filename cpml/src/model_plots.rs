@@ -1,0 +1,166 @@
+//! Figures of training runs (loss curves, validation confusion matrix, precision–recall) and
+//! of evaluations (F1 per model with seed spread, baselines as lines).
+
+use std::path::Path;
+
+use anyhow::{anyhow, Context};
+use plotters::prelude::*;
+use trainer::fit::TrainReport;
+
+use crate::plot::{ensure_font, PALETTE};
+use crate::train_cmd::Row;
+
+type PlotResult = Result<(), Box<dyn std::error::Error>>;
+
+fn draw(
+    path: &Path,
+    size: (u32, u32),
+    f: impl FnOnce(&DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>) -> PlotResult,
+) -> anyhow::Result<String> {
+    ensure_font()?;
+    let run = || -> PlotResult {
+        let root = BitMapBackend::new(path, size).into_drawing_area();
+        root.fill(&WHITE)?;
+        f(&root)?;
+        root.present()?;
+        Ok(())
+    };
+    run().map_err(|e| anyhow!("{e}")).with_context(|| format!("drawing {}", path.display()))?;
+    Ok(path.display().to_string())
+}
+
+/// loss.png, confusion.png and pr.png of a run; returns the files written.
+pub fn training_plots(dir: &Path, report: &TrainReport) -> anyhow::Result<Vec<String>> {
+    let mut written = Vec::new();
+    let title = format!("{} T{}, seed {}", report.config.spec.arch, report.config.spec.window, report.config.seed);
+    let h = &report.history;
+    let top = h.iter().flat_map(|e| [e.train_loss, e.val_loss]).filter(|v| v.is_finite()).fold(0.1f64, f64::max);
+    written.push(draw(&dir.join("loss.png"), (900, 560), |root| {
+        let mut chart = ChartBuilder::on(root)
+            .caption(format!("loss per epoch — {title}"), ("sans-serif", 20))
+            .margin(14)
+            .x_label_area_size(36)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0.5f64..h.len().max(1) as f64 + 0.5, 0f64..top * 1.1)?;
+        chart.configure_mesh().x_desc("epoch").y_desc("BCE (pos_weight)").draw()?;
+        for (name, c, get) in [
+            ("train", PALETTE[0], (|e: &trainer::fit::EpochRecord| e.train_loss) as fn(&_) -> f64),
+            ("validation", PALETTE[1], |e| e.val_loss),
+        ] {
+            chart
+                .draw_series(LineSeries::new(h.iter().map(|e| (e.epoch as f64, get(e))), c.stroke_width(2)))?
+                .label(name)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
+        }
+        chart.draw_series(std::iter::once(Circle::new(
+            (report.best_epoch as f64, report.best_val_loss),
+            6,
+            PALETTE[1].filled(),
+        )))?;
+        chart.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
+        Ok(())
+    })?);
+    let c = report.validation.confusion;
+    written.push(draw(&dir.join("confusion.png"), (560, 520), |root| {
+        let mut chart = ChartBuilder::on(root)
+            .caption(format!("validation confusion — {title}"), ("sans-serif", 16))
+            .margin(14)
+            .x_label_area_size(40)
+            .y_label_area_size(90)
+            .build_cartesian_2d(0f64..2.0, 0f64..2.0)?;
+        let names = |v: &f64| if *v < 1.0 { "unoccupied".to_string() } else { "occupied".to_string() };
+        chart
+            .configure_mesh()
+            .disable_mesh()
+            .x_labels(2)
+            .y_labels(2)
+            .x_label_formatter(&|v| names(&(v + 0.5)))
+            .y_label_formatter(&|v| names(&(v + 0.5)))
+            .x_desc("predicted")
+            .y_desc("true")
+            .draw()?;
+        let total = (c.tn + c.fp + c.fn_ + c.tp).max(1) as f64;
+        for (x, y, n) in [(0, 0, c.tn), (1, 0, c.fp), (0, 1, c.fn_), (1, 1, c.tp)] {
+            let share = n as f64 / total;
+            let (x, y) = (f64::from(x), f64::from(y));
+            chart.draw_series(std::iter::once(Rectangle::new(
+                [(x, y), (x + 1.0, y + 1.0)],
+                PALETTE[0].mix(0.15 + 0.85 * share).filled(),
+            )))?;
+            chart.draw_series(std::iter::once(Text::new(
+                format!("{n} ({:.1} %)", 100.0 * share),
+                (x + 0.25, y + 0.55),
+                ("sans-serif", 18),
+            )))?;
+        }
+        Ok(())
+    })?);
+    written.push(draw(&dir.join("pr.png"), (640, 560), |root| {
+        let mut chart = ChartBuilder::on(root)
+            .caption(format!("validation precision–recall — {title}"), ("sans-serif", 16))
+            .margin(14)
+            .x_label_area_size(36)
+            .y_label_area_size(56)
+            .build_cartesian_2d(0f64..1.0, 0f64..1.0)?;
+        chart.configure_mesh().x_desc("recall").y_desc("precision").draw()?;
+        let pts: Vec<(f64, f64)> = report.pr_curve.iter().map(|(_, p, r)| (*r, *p)).collect();
+        chart.draw_series(LineSeries::new(pts.clone(), PALETTE[0].stroke_width(2)))?;
+        chart.draw_series(pts.iter().map(|p| Circle::new(*p, 3, PALETTE[0].filled())))?;
+        let v = &report.validation;
+        chart.draw_series(std::iter::once(Circle::new((v.recall, v.precision), 7, PALETTE[1].filled())))?;
+        Ok(())
+    })?);
+    Ok(written)
+}
+
+/// eval-f1.png: test F1 of every model (mean, with min–max over seeds as whiskers), one panel
+/// per window, the best baseline as a dashed line.
+pub fn eval_plot(path: &Path, rows: &[Row]) -> anyhow::Result<String> {
+    let mut windows: Vec<usize> = rows.iter().map(|r| r.window).collect();
+    windows.dedup();
+    draw(path, (720 * windows.len().max(1) as u32, 560), |root| {
+        for (area, w) in root.split_evenly((1, windows.len().max(1))).iter().zip(&windows) {
+            let models: Vec<&Row> = rows.iter().filter(|r| r.window == *w && r.seeds > 0).collect();
+            let best_baseline =
+                rows.iter().filter(|r| r.window == *w && r.seeds == 0).map(|r| r.f1.0).fold(0.0f64, f64::max);
+            let mut chart = ChartBuilder::on(area)
+                .caption(format!("test F1, T{w} (simulated data)"), ("sans-serif", 18))
+                .margin(14)
+                .x_label_area_size(60)
+                .y_label_area_size(50)
+                .build_cartesian_2d(-0.5f64..models.len().max(1) as f64 - 0.5, 0f64..1.0)?;
+            let names: Vec<String> = models.iter().map(|r| r.name.replace(&format!(" T{w}"), "")).collect();
+            chart
+                .configure_mesh()
+                .x_labels(models.len().max(1))
+                .x_label_formatter(&|x| names.get(x.round().max(0.0) as usize).cloned().unwrap_or_default())
+                .x_label_style(("sans-serif", 12))
+                .y_desc("F1")
+                .draw()?;
+            for (i, r) in models.iter().enumerate() {
+                let x = i as f64;
+                chart.draw_series(std::iter::once(Rectangle::new(
+                    [(x - 0.3, 0.0), (x + 0.3, r.f1.0)],
+                    PALETTE[i % PALETTE.len()].mix(0.8).filled(),
+                )))?;
+                if r.seeds > 1 {
+                    chart.draw_series(std::iter::once(PathElement::new(
+                        vec![(x, r.f1.0 - r.f1.1), (x, r.f1.0 + r.f1.1)],
+                        BLACK.stroke_width(2),
+                    )))?;
+                }
+            }
+            chart
+                .draw_series(DashedLineSeries::new(
+                    [(-0.5, best_baseline), (models.len() as f64 - 0.5, best_baseline)],
+                    8,
+                    5,
+                    RGBColor(200, 0, 0).stroke_width(2),
+                ))?
+                .label(format!("best baseline {:.3}", best_baseline))
+                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], RGBColor(200, 0, 0).stroke_width(2)));
+            chart.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
+        }
+        Ok(())
+    })
+}

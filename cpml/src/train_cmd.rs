@@ -1,0 +1,437 @@
+//! `cpml train` and `cpml eval`: training a model on a dataset (SPEC §6.2) with progress
+//! bars, report and plots, and evaluating trained runs against the baselines on the test
+//! split (SPEC §6.4) as a table and a figure.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use candle_core::Device;
+use dataset::protocol::Split;
+use gnn::Model;
+use indicatif::{ProgressBar, ProgressStyle};
+use trainer::data::{load_split, FeatureView, SplitData};
+use trainer::evaluate::{all_occupied, evaluate_model, point_threshold, tune_point_threshold};
+use trainer::fit::{train, Progress, TrainConfig, TrainReport};
+use trainer::metrics::{LatencySummary, Metrics};
+
+use crate::infer_cmd::ModelArgs;
+
+/// The model file and report a training run leaves in its directory.
+pub const MODEL_FILE: &str = "model.safetensors";
+const REPORT_FILE: &str = "report.json";
+
+/// Feature views on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ViewArg {
+    /// All features.
+    Full,
+    /// Collaborative features merged / zeroed (the single-robot ablation).
+    SingleRobot,
+}
+
+impl From<ViewArg> for FeatureView {
+    fn from(v: ViewArg) -> Self {
+        match v {
+            ViewArg::Full => FeatureView::Full,
+            ViewArg::SingleRobot => FeatureView::SingleRobot,
+        }
+    }
+}
+
+/// Arguments of `cpml train`.
+#[derive(Debug, clap::Args)]
+pub struct TrainArgs {
+    /// Dataset directory (from `cpml dataset build`; its window must match --window).
+    #[arg(long, env = "CPML_TRAIN_DATA")]
+    data: PathBuf,
+    #[command(flatten)]
+    model: ModelArgs,
+    /// Output directory: model.safetensors, report.json, loss.png, confusion.png, pr.png.
+    #[arg(long)]
+    out: PathBuf,
+    /// Seed of initialisation, shuffling and dropout.
+    #[arg(long, default_value_t = 1, env = "CPML_TRAIN_SEED")]
+    seed: u64,
+    /// Epochs at most.
+    #[arg(long, default_value_t = 200)]
+    epochs: usize,
+    /// Early-stopping patience, epochs.
+    #[arg(long, default_value_t = 20)]
+    patience: usize,
+    /// Graphs per optimiser step (SPEC: 8–32).
+    #[arg(long, default_value_t = 16)]
+    batch_graphs: usize,
+    /// Training graphs per epoch, drawn afresh each epoch (default: the whole split).
+    #[arg(long)]
+    epoch_graphs: Option<usize>,
+    /// Peak learning rate (default: 1e-3, ECC 5e-4).
+    #[arg(long)]
+    lr: Option<f64>,
+    /// First cosine cycle, epochs (each following one twice as long).
+    #[arg(long, default_value_t = 10)]
+    restart_epochs: usize,
+    /// Which features the model sees.
+    #[arg(long, value_enum, default_value_t = ViewArg::Full)]
+    view: ViewArg,
+    /// Validation graphs per epoch, evenly spaced (default: the whole split; the kept model
+    /// is always scored on all of it).
+    #[arg(long)]
+    val_graphs: Option<usize>,
+}
+
+/// A line above the bar, or on stderr when the bar is hidden (not a terminal).
+fn println_above(bar: &ProgressBar, line: String) {
+    if bar.is_hidden() {
+        eprintln!("{line}");
+    } else {
+        bar.println(line);
+    }
+}
+
+fn load(dir: &Path, split: Split, view: FeatureView) -> anyhow::Result<SplitData> {
+    load_split(dir, split, view).with_context(|| format!("loading the {split:?} split of {}", dir.display()))
+}
+
+pub fn run_train(args: TrainArgs) -> anyhow::Result<()> {
+    let spec = args.model.spec()?;
+    let view = FeatureView::from(args.view);
+    let mut config = TrainConfig::defaults(spec, view, args.seed);
+    config.max_epochs = args.epochs;
+    config.patience = args.patience;
+    config.batch_graphs = args.batch_graphs;
+    config.epoch_graphs = args.epoch_graphs;
+    config.restart_epochs = args.restart_epochs;
+    config.val_graphs = args.val_graphs;
+    if let Some(lr) = args.lr {
+        config.lr = lr;
+        config.min_lr = config.min_lr.min(lr);
+    }
+    config.validate()?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let train_data = load(&args.data, Split::Train, view)?;
+    let val_data = load(&args.data, Split::Validation, view)?;
+    eprintln!(
+        "training {spec} ({view:?} features, seed {}) on {} graphs, validating on {}; pos_weight {:.3}",
+        args.seed,
+        train_data.samples.len(),
+        val_data.samples.len(),
+        train_data.manifest.pos_weight
+    );
+    let bar = ProgressBar::new(0).with_style(
+        ProgressStyle::with_template("epoch {prefix} {bar:30} {pos}/{len} steps loss {msg} [{elapsed} / {eta}]")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let mut running = 0.0;
+    let model_path = args.out.join(MODEL_FILE);
+    let mut report = train(&config, &train_data, &val_data, &model_path, |p| match p {
+        Progress::EpochStart { epoch, steps } => {
+            bar.reset();
+            bar.set_length(steps as u64);
+            bar.set_prefix(epoch.to_string());
+            running = f64::NAN;
+        }
+        Progress::Step(loss) => {
+            running = if running.is_nan() { loss } else { 0.95 * running + 0.05 * loss };
+            bar.set_message(format!("{running:.4}"));
+            bar.inc(1);
+        }
+        Progress::Epoch(e) => println_above(
+            &bar,
+            format!(
+                "epoch {:>3}  lr {:.2e}  train {:.4}  val {:.4}  val F1 {:.3}{}  ({:.1} s)",
+                e.epoch,
+                e.lr,
+                e.train_loss,
+                e.val_loss,
+                e.val_f1,
+                if e.improved { "  ✓ saved" } else { "" },
+                e.train_seconds
+            ),
+        ),
+    })?;
+    bar.finish_and_clear();
+    report.data = args.data.display().to_string();
+    let path = args.out.join(REPORT_FILE);
+    std::fs::write(&path, serde_json::to_string_pretty(&report)?)
+        .with_context(|| format!("writing {}", path.display()))?;
+    let plots = crate::model_plots::training_plots(&args.out, &report)?;
+    let v = &report.validation;
+    println!(
+        "best epoch {} of {}: validation loss {:.4}; at threshold {:.2}: F1 {:.3} (P {:.3}, R {:.3}); {} parameters; {:.0} s",
+        report.best_epoch,
+        report.history.len(),
+        report.best_val_loss,
+        report.threshold,
+        v.f1,
+        v.precision,
+        v.recall,
+        report.parameters,
+        report.seconds
+    );
+    println!("wrote {}, {}, {}", model_path.display(), path.display(), plots.join(", "));
+    Ok(())
+}
+
+/// Arguments of `cpml eval`.
+#[derive(Debug, clap::Args)]
+pub struct EvalArgs {
+    /// Training run directories (each with report.json and model.safetensors).
+    #[arg(long = "run", required = true, num_args = 1..)]
+    runs: Vec<PathBuf>,
+    /// Output directory: eval.json, eval.md, eval-f1.png.
+    #[arg(long)]
+    out: PathBuf,
+    /// Graphs timed one by one for the inference latency.
+    #[arg(long, default_value_t = 200)]
+    latency_graphs: usize,
+}
+
+/// One evaluated run.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct RunResult {
+    /// The run's directory.
+    pub run: String,
+    /// What it is, e.g. "standard-gatv2 T3" or "standard-gatv2 T3 single-robot".
+    pub name: String,
+    /// Its seed.
+    pub seed: u64,
+    /// Trainable parameters.
+    pub parameters: usize,
+    /// Test metrics.
+    pub test: Metrics,
+    /// Single-graph inference latency on the test split.
+    pub latency: LatencySummary,
+    /// Epochs trained and the kept one.
+    pub epochs: usize,
+    /// The kept epoch.
+    pub best_epoch: usize,
+}
+
+/// A row of the table: a model (over its seeds) or a baseline.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Row {
+    /// Model or baseline.
+    pub name: String,
+    /// Temporal window.
+    pub window: usize,
+    /// Seeds (0 for baselines, which need none).
+    pub seeds: usize,
+    /// Mean and sample standard deviation over seeds.
+    pub f1: (f64, f64),
+    /// Mean over seeds.
+    pub accuracy: f64,
+    /// Mean over seeds.
+    pub precision: f64,
+    /// Mean over seeds.
+    pub recall: f64,
+    /// Mean over seeds, τ = 0.15 / 0.25 / 0.35 m.
+    pub distance_accuracy: [f64; 3],
+    /// Mean over seeds.
+    pub mean_distance_m: f64,
+    /// Parameters (0 for the untrained baselines).
+    pub parameters: usize,
+    /// Mean latency over seeds, ms (mean, p95, p99).
+    pub latency_ms: Option<[f64; 3]>,
+    /// Summed confusion counts over seeds: TN, FP, FN, TP.
+    pub confusion: [u64; 4],
+}
+
+impl Row {
+    fn of(name: String, window: usize, seeds: usize, results: &[(&Metrics, usize, Option<&LatencySummary>)]) -> Row {
+        let n = results.len().max(1) as f64;
+        let mean = |f: &dyn Fn(&Metrics) -> f64| results.iter().map(|(m, _, _)| f(m)).sum::<f64>() / n;
+        let f1 = mean(&|m| m.f1);
+        let sd = if results.len() > 1 {
+            (results.iter().map(|(m, _, _)| (m.f1 - f1).powi(2)).sum::<f64>() / (n - 1.0)).sqrt()
+        } else {
+            0.0
+        };
+        let latency = results.iter().map(|(_, _, l)| *l).collect::<Option<Vec<_>>>().map(|ls| {
+            let k = ls.len().max(1) as f64;
+            [
+                ls.iter().map(|l| l.mean_ms).sum::<f64>() / k,
+                ls.iter().map(|l| l.p95_ms).sum::<f64>() / k,
+                ls.iter().map(|l| l.p99_ms).sum::<f64>() / k,
+            ]
+        });
+        let mut confusion = [0u64; 4];
+        for (m, _, _) in results {
+            let c = m.confusion;
+            for (a, b) in confusion.iter_mut().zip([c.tn, c.fp, c.fn_, c.tp]) {
+                *a += b;
+            }
+        }
+        Row {
+            name,
+            window,
+            seeds,
+            f1: (f1, sd),
+            accuracy: mean(&|m| m.accuracy),
+            precision: mean(&|m| m.precision),
+            recall: mean(&|m| m.recall),
+            distance_accuracy: [0, 1, 2].map(|k| mean(&|m| m.distance_accuracy[k])),
+            mean_distance_m: mean(&|m| m.mean_distance_m),
+            parameters: results.first().map_or(0, |r| r.1),
+            latency_ms: latency,
+            confusion,
+        }
+    }
+}
+
+/// What `cpml eval` writes to eval.json.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct EvalReport {
+    /// Models (averaged over seeds) and baselines, per window.
+    pub rows: Vec<Row>,
+    /// Every run on its own.
+    pub runs: Vec<RunResult>,
+    /// The tuned point-count threshold per window.
+    pub point_thresholds: BTreeMap<usize, f32>,
+    /// Where the data came from (the reports' dataset directories).
+    pub data: BTreeMap<usize, String>,
+    /// What the numbers are.
+    pub note: String,
+}
+
+/// Splits of one dataset, each loaded once.
+#[derive(Default)]
+struct SplitCache(BTreeMap<(Split, bool), SplitData>);
+
+impl SplitCache {
+    fn get(&mut self, dir: &Path, split: Split, view: FeatureView) -> anyhow::Result<&SplitData> {
+        let key = (split, view == FeatureView::SingleRobot);
+        if let std::collections::btree_map::Entry::Vacant(e) = self.0.entry(key) {
+            e.insert(load(dir, split, view)?);
+        }
+        Ok(&self.0[&key])
+    }
+}
+
+fn run_name(r: &TrainReport) -> String {
+    let res = if r.config.spec.residual { " residual" } else { "" };
+    let base = format!("{}{res} T{}", r.config.spec.arch, r.config.spec.window);
+    match r.config.view {
+        FeatureView::Full => base,
+        FeatureView::SingleRobot => format!("{base} single-robot"),
+    }
+}
+
+pub fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
+    let mut reports = Vec::new();
+    for dir in &args.runs {
+        let path = dir.join(REPORT_FILE);
+        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        let r: TrainReport =
+            serde_json::from_str(&text).with_context(|| format!("{}: not a training report", path.display()))?;
+        reports.push((dir.clone(), r));
+    }
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let mut data: BTreeMap<usize, String> = BTreeMap::new();
+    for (dir, r) in &reports {
+        let prior = data.entry(r.config.spec.window).or_insert_with(|| r.data.clone());
+        anyhow::ensure!(
+            *prior == r.data,
+            "{}: trained on {}, but another T{} run used {}; evaluate one dataset per window",
+            dir.display(),
+            r.data,
+            r.config.spec.window,
+            prior
+        );
+    }
+    let mut rows = Vec::new();
+    let mut runs = Vec::new();
+    let mut point_thresholds = BTreeMap::new();
+    for (&window, dir) in &data {
+        let dir = Path::new(dir);
+        let mut splits = SplitCache::default();
+        let threshold = tune_point_threshold(&splits.get(dir, Split::Validation, FeatureView::Full)?.samples);
+        let test = splits.get(dir, Split::Test, FeatureView::Full)?;
+        point_thresholds.insert(window, threshold);
+        rows.push(Row::of("all occupied".into(), window, 0, &[(&all_occupied(&test.samples), 0, None)]));
+        rows.push(Row::of(
+            format!("≥ {threshold} points (tuned on validation)"),
+            window,
+            0,
+            &[(&point_threshold(&test.samples, threshold), 0, None)],
+        ));
+        let mut by_name: BTreeMap<String, Vec<RunResult>> = BTreeMap::new();
+        for (run_dir, r) in reports.iter().filter(|(_, r)| r.config.spec.window == window) {
+            let samples = splits.get(dir, Split::Test, r.config.view)?;
+            let model = Model::load(r.config.spec, &run_dir.join(MODEL_FILE), &Device::Cpu)?;
+            eprintln!("evaluating {} (seed {}) on {} test graphs", run_name(r), r.config.seed, samples.samples.len());
+            let (test, latency) = evaluate_model(&model, &samples.samples, args.latency_graphs)?;
+            by_name.entry(run_name(r)).or_default().push(RunResult {
+                run: run_dir.display().to_string(),
+                name: run_name(r),
+                seed: r.config.seed,
+                parameters: r.parameters,
+                test,
+                latency,
+                epochs: r.history.len(),
+                best_epoch: r.best_epoch,
+            });
+        }
+        let mut order: Vec<&String> = by_name.keys().collect();
+        let rank = |n: &str| gnn::Arch::ALL.iter().position(|a| n.starts_with(a.name())).unwrap_or(9);
+        order.sort_by_key(|n| (rank(n), n.contains("single-robot")));
+        for name in order {
+            let results = &by_name[name];
+            let entries: Vec<_> = results.iter().map(|r| (&r.test, r.parameters, Some(&r.latency))).collect();
+            rows.push(Row::of(name.clone(), window, results.len(), &entries));
+        }
+        runs.extend(by_name.into_values().flatten());
+    }
+    let report = EvalReport {
+        rows,
+        runs,
+        point_thresholds,
+        data,
+        note: "Simulated data (SPEC §6.5): the thesis's figures come from real radar; these do not compare one to one."
+            .into(),
+    };
+    let json = args.out.join("eval.json");
+    std::fs::write(&json, serde_json::to_string_pretty(&report)?)?;
+    let md = args.out.join("eval.md");
+    std::fs::write(&md, markdown(&report))?;
+    let png = crate::model_plots::eval_plot(&args.out.join("eval-f1.png"), &report.rows)?;
+    print!("{}", markdown(&report));
+    println!("wrote {}, {}, {png}", json.display(), md.display());
+    Ok(())
+}
+
+/// The table: per window, baselines first, then models (mean ± sd over seeds).
+pub fn markdown(report: &EvalReport) -> String {
+    let mut s = String::from(
+        "| window | model | seeds | F1 | accuracy | precision | recall | dist. acc. 0.15 / 0.25 / 0.35 m | mean dist. | params | F1 / 1 K params | latency mean / p95 / p99 |\n\
+         | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
+    );
+    for r in &report.rows {
+        let pct = |v: f64| format!("{:.1} %", 100.0 * v);
+        let f1 = if r.seeds > 1 { format!("{} ± {:.1}", pct(r.f1.0), 100.0 * r.f1.1) } else { pct(r.f1.0) };
+        let per_k = if r.parameters > 0 {
+            format!("{:.3}", 100.0 * r.f1.0 / (r.parameters as f64 / 1e3))
+        } else {
+            "–".into()
+        };
+        let latency = r.latency_ms.map_or("–".into(), |l| format!("{:.2} / {:.2} / {:.2} ms", l[0], l[1], l[2]));
+        s += &format!(
+            "| T{} | {} | {} | {} | {} | {} | {} | {} / {} / {} | {:.3} m | {} | {} | {} |\n",
+            r.window,
+            r.name,
+            if r.seeds == 0 { "–".into() } else { r.seeds.to_string() },
+            f1,
+            pct(r.accuracy),
+            pct(r.precision),
+            pct(r.recall),
+            pct(r.distance_accuracy[0]),
+            pct(r.distance_accuracy[1]),
+            pct(r.distance_accuracy[2]),
+            r.mean_distance_m,
+            if r.parameters > 0 { r.parameters.to_string() } else { "–".into() },
+            per_k,
+            latency
+        );
+    }
+    s + "\nF1 per 1 K parameters is in F1 percentage points. Latency: one graph at a time, CPU, eval mode.\n"
+}

@@ -1,0 +1,182 @@
+//! Live occupancy: the model runs on every fusion cycle's graph and the result becomes an
+//! `OccupancyFrame` (SPEC §7), scored online against the geometric ground truth.
+
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use cpml_proto::v1;
+use cpml_proto::wire;
+use fusion_core::server::Cycle;
+use fusion_core::stats::Confusion;
+use gnn::{Arch, Model, ModelSpec, Pass};
+
+use crate::config::ConfigError;
+
+/// The model compiled into the binaries (`models/shipped.safetensors`, card in
+/// `models/README.md`), so the server and the demo predict occupancy out of the box.
+pub static SHIPPED_MODEL: &[u8] = include_bytes!("../../models/shipped.safetensors");
+/// What the shipped model is.
+pub const SHIPPED_ARCH: Arch = Arch::StandardGatv2;
+/// Its window.
+pub const SHIPPED_WINDOW: usize = 1;
+/// Whether it has residual convolutions.
+pub const SHIPPED_RESIDUAL: bool = true;
+
+/// The `[model]` table of the server's config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelConfig {
+    /// Run a model on every cycle (off: only graph summaries are published).
+    pub enabled: bool,
+    /// `shipped` (the model compiled in) or a `.safetensors` file.
+    pub file: String,
+    /// Architecture of the file: standard-gatv2, complex-gatv2, ecc or voxel-mlp.
+    pub arch: String,
+    /// Its temporal window (must equal `graph.window`).
+    pub window: usize,
+    /// GATv2 with residual convolutions.
+    pub residual: bool,
+    /// Decision threshold on the probability (default: the file's, else 0.5).
+    pub threshold: Option<f64>,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        ModelConfig {
+            enabled: true,
+            file: "shipped".into(),
+            arch: SHIPPED_ARCH.name().into(),
+            window: SHIPPED_WINDOW,
+            residual: SHIPPED_RESIDUAL,
+            threshold: None,
+        }
+    }
+}
+
+impl ModelConfig {
+    /// Loads the model, or `None` when disabled; errors name the field.
+    pub fn load(&self, graph_window: usize) -> Result<Option<OccupancyModel>, ConfigError> {
+        if !self.enabled {
+            return Ok(None);
+        }
+        let invalid = |field, message: String| ConfigError::Invalid { field, message };
+        let arch: Arch = self.arch.parse().map_err(|e| invalid("model.arch", e))?;
+        let spec = ModelSpec::new(arch, self.window)
+            .and_then(|s| s.with_residual(self.residual))
+            .map_err(|e| invalid("model.window", e.to_string()))?;
+        if self.window != graph_window {
+            return Err(invalid(
+                "model.window",
+                format!("{} but graph.window is {graph_window}: the model needs graphs of its window", self.window),
+            ));
+        }
+        let model = if self.file == "shipped" {
+            Model::from_bytes(spec, SHIPPED_MODEL, "shipped model", &Device::Cpu)
+        } else {
+            Model::load(spec, Path::new(&self.file), &Device::Cpu)
+        }
+        .map_err(|e| invalid("model.file", e.to_string()))?;
+        let model = match self.threshold {
+            Some(t) if t > 0.0 && t < 1.0 => model.with_decision_threshold(t),
+            Some(t) => return Err(invalid("model.threshold", format!("{t} must lie strictly between 0 and 1"))),
+            None => model,
+        };
+        let name = format!("{spec} ({})", if self.file == "shipped" { "shipped" } else { &self.file });
+        Ok(Some(OccupancyModel { model, name }))
+    }
+}
+
+/// A loaded model and the name frames carry.
+#[derive(Debug, Clone)]
+pub struct OccupancyModel {
+    model: Model,
+    name: String,
+}
+
+impl OccupancyModel {
+    /// The model's name in frames and logs.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// The probability of each current-frame node of `cycle`'s graph.
+    pub fn probabilities(&self, cycle: &Cycle) -> Result<Vec<f32>, gnn::GnnError> {
+        let g = &cycle.graph;
+        let x = Tensor::from_slice(&g.x, (g.nodes(), g.num_features), &Device::Cpu)
+            .map_err(|e| gnn::GnnError::Tensor(e.to_string()))?;
+        let logits = self.model.forward(&x, Pass::Eval)?;
+        let logits = logits.to_vec1::<f32>().map_err(|e| gnn::GnnError::Tensor(e.to_string()))?;
+        Ok(logits[..g.current_nodes].iter().map(|z| 1.0 / (1.0 + (-z).exp())).collect())
+    }
+
+    /// The decision threshold.
+    pub fn threshold(&self) -> f64 {
+        self.model.decision_threshold()
+    }
+}
+
+/// Adds a cycle's predictions to the online score against the labeller's ground truth.
+pub fn score(confusion: &mut Confusion, cycle: &Cycle, probabilities: &[f32], threshold: f64) {
+    for (y, p) in cycle.graph.y.iter().zip(probabilities) {
+        confusion.add(*y != 0, f64::from(*p) > threshold);
+    }
+}
+
+/// Timings of a cycle, ns (absolute ones in the server clock).
+pub struct FrameTiming {
+    /// Transform, filters, labels, graph.
+    pub preprocessing_ns: i64,
+    /// The model.
+    pub inference_ns: i64,
+    /// When the frame is published.
+    pub published_ns: i64,
+}
+
+/// The `OccupancyFrame` of a cycle: every current-frame voxel with its probability, its
+/// labeller class (ground truth from the layout, for evaluation) and the robots whose points
+/// fell in it (`robots` in slot order, as the graph's per-robot counts).
+pub fn frame_message(
+    cycle: &Cycle,
+    probabilities: &[f32],
+    robots: &[u32],
+    voxel_m: f64,
+    model: &OccupancyModel,
+    timing: &FrameTiming,
+) -> v1::OccupancyFrame {
+    let g = &cycle.graph;
+    let f = g.num_features;
+    let newest = cycle.sources.iter().max_by_key(|s| s.server_timestamp_ns);
+    let voxels = (0..g.current_nodes)
+        .map(|i| {
+            let [ix, iy, iz] = g.voxel[i];
+            // features 13 .. 13 + R are the per-robot point counts (SPEC §5.5)
+            let robot_ids =
+                robots.iter().enumerate().filter(|(slot, _)| g.x[i * f + 13 + slot] > 0.0).map(|(_, r)| *r).collect();
+            v1::OccupiedVoxel { ix, iy, iz, probability: probabilities[i], class_id: u32::from(g.class[i]), robot_ids }
+        })
+        .collect();
+    v1::OccupancyFrame {
+        header: Some(wire::header(0, cycle.index, timing.published_ns)),
+        fusion_cycle: cycle.index,
+        voxel_size_m: voxel_m as f32,
+        voxels,
+        sources: cycle
+            .sources
+            .iter()
+            .map(|s| v1::SourceFrame { robot_id: s.robot_id, seq: s.seq, source_timestamp_ns: s.source_timestamp_ns })
+            .collect(),
+        single_robot: cycle.single_robot,
+        latency: Some(v1::LatencyBreakdown {
+            sensor_timestamp_ns: newest.map_or(0, |s| s.server_timestamp_ns),
+            received_ns: newest.map_or(0, |s| s.received_ns),
+            sync_wait_ns: cycle.sync_wait_ns.max(0) as u64,
+            preprocessing_ns: timing.preprocessing_ns.max(0) as u64,
+            inference_ns: timing.inference_ns.max(0) as u64,
+            published_ns: timing.published_ns,
+        }),
+        model: model.name.clone(),
+        decision_threshold: model.threshold() as f32,
+    }
+}

@@ -1,0 +1,264 @@
+//! The edge-conditioned convolution network of SPEC §6.1 (ECC), with PyTorch Geometric's
+//! parameter names (`NNConv(64, 64, nn, aggr='mean')`, root weight and bias).
+//!
+//! Structure: `input_proj` Linear(in → 64) · 3 × [`convs.k` NNConv → `norms.k` BatchNorm(64) →
+//! ReLU → dropout 0.2] · `head.0` Linear(64 → 128) → ReLU → `head.2` Linear(128 → 1).
+//! A conv's edge network is `convs.k.nn.0` Linear(128 → 32) → ReLU → `convs.k.nn.2`
+//! Linear(32 → 64·64) on the edge attribute `[h_i ‖ h_j]` (target ‖ source); its output is the
+//! `[in, out]` matrix of the edge. Messages run through the fused [`crate::edge_conv`] step,
+//! which never builds those matrices.
+
+use candle_core::{DType, Device, Module, ModuleT, Tensor};
+use candle_nn::{BatchNorm, BatchNormConfig, Init, Linear, VarBuilder, VarMap};
+
+use crate::edge_conv::batched_edge_conv;
+use crate::layers::{glorot_linear, Pass};
+use crate::GnnError;
+
+/// Sizes and regularisation of an ECC network.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EccConfig {
+    /// Input features per node (16 for T1, 17 for T3/T5).
+    pub in_features: usize,
+    /// Hidden width (the conv's in and out channels).
+    pub hidden: usize,
+    /// Hidden units of the edge network.
+    pub edge_hidden: usize,
+    /// Convolution layers.
+    pub layers: usize,
+    /// Dropout after each layer's activation.
+    pub layer_dropout: f64,
+    /// Width of the head's hidden layer.
+    pub head_hidden: usize,
+}
+
+impl EccConfig {
+    /// SPEC §6.1: 64 wide, edge network 128 → 32 → 64·64, 3 layers, dropout 0.2, head 128.
+    pub fn standard(in_features: usize) -> Self {
+        EccConfig { in_features, hidden: 64, edge_hidden: 32, layers: 3, layer_dropout: 0.2, head_hidden: 128 }
+    }
+}
+
+/// PyG `NNConv(C, C, nn, aggr='mean', root_weight=True, bias=True)` on a complete graph
+/// without self-loops, edge attribute `[h_i ‖ h_j]`.
+#[derive(Debug, Clone)]
+pub struct EccConv {
+    /// `nn.0`: weight `[K, 2C]`, bias `[K]`.
+    edge_in: Linear,
+    /// `nn.2.weight` `[C·C, K]` and `nn.2.bias` `[C·C]`.
+    edge_out_weight: Tensor,
+    edge_out_bias: Tensor,
+    /// `lin.weight` `[C, C]` (the root weight, no bias of its own).
+    root: Tensor,
+    bias: Tensor,
+    channels: usize,
+}
+
+impl EccConv {
+    fn new(channels: usize, edge_hidden: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+        let out = channels * channels;
+        let bound = (6.0 / (edge_hidden + out) as f64).sqrt();
+        let root_bound = (3.0 / channels as f64).sqrt(); // Glorot, as `layers::reseed` draws it
+        Ok(EccConv {
+            edge_in: glorot_linear(2 * channels, edge_hidden, vb.pp("nn").pp(0))?,
+            edge_out_weight: vb.get_with_hints(
+                (out, edge_hidden),
+                "nn.2.weight",
+                Init::Uniform { lo: -bound, up: bound },
+            )?,
+            edge_out_bias: vb.get_with_hints(out, "nn.2.bias", Init::Const(0.0))?,
+            root: vb.get_with_hints(
+                (channels, channels),
+                "lin.weight",
+                Init::Uniform { lo: -root_bound, up: root_bound },
+            )?,
+            bias: vb.get_with_hints(channels, "bias", Init::Const(0.0))?,
+            channels,
+        })
+    }
+
+    /// `h [N, C]` → `[N, C]` over the graphs delimited by `offsets`.
+    pub fn forward(&self, h: &Tensor, offsets: &[usize]) -> candle_core::Result<Tensor> {
+        let (n, c) = (h.dim(0)?, self.channels);
+        let k = self.edge_out_weight.dim(1)?;
+        let a = self.edge_in.weight(); // [K, 2C]: target half, then source half
+        let u = h.matmul(&a.narrow(1, 0, c)?.t()?)?.broadcast_add(self.edge_in.bias().expect("built with a bias"))?;
+        let v = h.matmul(&a.narrow(1, c, c)?.t()?)?;
+        // the edge network's output bias is one more hidden unit, constant 1 (u = 1, v = 0)
+        let u = Tensor::cat(&[&u, &Tensor::ones((n, 1), h.dtype(), h.device())?], 1)?;
+        let v = Tensor::cat(&[&v, &Tensor::zeros((n, 1), h.dtype(), h.device())?], 1)?;
+        // P_j[k, o] = Σ_c h_j[c] · nn.2.weight[c·C + o, k], bias as row K
+        let b = self.edge_out_weight.reshape((c, c, k))?.permute((0, 2, 1))?;
+        let b = Tensor::cat(&[&b, &self.edge_out_bias.reshape((c, 1, c))?], 1)?; // [C, K+1, C]
+        let p = h.matmul(&b.reshape((c, (k + 1) * c))?)?.reshape((n, k + 1, c))?;
+        let messages = batched_edge_conv(&u, &v, &p, offsets)?;
+        (messages + h.matmul(&self.root.t()?)?)?.broadcast_add(&self.bias)
+    }
+
+    /// The same layer as PyG computes it, one `[C, C]` matrix per edge: the reference the
+    /// fused form is tested against (small graphs only).
+    pub fn forward_composed(&self, h: &Tensor) -> candle_core::Result<Tensor> {
+        let (n, c) = h.dims2()?;
+        let target = h.unsqueeze(1)?.broadcast_as((n, n, c))?; // [i, j, :] = h_i
+        let source = h.unsqueeze(0)?.broadcast_as((n, n, c))?; // [i, j, :] = h_j
+        let edge_attr = Tensor::cat(&[&target, &source], 2)?.reshape((n * n, 2 * c))?;
+        let hidden = self.edge_in.forward(&edge_attr)?.relu()?;
+        let w = hidden.matmul(&self.edge_out_weight.t()?)?.broadcast_add(&self.edge_out_bias)?;
+        let w = w.reshape((n * n, c, c))?;
+        let messages = source.reshape((n * n, 1, c))?.matmul(&w)?.reshape((n, n, c))?;
+        let off_diagonal = (Tensor::ones((n, n), h.dtype(), h.device())? - Tensor::eye(n, h.dtype(), h.device())?)?;
+        let mean = (messages.broadcast_mul(&off_diagonal.unsqueeze(2)?)?.sum(1)? / (n.max(2) - 1) as f64)?;
+        (mean + h.matmul(&self.root.t()?)?)?.broadcast_add(&self.bias)
+    }
+}
+
+/// An ECC network.
+#[derive(Debug, Clone)]
+pub struct EccNet {
+    config: EccConfig,
+    input_proj: Linear,
+    convs: Vec<EccConv>,
+    norms: Vec<BatchNorm>,
+    head_hidden: Linear,
+    head_out: Linear,
+}
+
+impl EccNet {
+    /// Builds the network on `vb` (fresh variables in a `VarMap`, or tensors from a file).
+    pub fn new(config: EccConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+        let mut convs = Vec::new();
+        let mut norms = Vec::new();
+        for k in 0..config.layers {
+            convs.push(EccConv::new(config.hidden, config.edge_hidden, vb.pp("convs").pp(k))?);
+            norms.push(candle_nn::batch_norm(
+                config.hidden,
+                BatchNormConfig::default(),
+                vb.pp("norms").pp(k).pp("module"),
+            )?);
+        }
+        Ok(EccNet {
+            config,
+            input_proj: glorot_linear(config.in_features, config.hidden, vb.pp("input_proj"))?,
+            convs,
+            norms,
+            head_hidden: glorot_linear(config.hidden, config.head_hidden, vb.pp("head").pp(0))?,
+            head_out: glorot_linear(config.head_hidden, 1, vb.pp("head").pp(2))?,
+        })
+    }
+
+    /// A fresh network with its variables in `varmap`.
+    pub fn fresh(config: EccConfig, varmap: &VarMap, device: &Device) -> Result<Self, GnnError> {
+        EccNet::new(config, VarBuilder::from_varmap(varmap, DType::F32, device)).map_err(GnnError::candle)
+    }
+
+    /// Loads a network from a `.safetensors` file with PyG's names.
+    pub fn load(config: EccConfig, path: &std::path::Path, device: &Device) -> Result<Self, GnnError> {
+        crate::layers::load_safetensors(path, device, |vb| EccNet::new(config, vb))
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &EccConfig {
+        &self.config
+    }
+
+    /// The layers, for tests against the composed reference.
+    pub fn convs(&self) -> &[EccConv] {
+        &self.convs
+    }
+
+    /// A batch of graphs stacked along the node axis (graph g is nodes
+    /// `offsets[g]..offsets[g + 1]`) → one logit per node.
+    pub fn forward_batch(&self, x: &Tensor, offsets: &[usize], mut pass: Pass<'_>) -> Result<Tensor, GnnError> {
+        crate::check_features(x, self.config.in_features)?;
+        let mut run = || -> candle_core::Result<Tensor> {
+            let mut h = self.input_proj.forward(x)?;
+            for (conv, norm) in self.convs.iter().zip(&self.norms) {
+                h = conv.forward(&h, offsets)?;
+                h = norm.forward_t(&h, pass.train())?.relu()?;
+                h = pass.dropout(&h, self.config.layer_dropout)?;
+            }
+            self.head_out.forward(&self.head_hidden.forward(&h)?.relu()?)?.squeeze(1)
+        };
+        run().map_err(GnnError::candle)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::layers::training_rng;
+
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+    }
+
+    #[test]
+    fn parameter_count_matches_the_spec() {
+        let varmap = VarMap::new();
+        EccNet::fresh(EccConfig::standard(17), &varmap, &Device::Cpu).unwrap();
+        let count: usize = varmap
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|(name, _)| !name.contains("running_"))
+            .map(|(_, v)| v.as_tensor().elem_count())
+            .sum();
+        assert_eq!(count, 440_353);
+    }
+
+    /// The fused layer equals PyG's per-edge-matrix formulation, forward and in every
+    /// parameter's gradient.
+    #[test]
+    fn fused_layer_matches_the_per_edge_matrix_form() {
+        let varmap = VarMap::new();
+        let net = EccNet::fresh(EccConfig::standard(16), &varmap, &Device::Cpu).unwrap();
+        let conv = &net.convs()[0];
+        let h = Tensor::randn(0f32, 1.0, (23, 64), &Device::Cpu).unwrap();
+        let fused = conv.forward(&h, &[0, 23]).unwrap();
+        let composed = conv.forward_composed(&h).unwrap();
+        assert!(max_abs_diff(&fused, &composed) < 1e-5, "{}", max_abs_diff(&fused, &composed));
+        let w = Tensor::randn(0f32, 1.0, (23, 64), &Device::Cpu).unwrap();
+        let g_fused = (fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let g_composed = (composed * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        for (name, var) in varmap.data().lock().unwrap().iter() {
+            if !name.starts_with("convs.0.") || name.contains("running_") {
+                continue;
+            }
+            let (a, b) = (g_fused.get(var.as_tensor()).unwrap(), g_composed.get(var.as_tensor()).unwrap());
+            let scale = b.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            assert!(max_abs_diff(a, b) <= 1e-4 * scale.max(1.0), "{name}: {} (scale {scale})", max_abs_diff(a, b));
+        }
+    }
+
+    #[test]
+    fn every_parameter_gets_a_gradient_and_models_reload() {
+        let varmap = VarMap::new();
+        let config = EccConfig::standard(17);
+        let net = EccNet::fresh(config, &varmap, &Device::Cpu).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (30, 17), &Device::Cpu).unwrap();
+        let logits = net.forward_batch(&x, &[0, 12, 30], Pass::Train(&mut training_rng(2))).unwrap();
+        let grads = logits.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        for (name, var) in varmap.data().lock().unwrap().iter() {
+            if name.contains("running_") {
+                continue;
+            }
+            let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient"));
+            let norm = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(norm > 0.0 && norm.is_finite(), "{name}: gradient norm {norm}");
+        }
+        let dir = std::env::temp_dir().join(format!("gnn-ecc-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("ecc.safetensors");
+        varmap.save(&path).unwrap();
+        let before = net.forward_batch(&x, &[0, 30], Pass::Eval).unwrap();
+        let after = EccNet::load(config, &path, &Device::Cpu).unwrap().forward_batch(&x, &[0, 30], Pass::Eval).unwrap();
+        assert_eq!(max_abs_diff(&before, &after), 0.0);
+        let names: Vec<String> = candle_core::safetensors::load(&path, &Device::Cpu).unwrap().into_keys().collect();
+        for name in ["convs.0.nn.0.weight", "convs.2.nn.2.bias", "convs.1.lin.weight", "convs.1.bias", "head.2.weight"]
+        {
+            assert!(names.iter().any(|n| n == name), "{name} missing from {names:?}");
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

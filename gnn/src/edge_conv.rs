@@ -1,0 +1,371 @@
+//! The message step of an edge-conditioned convolution (PyG `NNConv`, mean aggregation) over a
+//! complete graph without self-loops, fused so no per-edge weight matrix is ever built.
+//!
+//! `NNConv` gives edge j → i the matrix `W_ij = reshape(B · relu(A [h_i ‖ h_j] + a) + b, [C, O])`
+//! and the message `h_jᵀ W_ij`. Splitting `A = [A_t | A_s]` into its target and source halves,
+//! `z_ij = relu(u_i + v_j)` with `u_i = A_t h_i + a`, `v_j = A_s h_j`, and the message becomes
+//! `Σ_k z_ij[k] · P_j[k, :] + q_j` with the per-node `P_j[k, o] = Σ_c h_j[c] B[c·O + o, k]`
+//! and `q_j = h_jᵀ reshape(b, [C, O])`. The `q_j` term is the message of a constant hidden unit
+//! (`u = 1`, `v = 0`), so callers append it as one more k. What remains is this op:
+//!
+//! `out_i = 1/(n − 1) · Σ_{j ≠ i in i's graph} Σ_k relu(u_i[k] + v_j[k]) · P_j[k, :]`
+//!
+//! — N² · K · O multiply-adds and O(N · K · O) memory, where the composed form holds N² · C · O
+//! weights (N = 500, C = O = 64: 1 G floats). Work is split over blocks of target nodes (forward)
+//! and of source nodes (backward); backward recomputes `z`.
+
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use crate::kernels::{axpy, dot, graph_spans, Real, Simd};
+
+/// Targets (forward) or sources (backward) per work item: `P_j` rows are reused across the
+/// block while they are in L1.
+const BLOCK: usize = 8;
+
+#[derive(Clone, Copy)]
+struct Dims {
+    n: usize,
+    k: usize,
+    o: usize,
+}
+
+/// Work items: runs of at most [`BLOCK`] consecutive nodes of one graph, with the graph's span.
+fn blocks(offsets: &[usize]) -> Vec<(usize, usize, usize, usize)> {
+    let mut items = Vec::new();
+    for w in offsets.windows(2) {
+        let (lo, hi) = (w[0], w[1]);
+        let mut a = lo;
+        while a < hi {
+            let b = (a + BLOCK).min(hi);
+            items.push((a, b, lo, hi));
+            a = b;
+        }
+    }
+    items
+}
+
+/// `1/(n − 1)` for a graph of n nodes (0 for a single node, which has no neighbours: PyG's
+/// mean over nothing is 0).
+fn mean_scale<T: Real>(lo: usize, hi: usize) -> T {
+    if hi - lo > 1 {
+        T::of(1.0 / (hi - lo - 1) as f64)
+    } else {
+        T::ZERO
+    }
+}
+
+fn forward<T: Real>(offsets: &[usize], u: &[T], v: &[T], p: &[T], d: Dims) -> Vec<T> {
+    let simd = Simd::detect();
+    let (k, o) = (d.k, d.o);
+    let parts: Vec<(usize, Vec<T>)> = blocks(offsets)
+        .into_par_iter()
+        .map(|(a, b, lo, hi)| {
+            let mut acc = vec![T::ZERO; (b - a) * o];
+            simd.run(|| {
+                for j in lo..hi {
+                    let (vj, pj) = (&v[j * k..][..k], &p[j * k * o..][..k * o]);
+                    for i in a..b {
+                        if i == j {
+                            continue;
+                        }
+                        let (ui, row) = (&u[i * k..][..k], &mut acc[(i - a) * o..][..o]);
+                        for kk in 0..k {
+                            let z = ui[kk] + vj[kk];
+                            if z > T::ZERO {
+                                axpy(row, z, &pj[kk * o..][..o]);
+                            }
+                        }
+                    }
+                }
+                let s = mean_scale::<T>(lo, hi);
+                for x in acc.iter_mut() {
+                    *x = *x * s;
+                }
+            });
+            (a, acc)
+        })
+        .collect();
+    let mut out = vec![T::ZERO; d.n * o];
+    for (a, acc) in parts {
+        out[a * o..][..acc.len()].copy_from_slice(&acc);
+    }
+    out
+}
+
+/// Gradients (u, v, P) from the output gradient `g`. Per source block: `dv_j` and `dP_j` are
+/// the block's own; `du` is summed over blocks.
+fn backward<T: Real>(offsets: &[usize], u: &[T], v: &[T], p: &[T], g: &[T], d: Dims) -> (Vec<T>, Vec<T>, Vec<T>) {
+    let simd = Simd::detect();
+    let (k, o) = (d.k, d.o);
+    // the output gradient with the mean's 1/(n − 1) folded in
+    let mut gs = g.to_vec();
+    for w in offsets.windows(2) {
+        let s = mean_scale::<T>(w[0], w[1]);
+        for x in gs[w[0] * o..w[1] * o].iter_mut() {
+            *x = *x * s;
+        }
+    }
+    let items = blocks(offsets);
+    let zeros = || (vec![T::ZERO; d.n * k], Vec::new());
+    let (du, parts) = items
+        .into_par_iter()
+        .fold(zeros, |(mut du, mut parts), (a, b, lo, hi)| {
+            let mut dv = vec![T::ZERO; (b - a) * k];
+            let mut dp = vec![T::ZERO; (b - a) * k * o];
+            simd.run(|| {
+                for i in lo..hi {
+                    let (ui, gi) = (&u[i * k..][..k], &gs[i * o..][..o]);
+                    for j in a..b {
+                        if i == j {
+                            continue;
+                        }
+                        let (vj, pj) = (&v[j * k..][..k], &p[j * k * o..][..k * o]);
+                        let dpj = &mut dp[(j - a) * k * o..][..k * o];
+                        for kk in 0..k {
+                            let z = ui[kk] + vj[kk];
+                            if z > T::ZERO {
+                                let dz = dot(&pj[kk * o..][..o], gi);
+                                du[i * k + kk] += dz;
+                                dv[(j - a) * k + kk] += dz;
+                                axpy(&mut dpj[kk * o..][..o], z, gi);
+                            }
+                        }
+                    }
+                }
+            });
+            parts.push((a, dv, dp));
+            (du, parts)
+        })
+        .reduce(zeros, |(mut du, mut parts), (du2, parts2)| {
+            for (x, y) in du.iter_mut().zip(&du2) {
+                *x += *y;
+            }
+            parts.extend(parts2);
+            (du, parts)
+        });
+    let mut dv = vec![T::ZERO; d.n * k];
+    let mut dp = vec![T::ZERO; d.n * k * o];
+    for (a, v_part, p_part) in parts {
+        dv[a * k..][..v_part.len()].copy_from_slice(&v_part);
+        dp[a * k * o..][..p_part.len()].copy_from_slice(&p_part);
+    }
+    (du, dv, dp)
+}
+
+fn dims(l_u: &Layout, l_v: &Layout, l_p: &Layout) -> Result<Dims> {
+    let (n, k) = l_u.shape().dims2()?;
+    let (pn, pk, o) = l_p.shape().dims3()?;
+    if l_v.shape().dims() != [n, k] || (pn, pk) != (n, k) {
+        candle_core::bail!(
+            "edge-conv: shapes u {:?}, v {:?}, P {:?}; expected [N,K], [N,K], [N,K,O]",
+            l_u.shape(),
+            l_v.shape(),
+            l_p.shape()
+        );
+    }
+    for l in [l_u, l_v, l_p] {
+        if !l.is_contiguous() {
+            candle_core::bail!("edge-conv: inputs must be contiguous (call .contiguous())");
+        }
+    }
+    Ok(Dims { n, k, o })
+}
+
+struct EdgeConvOp {
+    offsets: Vec<usize>,
+}
+
+impl CustomOp3 for EdgeConvOp {
+    fn name(&self) -> &'static str {
+        "edge-conv"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let d = dims(l1, l2, l3)?;
+        let (o1, o2, o3) = (l1.start_offset(), l2.start_offset(), l3.start_offset());
+        let out = match (s1, s2, s3) {
+            (CpuStorage::F32(a), CpuStorage::F32(b), CpuStorage::F32(c)) => {
+                CpuStorage::F32(forward(&self.offsets, &a[o1..], &b[o2..], &c[o3..], d))
+            }
+            (CpuStorage::F64(a), CpuStorage::F64(b), CpuStorage::F64(c)) => {
+                CpuStorage::F64(forward(&self.offsets, &a[o1..], &b[o2..], &c[o3..], d))
+            }
+            _ => candle_core::bail!("edge-conv: f32 or f64 inputs of one type"),
+        };
+        Ok((out, Shape::from((d.n, d.o))))
+    }
+
+    fn bwd(
+        &self,
+        u: &Tensor,
+        v: &Tensor,
+        p: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (n, k, o) = p.dims3()?;
+        let d = Dims { n, k, o };
+        let dev = u.device();
+        let (du, dv, dp) = match u.dtype() {
+            candle_core::DType::F32 => {
+                let f = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+                let (a, b, c) = backward(&self.offsets, &f(u)?, &f(v)?, &f(p)?, &f(grad)?, d);
+                (Tensor::new(a, dev)?, Tensor::new(b, dev)?, Tensor::new(c, dev)?)
+            }
+            candle_core::DType::F64 => {
+                let f = |t: &Tensor| t.flatten_all()?.to_vec1::<f64>();
+                let (a, b, c) = backward(&self.offsets, &f(u)?, &f(v)?, &f(p)?, &f(grad)?, d);
+                (Tensor::new(a, dev)?, Tensor::new(b, dev)?, Tensor::new(c, dev)?)
+            }
+            other => candle_core::bail!("edge-conv: no backward for {other:?}"),
+        };
+        Ok((Some(du.reshape((n, k))?), Some(dv.reshape((n, k))?), Some(dp.reshape((n, k, o))?)))
+    }
+}
+
+/// The fused message step over a batch of complete graphs stacked along the node axis (graph
+/// g is nodes `offsets[g]..offsets[g + 1]`): `u`, `v` `[N,K]`, `p` `[N,K,O]` → `[N,O]`.
+pub fn batched_edge_conv(u: &Tensor, v: &Tensor, p: &Tensor, offsets: &[usize]) -> Result<Tensor> {
+    graph_spans("edge-conv", offsets, u.dim(0)?)?;
+    let op = EdgeConvOp { offsets: offsets.to_vec() };
+    u.contiguous()?.apply_op3(&v.contiguous()?, &p.contiguous()?, op)
+}
+
+/// The same step for one graph composed from candle ops (`[N,N,K]` intermediates), the
+/// reference the fused op is tested against.
+pub fn edge_conv_composed(u: &Tensor, v: &Tensor, p: &Tensor) -> Result<Tensor> {
+    let (n, k, o) = p.dims3()?;
+    let z = u.unsqueeze(1)?.broadcast_add(&v.unsqueeze(0)?)?.relu()?; // [i, j, k]
+    let off_diagonal = (Tensor::ones((n, n), u.dtype(), u.device())? - Tensor::eye(n, u.dtype(), u.device())?)?;
+    let z = z.broadcast_mul(&off_diagonal.unsqueeze(2)?)?;
+    // out[i, :] = Σ_j Σ_k z[i, j, k] P[j, k, :]
+    let out = z.reshape((n, n * k))?.matmul(&p.reshape((n * k, o))?)?;
+    if n > 1 {
+        out / (n - 1) as f64
+    } else {
+        out.zeros_like()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device, Var};
+    use rand::{Rng, SeedableRng};
+
+    fn random(shape: &[usize], seed: u64, dtype: DType) -> Tensor {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let n: usize = shape.iter().product();
+        let v: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).unwrap().to_dtype(dtype).unwrap()
+    }
+
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
+        let d = (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap();
+        d.to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap()
+    }
+
+    #[test]
+    fn forward_matches_the_composed_reference() {
+        let (n, k, o) = (29, 33, 64);
+        let (u, v, p) =
+            (random(&[n, k], 1, DType::F32), random(&[n, k], 2, DType::F32), random(&[n, k, o], 3, DType::F32));
+        let fused = batched_edge_conv(&u, &v, &p, &[0, n]).unwrap();
+        let composed = edge_conv_composed(&u, &v, &p).unwrap();
+        assert!(max_abs_diff(&fused, &composed) < 1e-5, "{}", max_abs_diff(&fused, &composed));
+    }
+
+    #[test]
+    fn gradients_match_the_composed_reference() {
+        let (n, k, o) = (21, 9, 16);
+        let vars: Vec<Var> = [vec![n, k], vec![n, k], vec![n, k, o]]
+            .iter()
+            .enumerate()
+            .map(|(s, shape)| Var::from_tensor(&random(shape, 10 + s as u64, DType::F64)).unwrap())
+            .collect();
+        let w = random(&[n, o], 20, DType::F64);
+        let loss = |out: Tensor| (out * &w).unwrap().sum_all().unwrap();
+        let (u, v, p) = (vars[0].as_tensor(), vars[1].as_tensor(), vars[2].as_tensor());
+        let g_fused = loss(batched_edge_conv(u, v, p, &[0, n]).unwrap()).backward().unwrap();
+        let g_composed = loss(edge_conv_composed(u, v, p).unwrap()).backward().unwrap();
+        for var in &vars {
+            let (a, b) = (g_fused.get(var.as_tensor()).unwrap(), g_composed.get(var.as_tensor()).unwrap());
+            assert!(max_abs_diff(a, b) < 1e-10, "{}", max_abs_diff(a, b));
+        }
+    }
+
+    #[test]
+    fn gradients_match_finite_differences() {
+        let (n, k, o) = (7, 5, 4);
+        let inputs =
+            [random(&[n, k], 31, DType::F64), random(&[n, k], 32, DType::F64), random(&[n, k, o], 33, DType::F64)];
+        let w = random(&[n, o], 34, DType::F64);
+        let loss = |x: &[Tensor]| {
+            (batched_edge_conv(&x[0], &x[1], &x[2], &[0, 3, n]).unwrap() * &w).unwrap().sum_all().unwrap()
+        };
+        let vars: Vec<Var> = inputs.iter().map(|t| Var::from_tensor(t).unwrap()).collect();
+        let tensors: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+        let grads = loss(&tensors).backward().unwrap();
+        let eps = 1e-6;
+        for (which, var) in vars.iter().enumerate() {
+            let analytic = grads.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap();
+            let base = inputs[which].flatten_all().unwrap().to_vec1::<f64>().unwrap();
+            for idx in 0..base.len() {
+                let at = |delta: f64| {
+                    let mut moved = base.clone();
+                    moved[idx] += delta;
+                    let mut x = inputs.to_vec();
+                    x[which] = Tensor::from_vec(moved, inputs[which].shape(), &Device::Cpu).unwrap();
+                    loss(&x).to_scalar::<f64>().unwrap()
+                };
+                let numeric = (at(eps) - at(-eps)) / (2.0 * eps);
+                // relu kinks make a difference quotient straddling one unreliable; inputs are
+                // random, so a kink within eps of an input is vanishingly rare
+                assert!((numeric - analytic[idx]).abs() < 1e-6, "input {which}[{idx}]: {numeric} vs {}", analytic[idx]);
+            }
+        }
+    }
+
+    #[test]
+    fn batches_equal_their_graphs_run_alone() {
+        let (k, o) = (6, 8);
+        let sizes = [1, 5, 12, 2];
+        let n: usize = sizes.iter().sum();
+        let (u, v, p) =
+            (random(&[n, k], 41, DType::F32), random(&[n, k], 42, DType::F32), random(&[n, k, o], 43, DType::F32));
+        let mut offsets = vec![0];
+        for s in sizes {
+            offsets.push(offsets.last().unwrap() + s);
+        }
+        let batched = batched_edge_conv(&u, &v, &p, &offsets).unwrap();
+        for w in offsets.windows(2) {
+            let (lo, len) = (w[0], w[1] - w[0]);
+            let alone = edge_conv_composed(
+                &u.narrow(0, lo, len).unwrap(),
+                &v.narrow(0, lo, len).unwrap(),
+                &p.narrow(0, lo, len).unwrap(),
+            )
+            .unwrap();
+            assert!(max_abs_diff(&batched.narrow(0, lo, len).unwrap(), &alone) < 1e-5);
+        }
+        // a graph of one node has no neighbours: its messages are 0
+        assert_eq!(batched.narrow(0, 0, 1).unwrap().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap(), 0.0);
+    }
+
+    #[test]
+    fn bad_shapes_and_offsets_are_refused() {
+        let u = random(&[4, 3], 1, DType::F32);
+        let p = random(&[4, 3, 2], 2, DType::F32);
+        assert!(batched_edge_conv(&u, &random(&[4, 2], 3, DType::F32), &p, &[0, 4]).is_err());
+        assert!(batched_edge_conv(&u, &u, &p, &[0, 3]).unwrap_err().to_string().contains("offsets"));
+    }
+}

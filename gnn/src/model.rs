@@ -1,0 +1,386 @@
+//! One interface over the three architectures: which one (`Arch`), for which temporal window
+//! (`ModelSpec`), and the network itself (`Model`).
+
+use candle_core::{Device, Tensor};
+use candle_nn::VarMap;
+
+use crate::ecc::{EccConfig, EccNet};
+use crate::gatv2::{Gatv2Config, Gatv2Net};
+use crate::layers::Pass;
+use crate::GnnError;
+
+/// The architectures of SPEC §6.1.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Arch {
+    /// Standard GATv2 (≈ 35 K parameters).
+    StandardGatv2,
+    /// Complex GATv2 (≈ 170 K parameters).
+    ComplexGatv2,
+    /// Edge-conditioned convolution (≈ 440 K parameters).
+    Ecc,
+    /// Baseline: the Standard model's input layer and head per voxel, without message passing.
+    VoxelMlp,
+}
+
+impl Arch {
+    /// The graph networks of SPEC §6.1, in the order reports list them.
+    pub const GNNS: [Arch; 3] = [Arch::StandardGatv2, Arch::ComplexGatv2, Arch::Ecc];
+    /// Every architecture, the baseline last.
+    pub const ALL: [Arch; 4] = [Arch::StandardGatv2, Arch::ComplexGatv2, Arch::Ecc, Arch::VoxelMlp];
+
+    /// The name used on the command line and in files.
+    pub fn name(self) -> &'static str {
+        match self {
+            Arch::StandardGatv2 => "standard-gatv2",
+            Arch::ComplexGatv2 => "complex-gatv2",
+            Arch::Ecc => "ecc",
+            Arch::VoxelMlp => "voxel-mlp",
+        }
+    }
+}
+
+impl std::fmt::Display for Arch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Arch {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Arch::ALL.into_iter().find(|a| a.name() == s).ok_or_else(|| {
+            let names: Vec<&str> = Arch::ALL.iter().map(|a| a.name()).collect();
+            format!("unknown architecture {s:?}; expected one of {}", names.join(", "))
+        })
+    }
+}
+
+/// An architecture for a temporal window (T1 → 16 features, T3 / T5 → 17).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+pub struct ModelSpec {
+    /// The architecture.
+    pub arch: Arch,
+    /// Frames per graph: 1, 3 or 5.
+    pub window: usize,
+    /// GATv2 only: residual convolutions (PyG `GATv2Conv(residual=True)`, tensors
+    /// `convs.k.res.weight`), off in SPEC §6.1's definition.
+    #[serde(default)]
+    pub residual: bool,
+}
+
+impl ModelSpec {
+    /// Checks the window.
+    pub fn new(arch: Arch, window: usize) -> Result<Self, GnnError> {
+        if ![1, 3, 5].contains(&window) {
+            return Err(GnnError::Input(format!("window {window}: models exist for windows 1, 3 and 5")));
+        }
+        Ok(ModelSpec { arch, window, residual: false })
+    }
+
+    /// The same spec with residual GATv2 convolutions (refused for the other architectures).
+    pub fn with_residual(self, residual: bool) -> Result<Self, GnnError> {
+        if residual && !matches!(self.arch, Arch::StandardGatv2 | Arch::ComplexGatv2) {
+            return Err(GnnError::Input(format!("{}: only the GATv2 models have a residual variant", self.arch)));
+        }
+        Ok(ModelSpec { residual, ..self })
+    }
+
+    /// Node features the model takes.
+    pub fn in_features(self) -> usize {
+        if self.window == 1 {
+            16
+        } else {
+            17
+        }
+    }
+}
+
+impl std::fmt::Display for ModelSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}{} T{}", self.arch, if self.residual { " (residual)" } else { "" }, self.window)
+    }
+}
+
+/// Per-feature standardisation `(x − mean) / std` applied before the network, fitted on the
+/// training split. It is stored beside the weights as `input_norm.mean` / `input_norm.std`
+/// (`[F]`); a file without them (e.g. from PyG) takes raw features.
+#[derive(Debug, Clone)]
+pub struct InputNorm {
+    /// Mean per feature.
+    pub mean: Vec<f32>,
+    /// Standard deviation per feature (features with none get 1).
+    pub std: Vec<f32>,
+}
+
+impl InputNorm {
+    /// Fits mean and standard deviation per feature over rows of `width` values.
+    pub fn fit<'a>(rows: impl IntoIterator<Item = &'a [f32]>, width: usize) -> InputNorm {
+        let (mut sum, mut sq, mut n) = (vec![0f64; width], vec![0f64; width], 0usize);
+        for row in rows {
+            for (k, v) in row.iter().enumerate().take(width) {
+                sum[k] += f64::from(*v);
+                sq[k] += f64::from(*v) * f64::from(*v);
+            }
+            n += 1;
+        }
+        let n = n.max(1) as f64;
+        let mean: Vec<f64> = sum.iter().map(|s| s / n).collect();
+        let std = sq
+            .iter()
+            .zip(&mean)
+            .map(|(q, m)| {
+                let sd = (q / n - m * m).max(0.0).sqrt();
+                if sd > 1e-6 {
+                    sd as f32
+                } else {
+                    1.0
+                }
+            })
+            .collect();
+        InputNorm { mean: mean.iter().map(|m| *m as f32).collect(), std }
+    }
+
+    fn tensors(&self, device: &Device) -> candle_core::Result<(Tensor, Tensor)> {
+        let f = self.mean.len();
+        Ok((Tensor::from_vec(self.mean.clone(), f, device)?, Tensor::from_vec(self.std.clone(), f, device)?))
+    }
+}
+
+/// The networks behind [`Model`].
+#[derive(Debug, Clone)]
+enum Net {
+    Gatv2(Gatv2Net),
+    Ecc(EccNet),
+    Mlp(VoxelMlp),
+}
+
+/// A network of any architecture, with its input standardisation and decision threshold.
+#[derive(Debug, Clone)]
+pub struct Model {
+    spec: ModelSpec,
+    net: Net,
+    /// (mean, std) tensors `[F]`.
+    input_norm: Option<(Tensor, Tensor)>,
+    /// Probability above which a node is called occupied.
+    threshold: f64,
+    /// Where the weights live, for saving.
+    weights: Weights,
+}
+
+/// The tensors behind a model: trainable variables, or what a file held.
+#[derive(Clone)]
+enum Weights {
+    Vars(VarMap),
+    Loaded(std::collections::HashMap<String, Tensor>),
+}
+
+/// Names of the optional tensors beside the network's own.
+impl std::fmt::Debug for Weights {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Weights::Vars(_) => "Weights::Vars",
+            Weights::Loaded(_) => "Weights::Loaded",
+        })
+    }
+}
+
+const NORM_MEAN: &str = "input_norm.mean";
+const NORM_STD: &str = "input_norm.std";
+const THRESHOLD: &str = "decision.threshold";
+
+impl Model {
+    fn build(spec: ModelSpec, vb: candle_nn::VarBuilder) -> candle_core::Result<Net> {
+        let f = spec.in_features();
+        Ok(match spec.arch {
+            Arch::StandardGatv2 => {
+                Net::Gatv2(Gatv2Net::new(Gatv2Config::standard(f).with_residual(spec.residual), vb)?)
+            }
+            Arch::ComplexGatv2 => Net::Gatv2(Gatv2Net::new(Gatv2Config::complex(f).with_residual(spec.residual), vb)?),
+            Arch::Ecc => Net::Ecc(EccNet::new(EccConfig::standard(f), vb)?),
+            Arch::VoxelMlp => Net::Mlp(VoxelMlp::new(f, vb)?),
+        })
+    }
+
+    /// A fresh network with its variables in `varmap`, taking inputs through `input_norm`.
+    pub fn fresh(
+        spec: ModelSpec,
+        varmap: &VarMap,
+        input_norm: Option<&InputNorm>,
+        device: &Device,
+    ) -> Result<Model, GnnError> {
+        if let Some(n) = input_norm {
+            if n.mean.len() != spec.in_features() || n.std.len() != spec.in_features() {
+                return Err(GnnError::Input(format!(
+                    "input normalisation for {} features; {spec} takes {}",
+                    n.mean.len(),
+                    spec.in_features()
+                )));
+            }
+        }
+        let vb = candle_nn::VarBuilder::from_varmap(varmap, candle_core::DType::F32, device);
+        let run = || -> candle_core::Result<Model> {
+            Ok(Model {
+                spec,
+                net: Model::build(spec, vb)?,
+                input_norm: input_norm.map(|n| n.tensors(device)).transpose()?,
+                threshold: 0.5,
+                weights: Weights::Vars(varmap.clone()),
+            })
+        };
+        run().map_err(GnnError::candle)
+    }
+
+    /// Loads a network from `.safetensors` (names in `docs/models.md`; extra tensors such as
+    /// PyG's `num_batches_tracked` are ignored, a missing or misshaped one is an error naming
+    /// it).
+    pub fn load(spec: ModelSpec, path: &std::path::Path, device: &Device) -> Result<Model, GnnError> {
+        let bad = |e: candle_core::Error| GnnError::Model { path: path.display().to_string(), message: e.to_string() };
+        let tensors = candle_core::safetensors::load(path, device).map_err(bad)?;
+        Model::from_tensors(spec, tensors, &path.display().to_string(), device)
+    }
+
+    /// Loads a network from the bytes of a `.safetensors` file (`origin` names it in errors).
+    pub fn from_bytes(spec: ModelSpec, bytes: &[u8], origin: &str, device: &Device) -> Result<Model, GnnError> {
+        let tensors = candle_core::safetensors::load_buffer(bytes, device)
+            .map_err(|e| GnnError::Model { path: origin.to_owned(), message: e.to_string() })?;
+        Model::from_tensors(spec, tensors, origin, device)
+    }
+
+    fn from_tensors(
+        spec: ModelSpec,
+        tensors: std::collections::HashMap<String, Tensor>,
+        origin: &str,
+        device: &Device,
+    ) -> Result<Model, GnnError> {
+        let bad = |e: candle_core::Error| GnnError::Model { path: origin.to_owned(), message: e.to_string() };
+        let run = || -> candle_core::Result<Model> {
+            let f = spec.in_features();
+            let vb = candle_nn::VarBuilder::from_tensors(tensors.clone(), candle_core::DType::F32, device);
+            let input_norm = if vb.contains_tensor(NORM_MEAN) {
+                let (mean, std) = (vb.get(f, NORM_MEAN)?, vb.get(f, NORM_STD)?);
+                if std.to_vec1::<f32>()?.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
+                    candle_core::bail!("{NORM_STD} must be finite and positive");
+                }
+                Some((mean, std))
+            } else {
+                None
+            };
+            let threshold = if vb.contains_tensor(THRESHOLD) {
+                let t = f64::from(vb.get(1, THRESHOLD)?.to_vec1::<f32>()?[0]);
+                if !(t > 0.0 && t < 1.0) {
+                    candle_core::bail!("{THRESHOLD} is {t}; it must lie strictly between 0 and 1");
+                }
+                t
+            } else {
+                0.5
+            };
+            if !spec.residual && vb.contains_tensor("convs.0.res.weight") {
+                candle_core::bail!("the file has residual convolutions (convs.0.res.weight): load it as residual");
+            }
+            let net = Model::build(spec, vb)?;
+            Ok(Model { spec, net, input_norm, threshold, weights: Weights::Loaded(tensors) })
+        };
+        run().map_err(bad)
+    }
+
+    /// The same model calling nodes occupied above probability `p`.
+    pub fn with_decision_threshold(mut self, p: f64) -> Model {
+        self.threshold = p;
+        self
+    }
+
+    /// The probability above which a node is called occupied (0.5 unless the file says).
+    pub fn decision_threshold(&self) -> f64 {
+        self.threshold
+    }
+
+    /// The threshold as a logit: a node is occupied when its logit exceeds this.
+    pub fn decision_logit(&self) -> f32 {
+        (self.threshold / (1.0 - self.threshold)).ln() as f32
+    }
+
+    /// Saves weights, input standardisation and decision threshold as one `.safetensors` file.
+    pub fn save(&self, path: &std::path::Path) -> Result<(), GnnError> {
+        let mut tensors: std::collections::HashMap<String, Tensor> = match &self.weights {
+            Weights::Vars(v) => v
+                .data()
+                .lock()
+                .map_err(|_| GnnError::Tensor("variable map poisoned".into()))?
+                .iter()
+                .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+                .collect(),
+            Weights::Loaded(t) => t.clone(),
+        };
+        if let Some((mean, std)) = &self.input_norm {
+            tensors.insert(NORM_MEAN.into(), mean.clone());
+            tensors.insert(NORM_STD.into(), std.clone());
+        }
+        let threshold = Tensor::new(&[self.threshold as f32], mean_device(&tensors)).map_err(GnnError::candle)?;
+        tensors.insert(THRESHOLD.into(), threshold);
+        candle_core::safetensors::save(&tensors, path)
+            .map_err(|e| GnnError::Model { path: path.display().to_string(), message: e.to_string() })
+    }
+
+    /// What the model is.
+    pub fn spec(&self) -> ModelSpec {
+        self.spec
+    }
+
+    /// Node features per node.
+    pub fn in_features(&self) -> usize {
+        self.spec.in_features()
+    }
+
+    /// One graph `[N, F]` → one logit per node.
+    pub fn forward(&self, x: &Tensor, pass: Pass<'_>) -> Result<Tensor, GnnError> {
+        let n = x.dims().first().copied().unwrap_or(0);
+        self.forward_batch(x, &[0, n], pass)
+    }
+
+    /// A batch of graphs stacked along the node axis (graph g is nodes
+    /// `offsets[g]..offsets[g + 1]`; each graph complete on its own) → one logit per node.
+    pub fn forward_batch(&self, x: &Tensor, offsets: &[usize], pass: Pass<'_>) -> Result<Tensor, GnnError> {
+        crate::check_features(x, self.in_features())?;
+        let x = match &self.input_norm {
+            Some((mean, std)) => x.broadcast_sub(mean).and_then(|t| t.broadcast_div(std)).map_err(GnnError::candle)?,
+            None => x.clone(),
+        };
+        match &self.net {
+            Net::Gatv2(n) => n.forward_batch(&x, offsets, pass),
+            Net::Ecc(n) => n.forward_batch(&x, offsets, pass),
+            Net::Mlp(n) => n.forward(&x, pass).map_err(GnnError::candle),
+        }
+    }
+}
+
+fn mean_device(tensors: &std::collections::HashMap<String, Tensor>) -> &Device {
+    tensors.values().next().map_or(&Device::Cpu, |t| t.device())
+}
+
+/// The per-voxel baseline: `input_proj` Linear(in → 64) → ReLU → `head.0` Linear(64 → 128) →
+/// ReLU → Dropout(0.5) → `head.3` Linear(128 → 1): the Standard model without its convolutions.
+#[derive(Debug, Clone)]
+struct VoxelMlp {
+    input_proj: candle_nn::Linear,
+    head_hidden: candle_nn::Linear,
+    head_out: candle_nn::Linear,
+}
+
+impl VoxelMlp {
+    fn new(in_features: usize, vb: candle_nn::VarBuilder) -> candle_core::Result<Self> {
+        use crate::layers::glorot_linear;
+        Ok(VoxelMlp {
+            input_proj: glorot_linear(in_features, 64, vb.pp("input_proj"))?,
+            head_hidden: glorot_linear(64, 128, vb.pp("head").pp(0))?,
+            head_out: glorot_linear(128, 1, vb.pp("head").pp(3))?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor, mut pass: Pass<'_>) -> candle_core::Result<Tensor> {
+        use candle_core::Module;
+        let h = self.input_proj.forward(x)?.relu()?;
+        let h = self.head_hidden.forward(&h)?.relu()?;
+        self.head_out.forward(&pass.dropout(&h, 0.5)?)?.squeeze(1)
+    }
+}
