@@ -32,7 +32,15 @@ fn demo_runs_and_writes_a_complete_summary() {
     assert!(s["paired_frames"].as_u64().unwrap() as f64 >= 0.97 * sent as f64, "{s}");
     assert!(s["rejected"].as_object().unwrap().is_empty(), "{s}");
     assert!(s["graph_summaries_seen_over_zenoh"].as_u64().unwrap() >= s["cycles"].as_u64().unwrap() - 2, "{s}");
-    for stage in ["agent_to_server", "transform", "filters", "labels", "graph", "preprocessing", "end_to_end"] {
+    // the shipped model ran on every cycle and is scored against the geometric ground truth
+    let occ = &s["occupancy"];
+    assert!(occ["model"].as_str().unwrap().contains("shipped"), "{s}");
+    assert!(occ["frames_seen_over_zenoh"].as_u64().unwrap() >= s["cycles"].as_u64().unwrap() - 2, "{s}");
+    assert!(occ["f1"].as_f64().unwrap() > 0.6 && occ["precision"].as_f64().unwrap() > 0.5, "{s}");
+    assert!(stdout.contains("online vs geometric ground truth") && stdout.contains("end-to-end"), "{stdout}");
+    for stage in
+        ["agent_to_server", "transform", "filters", "labels", "graph", "preprocessing", "inference", "end_to_end"]
+    {
         assert!(s["latency_us"][stage]["p50"].as_f64().unwrap() > 0.0, "{stage}: {s}");
     }
     for r in s["robots"].as_array().unwrap() {
@@ -342,5 +350,69 @@ fn infer_prints_logits_and_refuses_bad_input() {
     std::fs::write(&graph, serde_json::json!({ "x": rows }).to_string()).unwrap();
     let e = err(infer("standard-gatv2", "3", &dir.join("missing.safetensors"), &graph));
     assert!(e.contains("missing.safetensors"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// `cpml dataset build` → `cpml train` → `cpml eval` → `cpml infer` on what they wrote.
+#[test]
+fn train_and_eval_write_reports_plots_and_a_loadable_model() {
+    let dir = std::env::temp_dir().join(format!("cpml-train-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let protocol = dir.join("mini.toml");
+    std::fs::write(
+        &protocol,
+        "name = 'mini'\nseconds = 2.0\n\
+         [[session]]\nid = 'a'\nlayout = 'layout1'\nscenario = 'horizontal'\nseed = 1\nsplit = 'train'\n\
+         [[session]]\nid = 'b'\nlayout = 'layout2'\nscenario = 'random'\nseed = 2\nsplit = 'validation'\n\
+         [[session]]\nid = 'c'\nlayout = 'layout1'\nscenario = 'random'\nseed = 3\nsplit = 'test'\n",
+    )
+    .unwrap();
+    let data = dir.join("data");
+    let ok = |out: std::process::Output| {
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    };
+    ok(cpml()
+        .args(["dataset", "build", "--window", "1", "--protocol"])
+        .arg(&protocol)
+        .arg("--out")
+        .arg(&data)
+        .output()
+        .unwrap());
+    let run = dir.join("run");
+    let stdout = ok(cpml()
+        .args(["train", "--arch", "voxel-mlp", "--window", "1", "--epochs", "3", "--batch-graphs", "8", "--data"])
+        .arg(&data)
+        .arg("--out")
+        .arg(&run)
+        .output()
+        .unwrap());
+    assert!(stdout.contains("best epoch"), "{stdout}");
+    for file in ["model.safetensors", "report.json", "loss.png", "confusion.png", "pr.png"] {
+        assert!(run.join(file).is_file(), "{file} missing");
+    }
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["history"].as_array().unwrap().len(), 3);
+    assert_eq!(report["config"]["spec"]["arch"], "voxel-mlp");
+    let eval = dir.join("eval");
+    let stdout =
+        ok(cpml().args(["eval", "--latency-graphs", "5", "--run"]).arg(&run).arg("--out").arg(&eval).output().unwrap());
+    assert!(stdout.contains("all occupied") && stdout.contains("voxel-mlp T1"), "{stdout}");
+    let e: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(eval.join("eval.json")).unwrap()).unwrap();
+    let rows = e["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 3, "two baselines and the model: {rows:?}");
+    assert_eq!(rows[0]["recall"], 1.0, "all occupied finds every occupied voxel");
+    assert!(eval.join("eval-f1.png").is_file() && eval.join("eval.md").is_file());
+    // a T1 model refuses T3 training data, naming the flag
+    let out = cpml()
+        .args(["train", "--arch", "voxel-mlp", "--window", "3", "--epochs", "1", "--data"])
+        .arg(&data)
+        .arg("--out")
+        .arg(dir.join("bad"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--window 3"), "{}", String::from_utf8_lossy(&out.stderr));
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -24,13 +24,13 @@ class Gatv2Net(torch.nn.Module):
     """Standard GATv2 (hidden 64, 4 heads, 3 layers) or Complex GATv2 (128, 8, 4, LayerNorm)."""
 
     def __init__(self, in_features, hidden, heads, layers, attention_dropout, layer_dropout, layer_norm,
-                 head_hidden, head_dropout=0.5):
+                 head_hidden, head_dropout=0.5, residual=False):
         super().__init__()
         self.layer_dropout = layer_dropout
         self.input_proj = Linear(in_features, hidden)
         self.convs = ModuleList([
             GATv2Conv(hidden, hidden // heads, heads=heads, concat=True, add_self_loops=True,
-                      negative_slope=0.2, dropout=attention_dropout)
+                      negative_slope=0.2, dropout=attention_dropout, residual=residual)
             for _ in range(layers)
         ])
         self.norms = ModuleList([BatchNorm(hidden) for _ in range(layers)])
@@ -74,13 +74,32 @@ class EccNet(torch.nn.Module):
         return self.head(h).squeeze(-1)
 
 
-def build(arch: str, window: int) -> torch.nn.Module:
-    """The model for an architecture name and temporal window (T1: 16 features, T3/T5: 17)."""
+class VoxelMlp(torch.nn.Module):
+    """The per-voxel baseline: Standard GATv2's input layer and head without the convolutions."""
+
+    def __init__(self, in_features):
+        super().__init__()
+        self.input_proj = Linear(in_features, 64)
+        self.head = Sequential(Linear(64, 128), ReLU(), Dropout(0.5), Linear(128, 1))
+
+    def forward(self, x, edge_index):
+        return self.head(F.relu(self.input_proj(x))).squeeze(-1)
+
+
+def build(arch: str, window: int, residual: bool = False) -> torch.nn.Module:
+    """The model for an architecture name and temporal window (T1: 16 features, T3/T5: 17).
+
+    `residual` selects GATv2Conv(residual=True) (PyG ≥ 2.5), CPML's `--residual` variant.
+    """
     features = 16 if window == 1 else 17
+    if residual and arch not in ("standard-gatv2", "complex-gatv2"):
+        raise ValueError(f"{arch}: only the GATv2 models have a residual variant")
     if arch == "standard-gatv2":
-        return Gatv2Net(features, 64, 4, 3, 0.2, 0.0, False, 128)
+        return Gatv2Net(features, 64, 4, 3, 0.2, 0.0, False, 128, residual=residual)
     if arch == "complex-gatv2":
-        return Gatv2Net(features, 128, 8, 4, 0.0, 0.3, True, 256)
+        return Gatv2Net(features, 128, 8, 4, 0.0, 0.3, True, 256, residual=residual)
     if arch == "ecc":
         return EccNet(features)
-    raise ValueError(f"unknown architecture {arch!r}: standard-gatv2, complex-gatv2 or ecc")
+    if arch == "voxel-mlp":
+        return VoxelMlp(features)
+    raise ValueError(f"unknown architecture {arch!r}: standard-gatv2, complex-gatv2, ecc or voxel-mlp")

@@ -2,12 +2,18 @@
 
     pip install torch torch_geometric safetensors
     python examples/pyg/export.py --arch standard-gatv2 --window 3 --out model.safetensors \
-        [--state trained.pt] [--graph graph.json --logits expected.json]
+        [--residual] [--state trained.pt] [--graph graph.json --logits expected.json] \
+        [--input-norm norm.json] [--threshold 0.3]
 
-Then `cpml infer --arch standard-gatv2 --window 3 --model model.safetensors --graph graph.json`
+Then `cpml infer --arch standard-gatv2 --window 3 [--residual] --model model.safetensors --graph graph.json`
 prints the same logits (within 1e-4). Without `--state` the weights are the random
 initialisation (after one training-mode pass, so BatchNorm's running statistics are not the
 defaults), which is enough to check the loading.
+
+Optional extras CPML reads from the same file: `input_norm.mean` / `input_norm.std` ([F], the
+per-feature standardisation applied before the network; give `--input-norm` a JSON file
+`{"mean": [...], "std": [...]}` if you trained on standardised features) and
+`decision.threshold` ([1], the probability above which a voxel is called occupied).
 """
 
 import argparse
@@ -21,7 +27,10 @@ from cpml_models import build, complete_edge_index
 
 def main():
     p = argparse.ArgumentParser()
-    p.add_argument("--arch", required=True, choices=["standard-gatv2", "complex-gatv2", "ecc"])
+    p.add_argument("--arch", required=True, choices=["standard-gatv2", "complex-gatv2", "ecc", "voxel-mlp"])
+    p.add_argument("--residual", action="store_true", help="GATv2Conv(residual=True)")
+    p.add_argument("--input-norm", help='JSON {"mean": [...], "std": [...]} to store with the weights')
+    p.add_argument("--threshold", type=float, help="decision threshold on the probability to store")
     p.add_argument("--window", type=int, default=3, choices=[1, 3, 5])
     p.add_argument("--out", required=True)
     p.add_argument("--state", help="a torch state dict (.pt) to export instead of fresh weights")
@@ -32,10 +41,18 @@ def main():
     a = p.parse_args()
 
     torch.manual_seed(a.seed)
-    model = build(a.arch, a.window)
+    model = build(a.arch, a.window, a.residual)
     features = 16 if a.window == 1 else 17
     x = torch.rand(a.nodes, features)
     edge_index = complete_edge_index(a.nodes)
+    extra = {}
+    if a.input_norm:
+        with open(a.input_norm) as f:
+            norm = json.load(f)
+        extra["input_norm.mean"] = torch.tensor(norm["mean"], dtype=torch.float32)
+        extra["input_norm.std"] = torch.tensor(norm["std"], dtype=torch.float32)
+    if a.threshold is not None:
+        extra["decision.threshold"] = torch.tensor([a.threshold], dtype=torch.float32)
     if a.state:
         model.load_state_dict(torch.load(a.state))
     else:
@@ -43,9 +60,14 @@ def main():
         model(x, edge_index)  # moves the running statistics
     model.eval()
     with torch.no_grad():
-        logits = model(x, edge_index)
+        inputs = x
+        if "input_norm.mean" in extra:
+            inputs = (x - extra["input_norm.mean"]) / extra["input_norm.std"]
+        logits = model(inputs, edge_index)
     # safetensors wants contiguous tensors; num_batches_tracked (int64) is kept, CPML ignores it
-    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, a.out)
+    tensors = {k: v.contiguous() for k, v in model.state_dict().items()}
+    tensors.update(extra)
+    save_file(tensors, a.out)
     with open(a.graph, "w") as f:
         json.dump({"x": x.tolist()}, f)
     with open(a.logits, "w") as f:

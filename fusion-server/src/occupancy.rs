@@ -124,6 +124,28 @@ pub fn score(confusion: &mut Confusion, cycle: &Cycle, probabilities: &[f32], th
     }
 }
 
+/// The frames a cycle fused, as the wire names them.
+pub(crate) fn source_frames(cycle: &Cycle) -> Vec<v1::SourceFrame> {
+    cycle
+        .sources
+        .iter()
+        .map(|s| v1::SourceFrame { robot_id: s.robot_id, seq: s.seq, source_timestamp_ns: s.source_timestamp_ns })
+        .collect()
+}
+
+/// Where a cycle's time went, measured from its newest frame.
+pub(crate) fn latency_breakdown(cycle: &Cycle, timing: &FrameTiming) -> v1::LatencyBreakdown {
+    let newest = cycle.sources.iter().max_by_key(|s| s.server_timestamp_ns);
+    v1::LatencyBreakdown {
+        sensor_timestamp_ns: newest.map_or(0, |s| s.server_timestamp_ns),
+        received_ns: newest.map_or(0, |s| s.received_ns),
+        sync_wait_ns: cycle.sync_wait_ns.max(0) as u64,
+        preprocessing_ns: timing.preprocessing_ns.max(0) as u64,
+        inference_ns: timing.inference_ns.max(0) as u64,
+        published_ns: timing.published_ns,
+    }
+}
+
 /// Timings of a cycle, ns (absolute ones in the server clock).
 pub struct FrameTiming {
     /// Transform, filters, labels, graph.
@@ -147,7 +169,6 @@ pub fn frame_message(
 ) -> v1::OccupancyFrame {
     let g = &cycle.graph;
     let f = g.num_features;
-    let newest = cycle.sources.iter().max_by_key(|s| s.server_timestamp_ns);
     let voxels = (0..g.current_nodes)
         .map(|i| {
             let [ix, iy, iz] = g.voxel[i];
@@ -162,21 +183,40 @@ pub fn frame_message(
         fusion_cycle: cycle.index,
         voxel_size_m: voxel_m as f32,
         voxels,
-        sources: cycle
-            .sources
-            .iter()
-            .map(|s| v1::SourceFrame { robot_id: s.robot_id, seq: s.seq, source_timestamp_ns: s.source_timestamp_ns })
-            .collect(),
+        sources: source_frames(cycle),
         single_robot: cycle.single_robot,
-        latency: Some(v1::LatencyBreakdown {
-            sensor_timestamp_ns: newest.map_or(0, |s| s.server_timestamp_ns),
-            received_ns: newest.map_or(0, |s| s.received_ns),
-            sync_wait_ns: cycle.sync_wait_ns.max(0) as u64,
-            preprocessing_ns: timing.preprocessing_ns.max(0) as u64,
-            inference_ns: timing.inference_ns.max(0) as u64,
-            published_ns: timing.published_ns,
-        }),
+        latency: Some(latency_breakdown(cycle, timing)),
         model: model.name.clone(),
         decision_threshold: model.threshold() as f32,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shipped_model_loads_and_bad_settings_name_the_field() {
+        let shipped = ModelConfig::default().load(SHIPPED_WINDOW).unwrap().unwrap();
+        assert!(shipped.name().contains("shipped"));
+        assert!(ModelConfig { enabled: false, ..Default::default() }.load(1).unwrap().is_none());
+        let err = |c: ModelConfig, window: usize| c.load(window).unwrap_err().to_string();
+        let e = err(ModelConfig { file: "/nonexistent/m.safetensors".into(), ..Default::default() }, SHIPPED_WINDOW);
+        assert!(e.starts_with("model.file") && e.contains("/nonexistent/m.safetensors"), "{e}");
+        let e = err(ModelConfig::default(), SHIPPED_WINDOW + 2);
+        assert!(e.starts_with("model.window") && e.contains("graph.window"), "{e}");
+        let e = err(ModelConfig { arch: "resnet".into(), ..Default::default() }, SHIPPED_WINDOW);
+        assert!(e.starts_with("model.arch") && e.contains("resnet"), "{e}");
+        // the shipped weights under another architecture: a tensor is missing
+        let e = err(ModelConfig { arch: "ecc".into(), residual: false, ..Default::default() }, SHIPPED_WINDOW);
+        assert!(e.starts_with("model.file") && e.contains("convs.0"), "{e}");
+        let e = err(ModelConfig { threshold: Some(1.5), ..Default::default() }, SHIPPED_WINDOW);
+        assert!(e.starts_with("model.threshold"), "{e}");
+        // a truncated file
+        let path = std::env::temp_dir().join(format!("cpml-truncated-{}.safetensors", std::process::id()));
+        std::fs::write(&path, &SHIPPED_MODEL[..SHIPPED_MODEL.len() / 2]).unwrap();
+        let e = err(ModelConfig { file: path.display().to_string(), ..Default::default() }, SHIPPED_WINDOW);
+        assert!(e.starts_with("model.file"), "{e}");
+        std::fs::remove_file(&path).unwrap();
     }
 }

@@ -435,19 +435,16 @@ async fn clock_sync_loop(
 }
 
 fn summary_message(cycle: &Cycle, preprocessing_ns: i64) -> v1::GraphSummary {
-    let newest = cycle.sources.iter().max_by_key(|s| s.server_timestamp_ns);
     let mut class_points = vec![0u32; 5];
     for c in &cycle.labels {
         class_points[*c as usize] += 1;
     }
+    let published_ns = unix_now_ns();
+    let timing = crate::occupancy::FrameTiming { preprocessing_ns, inference_ns: 0, published_ns };
     v1::GraphSummary {
-        header: Some(wire::header(0, cycle.index, unix_now_ns())),
+        header: Some(wire::header(0, cycle.index, published_ns)),
         fusion_cycle: cycle.index,
-        sources: cycle
-            .sources
-            .iter()
-            .map(|s| v1::SourceFrame { robot_id: s.robot_id, seq: s.seq, source_timestamp_ns: s.source_timestamp_ns })
-            .collect(),
+        sources: crate::occupancy::source_frames(cycle),
         single_robot: cycle.single_robot,
         nodes: cycle.graph.nodes() as u32,
         current_nodes: cycle.graph.current_nodes as u32,
@@ -455,14 +452,7 @@ fn summary_message(cycle: &Cycle, preprocessing_ns: i64) -> v1::GraphSummary {
         features: cycle.graph.num_features as u32,
         points: cycle.points.len() as u32,
         class_points,
-        latency: Some(v1::LatencyBreakdown {
-            sensor_timestamp_ns: newest.map_or(0, |s| s.server_timestamp_ns),
-            received_ns: newest.map_or(0, |s| s.received_ns),
-            sync_wait_ns: cycle.sync_wait_ns.max(0) as u64,
-            preprocessing_ns: preprocessing_ns.max(0) as u64,
-            inference_ns: 0,
-            published_ns: unix_now_ns(),
-        }),
+        latency: Some(crate::occupancy::latency_breakdown(cycle, &timing)),
     }
 }
 

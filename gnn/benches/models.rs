@@ -1,31 +1,84 @@
-//! Whole-network inference (eval) of the GATv2 models at N = 100 and 500 nodes (thesis anchor:
-//! 5 ms mean on a GPU; goals here: Standard ≤ 1 ms at 100, ≤ 15 ms at 500), and one training
-//! step's forward + backward of Standard GATv2 T3 at 250 nodes.
+//! Whole-network inference (eval) of the three architectures at N = 100 and 500 nodes (thesis
+//! anchor: 5 ms mean on a GPU; goals here: Standard ≤ 1 ms at 100, ≤ 15 ms at 500), one
+//! training step's forward + backward of Standard GATv2 T3 at 250 nodes, and the peak heap an
+//! ECC forward pass allocates at N = 500 (per-edge weight matrices would need N²·64·64 floats).
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
 use criterion::{criterion_group, criterion_main, Criterion};
-use gnn::gatv2::{Gatv2Config, Gatv2Net};
-use gnn::{training_rng, Pass};
+use gnn::{training_rng, Arch, Model, ModelSpec, Pass};
+
+/// The system allocator, counting the bytes in use and their peak.
+struct Counting;
+
+static IN_USE: AtomicUsize = AtomicUsize::new(0);
+static PEAK: AtomicUsize = AtomicUsize::new(0);
+
+// SAFETY: forwards to the system allocator; only counts.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        let p = unsafe { System.alloc(layout) };
+        if !p.is_null() {
+            let now = IN_USE.fetch_add(layout.size(), Ordering::Relaxed) + layout.size();
+            PEAK.fetch_max(now, Ordering::Relaxed);
+        }
+        p
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) };
+        IN_USE.fetch_sub(layout.size(), Ordering::Relaxed);
+    }
+}
+
+#[global_allocator]
+static ALLOCATOR: Counting = Counting;
+
+fn model(arch: Arch) -> Model {
+    let spec = ModelSpec::new(arch, 3).unwrap();
+    Model::fresh(spec, &VarMap::new(), None, &Device::Cpu).unwrap()
+}
+
+/// Peak heap above the baseline while `f` runs, MiB.
+fn peak_mib(f: impl FnOnce()) -> f64 {
+    let base = IN_USE.load(Ordering::Relaxed);
+    PEAK.store(base, Ordering::Relaxed);
+    f();
+    (PEAK.load(Ordering::Relaxed) - base) as f64 / (1024.0 * 1024.0)
+}
 
 fn bench(c: &mut Criterion) {
     gnn::fix_thread_count();
     let dev = Device::Cpu;
-    let mut g = c.benchmark_group("gatv2_models");
-    g.sample_size(20);
-    for (name, config) in [("standard", Gatv2Config::standard(17)), ("complex", Gatv2Config::complex(17))] {
-        let varmap = VarMap::new();
-        let net = Gatv2Net::fresh(config, &varmap, &dev).unwrap();
+    for arch in Arch::GNNS {
+        let net = model(arch);
         for n in [100, 500] {
             let x = Tensor::randn(0f32, 1.0, (n, 17), &dev).unwrap();
-            g.bench_function(format!("{name}_t3_forward_n{n}"), |b| b.iter(|| net.forward(&x, Pass::Eval).unwrap()));
+            let mib = peak_mib(|| {
+                net.forward(&x, Pass::Eval).unwrap();
+            });
+            println!("{arch} T3 forward at N = {n}: peak heap {mib:.1} MiB");
         }
     }
-    let varmap = VarMap::new();
-    let net = Gatv2Net::fresh(Gatv2Config::standard(17), &varmap, &dev).unwrap();
+    println!(
+        "(per-edge 64×64 weight matrices at N = 500 would take {:.0} MiB per layer)",
+        (500.0 * 499.0 * 64.0 * 64.0 * 4.0) / (1024.0 * 1024.0)
+    );
+    let mut g = c.benchmark_group("models");
+    g.sample_size(20);
+    for arch in Arch::GNNS {
+        let net = model(arch);
+        for n in [100, 500] {
+            let x = Tensor::randn(0f32, 1.0, (n, 17), &dev).unwrap();
+            g.bench_function(format!("{arch}_t3_forward_n{n}"), |b| b.iter(|| net.forward(&x, Pass::Eval).unwrap()));
+        }
+    }
+    let net = model(Arch::StandardGatv2);
     let x = Tensor::randn(0f32, 1.0, (250, 17), &dev).unwrap();
     let mut rng = training_rng(1);
-    g.bench_function("standard_t3_train_step_n250", |b| {
+    g.bench_function("standard-gatv2_t3_train_step_n250", |b| {
         b.iter(|| net.forward(&x, Pass::Train(&mut rng)).unwrap().sqr().unwrap().sum_all().unwrap().backward().unwrap())
     });
     g.finish();

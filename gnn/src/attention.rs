@@ -9,10 +9,10 @@
 //! Work is split over target nodes (rayon); the dropout mask is a hash of (seed, i, j, h), so it
 //! needs no storage and backward sees the same mask.
 
-use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use candle_core::{Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::kernels::{axpy, dot, graph_spans, Real, Simd, LANES};
+use crate::kernels::{axpy, dot, graph_spans, Fused3, FusedOp, Real, Simd, LANES};
 
 /// The fused attention step (a candle `CustomOp3` on `xl [N,H,C]`, `xr [N,H,C]`, `att [H,C]`).
 #[derive(Debug, Clone, Copy)]
@@ -121,10 +121,10 @@ impl<'a, T: Real> Kernel<'a, T> {
             let col = &self.xt[self.column(h, k, lo)..][..alpha.len()];
             for (a, x) in alpha.iter_mut().zip(col) {
                 let z = *x + b;
-                *a += w * z.max(self.slope * z);
+                *a += w * z.fast_max(self.slope * z);
             }
         }
-        let max = alpha.iter().fold(alpha[0], |m, a| m.max(*a));
+        let max = alpha.iter().fold(alpha[0], |m, a| m.fast_max(*a));
         // separate passes: an element-wise loop vectorises, a running sum would not
         for a in alpha.iter_mut() {
             *a = (*a - max).exp();
@@ -133,7 +133,7 @@ impl<'a, T: Real> Kernel<'a, T> {
         let sum: T = alpha.chunks(LANES).map(|ch| dot(ch, &ones[..ch.len()])).fold(T::ZERO, |x, y| x + y);
         let inv = T::of(1.0) / sum;
         for a in alpha.iter_mut() {
-            *a = *a * inv;
+            *a *= inv;
         }
     }
 
@@ -225,7 +225,7 @@ fn score_grad<T: Real>(dx: &mut [T], x: &[T], ds: &[T], b: T, w: T, slope: T) ->
     {
         for l in 0..LANES {
             let z = xc[l] + b;
-            acc_att[l] += sc[l] * z.max(slope * z);
+            acc_att[l] += sc[l] * z.fast_max(slope * z);
             let dz = sc[l] * w * if z > T::ZERO { one } else { slope };
             dc[l] += dz;
             acc_xr[l] += dz;
@@ -234,7 +234,7 @@ fn score_grad<T: Real>(dx: &mut [T], x: &[T], ds: &[T], b: T, w: T, slope: T) ->
     let (mut tail_att, mut tail_xr) = (T::ZERO, T::ZERO);
     for k in chunks..x.len() {
         let z = x[k] + b;
-        tail_att += ds[k] * z.max(slope * z);
+        tail_att += ds[k] * z.fast_max(slope * z);
         let dz = ds[k] * w * if z > T::ZERO { one } else { slope };
         dx[k] += dz;
         tail_xr += dz;
@@ -298,20 +298,15 @@ fn backward<T: Real>(
     (dxl, grads.dxr, grads.datt)
 }
 
-fn dims(l_xl: &Layout, l_xr: &Layout, l_att: &Layout) -> Result<Dims> {
-    let (n, h, c) = l_xl.shape().dims3()?;
-    if l_xr.shape().dims() != [n, h, c] || l_att.shape().dims() != [h, c] {
+fn dims(shapes: [&Shape; 3]) -> Result<Dims> {
+    let (n, h, c) = shapes[0].dims3()?;
+    if shapes[1].dims() != [n, h, c] || shapes[2].dims() != [h, c] {
         candle_core::bail!(
             "complete-gatv2: shapes xl {:?}, xr {:?}, att {:?}; expected [N,H,C], [N,H,C], [H,C]",
-            l_xl.shape(),
-            l_xr.shape(),
-            l_att.shape()
+            shapes[0],
+            shapes[1],
+            shapes[2]
         );
-    }
-    for l in [l_xl, l_xr, l_att] {
-        if !l.is_contiguous() {
-            candle_core::bail!("complete-gatv2: inputs must be contiguous (call .contiguous())");
-        }
     }
     Ok(Dims { n, h, c })
 }
@@ -322,64 +317,20 @@ struct AttentionOp {
     spans: std::sync::Arc<Vec<(usize, usize)>>,
 }
 
-impl CustomOp3 for AttentionOp {
-    fn name(&self) -> &'static str {
-        "complete-gatv2"
-    }
+impl Fused3 for AttentionOp {
+    const NAME: &'static str = "complete-gatv2";
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let d = dims(l1, l2, l3)?;
+    fn forward<T: Real>(&self, x: [&[T]; 3], layouts: [&Layout; 3]) -> Result<(Vec<T>, Shape)> {
+        let d = dims(layouts.map(|l| l.shape()))?;
         if self.spans.len() != d.n {
             candle_core::bail!("complete-gatv2: {} nodes but graph spans for {}", d.n, self.spans.len());
         }
-        let (op, spans) = (&self.settings, &self.spans[..]);
-        // contiguous, but possibly a view into a larger buffer
-        let (o1, o2, o3) = (l1.start_offset(), l2.start_offset(), l3.start_offset());
-        let out = match (s1, s2, s3) {
-            (CpuStorage::F32(a), CpuStorage::F32(b), CpuStorage::F32(c)) => {
-                CpuStorage::F32(forward(op, spans, &a[o1..], &b[o2..], &c[o3..], d))
-            }
-            (CpuStorage::F64(a), CpuStorage::F64(b), CpuStorage::F64(c)) => {
-                CpuStorage::F64(forward(op, spans, &a[o1..], &b[o2..], &c[o3..], d))
-            }
-            _ => candle_core::bail!("complete-gatv2: f32 or f64 inputs of one type"),
-        };
-        Ok((out, l1.shape().clone()))
+        Ok((forward(&self.settings, &self.spans, x[0], x[1], x[2], d), layouts[0].shape().clone()))
     }
 
-    fn bwd(
-        &self,
-        xl: &Tensor,
-        xr: &Tensor,
-        att: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (n, h, c) = xl.dims3()?;
-        let d = Dims { n, h, c };
-        let flat = |t: &Tensor| t.flatten_all();
-        let (dxl, dxr, datt) = match xl.dtype() {
-            candle_core::DType::F32 => {
-                let v = |t: &Tensor| flat(t)?.to_vec1::<f32>();
-                let (a, b, cc) = backward(&self.settings, &self.spans, &v(xl)?, &v(xr)?, &v(att)?, &v(grad)?, d);
-                (Tensor::new(a, xl.device())?, Tensor::new(b, xl.device())?, Tensor::new(cc, xl.device())?)
-            }
-            candle_core::DType::F64 => {
-                let v = |t: &Tensor| flat(t)?.to_vec1::<f64>();
-                let (a, b, cc) = backward(&self.settings, &self.spans, &v(xl)?, &v(xr)?, &v(att)?, &v(grad)?, d);
-                (Tensor::new(a, xl.device())?, Tensor::new(b, xl.device())?, Tensor::new(cc, xl.device())?)
-            }
-            other => candle_core::bail!("complete-gatv2: no backward for {other:?}"),
-        };
-        Ok((Some(dxl.reshape((n, h, c))?), Some(dxr.reshape((n, h, c))?), Some(datt.reshape((h, c))?)))
+    fn backward<T: Real>(&self, x: [&[T]; 3], shapes: [&Shape; 3], g: &[T]) -> Result<[Vec<T>; 3]> {
+        let (dxl, dxr, datt) = backward(&self.settings, &self.spans, x[0], x[1], x[2], g, dims(shapes)?);
+        Ok([dxl, dxr, datt])
     }
 }
 
@@ -402,7 +353,7 @@ pub fn batched_complete_gatv2(
 ) -> Result<Tensor> {
     let spans = graph_spans("complete-gatv2", offsets, xl.dim(0)?)?;
     let op = AttentionOp { settings: op, spans: std::sync::Arc::new(spans) };
-    xl.contiguous()?.apply_op3(&xr.contiguous()?, &att.contiguous()?, op)
+    xl.contiguous()?.apply_op3(&xr.contiguous()?, &att.contiguous()?, FusedOp(op))
 }
 
 /// The same computation composed from candle ops (N × N × H × C intermediates): the reference
@@ -431,30 +382,8 @@ pub fn complete_gatv2_composed(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::kernels::test_util::{max_abs_diff, random};
     use candle_core::{DType, Device, Var};
-    use rand::{Rng, SeedableRng};
-
-    fn random(shape: &[usize], seed: u64, dtype: DType) -> Tensor {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        let n: usize = shape.iter().product();
-        let v: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
-        Tensor::from_vec(v, shape, &Device::Cpu).unwrap().to_dtype(dtype).unwrap()
-    }
-
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_dtype(DType::F64)
-            .unwrap()
-            .to_scalar::<f64>()
-            .unwrap()
-    }
 
     fn mask(op: &CompleteGatv2, n: usize, h: usize, dtype: DType) -> Tensor {
         let mut v = Vec::with_capacity(n * n * h);

@@ -8,8 +8,8 @@
 //! `[in, out]` matrix of the edge. Messages run through the fused [`crate::edge_conv`] step,
 //! which never builds those matrices.
 
-use candle_core::{DType, Device, Module, ModuleT, Tensor};
-use candle_nn::{BatchNorm, BatchNormConfig, Init, Linear, VarBuilder, VarMap};
+use candle_core::{Module, ModuleT, Tensor};
+use candle_nn::{BatchNorm, BatchNormConfig, Init, Linear, VarBuilder};
 
 use crate::edge_conv::batched_edge_conv;
 use crate::layers::{glorot_linear, Pass};
@@ -146,16 +146,6 @@ impl EccNet {
         })
     }
 
-    /// A fresh network with its variables in `varmap`.
-    pub fn fresh(config: EccConfig, varmap: &VarMap, device: &Device) -> Result<Self, GnnError> {
-        EccNet::new(config, VarBuilder::from_varmap(varmap, DType::F32, device)).map_err(GnnError::candle)
-    }
-
-    /// Loads a network from a `.safetensors` file with PyG's names.
-    pub fn load(config: EccConfig, path: &std::path::Path, device: &Device) -> Result<Self, GnnError> {
-        crate::layers::load_safetensors(path, device, |vb| EccNet::new(config, vb))
-    }
-
     /// The configuration.
     pub fn config(&self) -> &EccConfig {
         &self.config
@@ -187,6 +177,8 @@ impl EccNet {
 mod tests {
     use super::*;
     use crate::layers::training_rng;
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
 
     fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
         (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
@@ -195,16 +187,8 @@ mod tests {
     #[test]
     fn parameter_count_matches_the_spec() {
         let varmap = VarMap::new();
-        EccNet::fresh(EccConfig::standard(17), &varmap, &Device::Cpu).unwrap();
-        let count: usize = varmap
-            .data()
-            .lock()
-            .unwrap()
-            .iter()
-            .filter(|(name, _)| !name.contains("running_"))
-            .map(|(_, v)| v.as_tensor().elem_count())
-            .sum();
-        assert_eq!(count, 440_353);
+        EccNet::new(EccConfig::standard(17), VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu)).unwrap();
+        assert_eq!(crate::layers::parameter_count(&varmap), 440_353);
     }
 
     /// The fused layer equals PyG's per-edge-matrix formulation, forward and in every
@@ -212,7 +196,8 @@ mod tests {
     #[test]
     fn fused_layer_matches_the_per_edge_matrix_form() {
         let varmap = VarMap::new();
-        let net = EccNet::fresh(EccConfig::standard(16), &varmap, &Device::Cpu).unwrap();
+        let net =
+            EccNet::new(EccConfig::standard(16), VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu)).unwrap();
         let conv = &net.convs()[0];
         let h = Tensor::randn(0f32, 1.0, (23, 64), &Device::Cpu).unwrap();
         let fused = conv.forward(&h, &[0, 23]).unwrap();
@@ -232,27 +217,20 @@ mod tests {
     }
 
     #[test]
-    fn every_parameter_gets_a_gradient_and_models_reload() {
+    fn models_reload_with_the_same_logits_and_pyg_names() {
         let varmap = VarMap::new();
         let config = EccConfig::standard(17);
-        let net = EccNet::fresh(config, &varmap, &Device::Cpu).unwrap();
+        let net = EccNet::new(config, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu)).unwrap();
         let x = Tensor::randn(0f32, 1.0, (30, 17), &Device::Cpu).unwrap();
-        let logits = net.forward_batch(&x, &[0, 12, 30], Pass::Train(&mut training_rng(2))).unwrap();
-        let grads = logits.sqr().unwrap().sum_all().unwrap().backward().unwrap();
-        for (name, var) in varmap.data().lock().unwrap().iter() {
-            if name.contains("running_") {
-                continue;
-            }
-            let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient"));
-            let norm = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
-            assert!(norm > 0.0 && norm.is_finite(), "{name}: gradient norm {norm}");
-        }
+        // one training pass moves the BatchNorm running statistics off their defaults
+        net.forward_batch(&x, &[0, 12, 30], Pass::Train(&mut training_rng(2))).unwrap();
         let dir = std::env::temp_dir().join(format!("gnn-ecc-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("ecc.safetensors");
         varmap.save(&path).unwrap();
         let before = net.forward_batch(&x, &[0, 30], Pass::Eval).unwrap();
-        let after = EccNet::load(config, &path, &Device::Cpu).unwrap().forward_batch(&x, &[0, 30], Pass::Eval).unwrap();
+        let vb = unsafe { VarBuilder::from_mmaped_safetensors(&[&path], DType::F32, &Device::Cpu) }.unwrap();
+        let after = EccNet::new(config, vb).unwrap().forward_batch(&x, &[0, 30], Pass::Eval).unwrap();
         assert_eq!(max_abs_diff(&before, &after), 0.0);
         let names: Vec<String> = candle_core::safetensors::load(&path, &Device::Cpu).unwrap().into_keys().collect();
         for name in ["convs.0.nn.0.weight", "convs.2.nn.2.bias", "convs.1.lin.weight", "convs.1.bias", "head.2.weight"]

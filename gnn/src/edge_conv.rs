@@ -14,10 +14,10 @@
 //! weights (N = 500, C = O = 64: 1 G floats). Work is split over blocks of target nodes (forward)
 //! and of source nodes (backward); backward recomputes `z`.
 
-use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use candle_core::{Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::kernels::{axpy, dot, graph_spans, Real, Simd};
+use crate::kernels::{axpy, dot, graph_spans, Fused3, FusedOp, Real, Simd};
 
 /// Targets (forward) or sources (backward) per work item: `P_j` rows are reused across the
 /// block while they are in L1.
@@ -80,7 +80,7 @@ fn forward<T: Real>(offsets: &[usize], u: &[T], v: &[T], p: &[T], d: Dims) -> Ve
                 }
                 let s = mean_scale::<T>(lo, hi);
                 for x in acc.iter_mut() {
-                    *x = *x * s;
+                    *x *= s;
                 }
             });
             (a, acc)
@@ -103,7 +103,7 @@ fn backward<T: Real>(offsets: &[usize], u: &[T], v: &[T], p: &[T], g: &[T], d: D
     for w in offsets.windows(2) {
         let s = mean_scale::<T>(w[0], w[1]);
         for x in gs[w[0] * o..w[1] * o].iter_mut() {
-            *x = *x * s;
+            *x *= s;
         }
     }
     let items = blocks(offsets);
@@ -153,21 +153,16 @@ fn backward<T: Real>(offsets: &[usize], u: &[T], v: &[T], p: &[T], g: &[T], d: D
     (du, dv, dp)
 }
 
-fn dims(l_u: &Layout, l_v: &Layout, l_p: &Layout) -> Result<Dims> {
-    let (n, k) = l_u.shape().dims2()?;
-    let (pn, pk, o) = l_p.shape().dims3()?;
-    if l_v.shape().dims() != [n, k] || (pn, pk) != (n, k) {
+fn dims(shapes: [&Shape; 3]) -> Result<Dims> {
+    let (n, k) = shapes[0].dims2()?;
+    let (pn, pk, o) = shapes[2].dims3()?;
+    if shapes[1].dims() != [n, k] || (pn, pk) != (n, k) {
         candle_core::bail!(
             "edge-conv: shapes u {:?}, v {:?}, P {:?}; expected [N,K], [N,K], [N,K,O]",
-            l_u.shape(),
-            l_v.shape(),
-            l_p.shape()
+            shapes[0],
+            shapes[1],
+            shapes[2]
         );
-    }
-    for l in [l_u, l_v, l_p] {
-        if !l.is_contiguous() {
-            candle_core::bail!("edge-conv: inputs must be contiguous (call .contiguous())");
-        }
     }
     Ok(Dims { n, k, o })
 }
@@ -176,59 +171,17 @@ struct EdgeConvOp {
     offsets: Vec<usize>,
 }
 
-impl CustomOp3 for EdgeConvOp {
-    fn name(&self) -> &'static str {
-        "edge-conv"
+impl Fused3 for EdgeConvOp {
+    const NAME: &'static str = "edge-conv";
+
+    fn forward<T: Real>(&self, x: [&[T]; 3], layouts: [&Layout; 3]) -> Result<(Vec<T>, Shape)> {
+        let d = dims(layouts.map(|l| l.shape()))?;
+        Ok((forward(&self.offsets, x[0], x[1], x[2], d), Shape::from((d.n, d.o))))
     }
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let d = dims(l1, l2, l3)?;
-        let (o1, o2, o3) = (l1.start_offset(), l2.start_offset(), l3.start_offset());
-        let out = match (s1, s2, s3) {
-            (CpuStorage::F32(a), CpuStorage::F32(b), CpuStorage::F32(c)) => {
-                CpuStorage::F32(forward(&self.offsets, &a[o1..], &b[o2..], &c[o3..], d))
-            }
-            (CpuStorage::F64(a), CpuStorage::F64(b), CpuStorage::F64(c)) => {
-                CpuStorage::F64(forward(&self.offsets, &a[o1..], &b[o2..], &c[o3..], d))
-            }
-            _ => candle_core::bail!("edge-conv: f32 or f64 inputs of one type"),
-        };
-        Ok((out, Shape::from((d.n, d.o))))
-    }
-
-    fn bwd(
-        &self,
-        u: &Tensor,
-        v: &Tensor,
-        p: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (n, k, o) = p.dims3()?;
-        let d = Dims { n, k, o };
-        let dev = u.device();
-        let (du, dv, dp) = match u.dtype() {
-            candle_core::DType::F32 => {
-                let f = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
-                let (a, b, c) = backward(&self.offsets, &f(u)?, &f(v)?, &f(p)?, &f(grad)?, d);
-                (Tensor::new(a, dev)?, Tensor::new(b, dev)?, Tensor::new(c, dev)?)
-            }
-            candle_core::DType::F64 => {
-                let f = |t: &Tensor| t.flatten_all()?.to_vec1::<f64>();
-                let (a, b, c) = backward(&self.offsets, &f(u)?, &f(v)?, &f(p)?, &f(grad)?, d);
-                (Tensor::new(a, dev)?, Tensor::new(b, dev)?, Tensor::new(c, dev)?)
-            }
-            other => candle_core::bail!("edge-conv: no backward for {other:?}"),
-        };
-        Ok((Some(du.reshape((n, k))?), Some(dv.reshape((n, k))?), Some(dp.reshape((n, k, o))?)))
+    fn backward<T: Real>(&self, x: [&[T]; 3], shapes: [&Shape; 3], g: &[T]) -> Result<[Vec<T>; 3]> {
+        let (du, dv, dp) = backward(&self.offsets, x[0], x[1], x[2], g, dims(shapes)?);
+        Ok([du, dv, dp])
     }
 }
 
@@ -237,7 +190,7 @@ impl CustomOp3 for EdgeConvOp {
 pub fn batched_edge_conv(u: &Tensor, v: &Tensor, p: &Tensor, offsets: &[usize]) -> Result<Tensor> {
     graph_spans("edge-conv", offsets, u.dim(0)?)?;
     let op = EdgeConvOp { offsets: offsets.to_vec() };
-    u.contiguous()?.apply_op3(&v.contiguous()?, &p.contiguous()?, op)
+    u.contiguous()?.apply_op3(&v.contiguous()?, &p.contiguous()?, FusedOp(op))
 }
 
 /// The same step for one graph composed from candle ops (`[N,N,K]` intermediates), the
@@ -259,20 +212,8 @@ pub fn edge_conv_composed(u: &Tensor, v: &Tensor, p: &Tensor) -> Result<Tensor> 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::kernels::test_util::{max_abs_diff, random};
     use candle_core::{DType, Device, Var};
-    use rand::{Rng, SeedableRng};
-
-    fn random(shape: &[usize], seed: u64, dtype: DType) -> Tensor {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        let n: usize = shape.iter().product();
-        let v: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
-        Tensor::from_vec(v, shape, &Device::Cpu).unwrap().to_dtype(dtype).unwrap()
-    }
-
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
-        let d = (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap();
-        d.to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap()
-    }
 
     #[test]
     fn forward_matches_the_composed_reference() {

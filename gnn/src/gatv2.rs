@@ -262,17 +262,6 @@ mod tests {
         Tensor::from_vec(v, (n, f), &Device::Cpu).unwrap()
     }
 
-    fn parameters(varmap: &VarMap) -> usize {
-        varmap
-            .data()
-            .lock()
-            .unwrap()
-            .iter()
-            .filter(|(name, _)| !name.contains("running_"))
-            .map(|(_, v)| v.as_tensor().elem_count())
-            .sum()
-    }
-
     #[test]
     fn parameter_counts_match_the_spec() {
         for (config, expected) in [
@@ -282,7 +271,7 @@ mod tests {
         ] {
             let varmap = VarMap::new();
             Gatv2Net::fresh(config, &varmap, &Device::Cpu).unwrap();
-            assert_eq!(parameters(&varmap), expected, "{config:?}");
+            assert_eq!(crate::layers::parameter_count(&varmap), expected, "{config:?}");
         }
     }
 
@@ -314,26 +303,6 @@ mod tests {
         let e = Gatv2Net::load(Gatv2Config::complex(17), &path, &Device::Cpu).unwrap_err().to_string();
         assert!(e.contains("m.safetensors") && e.contains("convs.0"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
-    }
-
-    /// candle drops gradients silently through ops without backward: check every parameter
-    /// of both architectures gets one.
-    #[test]
-    fn every_parameter_gets_a_gradient() {
-        for config in [Gatv2Config::standard(17), Gatv2Config::complex(17)] {
-            let varmap = VarMap::new();
-            let net = Gatv2Net::fresh(config, &varmap, &Device::Cpu).unwrap();
-            let logits = net.forward(&features(30, 17, 4), Pass::Train(&mut training_rng(1))).unwrap();
-            let grads = logits.sqr().unwrap().sum_all().unwrap().backward().unwrap();
-            for (name, var) in varmap.data().lock().unwrap().iter() {
-                if name.contains("running_") {
-                    continue;
-                }
-                let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient"));
-                let norm = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
-                assert!(norm > 0.0 && norm.is_finite(), "{name}: gradient norm {norm}");
-            }
-        }
     }
 
     /// A few Adam steps on a toy task in batches of four graphs cut the loss in training and

@@ -1,11 +1,12 @@
 //! What the fused kernels share: the float types they run on, lane-split dot and axpy loops
 //! the compiler vectorises, run-time choice of AVX2, and graph spans of a batch.
 
-use candle_core::Result;
+use candle_core::{CpuStorage, DType, Layout, Result, Shape, Tensor, WithDType};
 
 /// What the kernels need of a float type.
 pub(crate) trait Real:
-    Copy
+    WithDType
+    + Copy
     + Send
     + Sync
     + PartialOrd
@@ -18,11 +19,20 @@ pub(crate) trait Real:
     const ZERO: Self;
     fn of(v: f64) -> Self;
     fn exp(self) -> Self;
-    fn max(self, other: Self) -> Self;
+    /// No NaN handling: a plain compare lets the compiler emit `maxps`.
+    #[inline(always)]
+    fn fast_max(self, other: Self) -> Self {
+        if self > other {
+            self
+        } else {
+            other
+        }
+    }
 }
 
 impl Real for f32 {
     const ZERO: Self = 0.0;
+    #[inline(always)]
     fn of(v: f64) -> Self {
         v as f32
     }
@@ -54,30 +64,17 @@ impl Real for f32 {
             + 1.0;
         y * f32::from_bits(((fx as i32 + 127) as u32) << 23)
     }
-    fn max(self, other: Self) -> Self {
-        // no NaN handling: a plain compare lets the compiler emit `maxps`
-        if self > other {
-            self
-        } else {
-            other
-        }
-    }
 }
 
 impl Real for f64 {
     const ZERO: Self = 0.0;
+    #[inline(always)]
     fn of(v: f64) -> Self {
         v
     }
+    #[inline(always)]
     fn exp(self) -> Self {
         f64::exp(self)
-    }
-    fn max(self, other: Self) -> Self {
-        if self > other {
-            self
-        } else {
-            other
-        }
     }
 }
 
@@ -154,4 +151,113 @@ pub(crate) fn graph_spans(op: &str, offsets: &[usize], n: usize) -> Result<Vec<(
         candle_core::bail!("{op}: graph offsets {offsets:?} must start at 0, rise strictly and end at {n}");
     }
     Ok(offsets.windows(2).flat_map(|w| std::iter::repeat_n((w[0], w[1]), w[1] - w[0])).collect())
+}
+
+/// A fused kernel on three inputs of one float type. Implementors give the arithmetic;
+/// [`FusedOp`] does what every candle `CustomOp3` needs around it (dtype dispatch,
+/// offsets into shared buffers, gradient tensors of the inputs' shapes).
+pub(crate) trait Fused3 {
+    /// The op's name, in errors.
+    const NAME: &'static str;
+    /// The output and its shape from contiguous inputs (`x[i]` starts at its layout's offset).
+    fn forward<T: Real>(&self, x: [&[T]; 3], layouts: [&Layout; 3]) -> Result<(Vec<T>, Shape)>;
+    /// Gradients of the three inputs from the output gradient `g`.
+    fn backward<T: Real>(&self, x: [&[T]; 3], shapes: [&Shape; 3], g: &[T]) -> Result<[Vec<T>; 3]>;
+}
+
+/// A [`Fused3`] kernel as the candle op `apply_op3` takes.
+pub(crate) struct FusedOp<K>(pub(crate) K);
+
+impl<K: Fused3 + Send + Sync> candle_core::CustomOp3 for FusedOp<K> {
+    fn name(&self) -> &'static str {
+        K::NAME
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        cpu_fwd3(&self.0, [s1, s2, s3], [l1, l2, l3])
+    }
+
+    fn bwd(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        c: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        bwd3(&self.0, [a, b, c], grad)
+    }
+}
+
+fn cpu_fwd3<K: Fused3>(k: &K, s: [&CpuStorage; 3], l: [&Layout; 3]) -> Result<(CpuStorage, Shape)> {
+    for layout in l {
+        if !layout.is_contiguous() {
+            candle_core::bail!("{}: inputs must be contiguous (call .contiguous())", K::NAME);
+        }
+    }
+    let o = l.map(|l| l.start_offset());
+    Ok(match s {
+        [CpuStorage::F32(a), CpuStorage::F32(b), CpuStorage::F32(c)] => {
+            let (out, shape) = k.forward([&a[o[0]..], &b[o[1]..], &c[o[2]..]], l)?;
+            (CpuStorage::F32(out), shape)
+        }
+        [CpuStorage::F64(a), CpuStorage::F64(b), CpuStorage::F64(c)] => {
+            let (out, shape) = k.forward([&a[o[0]..], &b[o[1]..], &c[o[2]..]], l)?;
+            (CpuStorage::F64(out), shape)
+        }
+        _ => candle_core::bail!("{}: f32 or f64 inputs of one type", K::NAME),
+    })
+}
+
+fn bwd3<K: Fused3>(k: &K, x: [&Tensor; 3], grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    fn run<K: Fused3, T: Real>(k: &K, x: [&Tensor; 3], grad: &Tensor) -> Result<[Tensor; 3]> {
+        let v = [
+            x[0].flatten_all()?.to_vec1::<T>()?,
+            x[1].flatten_all()?.to_vec1::<T>()?,
+            x[2].flatten_all()?.to_vec1::<T>()?,
+        ];
+        let g = grad.flatten_all()?.to_vec1::<T>()?;
+        let [a, b, c] = k.backward([&v[0], &v[1], &v[2]], [x[0].shape(), x[1].shape(), x[2].shape()], &g)?;
+        let dev = x[0].device();
+        Ok([
+            Tensor::from_vec(a, x[0].shape(), dev)?,
+            Tensor::from_vec(b, x[1].shape(), dev)?,
+            Tensor::from_vec(c, x[2].shape(), dev)?,
+        ])
+    }
+    let [a, b, c] = match x[0].dtype() {
+        DType::F32 => run::<K, f32>(k, x, grad)?,
+        DType::F64 => run::<K, f64>(k, x, grad)?,
+        other => candle_core::bail!("{}: no backward for {other:?}", K::NAME),
+    };
+    Ok((Some(a), Some(b), Some(c)))
+}
+
+/// What the kernel tests share.
+#[cfg(test)]
+pub(crate) mod test_util {
+    use candle_core::{DType, Device, Tensor};
+    use rand::{Rng, SeedableRng};
+
+    /// Uniform values in [−1, 1) from `seed`.
+    pub(crate) fn random(shape: &[usize], seed: u64, dtype: DType) -> Tensor {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let n: usize = shape.iter().product();
+        let v: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).unwrap().to_dtype(dtype).unwrap()
+    }
+
+    /// max |a − b| over all elements.
+    pub(crate) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
+        let d = (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap();
+        d.to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap()
+    }
 }

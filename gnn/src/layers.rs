@@ -86,3 +86,12 @@ pub fn reseed(varmap: &candle_nn::VarMap, seed: u64) -> candle_core::Result<()> 
     }
     Ok(())
 }
+
+/// Trainable parameters in a variable map (BatchNorm running statistics excluded).
+pub fn parameter_count(varmap: &candle_nn::VarMap) -> usize {
+    let data = varmap
+        .data()
+        .lock()
+        .map(|d| d.iter().filter(|(n, _)| !n.contains("running_")).map(|(_, v)| v.as_tensor().elem_count()).sum());
+    data.unwrap_or(0)
+}

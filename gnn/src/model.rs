@@ -384,3 +384,67 @@ impl VoxelMlp {
         self.head_out.forward(&pass.dropout(&h, 0.5)?)?.squeeze(1)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::layers::training_rng;
+
+    /// candle drops gradients silently through ops without backward: every parameter of every
+    /// architecture (and the residual variants) must get a finite, non-zero one, in batches.
+    #[test]
+    fn every_parameter_gets_a_gradient() {
+        let specs = Arch::ALL.iter().map(|a| ModelSpec::new(*a, 3).unwrap()).chain([
+            ModelSpec::new(Arch::StandardGatv2, 3).unwrap().with_residual(true).unwrap(),
+            ModelSpec::new(Arch::ComplexGatv2, 1).unwrap().with_residual(true).unwrap(),
+        ]);
+        for spec in specs {
+            let varmap = VarMap::new();
+            let f = spec.in_features();
+            let norm = InputNorm { mean: vec![0.1; f], std: vec![2.0; f] };
+            let model = Model::fresh(spec, &varmap, Some(&norm), &Device::Cpu).unwrap();
+            let x = Tensor::randn(0f32, 1.0, (30, f), &Device::Cpu).unwrap();
+            let logits = model.forward_batch(&x, &[0, 12, 30], Pass::Train(&mut training_rng(1))).unwrap();
+            let grads = logits.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+            for (name, var) in varmap.data().lock().unwrap().iter() {
+                if name.contains("running_") {
+                    continue;
+                }
+                let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{spec} {name}: no gradient"));
+                let n = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+                assert!(n > 0.0 && n.is_finite(), "{spec} {name}: gradient norm {n}");
+            }
+        }
+    }
+
+    /// Standardisation and threshold travel with the weights; a residual file is not loaded as
+    /// a plain one; a bad threshold or window is refused.
+    #[test]
+    fn extras_round_trip_and_mismatches_are_refused() {
+        let spec = ModelSpec::new(Arch::StandardGatv2, 1).unwrap().with_residual(true).unwrap();
+        let varmap = VarMap::new();
+        let norm = InputNorm { mean: (0..16).map(|i| i as f32).collect(), std: vec![3.0; 16] };
+        let model = Model::fresh(spec, &varmap, Some(&norm), &Device::Cpu).unwrap().with_decision_threshold(0.3);
+        let path = std::env::temp_dir().join(format!("gnn-model-{}.safetensors", std::process::id()));
+        model.save(&path).unwrap();
+        let x = Tensor::randn(0f32, 5.0, (20, 16), &Device::Cpu).unwrap();
+        let back = Model::load(spec, &path, &Device::Cpu).unwrap();
+        assert_eq!((back.decision_threshold() as f32), 0.3);
+        let (a, b) = (model.forward(&x, Pass::Eval).unwrap(), back.forward(&x, Pass::Eval).unwrap());
+        assert_eq!(a.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
+        let plain = ModelSpec::new(Arch::StandardGatv2, 1).unwrap();
+        let e = Model::load(plain, &path, &Device::Cpu).unwrap_err().to_string();
+        assert!(e.contains("residual"), "{e}");
+        let bytes = std::fs::read(&path).unwrap();
+        assert!(Model::from_bytes(spec, &bytes, "bytes", &Device::Cpu).is_ok());
+        assert!(Model::from_bytes(spec, &bytes[..100], "bytes", &Device::Cpu)
+            .unwrap_err()
+            .to_string()
+            .contains("bytes"));
+        assert!(ModelSpec::new(Arch::Ecc, 2).is_err());
+        assert!(ModelSpec::new(Arch::Ecc, 1).unwrap().with_residual(true).is_err());
+        let wrong = InputNorm { mean: vec![0.0; 17], std: vec![1.0; 17] };
+        assert!(Model::fresh(spec, &VarMap::new(), Some(&wrong), &Device::Cpu).is_err());
+        std::fs::remove_file(&path).unwrap();
+    }
+}

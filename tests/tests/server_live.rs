@@ -1,5 +1,6 @@
 //! Two agents and the fusion server over real Zenoh sessions on loopback: frames arrive, pair,
-//! clocks are estimated, latency stays low, and the stats queryable tells it all.
+//! clocks are estimated, latency stays low, the shipped model's occupancy frames go out, and
+//! the stats queryable tells it all.
 
 use std::time::Duration;
 
@@ -19,6 +20,7 @@ async fn agents_to_server_fuse_pair_and_report() {
     let server_session = join(&endpoint, &hub).await;
     let agents = [join(&endpoint, &hub).await, join(&endpoint, &hub).await];
     let summaries = hub.declare_subscriber(keys.server_graph()).await.unwrap();
+    let occupancy = hub.declare_subscriber(keys.occupancy_frame()).await.unwrap();
 
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let server_config = FusionServerConfig::default();
@@ -91,4 +93,29 @@ async fn agents_to_server_fuse_pair_and_report() {
         n += 1;
     }
     assert!(n as u64 >= report.published.saturating_sub(5) && n > 100, "{n} summaries received");
+
+    // occupancy: one frame per cycle, every current-frame voxel with a probability
+    let mut frames = 0;
+    while let Ok(Some(s)) = occupancy.try_recv() {
+        let f = v1::OccupancyFrame::decode(&*s.payload().to_bytes()).unwrap();
+        assert!(f.model.contains("shipped") && f.decision_threshold > 0.0 && f.decision_threshold < 1.0);
+        assert!((f.voxel_size_m - 0.1).abs() < 1e-6);
+        assert!(!f.voxels.is_empty());
+        for v in &f.voxels {
+            assert!((0.0..=1.0).contains(&v.probability), "probability {}", v.probability);
+            assert!(!v.robot_ids.is_empty() && v.robot_ids.iter().all(|r| *r == 1 || *r == 2), "{:?}", v.robot_ids);
+            assert!(v.class_id <= 4);
+        }
+        let l = f.latency.unwrap();
+        assert!(l.inference_ns > 0 && l.published_ns >= l.received_ns && l.received_ns > 0);
+        frames += 1;
+    }
+    assert!(frames as u64 >= report.occupancy_published.saturating_sub(5) && frames > 100, "{frames} occupancy frames");
+    assert_eq!(report.inference_failures, 0);
+    // the shipped model against the labeller's ground truth: far from chance on this scene
+    let online = report.online;
+    println!("online precision {:.3} recall {:.3} F1 {:.3}", online.precision(), online.recall(), online.f1());
+    assert!(online.f1() > 0.7, "online F1 {}", online.f1());
+    assert!(stats.counters["online_tp"] + stats.counters["online_fn"] > 0);
+    println!("inference p50 {} µs", lat("inference").p50_ns / 1000);
 }

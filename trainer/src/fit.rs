@@ -184,15 +184,6 @@ pub enum Progress<'a> {
     Epoch(&'a EpochRecord),
 }
 
-/// Trainable parameters in a variable map (BatchNorm running statistics excluded).
-pub fn parameter_count(varmap: &VarMap) -> usize {
-    let data = varmap
-        .data()
-        .lock()
-        .map(|d| d.iter().filter(|(n, _)| !n.contains("running_")).map(|(_, v)| v.as_tensor().elem_count()).sum());
-    data.unwrap_or(0)
-}
-
 /// Logits of every graph's current-frame nodes, in eval mode, `batch` graphs at a time.
 pub fn predict(model: &Model, samples: &[Sample], batch: usize, device: &Device) -> Result<Vec<Vec<f32>>, TrainError> {
     let f = model.in_features();
@@ -348,7 +339,7 @@ pub fn train(
         config: config.clone(),
         data: String::new(),
         pos_weight,
-        parameters: parameter_count(&varmap),
+        parameters: gnn::layers::parameter_count(&varmap),
         train_graphs: train.samples.len(),
         val_graphs: val.samples.len(),
         stopped_early: history.len() < config.max_epochs,
