@@ -52,6 +52,8 @@ enum Command {
     Train(train_cmd::TrainArgs),
     /// Evaluate training runs and the baselines on the test split (Markdown, JSON, figure).
     Eval(train_cmd::EvalArgs),
+    /// Redraw a training run's plots from its report.json.
+    Replot(train_cmd::ReplotArgs),
     /// Run one graph through a model file and print its logits as JSON.
     Infer(infer_cmd::InferArgs),
     /// Inspect and reconfigure a running system's emulated links.
@@ -86,6 +88,7 @@ async fn run(cli: Cli) -> ExitCode {
         Command::Infer(args) => infer_cmd::run(args),
         Command::Train(args) => train_cmd::run_train(args),
         Command::Eval(args) => train_cmd::run_eval(args),
+        Command::Replot(args) => train_cmd::run_replot(args),
         Command::Sweep(args) => sweep::run(args).await,
     };
     cpml_endpoint::exit_code("cpml", result)

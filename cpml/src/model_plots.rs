@@ -32,7 +32,7 @@ fn draw(
 /// loss.png, confusion.png and pr.png of a run; returns the files written.
 pub fn training_plots(dir: &Path, report: &TrainReport) -> anyhow::Result<Vec<String>> {
     let mut written = Vec::new();
-    let title = format!("{} T{}, seed {}", report.config.spec.arch, report.config.spec.window, report.config.seed);
+    let title = format!("{}, seed {}", report.config.spec, report.config.seed);
     let h = &report.history;
     let top = h.iter().flat_map(|e| [e.train_loss, e.val_loss]).filter(|v| v.is_finite()).fold(0.1f64, f64::max);
     written.push(draw(&dir.join("loss.png"), (900, 560), |root| {
@@ -68,28 +68,26 @@ pub fn training_plots(dir: &Path, report: &TrainReport) -> anyhow::Result<Vec<St
             .x_label_area_size(40)
             .y_label_area_size(90)
             .build_cartesian_2d(0f64..2.0, 0f64..2.0)?;
-        let names = |v: &f64| if *v < 1.0 { "unoccupied".to_string() } else { "occupied".to_string() };
         chart
             .configure_mesh()
             .disable_mesh()
-            .x_labels(2)
-            .y_labels(2)
-            .x_label_formatter(&|v| names(&(v + 0.5)))
-            .y_label_formatter(&|v| names(&(v + 0.5)))
-            .x_desc("predicted")
-            .y_desc("true")
+            .x_labels(0)
+            .y_labels(0)
+            .x_desc("predicted: unoccupied (left) · occupied (right)")
+            .y_desc("true: unoccupied (bottom) · occupied (top)")
             .draw()?;
         let total = (c.tn + c.fp + c.fn_ + c.tp).max(1) as f64;
-        for (x, y, n) in [(0, 0, c.tn), (1, 0, c.fp), (0, 1, c.fn_), (1, 1, c.tp)] {
+        for (x, y, n, name) in [(0, 0, c.tn, "TN"), (1, 0, c.fp, "FP"), (0, 1, c.fn_, "FN"), (1, 1, c.tp, "TP")] {
             let share = n as f64 / total;
             let (x, y) = (f64::from(x), f64::from(y));
             chart.draw_series(std::iter::once(Rectangle::new(
                 [(x, y), (x + 1.0, y + 1.0)],
                 PALETTE[0].mix(0.15 + 0.85 * share).filled(),
             )))?;
+            chart.draw_series(std::iter::once(Text::new(name, (x + 0.42, y + 0.7), ("sans-serif", 22))))?;
             chart.draw_series(std::iter::once(Text::new(
                 format!("{n} ({:.1} %)", 100.0 * share),
-                (x + 0.25, y + 0.55),
+                (x + 0.22, y + 0.5),
                 ("sans-serif", 18),
             )))?;
         }

@@ -173,6 +173,26 @@ pub fn run_train(args: TrainArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Arguments of `cpml replot`.
+#[derive(Debug, clap::Args)]
+pub struct ReplotArgs {
+    /// A training run's directory (with report.json).
+    run: PathBuf,
+}
+
+/// Redraws a run's plots from its report.
+pub fn run_replot(args: ReplotArgs) -> anyhow::Result<()> {
+    let report = read_report(&args.run)?;
+    println!("wrote {}", crate::model_plots::training_plots(&args.run, &report)?.join(", "));
+    Ok(())
+}
+
+fn read_report(dir: &Path) -> anyhow::Result<TrainReport> {
+    let path = dir.join(REPORT_FILE);
+    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}: not a training report", path.display()))
+}
+
 /// Arguments of `cpml eval`.
 #[derive(Debug, clap::Args)]
 pub struct EvalArgs {

@@ -149,6 +149,14 @@ mod tests {
     }
 
     #[test]
+    fn the_example_config_is_valid() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("server.example.toml");
+        let c = FusionServerConfig::from_file(&path).unwrap();
+        let core = c.core_config().unwrap();
+        assert!(c.model.load(core.graph.window).unwrap().is_some());
+    }
+
+    #[test]
     fn bad_values_name_the_field() {
         let e = toml::from_str::<FusionServerConfig>("[[filters]]\nkind = 'sharpen'\n").unwrap_err();
         assert!(e.to_string().contains("sharpen"), "{e}");
