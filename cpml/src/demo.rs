@@ -80,6 +80,8 @@ pub struct OccupancySummary {
     frames_published: u64,
     frames_seen_over_zenoh: u64,
     inference_failures: u64,
+    /// Cycles the model was too busy to take.
+    inference_dropped: u64,
     /// Against the labeller's geometric ground truth, every current-frame voxel.
     online: fusion_core::stats::Confusion,
     precision: f64,
@@ -366,6 +368,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         frames_published: report.occupancy_published,
         frames_seen_over_zenoh: occupancy_seen.load(Ordering::Relaxed),
         inference_failures: report.inference_failures,
+        inference_dropped: report.inference_dropped,
         online: report.online,
         precision: report.online.precision(),
         recall: report.online.recall(),

@@ -111,34 +111,48 @@ pub fn training_plots(dir: &Path, report: &TrainReport) -> anyhow::Result<Vec<St
     Ok(written)
 }
 
-/// eval-f1.png: test F1 of every model (mean, with min–max over seeds as whiskers), one panel
-/// per window, the best baseline as a dashed line.
+/// A short label for a row name ("standard-gatv2 residual T1 single-robot" → "Std+res 1-robot").
+fn short_name(name: &str, window: usize) -> String {
+    name.replace(&format!(" T{window}"), "")
+        .replace("standard-gatv2", "Std")
+        .replace("complex-gatv2", "Cx")
+        .replace("ecc", "ECC")
+        .replace("voxel-mlp", "MLP")
+        .replace(" residual", "+res")
+        .replace(" single-robot", " 1-robot")
+}
+
+/// eval-f1.png: test F1 of every trained model (mean, ± sd over seeds as whiskers, the value
+/// on top), one panel per window; the best untrained baseline dashed, the voxel MLP dotted.
 pub fn eval_plot(path: &Path, rows: &[Row]) -> anyhow::Result<String> {
     let mut windows: Vec<usize> = rows.iter().map(|r| r.window).collect();
     windows.dedup();
-    draw(path, (720 * windows.len().max(1) as u32, 560), |root| {
+    let lowest = rows.iter().map(|r| r.f1.0).fold(1.0f64, f64::min);
+    let bottom = ((lowest - 0.05) * 20.0).floor().max(0.0) / 20.0;
+    draw(path, (760 * windows.len().max(1) as u32, 560), |root| {
         for (area, w) in root.split_evenly((1, windows.len().max(1))).iter().zip(&windows) {
             let models: Vec<&Row> = rows.iter().filter(|r| r.window == *w && r.seeds > 0).collect();
-            let best_baseline =
+            let baseline =
                 rows.iter().filter(|r| r.window == *w && r.seeds == 0).map(|r| r.f1.0).fold(0.0f64, f64::max);
+            let mlp = models.iter().find(|r| r.name.starts_with("voxel-mlp")).map(|r| r.f1.0);
             let mut chart = ChartBuilder::on(area)
                 .caption(format!("test F1, T{w} (simulated data)"), ("sans-serif", 18))
                 .margin(14)
-                .x_label_area_size(60)
+                .x_label_area_size(40)
                 .y_label_area_size(50)
-                .build_cartesian_2d(-0.5f64..models.len().max(1) as f64 - 0.5, 0f64..1.0)?;
-            let names: Vec<String> = models.iter().map(|r| r.name.replace(&format!(" T{w}"), "")).collect();
+                .build_cartesian_2d(-0.5f64..models.len().max(1) as f64 - 0.5, bottom..1.0)?;
+            let names: Vec<String> = models.iter().map(|r| short_name(&r.name, *w)).collect();
             chart
                 .configure_mesh()
                 .x_labels(models.len().max(1))
                 .x_label_formatter(&|x| names.get(x.round().max(0.0) as usize).cloned().unwrap_or_default())
-                .x_label_style(("sans-serif", 12))
+                .x_label_style(("sans-serif", 13))
                 .y_desc("F1")
                 .draw()?;
             for (i, r) in models.iter().enumerate() {
                 let x = i as f64;
                 chart.draw_series(std::iter::once(Rectangle::new(
-                    [(x - 0.3, 0.0), (x + 0.3, r.f1.0)],
+                    [(x - 0.3, bottom), (x + 0.3, r.f1.0)],
                     PALETTE[i % PALETTE.len()].mix(0.8).filled(),
                 )))?;
                 if r.seeds > 1 {
@@ -147,17 +161,30 @@ pub fn eval_plot(path: &Path, rows: &[Row]) -> anyhow::Result<String> {
                         BLACK.stroke_width(2),
                     )))?;
                 }
+                chart.draw_series(std::iter::once(Text::new(
+                    format!("{:.3}", r.f1.0),
+                    (x - 0.2, r.f1.0 + 0.01),
+                    ("sans-serif", 13),
+                )))?;
+            }
+            let span = [(-0.5, 0.0), (models.len() as f64 - 0.5, 0.0)];
+            let red = RGBColor(200, 0, 0);
+            chart
+                .draw_series(DashedLineSeries::new(span.map(|(x, _)| (x, baseline)), 8, 5, red.stroke_width(2)))?
+                .label(format!("best untrained baseline {baseline:.3}"))
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], red.stroke_width(2)));
+            if let Some(m) = mlp {
+                chart
+                    .draw_series(DashedLineSeries::new(span.map(|(x, _)| (x, m)), 2, 4, BLACK.stroke_width(2)))?
+                    .label(format!("voxel MLP {m:.3}"))
+                    .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], BLACK.stroke_width(2)));
             }
             chart
-                .draw_series(DashedLineSeries::new(
-                    [(-0.5, best_baseline), (models.len() as f64 - 0.5, best_baseline)],
-                    8,
-                    5,
-                    RGBColor(200, 0, 0).stroke_width(2),
-                ))?
-                .label(format!("best baseline {:.3}", best_baseline))
-                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], RGBColor(200, 0, 0).stroke_width(2)));
-            chart.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
+                .configure_series_labels()
+                .position(SeriesLabelPosition::LowerRight)
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .draw()?;
         }
         Ok(())
     })

@@ -423,11 +423,21 @@ pub fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
 /// The table: per window, baselines first, then models (mean ± sd over seeds).
 pub fn markdown(report: &EvalReport) -> String {
     let mut s = String::from(
-        "| window | model | seeds | F1 | accuracy | precision | recall | dist. acc. 0.15 / 0.25 / 0.35 m | mean dist. | params | F1 / 1 K params | latency mean / p95 / p99 |\n\
-         | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
+        "| window | model | seeds | F1 | Δ F1 vs best baseline | accuracy | precision | recall | dist. acc. 0.15 / 0.25 / 0.35 m | mean dist. | params | F1 / 1 K params | latency mean / p95 / p99 |\n\
+         | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
     );
+    // the best of the baselines on the same split: the untrained ones and the voxel MLP
+    let best_baseline = |w: usize| {
+        let rows = report.rows.iter().filter(|r| r.window == w && (r.seeds == 0 || r.name.starts_with("voxel-mlp")));
+        rows.map(|r| r.f1.0).fold(0.0f64, f64::max)
+    };
     for r in &report.rows {
         let pct = |v: f64| format!("{:.1} %", 100.0 * v);
+        let delta = if r.seeds > 0 && !r.name.starts_with("voxel-mlp") {
+            format!("{:+.1}", 100.0 * (r.f1.0 - best_baseline(r.window)))
+        } else {
+            "–".into()
+        };
         let f1 = if r.seeds > 1 { format!("{} ± {:.1}", pct(r.f1.0), 100.0 * r.f1.1) } else { pct(r.f1.0) };
         let per_k = if r.parameters > 0 {
             format!("{:.3}", 100.0 * r.f1.0 / (r.parameters as f64 / 1e3))
@@ -436,11 +446,12 @@ pub fn markdown(report: &EvalReport) -> String {
         };
         let latency = r.latency_ms.map_or("–".into(), |l| format!("{:.2} / {:.2} / {:.2} ms", l[0], l[1], l[2]));
         s += &format!(
-            "| T{} | {} | {} | {} | {} | {} | {} | {} / {} / {} | {:.3} m | {} | {} | {} |\n",
+            "| T{} | {} | {} | {} | {} | {} | {} | {} | {} / {} / {} | {:.3} m | {} | {} | {} |\n",
             r.window,
             r.name,
             if r.seeds == 0 { "–".into() } else { r.seeds.to_string() },
             f1,
+            delta,
             pct(r.accuracy),
             pct(r.precision),
             pct(r.recall),
@@ -453,5 +464,7 @@ pub fn markdown(report: &EvalReport) -> String {
             latency
         );
     }
-    s + "\nF1 per 1 K parameters is in F1 percentage points. Latency: one graph at a time, CPU, eval mode.\n"
+    s + "\nΔ F1: percentage points above the best baseline of the window (all occupied, the tuned point-count \
+         threshold, the voxel MLP). F1 per 1 K parameters is in F1 percentage points. Latency: one graph at a time, \
+         CPU, eval mode.\n"
 }

@@ -80,6 +80,8 @@ pub struct ServerReport {
     pub occupancy_published: u64,
     /// Cycles the model failed on (logged; the graph summary still went out).
     pub inference_failures: u64,
+    /// Cycles not given to the model because it was still busy with earlier ones.
+    pub inference_dropped: u64,
     /// The model's predictions against the labeller's geometric ground truth, current-frame
     /// voxels of every cycle.
     pub online: fusion_core::stats::Confusion,
@@ -221,13 +223,27 @@ pub async fn run(
     let instant_of = |t_ns: i64| base_instant + Duration::from_nanos((t_ns - base_ns).max(0) as u64);
     tokio::pin!(shutdown);
     let report = ServerReport { model: model.as_ref().map(|m| m.name().to_owned()), ..Default::default() };
-    let publishers = Publishers { graph: graph_pub, occupancy: occupancy_pub };
+    let latency = Arc::new(std::sync::Mutex::new(BTreeMap::new()));
+    let occupancy = Arc::new(std::sync::Mutex::new(OccupancyCounts::default()));
+    let (cycle_tx, worker) = match model {
+        Some(model) => {
+            let (tx, rx) = mpsc::channel(INFERENCE_QUEUE);
+            let context = WorkerContext {
+                model: Arc::new(model),
+                robots: robots.clone(),
+                voxel_m,
+                latency: latency.clone(),
+                counts: occupancy.clone(),
+            };
+            (Some(tx), Some(tokio::spawn(occupancy_worker(context, rx, occupancy_pub))))
+        }
+        None => (None, None),
+    };
     let mut state = State {
         core,
-        model,
-        voxel_m,
-        robots: robots.clone(),
-        latency: BTreeMap::new(),
+        cycle_tx,
+        latency: latency.clone(),
+        occupancy: occupancy.clone(),
         report,
         started,
         overload: overload.clone(),
@@ -244,7 +260,7 @@ pub async fn run(
             }
             _ = &mut shutdown => break,
         }
-        state.publish_cycles(&publishers).await;
+        state.publish_cycles(&graph_pub).await;
     }
 
     // shutdown: take no new inputs, process what is queued, let waiting frames pass their
@@ -255,9 +271,21 @@ pub async fn run(
         state.handle(input).await;
     }
     state.core.handle_timeout(unix_now_ns() + (config.fusion_deadline_ms * 1e6) as i64);
-    state.publish_cycles(&publishers).await;
+    state.publish_cycles(&graph_pub).await;
+    let State { core, mut report, cycle_tx, .. } = state;
+    drop(cycle_tx); // the worker finishes the queued cycles, then stops
+    if let Some(worker) = worker {
+        if let Err(e) = worker.await {
+            tracing::warn!("the occupancy worker failed: {e}");
+        }
+    }
     token.undeclare().await.map_err(zerr)?;
-    let State { core, latency, mut report, .. } = state;
+    let counts = *occupancy.lock().unwrap_or_else(|e| e.into_inner());
+    report.occupancy_published = counts.published;
+    report.inference_failures = counts.failures;
+    report.inference_dropped = counts.dropped;
+    report.online = counts.online;
+    let latency = latency.lock().unwrap_or_else(|e| e.into_inner());
     report.counters = core.counters().clone();
     report.pairing = core.pairing();
     report.latency = latency.iter().map(|(k, v)| (*k, v.percentiles())).collect();
@@ -272,23 +300,93 @@ pub async fn run(
     Ok(report)
 }
 
-/// Where cycles go out.
-struct Publishers<'a> {
-    graph: zenoh::pubsub::Publisher<'a>,
-    occupancy: zenoh::pubsub::Publisher<'a>,
+/// Cycles waiting for the model; beyond this the core does not wait, it drops (counted).
+const INFERENCE_QUEUE: usize = 8;
+
+/// What the occupancy worker counts (read by stats queries and the final report).
+#[derive(Debug, Clone, Copy, Default)]
+struct OccupancyCounts {
+    published: u64,
+    failures: u64,
+    dropped: u64,
+    online: fusion_core::stats::Confusion,
+}
+
+type Shared<T> = Arc<std::sync::Mutex<T>>;
+
+/// Locks, ignoring poisoning: the data are counters, valid after any panic elsewhere.
+fn lock<T>(m: &std::sync::Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 /// What the core task owns.
 struct State {
     core: FusionServer,
-    model: Option<crate::occupancy::OccupancyModel>,
-    voxel_m: f64,
-    /// Robot ids in slot order (sorted), as the graph's per-robot features.
-    robots: Vec<u32>,
-    latency: BTreeMap<&'static str, LatencyStats>,
+    /// Cycles to the occupancy worker (none without a model).
+    cycle_tx: Option<mpsc::Sender<(Cycle, i64)>>,
+    latency: Shared<BTreeMap<&'static str, LatencyStats>>,
+    occupancy: Shared<OccupancyCounts>,
     report: ServerReport,
     started: i64,
     overload: Arc<AtomicU64>,
+}
+
+/// What the occupancy worker needs.
+struct WorkerContext {
+    model: Arc<crate::occupancy::OccupancyModel>,
+    /// Robot ids in slot order (sorted), as the graph's per-robot features.
+    robots: Vec<u32>,
+    voxel_m: f64,
+    latency: Shared<BTreeMap<&'static str, LatencyStats>>,
+    counts: Shared<OccupancyCounts>,
+}
+
+/// Runs the model on each cycle in order (on tokio's blocking pool, so the core task keeps
+/// taking radar frames and pairing them while a graph is being classified) and publishes
+/// the `OccupancyFrame`.
+async fn occupancy_worker(
+    cx: WorkerContext,
+    mut cycles: mpsc::Receiver<(Cycle, i64)>,
+    publisher: zenoh::pubsub::Publisher<'static>,
+) {
+    while let Some((cycle, preprocessing_ns)) = cycles.recv().await {
+        let model = cx.model.clone();
+        let ran = tokio::task::spawn_blocking(move || {
+            let started = std::time::Instant::now();
+            let probabilities = model.probabilities(&cycle);
+            (cycle, probabilities, started.elapsed().as_nanos() as i64)
+        })
+        .await;
+        let Ok((cycle, probabilities, inference_ns)) = ran else {
+            lock(&cx.counts).failures += 1;
+            continue;
+        };
+        let probabilities = match probabilities {
+            Ok(p) => p,
+            Err(e) => {
+                lock(&cx.counts).failures += 1;
+                tracing::warn!(cycle = cycle.index, "occupancy model failed: {e}");
+                continue;
+            }
+        };
+        let timing = crate::occupancy::FrameTiming { preprocessing_ns, inference_ns, published_ns: unix_now_ns() };
+        let frame = crate::occupancy::frame_message(&cycle, &probabilities, &cx.robots, cx.voxel_m, &cx.model, &timing);
+        let sent = publisher.put(wire::encode(&frame)).await;
+        let published = unix_now_ns();
+        {
+            let mut latency = lock(&cx.latency);
+            record(&mut latency, "inference", inference_ns);
+            if let Some(newest) = cycle.sources.iter().map(|s| s.server_timestamp_ns).max() {
+                record(&mut latency, "end_to_end", published - newest);
+            }
+        }
+        let mut counts = lock(&cx.counts);
+        crate::occupancy::score(&mut counts.online, &cycle, &probabilities, cx.model.threshold());
+        match sent {
+            Ok(()) => counts.published += 1,
+            Err(e) => tracing::warn!("publishing an occupancy frame failed: {e}"),
+        }
+    }
 }
 
 impl State {
@@ -313,7 +411,8 @@ impl State {
             }
             Input::Stats(q) => {
                 let overload = self.overload.load(Ordering::Relaxed);
-                let stats = stats_message(core, &self.latency, &self.report, self.started, overload);
+                let counts = *lock(&self.occupancy);
+                let stats = stats_message(core, &lock(&self.latency), &counts, self.started, overload);
                 if let Err(e) = q.reply(q.key_expr().clone(), wire::encode(&stats)).await {
                     tracing::debug!("stats reply failed: {e}");
                 }
@@ -321,61 +420,28 @@ impl State {
         }
     }
 
-    /// Processes every ready fusion set: publishes its summary, runs the model and publishes
-    /// the occupancy frame. Inference runs here, on the core task: a cycle's frame goes out
-    /// before the next cycle starts, so frames stay in order and the latency is the real one.
-    async fn publish_cycles(&mut self, out: &Publishers<'_>) {
+    /// Processes every ready fusion set: publishes its summary and hands the cycle to the
+    /// occupancy worker (or, without a model, records its end-to-end latency here).
+    async fn publish_cycles(&mut self, graph_pub: &zenoh::pubsub::Publisher<'_>) {
         loop {
-            let mut timer = StageTimer { last: std::time::Instant::now(), latency: &mut self.latency, total_ns: 0 };
-            let Some(cycle) = self.core.poll_cycle(&mut timer) else { break };
-            let preprocessing_ns = timer.total_ns;
-            let latency = &mut self.latency;
-            record(latency, "preprocessing", preprocessing_ns);
+            let (cycle, preprocessing_ns) = {
+                let mut latency = lock(&self.latency);
+                let mut timer = StageTimer { last: std::time::Instant::now(), latency: &mut latency, total_ns: 0 };
+                let Some(cycle) = self.core.poll_cycle(&mut timer) else { break };
+                let preprocessing_ns = timer.total_ns;
+                record(&mut latency, "preprocessing", preprocessing_ns);
+                for s in &cycle.sources {
+                    record(&mut latency, "agent_to_server", s.received_ns - s.server_timestamp_ns);
+                }
+                record(&mut latency, "sync_wait", cycle.sync_wait_ns);
+                (cycle, preprocessing_ns)
+            };
             let summary = summary_message(&cycle, preprocessing_ns);
-            match out.graph.put(wire::encode(&summary)).await {
+            match graph_pub.put(wire::encode(&summary)).await {
                 Ok(()) => self.report.published += 1,
                 Err(e) => tracing::warn!("publishing a graph summary failed: {e}"),
             }
-            let occupancy = self.model.as_ref().map(|model| {
-                let started = std::time::Instant::now();
-                let probabilities = model.probabilities(&cycle);
-                (model, probabilities, started.elapsed().as_nanos() as i64)
-            });
             let report = &mut self.report;
-            match occupancy {
-                Some((model, Ok(probabilities), inference_ns)) => {
-                    record(latency, "inference", inference_ns);
-                    crate::occupancy::score(&mut report.online, &cycle, &probabilities, model.threshold());
-                    let timing =
-                        crate::occupancy::FrameTiming { preprocessing_ns, inference_ns, published_ns: unix_now_ns() };
-                    let frame = crate::occupancy::frame_message(
-                        &cycle,
-                        &probabilities,
-                        &self.robots,
-                        self.voxel_m,
-                        model,
-                        &timing,
-                    );
-                    match out.occupancy.put(wire::encode(&frame)).await {
-                        Ok(()) => report.occupancy_published += 1,
-                        Err(e) => tracing::warn!("publishing an occupancy frame failed: {e}"),
-                    }
-                }
-                Some((_, Err(e), _)) => {
-                    report.inference_failures += 1;
-                    tracing::warn!(cycle = cycle.index, "occupancy model failed: {e}");
-                }
-                None => {}
-            }
-            // sensor capture → the cycle's last output (occupancy when a model runs)
-            let published = unix_now_ns();
-            if let Some(newest) = cycle.sources.iter().map(|s| s.server_timestamp_ns).max() {
-                record(latency, "end_to_end", published - newest);
-            }
-            for s in &cycle.sources {
-                record(latency, "agent_to_server", s.received_ns - s.server_timestamp_ns);
-            }
-            record(latency, "sync_wait", cycle.sync_wait_ns);
             report.nodes.push(cycle.graph.current_nodes as u32);
             if !cycle.single_robot
                 && report.snapshot.as_ref().is_none_or(|s| cycle.graph.current_nodes > s.graph.current_nodes)
@@ -384,6 +450,22 @@ impl State {
             }
             if report.nodes.len() > 100_000 {
                 report.nodes.drain(..50_000);
+            }
+            match &self.cycle_tx {
+                Some(tx) => {
+                    if let Err(e) = tx.try_send((cycle, preprocessing_ns)) {
+                        lock(&self.occupancy).dropped += 1;
+                        if let mpsc::error::TrySendError::Full((cycle, _)) = e {
+                            tracing::debug!(cycle = cycle.index, "the model is behind: cycle not classified");
+                        }
+                    }
+                }
+                None => {
+                    let published = unix_now_ns();
+                    if let Some(newest) = cycle.sources.iter().map(|s| s.server_timestamp_ns).max() {
+                        record(&mut lock(&self.latency), "end_to_end", published - newest);
+                    }
+                }
             }
         }
     }
@@ -459,7 +541,7 @@ fn summary_message(cycle: &Cycle, preprocessing_ns: i64) -> v1::GraphSummary {
 fn stats_message(
     core: &FusionServer,
     latency: &BTreeMap<&'static str, LatencyStats>,
-    report: &ServerReport,
+    occupancy: &OccupancyCounts,
     started: i64,
     overload: u64,
 ) -> v1::ServerStats {
@@ -479,12 +561,13 @@ fn stats_message(
         ("out_of_span", c.out_of_span),
         ("self_detections", c.self_detections),
         ("overload", overload),
-        ("occupancy_frames", report.occupancy_published),
-        ("inference_failures", report.inference_failures),
-        ("online_tp", report.online.tp),
-        ("online_fp", report.online.fp),
-        ("online_fn", report.online.fn_),
-        ("online_tn", report.online.tn),
+        ("occupancy_frames", occupancy.published),
+        ("inference_failures", occupancy.failures),
+        ("inference_dropped", occupancy.dropped),
+        ("online_tp", occupancy.online.tp),
+        ("online_fp", occupancy.online.fp),
+        ("online_fn", occupancy.online.fn_),
+        ("online_tn", occupancy.online.tn),
     ]
     .into_iter()
     .map(|(k, v)| (k.to_owned(), v))

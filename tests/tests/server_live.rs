@@ -112,6 +112,7 @@ async fn agents_to_server_fuse_pair_and_report() {
     }
     assert!(frames as u64 >= report.occupancy_published.saturating_sub(5) && frames > 100, "{frames} occupancy frames");
     assert_eq!(report.inference_failures, 0);
+    assert!(report.inference_dropped <= 5, "{} cycles dropped by the model", report.inference_dropped);
     // the shipped model against the labeller's ground truth: far from chance on this scene
     let online = report.online;
     println!("online precision {:.3} recall {:.3} F1 {:.3}", online.precision(), online.recall(), online.f1());
