@@ -158,9 +158,19 @@ impl EccNet {
 
     /// A batch of graphs stacked along the node axis (graph g is nodes
     /// `offsets[g]..offsets[g + 1]`) → one logit per node.
-    pub fn forward_batch(&self, x: &Tensor, offsets: &[usize], mut pass: Pass<'_>) -> Result<Tensor, GnnError> {
+    pub fn forward_batch(&self, x: &Tensor, offsets: &[usize], pass: Pass<'_>) -> Result<Tensor, GnnError> {
         crate::check_features(x, self.config.in_features)?;
-        let mut run = || -> candle_core::Result<Tensor> {
+        self.forward_checked(x, offsets, pass).map_err(GnnError::candle)
+    }
+
+    /// [`Self::forward_batch`] on features already checked (the `Model` checks once).
+    pub(crate) fn forward_checked(
+        &self,
+        x: &Tensor,
+        offsets: &[usize],
+        mut pass: Pass<'_>,
+    ) -> candle_core::Result<Tensor> {
+        {
             let mut h = self.input_proj.forward(x)?;
             for (conv, norm) in self.convs.iter().zip(&self.norms) {
                 h = conv.forward(&h, offsets)?;
@@ -168,8 +178,7 @@ impl EccNet {
                 h = pass.dropout(&h, self.config.layer_dropout)?;
             }
             self.head_out.forward(&self.head_hidden.forward(&h)?.relu()?)?.squeeze(1)
-        };
-        run().map_err(GnnError::candle)
+        }
     }
 }
 

@@ -200,12 +200,6 @@ impl Gatv2Net {
         Gatv2Net::new(config, VarBuilder::from_varmap(varmap, DType::F32, device)).map_err(GnnError::candle)
     }
 
-    /// Loads a network from a `.safetensors` file with PyG's names (extra tensors are ignored; a
-    /// missing or misshaped one is an error naming it).
-    pub fn load(config: Gatv2Config, path: &std::path::Path, device: &Device) -> Result<Self, GnnError> {
-        crate::layers::load_safetensors(path, device, |vb| Gatv2Net::new(config, vb))
-    }
-
     /// The configuration.
     pub fn config(&self) -> &Gatv2Config {
         &self.config
@@ -220,9 +214,19 @@ impl Gatv2Net {
     /// A batch of graphs stacked along the node axis, graph g being nodes
     /// `offsets[g]..offsets[g + 1]`: each graph is complete on its own, BatchNorm's statistics
     /// are over the whole batch (as in PyG) → one logit per node.
-    pub fn forward_batch(&self, x: &Tensor, offsets: &[usize], mut pass: Pass<'_>) -> Result<Tensor, GnnError> {
+    pub fn forward_batch(&self, x: &Tensor, offsets: &[usize], pass: Pass<'_>) -> Result<Tensor, GnnError> {
         crate::check_features(x, self.config.in_features)?;
-        let mut run = || -> candle_core::Result<Tensor> {
+        self.forward_checked(x, offsets, pass).map_err(GnnError::candle)
+    }
+
+    /// [`Self::forward_batch`] on features already checked (the `Model` checks once).
+    pub(crate) fn forward_checked(
+        &self,
+        x: &Tensor,
+        offsets: &[usize],
+        mut pass: Pass<'_>,
+    ) -> candle_core::Result<Tensor> {
+        {
             let mut h = self.input_proj.forward(x)?;
             for (conv, norm) in self.convs.iter().zip(&self.norms) {
                 let attention = attention_settings(&mut pass, self.config.attention_dropout);
@@ -236,8 +240,7 @@ impl Gatv2Net {
             let h = self.head_hidden.forward(&h)?.relu()?;
             let h = pass.dropout(&h, self.config.head_dropout)?;
             self.head_out.forward(&h)?.squeeze(1)
-        };
-        run().map_err(GnnError::candle)
+        }
     }
 }
 
@@ -295,12 +298,14 @@ mod tests {
         {
             assert!(names.iter().any(|n| n == name), "{name} missing from {names:?}");
         }
-        let loaded = Gatv2Net::load(config, &path, &Device::Cpu).unwrap();
+        let spec = crate::ModelSpec::new(crate::Arch::StandardGatv2, 3).unwrap();
+        let loaded = crate::Model::load(spec, &path, &Device::Cpu).unwrap();
         let after = loaded.forward(&x, Pass::Eval).unwrap();
         let diff = (before - after).unwrap().abs().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
         assert_eq!(diff, 0.0);
         // the wrong architecture for the file: a clear error naming the tensor
-        let e = Gatv2Net::load(Gatv2Config::complex(17), &path, &Device::Cpu).unwrap_err().to_string();
+        let complex = crate::ModelSpec::new(crate::Arch::ComplexGatv2, 3).unwrap();
+        let e = crate::Model::load(complex, &path, &Device::Cpu).unwrap_err().to_string();
         assert!(e.contains("m.safetensors") && e.contains("convs.0"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
     }

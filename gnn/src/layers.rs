@@ -47,20 +47,6 @@ pub fn training_rng(seed: u64) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(seed)
 }
 
-/// Builds a network from a `.safetensors` file with PyG's names (extra tensors, such as PyG's
-/// `num_batches_tracked`, are ignored; a missing or misshaped one is an error naming it).
-pub(crate) fn load_safetensors<M>(
-    path: &std::path::Path,
-    device: &candle_core::Device,
-    build: impl FnOnce(VarBuilder) -> candle_core::Result<M>,
-) -> Result<M, crate::GnnError> {
-    let bad =
-        |e: candle_core::Error| crate::GnnError::Model { path: path.display().to_string(), message: e.to_string() };
-    // SAFETY: the file is mapped read-only and not modified while the builder lives.
-    let vb = unsafe { VarBuilder::from_mmaped_safetensors(&[path], candle_core::DType::F32, device) }.map_err(bad)?;
-    build(vb).map_err(bad)
-}
-
 /// Redraws every variable of `varmap` from `seed`, with the initialisers the builders use
 /// (Glorot-uniform over the last two dimensions of every matrix, zero biases and running
 /// means, unit norm scales and running variances): candle's CPU RNG cannot be seeded, so this

@@ -347,10 +347,11 @@ impl Model {
             None => x.clone(),
         };
         match &self.net {
-            Net::Gatv2(n) => n.forward_batch(&x, offsets, pass),
-            Net::Ecc(n) => n.forward_batch(&x, offsets, pass),
-            Net::Mlp(n) => n.forward(&x, pass).map_err(GnnError::candle),
+            Net::Gatv2(n) => n.forward_checked(&x, offsets, pass),
+            Net::Ecc(n) => n.forward_checked(&x, offsets, pass),
+            Net::Mlp(n) => n.forward(&x, pass),
         }
+        .map_err(GnnError::candle)
     }
 }
 

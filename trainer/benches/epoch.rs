@@ -11,8 +11,9 @@ use std::time::Instant;
 use candle_core::Device;
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
 use dataset::protocol::Split;
-use gnn::{Arch, Model, ModelSpec, Pass};
-use trainer::data::{load_split, Batch, FeatureView, Sample};
+use gnn::{Arch, Model, ModelSpec};
+use trainer::data::{load_split, FeatureView, Sample};
+use trainer::fit::train_step;
 
 fn main() {
     gnn::fix_thread_count();
@@ -29,17 +30,13 @@ fn main() {
     let mut opt =
         AdamW::new(varmap.all_vars(), ParamsAdamW { lr: 1e-3, weight_decay: 0.0, ..Default::default() }).unwrap();
     let mut rng = gnn::training_rng(1);
-    let f = spec.in_features();
     // a stride that spreads the timed graphs over the split (sessions differ in size)
     let step = (data.samples.len() / graphs.max(1)).max(1);
     let mut times = Vec::new();
     for batch in data.samples.iter().step_by(step).take(graphs).collect::<Vec<_>>().chunks(16) {
         let refs: Vec<&Sample> = batch.to_vec();
         let t = Instant::now();
-        let b = Batch::of(&refs, f, &Device::Cpu).unwrap();
-        let logits = model.forward_batch(&b.x, &b.offsets, Pass::Train(&mut rng)).unwrap();
-        let loss = gnn::loss::bce_with_logits(&logits.index_select(&b.current, 0).unwrap(), &b.y, 0.43).unwrap();
-        opt.backward_step(&loss).unwrap();
+        train_step(&model, &mut opt, &refs, 0.43, &mut rng).unwrap();
         times.push((t.elapsed().as_secs_f64(), refs.len(), refs.iter().map(|s| s.nodes).sum::<usize>()));
     }
     let (seconds, timed, nodes) = times.iter().fold((0.0, 0, 0), |a, t| (a.0 + t.0, a.1 + t.1, a.2 + t.2));

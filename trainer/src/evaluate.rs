@@ -35,9 +35,9 @@ pub fn point_threshold(samples: &[Sample], threshold: f32) -> Metrics {
 /// The threshold (1 … 30 points) with the best F1 on `validation`.
 pub fn tune_point_threshold(validation: &[Sample]) -> f32 {
     (1..=30)
-        .map(|t| t as f32)
-        .max_by(|a, b| point_threshold(validation, *a).f1.total_cmp(&point_threshold(validation, *b).f1))
-        .unwrap_or(1.0)
+        .map(|t| (t as f32, point_threshold(validation, t as f32).f1))
+        .max_by(|a, b| a.1.total_cmp(&b.1))
+        .map_or(1.0, |(t, _)| t)
 }
 
 /// A model's test metrics (at the model's decision threshold) and its single-graph inference latency over the

@@ -242,6 +242,22 @@ pub fn pr_curve(samples: &[Sample], logits: &[Vec<f32>]) -> Vec<(f64, f64, f64)>
         .collect()
 }
 
+/// One optimiser step on a batch of graphs: the weighted loss over their current-frame nodes,
+/// backward, update. Returns the loss.
+pub fn train_step(
+    model: &Model,
+    opt: &mut AdamW,
+    graphs: &[&Sample],
+    pos_weight: f64,
+    dropout_rng: &mut ChaCha8Rng,
+) -> Result<f64, TrainError> {
+    let b = Batch::of(graphs, model.in_features(), &Device::Cpu)?;
+    let logits = model.forward_batch(&b.x, &b.offsets, Pass::Train(dropout_rng))?;
+    let loss = gnn::loss::bce_with_logits(&logits.index_select(&b.current, 0)?, &b.y, pos_weight)?;
+    opt.backward_step(&loss)?;
+    Ok(f64::from(loss.to_scalar::<f32>()?))
+}
+
 /// Trains `config` on `train`, validating on `val` every epoch, and writes the best model to
 /// `model_path` (`.safetensors`, with the input standardisation fitted on `train`).
 pub fn train(
@@ -288,11 +304,7 @@ pub fn train(
         let mut loss_sum = 0.0;
         for chunk in order[..take].chunks(config.batch_graphs) {
             let refs: Vec<&Sample> = chunk.iter().map(|i| &train.samples[*i]).collect();
-            let b = Batch::of(&refs, f, &device)?;
-            let logits = model.forward_batch(&b.x, &b.offsets, Pass::Train(&mut dropout_rng))?;
-            let loss = gnn::loss::bce_with_logits(&logits.index_select(&b.current, 0)?, &b.y, pos_weight)?;
-            opt.backward_step(&loss)?;
-            let l = f64::from(loss.to_scalar::<f32>()?);
+            let l = train_step(&model, &mut opt, &refs, pos_weight, &mut dropout_rng)?;
             if !l.is_finite() {
                 return Err(TrainError::Diverged { epoch: epoch + 1 });
             }
