@@ -71,6 +71,10 @@ pub struct DemoArgs {
     /// Run no model (graph summaries only).
     #[arg(long, conflicts_with = "model")]
     no_model: bool,
+    /// After the agents stop, keep the server answering map queries for this many seconds
+    /// (Ctrl-C ends it early), e.g. to query the final map with `cpml query`.
+    #[arg(long, value_name = "SECONDS", default_value_t = 0.0)]
+    linger: f64,
 }
 
 /// The demo's occupancy results.
@@ -98,6 +102,13 @@ pub struct LatencyUs {
     count: u64,
 }
 
+impl LatencyUs {
+    fn of(p: &fusion_core::stats::Percentiles) -> Self {
+        let us = |ns: u64| ns as f64 / 1e3;
+        LatencyUs { p50: us(p.p50_ns), p99: us(p.p99_ns), max: us(p.max_ns), count: p.count }
+    }
+}
+
 /// One robot's line of the summary.
 #[derive(Debug, Serialize)]
 pub struct RobotSummary {
@@ -110,6 +121,12 @@ pub struct RobotSummary {
     clock_offset_ms: f64,
     clock_drift_ppm: f64,
     clock_estimate_error_us: Option<f64>,
+    /// Occupancy frames that came back to the robot (downlink).
+    occupancy_received: u64,
+    /// Sensor capture (newest contributing frame, either robot) → occupancy received here.
+    downlink_latency_us: LatencyUs,
+    /// Occupied voxels within the robot's downlink radius, per frame received.
+    nearby_occupied_per_frame: f64,
 }
 
 /// The demo summary (also written by `--json`).
@@ -131,6 +148,7 @@ pub struct DemoSummary {
     cycles: u64,
     graph_summaries_seen_over_zenoh: u64,
     occupancy: Option<OccupancySummary>,
+    map: fusion_server::map_service::MapCounts,
     rejected: BTreeMap<String, u64>,
     latency_us: BTreeMap<String, LatencyUs>,
     points_removed: BTreeMap<String, u64>,
@@ -150,6 +168,7 @@ fn rss_mib() -> Option<f64> {
 
 pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.seconds.is_finite() && args.seconds > 0.0, "--seconds must be a positive number");
+    anyhow::ensure!(args.linger.is_finite() && args.linger >= 0.0, "--linger must be a number of seconds ≥ 0");
     let keys = Keys::default();
     let layout = Layout::load(&args.session.layout)?;
     let mut server_config = FusionServerConfig { layout: args.session.layout.clone(), ..Default::default() };
@@ -347,6 +366,19 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         agents.push(r.context("agent task")??);
     }
     tokio::time::sleep(Duration::from_millis(200)).await; // the last frames' deadlines
+    if args.linger > 0.0 {
+        bar.suspend(|| {
+            println!(
+                "agents done; the occupancy map stays up for {} s at {} (e.g. cpml query map --connect {}), Ctrl-C ends it",
+                args.linger, args.listen[0], args.listen[0]
+            )
+        });
+        let mut stopped = stop_rx.clone();
+        tokio::select! {
+            _ = tokio::time::sleep(Duration::from_secs_f64(args.linger)) => {}
+            _ = stopped.wait_for(|&s| s) => {}
+        }
+    }
     let _ = stop_tx.send(true);
     let report = server.await.context("server task")??;
     link_control.await.context("link control task")??;
@@ -420,6 +452,9 @@ fn summarise(
                     .clocks
                     .get(&r.robot_id)
                     .map(|(offset, _, _)| (offset - (clock.local_ns(now) - now) as f64) / 1e3),
+                occupancy_received: r.downlink.frames,
+                downlink_latency_us: LatencyUs::of(&r.downlink.latency),
+                nearby_occupied_per_frame: r.downlink.nearby_occupied as f64 / r.downlink.frames.max(1) as f64,
             }
         })
         .collect();
@@ -448,15 +483,9 @@ fn summarise(
         cycles: c.cycles,
         graph_summaries_seen_over_zenoh: seen,
         occupancy: None,
+        map: report.map,
         rejected: c.rejected.iter().map(|(k, v)| ((*k).to_owned(), *v)).collect(),
-        latency_us: report
-            .latency
-            .iter()
-            .map(|(k, p)| {
-                let us = |ns: u64| ns as f64 / 1e3;
-                ((*k).to_owned(), LatencyUs { p50: us(p.p50_ns), p99: us(p.p99_ns), max: us(p.max_ns), count: p.count })
-            })
-            .collect(),
+        latency_us: report.latency.iter().map(|(k, p)| ((*k).to_owned(), LatencyUs::of(p))).collect(),
         points_removed,
         class_share: Class::ALL
             .iter()
@@ -525,6 +554,22 @@ fn print_summary(s: &DemoSummary) {
             l("end_to_end")
         );
     }
+    for r in &s.robots {
+        let l = &r.downlink_latency_us;
+        println!(
+            "  downlink to robot {}: {} frames; sensor capture → occupancy received at the robot p50 / p99 {:.2} / {:.2} ms; {:.1} occupied voxels nearby per frame",
+            r.id,
+            r.occupancy_received,
+            l.p50 / 1e3,
+            l.p99 / 1e3,
+            r.nearby_occupied_per_frame
+        );
+    }
+    let m = &s.map;
+    println!(
+        "occupancy map: {} frames integrated ({} refused), {} voxels, {} queries answered, {} refused",
+        m.frames, m.rejected_frames, m.voxels, m.queries, m.query_errors
+    );
     if let (Some(a), Some(b)) = (s.rss_mib_after_2s, s.rss_mib_at_end) {
         println!("resident memory: {a:.1} MiB after 2 s, {b:.1} MiB at the end");
     }

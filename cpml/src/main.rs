@@ -5,6 +5,7 @@
 //! - `cpml sim-report`: how realistic the simulated radar is (points per frame, sources).
 //! - `cpml dataset build`: graph datasets from a protocol, through the fusion core.
 //! - `cpml stats`: a running server's statistics, over Zenoh.
+//! - `cpml query`: a running server's occupancy map (whole, box, point, 2-D grid), over Zenoh.
 //! - `cpml train`: train a model on a dataset (report, plots, `.safetensors`).
 //! - `cpml eval`: trained runs and baselines on the test split (table, JSON, figure).
 //! - `cpml infer`: one graph through a model file, logits as JSON.
@@ -18,6 +19,7 @@ mod infer_cmd;
 mod model_plots;
 mod netem_cmd;
 mod plot;
+mod query_cmd;
 mod session_args;
 mod sim_report;
 mod stats_cmd;
@@ -45,6 +47,8 @@ enum Command {
     SimReport(sim_report::SimReportArgs),
     /// Ask a running fusion server for its statistics (counters, rejections, latency, clocks).
     Stats(stats_cmd::StatsArgs),
+    /// Query a running server's occupancy map: the whole map, a box, a point or a 2-D grid.
+    Query(query_cmd::QueryArgs),
     /// Build graph datasets from a protocol through the fusion core, in virtual time.
     #[command(subcommand)]
     Dataset(dataset_cmd::DatasetCommand),
@@ -84,6 +88,7 @@ async fn run(cli: Cli) -> ExitCode {
         Command::SimReport(args) => sim_report::run(args),
         Command::Dataset(cmd) => dataset_cmd::run(cmd),
         Command::Stats(args) => stats_cmd::run(args).await,
+        Command::Query(args) => query_cmd::run(args).await,
         Command::Netem(cmd) => netem_cmd::run(cmd).await,
         Command::Infer(args) => infer_cmd::run(args),
         Command::Train(args) => train_cmd::run_train(args),

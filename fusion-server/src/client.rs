@@ -6,11 +6,26 @@ use prost::Message;
 
 use cpml_endpoint::query::{first_reply, QueryError};
 use cpml_proto::keys::Keys;
-use cpml_proto::v1::ServerStats;
+use cpml_proto::v1::{OccupancyMapReply, ServerStats};
 
 /// Queries `<prefix>/server/stats` and decodes the first reply.
 pub async fn query_stats(session: &zenoh::Session, keys: &Keys, timeout: Duration) -> Result<ServerStats, QueryError> {
     let key = keys.server_stats();
     let bytes = first_reply(session, &key, None, timeout).await?;
     ServerStats::decode(&*bytes).map_err(|e| QueryError::BadReply { key, message: e.to_string() })
+}
+
+/// Queries `<prefix>/occupancy/map` with selector `parameters` (e.g. `box=0,0,0,2,2,1`; syntax
+/// in `docs/map.md`) and decodes the first reply; a refused query is a `BadReply` carrying the
+/// server's message.
+pub async fn query_map(
+    session: &zenoh::Session,
+    keys: &Keys,
+    parameters: &str,
+    timeout: Duration,
+) -> Result<OccupancyMapReply, QueryError> {
+    let key =
+        if parameters.is_empty() { keys.occupancy_map() } else { format!("{}?{parameters}", keys.occupancy_map()) };
+    let bytes = first_reply(session, &key, None, timeout).await?;
+    OccupancyMapReply::decode(&*bytes).map_err(|e| QueryError::BadReply { key, message: e.to_string() })
 }

@@ -47,6 +47,8 @@ pub struct FusionServerConfig {
     pub axis_maps: BTreeMap<String, AxisMap>,
     /// The occupancy model run on every cycle (the shipped one by default).
     pub model: crate::occupancy::ModelConfig,
+    /// The persistent occupancy map and its queries.
+    pub map: occupancy_map::MapConfig,
     /// Zenoh endpoint.
     pub zenoh: EndpointArgs,
 }
@@ -67,6 +69,7 @@ impl Default for FusionServerConfig {
             robot: RobotSpec::default(),
             axis_maps: BTreeMap::new(),
             model: crate::occupancy::ModelConfig::default(),
+            map: occupancy_map::MapConfig::default(),
             zenoh: EndpointArgs::default(),
         }
     }
@@ -115,6 +118,7 @@ impl FusionServerConfig {
         core.filters = self.filters.clone();
         core.labeller = self.labeller;
         core.graph = self.graph;
+        self.map.validate().map_err(|e| invalid(e.field, e.message))?;
         for f in &core.filters {
             f.validate().map_err(|e| invalid("filters", e))?;
         }

@@ -138,6 +138,7 @@ pub(crate) fn latency_breakdown(cycle: &Cycle, timing: &FrameTiming) -> v1::Late
     let newest = cycle.sources.iter().max_by_key(|s| s.server_timestamp_ns);
     v1::LatencyBreakdown {
         sensor_timestamp_ns: newest.map_or(0, |s| s.server_timestamp_ns),
+        sensor_robot_id: newest.map_or(0, |s| s.robot_id),
         received_ns: newest.map_or(0, |s| s.received_ns),
         sync_wait_ns: cycle.sync_wait_ns.max(0) as u64,
         preprocessing_ns: timing.preprocessing_ns.max(0) as u64,

@@ -24,6 +24,7 @@ use fusion_core::server::{Cycle, FusionServer, ServerCounters, Stage, Stopwatch}
 use fusion_core::stats::{LatencyStats, Percentiles};
 
 use crate::config::{ConfigError, FusionServerConfig};
+use crate::map_service::{map_task, offer, MapCounts, MapInput, MAP_QUEUE};
 
 /// Samples kept per latency (memory stays flat).
 const LATENCY_WINDOW: usize = 8192;
@@ -85,6 +86,8 @@ pub struct ServerReport {
     /// The model's predictions against the labeller's geometric ground truth, current-frame
     /// voxels of every cycle.
     pub online: fusion_core::stats::Confusion,
+    /// What the occupancy map did.
+    pub map: MapCounts,
 }
 
 /// Wall-clock time, ns since the Unix epoch: the server clock.
@@ -196,6 +199,23 @@ pub async fn run(
         .express(true)
         .await
         .map_err(zerr)?;
+    let map_counts: Shared<MapCounts> = Arc::default();
+    let (map_tx, map_queryable, map_worker) = if config.map.enabled {
+        let map = occupancy_map::OccupancyMap::new(config.map, voxel_m)
+            .map_err(|e| ConfigError::Invalid { field: e.field, message: e.message })?;
+        let (tx, rx) = mpsc::channel(MAP_QUEUE);
+        let queryable = {
+            let (tx, counts) = (tx.clone(), map_counts.clone());
+            zenoh
+                .declare_queryable(keys.occupancy_map())
+                .callback(move |q| offer(&tx, MapInput::Query(q), &counts))
+                .await
+                .map_err(zerr)?
+        };
+        (Some(tx), Some(queryable), Some(tokio::spawn(map_task(map, rx, map_counts.clone()))))
+    } else {
+        (None, None, None)
+    };
     let token = zenoh.liveliness().declare_token(keys.alive_server()).await.map_err(zerr)?;
 
     let clock_failures = Arc::new(AtomicU64::new(0));
@@ -214,6 +234,7 @@ pub async fn run(
         stats = %keys.server_stats(),
         graphs = %keys.server_graph(),
         occupancy = %keys.occupancy_frame(),
+        map = %if map_tx.is_some() { keys.occupancy_map() } else { "off".into() },
         model = model.as_ref().map_or("none", |m| m.name()),
         "fusion server started"
     );
@@ -234,6 +255,7 @@ pub async fn run(
                 voxel_m,
                 latency: latency.clone(),
                 counts: occupancy.clone(),
+                map: map_tx.clone().map(|tx| (tx, map_counts.clone())),
             };
             (Some(tx), Some(tokio::spawn(occupancy_worker(context, rx, occupancy_pub))))
         }
@@ -247,6 +269,7 @@ pub async fn run(
         report,
         started,
         overload: overload.clone(),
+        map: map_counts.clone(),
     };
     loop {
         let deadline = state.core.poll_timeout().map(instant_of);
@@ -279,6 +302,13 @@ pub async fn run(
             tracing::warn!("the occupancy worker failed: {e}");
         }
     }
+    drop((map_tx, map_queryable)); // the map takes the last frames, then stops
+    if let Some(map_worker) = map_worker {
+        if let Err(e) = map_worker.await {
+            tracing::warn!("the occupancy map task failed: {e}");
+        }
+    }
+    report.map = *lock(&map_counts);
     token.undeclare().await.map_err(zerr)?;
     let counts = *occupancy.lock().unwrap_or_else(|e| e.into_inner());
     report.occupancy_published = counts.published;
@@ -312,10 +342,10 @@ struct OccupancyCounts {
     online: fusion_core::stats::Confusion,
 }
 
-type Shared<T> = Arc<std::sync::Mutex<T>>;
+pub(crate) type Shared<T> = Arc<std::sync::Mutex<T>>;
 
 /// Locks, ignoring poisoning: the data are counters, valid after any panic elsewhere.
-fn lock<T>(m: &std::sync::Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+pub(crate) fn lock<T>(m: &std::sync::Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
@@ -329,6 +359,7 @@ struct State {
     report: ServerReport,
     started: i64,
     overload: Arc<AtomicU64>,
+    map: Shared<MapCounts>,
 }
 
 /// What the occupancy worker needs.
@@ -339,6 +370,8 @@ struct WorkerContext {
     voxel_m: f64,
     latency: Shared<BTreeMap<&'static str, LatencyStats>>,
     counts: Shared<OccupancyCounts>,
+    /// Where published frames go next: the map task (none when the map is off).
+    map: Option<(mpsc::Sender<MapInput>, Shared<MapCounts>)>,
 }
 
 /// Runs the model on each cycle in order (on tokio's blocking pool, so the core task keeps
@@ -380,11 +413,16 @@ async fn occupancy_worker(
                 record(&mut latency, "end_to_end", published - newest);
             }
         }
-        let mut counts = lock(&cx.counts);
-        crate::occupancy::score(&mut counts.online, &cycle, &probabilities, cx.model.threshold());
-        match sent {
-            Ok(()) => counts.published += 1,
-            Err(e) => tracing::warn!("publishing an occupancy frame failed: {e}"),
+        {
+            let mut counts = lock(&cx.counts);
+            crate::occupancy::score(&mut counts.online, &cycle, &probabilities, cx.model.threshold());
+            match sent {
+                Ok(()) => counts.published += 1,
+                Err(e) => tracing::warn!("publishing an occupancy frame failed: {e}"),
+            }
+        }
+        if let Some((tx, map_counts)) = &cx.map {
+            offer(tx, MapInput::Frame(frame), map_counts);
         }
     }
 }
@@ -412,7 +450,8 @@ impl State {
             Input::Stats(q) => {
                 let overload = self.overload.load(Ordering::Relaxed);
                 let counts = *lock(&self.occupancy);
-                let stats = stats_message(core, &lock(&self.latency), &counts, self.started, overload);
+                let map = *lock(&self.map);
+                let stats = stats_message(core, &lock(&self.latency), &counts, &map, self.started, overload);
                 if let Err(e) = q.reply(q.key_expr().clone(), wire::encode(&stats)).await {
                     tracing::debug!("stats reply failed: {e}");
                 }
@@ -542,6 +581,7 @@ fn stats_message(
     core: &FusionServer,
     latency: &BTreeMap<&'static str, LatencyStats>,
     occupancy: &OccupancyCounts,
+    map: &MapCounts,
     started: i64,
     overload: u64,
 ) -> v1::ServerStats {
@@ -568,6 +608,13 @@ fn stats_message(
         ("online_fp", occupancy.online.fp),
         ("online_fn", occupancy.online.fn_),
         ("online_tn", occupancy.online.tn),
+        ("map_frames", map.frames),
+        ("map_rejected_frames", map.rejected_frames),
+        ("map_voxels", map.voxels),
+        ("map_refused_voxels", map.refused_voxels),
+        ("map_queries", map.queries),
+        ("map_query_errors", map.query_errors),
+        ("map_dropped", map.dropped),
     ]
     .into_iter()
     .map(|(k, v)| (k.to_owned(), v))

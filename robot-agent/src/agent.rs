@@ -18,6 +18,7 @@ use cpml_proto::wire;
 use cpml_sim::{ClockModel, Event, Session};
 
 use crate::config::{AgentConfig, ConfigError};
+use crate::downlink::{Downlink, DownlinkReport};
 use cpml_sim::messages::{seconds_to_ns, MessageBuilder};
 
 /// Why the agent stopped with an error.
@@ -60,6 +61,8 @@ pub struct AgentReport {
     pub encode_errors: u64,
     /// Latest an event went out after its capture time.
     pub max_lateness: Duration,
+    /// The occupancy that came back (empty when `downlink` is off).
+    pub downlink: DownlinkReport,
 }
 
 /// Wall-clock time, ns since the Unix epoch (the "true" time the simulated clocks drift from).
@@ -113,6 +116,18 @@ pub async fn run(
             .await
             .map_err(zerr)?
     };
+    let downlink = Downlink::new(config.downlink_radius_m);
+    let occupancy_sub = if config.downlink {
+        let d = downlink.clone();
+        let sub = zenoh
+            .declare_subscriber(keys.occupancy_frame())
+            .callback(move |s| d.receive(&s.payload().to_bytes(), unix_now_ns()))
+            .await
+            .map_err(zerr)?;
+        Some(sub)
+    } else {
+        None
+    };
     let token = zenoh.liveliness().declare_token(keys.alive_robot(id)).await.map_err(zerr)?;
 
     // one (monotonic, wall) pair maps every session time to an Instant to sleep until
@@ -157,6 +172,7 @@ pub async fn run(
             },
             Event::Pose(k) => {
                 let pose = build.pose(id, k, pose_seq);
+                downlink.set_position(pose.x_m, pose.y_m);
                 pose_seq += 1;
                 report.poses += 1;
                 (wire::encode(&pose), &pose_pub, false)
@@ -176,6 +192,10 @@ pub async fn run(
     // leave cleanly: the token's disappearance tells the server this robot is gone
     token.undeclare().await.map_err(zerr)?;
     clock_queryable.undeclare().await.map_err(zerr)?;
+    if let Some(sub) = occupancy_sub {
+        sub.undeclare().await.map_err(zerr)?;
+    }
+    report.downlink = downlink.report();
     report.clock_replies = replies.load(Ordering::Relaxed);
     report.clock_rejected = rejected.load(Ordering::Relaxed);
     tracing::info!(
@@ -183,6 +203,8 @@ pub async fn run(
         radar_frames = report.radar_frames,
         poses = report.poses,
         clock_replies = report.clock_replies,
+        occupancy_frames = report.downlink.frames,
+        downlink_p99_us = report.downlink.latency.p99_ns / 1000,
         max_lateness_us = report.max_lateness.as_micros() as u64,
         "agent stopped"
     );

@@ -64,6 +64,10 @@ pub struct AgentConfig {
     pub radar: RadarConfig,
     /// Pose stream.
     pub pose: PoseConfig,
+    /// Subscribe to the occupancy frames and time their arrival (see `downlink`).
+    pub downlink: bool,
+    /// Voxels within this distance of the robot are the ones it keeps from each frame, m.
+    pub downlink_radius_m: f64,
     /// Zenoh endpoint.
     pub zenoh: EndpointArgs,
 }
@@ -84,6 +88,8 @@ impl Default for AgentConfig {
             robot: RobotSpec::default(),
             radar: RadarConfig::default(),
             pose: PoseConfig::default(),
+            downlink: true,
+            downlink_radius_m: 3.0,
             zenoh: EndpointArgs::default(),
         }
     }
@@ -116,6 +122,12 @@ impl AgentConfig {
             if !(d.is_finite() && d > 0.0) {
                 return Err(invalid("duration_s", format!("{d} must be a positive number of seconds")));
             }
+        }
+        if !(self.downlink_radius_m.is_finite() && self.downlink_radius_m > 0.0) {
+            return Err(invalid(
+                "downlink_radius_m",
+                format!("{} must be a positive distance", self.downlink_radius_m),
+            ));
         }
         self.clock.validate().map_err(|e| invalid("clock", e.to_string()))?;
         self.radar.validate().map_err(|e| invalid("radar", e.to_string()))?;

@@ -3,6 +3,7 @@
 //! - [`config`]: the agent's settings (TOML file, flags, environment).
 //! - [`agent`]: the async shell that publishes in real time, answers clock-sync requests and
 //!   holds the liveliness token.
+//! - [`downlink`]: the occupancy frames coming back to the robot, timed on arrival.
 //!
 //! ```no_run
 //! # async fn demo() -> anyhow::Result<()> {
@@ -17,3 +18,4 @@
 
 pub mod agent;
 pub mod config;
+pub mod downlink;

@@ -53,6 +53,12 @@ struct Cli {
     /// Clock drift of this agent, ppm (±100).
     #[arg(long, env = "CPML_AGENT_CLOCK_DRIFT_PPM", allow_hyphen_values = true)]
     clock_drift_ppm: Option<f64>,
+    /// Keep the occupancy voxels within this distance of the robot, m.
+    #[arg(long, env = "CPML_AGENT_DOWNLINK_RADIUS_M")]
+    downlink_radius_m: Option<f64>,
+    /// Do not subscribe to the occupancy frames.
+    #[arg(long, env = "CPML_AGENT_NO_DOWNLINK")]
+    no_downlink: bool,
     /// Print the effective configuration as TOML and exit.
     #[arg(long)]
     print_config: bool,
@@ -70,7 +76,10 @@ impl Cli {
         macro_rules! over {
             ($($field:ident),*) => { $( if let Some(v) = self.$field { c.$field = v; } )* };
         }
-        over!(id, layout, scenario, seed, robots, codec, key_prefix, session_epoch_unix_ns);
+        over!(id, layout, scenario, seed, robots, codec, key_prefix, session_epoch_unix_ns, downlink_radius_m);
+        if self.no_downlink {
+            c.downlink = false;
+        }
         if self.duration_s.is_some() {
             c.duration_s = self.duration_s;
         }

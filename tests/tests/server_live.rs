@@ -1,6 +1,8 @@
 //! Two agents and the fusion server over real Zenoh sessions on loopback: frames arrive, pair,
 //! clocks are estimated, latency stays low, the shipped model's occupancy frames go out, and
-//! the stats queryable tells it all.
+//! the stats queryable tells it all; the frames come back to the agents (downlink) and the
+//! occupancy map answers every kind of query, and refuses malformed ones with a clear message
+//! while it keeps serving.
 
 use std::time::Duration;
 
@@ -48,8 +50,25 @@ async fn agents_to_server_fuse_pair_and_report() {
         agent::run(&configs[0], &agents[0], std::future::pending()),
         agent::run(&configs[1], &agents[1], std::future::pending())
     );
-    let sent = a.unwrap().radar_frames + b.unwrap().radar_frames;
+    let (a, b) = (a.unwrap(), b.unwrap());
+    let sent = a.radar_frames + b.radar_frames;
     tokio::time::sleep(Duration::from_millis(300)).await;
+    for agent in [&a, &b] {
+        let d = &agent.downlink;
+        println!(
+            "robot {}: {} occupancy frames back, sensor → robot p50 {} µs p99 {} µs, {} occupied voxels nearby",
+            agent.robot_id,
+            d.frames,
+            d.latency.p50_ns / 1000,
+            d.latency.p99_ns / 1000,
+            d.nearby_occupied
+        );
+        assert!(d.frames > 100 && d.rejected == 0, "robot {}: {d:?}", agent.robot_id);
+        assert!(d.latency_by_source.keys().all(|r| *r == 1 || *r == 2), "{:?}", d.latency_by_source.keys());
+        assert!(d.latency.p50_ns > 0 && d.latency.p50_ns < 100_000_000, "{:?}", d.latency);
+        assert!(d.nearby_voxels > 0);
+    }
+    map_queries(&hub, &keys).await;
 
     // the stats queryable, decoded like any client would
     let stats = fusion_server::client::query_stats(&hub, &keys, Duration::from_secs(2)).await.expect("stats reply");
@@ -119,4 +138,52 @@ async fn agents_to_server_fuse_pair_and_report() {
     assert!(online.f1() > 0.7, "online F1 {}", online.f1());
     assert!(stats.counters["online_tp"] + stats.counters["online_fn"] > 0);
     println!("inference p50 {} µs", lat("inference").p50_ns / 1000);
+}
+
+/// Every kind of map query against the live map, and malformed ones.
+async fn map_queries(client: &zenoh::Session, keys: &Keys) {
+    use v1::occupancy_map_reply::Answer;
+    let ask = |params: &'static str| fusion_server::client::query_map(client, keys, params, Duration::from_secs(2));
+    let whole = ask("min_p=0").await.expect("the whole map");
+    assert!(whole.frames > 100 && whole.map_voxels > 0, "{} frames, {} voxels", whole.frames, whole.map_voxels);
+    assert!(whole.map_timestamp_ns >= whole.newest_frame_ns && whole.newest_frame_age_ns > 0);
+    let Some(Answer::Voxels(all)) = whole.answer else { panic!("not a voxel list") };
+    assert_eq!(all.total as usize, all.voxels.len());
+    let occupied = match ask("").await.unwrap().answer {
+        Some(Answer::Voxels(v)) => v,
+        other => panic!("{other:?}"),
+    };
+    assert!(occupied.total > 0 && occupied.total <= all.total);
+    assert!(occupied.voxels.iter().all(|v| v.probability > 0.5 && !v.robot_ids.is_empty()));
+    // the voxel of the first occupied one, asked as a point and as a box around its centre
+    let v = &occupied.voxels[0];
+    let c = |i: i32| (f64::from(i) + 0.5) * 0.1;
+    let point = format!("point={},{},{}", c(v.ix), c(v.iy), c(v.iz));
+    let reply = fusion_server::client::query_map(client, keys, &point, Duration::from_secs(2)).await.unwrap();
+    let Some(Answer::Point(p)) = reply.answer else { panic!("not a point") };
+    assert!(p.known && p.occupied && (p.ix, p.iy, p.iz) == (v.ix, v.iy, v.iz), "{p:?}");
+    let boxed =
+        format!("box={},{},{},{},{},{}", c(v.ix) - 0.01, c(v.iy) - 0.01, c(v.iz) - 0.01, c(v.ix), c(v.iy), c(v.iz));
+    let reply = fusion_server::client::query_map(client, keys, &boxed, Duration::from_secs(2)).await.unwrap();
+    let Some(Answer::Voxels(b)) = reply.answer else { panic!("not a voxel list") };
+    assert_eq!(b.voxels.iter().map(|x| (x.ix, x.iy, x.iz)).collect::<Vec<_>>(), vec![(v.ix, v.iy, v.iz)]);
+    let Some(Answer::Grid(g)) = ask("grid=0.5").await.unwrap().answer else { panic!("not a grid") };
+    assert_eq!(g.cells.len(), (g.width * g.height) as usize);
+    assert!(g.cells.iter().any(|c| *c as i8 > 50), "no occupied cell in the grid");
+    // malformed selectors: an error reply that says what is wrong, and the map keeps serving
+    for (params, expect) in [
+        ("box=0,0,zero,1,1,1", "'zero' is not a number"),
+        ("box=5,0,0,1,1,1", "inverted along x"),
+        ("grid=0.001", "between the voxel size"),
+        ("box=-1e5,-1e5,0,1e5,1e5,2", "max_extent_m"),
+        ("grid=0.1;box=-90,-90,0,90,90,2", "max_grid_cells"),
+        ("colour=red", "unknown selector parameter"),
+    ] {
+        let e = ask(params).await.expect_err(params).to_string();
+        assert!(e.contains(expect), "{params}: {e}");
+    }
+    assert!(ask("limit=1").await.is_ok(), "the map stopped serving after bad queries");
+    let stats = fusion_server::client::query_stats(client, keys, Duration::from_secs(2)).await.unwrap();
+    assert_eq!(stats.counters["map_query_errors"], 6);
+    assert!(stats.counters["map_queries"] >= 6 && stats.counters["map_frames"] > 100);
 }

@@ -1,0 +1,229 @@
+//! `cpml query`: asks a running server's occupancy map (`<prefix>/occupancy/map`) for the whole
+//! map, a box, a point or a 2-D grid, and prints a table or JSON (the same JSON as
+//! `examples/python/query_map.py`), optionally drawing the grid as a PNG.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use plotters::prelude::*;
+use serde_json::{json, Value};
+
+use cpml_proto::v1::{self, occupancy_map_reply::Answer};
+
+use crate::client_args::{close, ClientArgs};
+
+/// Arguments of `cpml query`: no region flag asks for the whole map.
+#[derive(Debug, clap::Args)]
+pub struct QueryArgs {
+    /// Voxels overlapping this box: X0,Y0,Z0,X1,Y1,Z1 in metres, lower corner first (with
+    /// --grid: the grid's region).
+    #[arg(long = "box", value_name = "X0,Y0,Z0,X1,Y1,Z1", allow_hyphen_values = true)]
+    corners: Option<String>,
+    /// Is the point X,Y,Z (metres) occupied, with what probability, seen how long ago?
+    #[arg(long, value_name = "X,Y,Z", allow_hyphen_values = true, conflicts_with_all = ["corners", "grid", "min_p", "page", "limit"])]
+    point: Option<String>,
+    /// A 2-D occupancy grid (highest probability per column) with cells of this side, metres.
+    #[arg(long, value_name = "RES_M", conflicts_with_all = ["min_p", "page", "limit"])]
+    grid: Option<String>,
+    /// Voxel lists: voxels with probability at least this (default: the occupied ones, p > 0.5).
+    #[arg(long)]
+    min_p: Option<f64>,
+    /// Voxel lists: the page to fetch, from 0.
+    #[arg(long)]
+    page: Option<u32>,
+    /// Voxel lists: voxels per page (at most the server's `map.max_page_voxels`).
+    #[arg(long)]
+    limit: Option<u32>,
+    /// With --grid: also draw the grid to this PNG file.
+    #[arg(long, requires = "grid")]
+    png: Option<PathBuf>,
+    /// Output: a table or JSON.
+    #[arg(long, value_enum, default_value_t = Format::Table)]
+    format: Format,
+    #[command(flatten)]
+    client: ClientArgs,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Format {
+    Table,
+    Json,
+}
+
+impl QueryArgs {
+    /// The selector parameters (docs/map.md) this query sends.
+    fn parameters(&self) -> String {
+        let mut p = Vec::new();
+        p.extend(self.point.as_ref().map(|v| format!("point={v}")));
+        p.extend(self.grid.as_ref().map(|v| format!("grid={v}")));
+        p.extend(self.corners.as_ref().map(|v| format!("box={v}")));
+        p.extend(self.min_p.map(|v| format!("min_p={v}")));
+        p.extend(self.page.map(|v| format!("page={v}")));
+        p.extend(self.limit.map(|v| format!("limit={v}")));
+        p.join(";")
+    }
+}
+
+pub async fn run(args: QueryArgs) -> anyhow::Result<()> {
+    let (keys, zenoh, timeout) = args.client.open().await?;
+    let parameters = args.parameters();
+    let reply = fusion_server::client::query_map(&zenoh, &keys, &parameters, timeout).await;
+    close(zenoh).await?;
+    let reply = reply.context("asking the occupancy map")?;
+    if let (Some(path), Some(Answer::Grid(grid))) = (&args.png, &reply.answer) {
+        grid_png(path, grid).with_context(|| format!("drawing {}", path.display()))?;
+        eprintln!("grid drawn to {}", path.display());
+    }
+    match args.format {
+        Format::Json => println!("{}", serde_json::to_string_pretty(&reply_json(&reply))?),
+        Format::Table => print_table(&reply),
+    }
+    Ok(())
+}
+
+/// The reply as JSON. `examples/python/query_map.py` writes the same document, field for field.
+pub fn reply_json(r: &v1::OccupancyMapReply) -> Value {
+    let mut doc = json!({
+        "map_timestamp_ns": r.map_timestamp_ns,
+        "newest_frame_ns": r.newest_frame_ns,
+        "newest_frame_age_ns": r.newest_frame_age_ns,
+        "voxel_size_m": r.voxel_size_m,
+        "frames": r.frames,
+        "map_voxels": r.map_voxels,
+    });
+    let (name, answer) = match &r.answer {
+        Some(Answer::Voxels(v)) => (
+            "voxels",
+            json!({
+                "total": v.total, "page": v.page, "pages": v.pages,
+                "min_probability": v.min_probability, "occupied_only": v.occupied_only,
+                "voxels": v.voxels.iter().map(|x| json!({
+                    "ix": x.ix, "iy": x.iy, "iz": x.iz, "probability": x.probability,
+                    "robot_ids": x.robot_ids, "observed_ns": x.observed_ns,
+                })).collect::<Vec<_>>(),
+            }),
+        ),
+        Some(Answer::Point(p)) => (
+            "point",
+            json!({
+                "x_m": p.x_m, "y_m": p.y_m, "z_m": p.z_m, "ix": p.ix, "iy": p.iy, "iz": p.iz,
+                "known": p.known, "occupied": p.occupied, "probability": p.probability,
+                "robot_ids": p.robot_ids, "observed_ns": p.observed_ns, "age_ns": p.age_ns,
+            }),
+        ),
+        Some(Answer::Grid(g)) => (
+            "grid",
+            json!({
+                "origin_x_m": g.origin_x_m, "origin_y_m": g.origin_y_m, "resolution_m": g.resolution_m,
+                "width": g.width, "height": g.height, "z_min_m": g.z_min_m, "z_max_m": g.z_max_m,
+                "cells": g.cells.iter().map(|c| *c as i8).collect::<Vec<_>>(),
+            }),
+        ),
+        None => ("none", Value::Null),
+    };
+    doc[name] = answer;
+    doc
+}
+
+fn print_table(r: &v1::OccupancyMapReply) {
+    println!(
+        "map at {:.3} s ({} frames, {} voxels, voxel {} m); newest radar frame {:.1} ms old",
+        r.map_timestamp_ns as f64 / 1e9,
+        r.frames,
+        r.map_voxels,
+        r.voxel_size_m,
+        r.newest_frame_age_ns as f64 / 1e6
+    );
+    let centre = |i: i32| (f64::from(i) + 0.5) * f64::from(r.voxel_size_m);
+    match &r.answer {
+        Some(Answer::Voxels(v)) => {
+            let filter = if v.occupied_only { "occupied".to_owned() } else { format!("p ≥ {}", v.min_probability) };
+            println!("{} voxels ({filter}), page {} of {}:", v.total, v.page + 1, v.pages);
+            println!(
+                "{:>6} {:>6} {:>6} {:>8} {:>8} {:>8} {:>7} {:>10}  robots",
+                "ix", "iy", "iz", "x m", "y m", "z m", "p", "seen ms"
+            );
+            for x in &v.voxels {
+                println!(
+                    "{:>6} {:>6} {:>6} {:>8.2} {:>8.2} {:>8.2} {:>7.3} {:>10.1}  {:?}",
+                    x.ix,
+                    x.iy,
+                    x.iz,
+                    centre(x.ix),
+                    centre(x.iy),
+                    centre(x.iz),
+                    x.probability,
+                    (r.header.as_ref().map_or(0, |h| h.source_timestamp_ns) - x.observed_ns) as f64 / 1e6,
+                    x.robot_ids
+                );
+            }
+        }
+        Some(Answer::Point(p)) => {
+            let verdict = match (p.known, p.occupied) {
+                (false, _) => "unknown (never observed, or its evidence has decayed)",
+                (true, true) => "occupied",
+                (true, false) => "free",
+            };
+            println!("({}, {}, {}) m → voxel ({}, {}, {}): {verdict}", p.x_m, p.y_m, p.z_m, p.ix, p.iy, p.iz);
+            println!("  probability {:.3}", p.probability);
+            if p.known {
+                println!("  seen {:.1} ms ago by robot(s) {:?}", p.age_ns as f64 / 1e6, p.robot_ids);
+            }
+        }
+        Some(Answer::Grid(g)) => {
+            println!(
+                "{} × {} grid, {} m cells from ({}, {}) m, z {}..{} m ('#' p > 0.5, '.' known free, ' ' unknown):",
+                g.width, g.height, g.resolution_m, g.origin_x_m, g.origin_y_m, g.z_min_m, g.z_max_m
+            );
+            for row in (0..g.height as usize).rev() {
+                let line: String = g.cells[row * g.width as usize..(row + 1) * g.width as usize]
+                    .iter()
+                    .map(|c| match *c as i8 {
+                        -1 => ' ',
+                        p if p > 50 => '#',
+                        _ => '.',
+                    })
+                    .collect();
+                println!("|{line}|");
+            }
+        }
+        None => println!("(empty reply)"),
+    }
+}
+
+/// Draws a grid: unknown cells light blue, known ones from white (free) to black (occupied).
+fn grid_png(path: &std::path::Path, g: &v1::MapGrid) -> anyhow::Result<()> {
+    crate::plot::ensure_font()?;
+    let (w, h) = (g.width.max(1), g.height.max(1));
+    let scale = (900 / w.max(h)).clamp(1, 40);
+    let draw = || -> Result<(), Box<dyn std::error::Error>> {
+        let root = BitMapBackend::new(path, (w * scale + 80, h * scale + 70)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let r = f64::from(g.resolution_m);
+        let (x0, y0) = (g.origin_x_m, g.origin_y_m);
+        let mut chart = ChartBuilder::on(&root)
+            .caption(format!("occupancy grid, {} m cells", g.resolution_m), ("sans-serif", 18))
+            .margin(8)
+            .x_label_area_size(30)
+            .y_label_area_size(40)
+            .build_cartesian_2d(x0..x0 + f64::from(w) * r, y0..y0 + f64::from(h) * r)?;
+        chart.configure_mesh().disable_mesh().x_desc("x (m)").y_desc("y (m)").draw()?;
+        chart.draw_series(g.cells.iter().enumerate().map(|(i, c)| {
+            let (col, row) = ((i % w as usize) as f64, (i / w as usize) as f64);
+            let colour = match *c as i8 {
+                -1 => RGBColor(220, 232, 245),
+                p => {
+                    let v = (255.0 * (1.0 - f64::from(p) / 100.0)) as u8;
+                    RGBColor(v, v, v)
+                }
+            };
+            Rectangle::new(
+                [(x0 + col * r, y0 + row * r), (x0 + (col + 1.0) * r, y0 + (row + 1.0) * r)],
+                colour.filled(),
+            )
+        }))?;
+        root.present()?;
+        Ok(())
+    };
+    draw().map_err(|e| anyhow::anyhow!("{e}"))
+}
