@@ -1,0 +1,199 @@
+#!/usr/bin/env python3
+"""Query a running CPML fusion server's occupancy map and subscribe to its occupancy frames,
+from Python, with the official ``eclipse-zenoh`` package and protobuf classes generated from the
+project's ``.proto`` (proto/schema/cpml/v1/cpml.proto).
+
+    pip install -r examples/python/requirements.txt
+    cpml demo --linger 60 &                        # a live system listening on tcp/127.0.0.1:7447
+    python3 examples/python/query_map.py --box 0,0,0,2,2,1
+    python3 examples/python/query_map.py --point 1.0,0.5,0.3
+    python3 examples/python/query_map.py --grid 0.5
+    python3 examples/python/query_map.py --frames 10  # subscribe to cpml/occupancy/frame
+
+A map query prints the same JSON document as ``cpml query --format json`` (the CI test compares
+them field by field). Selector parameters are documented in docs/map.md.
+"""
+
+import argparse
+import json
+import pathlib
+import sys
+import tempfile
+import time
+
+import zenoh
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+SCHEMA_DIR = ROOT / "proto" / "schema"
+
+
+def load_schema():
+    """Generates the protobuf classes into a temporary directory and imports them."""
+    from grpc_tools import protoc
+
+    out = pathlib.Path(tempfile.mkdtemp(prefix="cpml-proto-"))
+    proto = SCHEMA_DIR / "cpml" / "v1" / "cpml.proto"
+    if protoc.main(["protoc", f"-I{SCHEMA_DIR}", f"--python_out={out}", str(proto)]) != 0:
+        sys.exit(f"protoc failed on {proto}")
+    sys.path.insert(0, str(out))
+    from cpml.v1 import cpml_pb2  # noqa: E402 (generated just now)
+
+    return cpml_pb2
+
+
+def open_session(connect):
+    config = zenoh.Config()
+    config.insert_json5("mode", json.dumps("client"))
+    config.insert_json5("connect/endpoints", json.dumps([connect]))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(config)
+
+
+def selector_parameters(args):
+    params = []
+    if args.point is not None:
+        params.append(f"point={args.point}")
+    if args.grid is not None:
+        params.append(f"grid={args.grid}")
+    if args.box is not None:
+        params.append(f"box={args.box}")
+    if args.min_p is not None:
+        params.append(f"min_p={args.min_p}")
+    if args.page is not None:
+        params.append(f"page={args.page}")
+    if args.limit is not None:
+        params.append(f"limit={args.limit}")
+    return ";".join(params)
+
+
+def reply_json(reply):
+    """The reply as the JSON document `cpml query --format json` prints."""
+    doc = {
+        "map_timestamp_ns": reply.map_timestamp_ns,
+        "newest_frame_ns": reply.newest_frame_ns,
+        "newest_frame_age_ns": reply.newest_frame_age_ns,
+        "voxel_size_m": reply.voxel_size_m,
+        "frames": reply.frames,
+        "map_voxels": reply.map_voxels,
+    }
+    kind = reply.WhichOneof("answer")
+    if kind == "voxels":
+        v = reply.voxels
+        doc["voxels"] = {
+            "total": v.total,
+            "page": v.page,
+            "pages": v.pages,
+            "min_probability": v.min_probability,
+            "occupied_only": v.occupied_only,
+            "voxels": [
+                {
+                    "ix": x.ix,
+                    "iy": x.iy,
+                    "iz": x.iz,
+                    "probability": x.probability,
+                    "robot_ids": list(x.robot_ids),
+                    "observed_ns": x.observed_ns,
+                }
+                for x in v.voxels
+            ],
+        }
+    elif kind == "point":
+        p = reply.point
+        doc["point"] = {
+            "x_m": p.x_m,
+            "y_m": p.y_m,
+            "z_m": p.z_m,
+            "ix": p.ix,
+            "iy": p.iy,
+            "iz": p.iz,
+            "known": p.known,
+            "occupied": p.occupied,
+            "probability": p.probability,
+            "robot_ids": list(p.robot_ids),
+            "observed_ns": p.observed_ns,
+            "age_ns": p.age_ns,
+        }
+    elif kind == "grid":
+        g = reply.grid
+        doc["grid"] = {
+            "origin_x_m": g.origin_x_m,
+            "origin_y_m": g.origin_y_m,
+            "resolution_m": g.resolution_m,
+            "width": g.width,
+            "height": g.height,
+            "z_min_m": g.z_min_m,
+            "z_max_m": g.z_max_m,
+            # one signed byte per cell: -1 unknown, else the probability in percent
+            "cells": [c - 256 if c > 127 else c for c in g.cells],
+        }
+    else:
+        doc["none"] = None
+    return doc
+
+
+def query_map(session, pb, prefix, params, timeout_s):
+    selector = f"{prefix}/occupancy/map" + (f"?{params}" if params else "")
+    for reply in session.get(selector, timeout=timeout_s):
+        if reply.ok is not None:
+            msg = pb.OccupancyMapReply()
+            msg.ParseFromString(reply.ok.payload.to_bytes())
+            return msg
+        sys.exit(f"the map refused {selector}: {reply.err.payload.to_string()}")
+    sys.exit(f"nobody answered on {selector} within {timeout_s} s")
+
+
+def subscribe_frames(session, pb, prefix, count, timeout_s):
+    """Receives `count` occupancy frames and prints one JSON line per frame."""
+    sub = session.declare_subscriber(f"{prefix}/occupancy/frame")
+    deadline = time.monotonic() + timeout_s
+    received = 0
+    while received < count and time.monotonic() < deadline:
+        sample = sub.try_recv()
+        if sample is None:
+            time.sleep(0.005)
+            continue
+        frame = pb.OccupancyFrame()
+        frame.ParseFromString(sample.payload.to_bytes())
+        arrival_ns = time.time_ns()
+        occupied = sum(1 for v in frame.voxels if v.probability > frame.decision_threshold)
+        print(json.dumps({
+            "fusion_cycle": frame.fusion_cycle,
+            "voxels": len(frame.voxels),
+            "occupied": occupied,
+            "robots": sorted({s.robot_id for s in frame.sources}),
+            "model": frame.model,
+            "inference_ms": frame.latency.inference_ns / 1e6,
+            "sensor_to_here_ms": (arrival_ns - frame.latency.sensor_timestamp_ns) / 1e6,
+        }))
+        received += 1
+    sub.undeclare()
+    if received < count:
+        sys.exit(f"received {received} of {count} occupancy frames within {timeout_s} s")
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--connect", default="tcp/127.0.0.1:7447", help="Zenoh endpoint of the system")
+    parser.add_argument("--prefix", default="cpml", help="key expression prefix")
+    parser.add_argument("--box", help="X0,Y0,Z0,X1,Y1,Z1 in metres, lower corner first")
+    parser.add_argument("--point", help="X,Y,Z in metres")
+    parser.add_argument("--grid", help="2-D grid cell side, metres")
+    parser.add_argument("--min-p", help="voxel lists: minimum probability")
+    parser.add_argument("--page", help="voxel lists: page, from 0")
+    parser.add_argument("--limit", help="voxel lists: voxels per page")
+    parser.add_argument("--frames", type=int, help="instead: subscribe and print this many occupancy frames")
+    parser.add_argument("--timeout", type=float, default=5.0, help="seconds")
+    args = parser.parse_args()
+
+    zenoh.init_log_from_env_or("error")
+    pb = load_schema()
+    with open_session(args.connect) as session:
+        if args.frames:
+            subscribe_frames(session, pb, args.prefix, args.frames, args.timeout)
+        else:
+            reply = query_map(session, pb, args.prefix, selector_parameters(args), args.timeout)
+            print(json.dumps(reply_json(reply), indent=2, sort_keys=True))
+
+
+if __name__ == "__main__":
+    main()
