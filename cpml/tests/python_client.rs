@@ -169,7 +169,8 @@ fn the_python_example_agrees_with_the_cli_on_a_live_map() {
     assert_eq!(p["point"]["known"], true, "{p}");
 
     // a malformed selector: both report the server's message
-    let (rust, python) = (cli(&endpoint, &["--box", "0,0,0,1,one,1"]), example(&py, &endpoint, &["--box", "0,0,0,1,one,1"]));
+    let (rust, python) =
+        (cli(&endpoint, &["--box", "0,0,0,1,one,1"]), example(&py, &endpoint, &["--box", "0,0,0,1,one,1"]));
     for (who, out) in [("cpml query", &rust), ("query_map.py", &python)] {
         assert!(!out.status.success(), "{who} accepted a bad box");
         let err = String::from_utf8_lossy(&out.stderr);

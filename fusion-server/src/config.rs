@@ -49,6 +49,9 @@ pub struct FusionServerConfig {
     pub model: crate::occupancy::ModelConfig,
     /// The persistent occupancy map and its queries.
     pub map: occupancy_map::MapConfig,
+    /// Record every message received and published to this file (docs/recording.md); an
+    /// existing recording is appended to.
+    pub record: Option<std::path::PathBuf>,
     /// Zenoh endpoint.
     pub zenoh: EndpointArgs,
 }
@@ -70,6 +73,7 @@ impl Default for FusionServerConfig {
             axis_maps: BTreeMap::new(),
             model: crate::occupancy::ModelConfig::default(),
             map: occupancy_map::MapConfig::default(),
+            record: None,
             zenoh: EndpointArgs::default(),
         }
     }

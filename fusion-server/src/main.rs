@@ -42,6 +42,9 @@ struct Cli {
     /// Run no model: publish graph summaries only.
     #[arg(long, env = "CPML_NO_MODEL")]
     no_model: bool,
+    /// Record every message received and published to this file (appended if it exists).
+    #[arg(long, env = "CPML_SERVER_RECORD", value_name = "FILE")]
+    record: Option<PathBuf>,
     /// Print the effective configuration as TOML and exit.
     #[arg(long)]
     print_config: bool,
@@ -75,6 +78,9 @@ async fn run() -> anyhow::Result<()> {
     }
     if cli.no_model {
         config.model.enabled = false;
+    }
+    if cli.record.is_some() {
+        config.record = cli.record;
     }
     config.zenoh = config.zenoh.overridden_by(cli.endpoint);
     if cli.print_config {

@@ -25,6 +25,7 @@ use fusion_core::stats::{LatencyStats, Percentiles};
 
 use crate::config::{ConfigError, FusionServerConfig};
 use crate::map_service::{map_task, offer, MapCounts, MapInput, MAP_QUEUE};
+use cpml_recording::{Direction, RecordingSink};
 
 /// Samples kept per latency (memory stays flat).
 const LATENCY_WINDOW: usize = 8192;
@@ -43,6 +44,9 @@ pub enum ServerError {
     /// Zenoh refused a declaration.
     #[error("zenoh: {0}")]
     Zenoh(String),
+    /// The recording file could not be opened.
+    #[error("record: {0}")]
+    Recording(#[from] cpml_recording::RecordingError),
 }
 
 /// What reaches the core task.
@@ -88,6 +92,8 @@ pub struct ServerReport {
     pub online: fusion_core::stats::Confusion,
     /// What the occupancy map did.
     pub map: MapCounts,
+    /// Records written and dropped, when recording.
+    pub recording: Option<(u64, u64)>,
 }
 
 /// Wall-clock time, ns since the Unix epoch: the server clock.
@@ -135,12 +141,20 @@ pub async fn run(
     let voxel_m = core_config.graph.voxel_m;
     let core = FusionServer::new(core_config).map_err(ServerError::Core)?;
     let zerr = |e: zenoh::Error| ServerError::Zenoh(e.to_string());
+    let (recorder, recorder_thread) = match &config.record {
+        Some(path) => {
+            let (sink, thread) = RecordingSink::spawn(cpml_recording::Recorder::open(path)?)?;
+            tracing::info!(file = %path.display(), "recording what the server receives and publishes");
+            (Some(sink), Some(thread))
+        }
+        None => (None, None),
+    };
     let (tx, mut rx) = mpsc::channel::<Input>(CHANNEL_CAPACITY);
     let overload = Arc::new(AtomicU64::new(0));
 
     let mut subscribers = Vec::new();
     for radar in [true, false] {
-        let (tx, overload, k) = (tx.clone(), overload.clone(), keys.clone());
+        let (tx, overload, k, recorder) = (tx.clone(), overload.clone(), keys.clone(), recorder.clone());
         let key = keys.all_robots(if radar { "radar" } else { "pose" });
         subscribers.push(
             zenoh
@@ -148,6 +162,9 @@ pub async fn run(
                 .callback(move |s| {
                     let (now_ns, key_robot, bytes) =
                         (unix_now_ns(), k.robot_id_of(s.key_expr().as_str()), s.payload().to_bytes().into_owned());
+                    if let Some(r) = &recorder {
+                        r.record(Direction::Received, now_ns, s.key_expr().as_str(), &bytes);
+                    }
                     let input = if radar {
                         Input::Radar { now_ns, key_robot, bytes }
                     } else {
@@ -256,6 +273,8 @@ pub async fn run(
                 latency: latency.clone(),
                 counts: occupancy.clone(),
                 map: map_tx.clone().map(|tx| (tx, map_counts.clone())),
+                recorder: recorder.clone(),
+                key: keys.occupancy_frame(),
             };
             (Some(tx), Some(tokio::spawn(occupancy_worker(context, rx, occupancy_pub))))
         }
@@ -270,6 +289,8 @@ pub async fn run(
         started,
         overload: overload.clone(),
         map: map_counts.clone(),
+        recorder,
+        graph_key: keys.server_graph(),
     };
     loop {
         let deadline = state.core.poll_timeout().map(instant_of);
@@ -295,7 +316,7 @@ pub async fn run(
     }
     state.core.handle_timeout(unix_now_ns() + (config.fusion_deadline_ms * 1e6) as i64);
     state.publish_cycles(&graph_pub).await;
-    let State { core, mut report, cycle_tx, .. } = state;
+    let State { core, mut report, cycle_tx, recorder, .. } = state;
     drop(cycle_tx); // the worker finishes the queued cycles, then stops
     if let Some(worker) = worker {
         if let Err(e) = worker.await {
@@ -309,6 +330,18 @@ pub async fn run(
         }
     }
     report.map = *lock(&map_counts);
+    if let Some(r) = &recorder {
+        report.recording =
+            Some((r.counts().written.load(Ordering::Relaxed), r.counts().dropped.load(Ordering::Relaxed)));
+    }
+    if let Some(r) = recorder {
+        r.stop(); // the writer thread drains its queue, syncs and ends
+    }
+    if let Some(thread) = recorder_thread {
+        if tokio::task::spawn_blocking(move || thread.join()).await.is_err() {
+            tracing::warn!("the recording thread failed");
+        }
+    }
     token.undeclare().await.map_err(zerr)?;
     let counts = *occupancy.lock().unwrap_or_else(|e| e.into_inner());
     report.occupancy_published = counts.published;
@@ -360,6 +393,8 @@ struct State {
     started: i64,
     overload: Arc<AtomicU64>,
     map: Shared<MapCounts>,
+    recorder: Option<RecordingSink>,
+    graph_key: String,
 }
 
 /// What the occupancy worker needs.
@@ -372,6 +407,9 @@ struct WorkerContext {
     counts: Shared<OccupancyCounts>,
     /// Where published frames go next: the map task (none when the map is off).
     map: Option<(mpsc::Sender<MapInput>, Shared<MapCounts>)>,
+    recorder: Option<RecordingSink>,
+    /// The occupancy frame key (for the recording).
+    key: String,
 }
 
 /// Runs the model on each cycle in order (on tokio's blocking pool, so the core task keeps
@@ -404,8 +442,12 @@ async fn occupancy_worker(
         };
         let timing = crate::occupancy::FrameTiming { preprocessing_ns, inference_ns, published_ns: unix_now_ns() };
         let frame = crate::occupancy::frame_message(&cycle, &probabilities, &cx.robots, cx.voxel_m, &cx.model, &timing);
-        let sent = publisher.put(wire::encode(&frame)).await;
+        let bytes = wire::encode(&frame);
+        let sent = publisher.put(bytes.clone()).await;
         let published = unix_now_ns();
+        if let Some(r) = &cx.recorder {
+            r.record(Direction::Published, published, &cx.key, &bytes);
+        }
         {
             let mut latency = lock(&cx.latency);
             record(&mut latency, "inference", inference_ns);
@@ -451,7 +493,13 @@ impl State {
                 let overload = self.overload.load(Ordering::Relaxed);
                 let counts = *lock(&self.occupancy);
                 let map = *lock(&self.map);
-                let stats = stats_message(core, &lock(&self.latency), &counts, &map, self.started, overload);
+                let mut stats = stats_message(core, &lock(&self.latency), &counts, &map, self.started, overload);
+                if let Some(r) = &self.recorder {
+                    let c = r.counts();
+                    stats.counters.insert("recording_written".into(), c.written.load(Ordering::Relaxed));
+                    stats.counters.insert("recording_dropped".into(), c.dropped.load(Ordering::Relaxed));
+                    stats.counters.insert("recording_failed".into(), c.failed.load(Ordering::Relaxed));
+                }
                 if let Err(e) = q.reply(q.key_expr().clone(), wire::encode(&stats)).await {
                     tracing::debug!("stats reply failed: {e}");
                 }
@@ -475,10 +523,13 @@ impl State {
                 record(&mut latency, "sync_wait", cycle.sync_wait_ns);
                 (cycle, preprocessing_ns)
             };
-            let summary = summary_message(&cycle, preprocessing_ns);
-            match graph_pub.put(wire::encode(&summary)).await {
+            let summary = wire::encode(&summary_message(&cycle, preprocessing_ns));
+            match graph_pub.put(summary.clone()).await {
                 Ok(()) => self.report.published += 1,
                 Err(e) => tracing::warn!("publishing a graph summary failed: {e}"),
+            }
+            if let Some(r) = &self.recorder {
+                r.record(Direction::Published, unix_now_ns(), &self.graph_key, &summary);
             }
             let report = &mut self.report;
             report.nodes.push(cycle.graph.current_nodes as u32);

@@ -19,6 +19,7 @@ use cpml_sim::{ClockModel, Event, Session};
 
 use crate::config::{AgentConfig, ConfigError};
 use crate::downlink::{Downlink, DownlinkReport};
+use crate::replay::{Replay, ReplayError};
 use cpml_sim::messages::{seconds_to_ns, MessageBuilder};
 
 /// Why the agent stopped with an error.
@@ -33,6 +34,9 @@ pub enum AgentError {
     /// Zenoh refused a declaration.
     #[error("zenoh: {0}")]
     Zenoh(String),
+    /// The recording cannot be replayed.
+    #[error("replay: {0}")]
+    Replay(#[from] ReplayError),
     /// The planning task died.
     #[error("trajectory planning task: {0}")]
     Task(String),
@@ -70,26 +74,54 @@ pub fn unix_now_ns() -> i64 {
     SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos() as i64).unwrap_or(0)
 }
 
-/// Runs the agent on `zenoh` until the configured duration has passed or `shutdown` completes.
+/// What the agent publishes: simulated, or replayed from a recording.
+enum Source {
+    Sim(Box<Session>),
+    Replay(Replay),
+}
+
+/// One message, due at an instant.
+struct Outgoing {
+    due: Instant,
+    radar: bool,
+    bytes: Vec<u8>,
+    points: u32,
+    position_m: Option<[f64; 2]>,
+}
+
+/// Runs the agent on `zenoh` until the configured duration has passed (or, replaying, the
+/// recording ends) or `shutdown` completes.
 pub async fn run(
     config: &AgentConfig,
     zenoh: &zenoh::Session,
     shutdown: impl Future<Output = ()>,
 ) -> Result<AgentReport, AgentError> {
     let spec = config.session_spec()?;
-    // planning is CPU work: keep it off the runtime's workers, which other agents share
-    let session = tokio::task::spawn_blocking(move || Session::new(spec))
-        .await
-        .map_err(|e| AgentError::Task(e.to_string()))??;
     let keys = Keys::new(&config.key_prefix)
         .map_err(|e| ConfigError::Invalid { field: "key_prefix", message: e.to_string() })?;
     let id = config.id;
+    // planning and reading a recording are blocking work: keep them off the runtime's
+    // workers, which other agents share
+    let source = match config.replay.clone() {
+        Some(path) => {
+            let k = keys.clone();
+            tokio::task::spawn_blocking(move || Replay::load(&path, &k, id).map(Source::Replay))
+                .await
+                .map_err(|e| AgentError::Task(e.to_string()))??
+        }
+        None => tokio::task::spawn_blocking(move || Session::new(spec).map(|s| Source::Sim(Box::new(s))))
+            .await
+            .map_err(|e| AgentError::Task(e.to_string()))??,
+    };
     let codec: PointCodec = config.codec.into();
     let epoch = config.session_epoch_unix_ns;
-    let mut clock = config.clock;
-    if clock.epoch_ns == 0 {
-        clock.epoch_ns = unix_now_ns();
-    }
+    // one (monotonic, wall) pair maps every time to an Instant to sleep until
+    let (base_instant, base_wall_ns) = (Instant::now(), unix_now_ns());
+    let clock = match &source {
+        Source::Replay(replay) => replay.clock(base_wall_ns),
+        Source::Sim(_) if config.clock.epoch_ns == 0 => ClockModel { epoch_ns: base_wall_ns, ..config.clock },
+        Source::Sim(_) => config.clock,
+    };
     let zerr = |e: zenoh::Error| AgentError::Zenoh(e.to_string());
 
     let radar_pub = zenoh
@@ -130,64 +162,94 @@ pub async fn run(
     };
     let token = zenoh.liveliness().declare_token(keys.alive_robot(id)).await.map_err(zerr)?;
 
-    // one (monotonic, wall) pair maps every session time to an Instant to sleep until
-    let (base_instant, base_wall_ns) = (Instant::now(), unix_now_ns());
     let start_s = (base_wall_ns - epoch) as f64 / 1e9;
     let end_s = config.duration_s.map_or(f64::INFINITY, |d| start_s + d);
     let instant_of = |t_s: f64| {
         let ahead_ns = epoch + seconds_to_ns(t_s) - base_wall_ns;
         base_instant + Duration::from_nanos(ahead_ns.max(0) as u64)
     };
-    tracing::info!(
-        robot = id,
-        layout = %session.spec().layout.name,
-        scenario = %session.spec().scenario,
-        seed = session.spec().seed,
-        radar = %keys.radar(id),
-        "agent started at session time {start_s:.3} s"
-    );
-
-    let build = MessageBuilder { session: &session, clock, epoch_unix_ns: epoch };
     let mut report = AgentReport { robot_id: id, ..Default::default() };
-    let (mut radar_seq, mut pose_seq) = (0u64, 0u64);
+    let encode_errors = AtomicU64::new(0);
+    let outgoing: Box<dyn Iterator<Item = Outgoing> + Send + '_> = match &source {
+        Source::Sim(session) => {
+            tracing::info!(
+                robot = id,
+                layout = %session.spec().layout.name,
+                scenario = %session.spec().scenario,
+                seed = session.spec().seed,
+                radar = %keys.radar(id),
+                "agent started at session time {start_s:.3} s"
+            );
+            let build = MessageBuilder { session, clock, epoch_unix_ns: epoch };
+            let (mut radar_seq, mut pose_seq) = (0u64, 0u64);
+            let encode_errors = &encode_errors;
+            Box::new(session.timeline(id, start_s, end_s).filter_map(move |(t_s, event)| {
+                // the message is built before it is due, so the wait absorbs the simulation time
+                let due = instant_of(t_s);
+                match event {
+                    Event::Radar(k) => match build.radar(id, k, radar_seq, codec) {
+                        Ok(frame) => {
+                            radar_seq += 1;
+                            let (points, bytes) = (frame.point_count, wire::encode(&frame));
+                            Some(Outgoing { due, radar: true, bytes, points, position_m: None })
+                        }
+                        Err(e) => {
+                            encode_errors.fetch_add(1, Ordering::Relaxed);
+                            tracing::warn!(robot = id, frame = k, "radar frame not encodable: {e}");
+                            None
+                        }
+                    },
+                    Event::Pose(k) => {
+                        let pose = build.pose(id, k, pose_seq);
+                        pose_seq += 1;
+                        let position_m = Some([pose.x_m, pose.y_m]);
+                        Some(Outgoing { due, radar: false, bytes: wire::encode(&pose), points: 0, position_m })
+                    }
+                }
+            }))
+        }
+        Source::Replay(replay) => {
+            tracing::info!(
+                robot = id,
+                messages = replay.messages.len(),
+                torn_tail_bytes = replay.torn_tail_bytes,
+                radar = %keys.radar(id),
+                "agent replaying a recording"
+            );
+            let end_ns = config.duration_s.map_or(i64::MAX, seconds_to_ns);
+            Box::new(replay.messages.iter().take_while(move |m| m.after_ns <= end_ns).map(move |m| Outgoing {
+                due: base_instant + Duration::from_nanos(m.after_ns.max(0) as u64),
+                radar: m.radar,
+                bytes: m.bytes.clone(),
+                points: m.points,
+                position_m: m.position_m,
+            }))
+        }
+    };
     tokio::pin!(shutdown);
-    for (t_s, event) in session.timeline(id, start_s, end_s) {
-        let due = instant_of(t_s);
-        // build the message before it is due, so the wait absorbs the simulation time
-        let (bytes, publisher, precise) = match event {
-            Event::Radar(k) => match build.radar(id, k, radar_seq, codec) {
-                Ok(frame) => {
-                    radar_seq += 1;
-                    report.radar_frames += 1;
-                    report.radar_points += u64::from(frame.point_count);
-                    let bytes = wire::encode(&frame);
-                    report.radar_bytes += bytes.len() as u64;
-                    (bytes, &radar_pub, true)
-                }
-                Err(e) => {
-                    report.encode_errors += 1;
-                    tracing::warn!(robot = id, frame = k, "radar frame not encodable: {e}");
-                    continue;
-                }
-            },
-            Event::Pose(k) => {
-                let pose = build.pose(id, k, pose_seq);
-                downlink.set_position(pose.x_m, pose.y_m);
-                pose_seq += 1;
-                report.poses += 1;
-                (wire::encode(&pose), &pose_pub, false)
-            }
-        };
+    for out in outgoing {
+        if out.radar {
+            report.radar_frames += 1;
+            report.radar_points += u64::from(out.points);
+            report.radar_bytes += out.bytes.len() as u64;
+        } else {
+            report.poses += 1;
+        }
+        if let Some([x, y]) = out.position_m {
+            downlink.set_position(x, y);
+        }
         tokio::select! {
-            _ = wait_until(due, precise) => {}
+            _ = wait_until(out.due, out.radar) => {}
             _ = &mut shutdown => break,
         }
-        report.max_lateness = report.max_lateness.max(Instant::now().saturating_duration_since(due));
-        if let Err(e) = publisher.put(bytes).await {
+        report.max_lateness = report.max_lateness.max(Instant::now().saturating_duration_since(out.due));
+        let publisher = if out.radar { &radar_pub } else { &pose_pub };
+        if let Err(e) = publisher.put(out.bytes).await {
             report.publish_errors += 1;
             tracing::warn!(robot = id, "publish failed: {e}");
         }
     }
+    report.encode_errors = encode_errors.load(Ordering::Relaxed);
 
     // leave cleanly: the token's disappearance tells the server this robot is gone
     token.undeclare().await.map_err(zerr)?;

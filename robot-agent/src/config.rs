@@ -64,6 +64,9 @@ pub struct AgentConfig {
     pub radar: RadarConfig,
     /// Pose stream.
     pub pose: PoseConfig,
+    /// Publish this robot's messages from a server recording instead of simulating (see
+    /// `replay`); the run ends with the recording unless `duration_s` is shorter.
+    pub replay: Option<std::path::PathBuf>,
     /// Subscribe to the occupancy frames and time their arrival (see `downlink`).
     pub downlink: bool,
     /// Voxels within this distance of the robot are the ones it keeps from each frame, m.
@@ -88,6 +91,7 @@ impl Default for AgentConfig {
             robot: RobotSpec::default(),
             radar: RadarConfig::default(),
             pose: PoseConfig::default(),
+            replay: None,
             downlink: true,
             downlink_radius_m: 3.0,
             zenoh: EndpointArgs::default(),

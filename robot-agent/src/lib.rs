@@ -4,6 +4,7 @@
 //! - [`agent`]: the async shell that publishes in real time, answers clock-sync requests and
 //!   holds the liveliness token.
 //! - [`downlink`]: the occupancy frames coming back to the robot, timed on arrival.
+//! - [`replay`]: a server recording played back instead of the simulation.
 //!
 //! ```no_run
 //! # async fn demo() -> anyhow::Result<()> {
@@ -19,3 +20,4 @@
 pub mod agent;
 pub mod config;
 pub mod downlink;
+pub mod replay;

@@ -53,6 +53,10 @@ struct Cli {
     /// Clock drift of this agent, ppm (±100).
     #[arg(long, env = "CPML_AGENT_CLOCK_DRIFT_PPM", allow_hyphen_values = true)]
     clock_drift_ppm: Option<f64>,
+    /// Publish this robot's radar frames and poses from a server recording (fusion-server
+    /// --record) instead of simulating them.
+    #[arg(long, env = "CPML_AGENT_REPLAY", value_name = "FILE")]
+    replay: Option<std::path::PathBuf>,
     /// Keep the occupancy voxels within this distance of the robot, m.
     #[arg(long, env = "CPML_AGENT_DOWNLINK_RADIUS_M")]
     downlink_radius_m: Option<f64>,
@@ -77,6 +81,9 @@ impl Cli {
             ($($field:ident),*) => { $( if let Some(v) = self.$field { c.$field = v; } )* };
         }
         over!(id, layout, scenario, seed, robots, codec, key_prefix, session_epoch_unix_ns, downlink_radius_m);
+        if self.replay.is_some() {
+            c.replay = self.replay;
+        }
         if self.no_downlink {
             c.downlink = false;
         }
