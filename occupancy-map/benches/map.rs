@@ -14,24 +14,11 @@ fn frame(t_s: f64, n: usize, seed: u64) -> v1::OccupancyFrame {
         s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
         ((s >> 33) % m) as i32
     };
-    let t_ns = (t_s * 1e9) as i64;
-    v1::OccupancyFrame {
-        header: Some(cpml_proto::wire::header(0, 0, t_ns)),
-        voxel_size_m: 0.1,
-        decision_threshold: 0.5,
-        latency: Some(v1::LatencyBreakdown { sensor_timestamp_ns: t_ns - 10_000_000, ..Default::default() }),
-        voxels: (0..n)
-            .map(|_| v1::OccupiedVoxel {
-                ix: next(100),
-                iy: next(100),
-                iz: next(20),
-                probability: next(1000) as f32 / 1000.0,
-                robot_ids: vec![1 + next(2) as u32],
-                class_id: 0,
-            })
-            .collect(),
-        ..Default::default()
-    }
+    let robots: [&[u32]; 2] = [&[1], &[2]];
+    let voxels: Vec<_> = (0..n)
+        .map(|_| ([next(100), next(100), next(20)], next(1000) as f32 / 1000.0, robots[next(2) as usize]))
+        .collect();
+    occupancy_map::map::testing::frame(t_s, &voxels)
 }
 
 fn filled_map() -> OccupancyMap {

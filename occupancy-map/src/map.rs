@@ -418,12 +418,16 @@ impl OccupancyMap {
     }
 }
 
-#[cfg(test)]
-pub(crate) mod tests {
-    use super::*;
+/// Frames for tests and benchmarks.
+#[doc(hidden)]
+pub mod testing {
+    use cpml_proto::v1;
 
-    /// A frame published at `t_s` (sensor time 10 ms earlier) with `(key, probability, robots)`.
-    pub(crate) fn frame(t_s: f64, voxels: &[(VoxelKey, f32, &[u32])]) -> v1::OccupancyFrame {
+    use super::VoxelKey;
+
+    /// A frame published at `t_s` (sensor time 10 ms earlier), threshold 0.5, 0.1 m voxels,
+    /// with `(key, probability, robots)`.
+    pub fn frame(t_s: f64, voxels: &[(VoxelKey, f32, &[u32])]) -> v1::OccupancyFrame {
         let t_ns = (t_s * 1e9) as i64;
         v1::OccupancyFrame {
             header: Some(cpml_proto::wire::header(0, 0, t_ns)),
@@ -444,6 +448,12 @@ pub(crate) mod tests {
             ..Default::default()
         }
     }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::testing::frame;
+    use super::*;
 
     fn no_decay() -> MapConfig {
         MapConfig { decay_s: 0.0, ..Default::default() }

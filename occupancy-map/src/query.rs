@@ -377,7 +377,7 @@ pub fn answer(map: &OccupancyMap, query: &MapQuery, reply_ns: i64) -> Result<v1:
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::map::tests::frame;
+    use crate::map::testing::frame;
     use crate::map::MapConfig;
     use v1::occupancy_map_reply::Answer;
 
