@@ -79,19 +79,29 @@ pub fn run(cmd: DatasetCommand) -> anyhow::Result<()> {
         manifest.pos_weight
     );
     println!(
-        "{:<11} {:>7} {:>9} {:>9} {:>22} {:>7}",
-        "split", "graphs", "nodes", "occupied", "nodes p5/p50/p95/max", "capped"
+        "{:<11} {:>7} {:>9} {:>9} {:>22} {:>7} {:>13} {:>22}",
+        "split",
+        "graphs",
+        "nodes",
+        "occupied",
+        "nodes p5/p50/p95/max",
+        "capped",
+        "seen by all",
+        "occupied: all / fewer"
     );
     for (split, s) in &manifest.splits {
         let [p5, p50, p95, max] = s.nodes_p5_p50_p95_max;
+        let (shared_occ, single_occ) = s.occupied_share_shared_and_single();
         println!(
-            "{:<11} {:>7} {:>9} {:>8.1}% {:>22} {:>7}",
+            "{:<11} {:>7} {:>9} {:>8.1}% {:>22} {:>7} {:>12.1}% {:>22}",
             format!("{split:?}").to_lowercase(),
             s.graphs,
             s.nodes,
             100.0 * s.occupied_share(),
             format!("{p5}/{p50}/{p95}/{max}"),
-            s.capped
+            s.capped,
+            100.0 * s.shared_share(),
+            format!("{:.1}% / {:.1}%", 100.0 * shared_occ, 100.0 * single_occ)
         );
     }
     Ok(())

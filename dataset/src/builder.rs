@@ -59,10 +59,17 @@ pub struct GraphStats {
     pub nodes_p5_p50_p95_max: [usize; 4],
     /// Graphs that hit the node cap.
     pub capped: usize,
+    /// Current-frame nodes with points from every robot (collaboration score > 0): what the
+    /// collaborative features can tell apart from single-robot voxels.
+    #[serde(default)]
+    pub shared: usize,
+    /// Occupied ones among `shared`.
+    #[serde(default)]
+    pub shared_occupied: usize,
 }
 
 impl GraphStats {
-    fn of<'a>(graphs: impl IntoIterator<Item = &'a Graph>, max_nodes: usize) -> GraphStats {
+    fn of<'a>(graphs: impl IntoIterator<Item = &'a Graph>, max_nodes: usize, robots: usize) -> GraphStats {
         let mut s = GraphStats::default();
         let mut sizes = Vec::new();
         for g in graphs {
@@ -72,6 +79,14 @@ impl GraphStats {
             s.occupied += g.y[..g.current_nodes].iter().filter(|y| **y == 1).count();
             for c in &g.class[..g.current_nodes] {
                 s.class_nodes[usize::from(*c).min(4)] += 1;
+            }
+            // feature 13 + R is the collaboration score, > 0 only when every robot has points
+            let collaboration = 13 + robots;
+            for i in 0..g.current_nodes {
+                if robots > 1 && g.features(i).get(collaboration).is_some_and(|v| *v > 0.0) {
+                    s.shared += 1;
+                    s.shared_occupied += usize::from(g.y[i] == 1);
+                }
             }
             s.capped += usize::from(g.nodes() >= max_nodes);
         }
@@ -88,11 +103,27 @@ impl GraphStats {
             self.class_nodes[k] += o.class_nodes[k];
         }
         self.capped += o.capped;
+        self.shared += o.shared;
+        self.shared_occupied += o.shared_occupied;
     }
 
     /// Share of occupied current-frame nodes.
     pub fn occupied_share(&self) -> f64 {
         self.occupied as f64 / self.nodes.max(1) as f64
+    }
+
+    /// Share of current-frame nodes seen by every robot.
+    pub fn shared_share(&self) -> f64 {
+        self.shared as f64 / self.nodes.max(1) as f64
+    }
+
+    /// Occupied share among the nodes seen by every robot, and among the others.
+    pub fn occupied_share_shared_and_single(&self) -> (f64, f64) {
+        let single = self.nodes.saturating_sub(self.shared);
+        (
+            self.shared_occupied as f64 / self.shared.max(1) as f64,
+            self.occupied.saturating_sub(self.shared_occupied) as f64 / single.max(1) as f64,
+        )
     }
 }
 
@@ -292,7 +323,7 @@ pub fn build(options: &BuildOptions, mut progress: impl FnMut(Progress)) -> Resu
         })
         .map_err(fail)?;
         num_features = outcome.server.num_features();
-        let stats = GraphStats::of(&graphs, graph_config.max_nodes);
+        let stats = GraphStats::of(&graphs, graph_config.max_nodes, session.robot_ids().count());
         splits.entry(entry.split).or_default().add_counts(&stats);
         split_sizes.entry(entry.split).or_default().extend(graphs.iter().map(|g| g.current_nodes));
         let file = format!("graphs/{}.bin", entry.id);

@@ -33,6 +33,14 @@ fn a_small_dataset_builds_and_reads_back() {
     let train = &back.splits[&Split::Train];
     assert_eq!(train.nodes_p5_p50_p95_max, back.sessions[0].stats.nodes_p5_p50_p95_max, "one training session");
     assert!(train.occupied_share() > 0.3 && train.occupied_share() < 0.95, "{}", train.occupied_share());
+    // the voxels seen by both robots, counted from the graphs' collaboration scores
+    let shared: usize = a
+        .graphs
+        .iter()
+        .map(|g| (0..g.current_nodes).filter(|i| g.features(*i)[13] > 0.0 && g.features(*i)[14] > 0.0).count())
+        .sum();
+    assert_eq!(back.sessions[0].stats.shared, shared);
+    assert!(train.shared <= train.nodes && train.shared_occupied <= train.shared.min(train.occupied));
     assert!(back.pos_weight > 0.0);
     assert!(out.join("protocol.toml").exists());
     // a damaged file is an error, not a panic
