@@ -11,6 +11,7 @@
 //! - `cpml infer`: one graph through a model file, logits as JSON.
 //! - `cpml netem`: a running system's emulated links (status, profile changes), over Zenoh.
 //! - `cpml sweep`: the live system under each network condition of a grid, with a report.
+//! - `cpml router`, `cpml deploy init`: a Zenoh router and a secured deployment's config.
 
 mod client_args;
 mod dataset_cmd;
@@ -20,6 +21,7 @@ mod model_plots;
 mod netem_cmd;
 mod plot;
 mod query_cmd;
+mod router_cmd;
 mod session_args;
 mod sim_report;
 mod stats_cmd;
@@ -66,6 +68,11 @@ enum Command {
     /// Run the live system under each network condition of a grid and report latency,
     /// delivery, pairing, deadline misses and age of information (CSV, JSON, plots).
     Sweep(sweep::SweepArgs),
+    /// Run a Zenoh router (for deployments across hosts or containers).
+    Router(router_cmd::RouterArgs),
+    /// Prepare a secured deployment: router config with access control, credentials.
+    #[command(subcommand)]
+    Deploy(router_cmd::DeployCommand),
 }
 
 fn main() -> ExitCode {
@@ -95,6 +102,8 @@ async fn run(cli: Cli) -> ExitCode {
         Command::Eval(args) => train_cmd::run_eval(args),
         Command::Replot(args) => train_cmd::run_replot(args),
         Command::Sweep(args) => sweep::run(args).await,
+        Command::Router(args) => router_cmd::run(args).await,
+        Command::Deploy(cmd) => router_cmd::run_deploy(cmd),
     };
     cpml_endpoint::exit_code("cpml", result)
 }

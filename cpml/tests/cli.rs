@@ -416,3 +416,33 @@ fn train_and_eval_write_reports_plots_and_a_loadable_model() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("--window 3"), "{}", String::from_utf8_lossy(&out.stderr));
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// `cpml deploy init` writes a router config Zenoh accepts, private credentials, and keeps
+/// existing passwords when a robot is added.
+#[test]
+fn deploy_init_writes_config_and_keeps_passwords_when_a_robot_is_added() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = std::env::temp_dir().join(format!("cpml-deploy-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let init = |robots: &str| {
+        let out = cpml().args(["deploy", "init", "--robots", robots, "--out"]).arg(&dir).output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        cpml_endpoint::access::Credentials::parse(&std::fs::read_to_string(dir.join("credentials.txt")).unwrap())
+            .unwrap()
+    };
+    let first = init("1,2");
+    assert_eq!(first.0.keys().cloned().collect::<Vec<_>>(), ["netem", "operator", "robot1", "robot2", "server"]);
+    let mode = std::fs::metadata(dir.join("credentials.txt")).unwrap().permissions().mode() & 0o777;
+    assert_eq!(mode, 0o600);
+    let second = init("1,2,3");
+    assert_eq!(second.0["robot1"], first.0["robot1"], "existing passwords are kept");
+    assert!(second.0.contains_key("robot3"));
+    let router = std::fs::read_to_string(dir.join("router.json5")).unwrap();
+    assert!(zenoh::Config::from_json5(&router).is_ok());
+    assert!(router.contains("cpml/robot/3/radar"));
+    let env = std::fs::read_to_string(dir.join("credentials.env")).unwrap();
+    assert!(env.contains(&format!("CPML_PASSWORD_ROBOT3={}", second.0["robot3"])), "{env}");
+    let out = cpml().args(["deploy", "init", "--robots", "0", "--out"]).arg(&dir).output().unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--robots"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -17,6 +17,7 @@ use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
+pub mod access;
 pub mod query;
 
 /// Zenoh session mode.
@@ -63,6 +64,13 @@ pub struct EndpointArgs {
     /// Disable multicast scouting (peers then find each other only through --connect/--listen).
     #[arg(long, env = "CPML_NO_MULTICAST_SCOUTING")]
     pub no_multicast_scouting: bool,
+    /// User name to authenticate with to a router that requires it (docs/security.md).
+    #[arg(long = "zenoh-user", env = "CPML_ZENOH_USER", value_name = "USER")]
+    pub user: Option<String>,
+    /// Password of `--zenoh-user` (prefer the environment variable or the config file to the
+    /// command line, where other users of the machine can read it).
+    #[arg(long = "zenoh-password", env = "CPML_ZENOH_PASSWORD", value_name = "PASSWORD", hide_env_values = true)]
+    pub password: Option<String>,
 }
 
 /// An endpoint setting Zenoh refused.
@@ -115,6 +123,8 @@ impl EndpointArgs {
             connect: if cli.connect.is_empty() { self.connect } else { cli.connect },
             listen: if cli.listen.is_empty() { self.listen } else { cli.listen },
             no_multicast_scouting: cli.no_multicast_scouting || self.no_multicast_scouting,
+            user: cli.user.or(self.user),
+            password: cli.password.or(self.password),
         }
     }
 
@@ -150,6 +160,21 @@ impl EndpointArgs {
         }
         if self.no_multicast_scouting {
             set("no_multicast_scouting", "scouting/multicast/enabled", "false".to_owned())?;
+        }
+        match (&self.user, &self.password) {
+            (Some(user), Some(password)) => {
+                let json = |v: &str| serde_json::Value::from(v).to_string();
+                set("zenoh-user", "transport/auth/usrpwd/user", json(user))?;
+                set("zenoh-password", "transport/auth/usrpwd/password", json(password))?;
+            }
+            (None, None) => {}
+            _ => {
+                return Err(EndpointError::Field {
+                    field: "zenoh-user".into(),
+                    value: self.user.clone().unwrap_or_default(),
+                    message: "a user needs a password and a password a user".into(),
+                })
+            }
         }
         for kv in &self.cfg {
             let (key, value) = kv.split_once(':').ok_or_else(|| EndpointError::Field {

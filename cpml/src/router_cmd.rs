@@ -1,0 +1,105 @@
+//! `cpml router`: a Zenoh router (the project's own, instead of `zenohd`), and `cpml deploy
+//! init`: the router configuration and credentials of a secured deployment (docs/security.md).
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+
+use cpml_endpoint::access::{router_config, Credentials, Role};
+use cpml_endpoint::{EndpointArgs, Mode};
+
+/// Arguments of `cpml router`.
+#[derive(Debug, clap::Args)]
+pub struct RouterArgs {
+    #[command(flatten)]
+    endpoint: EndpointArgs,
+}
+
+/// Runs a router until SIGINT/SIGTERM: mode router and `tcp/0.0.0.0:7447` unless the flags or
+/// the `--zenoh-config` file say otherwise (e.g. the file `cpml deploy init` writes).
+pub async fn run(args: RouterArgs) -> anyhow::Result<()> {
+    let mut endpoint = args.endpoint;
+    if endpoint.mode.is_none() && endpoint.zenoh_config.is_none() {
+        endpoint.mode = Some(Mode::Router);
+    }
+    if endpoint.listen.is_empty() && endpoint.zenoh_config.is_none() {
+        endpoint.listen = vec!["tcp/0.0.0.0:7447".into()];
+    }
+    let config = endpoint.to_zenoh_config()?;
+    let router = zenoh::open(config).await.map_err(|e| anyhow::anyhow!("starting the router: {e}"))?;
+    tracing::info!(zid = %router.zid(), "router up");
+    cpml_endpoint::shutdown_signal().await;
+    router.close().await.map_err(|e| anyhow::anyhow!("closing the router: {e}"))
+}
+
+/// `cpml deploy …`
+#[derive(Debug, clap::Subcommand)]
+pub enum DeployCommand {
+    /// Write a secured deployment's router config, credentials dictionary and env file.
+    Init(InitArgs),
+}
+
+/// Arguments of `cpml deploy init`.
+#[derive(Debug, clap::Args)]
+pub struct InitArgs {
+    /// Directory to write router.json5, credentials.txt and credentials.env into.
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Robot ids (comma-separated).
+    #[arg(long, value_delimiter = ',', default_value = "1,2")]
+    robots: Vec<u32>,
+    /// Key expression prefix.
+    #[arg(long, default_value = "cpml")]
+    key_prefix: String,
+    /// Endpoints the router listens on.
+    #[arg(long, value_delimiter = ',', default_value = "tcp/0.0.0.0:7447")]
+    listen: Vec<String>,
+    /// Where the router will find credentials.txt (its path inside the router's container).
+    #[arg(long, default_value = "/etc/cpml/credentials.txt")]
+    dictionary_path: String,
+    /// Make new passwords even if credentials.txt exists (every participant needs the new ones).
+    #[arg(long)]
+    rotate: bool,
+}
+
+pub fn run_deploy(cmd: DeployCommand) -> anyhow::Result<()> {
+    let DeployCommand::Init(args) = cmd;
+    anyhow::ensure!(!args.robots.is_empty() && !args.robots.contains(&0), "--robots: at least one id, none 0");
+    cpml_proto::keys::Keys::new(&args.key_prefix).context("--key-prefix")?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let dictionary = args.out.join("credentials.txt");
+    let mut credentials = match std::fs::read_to_string(&dictionary) {
+        Ok(text) if !args.rotate => {
+            Credentials::parse(&text).map_err(|e| anyhow::anyhow!("{}: {e}", dictionary.display()))?
+        }
+        _ => Credentials(Default::default()),
+    };
+    // roles new to the deployment (e.g. an added robot) get a password; existing ones keep theirs
+    let fresh = Credentials::generate(&args.robots).context("reading random bytes")?;
+    for (user, password) in fresh.0 {
+        credentials.0.entry(user).or_insert(password);
+    }
+    let config = router_config(&args.key_prefix, &args.robots, &args.listen, &args.dictionary_path);
+    let write = |name: &str, text: String, private: bool| -> anyhow::Result<()> {
+        let path = args.out.join(name);
+        std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+        if private {
+            use std::os::unix::fs::PermissionsExt;
+            std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600))
+                .with_context(|| format!("protecting {}", path.display()))?;
+        }
+        println!("wrote {}", path.display());
+        Ok(())
+    };
+    write("router.json5", serde_json::to_string_pretty(&config)? + "\n", false)?;
+    write("credentials.txt", credentials.dictionary(), true)?;
+    let env: String = Role::all(&args.robots)
+        .into_iter()
+        .filter_map(|role| {
+            let user = role.user();
+            credentials.password(role).map(|p| format!("CPML_PASSWORD_{}={p}\n", user.to_uppercase()))
+        })
+        .collect();
+    write("credentials.env", env, true)?;
+    Ok(())
+}

@@ -1,0 +1,238 @@
+//! Who may do what on the key space (docs/security.md): the router configuration that
+//! authenticates every participant with a Zenoh user name and password and lets each do only
+//! what its role needs (Zenoh access control, default deny):
+//!
+//! - `robot<N>` publishes radar and pose under `<prefix>/robot/<N>/`, answers its own clock
+//!   queryable, holds its own liveliness token, receives occupancy frames and queries the map;
+//! - `server` receives every robot's radar and pose, queries their clocks, watches their
+//!   liveliness, publishes occupancy frames and graph summaries, serves the map and stats;
+//! - `operator` (the CLI, sweeps, dashboards) reads occupancy, graphs, map, stats and
+//!   liveliness, and controls the emulated links;
+//! - `netem` serves the link control and statistics keys.
+//!
+//! Nobody else can connect; nobody may publish under another robot's id or publish occupancy.
+//!
+//! Zenoh publishers send only while they know of a matching subscriber, so each role that
+//! publishes through a declared publisher must also be allowed to *see* the subscribers'
+//! declarations on its keys (`declare_subscriber`, egress, with the key expressions the
+//! subscribers declare, wildcards included); without it its data silently stop at the
+//! publisher.
+
+use std::collections::BTreeMap;
+use std::io::Read;
+
+use serde_json::{json, Value};
+
+/// A participant of a deployment.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Role {
+    /// The fusion server.
+    Server,
+    /// A robot agent.
+    Robot(u32),
+    /// Tools that read results and steer links.
+    Operator,
+    /// The link emulators' control.
+    Netem,
+}
+
+impl Role {
+    /// The Zenoh user name of the role.
+    pub fn user(&self) -> String {
+        match self {
+            Role::Server => "server".into(),
+            Role::Robot(id) => format!("robot{id}"),
+            Role::Operator => "operator".into(),
+            Role::Netem => "netem".into(),
+        }
+    }
+
+    /// Every role of a deployment with these robots.
+    pub fn all(robots: &[u32]) -> Vec<Role> {
+        let mut roles = vec![Role::Server, Role::Operator, Role::Netem];
+        roles.extend(robots.iter().map(|r| Role::Robot(*r)));
+        roles
+    }
+}
+
+/// User name → password, as the router's dictionary file holds them (`user:password` lines).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Credentials(pub BTreeMap<String, String>);
+
+impl Credentials {
+    /// Fresh random passwords (128 bits from the OS) for every role.
+    pub fn generate(robots: &[u32]) -> std::io::Result<Credentials> {
+        let mut random = std::fs::File::open("/dev/urandom")?;
+        let mut map = BTreeMap::new();
+        for role in Role::all(robots) {
+            let mut bytes = [0u8; 16];
+            random.read_exact(&mut bytes)?;
+            map.insert(role.user(), bytes.iter().map(|b| format!("{b:02x}")).collect());
+        }
+        Ok(Credentials(map))
+    }
+
+    /// The router's dictionary file.
+    pub fn dictionary(&self) -> String {
+        self.0.iter().map(|(u, p)| format!("{u}:{p}\n")).collect()
+    }
+
+    /// Reads a dictionary file; errors name the line.
+    pub fn parse(text: &str) -> Result<Credentials, String> {
+        let mut map = BTreeMap::new();
+        for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+            let (user, password) =
+                line.split_once(':').ok_or_else(|| format!("line {}: expected user:password", i + 1))?;
+            if user.is_empty() || password.is_empty() {
+                return Err(format!("line {}: empty user or password", i + 1));
+            }
+            map.insert(user.to_owned(), password.to_owned());
+        }
+        Ok(Credentials(map))
+    }
+
+    /// The password of a role.
+    pub fn password(&self, role: Role) -> Option<&str> {
+        self.0.get(&role.user()).map(String::as_str)
+    }
+}
+
+fn rule(id: &str, messages: &[&str], flow: &str, keys: &[String]) -> Value {
+    json!({ "id": id, "messages": messages, "flows": [flow], "permission": "allow", "key_exprs": keys })
+}
+
+/// The access-control rules, subjects and policies for `robots` under `prefix`.
+pub fn access_control(prefix: &str, robots: &[u32]) -> Value {
+    let k = |suffix: &str| format!("{prefix}/{suffix}");
+    let (mut rules, mut subjects, mut policies) = (Vec::new(), Vec::new(), Vec::new());
+    let mut role = |role: Role, role_rules: Vec<Value>| {
+        let user = role.user();
+        let ids: Vec<Value> = role_rules.iter().map(|r| r["id"].clone()).collect();
+        rules.extend(role_rules);
+        subjects.push(json!({ "id": user, "usernames": [user] }));
+        policies.push(json!({ "id": user, "rules": ids, "subjects": [user] }));
+    };
+    for &id in robots {
+        let r = |name: &str| format!("robot{id}-{name}");
+        let own = |s: &str| k(&format!("robot/{id}/{s}"));
+        role(
+            Role::Robot(id),
+            vec![
+                rule(&r("publish"), &["put"], "ingress", &[own("radar"), own("pose")]),
+                // a publisher sends only once it knows a subscriber exists: it must see the
+                // server's declarations, which are wildcards over the robots
+                rule(&r("publish-match"), &["declare_subscriber"], "egress", &[k("robot/*/radar"), k("robot/*/pose")]),
+                rule(&r("clock-serve"), &["declare_queryable", "reply"], "ingress", &[own("clock")]),
+                rule(&r("clock-asked"), &["query"], "egress", &[own("clock")]),
+                rule(&r("alive"), &["liveliness_token"], "ingress", &[k(&format!("alive/robot/{id}"))]),
+                rule(&r("occupancy-subscribe"), &["declare_subscriber", "query"], "ingress", &[k("occupancy/**")]),
+                rule(&r("occupancy-receive"), &["put", "reply"], "egress", &[k("occupancy/**")]),
+            ],
+        );
+    }
+    let robot_streams = vec![k("robot/*/radar"), k("robot/*/pose")];
+    let served = vec![k("occupancy/map"), k("server/stats")];
+    let results = vec![k("occupancy/frame"), k("server/graph")];
+    role(
+        Role::Server,
+        vec![
+            rule("server-subscribe", &["declare_subscriber"], "ingress", &robot_streams),
+            rule("server-receive", &["put"], "egress", &robot_streams),
+            rule("server-clock-ask", &["query"], "ingress", &[k("robot/*/clock")]),
+            rule("server-clock-answers", &["reply"], "egress", &[k("robot/*/clock")]),
+            rule(
+                "server-liveliness-watch",
+                &["declare_liveliness_subscriber", "liveliness_query"],
+                "ingress",
+                &[k("alive/robot/*")],
+            ),
+            rule("server-liveliness-see", &["liveliness_token", "reply"], "egress", &[k("alive/robot/*")]),
+            rule("server-alive", &["liveliness_token"], "ingress", &[k("alive/server")]),
+            rule("server-publish", &["put"], "ingress", &results),
+            rule("server-publish-match", &["declare_subscriber"], "egress", &[k("occupancy/**"), k("server/**")]),
+            rule("server-serve", &["declare_queryable", "reply"], "ingress", &served),
+            rule("server-asked", &["query"], "egress", &served),
+        ],
+    );
+    let links = vec![k("netem/**")];
+    role(
+        Role::Operator,
+        vec![
+            rule("operator-ask", &["query"], "ingress", &[served.clone(), links.clone()].concat()),
+            rule("operator-answers", &["reply"], "egress", &[served, links.clone()].concat()),
+            rule("operator-subscribe", &["declare_subscriber"], "ingress", &results),
+            rule("operator-receive", &["put"], "egress", &results),
+            rule("operator-link-set", &["put"], "ingress", &[k("netem/*/config")]),
+            rule("operator-link-set-match", &["declare_subscriber"], "egress", &[k("netem/*/config")]),
+            rule(
+                "operator-liveliness-watch",
+                &["declare_liveliness_subscriber", "liveliness_query"],
+                "ingress",
+                &[k("alive/**")],
+            ),
+            rule("operator-liveliness-see", &["liveliness_token", "reply"], "egress", &[k("alive/**")]),
+        ],
+    );
+    role(
+        Role::Netem,
+        vec![
+            rule("netem-serve", &["declare_queryable", "reply", "declare_subscriber"], "ingress", &links),
+            rule("netem-asked", &["query", "put"], "egress", &links),
+        ],
+    );
+    json!({
+        "enabled": true,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    })
+}
+
+/// A router's Zenoh configuration (JSON, which is JSON5): listens on `listen`, requires a user
+/// name and password from `dictionary_file` of everyone, and applies [`access_control`].
+pub fn router_config(prefix: &str, robots: &[u32], listen: &[String], dictionary_file: &str) -> Value {
+    json!({
+        "mode": "router",
+        "listen": { "endpoints": listen },
+        "scouting": { "multicast": { "enabled": false } },
+        "transport": { "auth": { "usrpwd": { "dictionary_file": dictionary_file } } },
+        "access_control": access_control(prefix, robots),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn zenoh_accepts_the_router_config() {
+        let v = router_config("cpml", &[1, 2], &["tcp/0.0.0.0:7447".into()], "/etc/cpml/credentials.txt");
+        let config = zenoh::Config::from_json5(&v.to_string());
+        assert!(config.is_ok(), "{:?}", config.err());
+        let acl = &v["access_control"];
+        assert_eq!(acl["subjects"].as_array().map(Vec::len), Some(5));
+        // a robot's publishing rule names only its own keys
+        let rules = acl["rules"].as_array().unwrap();
+        let publish = rules.iter().find(|r| r["id"] == "robot2-publish").unwrap();
+        assert_eq!(publish["key_exprs"], json!(["cpml/robot/2/radar", "cpml/robot/2/pose"]));
+        // nobody but the server may publish occupancy
+        for r in rules {
+            let publishes =
+                r["flows"] == json!(["ingress"]) && r["messages"].as_array().unwrap().contains(&json!("put"));
+            let occupancy =
+                r["key_exprs"].as_array().unwrap().iter().any(|k| k.as_str().unwrap().contains("occupancy"));
+            assert!(!(publishes && occupancy) || r["id"] == "server-publish", "{r}");
+        }
+    }
+
+    #[test]
+    fn credentials_round_trip_and_bad_lines_are_named() {
+        let c = Credentials::generate(&[1, 2]).unwrap();
+        assert_eq!(c.0.len(), 5);
+        assert!(c.password(Role::Robot(2)).is_some_and(|p| p.len() == 32));
+        assert_ne!(c.password(Role::Robot(1)), c.password(Role::Robot(2)));
+        assert_eq!(Credentials::parse(&c.dictionary()).unwrap(), c);
+        assert!(Credentials::parse("server:x\nrobot1\n").unwrap_err().starts_with("line 2"));
+    }
+}

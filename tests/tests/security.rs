@@ -1,0 +1,138 @@
+//! A secured deployment over real Zenoh: a router with the generated access control and
+//! credentials (`cpml_endpoint::access`); the server and a robot authenticate and fuse; a
+//! robot publishing under another robot's id, or anyone but the server publishing occupancy,
+//! is refused by the router; a client without credentials or with a wrong password cannot
+//! connect.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use cpml_endpoint::access::{router_config, Credentials, Role};
+use cpml_endpoint::EndpointArgs;
+use cpml_proto::keys::Keys;
+use cpml_tests::{free_tcp_endpoint, open};
+use fusion_server::config::FusionServerConfig;
+use robot_agent::config::AgentConfig;
+
+/// Counts the samples on `key` (and those equal to `marker`).
+async fn counter(
+    session: &zenoh::Session,
+    key: String,
+    marker: &'static [u8],
+) -> (Arc<AtomicU64>, Arc<AtomicU64>, zenoh::pubsub::Subscriber<()>) {
+    let (all, marked) = (Arc::new(AtomicU64::new(0)), Arc::new(AtomicU64::new(0)));
+    let (a, m) = (all.clone(), marked.clone());
+    let sub = session
+        .declare_subscriber(key)
+        .callback(move |s| {
+            a.fetch_add(1, Ordering::Relaxed);
+            if &*s.payload().to_bytes() == marker {
+                m.fetch_add(1, Ordering::Relaxed);
+            }
+        })
+        .await
+        .unwrap();
+    (all, marked, sub)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_router_authenticates_and_enforces_each_role() {
+    let keys = Keys::default();
+    let dir = std::env::temp_dir().join(format!("cpml-security-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let credentials = Credentials::generate(&[1, 2]).unwrap();
+    let dictionary = dir.join("credentials.txt");
+    std::fs::write(&dictionary, credentials.dictionary()).unwrap();
+    let endpoint = free_tcp_endpoint();
+    let config = router_config("cpml", &[1, 2], std::slice::from_ref(&endpoint), &dictionary.display().to_string());
+    let router = zenoh::open(zenoh::Config::from_json5(&config.to_string()).unwrap()).await.unwrap();
+    let as_role = |role: Role| EndpointArgs {
+        user: Some(role.user()),
+        password: credentials.password(role).map(str::to_owned),
+        ..EndpointArgs::client(std::slice::from_ref(&endpoint))
+    };
+
+    // nobody gets in without the right password
+    let anonymous = zenoh::open(EndpointArgs::client(std::slice::from_ref(&endpoint)).to_zenoh_config().unwrap()).await;
+    assert!(anonymous.is_err(), "a client without credentials connected");
+    let wrong = EndpointArgs { password: Some("not-the-password".into()), ..as_role(Role::Robot(1)) };
+    assert!(zenoh::open(wrong.to_zenoh_config().unwrap()).await.is_err(), "a wrong password connected");
+
+    let server_session = open(&as_role(Role::Server)).await;
+    let robot1 = open(&as_role(Role::Robot(1))).await;
+    let robot2 = open(&as_role(Role::Robot(2))).await;
+    let operator = open(&as_role(Role::Operator)).await;
+
+    // the allowed paths: robot 1 → server (radar, pose, clock sync, liveliness), the server's
+    // occupancy to the robots and the operator, the map and stats to the operator
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = {
+        let s = server_session.clone();
+        tokio::spawn(async move {
+            fusion_server::shell::run(&FusionServerConfig::default(), &s, async {
+                let _ = stop_rx.await;
+            })
+            .await
+        })
+    };
+    // robot 1 watches occupancy while the operator and robot 2 try to forge it (a session sees
+    // its own puts locally, so the watcher must be another session)
+    let (frames_at_robot1, forged_at_robot1, _sub_r1) = counter(&robot1, keys.occupancy_frame(), b"forged").await;
+    let (frames_at_operator, _, _sub_op) = counter(&operator, keys.occupancy_frame(), b"forged").await;
+    // a probe with the server's rights on robot 2's radar key
+    let (robot2_radar, impersonated, _probe) = counter(&server_session, keys.radar(2), b"impersonation").await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let agent = AgentConfig { id: 1, duration_s: Some(3.0), ..Default::default() };
+    let report = robot_agent::agent::run(&agent, &robot1, std::future::pending()).await.unwrap();
+
+    // refused: robot 1 publishing as robot 2; the operator and a robot publishing occupancy
+    for _ in 0..20 {
+        robot1.put(keys.radar(2), &b"impersonation"[..]).await.unwrap();
+        operator.put(keys.occupancy_frame(), &b"forged"[..]).await.unwrap();
+        robot2.put(keys.occupancy_frame(), &b"forged"[..]).await.unwrap();
+    }
+    // positive controls over the same path: robot 2 on its own key reaches the probe, and the
+    // same forged bytes reach robot 1 when the server puts them
+    for _ in 0..5 {
+        robot2.put(keys.radar(2), &b"own key"[..]).await.unwrap();
+    }
+    server_session.put(keys.occupancy_frame(), &b"forged"[..]).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+
+    let stats = fusion_server::client::query_stats(&operator, &keys, Duration::from_secs(2))
+        .await
+        .expect("stats for the operator");
+    let map = fusion_server::client::query_map(&operator, &keys, "", Duration::from_secs(2))
+        .await
+        .expect("the map for the operator");
+    let robot_map = fusion_server::client::query_map(&robot2, &keys, "limit=1", Duration::from_secs(2)).await;
+    let _ = stop_tx.send(());
+    let server_report = server.await.unwrap().unwrap();
+    println!(
+        "robot 1 sent {} frames, server received {}; occupancy at robot 1 {}, at operator {}; probe {} (impersonated {})",
+        report.radar_frames,
+        stats.counters["radar_frames"],
+        frames_at_robot1.load(Ordering::Relaxed),
+        frames_at_operator.load(Ordering::Relaxed),
+        robot2_radar.load(Ordering::Relaxed),
+        impersonated.load(Ordering::Relaxed)
+    );
+    assert!(stats.counters["radar_frames"] as f64 >= 0.95 * report.radar_frames as f64, "{:?}", stats.counters);
+    assert!(stats.clocks.iter().any(|c| c.robot_id == 1), "robot 1's clock was estimated through the router");
+    assert!(server_report.occupancy_published > 20);
+    assert!(report.downlink.frames > 20, "robot 1 got its occupancy back: {:?}", report.downlink);
+    assert!(frames_at_operator.load(Ordering::Relaxed) > 20);
+    assert!(map.frames > 20, "the operator reads the map");
+    assert!(robot_map.is_ok(), "a robot may query the map: {:?}", robot_map.err());
+    assert_eq!(robot2_radar.load(Ordering::Relaxed), 5, "only robot 2's own messages reached its key");
+    assert_eq!(impersonated.load(Ordering::Relaxed), 0, "robot 1 published as robot 2");
+    assert_eq!(forged_at_robot1.load(Ordering::Relaxed), 1, "only the server's put of the 41 reached robot 1");
+    // the server saw the 5 (undecodable) messages robot 2 put on its own key, not the 20 of robot 1
+    assert_eq!(server_report.counters.rejected.values().sum::<u64>(), 5, "{:?}", server_report.counters.rejected);
+
+    for s in [server_session, robot1, robot2, operator, router] {
+        s.close().await.unwrap();
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
