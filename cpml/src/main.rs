@@ -19,6 +19,7 @@ mod demo;
 mod infer_cmd;
 mod model_plots;
 mod netem_cmd;
+mod ping_cmd;
 mod plot;
 mod query_cmd;
 mod router_cmd;
@@ -68,6 +69,8 @@ enum Command {
     /// Run the live system under each network condition of a grid and report latency,
     /// delivery, pairing, deadline misses and age of information (CSV, JSON, plots).
     Sweep(sweep::SweepArgs),
+    /// Check that a Zenoh session opens (and a token exists or a queryable answers): health checks.
+    Ping(ping_cmd::PingArgs),
     /// Run a Zenoh router (for deployments across hosts or containers).
     Router(router_cmd::RouterArgs),
     /// Prepare a secured deployment: router config with access control, credentials.
@@ -103,6 +106,7 @@ async fn run(cli: Cli) -> ExitCode {
         Command::Replot(args) => train_cmd::run_replot(args),
         Command::Sweep(args) => sweep::run(args).await,
         Command::Router(args) => router_cmd::run(args).await,
+        Command::Ping(args) => ping_cmd::run(args).await,
         Command::Deploy(cmd) => router_cmd::run_deploy(cmd),
     };
     cpml_endpoint::exit_code("cpml", result)

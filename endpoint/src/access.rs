@@ -6,8 +6,8 @@
 //!   queryable, holds its own liveliness token, receives occupancy frames and queries the map;
 //! - `server` receives every robot's radar and pose, queries their clocks, watches their
 //!   liveliness, publishes occupancy frames and graph summaries, serves the map and stats;
-//! - `operator` (the CLI, sweeps, dashboards) reads occupancy, graphs, map, stats and
-//!   liveliness, and controls the emulated links;
+//! - `operator` (the CLI, sweeps, dashboards) reads occupancy, graphs, map, stats, the robots'
+//!   streams and liveliness, and controls the emulated links;
 //! - `netem` serves the link control and statistics keys.
 //!
 //! Nobody else can connect; nobody may publish under another robot's id or publish occupancy.
@@ -125,6 +125,14 @@ pub fn access_control(prefix: &str, robots: &[u32]) -> Value {
                 rule(&r("clock-serve"), &["declare_queryable", "reply"], "ingress", &[own("clock")]),
                 rule(&r("clock-asked"), &["query"], "egress", &[own("clock")]),
                 rule(&r("alive"), &["liveliness_token"], "ingress", &[k(&format!("alive/robot/{id}"))]),
+                // health checks: a robot may see its own token
+                rule(&r("alive-check"), &["liveliness_query"], "ingress", &[k(&format!("alive/robot/{id}"))]),
+                rule(
+                    &r("alive-check-answer"),
+                    &["liveliness_token", "reply"],
+                    "egress",
+                    &[k(&format!("alive/robot/{id}"))],
+                ),
                 rule(&r("occupancy-subscribe"), &["declare_subscriber", "query"], "ingress", &[k("occupancy/**")]),
                 rule(&r("occupancy-receive"), &["put", "reply"], "egress", &[k("occupancy/**")]),
             ],
@@ -152,6 +160,9 @@ pub fn access_control(prefix: &str, robots: &[u32]) -> Value {
             rule("server-publish-match", &["declare_subscriber"], "egress", &[k("occupancy/**"), k("server/**")]),
             rule("server-serve", &["declare_queryable", "reply"], "ingress", &served),
             rule("server-asked", &["query"], "egress", &served),
+            // health checks: the server may ask its own stats
+            rule("server-self-check", &["query"], "ingress", &[k("server/stats")]),
+            rule("server-self-check-answer", &["reply"], "egress", &[k("server/stats")]),
         ],
     );
     let links = vec![k("netem/**")];
@@ -160,8 +171,14 @@ pub fn access_control(prefix: &str, robots: &[u32]) -> Value {
         vec![
             rule("operator-ask", &["query"], "ingress", &[served.clone(), links.clone()].concat()),
             rule("operator-answers", &["reply"], "egress", &[served, links.clone()].concat()),
-            rule("operator-subscribe", &["declare_subscriber"], "ingress", &results),
-            rule("operator-receive", &["put"], "egress", &results),
+            // reading is the operator's job (sweeps measure the uplink from the robots' streams)
+            rule(
+                "operator-subscribe",
+                &["declare_subscriber"],
+                "ingress",
+                &[results.clone(), robot_streams.clone()].concat(),
+            ),
+            rule("operator-receive", &["put"], "egress", &[results.clone(), robot_streams.clone()].concat()),
             rule("operator-link-set", &["put"], "ingress", &[k("netem/*/config")]),
             rule("operator-link-set-match", &["declare_subscriber"], "egress", &[k("netem/*/config")]),
             rule(
@@ -178,6 +195,9 @@ pub fn access_control(prefix: &str, robots: &[u32]) -> Value {
         vec![
             rule("netem-serve", &["declare_queryable", "reply", "declare_subscriber"], "ingress", &links),
             rule("netem-asked", &["query", "put"], "egress", &links),
+            // health checks: a link node may ask its own stats
+            rule("netem-self-check", &["query"], "ingress", &links),
+            rule("netem-self-check-answer", &["reply"], "egress", &links),
         ],
     );
     json!({

@@ -1,0 +1,212 @@
+//! The container deployment as a user runs it, on this machine's Docker with no registry:
+//! images from this build's binaries (`docker/build-local.sh`), a secured deployment
+//! (`cpml deploy init`), `docker-compose.yml` up; from the host through the router: health,
+//! statistics, occupancy; one link's profile changed at run time and seen in the server's
+//! latency; one agent stopped and the server fusing the other alone; then everything down,
+//! leaving no container, network or volume of the project behind.
+//!
+//! It needs `docker` and `docker-compose` (the machine's 1.29) and the workspace's binaries of
+//! this build (`cargo test --workspace` builds them); without them it fails, it never skips.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+const TAG: &str = "test";
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("the workspace root").to_owned()
+}
+
+fn run(cmd: &mut Command) -> Output {
+    let out = cmd.output().unwrap_or_else(|e| panic!("{cmd:?}: {e}"));
+    assert!(
+        out.status.success(),
+        "{cmd:?} failed: {}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+/// The compose project; `down -v` however the test ends.
+struct Stack {
+    project: String,
+    secrets: PathBuf,
+    port: u16,
+}
+
+impl Stack {
+    fn compose(&self) -> Command {
+        let mut c = Command::new("docker-compose");
+        c.current_dir(repo())
+            .args(["-p", &self.project, "-f", "docker-compose.yml", "--env-file"])
+            .arg(self.secrets.join("credentials.env"))
+            .env("CPML_SECRETS_DIR", &self.secrets)
+            .env("CPML_ROUTER_PORT", self.port.to_string())
+            .env("CPML_IMAGE_TAG", TAG);
+        c
+    }
+
+    fn down(&self) -> Output {
+        self.compose()
+            .args(["down", "-v", "--remove-orphans", "--timeout", "10"])
+            .output()
+            .expect("docker-compose down")
+    }
+
+    fn health(&self, service: &str) -> String {
+        let id = String::from_utf8_lossy(&run(self.compose().args(["ps", "-q", service])).stdout).trim().to_owned();
+        let out = run(Command::new("docker").args(["inspect", "--format", "{{.State.Health.Status}}", &id]));
+        String::from_utf8_lossy(&out.stdout).trim().to_owned()
+    }
+
+    /// `cpml` from the host, through the router, as the operator.
+    fn cpml(&self, args: &[&str]) -> Output {
+        let password = std::fs::read_to_string(self.secrets.join("credentials.txt"))
+            .ok()
+            .and_then(|t| t.lines().find_map(|l| l.strip_prefix("operator:").map(str::to_owned)))
+            .expect("the operator's password");
+        Command::new(env!("CARGO_BIN_EXE_cpml"))
+            .args(args)
+            .args(["--connect", &format!("tcp/127.0.0.1:{}", self.port), "--mode", "client", "--no-multicast-scouting"])
+            .args(["--zenoh-user", "operator"])
+            .env("CPML_ZENOH_PASSWORD", password)
+            .output()
+            .expect("run cpml")
+    }
+
+    fn stats(&self) -> Value {
+        let out = self.cpml(&["stats", "--json"]);
+        assert!(out.status.success(), "stats: {}", String::from_utf8_lossy(&out.stderr));
+        serde_json::from_slice(&out.stdout).expect("stats JSON")
+    }
+}
+
+impl Drop for Stack {
+    fn drop(&mut self) {
+        let _ = self.down();
+    }
+}
+
+fn counter(stats: &Value, name: &str) -> u64 {
+    stats["counters"][name].as_u64().unwrap_or(0)
+}
+
+fn latency_us(stats: &Value, stage: &str, q: &str) -> f64 {
+    let l = stats["latency"].as_array().and_then(|a| a.iter().find(|l| l["stage"] == stage)).expect(stage);
+    l[q].as_f64().unwrap_or(0.0) / 1e3
+}
+
+#[test]
+fn the_compose_stack_builds_starts_serves_and_leaves_nothing_behind() {
+    let bin_dir = Path::new(env!("CARGO_BIN_EXE_cpml")).parent().expect("the binaries' directory").to_owned();
+    for b in ["fusion-server", "robot-agent", "netem"] {
+        assert!(
+            bin_dir.join(b).exists(),
+            "{} is missing: run `cargo test --workspace` (it builds every binary)",
+            bin_dir.join(b).display()
+        );
+    }
+    let started = Instant::now();
+    let built = run(Command::new(repo().join("docker/build-local.sh")).arg(&bin_dir).env("CPML_IMAGE_TAG", TAG));
+    println!("{}images built in {:.1} s", String::from_utf8_lossy(&built.stdout), started.elapsed().as_secs_f64());
+
+    let dir = std::env::temp_dir().join(format!("cpml-compose-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let secrets = dir.join("secrets");
+    run(Command::new(env!("CARGO_BIN_EXE_cpml")).args(["deploy", "init", "--out"]).arg(&secrets));
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let stack = Stack { project: format!("cpmltest{}", std::process::id()), secrets, port };
+
+    let up = Instant::now();
+    run(stack.compose().args(["up", "-d"]));
+    let healthy = |s: &Stack| {
+        ["router", "server", "netem1", "netem2", "agent1", "agent2"].iter().all(|v| s.health(v) == "healthy")
+    };
+    while !healthy(&stack) {
+        assert!(up.elapsed() < Duration::from_secs(90), "the stack was not healthy within 90 s");
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    println!("stack healthy {:.1} s after `up`", up.elapsed().as_secs_f64());
+
+    // the system works, seen from the host through the router
+    let mut stats = stack.stats();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while counter(&stats, "paired_frames") < 200 || stats["clocks"].as_array().map_or(0, Vec::len) < 2 {
+        assert!(Instant::now() < deadline, "no fusion within 30 s: {stats}");
+        std::thread::sleep(Duration::from_millis(500));
+        stats = stack.stats();
+    }
+    let query = stack.cpml(&["query", "--format", "json", "--limit", "5"]);
+    assert!(query.status.success(), "query: {}", String::from_utf8_lossy(&query.stderr));
+    let map: Value = serde_json::from_slice(&query.stdout).unwrap();
+    assert!(map["frames"].as_u64().unwrap() > 10 && map["voxels"]["total"].as_u64().unwrap() > 0, "{map}");
+    let before_p90 = latency_us(&stats, "agent_to_server", "p90_ns");
+    println!("before: {} frames paired; agent → server p90 {before_p90:.0} µs", counter(&stats, "paired_frames"));
+
+    // robot 1's link becomes LTE (10 ms one-way): its frames arrive later at the server
+    let set = stack.cpml(&["netem", "set", "--link", "robot1", "lte"]);
+    assert!(set.status.success(), "netem set: {}", String::from_utf8_lossy(&set.stderr));
+    let status = stack.cpml(&["netem", "status", "--link", "robot1", "--json"]);
+    let status: Value = serde_json::from_slice(&status.stdout).expect("netem status JSON");
+    assert_eq!(status["profile"], "lte", "{status}");
+    std::thread::sleep(Duration::from_secs(8));
+    let stats = stack.stats();
+    let after_p90 = latency_us(&stats, "agent_to_server", "p90_ns");
+    println!("after lte on robot 1: agent → server p90 {after_p90:.0} µs");
+    assert!(before_p90 < 8_000.0 && after_p90 > 8_000.0, "p90 {before_p90:.0} → {after_p90:.0} µs");
+
+    // the sweep drives the deployment through Zenoh alone and writes the in-process report
+    let out_dir = dir.join("sweep");
+    let sweep = stack.cpml(&[
+        "sweep",
+        "--deployed",
+        "--profiles",
+        "ideal,lte",
+        "--seconds",
+        "2",
+        "--warmup-s",
+        "1",
+        "--model-messages",
+        "20000",
+        "--out",
+        out_dir.to_str().expect("a UTF-8 path"),
+    ]);
+    assert!(sweep.status.success(), "sweep: {}", String::from_utf8_lossy(&sweep.stderr));
+    let report: Value = serde_json::from_str(&std::fs::read_to_string(out_dir.join("sweep.json")).unwrap()).unwrap();
+    let uplink_p50 = |i: usize| report["points"][i]["live"]["uplink_radar"]["p50"].as_f64().unwrap();
+    println!("sweep over the containers: uplink p50 ideal {:.2} ms, lte {:.2} ms", uplink_p50(0), uplink_p50(1));
+    assert!(uplink_p50(0) < 5.0 && uplink_p50(1) > 9.0, "{report}");
+    for f in ["sweep.csv", "sweep.md", "uplink-latency-ccdf.png"] {
+        assert!(out_dir.join(f).exists(), "{f}");
+    }
+
+    // one robot leaves: the server goes on with the other alone
+    let single_before = counter(&stats, "single_sets");
+    run(stack.compose().args(["stop", "agent2"]));
+    std::thread::sleep(Duration::from_secs(4));
+    let stats = stack.stats();
+    let single = counter(&stats, "single_sets") - single_before;
+    println!("agent 2 stopped: {single} single-robot cycles in 4 s");
+    assert!(single > 40, "{single} single-robot cycles after agent 2 stopped");
+
+    // down: nothing of the project is left
+    let down = stack.down();
+    assert!(down.status.success(), "down: {}", String::from_utf8_lossy(&down.stderr));
+    let label = format!("label=com.docker.compose.project={}", stack.project);
+    for what in [&["ps", "-aq"][..], &["network", "ls", "-q"], &["volume", "ls", "-q"]] {
+        let out = run(Command::new("docker").args(what).args(["--filter", &label]));
+        assert!(
+            out.stdout.is_empty(),
+            "left behind after down: docker {what:?}: {}",
+            String::from_utf8_lossy(&out.stdout)
+        );
+    }
+    let images: Vec<String> =
+        ["router", "fusion-server", "robot-agent", "netem"].iter().map(|t| format!("cpml/{t}:{TAG}")).collect();
+    let _ = Command::new("docker").arg("rmi").args(&images).output();
+    std::fs::remove_dir_all(&dir).unwrap();
+}

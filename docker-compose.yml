@@ -1,0 +1,138 @@
+# CPML on a private network: a Zenoh router, the fusion server, two robot agents and one
+# emulated link (netem) per robot on the path between that robot and the router. Every
+# participant authenticates to the router and is limited to its role (docs/security.md).
+# Works with docker-compose 1.29 (Compose Specification, no `version:` key).
+#
+#   docker/build-local.sh                                   # images without a registry
+#   cargo run --release -p cpml -- deploy init --out deploy/secrets
+#   docker-compose --env-file deploy/secrets/credentials.env up -d
+#   cpml query --connect tcp/127.0.0.1:7447 --mode client --zenoh-user operator \
+#        --zenoh-password "$(grep OPERATOR deploy/secrets/credentials.env | cut -d= -f2)"
+#   docker-compose --env-file deploy/secrets/credentials.env down -v
+#
+# Settings (environment or the --env-file): CPML_LINK_PROFILE_1 / _2 (ideal; any shipped
+# profile: 6g-hrllc, 5g-urllc, 5g-embb, wifi6, wifi6-congested, lte), CPML_LAYOUT (layout1),
+# CPML_SCENARIO (horizontal-diagonal), CPML_SEED (1), CPML_ROUTER_PORT (7447, on 127.0.0.1),
+# CPML_SECRETS_DIR (./deploy/secrets), CPML_IMAGE_TAG (local), RUST_LOG (info).
+# docs/containers.md has the details.
+
+x-health: &health
+  interval: 2s
+  timeout: 5s
+  retries: 60
+
+services:
+  router:
+    image: cpml/router:${CPML_IMAGE_TAG:-local}
+    command: ["--zenoh-config", "/etc/cpml/router.json5"]
+    volumes:
+      - ${CPML_SECRETS_DIR:-./deploy/secrets}:/etc/cpml:ro
+    ports:
+      - "127.0.0.1:${CPML_ROUTER_PORT:-7447}:7447"
+    environment:
+      RUST_LOG: ${RUST_LOG:-info}
+      # the health check connects as the operator
+      CPML_ZENOH_USER: operator
+      CPML_ZENOH_PASSWORD: ${CPML_PASSWORD_OPERATOR:?run cpml deploy init and pass --env-file}
+    healthcheck:
+      <<: *health
+      test: ["CMD", "/usr/local/bin/cpml", "ping", "--mode", "client", "--connect", "tcp/127.0.0.1:7447", "--no-multicast-scouting"]
+    networks: [cpml]
+
+  server:
+    image: cpml/fusion-server:${CPML_IMAGE_TAG:-local}
+    command: ["--mode", "client", "--connect", "tcp/router:7447", "--no-multicast-scouting"]
+    environment:
+      RUST_LOG: ${RUST_LOG:-info}
+      CPML_LAYOUT: ${CPML_LAYOUT:-layout1}
+      CPML_ROBOT_IDS: "1,2"
+      CPML_ZENOH_USER: server
+      CPML_ZENOH_PASSWORD: ${CPML_PASSWORD_SERVER:?run cpml deploy init and pass --env-file}
+    depends_on:
+      router:
+        condition: service_healthy
+    healthcheck:
+      <<: *health
+      test: ["CMD", "/usr/local/bin/cpml", "ping", "--mode", "client", "--connect", "tcp/router:7447", "--no-multicast-scouting", "--query", "cpml/server/stats"]
+    networks: [cpml]
+
+  netem1:
+    image: cpml/netem:${CPML_IMAGE_TAG:-local}
+    environment: &netem
+      RUST_LOG: ${RUST_LOG:-info}
+      CPML_NETEM_LINK: robot1
+      CPML_NETEM_TRANSPORT: tcp
+      CPML_NETEM_LISTEN_ADDR: 0.0.0.0:7447
+      CPML_NETEM_UPSTREAM: router:7447
+      CPML_NETEM_PROFILE: ${CPML_LINK_PROFILE_1:-ideal}
+      CPML_NETEM_SEED: "1"
+      CPML_MODE: client
+      CPML_CONNECT: tcp/router:7447
+      CPML_NO_MULTICAST_SCOUTING: "true"
+      CPML_ZENOH_USER: netem
+      CPML_ZENOH_PASSWORD: ${CPML_PASSWORD_NETEM:?run cpml deploy init and pass --env-file}
+    depends_on:
+      router:
+        condition: service_healthy
+    healthcheck:
+      <<: *health
+      test: ["CMD", "/usr/local/bin/cpml", "ping", "--query", "cpml/netem/robot1/stats"]
+    networks: [cpml]
+
+  netem2:
+    image: cpml/netem:${CPML_IMAGE_TAG:-local}
+    environment:
+      <<: *netem
+      CPML_NETEM_LINK: robot2
+      CPML_NETEM_PROFILE: ${CPML_LINK_PROFILE_2:-ideal}
+      CPML_NETEM_SEED: "2"
+    depends_on:
+      router:
+        condition: service_healthy
+    healthcheck:
+      <<: *health
+      test: ["CMD", "/usr/local/bin/cpml", "ping", "--query", "cpml/netem/robot2/stats"]
+    networks: [cpml]
+
+  agent1:
+    image: cpml/robot-agent:${CPML_IMAGE_TAG:-local}
+    # through its link: a client, so its traffic cannot go around the link
+    command: ["--id", "1", "--mode", "client", "--connect", "tcp/netem1:7447", "--no-multicast-scouting", "--clock-offset-ms", "120", "--clock-drift-ppm", "30"]
+    environment: &agent
+      RUST_LOG: ${RUST_LOG:-info}
+      CPML_LAYOUT: ${CPML_LAYOUT:-layout1}
+      CPML_SCENARIO: ${CPML_SCENARIO:-horizontal-diagonal}
+      CPML_SEED: ${CPML_SEED:-1}
+      CPML_ZENOH_USER: robot1
+      CPML_ZENOH_PASSWORD: ${CPML_PASSWORD_ROBOT1:?run cpml deploy init and pass --env-file}
+    depends_on:
+      server:
+        condition: service_healthy
+      netem1:
+        condition: service_healthy
+    healthcheck:
+      <<: *health
+      # straight to the router (not through the link): is this robot's token there?
+      test: ["CMD", "/usr/local/bin/cpml", "ping", "--mode", "client", "--connect", "tcp/router:7447", "--no-multicast-scouting", "--alive", "cpml/alive/robot/1"]
+    networks: [cpml]
+
+  agent2:
+    image: cpml/robot-agent:${CPML_IMAGE_TAG:-local}
+    command: ["--id", "2", "--mode", "client", "--connect", "tcp/netem2:7447", "--no-multicast-scouting", "--clock-offset-ms", "-80", "--clock-drift-ppm", "-20"]
+    environment:
+      <<: *agent
+      CPML_ZENOH_USER: robot2
+      CPML_ZENOH_PASSWORD: ${CPML_PASSWORD_ROBOT2:?run cpml deploy init and pass --env-file}
+    depends_on:
+      server:
+        condition: service_healthy
+      netem2:
+        condition: service_healthy
+    healthcheck:
+      <<: *health
+      test: ["CMD", "/usr/local/bin/cpml", "ping", "--mode", "client", "--connect", "tcp/router:7447", "--no-multicast-scouting", "--alive", "cpml/alive/robot/2"]
+    networks: [cpml]
+
+networks:
+  cpml:
+    driver: bridge
