@@ -101,6 +101,12 @@ fn rule(id: &str, messages: &[&str], flow: &str, keys: &[String]) -> Value {
     json!({ "id": id, "messages": messages, "flows": [flow], "permission": "allow", "key_exprs": keys })
 }
 
+/// The two halves of an exchange on `keys`: what the role sends (`id`, ingress at the router)
+/// and what comes back to it (`id-back`, egress), e.g. a query and its reply.
+fn exchange(id: &str, sends: &[&str], receives: &[&str], keys: &[String]) -> [Value; 2] {
+    [rule(id, sends, "ingress", keys), rule(&format!("{id}-back"), receives, "egress", keys)]
+}
+
 /// The access-control rules, subjects and policies for `robots` under `prefix`.
 pub fn access_control(prefix: &str, robots: &[u32]) -> Value {
     let k = |suffix: &str| format!("{prefix}/{suffix}");
@@ -112,94 +118,68 @@ pub fn access_control(prefix: &str, robots: &[u32]) -> Value {
         subjects.push(json!({ "id": user, "usernames": [user] }));
         policies.push(json!({ "id": user, "rules": ids, "subjects": [user] }));
     };
+    let robot_streams = vec![k("robot/*/radar"), k("robot/*/pose")];
+    let watch = ["declare_liveliness_subscriber", "liveliness_query"];
+    let seen = ["liveliness_token", "reply"];
     for &id in robots {
         let r = |name: &str| format!("robot{id}-{name}");
         let own = |s: &str| k(&format!("robot/{id}/{s}"));
-        role(
-            Role::Robot(id),
-            vec![
-                rule(&r("publish"), &["put"], "ingress", &[own("radar"), own("pose")]),
-                // a publisher sends only once it knows a subscriber exists: it must see the
-                // server's declarations, which are wildcards over the robots
-                rule(&r("publish-match"), &["declare_subscriber"], "egress", &[k("robot/*/radar"), k("robot/*/pose")]),
-                rule(&r("clock-serve"), &["declare_queryable", "reply"], "ingress", &[own("clock")]),
-                rule(&r("clock-asked"), &["query"], "egress", &[own("clock")]),
-                rule(&r("alive"), &["liveliness_token"], "ingress", &[k(&format!("alive/robot/{id}"))]),
-                // health checks: a robot may see its own token
-                rule(&r("alive-check"), &["liveliness_query"], "ingress", &[k(&format!("alive/robot/{id}"))]),
-                rule(
-                    &r("alive-check-answer"),
-                    &["liveliness_token", "reply"],
-                    "egress",
-                    &[k(&format!("alive/robot/{id}"))],
-                ),
-                rule(&r("occupancy-subscribe"), &["declare_subscriber", "query"], "ingress", &[k("occupancy/**")]),
-                rule(&r("occupancy-receive"), &["put", "reply"], "egress", &[k("occupancy/**")]),
-            ],
-        );
+        let token = k(&format!("alive/robot/{id}"));
+        let mut rules = vec![
+            rule(&r("publish"), &["put"], "ingress", &[own("radar"), own("pose")]),
+            // a publisher sends only once it knows a subscriber exists: it must see the
+            // server's declarations, which are wildcards over the robots
+            rule(&r("publish-match"), &["declare_subscriber"], "egress", &robot_streams),
+            rule(&r("alive"), &["liveliness_token"], "ingress", std::slice::from_ref(&token)),
+        ];
+        rules.extend(exchange(&r("clock"), &["declare_queryable", "reply"], &["query"], &[own("clock")]));
+        // health checks: a robot may see its own token
+        rules.extend(exchange(&r("alive-check"), &["liveliness_query"], &seen, &[token]));
+        rules.extend(exchange(
+            &r("occupancy"),
+            &["declare_subscriber", "query"],
+            &["put", "reply"],
+            &[k("occupancy/**")],
+        ));
+        role(Role::Robot(id), rules);
     }
-    let robot_streams = vec![k("robot/*/radar"), k("robot/*/pose")];
     let served = vec![k("occupancy/map"), k("server/stats")];
     let results = vec![k("occupancy/frame"), k("server/graph")];
-    role(
-        Role::Server,
-        vec![
-            rule("server-subscribe", &["declare_subscriber"], "ingress", &robot_streams),
-            rule("server-receive", &["put"], "egress", &robot_streams),
-            rule("server-clock-ask", &["query"], "ingress", &[k("robot/*/clock")]),
-            rule("server-clock-answers", &["reply"], "egress", &[k("robot/*/clock")]),
-            rule(
-                "server-liveliness-watch",
-                &["declare_liveliness_subscriber", "liveliness_query"],
-                "ingress",
-                &[k("alive/robot/*")],
-            ),
-            rule("server-liveliness-see", &["liveliness_token", "reply"], "egress", &[k("alive/robot/*")]),
-            rule("server-alive", &["liveliness_token"], "ingress", &[k("alive/server")]),
-            rule("server-publish", &["put"], "ingress", &results),
-            rule("server-publish-match", &["declare_subscriber"], "egress", &[k("occupancy/**"), k("server/**")]),
-            rule("server-serve", &["declare_queryable", "reply"], "ingress", &served),
-            rule("server-asked", &["query"], "egress", &served),
-            // health checks: the server may ask its own stats
-            rule("server-self-check", &["query"], "ingress", &[k("server/stats")]),
-            rule("server-self-check-answer", &["reply"], "egress", &[k("server/stats")]),
-        ],
-    );
+    let mut server = vec![
+        rule("server-alive", &["liveliness_token"], "ingress", &[k("alive/server")]),
+        rule("server-publish", &["put"], "ingress", &results),
+        rule("server-publish-match", &["declare_subscriber"], "egress", &[k("occupancy/**"), k("server/**")]),
+    ];
+    server.extend(exchange("server-subscribe", &["declare_subscriber"], &["put"], &robot_streams));
+    server.extend(exchange("server-clock", &["query"], &["reply"], &[k("robot/*/clock")]));
+    server.extend(exchange("server-liveliness", &watch, &seen, &[k("alive/robot/*")]));
+    server.extend(exchange("server-serve", &["declare_queryable", "reply"], &["query"], &served));
+    // health checks: the server may ask its own stats
+    server.extend(exchange("server-self-check", &["query"], &["reply"], &[k("server/stats")]));
+    role(Role::Server, server);
     let links = vec![k("netem/**")];
-    role(
-        Role::Operator,
-        vec![
-            rule("operator-ask", &["query"], "ingress", &[served.clone(), links.clone()].concat()),
-            rule("operator-answers", &["reply"], "egress", &[served, links.clone()].concat()),
-            // reading is the operator's job (sweeps measure the uplink from the robots' streams)
-            rule(
-                "operator-subscribe",
-                &["declare_subscriber"],
-                "ingress",
-                &[results.clone(), robot_streams.clone()].concat(),
-            ),
-            rule("operator-receive", &["put"], "egress", &[results.clone(), robot_streams.clone()].concat()),
-            rule("operator-link-set", &["put"], "ingress", &[k("netem/*/config")]),
-            rule("operator-link-set-match", &["declare_subscriber"], "egress", &[k("netem/*/config")]),
-            rule(
-                "operator-liveliness-watch",
-                &["declare_liveliness_subscriber", "liveliness_query"],
-                "ingress",
-                &[k("alive/**")],
-            ),
-            rule("operator-liveliness-see", &["liveliness_token", "reply"], "egress", &[k("alive/**")]),
-        ],
-    );
-    role(
-        Role::Netem,
-        vec![
-            rule("netem-serve", &["declare_queryable", "reply", "declare_subscriber"], "ingress", &links),
-            rule("netem-asked", &["query", "put"], "egress", &links),
-            // health checks: a link node may ask its own stats
-            rule("netem-self-check", &["query"], "ingress", &links),
-            rule("netem-self-check-answer", &["reply"], "egress", &links),
-        ],
-    );
+    let mut operator = vec![rule("operator-link-set", &["put"], "ingress", &[k("netem/*/config")])];
+    operator.extend(exchange("operator-ask", &["query"], &["reply"], &[served, links.clone()].concat()));
+    // reading is the operator's job (sweeps measure the uplink from the robots' streams)
+    operator.extend(exchange(
+        "operator-subscribe",
+        &["declare_subscriber"],
+        &["put"],
+        &[results, robot_streams].concat(),
+    ));
+    operator.push(rule("operator-link-set-match", &["declare_subscriber"], "egress", &[k("netem/*/config")]));
+    operator.extend(exchange("operator-liveliness", &watch, &seen, &[k("alive/**")]));
+    role(Role::Operator, operator);
+    let mut netem = Vec::new();
+    netem.extend(exchange(
+        "netem-serve",
+        &["declare_queryable", "reply", "declare_subscriber"],
+        &["query", "put"],
+        &links,
+    ));
+    // health checks: a link node may ask its own stats
+    netem.extend(exchange("netem-self-check", &["query"], &["reply"], &links));
+    role(Role::Netem, netem);
     json!({
         "enabled": true,
         "default_permission": "deny",
