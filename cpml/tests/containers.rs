@@ -16,10 +16,6 @@ use serde_json::Value;
 
 const TAG: &str = "test";
 
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("the workspace root").to_owned()
-}
-
 fn run(cmd: &mut Command) -> Output {
     let out = cmd.output().unwrap_or_else(|e| panic!("{cmd:?}: {e}"));
     assert!(
@@ -41,7 +37,7 @@ struct Stack {
 impl Stack {
     fn compose(&self) -> Command {
         let mut c = Command::new("docker-compose");
-        c.current_dir(repo())
+        c.current_dir(cpml_tests::workspace_root())
             .args(["-p", &self.project, "-f", "docker-compose.yml", "--env-file"])
             .arg(self.secrets.join("credentials.env"))
             .env("CPML_SECRETS_DIR", &self.secrets)
@@ -111,7 +107,9 @@ fn the_compose_stack_builds_starts_serves_and_leaves_nothing_behind() {
         );
     }
     let started = Instant::now();
-    let built = run(Command::new(repo().join("docker/build-local.sh")).arg(&bin_dir).env("CPML_IMAGE_TAG", TAG));
+    let built = run(Command::new(cpml_tests::workspace_root().join("docker/build-local.sh"))
+        .arg(&bin_dir)
+        .env("CPML_IMAGE_TAG", TAG));
     println!("{}images built in {:.1} s", String::from_utf8_lossy(&built.stdout), started.elapsed().as_secs_f64());
 
     let dir = std::env::temp_dir().join(format!("cpml-compose-{}", std::process::id()));

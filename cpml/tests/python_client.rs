@@ -14,10 +14,6 @@ use std::time::Duration;
 
 use serde_json::Value;
 
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("the workspace root").to_owned()
-}
-
 /// An interpreter with the example's requirements.
 fn python() -> PathBuf {
     if let Ok(p) = std::env::var("CPML_PYTHON") {
@@ -38,7 +34,7 @@ fn python() -> PathBuf {
         assert!(made.is_ok_and(|s| s.success()), "`{host} -m venv {}` failed", venv.display());
         let out = Command::new(&py)
             .args(["-m", "pip", "install", "-q", "-r"])
-            .arg(repo().join("examples/python/requirements.txt"))
+            .arg(cpml_tests::workspace_root().join("examples/python/requirements.txt"))
             .output()
             .expect("run pip");
         assert!(out.status.success(), "pip install failed: {}", String::from_utf8_lossy(&out.stderr));
@@ -49,7 +45,7 @@ fn python() -> PathBuf {
 
 fn example(py: &Path, endpoint: &str, args: &[&str]) -> std::process::Output {
     Command::new(py)
-        .arg(repo().join("examples/python/query_map.py"))
+        .arg(cpml_tests::workspace_root().join("examples/python/query_map.py"))
         .args(["--connect", endpoint])
         .args(args)
         .output()

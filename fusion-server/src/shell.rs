@@ -443,11 +443,11 @@ async fn occupancy_worker(
         let timing = crate::occupancy::FrameTiming { preprocessing_ns, inference_ns, published_ns: unix_now_ns() };
         let frame = crate::occupancy::frame_message(&cycle, &probabilities, &cx.robots, cx.voxel_m, &cx.model, &timing);
         let bytes = wire::encode(&frame);
-        let sent = publisher.put(bytes.clone()).await;
-        let published = unix_now_ns();
         if let Some(r) = &cx.recorder {
-            r.record(Direction::Published, published, &cx.key, &bytes);
+            r.record(Direction::Published, timing.published_ns, &cx.key, &bytes);
         }
+        let sent = publisher.put(bytes).await;
+        let published = unix_now_ns();
         {
             let mut latency = lock(&cx.latency);
             record(&mut latency, "inference", inference_ns);
@@ -493,13 +493,8 @@ impl State {
                 let overload = self.overload.load(Ordering::Relaxed);
                 let counts = *lock(&self.occupancy);
                 let map = *lock(&self.map);
-                let mut stats = stats_message(core, &lock(&self.latency), &counts, &map, self.started, overload);
-                if let Some(r) = &self.recorder {
-                    let c = r.counts();
-                    stats.counters.insert("recording_written".into(), c.written.load(Ordering::Relaxed));
-                    stats.counters.insert("recording_dropped".into(), c.dropped.load(Ordering::Relaxed));
-                    stats.counters.insert("recording_failed".into(), c.failed.load(Ordering::Relaxed));
-                }
+                let recording = self.recorder.as_ref().map(RecordingSink::counts);
+                let stats = stats_message(core, &lock(&self.latency), &counts, &map, recording, self.started, overload);
                 if let Err(e) = q.reply(q.key_expr().clone(), wire::encode(&stats)).await {
                     tracing::debug!("stats reply failed: {e}");
                 }
@@ -523,13 +518,15 @@ impl State {
                 record(&mut latency, "sync_wait", cycle.sync_wait_ns);
                 (cycle, preprocessing_ns)
             };
-            let summary = wire::encode(&summary_message(&cycle, preprocessing_ns));
-            match graph_pub.put(summary.clone()).await {
+            let summary = summary_message(&cycle, preprocessing_ns);
+            let bytes = wire::encode(&summary);
+            if let Some(r) = &self.recorder {
+                let published_ns = summary.header.as_ref().map_or_else(unix_now_ns, |h| h.source_timestamp_ns);
+                r.record(Direction::Published, published_ns, &self.graph_key, &bytes);
+            }
+            match graph_pub.put(bytes).await {
                 Ok(()) => self.report.published += 1,
                 Err(e) => tracing::warn!("publishing a graph summary failed: {e}"),
-            }
-            if let Some(r) = &self.recorder {
-                r.record(Direction::Published, unix_now_ns(), &self.graph_key, &summary);
             }
             let report = &mut self.report;
             report.nodes.push(cycle.graph.current_nodes as u32);
@@ -633,6 +630,7 @@ fn stats_message(
     latency: &BTreeMap<&'static str, LatencyStats>,
     occupancy: &OccupancyCounts,
     map: &MapCounts,
+    recording: Option<&cpml_recording::RecordingCounts>,
     started: i64,
     overload: u64,
 ) -> v1::ServerStats {
@@ -670,6 +668,13 @@ fn stats_message(
     .into_iter()
     .map(|(k, v)| (k.to_owned(), v))
     .collect();
+    if let Some(r) = recording {
+        for (name, n) in
+            [("recording_written", &r.written), ("recording_dropped", &r.dropped), ("recording_failed", &r.failed)]
+        {
+            counters.insert(name.to_owned(), n.load(Ordering::Relaxed));
+        }
+    }
     for (stream, gaps) in &c.seq_gaps {
         counters.insert(format!("seq_gaps_{stream}"), *gaps);
     }

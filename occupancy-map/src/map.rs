@@ -139,17 +139,17 @@ pub enum MapError {
     MissingHeader,
 }
 
-/// One voxel as of the map's time.
-#[derive(Debug, Clone, PartialEq)]
+/// One voxel as of the map's time. Its robots are a bit set over the map's registry, named
+/// by [`OccupancyMap::robot_ids`] only for voxels that make it into an answer.
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct VoxelState {
     /// Log-odds after decay.
     pub log_odds: f32,
     /// Its probability.
     pub probability: f32,
-    /// Robots that contributed, ascending.
-    pub robots: Vec<u32>,
     /// Capture time (server clock) of the newest frame that observed it.
     pub observed_ns: i64,
+    robots: u64,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -317,10 +317,15 @@ impl OccupancyMap {
 
     fn state(&self, cell: &Cell) -> VoxelState {
         let log_odds = self.decayed(cell);
-        let mut robots: Vec<u32> =
-            self.robots.iter().enumerate().filter(|(i, _)| cell.robots & (1 << i) != 0).map(|(_, r)| *r).collect();
-        robots.sort_unstable();
-        VoxelState { log_odds, probability: probability(log_odds), robots, observed_ns: cell.observed_ns }
+        VoxelState { log_odds, probability: probability(log_odds), observed_ns: cell.observed_ns, robots: cell.robots }
+    }
+
+    /// The robots that contributed to a voxel, ascending.
+    pub fn robot_ids(&self, state: &VoxelState) -> Vec<u32> {
+        let mut ids: Vec<u32> =
+            self.robots.iter().enumerate().filter(|(i, _)| state.robots & (1 << i) != 0).map(|(_, r)| *r).collect();
+        ids.sort_unstable();
+        ids
     }
 
     /// Fuses one occupancy frame. A frame that fails validation changes nothing.
@@ -478,7 +483,7 @@ mod tests {
         let v = map.voxel(k).unwrap();
         assert!((v.log_odds - (2.0 * L_HIT + L_MISS)).abs() < 1e-5, "{}", v.log_odds);
         assert!((v.probability - 0.784_0).abs() < 1e-4, "{}", v.probability);
-        assert_eq!(v.robots, vec![1, 2]);
+        assert_eq!(map.robot_ids(&v), vec![1, 2]);
         assert_eq!(v.observed_ns, 1_190_000_000);
         assert!(map.is_occupied(v.log_odds));
         // a voxel only ever missed is known and free: p = 0.4

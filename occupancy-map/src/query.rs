@@ -250,13 +250,13 @@ fn grid_shape(b: &Aabb, resolution_m: f64, max_cells: u64) -> Result<(u32, u32),
     Ok((w as u32, h as u32))
 }
 
-fn voxel_message(key: VoxelKey, s: VoxelState) -> v1::MapVoxel {
+fn voxel_message(map: &OccupancyMap, key: VoxelKey, s: VoxelState) -> v1::MapVoxel {
     v1::MapVoxel {
         ix: key[0],
         iy: key[1],
         iz: key[2],
         probability: s.probability,
-        robot_ids: s.robots,
+        robot_ids: map.robot_ids(&s),
         observed_ns: s.observed_ns,
     }
 }
@@ -282,7 +282,7 @@ pub fn answer(map: &OccupancyMap, query: &MapQuery, reply_ns: i64) -> Result<v1:
             for (i, (k, s)) in matched.enumerate() {
                 total += 1;
                 if i / limit == page {
-                    voxels.push(voxel_message(k, s));
+                    voxels.push(voxel_message(map, k, s));
                 }
             }
             let pages = total.div_ceil(limit).max(1);
@@ -323,7 +323,7 @@ pub fn answer(map: &OccupancyMap, query: &MapQuery, reply_ns: i64) -> Result<v1:
                     occupied: map.is_occupied(s.log_odds),
                     probability: s.probability,
                     age_ns: (reply_ns - s.observed_ns).max(0),
-                    robot_ids: s.robots,
+                    robot_ids: map.robot_ids(&s),
                     observed_ns: s.observed_ns,
                 },
                 None => v1::MapPoint { x_m, y_m, z_m, ix, iy, iz, probability: 0.5, ..Default::default() },

@@ -81,26 +81,31 @@ pub enum RecordingError {
     TooLarge(String),
 }
 
+/// A record's bytes on disk (head + body), from borrowed parts: one copy of the payload.
+pub fn encode_record(direction: Direction, time_ns: i64, key: &str, payload: &[u8]) -> Result<Vec<u8>, RecordingError> {
+    let key = key.as_bytes();
+    let key_len = u16::try_from(key.len()).map_err(|_| RecordingError::TooLarge("key over 65535 bytes".into()))?;
+    let body_len = BODY_FIXED_BYTES + key.len() + payload.len();
+    if body_len > MAX_BODY_BYTES as usize {
+        return Err(RecordingError::TooLarge(format!("{body_len} bytes > {MAX_BODY_BYTES}")));
+    }
+    let mut out = Vec::with_capacity(HEAD_BYTES + body_len);
+    out.extend_from_slice(&(body_len as u32).to_le_bytes());
+    out.extend_from_slice(&[0; 4]); // the checksum, once the body is in place
+    out.push(direction as u8);
+    out.extend_from_slice(&time_ns.to_le_bytes());
+    out.extend_from_slice(&key_len.to_le_bytes());
+    out.extend_from_slice(key);
+    out.extend_from_slice(payload);
+    let crc = crc32fast::hash(&out[HEAD_BYTES..]);
+    out[4..8].copy_from_slice(&crc.to_le_bytes());
+    Ok(out)
+}
+
 impl Record {
     /// The record's bytes on disk (head + body).
     pub fn encode(&self) -> Result<Vec<u8>, RecordingError> {
-        let key = self.key.as_bytes();
-        let key_len = u16::try_from(key.len()).map_err(|_| RecordingError::TooLarge("key over 65535 bytes".into()))?;
-        let body_len = BODY_FIXED_BYTES + key.len() + self.payload.len();
-        if body_len > MAX_BODY_BYTES as usize {
-            return Err(RecordingError::TooLarge(format!("{body_len} bytes > {MAX_BODY_BYTES}")));
-        }
-        let mut out = Vec::with_capacity(HEAD_BYTES + body_len);
-        out.extend_from_slice(&(body_len as u32).to_le_bytes());
-        out.extend_from_slice(&[0; 4]); // the checksum, once the body is in place
-        out.push(self.direction as u8);
-        out.extend_from_slice(&self.time_ns.to_le_bytes());
-        out.extend_from_slice(&key_len.to_le_bytes());
-        out.extend_from_slice(key);
-        out.extend_from_slice(&self.payload);
-        let crc = crc32fast::hash(&out[HEAD_BYTES..]);
-        out[4..8].copy_from_slice(&crc.to_le_bytes());
-        Ok(out)
+        encode_record(self.direction, self.time_ns, &self.key, &self.payload)
     }
 
     fn decode(body: &[u8]) -> Result<Record, String> {
@@ -339,8 +344,7 @@ impl RecordingSink {
 
     /// Queues one record (never blocks).
     pub fn record(&self, direction: Direction, time_ns: i64, key: &str, payload: &[u8]) {
-        let record = Record { direction, time_ns, key: key.to_owned(), payload: payload.to_vec() };
-        let queued = record.encode().map(|bytes| self.tx.try_send(Some(bytes)));
+        let queued = encode_record(direction, time_ns, key, payload).map(|bytes| self.tx.try_send(Some(bytes)));
         if !matches!(queued, Ok(Ok(()))) {
             self.counts.dropped.fetch_add(1, Ordering::Relaxed);
             if let Ok(Err(TrySendError::Disconnected(_))) = queued {

@@ -78,13 +78,14 @@ impl Downlink {
 
     /// One message on the occupancy key, received at `received_ns` (wall clock).
     pub fn receive(&self, bytes: &[u8], received_ns: i64) {
+        // decode outside the lock: the publishing loop takes it for every pose
+        let decoded = OccupancyFrame::decode(bytes)
+            .ok()
+            .filter(|f| f.header.as_ref().is_some_and(|h| h.schema_version == SCHEMA_VERSION) && f.latency.is_some());
         let mut s = self.state();
-        let frame = match OccupancyFrame::decode(bytes) {
-            Ok(f) if f.header.as_ref().is_some_and(|h| h.schema_version == SCHEMA_VERSION) && f.latency.is_some() => f,
-            _ => {
-                s.rejected += 1;
-                return;
-            }
+        let Some(frame) = decoded else {
+            s.rejected += 1;
+            return;
         };
         s.frames += 1;
         if let Some(latency) = &frame.latency {

@@ -4,6 +4,11 @@
 
 use cpml_endpoint::EndpointArgs;
 
+/// The workspace's root directory (where `docker-compose.yml`, `examples/` and `docker/` are).
+pub fn workspace_root() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("the tests crate is in the workspace").to_owned()
+}
+
 /// A TCP endpoint on a currently free loopback port.
 pub fn free_tcp_endpoint() -> String {
     let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("bind an ephemeral port");
