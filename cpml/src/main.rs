@@ -79,7 +79,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    gnn::fix_thread_count(); // before any thread exists: it sets an environment variable
+    gnn::tune_process(); // before any thread exists: it sets an environment variable
     let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
         Ok(rt) => rt,
         Err(e) => return cpml_endpoint::exit_code("cpml", Err(anyhow::anyhow!("starting the async runtime: {e}"))),

@@ -99,7 +99,7 @@ async fn run() -> anyhow::Result<()> {
 }
 
 fn main() -> ExitCode {
-    gnn::fix_thread_count(); // before any thread exists: it sets an environment variable
+    gnn::tune_process(); // before any thread exists: it sets an environment variable
     cpml_endpoint::init_tracing();
     let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
         Ok(rt) => rt,

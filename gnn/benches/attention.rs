@@ -1,10 +1,11 @@
 //! The fused GATv2 attention kernel on complete graphs (H = 4, C = 16, as in Standard GATv2):
 //! forward at N = 100 and 500, forward + backward at 500, and the composed reference at 100
-//! for the ratio.
+//! for the ratio, and forward + backward over a batch of 16 graphs of 320 nodes (a Standard
+//! GATv2 T3 training step's attention layer).
 
 use candle_core::{DType, Device, Tensor, Var};
 use criterion::{criterion_group, criterion_main, Criterion};
-use gnn::attention::{complete_gatv2, complete_gatv2_composed, CompleteGatv2};
+use gnn::attention::{batched_complete_gatv2, complete_gatv2, complete_gatv2_composed, CompleteGatv2};
 
 fn inputs(n: usize) -> (Tensor, Tensor, Tensor) {
     let dev = Device::Cpu;
@@ -13,7 +14,7 @@ fn inputs(n: usize) -> (Tensor, Tensor, Tensor) {
 }
 
 fn bench(c: &mut Criterion) {
-    gnn::fix_thread_count();
+    gnn::tune_process();
     let mut g = c.benchmark_group("gatv2_attention");
     g.sample_size(20);
     for n in [100, 500] {
@@ -33,6 +34,16 @@ fn bench(c: &mut Criterion) {
     g.bench_function("fused_forward_backward_n500", |b| {
         b.iter(|| {
             let out = complete_gatv2(xl.as_tensor(), xr.as_tensor(), att.as_tensor(), op).unwrap();
+            out.sum_all().unwrap().backward().unwrap()
+        })
+    });
+    let (xl, xr, att) = inputs(16 * 320);
+    let (xl, xr, att) =
+        (Var::from_tensor(&xl).unwrap(), Var::from_tensor(&xr).unwrap(), Var::from_tensor(&att).unwrap());
+    let offsets: Vec<usize> = (0..=16).map(|g| g * 320).collect();
+    g.bench_function("fused_forward_backward_16x320", |b| {
+        b.iter(|| {
+            let out = batched_complete_gatv2(xl.as_tensor(), xr.as_tensor(), att.as_tensor(), op, &offsets).unwrap();
             out.sum_all().unwrap().backward().unwrap()
         })
     });

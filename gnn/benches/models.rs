@@ -50,7 +50,7 @@ fn peak_mib(f: impl FnOnce()) -> f64 {
 }
 
 fn bench(c: &mut Criterion) {
-    gnn::fix_thread_count();
+    gnn::tune_process();
     let dev = Device::Cpu;
     for arch in Arch::GNNS {
         let net = model(arch);

@@ -12,7 +12,7 @@
 use candle_core::{Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::kernels::{axpy, dot, graph_spans, Fused3, FusedOp, Real, Simd, LANES};
+use crate::kernels::{dot, graph_spans, max, sum, Fused3, FusedOp, Real, Simd};
 
 /// The fused attention step (a candle `CustomOp3` on `xl [N,H,C]`, `xr [N,H,C]`, `att [H,C]`).
 #[derive(Debug, Clone, Copy)]
@@ -33,34 +33,40 @@ fn mix(mut z: u64) -> u64 {
     z ^ (z >> 31)
 }
 
+/// murmur3's 32-bit finaliser of `key ^ j·φ`: a bijection in `j` for each key, and 32-bit
+/// multiplies and shifts only, so a row of the mask vectorises (splitmix64 per element, with
+/// its 64-bit multiplies, was half of a training step's attention time).
+#[inline(always)]
+fn mix32(key: u32, j: u32) -> u32 {
+    let mut x = key ^ j.wrapping_mul(0x9e37_79b9);
+    x ^= x >> 16;
+    x = x.wrapping_mul(0x85eb_ca6b);
+    x ^= x >> 13;
+    x = x.wrapping_mul(0xc2b2_ae35);
+    x ^ (x >> 16)
+}
+
 impl CompleteGatv2 {
     /// Inference: no dropout.
     pub fn eval(negative_slope: f64) -> Self {
         CompleteGatv2 { negative_slope, dropout: 0.0, seed: None }
     }
 
-    /// Whether dropout keeps edge j → i at head h (`threshold` from [`Self::threshold`]).
+    /// The mask of row (target i, head h): its hash key and the threshold below which an
+    /// edge is dropped, or `None` without dropout.
     #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
-    fn kept(&self, seed: u64, threshold: u64, n: usize, heads: usize, i: usize, j: usize, h: usize) -> bool {
-        (mix(seed ^ mix(((i * n + j) * heads + h) as u64)) >> 11) >= threshold // 53 random bits
-    }
-
-    fn threshold(&self) -> u64 {
-        (self.dropout * (1u64 << 53) as f64) as u64
+    fn row_mask(&self, heads: usize, i: usize, h: usize) -> Option<(u32, u32)> {
+        let seed = self.seed.filter(|_| self.dropout > 0.0)?;
+        let threshold = (self.dropout * 4_294_967_296.0).min(f64::from(u32::MAX)) as u32;
+        Some(((mix(seed ^ mix((i * heads + h) as u64)) >> 32) as u32, threshold))
     }
 
     /// The dropout factor of edge j → i at head h: 0 (dropped) or 1/(1 − p) (kept).
-    pub fn keep_scale(&self, n: usize, heads: usize, i: usize, j: usize, h: usize) -> f64 {
-        match self.seed {
-            Some(seed) if self.dropout > 0.0 => {
-                if self.kept(seed, self.threshold(), n, heads, i, j, h) {
-                    1.0 / (1.0 - self.dropout)
-                } else {
-                    0.0
-                }
-            }
-            _ => 1.0,
+    pub fn keep_scale(&self, heads: usize, i: usize, j: usize, h: usize) -> f64 {
+        match self.row_mask(heads, i, h) {
+            Some((key, threshold)) if mix32(key, j as u32) < threshold => 0.0,
+            Some(_) => 1.0 / (1.0 - self.dropout),
+            None => 1.0,
         }
     }
 }
@@ -87,6 +93,20 @@ fn transpose<T: Real>(xl: &[T], d: Dims) -> Vec<T> {
     t
 }
 
+/// `alpha ← softmax(alpha)` in place.
+#[inline(always)]
+fn softmax<T: Real>(alpha: &mut [T]) {
+    let max = max(alpha);
+    // separate passes: an element-wise loop vectorises, a running sum would not
+    for a in alpha.iter_mut() {
+        *a = (*a - max).exp();
+    }
+    let inv = T::of(1.0) / sum(alpha);
+    for a in alpha.iter_mut() {
+        *a *= inv;
+    }
+}
+
 /// What every row of the kernel reads: the settings, each node's graph span, and the inputs
 /// with `xl` transposed to `[H,C,N]`, so for one head and channel all sources are contiguous.
 struct Kernel<'a, T> {
@@ -104,99 +124,109 @@ impl<'a, T: Real> Kernel<'a, T> {
         Kernel { op, spans, xt: transpose(xl, d), xr, att, d, slope: T::of(op.negative_slope) }
     }
 
-    /// Source `lo` of channel `k` of head `h` in `xt`.
+    /// Sources `lo..lo + len` of channel `k` of head `h` in `xt`.
     #[inline(always)]
-    fn column(&self, h: usize, k: usize, lo: usize) -> usize {
-        (h * self.d.c + k) * self.d.n + lo
+    fn column(&self, h: usize, k: usize, lo: usize, len: usize) -> &[T] {
+        &self.xt[(h * self.d.c + k) * self.d.n + lo..][..len]
+    }
+
+    /// (xr, att) of target `i`, head `h`, channel `k`: the score's offset and weight.
+    #[inline(always)]
+    fn score_terms(&self, i: usize, h: usize, k: usize) -> (T, T) {
+        (self.xr[(i * self.d.h + h) * self.d.c + k], self.att[h * self.d.c + k])
+    }
+
+    /// The dropout factors of row (i, h) over sources `lo..lo + keep.len()` into `keep`;
+    /// false (and `keep` untouched) without dropout.
+    #[inline(always)]
+    fn keep_row(&self, i: usize, h: usize, lo: usize, keep: &mut [T]) -> bool {
+        let Some((key, threshold)) = self.op.row_mask(self.d.h, i, h) else { return false };
+        let scale = T::of(1.0 / (1.0 - self.op.dropout));
+        for (j, k) in keep.iter_mut().enumerate() {
+            *k = if mix32(key, (lo + j) as u32) < threshold { T::ZERO } else { scale };
+        }
+        true
     }
 
     /// Softmax-normalised attention of target `i`, head `h` over the sources of its graph
     /// (`lo..lo + alpha.len()`), into `alpha` (no dropout).
     #[inline(always)]
     fn attention_row(&self, i: usize, h: usize, lo: usize, alpha: &mut [T]) {
-        let d = self.d;
         alpha.iter_mut().for_each(|a| *a = T::ZERO);
-        for k in 0..d.c {
-            let (b, w) = (self.xr[(i * d.h + h) * d.c + k], self.att[h * d.c + k]);
-            let col = &self.xt[self.column(h, k, lo)..][..alpha.len()];
-            for (a, x) in alpha.iter_mut().zip(col) {
+        let len = alpha.len();
+        for k in 0..self.d.c {
+            let (b, w) = self.score_terms(i, h, k);
+            for (a, x) in alpha.iter_mut().zip(self.column(h, k, lo, len)) {
                 let z = *x + b;
                 *a += w * z.fast_max(self.slope * z);
             }
         }
-        let max = alpha.iter().fold(alpha[0], |m, a| m.fast_max(*a));
-        // separate passes: an element-wise loop vectorises, a running sum would not
-        for a in alpha.iter_mut() {
-            *a = (*a - max).exp();
-        }
-        let ones = [T::of(1.0); LANES];
-        let sum: T = alpha.chunks(LANES).map(|ch| dot(ch, &ones[..ch.len()])).fold(T::ZERO, |x, y| x + y);
-        let inv = T::of(1.0) / sum;
-        for a in alpha.iter_mut() {
-            *a *= inv;
-        }
+        softmax(alpha);
     }
 
-    /// Applies the dropout factors of row (i, h), sources from `lo`, to `alpha` in place.
-    #[inline(always)]
-    fn drop_row(&self, i: usize, h: usize, lo: usize, alpha: &mut [T]) {
-        let (op, d) = (self.op, self.d);
-        if let (Some(seed), true) = (op.seed, op.dropout > 0.0) {
-            let (threshold, scale) = (op.threshold(), T::of(1.0 / (1.0 - op.dropout)));
-            for (j, a) in alpha.iter_mut().enumerate() {
-                *a = if op.kept(seed, threshold, d.n, d.h, i, lo + j, h) { *a * scale } else { T::ZERO };
-            }
-        }
-    }
-
-    /// Target node `i`'s output row; `buf` has room for N coefficients.
+    /// Target node `i`'s output row; `buf` has room for 2N coefficients.
     #[inline(always)]
     fn forward_row(&self, i: usize, buf: &mut [T], row: &mut [T]) {
         let (lo, hi) = self.spans[i];
-        let alpha = &mut buf[..hi - lo];
+        let (alpha, keep) = buf.split_at_mut(self.d.n);
+        let (alpha, keep) = (&mut alpha[..hi - lo], &mut keep[..hi - lo]);
         for h in 0..self.d.h {
             self.attention_row(i, h, lo, alpha);
-            self.drop_row(i, h, lo, alpha);
+            if self.keep_row(i, h, lo, keep) {
+                alpha.iter_mut().zip(keep.iter()).for_each(|(a, k)| *a *= *k);
+            }
             for k in 0..self.d.c {
-                row[h * self.d.c + k] = dot(alpha, &self.xt[self.column(h, k, lo)..][..hi - lo]);
+                row[h * self.d.c + k] = dot(alpha, self.column(h, k, lo, hi - lo));
             }
         }
     }
 
-    /// Target node `i`'s contributions to the gradients, from the output gradient `g`.
+    /// Target node `i`'s contributions to the gradients from the output gradient `g`: into
+    /// `part`'s d xl of its graph (transposed), `dxr_row` (this target's row) and d att. Two
+    /// passes over the sources per head: scores with the gradient through the aggregation,
+    /// then every source gradient at once.
     #[inline(always)]
-    fn backward_row(&self, i: usize, g: &[T], gr: &mut Grads<T>) {
+    fn backward_row(&self, i: usize, g: &[T], part: &mut Part<T>, dxr_row: &mut [T]) {
         let d = self.d;
         let (lo, hi) = self.spans[i];
         let len = hi - lo;
-        let (alpha, dalpha, dropped) = (&mut gr.alpha[..len], &mut gr.dalpha[..len], &mut gr.dropped[..len]);
+        let (alpha, dalpha, keep) = (&mut part.alpha[..len], &mut part.dalpha[..len], &mut part.keep[..len]);
         for h in 0..d.h {
-            self.attention_row(i, h, lo, alpha);
             let g_ih = &g[(i * d.h + h) * d.c..][..d.c];
-            // through the aggregation: out = Σ_j a'_j xl_j with a' = alpha · keep
-            dropped.copy_from_slice(alpha);
-            self.drop_row(i, h, lo, dropped);
+            // pass 1: scores, and d a' = Σ_c g_c · xl_j,c (out = Σ_j a'_j xl_j, a' = alpha · keep)
+            alpha.iter_mut().for_each(|v| *v = T::ZERO);
             dalpha.iter_mut().for_each(|v| *v = T::ZERO);
-            for (k, g) in g_ih.iter().enumerate() {
-                let base = self.column(h, k, lo);
-                axpy(&mut gr.dxt[base..][..len], *g, dropped);
-                axpy(dalpha, *g, &self.xt[base..][..len]);
+            for (k, gk) in g_ih.iter().enumerate() {
+                let (b, w) = self.score_terms(i, h, k);
+                for ((a, da), x) in alpha.iter_mut().zip(dalpha.iter_mut()).zip(self.column(h, k, lo, len)) {
+                    let z = *x + b;
+                    *a += w * z.fast_max(self.slope * z);
+                    *da += *gk * *x;
+                }
             }
-            // d alpha = d a' · keep
-            self.drop_row(i, h, lo, dalpha);
+            softmax(alpha);
+            let dropout = self.keep_row(i, h, lo, keep);
+            if dropout {
+                // d alpha = d a' · keep; keep becomes a' itself
+                for ((da, k), a) in dalpha.iter_mut().zip(keep.iter_mut()).zip(alpha.iter()) {
+                    *da *= *k;
+                    *k *= *a;
+                }
+            }
             let weighted = dot(alpha, dalpha);
             // through the softmax: ds = alpha (d alpha − Σ alpha d alpha), kept in dalpha
             for (da, a) in dalpha.iter_mut().zip(alpha.iter()) {
                 *da = *a * (*da - weighted);
             }
-            // through the scores
-            for k in 0..d.c {
-                let base = self.column(h, k, lo);
-                let (b, w) = (self.xr[(i * d.h + h) * d.c + k], self.att[h * d.c + k]);
-                let (datt, dxr) =
-                    score_grad(&mut gr.dxt[base..][..len], &self.xt[base..][..len], dalpha, b, w, self.slope);
-                gr.datt[h * d.c + k] += datt;
-                gr.dxr[(i * d.h + h) * d.c + k] += dxr;
+            let kept: &[T] = if dropout { keep } else { alpha };
+            // pass 2: d xl_j += g · a'_j (aggregation) + ds_j · w · LeakyReLU'(z) (scores)
+            for (k, gk) in g_ih.iter().enumerate() {
+                let (b, w) = self.score_terms(i, h, k);
+                let dx = &mut part.dxt[(h * d.c + k) * part.len..][..len];
+                let u = &mut part.u[..len];
+                let (datt, dxr) = score_grad(dx, self.column(h, k, lo, len), dalpha, kept, u, *gk, b, w, self.slope);
+                part.datt[h * d.c + k] += datt;
+                dxr_row[h * d.c + k] += dxr;
             }
         }
     }
@@ -208,49 +238,60 @@ fn forward<T: Real>(op: &CompleteGatv2, spans: &[(usize, usize)], xl: &[T], xr: 
     let simd = Simd::detect();
     out.par_chunks_mut(d.h * d.c)
         .enumerate()
-        .for_each_init(|| vec![T::ZERO; d.n], |buf, (i, row)| simd.run(|| kernel.forward_row(i, buf, row)));
+        .for_each_init(|| vec![T::ZERO; 2 * d.n], |buf, (i, row)| simd.run(|| kernel.forward_row(i, buf, row)));
     out
 }
 
-/// Through `s_j += w · LeakyReLU(x_j + b)` for one channel: adds `ds_j · w · LeakyReLU'` to
-/// `dx`, returns (Σ ds_j · LeakyReLU, Σ ds_j · w · LeakyReLU') for `att` and `xr` — in lanes,
-/// so the two sums vectorise.
+/// For one channel of one row: `dx_j += g · a'_j + w · u_j` with `u_j = ds_j · LeakyReLU'(z_j)`,
+/// `z_j = x_j + b`; returns the gradients of `att` and `xr`, `Σ u_j z_j = Σ u_j x_j + b Σ u_j`
+/// and `w Σ u_j`. The `u_j` go through `u` and are summed afterwards in lanes: with the sums
+/// in the loop the compiler left it scalar (two thirds of a training step's attention time).
 #[inline(always)]
-fn score_grad<T: Real>(dx: &mut [T], x: &[T], ds: &[T], b: T, w: T, slope: T) -> (T, T) {
-    let (mut acc_att, mut acc_xr) = ([T::ZERO; LANES], [T::ZERO; LANES]);
+#[allow(clippy::too_many_arguments)]
+fn score_grad<T: Real>(dx: &mut [T], x: &[T], ds: &[T], kept: &[T], u: &mut [T], g: T, b: T, w: T, slope: T) -> (T, T) {
     let one = T::of(1.0);
-    let chunks = x.len() / LANES * LANES;
-    for ((dc, xc), sc) in
-        dx[..chunks].chunks_exact_mut(LANES).zip(x[..chunks].chunks_exact(LANES)).zip(ds[..chunks].chunks_exact(LANES))
-    {
-        for l in 0..LANES {
-            let z = xc[l] + b;
-            acc_att[l] += sc[l] * z.fast_max(slope * z);
-            let dz = sc[l] * w * if z > T::ZERO { one } else { slope };
-            dc[l] += dz;
-            acc_xr[l] += dz;
-        }
+    for ((((dx, x), ds), kept), u) in dx.iter_mut().zip(x).zip(ds).zip(kept).zip(u.iter_mut()) {
+        *u = *ds * if *x + b > T::ZERO { one } else { slope };
+        *dx += g * *kept + w * *u;
     }
-    let (mut tail_att, mut tail_xr) = (T::ZERO, T::ZERO);
-    for k in chunks..x.len() {
-        let z = x[k] + b;
-        tail_att += ds[k] * z.fast_max(slope * z);
-        let dz = ds[k] * w * if z > T::ZERO { one } else { slope };
-        dx[k] += dz;
-        tail_xr += dz;
-    }
-    (acc_att.iter().fold(tail_att, |s, v| s + *v), acc_xr.iter().fold(tail_xr, |s, v| s + *v))
+    let sum_u = sum(u);
+    (dot(u, x) + b * sum_u, w * sum_u)
 }
 
-/// Per-thread gradient accumulators of the backward pass.
-struct Grads<T> {
-    /// d xl, transposed `[H,C,N]`.
+/// One backward task: targets `targets` of the graph of nodes `lo..lo + len`, with its own
+/// d xl for that graph only (transposed, `[H,C,len]`) and its share of d att.
+struct Part<T> {
+    lo: usize,
+    len: usize,
+    targets: std::ops::Range<usize>,
     dxt: Vec<T>,
     dxr: Vec<T>,
     datt: Vec<T>,
     alpha: Vec<T>,
     dalpha: Vec<T>,
-    dropped: Vec<T>,
+    keep: Vec<T>,
+    /// `ds_j · LeakyReLU'(z_j)` of one channel ([`score_grad`]).
+    u: Vec<T>,
+}
+
+/// The backward tasks: each graph's targets in runs of at most `N / (4 · threads)` (and at
+/// least 8), so a batch of many graphs gives a task per graph and one big graph still
+/// spreads over the threads; accumulators are the size of a graph, not of the batch.
+fn backward_tasks(spans: &[(usize, usize)], threads: usize) -> Vec<(usize, usize, std::ops::Range<usize>)> {
+    let chunk = spans.len().div_ceil(4 * threads.max(1)).max(8);
+    let mut tasks = Vec::new();
+    let mut start = 0;
+    while start < spans.len() {
+        let (lo, hi) = spans[start];
+        let mut t = lo;
+        while t < hi {
+            let end = (t + chunk).min(hi);
+            tasks.push((lo, hi - lo, t..end));
+            t = end;
+        }
+        start = hi;
+    }
+    tasks
 }
 
 /// Gradients (xl, xr, att) from the output gradient `g`, recomputing the attention.
@@ -266,36 +307,41 @@ fn backward<T: Real>(
     let hc = d.h * d.c;
     let kernel = Kernel::new(op, spans, xl, xr, att, d);
     let simd = Simd::detect();
-    let zeros = || Grads {
-        dxt: vec![T::ZERO; d.n * hc],
-        dxr: vec![T::ZERO; d.n * hc],
-        datt: vec![T::ZERO; hc],
-        alpha: vec![T::ZERO; d.n],
-        dalpha: vec![T::ZERO; d.n],
-        dropped: vec![T::ZERO; d.n],
-    };
-    let grads = (0..d.n)
+    let parts: Vec<Part<T>> = backward_tasks(spans, rayon::current_num_threads())
         .into_par_iter()
-        .fold(zeros, |mut gr, i| {
-            simd.run(|| kernel.backward_row(i, g, &mut gr));
-            gr
-        })
-        .reduce(zeros, |mut a, b| {
-            for (x, y) in [(&mut a.dxt, &b.dxt), (&mut a.dxr, &b.dxr), (&mut a.datt, &b.datt)] {
-                for (p, q) in x.iter_mut().zip(y) {
-                    *p += *q;
-                }
+        .map(|(lo, len, targets)| {
+            let mut part = Part {
+                lo,
+                len,
+                dxt: vec![T::ZERO; len * hc],
+                dxr: vec![T::ZERO; targets.len() * hc],
+                datt: vec![T::ZERO; hc],
+                alpha: vec![T::ZERO; len],
+                dalpha: vec![T::ZERO; len],
+                keep: vec![T::ZERO; len],
+                u: vec![T::ZERO; len],
+                targets,
+            };
+            let mut dxr = std::mem::take(&mut part.dxr);
+            for (i, row) in part.targets.clone().zip(dxr.chunks_exact_mut(hc)) {
+                simd.run(|| kernel.backward_row(i, g, &mut part, row));
             }
-            a
-        });
-    // d xl back from [H,C,N] to [N,H,C]
-    let mut dxl = vec![T::ZERO; d.n * hc];
-    for hk in 0..hc {
-        for j in 0..d.n {
-            dxl[j * hc + hk] = grads.dxt[hk * d.n + j];
+            part.dxr = dxr;
+            part
+        })
+        .collect();
+    // d xl back from each graph's [H,C,len] to [N,H,C]
+    let (mut dxl, mut dxr, mut datt) = (vec![T::ZERO; d.n * hc], vec![T::ZERO; d.n * hc], vec![T::ZERO; hc]);
+    for p in &parts {
+        for hk in 0..hc {
+            for (j, v) in p.dxt[hk * p.len..][..p.len].iter().enumerate() {
+                dxl[(p.lo + j) * hc + hk] += *v;
+            }
         }
+        dxr[p.targets.start * hc..p.targets.end * hc].copy_from_slice(&p.dxr);
+        datt.iter_mut().zip(&p.datt).for_each(|(a, b)| *a += *b);
     }
-    (dxl, grads.dxr, grads.datt)
+    (dxl, dxr, datt)
 }
 
 fn dims(shapes: [&Shape; 3]) -> Result<Dims> {
@@ -390,7 +436,7 @@ mod tests {
         for i in 0..n {
             for j in 0..n {
                 for hh in 0..h {
-                    v.push(op.keep_scale(n, h, i, j, hh));
+                    v.push(op.keep_scale(h, i, j, hh));
                 }
             }
         }

@@ -78,25 +78,43 @@ impl Real for f64 {
     }
 }
 
-/// Lanes of the partial sums: independent accumulators let the compiler use SIMD for a
-/// reduction it may not reorder.
+/// Lanes of the partial results: independent accumulators let the compiler use SIMD for a
+/// reduction it may not reorder (one AVX vector of f32; 16 measured the same, 32 slower).
 pub(crate) const LANES: usize = 8;
+
+/// A reduction over `a[k]`, `b[k]` pairs in [`LANES`] partial results: `step(acc, a, b)` folds
+/// one pair in, `join` merges two partials.
+#[inline(always)]
+fn reduce<T: Real>(a: &[T], b: &[T], init: T, step: impl Fn(T, T, T) -> T, join: impl Fn(T, T) -> T) -> T {
+    let b = &b[..a.len()];
+    let mut acc = [init; LANES];
+    let (main_a, tail_a) = a.split_at(a.len() / LANES * LANES);
+    let (main_b, tail_b) = b.split_at(main_a.len());
+    for (ca, cb) in main_a.chunks_exact(LANES).zip(main_b.chunks_exact(LANES)) {
+        for l in 0..LANES {
+            acc[l] = step(acc[l], ca[l], cb[l]);
+        }
+    }
+    let tail = tail_a.iter().zip(tail_b).fold(init, |t, (x, y)| step(t, *x, *y));
+    acc.iter().fold(tail, |x, y| join(x, *y))
+}
 
 /// `Σ_k a[k] · b[k]`, in lanes.
 #[inline(always)]
 pub(crate) fn dot<T: Real>(a: &[T], b: &[T]) -> T {
-    let mut acc = [T::ZERO; LANES];
-    let chunks = a.len() / LANES * LANES;
-    for (ca, cb) in a[..chunks].chunks_exact(LANES).zip(b[..chunks].chunks_exact(LANES)) {
-        for l in 0..LANES {
-            acc[l] += ca[l] * cb[l];
-        }
-    }
-    let mut s = T::ZERO;
-    for k in chunks..a.len() {
-        s += a[k] * b[k];
-    }
-    acc.iter().fold(s, |x, y| x + *y)
+    reduce(a, b, T::ZERO, |s, x, y| s + x * y, |x, y| x + y)
+}
+
+/// `Σ_k a[k]`, in lanes.
+#[inline(always)]
+pub(crate) fn sum<T: Real>(a: &[T]) -> T {
+    reduce(a, a, T::ZERO, |s, x, _| s + x, |x, y| x + y)
+}
+
+/// `max_k a[k]` of a non-empty slice, in lanes: a running maximum does not vectorise.
+#[inline(always)]
+pub(crate) fn max<T: Real>(a: &[T]) -> T {
+    reduce(a, a, a[0], |m, x, _| m.fast_max(x), |x, y| x.fast_max(y))
 }
 
 /// `out[k] += w · x[k]`.

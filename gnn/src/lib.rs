@@ -22,17 +22,27 @@ pub mod model;
 pub use layers::{training_rng, Pass};
 pub use model::{Arch, Model, ModelSpec};
 
-/// Fixes the thread count candle uses for matrix products, if the user has not.
+/// Sets up the process for candle's CPU work; call it at the start of `main`, before other
+/// threads exist (it sets an environment variable).
 ///
-/// Without `RAYON_NUM_THREADS`, candle counts the physical cores on every matrix product — on
-/// Linux by parsing `/proc/cpuinfo` — which was a fifth of a 100-node forward pass here, and
-/// on a 2-vCPU machine it settles on one thread. This sets it to the available parallelism.
-/// Call it at the start of `main`, before other threads exist (it sets an environment
-/// variable).
-pub fn fix_thread_count() {
+/// - **Thread count**, if the user has not set `RAYON_NUM_THREADS`: without it candle counts
+///   the physical cores on every matrix product — on Linux by parsing `/proc/cpuinfo` — which
+///   was a fifth of a 100-node forward pass here, and on a 2-vCPU machine it settles on one
+///   thread. This sets it to the available parallelism.
+/// - **Freed memory stays in the process** (glibc): a training step allocates and frees tens of
+///   MB of tensors, and by default glibc hands large blocks back to the kernel, so every step
+///   page-faulted them in again (12 % of a Standard GATv2 T3 training step). Blocks up to
+///   256 MiB now come from the heap, and up to 1 GiB of free heap is kept.
+pub fn tune_process() {
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         let n = std::thread::available_parallelism().map_or(1, |n| n.get());
         std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    }
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator settings; it is called before other threads run.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 256 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
     }
 }
 

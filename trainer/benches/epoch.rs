@@ -16,7 +16,7 @@ use trainer::data::{load_split, FeatureView, Sample};
 use trainer::fit::train_step;
 
 fn main() {
-    gnn::fix_thread_count();
+    gnn::tune_process();
     let Some(dir) = std::env::var_os("CPML_BENCH_DATA") else {
         eprintln!("set CPML_BENCH_DATA to a dataset directory (cpml dataset build --window 3 --out DIR)");
         std::process::exit(2);
