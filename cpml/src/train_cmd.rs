@@ -20,6 +20,8 @@ use crate::infer_cmd::ModelArgs;
 /// The model file and report a training run leaves in its directory.
 pub const MODEL_FILE: &str = "model.safetensors";
 const REPORT_FILE: &str = "report.json";
+/// A run's test result, written by `cpml eval` beside its report.
+const TEST_FILE: &str = "test.json";
 
 /// Feature views on the command line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -205,10 +207,15 @@ pub struct EvalArgs {
     /// Graphs timed one by one for the inference latency.
     #[arg(long, default_value_t = 200)]
     latency_graphs: usize,
+    /// Dataset directories to evaluate on, one per window (default: the directory each
+    /// report names). A run must have been trained on the same protocol build: its report's
+    /// training-graph count and pos_weight are checked against the dataset's manifest.
+    #[arg(long = "data", num_args = 1..)]
+    data: Vec<PathBuf>,
 }
 
 /// One evaluated run.
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct RunResult {
     /// The run's directory.
     pub run: String,
@@ -226,6 +233,33 @@ pub struct RunResult {
     pub epochs: usize,
     /// The kept epoch.
     pub best_epoch: usize,
+    /// Read from the run's `test.json` (an earlier `cpml eval` on the identical test split,
+    /// latency measured then) because its weights are not in the run directory.
+    #[serde(default)]
+    pub reused: bool,
+}
+
+/// The test split a result was measured on, from the dataset's manifest: equal counts (graphs,
+/// current-frame nodes, occupied ones) of one protocol build mean the same split.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct SplitCounts {
+    /// Temporal window.
+    pub window: usize,
+    /// Test graphs.
+    pub graphs: usize,
+    /// Current-frame nodes.
+    pub nodes: usize,
+    /// Occupied current-frame nodes.
+    pub occupied: usize,
+}
+
+/// What `test.json` holds: a run's result and the split it was measured on.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct StoredTest {
+    /// The test split.
+    pub split: SplitCounts,
+    /// The result.
+    pub result: RunResult,
 }
 
 /// A row of the table: a model (over its seeds) or a baseline.
@@ -337,26 +371,61 @@ fn run_name(r: &TrainReport) -> String {
     }
 }
 
+/// A run without its weights: its `test.json`, if that was measured on this test split.
+fn reuse_test(run_dir: &Path, split: SplitCounts) -> anyhow::Result<RunResult> {
+    let path = run_dir.join(TEST_FILE);
+    let text = std::fs::read_to_string(&path).with_context(|| {
+        format!("{}: no {MODEL_FILE} to evaluate and no {TEST_FILE} from an earlier evaluation", run_dir.display())
+    })?;
+    let stored: StoredTest =
+        serde_json::from_str(&text).with_context(|| format!("{}: not a stored test result", path.display()))?;
+    anyhow::ensure!(
+        stored.split == split,
+        "{}: measured on a test split of {:?}, but this dataset's is {:?}; its {MODEL_FILE} is needed to evaluate it",
+        path.display(),
+        stored.split,
+        split
+    );
+    eprintln!("{}: no {MODEL_FILE}; reusing its earlier test result", run_dir.display());
+    Ok(RunResult { run: run_dir.display().to_string(), reused: true, ..stored.result })
+}
+
 pub fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
     let mut reports = Vec::new();
     for dir in &args.runs {
-        let path = dir.join(REPORT_FILE);
-        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-        let r: TrainReport =
-            serde_json::from_str(&text).with_context(|| format!("{}: not a training report", path.display()))?;
-        reports.push((dir.clone(), r));
+        reports.push((dir.clone(), read_report(dir)?));
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    // the dataset of each window: --data, else the directory the window's first report names
     let mut data: BTreeMap<usize, String> = BTreeMap::new();
+    for dir in &args.data {
+        let window = dataset::builder::read_manifest(dir)?.window;
+        if let Some(prior) = data.insert(window, dir.display().to_string()) {
+            anyhow::bail!("--data: {prior} and {} are both T{window} datasets; give one per window", dir.display());
+        }
+    }
+    for (_, r) in &reports {
+        data.entry(r.config.spec.window).or_insert_with(|| r.data.clone());
+    }
+    let mut manifests = BTreeMap::new();
+    for (window, dir) in &data {
+        manifests.insert(*window, dataset::builder::read_manifest(Path::new(dir))?);
+    }
     for (dir, r) in &reports {
-        let prior = data.entry(r.config.spec.window).or_insert_with(|| r.data.clone());
+        let m = &manifests[&r.config.spec.window];
+        let train_graphs = m.splits.get(&Split::Train).map_or(0, |s| s.graphs);
         anyhow::ensure!(
-            *prior == r.data,
-            "{}: trained on {}, but another T{} run used {}; evaluate one dataset per window",
+            train_graphs == r.train_graphs && (m.pos_weight - r.pos_weight).abs() < 1e-9,
+            "{}: trained on {} ({} training graphs, pos_weight {:.6}), which is not the T{} dataset {} ({} \
+             training graphs, pos_weight {:.6}); evaluate one protocol build per window",
             dir.display(),
             r.data,
+            r.train_graphs,
+            r.pos_weight,
             r.config.spec.window,
-            prior
+            data[&r.config.spec.window],
+            train_graphs,
+            m.pos_weight
         );
     }
     let mut rows = Vec::new();
@@ -376,21 +445,39 @@ pub fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
             &[(&point_threshold(&test.samples, threshold), 0, None)],
         ));
         let mut by_name: BTreeMap<String, Vec<RunResult>> = BTreeMap::new();
+        let stats = manifests[&window].splits.get(&Split::Test).cloned().unwrap_or_default();
+        let split = SplitCounts { window, graphs: stats.graphs, nodes: stats.nodes, occupied: stats.occupied };
         for (run_dir, r) in reports.iter().filter(|(_, r)| r.config.spec.window == window) {
-            let samples = splits.get(dir, Split::Test, r.config.view)?;
-            let model = Model::load(r.config.spec, &run_dir.join(MODEL_FILE), &Device::Cpu)?;
-            eprintln!("evaluating {} (seed {}) on {} test graphs", run_name(r), r.config.seed, samples.samples.len());
-            let (test, latency) = evaluate_model(&model, &samples.samples, args.latency_graphs)?;
-            by_name.entry(run_name(r)).or_default().push(RunResult {
-                run: run_dir.display().to_string(),
-                name: run_name(r),
-                seed: r.config.seed,
-                parameters: r.parameters,
-                test,
-                latency,
-                epochs: r.history.len(),
-                best_epoch: r.best_epoch,
-            });
+            let result = if run_dir.join(MODEL_FILE).exists() {
+                let samples = splits.get(dir, Split::Test, r.config.view)?;
+                let model = Model::load(r.config.spec, &run_dir.join(MODEL_FILE), &Device::Cpu)?;
+                eprintln!(
+                    "evaluating {} (seed {}) on {} test graphs",
+                    run_name(r),
+                    r.config.seed,
+                    samples.samples.len()
+                );
+                let (test, latency) = evaluate_model(&model, &samples.samples, args.latency_graphs)?;
+                let result = RunResult {
+                    run: run_dir.display().to_string(),
+                    name: run_name(r),
+                    seed: r.config.seed,
+                    parameters: r.parameters,
+                    test,
+                    latency,
+                    epochs: r.history.len(),
+                    best_epoch: r.best_epoch,
+                    reused: false,
+                };
+                let stored = StoredTest { split, result: result.clone() };
+                let path = run_dir.join(TEST_FILE);
+                std::fs::write(&path, serde_json::to_string_pretty(&stored)?)
+                    .with_context(|| format!("writing {}", path.display()))?;
+                result
+            } else {
+                reuse_test(run_dir, split)?
+            };
+            by_name.entry(run_name(r)).or_default().push(result);
         }
         let mut order: Vec<&String> = by_name.keys().collect();
         let rank = |n: &str| gnn::Arch::ALL.iter().position(|a| n.starts_with(a.name())).unwrap_or(9);
@@ -464,7 +551,18 @@ pub fn markdown(report: &EvalReport) -> String {
             latency
         );
     }
-    s + "\nΔ F1: percentage points above the best baseline of the window (all occupied, the tuned point-count \
-         threshold, the voxel MLP). F1 per 1 K parameters is in F1 percentage points. Latency: one graph at a time, \
-         CPU, eval mode.\n"
+    s += "\nΔ F1: percentage points above the best baseline of the window (all occupied, the tuned point-count \
+          threshold, the voxel MLP). F1 per 1 K parameters is in F1 percentage points. Latency: one graph at a time, \
+          CPU, eval mode.\n";
+    let reused: Vec<&str> = report.runs.iter().filter(|r| r.reused).map(|r| r.run.as_str()).collect();
+    if !reused.is_empty() {
+        s += &format!(
+            "\n{} of {} runs come from their `{TEST_FILE}` (evaluated earlier on the identical test split, latency \
+             measured then; their weights were not at hand): {}.\n",
+            reused.len(),
+            report.runs.len(),
+            reused.join(", ")
+        );
+    }
+    s
 }

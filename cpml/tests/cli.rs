@@ -404,6 +404,37 @@ fn train_and_eval_write_reports_plots_and_a_loadable_model() {
     assert_eq!(rows.len(), 3, "two baselines and the model: {rows:?}");
     assert_eq!(rows[0]["recall"], 1.0, "all occupied finds every occupied voxel");
     assert!(eval.join("eval-f1.png").is_file() && eval.join("eval.md").is_file());
+    // without its weights a run's earlier result is reused, if it was measured on this split
+    let eval_again = |run: &std::path::Path| {
+        cpml()
+            .args(["eval", "--latency-graphs", "5", "--run"])
+            .arg(run)
+            .arg("--data")
+            .arg(&data)
+            .arg("--out")
+            .arg(dir.join("eval2"))
+            .output()
+            .unwrap()
+    };
+    std::fs::remove_file(run.join("model.safetensors")).unwrap();
+    let stdout = ok(eval_again(&run));
+    assert!(stdout.contains("1 of 1 runs come from their `test.json`"), "{stdout}");
+    let again: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("eval2/eval.json")).unwrap()).unwrap();
+    assert_eq!(again["runs"][0]["reused"], true);
+    assert_eq!(again["rows"][2]["f1"], e["rows"][2]["f1"]);
+    let test_json = run.join("test.json");
+    let stored = std::fs::read_to_string(&test_json).unwrap();
+    let mut tampered: serde_json::Value = serde_json::from_str(&stored).unwrap();
+    tampered["split"]["graphs"] = (tampered["split"]["graphs"].as_u64().unwrap() + 1).into();
+    std::fs::write(&test_json, tampered.to_string()).unwrap();
+    let out = eval_again(&run);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("measured on a test split"), "{stderr}");
+    std::fs::remove_file(&test_json).unwrap();
+    let out = eval_again(&run);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("no model.safetensors to evaluate"), "{stderr}");
     // a T1 model refuses T3 training data, naming the flag
     let out = cpml()
         .args(["train", "--arch", "voxel-mlp", "--window", "3", "--epochs", "1", "--data"])
