@@ -18,7 +18,7 @@ use crate::config::ConfigError;
 /// `models/README.md`), so the server and the demo predict occupancy out of the box.
 pub static SHIPPED_MODEL: &[u8] = include_bytes!("../../models/shipped.safetensors");
 /// What the shipped model is.
-pub const SHIPPED_ARCH: Arch = Arch::StandardGatv2;
+pub const SHIPPED_ARCH: Arch = Arch::ComplexGatv2;
 /// Its window.
 pub const SHIPPED_WINDOW: usize = 1;
 /// Whether it has residual convolutions.
@@ -70,6 +70,20 @@ impl ModelConfig {
             return Err(invalid(
                 "model.window",
                 format!("{} but graph.window is {graph_window}: the model needs graphs of its window", self.window),
+            ));
+        }
+        if self.file == "shipped"
+            && (arch, self.window, self.residual) != (SHIPPED_ARCH, SHIPPED_WINDOW, SHIPPED_RESIDUAL)
+        {
+            let shipped = ModelSpec::new(SHIPPED_ARCH, SHIPPED_WINDOW)
+                .and_then(|s| s.with_residual(SHIPPED_RESIDUAL))
+                .map_or_else(|e| e.to_string(), |s| s.to_string());
+            return Err(invalid(
+                "model.arch",
+                format!(
+                    "{spec}, but the shipped model is {shipped} (arch, window and residual must match it); \
+                     for another model set model.file to its .safetensors file"
+                ),
             ));
         }
         let model = if self.file == "shipped" {
@@ -208,15 +222,20 @@ mod tests {
         assert!(e.starts_with("model.window") && e.contains("graph.window"), "{e}");
         let e = err(ModelConfig { arch: "resnet".into(), ..Default::default() }, SHIPPED_WINDOW);
         assert!(e.starts_with("model.arch") && e.contains("resnet"), "{e}");
-        // the shipped weights under another architecture: a tensor is missing
+        // "shipped" under another architecture names what the shipped model is
         let e = err(ModelConfig { arch: "ecc".into(), residual: false, ..Default::default() }, SHIPPED_WINDOW);
-        assert!(e.starts_with("model.file") && e.contains("convs.0"), "{e}");
+        assert!(e.starts_with("model.arch") && e.contains("the shipped model is"), "{e}");
         let e = err(ModelConfig { threshold: Some(1.5), ..Default::default() }, SHIPPED_WINDOW);
         assert!(e.starts_with("model.threshold"), "{e}");
+        // the shipped weights as a file under another architecture: a tensor is missing
+        let path = std::env::temp_dir().join(format!("cpml-other-{}.safetensors", std::process::id()));
+        std::fs::write(&path, SHIPPED_MODEL).unwrap();
+        let file = path.display().to_string();
+        let e = err(ModelConfig { file: file.clone(), arch: "ecc".into(), residual: false, ..Default::default() }, 1);
+        assert!(e.starts_with("model.file") && e.contains("convs.0"), "{e}");
         // a truncated file
-        let path = std::env::temp_dir().join(format!("cpml-truncated-{}.safetensors", std::process::id()));
         std::fs::write(&path, &SHIPPED_MODEL[..SHIPPED_MODEL.len() / 2]).unwrap();
-        let e = err(ModelConfig { file: path.display().to_string(), ..Default::default() }, SHIPPED_WINDOW);
+        let e = err(ModelConfig { file, ..Default::default() }, SHIPPED_WINDOW);
         assert!(e.starts_with("model.file"), "{e}");
         std::fs::remove_file(&path).unwrap();
     }
