@@ -34,8 +34,8 @@ fn mix(mut z: u64) -> u64 {
 }
 
 /// murmur3's 32-bit finaliser of `key ^ j·φ`: a bijection in `j` for each key, and 32-bit
-/// multiplies and shifts only, so a row of the mask vectorises (splitmix64 per element, with
-/// its 64-bit multiplies, was half of a training step's attention time).
+/// multiplies and shifts only, so a row of the mask vectorises (splitmix64 per element needs
+/// 64-bit multiplies, which AVX2 lacks).
 #[inline(always)]
 fn mix32(key: u32, j: u32) -> u32 {
     let mut x = key ^ j.wrapping_mul(0x9e37_79b9);
@@ -181,13 +181,14 @@ impl<'a, T: Real> Kernel<'a, T> {
         }
     }
 
-    /// Target node `i`'s contributions to the gradients from the output gradient `g`: into
-    /// `part`'s d xl of its graph (transposed), `dxr_row` (this target's row) and d att. Two
-    /// passes over the sources per head: scores with the gradient through the aggregation,
-    /// then every source gradient at once.
+    /// Target node `i`'s contributions to the gradients from the output gradient `g`, into
+    /// `part` (d xl of its graph, transposed; this target's d xr row; d att). Two passes over
+    /// the sources per head: scores with the gradient through the aggregation, then every
+    /// source gradient at once.
     #[inline(always)]
-    fn backward_row(&self, i: usize, g: &[T], part: &mut Part<T>, dxr_row: &mut [T]) {
+    fn backward_row(&self, i: usize, g: &[T], part: &mut Part<T>) {
         let d = self.d;
+        let dxr_row = &mut part.dxr[(i - part.targets.start) * d.h * d.c..][..d.h * d.c];
         let (lo, hi) = self.spans[i];
         let len = hi - lo;
         let (alpha, dalpha, keep) = (&mut part.alpha[..len], &mut part.dalpha[..len], &mut part.keep[..len]);
@@ -322,11 +323,9 @@ fn backward<T: Real>(
                 u: vec![T::ZERO; len],
                 targets,
             };
-            let mut dxr = std::mem::take(&mut part.dxr);
-            for (i, row) in part.targets.clone().zip(dxr.chunks_exact_mut(hc)) {
-                simd.run(|| kernel.backward_row(i, g, &mut part, row));
+            for i in part.targets.clone() {
+                simd.run(|| kernel.backward_row(i, g, &mut part));
             }
-            part.dxr = dxr;
             part
         })
         .collect();
