@@ -398,18 +398,21 @@ pub fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     // the dataset of each window: --data, else the directory the window's first report names
     let mut data: BTreeMap<usize, String> = BTreeMap::new();
+    let mut manifests = BTreeMap::new();
     for dir in &args.data {
-        let window = dataset::builder::read_manifest(dir)?.window;
+        let manifest = dataset::builder::read_manifest(dir)?;
+        let window = manifest.window;
         if let Some(prior) = data.insert(window, dir.display().to_string()) {
             anyhow::bail!("--data: {prior} and {} are both T{window} datasets; give one per window", dir.display());
         }
+        manifests.insert(window, manifest);
     }
     for (_, r) in &reports {
-        data.entry(r.config.spec.window).or_insert_with(|| r.data.clone());
-    }
-    let mut manifests = BTreeMap::new();
-    for (window, dir) in &data {
-        manifests.insert(*window, dataset::builder::read_manifest(Path::new(dir))?);
+        let window = r.config.spec.window;
+        if let std::collections::btree_map::Entry::Vacant(e) = manifests.entry(window) {
+            e.insert(dataset::builder::read_manifest(Path::new(&r.data))?);
+            data.insert(window, r.data.clone());
+        }
     }
     for (dir, r) in &reports {
         let m = &manifests[&r.config.spec.window];
@@ -445,8 +448,10 @@ pub fn run_eval(args: EvalArgs) -> anyhow::Result<()> {
             &[(&point_threshold(&test.samples, threshold), 0, None)],
         ));
         let mut by_name: BTreeMap<String, Vec<RunResult>> = BTreeMap::new();
-        let stats = manifests[&window].splits.get(&Split::Test).cloned().unwrap_or_default();
-        let split = SplitCounts { window, graphs: stats.graphs, nodes: stats.nodes, occupied: stats.occupied };
+        let split = manifests[&window].splits.get(&Split::Test).map_or(
+            SplitCounts { window, graphs: 0, nodes: 0, occupied: 0 },
+            |s| SplitCounts { window, graphs: s.graphs, nodes: s.nodes, occupied: s.occupied },
+        );
         for (run_dir, r) in reports.iter().filter(|(_, r)| r.config.spec.window == window) {
             let result = if run_dir.join(MODEL_FILE).exists() {
                 let samples = splits.get(dir, Split::Test, r.config.view)?;

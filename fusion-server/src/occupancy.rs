@@ -17,12 +17,8 @@ use crate::config::ConfigError;
 /// The model compiled into the binaries (`models/shipped.safetensors`, card in
 /// `models/README.md`), so the server and the demo predict occupancy out of the box.
 pub static SHIPPED_MODEL: &[u8] = include_bytes!("../../models/shipped.safetensors");
-/// What the shipped model is.
-pub const SHIPPED_ARCH: Arch = Arch::ComplexGatv2;
-/// Its window.
-pub const SHIPPED_WINDOW: usize = 1;
-/// Whether it has residual convolutions.
-pub const SHIPPED_RESIDUAL: bool = true;
+/// What the shipped model is (architecture, window, residual convolutions).
+pub const SHIPPED_SPEC: ModelSpec = ModelSpec { arch: Arch::ComplexGatv2, window: 1, residual: true };
 
 /// The `[model]` table of the server's config.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -47,9 +43,9 @@ impl Default for ModelConfig {
         ModelConfig {
             enabled: true,
             file: "shipped".into(),
-            arch: SHIPPED_ARCH.name().into(),
-            window: SHIPPED_WINDOW,
-            residual: SHIPPED_RESIDUAL,
+            arch: SHIPPED_SPEC.arch.name().into(),
+            window: SHIPPED_SPEC.window,
+            residual: SHIPPED_SPEC.residual,
             threshold: None,
         }
     }
@@ -72,16 +68,11 @@ impl ModelConfig {
                 format!("{} but graph.window is {graph_window}: the model needs graphs of its window", self.window),
             ));
         }
-        if self.file == "shipped"
-            && (arch, self.window, self.residual) != (SHIPPED_ARCH, SHIPPED_WINDOW, SHIPPED_RESIDUAL)
-        {
-            let shipped = ModelSpec::new(SHIPPED_ARCH, SHIPPED_WINDOW)
-                .and_then(|s| s.with_residual(SHIPPED_RESIDUAL))
-                .map_or_else(|e| e.to_string(), |s| s.to_string());
+        if self.file == "shipped" && spec != SHIPPED_SPEC {
             return Err(invalid(
                 "model.arch",
                 format!(
-                    "{spec}, but the shipped model is {shipped} (arch, window and residual must match it); \
+                    "{spec}, but the shipped model is {SHIPPED_SPEC} (arch, window and residual must match it); \
                      for another model set model.file to its .safetensors file"
                 ),
             ));
@@ -212,20 +203,21 @@ mod tests {
 
     #[test]
     fn the_shipped_model_loads_and_bad_settings_name_the_field() {
-        let shipped = ModelConfig::default().load(SHIPPED_WINDOW).unwrap().unwrap();
+        let shipped = ModelConfig::default().load(SHIPPED_SPEC.window).unwrap().unwrap();
         assert!(shipped.name().contains("shipped"));
         assert!(ModelConfig { enabled: false, ..Default::default() }.load(1).unwrap().is_none());
         let err = |c: ModelConfig, window: usize| c.load(window).unwrap_err().to_string();
-        let e = err(ModelConfig { file: "/nonexistent/m.safetensors".into(), ..Default::default() }, SHIPPED_WINDOW);
+        let e =
+            err(ModelConfig { file: "/nonexistent/m.safetensors".into(), ..Default::default() }, SHIPPED_SPEC.window);
         assert!(e.starts_with("model.file") && e.contains("/nonexistent/m.safetensors"), "{e}");
-        let e = err(ModelConfig::default(), SHIPPED_WINDOW + 2);
+        let e = err(ModelConfig::default(), SHIPPED_SPEC.window + 2);
         assert!(e.starts_with("model.window") && e.contains("graph.window"), "{e}");
-        let e = err(ModelConfig { arch: "resnet".into(), ..Default::default() }, SHIPPED_WINDOW);
+        let e = err(ModelConfig { arch: "resnet".into(), ..Default::default() }, SHIPPED_SPEC.window);
         assert!(e.starts_with("model.arch") && e.contains("resnet"), "{e}");
         // "shipped" under another architecture names what the shipped model is
-        let e = err(ModelConfig { arch: "ecc".into(), residual: false, ..Default::default() }, SHIPPED_WINDOW);
+        let e = err(ModelConfig { arch: "ecc".into(), residual: false, ..Default::default() }, SHIPPED_SPEC.window);
         assert!(e.starts_with("model.arch") && e.contains("the shipped model is"), "{e}");
-        let e = err(ModelConfig { threshold: Some(1.5), ..Default::default() }, SHIPPED_WINDOW);
+        let e = err(ModelConfig { threshold: Some(1.5), ..Default::default() }, SHIPPED_SPEC.window);
         assert!(e.starts_with("model.threshold"), "{e}");
         // the shipped weights as a file under another architecture: a tensor is missing
         let path = std::env::temp_dir().join(format!("cpml-other-{}.safetensors", std::process::id()));
@@ -235,7 +227,7 @@ mod tests {
         assert!(e.starts_with("model.file") && e.contains("convs.0"), "{e}");
         // a truncated file
         std::fs::write(&path, &SHIPPED_MODEL[..SHIPPED_MODEL.len() / 2]).unwrap();
-        let e = err(ModelConfig { file, ..Default::default() }, SHIPPED_WINDOW);
+        let e = err(ModelConfig { file, ..Default::default() }, SHIPPED_SPEC.window);
         assert!(e.starts_with("model.file"), "{e}");
         std::fs::remove_file(&path).unwrap();
     }
