@@ -53,35 +53,46 @@ pub struct Protocol {
 /// The thesis protocol shipped in `datasets/thesis-protocol.toml`.
 pub const THESIS_PROTOCOL: &str = include_str!("../../datasets/thesis-protocol.toml");
 
+/// A protocol that cannot be read or used; the message names the file and field.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{origin}: {message}")]
+pub struct ProtocolError {
+    /// The file (or `thesis-protocol.toml`).
+    pub origin: String,
+    /// What is wrong, naming the field.
+    pub message: String,
+}
+
 impl Protocol {
     /// Parses protocol TOML; errors name the field; ids must be unique file-safe names.
-    pub fn from_toml(text: &str, origin: &str) -> Result<Protocol, String> {
-        let p: Protocol = toml::from_str(text).map_err(|e| format!("{origin}: {e}"))?;
+    pub fn from_toml(text: &str, origin: &str) -> Result<Protocol, ProtocolError> {
+        let bad = |message: String| ProtocolError { origin: origin.to_owned(), message };
+        let p: Protocol = toml::from_str(text).map_err(|e| bad(e.to_string()))?;
         if !(p.seconds.is_finite() && p.seconds > 0.0) {
-            return Err(format!("{origin}: seconds = {} must be positive", p.seconds));
+            return Err(bad(format!("seconds = {} must be positive", p.seconds)));
         }
         let mut seen = std::collections::BTreeSet::new();
         for (i, s) in p.sessions.iter().enumerate() {
             if s.id.is_empty() || !s.id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
-                return Err(format!("{origin}: session[{i}].id {:?} must be letters, digits, - or _", s.id));
+                return Err(bad(format!("session[{i}].id {:?} must be letters, digits, - or _", s.id)));
             }
             if !seen.insert(&s.id) {
-                return Err(format!("{origin}: session[{i}].id {:?} appears twice", s.id));
+                return Err(bad(format!("session[{i}].id {:?} appears twice", s.id)));
             }
             if let Some(sec) = s.seconds.filter(|v| !(v.is_finite() && *v > 0.0)) {
-                return Err(format!("{origin}: session[{i}].seconds = {sec} must be positive"));
+                return Err(bad(format!("session[{i}].seconds = {sec} must be positive")));
             }
         }
         Ok(p)
     }
 
     /// Reads a protocol file, or the shipped thesis protocol for `thesis`.
-    pub fn load(name_or_path: &str) -> Result<Protocol, String> {
+    pub fn load(name_or_path: &str) -> Result<Protocol, ProtocolError> {
         if name_or_path == "thesis" {
             return Protocol::from_toml(THESIS_PROTOCOL, "thesis-protocol.toml");
         }
-        let text =
-            std::fs::read_to_string(Path::new(name_or_path)).map_err(|e| format!("reading {name_or_path}: {e}"))?;
+        let text = std::fs::read_to_string(Path::new(name_or_path))
+            .map_err(|e| ProtocolError { origin: name_or_path.to_owned(), message: format!("reading it: {e}") })?;
         Protocol::from_toml(&text, name_or_path)
     }
 }
@@ -121,13 +132,15 @@ mod tests {
             &format!("{base}[[session]]\nid='a b'\nlayout='layout1'\nscenario='random'\nseed=1\nsplit='train'\n"),
             "p",
         )
-        .unwrap_err();
-        assert!(e.contains("session[0].id"), "{e}");
+        .unwrap_err()
+        .to_string();
+        assert!(e.starts_with("p: session[0].id"), "{e}");
         let e = Protocol::from_toml(
             &format!("{base}[[session]]\nid='a'\nlayout='layout1'\nscenario='random'\nseed=1\nsplit='holdout'\n"),
             "p",
         )
-        .unwrap_err();
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("holdout"), "{e}");
     }
 }

@@ -65,6 +65,17 @@ pub struct ReplayOutcome {
     pub clock_error_ns: BTreeMap<u32, f64>,
 }
 
+/// Why a replay could not run.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ReplayError {
+    /// The core refused its configuration.
+    #[error(transparent)]
+    Core(#[from] fusion_core::server::ServerConfigError),
+    /// A simulated frame could not be encoded.
+    #[error("encoding a radar frame: {0}")]
+    Codec(#[from] cpml_proto::codec::CodecError),
+}
+
 /// Replays `session` through a core built from `server_config`, calling `on_cycle` for every
 /// fusion cycle in order.
 pub fn replay(
@@ -72,7 +83,7 @@ pub fn replay(
     server_config: ServerConfig,
     config: &ReplayConfig,
     mut on_cycle: impl FnMut(Cycle),
-) -> Result<ReplayOutcome, String> {
+) -> Result<ReplayOutcome, ReplayError> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(config.seed);
     let (lo, hi) = config.delay_ns;
     let mut delay = move || if hi > lo { rng.random_range(lo..hi) } else { lo };
@@ -95,7 +106,7 @@ pub fn replay(
             let t = BASE_NS + (t_s * 1e9).round() as i64;
             let d = match event {
                 Event::Radar(k) => {
-                    let frame = build.radar(id, k, radar_seq, config.codec).map_err(|e| e.to_string())?;
+                    let frame = build.radar(id, k, radar_seq, config.codec)?;
                     radar_seq += 1;
                     Delivery::Radar(id, wire::encode(&frame))
                 }

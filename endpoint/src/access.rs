@@ -59,6 +59,16 @@ impl Role {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Credentials(pub BTreeMap<String, String>);
 
+/// A line of a credentials dictionary that is not `user:password`.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("line {line}: {why}")]
+pub struct DictionaryError {
+    /// 1-based.
+    pub line: usize,
+    /// What is wrong with it.
+    pub why: &'static str,
+}
+
 impl Credentials {
     /// Fresh random passwords (128 bits from the OS) for every role.
     pub fn generate(robots: &[u32]) -> std::io::Result<Credentials> {
@@ -77,14 +87,14 @@ impl Credentials {
         self.0.iter().map(|(u, p)| format!("{u}:{p}\n")).collect()
     }
 
-    /// Reads a dictionary file; errors name the line.
-    pub fn parse(text: &str) -> Result<Credentials, String> {
+    /// Reads a dictionary file; errors name the line (never its password).
+    pub fn parse(text: &str) -> Result<Credentials, DictionaryError> {
         let mut map = BTreeMap::new();
         for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-            let (user, password) =
-                line.split_once(':').ok_or_else(|| format!("line {}: expected user:password", i + 1))?;
+            let bad = |why| DictionaryError { line: i + 1, why };
+            let (user, password) = line.split_once(':').ok_or(bad("expected user:password"))?;
             if user.is_empty() || password.is_empty() {
-                return Err(format!("line {}: empty user or password", i + 1));
+                return Err(bad("empty user or password"));
             }
             map.insert(user.to_owned(), password.to_owned());
         }
@@ -233,6 +243,8 @@ mod tests {
         assert!(c.password(Role::Robot(2)).is_some_and(|p| p.len() == 32));
         assert_ne!(c.password(Role::Robot(1)), c.password(Role::Robot(2)));
         assert_eq!(Credentials::parse(&c.dictionary()).unwrap(), c);
-        assert!(Credentials::parse("server:x\nrobot1\n").unwrap_err().starts_with("line 2"));
+        let e = Credentials::parse("server:x\nrobot1\n").unwrap_err();
+        assert_eq!(e.line, 2);
+        assert!(e.to_string().starts_with("line 2"), "{e}");
     }
 }

@@ -19,6 +19,9 @@ use serde::{Deserialize, Serialize};
 
 pub mod access;
 pub mod query;
+mod shutdown;
+
+pub use shutdown::{unix_now_ns, Shutdown};
 
 /// Zenoh session mode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
@@ -356,6 +359,11 @@ mod tests {
             cfg: vec!["timestamping/enabled:true".into()],
             ..Default::default()
         };
-        args.to_zenoh_config().unwrap();
+        let config = args.to_zenoh_config().unwrap();
+        let get = |key: &str| config.get_json(key).unwrap().replace(' ', "");
+        assert_eq!(get("mode"), "\"router\"");
+        assert_eq!(get("listen/endpoints"), "[\"tcp/127.0.0.1:0\",\"udp/127.0.0.1:0\"]");
+        assert_eq!(get("scouting/multicast/enabled"), "false");
+        assert_eq!(get("timestamping/enabled"), "true");
     }
 }

@@ -73,8 +73,8 @@ impl Filter {
     }
 
     /// Checks parameters; the error names the filter and field.
-    pub fn validate(&self) -> Result<(), String> {
-        let bad = |field: &str, why: &str| Err(format!("filter {}: {field} {why}", self.name()));
+    pub fn validate(&self) -> Result<(), FilterError> {
+        let bad = |field: &'static str, why: &'static str| Err(FilterError { filter: self.name(), field, why });
         let finite = |v: f64| v.is_finite();
         match *self {
             Filter::ArenaBox { x_min_m, x_max_m, y_min_m, y_max_m } => {
@@ -114,6 +114,18 @@ impl Filter {
     }
 }
 
+/// A filter parameter out of range.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("filter {filter}: {field} {why}")]
+pub struct FilterError {
+    /// The filter's name (`arena_box`, `snr`, …).
+    pub filter: &'static str,
+    /// The field.
+    pub field: &'static str,
+    /// What it must be.
+    pub why: &'static str,
+}
+
 /// The thesis's chain [T 4.1.4]: arena box, SNR ≥ 5 dB, height 0.05–2.5 m, FoV ±60°,
 /// outlier removal with k = 20 and 3σ.
 pub fn thesis_filters() -> Vec<Filter> {
@@ -135,7 +147,7 @@ pub struct FilterChain {
 
 impl FilterChain {
     /// A chain of validated filters.
-    pub fn new(filters: Vec<Filter>) -> Result<Self, String> {
+    pub fn new(filters: Vec<Filter>) -> Result<Self, FilterError> {
         for f in &filters {
             f.validate()?;
         }
@@ -309,8 +321,9 @@ mod tests {
     #[test]
     fn invalid_parameters_name_the_filter_and_field() {
         let e = FilterChain::new(vec![Filter::Height { min_m: 2.0, max_m: 1.0 }]).unwrap_err();
-        assert!(e.contains("height") && e.contains("min_m"), "{e}");
+        assert_eq!((e.filter, e.field), ("height", "min_m/max_m"));
+        assert!(e.to_string().contains("height") && e.to_string().contains("min_m"), "{e}");
         let e = FilterChain::new(vec![Filter::Outlier { neighbours: 0, std_ratio: 3.0 }]).unwrap_err();
-        assert!(e.contains("neighbours"), "{e}");
+        assert_eq!(e.field, "neighbours");
     }
 }

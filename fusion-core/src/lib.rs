@@ -31,5 +31,4 @@ pub mod pairing;
 pub mod point;
 pub mod pose_history;
 pub mod server;
-pub mod stats;
 pub mod transform;

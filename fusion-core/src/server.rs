@@ -256,11 +256,28 @@ pub struct FusionServer {
     unsynced: BTreeMap<u32, VecDeque<Held>>,
 }
 
+/// A core configuration the server cannot run with.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ServerConfigError {
+    /// A filter parameter.
+    #[error(transparent)]
+    Filter(#[from] crate::filters::FilterError),
+    /// Another setting.
+    #[error("{field}: {message}")]
+    Invalid {
+        /// The field (`robots`, `graph.voxel_m`, …).
+        field: &'static str,
+        /// What is wrong.
+        message: String,
+    },
+}
+
 impl FusionServer {
-    /// A server for `config`; fails when a filter is invalid (the message names it).
-    pub fn new(config: ServerConfig) -> Result<Self, String> {
+    /// A server for `config`; fails when a setting is invalid (the error names it).
+    pub fn new(config: ServerConfig) -> Result<Self, ServerConfigError> {
+        let invalid = |field: &'static str, message: String| ServerConfigError::Invalid { field, message };
         if config.robots.is_empty() {
-            return Err("robots: at least one robot is needed".into());
+            return Err(invalid("robots", "at least one robot is needed".into()));
         }
         let filters = FilterChain::new(config.filters.clone())?;
         let labeller = Labeller::new(config.layout.clone(), config.robot, config.labeller);
@@ -268,10 +285,13 @@ impl FusionServer {
         let graph =
             GraphConfig { origin_xy_m: config.graph.origin_xy_m.or(Some([a.x_min_m, a.y_min_m])), ..config.graph };
         if !(graph.voxel_m.is_finite() && graph.voxel_m > 0.0) {
-            return Err(format!("graph.voxel_m = {}: must be positive", graph.voxel_m));
+            return Err(invalid("graph.voxel_m", format!("{} must be positive", graph.voxel_m)));
         }
-        if graph.max_nodes == 0 || !(1..=16).contains(&graph.window) {
-            return Err("graph: max_nodes must be ≥ 1 and window in 1..=16".into());
+        if graph.max_nodes == 0 {
+            return Err(invalid("graph.max_nodes", "must be ≥ 1".into()));
+        }
+        if !(1..=16).contains(&graph.window) {
+            return Err(invalid("graph.window", format!("{} must be in 1..=16", graph.window)));
         }
         let graphs = GraphBuilder::new(graph, config.robots.len());
         let mut pairer = Pairer::new(config.pairing);

@@ -106,7 +106,7 @@ impl LinkConfig {
             listen: resolve(&field("listen"), &self.listen)?,
             upstream: resolve(&field("upstream"), &self.upstream)?,
             profile: LinkProfile::load(&self.profile)
-                .map_err(|message| NetemConfigError { field: field("profile"), message })?,
+                .map_err(|e| NetemConfigError { field: field("profile"), message: e.to_string() })?,
         })
     }
 }

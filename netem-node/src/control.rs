@@ -45,29 +45,58 @@ pub struct NetemStatus {
     pub stats: ProxyStats,
 }
 
+/// Why a control message was refused (the link keeps its profile).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ControlError {
+    /// Over [`MAX_CONTROL_BYTES`].
+    #[error("control message of {0} bytes; at most {MAX_CONTROL_BYTES}")]
+    TooLarge(usize),
+    /// Not text.
+    #[error("control message is not UTF-8 text")]
+    NotUtf8,
+    /// Nothing in it.
+    #[error("empty control message: send a profile name or a profile in TOML")]
+    Empty,
+    /// A name that is no shipped profile.
+    #[error("unknown profile {name:?}; shipped: {shipped}")]
+    UnknownProfile {
+        /// The name sent.
+        name: String,
+        /// The shipped names.
+        shipped: String,
+    },
+    /// A profile that names a file.
+    #[error("jitter.table_file is not accepted over Zenoh (files are not read for remotes)")]
+    TableFile,
+    /// A profile that does not parse or validate.
+    #[error(transparent)]
+    Profile(#[from] netem::profile::LoadError),
+    /// The proxy refused the profile.
+    #[error("the link refused the profile: {0}")]
+    Proxy(netem::profile::ProfileError),
+}
+
 /// Parses a control message: a shipped profile's name, or a link profile as TOML. Files are
 /// not read on a remote's behalf, so `jitter.table_file` is refused.
-pub fn parse_control(payload: &[u8]) -> Result<LinkProfile, String> {
+pub fn parse_control(payload: &[u8]) -> Result<LinkProfile, ControlError> {
     if payload.len() > MAX_CONTROL_BYTES {
-        return Err(format!("control message of {} bytes; at most {MAX_CONTROL_BYTES}", payload.len()));
+        return Err(ControlError::TooLarge(payload.len()));
     }
-    let text = std::str::from_utf8(payload).map_err(|_| "control message is not UTF-8 text".to_owned())?;
+    let text = std::str::from_utf8(payload).map_err(|_| ControlError::NotUtf8)?;
     let word = text.trim();
     if word.is_empty() {
-        return Err("empty control message: send a profile name or a profile in TOML".into());
+        return Err(ControlError::Empty);
     }
     if !word.contains(['=', '\n', '[']) {
-        return LinkProfile::shipped(word).ok_or_else(|| {
-            format!(
-                "unknown profile {word:?}; shipped: {}",
-                LinkProfile::builtin_names().collect::<Vec<_>>().join(", ")
-            )
+        return LinkProfile::shipped(word).ok_or_else(|| ControlError::UnknownProfile {
+            name: word.to_owned(),
+            shipped: LinkProfile::builtin_names().collect::<Vec<_>>().join(", "),
         });
     }
     if text.contains("table_file") {
-        return Err("jitter.table_file is not accepted over Zenoh (files are not read for remotes)".into());
+        return Err(ControlError::TableFile);
     }
-    LinkProfile::from_toml(text, "control message", Path::new("."))
+    Ok(LinkProfile::from_toml(text, "control message", Path::new("."))?)
 }
 
 struct ControlState {
@@ -115,9 +144,9 @@ impl LinkService {
     }
 
     /// Applies a control message, or refuses and counts it (the link keeps its profile).
-    pub fn apply(&self, payload: &[u8]) -> Result<NetemStatus, String> {
+    pub fn apply(&self, payload: &[u8]) -> Result<NetemStatus, ControlError> {
         let result = parse_control(payload).and_then(|p| {
-            self.proxy.set_profile(&p).map_err(|e| e.to_string())?;
+            self.proxy.set_profile(&p).map_err(ControlError::Proxy)?;
             Ok(p)
         });
         {
@@ -130,7 +159,7 @@ impl LinkService {
                 }
                 Err(e) => {
                     s.rejected += 1;
-                    s.last_rejection = Some(e.clone());
+                    s.last_rejection = Some(e.to_string());
                 }
             }
         }
@@ -212,7 +241,7 @@ pub async fn serve(
         tasks.spawn(async move {
             while let Ok(q) = config_q.recv_async().await {
                 let answer = match q.payload() {
-                    Some(p) => l.apply(&p.to_bytes()).map(|status| json(&status)),
+                    Some(p) => l.apply(&p.to_bytes()).map(|status| json(&status)).map_err(|e| e.to_string()),
                     None => toml::to_string_pretty(&l.profile()).map_err(|e| e.to_string()),
                 };
                 let _ = match answer {
@@ -286,9 +315,10 @@ mod tests {
             (b"name = 'x'\n[uplink.jitter]\ndistribution = 'table'\ntable_file = '/etc/passwd'\n", "table_file"),
             (b"name = [", "control message"),
         ] {
-            let e = parse_control(msg).unwrap_err();
+            let e = parse_control(msg).unwrap_err().to_string();
             assert!(e.contains(why), "{:?}: {e}", String::from_utf8_lossy(msg));
         }
-        assert!(parse_control(&vec![b'#'; MAX_CONTROL_BYTES + 1]).unwrap_err().contains("at most"));
+        let e = parse_control(&vec![b'#'; MAX_CONTROL_BYTES + 1]).unwrap_err();
+        assert_eq!(e, ControlError::TooLarge(MAX_CONTROL_BYTES + 1));
     }
 }

@@ -162,6 +162,60 @@ pub struct ProfileError {
     pub reason: &'static str,
 }
 
+/// A profile that could not be read: its file, its TOML, its jitter table, or a value (the
+/// error names the direction and field).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LoadError {
+    /// The file could not be read.
+    #[error("reading {path}: {message}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The cause.
+        message: String,
+    },
+    /// Not TOML, or not a profile (unknown or mistyped field).
+    #[error("{origin}: {message}")]
+    Parse {
+        /// Where the text came from (a file, a shipped name, "control message").
+        origin: String,
+        /// The parser's message (names the field and line).
+        message: String,
+    },
+    /// A jitter table file could not be read or parsed.
+    #[error("{origin}: {prefix}jitter.table_file {path}: {message}")]
+    Table {
+        /// Where the profile came from.
+        origin: String,
+        /// `uplink.` / `downlink.` for a link profile, empty for one direction.
+        prefix: &'static str,
+        /// The table file.
+        path: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// A value out of range.
+    #[error("{origin}: {prefix}{error}")]
+    Invalid {
+        /// Where the profile came from.
+        origin: String,
+        /// `uplink.` / `downlink.` for a link profile, empty for one direction or the link.
+        prefix: &'static str,
+        /// The field and why.
+        error: ProfileError,
+    },
+    /// Neither a shipped profile's name nor a readable file.
+    #[error("unknown profile {name:?} ({message}); shipped: {shipped}")]
+    Unknown {
+        /// What was asked for.
+        name: String,
+        /// Why it is no file.
+        message: String,
+        /// The shipped names.
+        shipped: String,
+    },
+}
+
 fn check(ok: bool, field: &str, value: impl std::fmt::Display, reason: &'static str) -> Result<(), ProfileError> {
     if ok {
         Ok(())
@@ -175,30 +229,29 @@ fn probability(field: &str, v: f64) -> Result<(), ProfileError> {
 }
 
 impl DirectionProfile {
-    /// Parses a profile from TOML.
-    pub fn from_toml(text: &str) -> Result<Self, String> {
-        let p: DirectionProfile = toml::from_str(text).map_err(|e| e.to_string())?;
-        p.validate().map_err(|e| e.to_string())?;
+    /// Parses one direction's profile from TOML (`origin` names the text in errors), with
+    /// `jitter.table_file` resolved relative to `base`, and validates it.
+    pub fn from_toml(text: &str, origin: &str, base: &std::path::Path) -> Result<Self, LoadError> {
+        let mut p: DirectionProfile =
+            toml::from_str(text).map_err(|e| LoadError::Parse { origin: origin.to_owned(), message: e.to_string() })?;
+        p.load_table(origin, "", base)?;
+        p.validate().map_err(|error| LoadError::Invalid { origin: origin.to_owned(), prefix: "", error })?;
         Ok(p)
     }
 
-    /// Reads a profile file: TOML, with `jitter.table_file` resolved next to it.
-    pub fn load(path: &std::path::Path) -> Result<Self, String> {
-        let text = std::fs::read_to_string(path).map_err(|e| format!("reading {}: {e}", path.display()))?;
-        let mut p: DirectionProfile = toml::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
-        p.load_table(path.parent().unwrap_or(std::path::Path::new(".")))?;
-        p.validate().map_err(|e| format!("{}: {e}", path.display()))?;
-        Ok(p)
-    }
-
-    /// Loads `jitter.table_file` (relative to `base`) into `jitter.table`.
-    pub fn load_table(&mut self, base: &std::path::Path) -> Result<(), String> {
+    /// Loads `jitter.table_file` (relative to `base`) into `jitter.table`; errors say it is
+    /// the `prefix` direction's of `origin`.
+    pub fn load_table(&mut self, origin: &str, prefix: &'static str, base: &std::path::Path) -> Result<(), LoadError> {
         if let Some(file) = &self.jitter.table_file {
             let path = base.join(file);
-            let text =
-                std::fs::read_to_string(&path).map_err(|e| format!("jitter.table_file {}: {e}", path.display()))?;
-            self.jitter.table =
-                parse_dist_table(&text).map_err(|e| format!("jitter.table_file {}: {e}", path.display()))?;
+            let table = |message: String| LoadError::Table {
+                origin: origin.to_owned(),
+                prefix,
+                path: path.display().to_string(),
+                message,
+            };
+            let text = std::fs::read_to_string(&path).map_err(|e| table(e.to_string()))?;
+            self.jitter.table = parse_dist_table(&text).map_err(|e| table(e.to_string()))?;
         }
         Ok(())
     }
@@ -297,22 +350,41 @@ impl DirectionProfile {
 /// Parses a kernel netem distribution table: whitespace-separated integers (the standardised
 /// distribution's values × 8192), `#` comments. iproute2 ships `normal.dist`, `pareto.dist`,
 /// `paretonormal.dist`; `maketable` makes one from measured delays.
-pub fn parse_dist_table(text: &str) -> Result<Vec<i16>, String> {
+pub fn parse_dist_table(text: &str) -> Result<Vec<i16>, TableError> {
     let mut values = Vec::new();
     for (n, line) in text.lines().enumerate() {
         let line = line.split('#').next().unwrap_or("");
         for word in line.split_whitespace() {
-            let v: i16 = word.parse().map_err(|_| format!("line {}: {word:?} is not a 16-bit integer", n + 1))?;
+            let v: i16 = word.parse().map_err(|_| TableError::NotAValue { line: n + 1, word: word.to_owned() })?;
             values.push(v);
         }
     }
     if values.is_empty() {
-        return Err("no values".into());
+        return Err(TableError::Empty);
     }
     if values.len() > 1 << 16 {
-        return Err(format!("{} values; at most 65536", values.len()));
+        return Err(TableError::TooMany(values.len()));
     }
     Ok(values)
+}
+
+/// A `.dist` table that does not parse.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum TableError {
+    /// A word that is no 16-bit integer.
+    #[error("line {line}: {word:?} is not a 16-bit integer")]
+    NotAValue {
+        /// 1-based.
+        line: usize,
+        /// The word.
+        word: String,
+    },
+    /// No values at all.
+    #[error("no values")]
+    Empty,
+    /// More than 65 536 values.
+    #[error("{0} values; at most 65536")]
+    TooMany(usize),
 }
 
 #[cfg(test)]
@@ -322,15 +394,18 @@ mod tests {
     #[test]
     fn dist_tables_parse_and_refuse_garbage() {
         assert_eq!(parse_dist_table("# normal\n-8192 0 8192\n  4096\n").unwrap(), vec![-8192, 0, 8192, 4096]);
-        assert!(parse_dist_table("1 2 x").unwrap_err().contains("line 1"));
-        assert!(parse_dist_table("# empty\n").is_err());
-        assert!(parse_dist_table("40000").is_err());
+        assert_eq!(parse_dist_table("1 2 x").unwrap_err(), TableError::NotAValue { line: 1, word: "x".into() });
+        assert_eq!(parse_dist_table("# empty\n").unwrap_err(), TableError::Empty);
+        assert!(parse_dist_table("40000").unwrap_err().to_string().contains("40000"));
     }
 
     #[test]
     fn toml_profiles_parse_and_bad_values_name_the_field() {
+        let here = std::path::Path::new(".");
         let p = DirectionProfile::from_toml(
             "delay_ms = 0.5\nrate_mbps = 100.0\n[jitter]\ndistribution = 'pareto-normal'\njitter_ms = 0.1\n[loss]\nmodel = 'gilbert-elliott'\np = 0.01\nr = 0.3\n",
+            "test",
+            here,
         )
         .unwrap();
         assert_eq!(p.loss, Loss::GilbertElliott { p: 0.01, r: 0.3, one_minus_h: 1.0, one_minus_k: 0.0, slot_ms: 1.0 });
@@ -341,8 +416,8 @@ mod tests {
             ("[[outages]]\nstart_ms = 0.0\nduration_ms = 5.0\nperiod_ms = 2.0", "outages[0].period_ms"),
             ("rate_mbps = 0.0", "rate_mbps"),
         ] {
-            let e = DirectionProfile::from_toml(text).unwrap_err();
-            assert!(e.contains(field), "{text}: {e}");
+            let e = DirectionProfile::from_toml(text, "test", here).unwrap_err().to_string();
+            assert!(e.starts_with("test: ") && e.contains(field), "{text}: {e}");
         }
     }
 }

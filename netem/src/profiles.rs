@@ -5,7 +5,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::profile::DirectionProfile;
+use crate::profile::{DirectionProfile, LoadError};
 
 /// A link: uplink (robot → server) and downlink.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -45,14 +45,19 @@ impl LinkProfile {
     }
 
     /// Parses and validates link-profile TOML; errors name the direction and field.
-    pub fn from_toml(text: &str, origin: &str, base: &Path) -> Result<LinkProfile, String> {
-        let mut p: LinkProfile = toml::from_str(text).map_err(|e| format!("{origin}: {e}"))?;
-        for (dir, d) in [("uplink", &mut p.uplink), ("downlink", &mut p.downlink)] {
-            d.load_table(base).map_err(|e| format!("{origin}: {dir}.{e}"))?;
-            d.validate().map_err(|e| format!("{origin}: {dir}.{e}"))?;
+    pub fn from_toml(text: &str, origin: &str, base: &Path) -> Result<LinkProfile, LoadError> {
+        let mut p: LinkProfile =
+            toml::from_str(text).map_err(|e| LoadError::Parse { origin: origin.to_owned(), message: e.to_string() })?;
+        for (prefix, d) in [("uplink.", &mut p.uplink), ("downlink.", &mut p.downlink)] {
+            d.load_table(origin, prefix, base)?;
+            d.validate().map_err(|error| LoadError::Invalid { origin: origin.to_owned(), prefix, error })?;
         }
         if let Some(rto) = p.retransmit_ms {
-            crate::stream::check_retransmit_ms(rto).map_err(|e| format!("{origin}: {e}"))?;
+            crate::stream::check_retransmit_ms(rto).map_err(|error| LoadError::Invalid {
+                origin: origin.to_owned(),
+                prefix: "",
+                error,
+            })?;
         }
         Ok(p)
     }
@@ -73,16 +78,15 @@ impl LinkProfile {
     }
 
     /// A shipped profile by name, or a profile file by path.
-    pub fn load(name_or_path: &str) -> Result<LinkProfile, String> {
+    pub fn load(name_or_path: &str) -> Result<LinkProfile, LoadError> {
         if let Some(p) = LinkProfile::shipped(name_or_path) {
             return Ok(p);
         }
         let path = Path::new(name_or_path);
-        let text = std::fs::read_to_string(path).map_err(|e| {
-            format!(
-                "unknown profile {name_or_path:?} ({e}); shipped: {}",
-                Self::builtin_names().collect::<Vec<_>>().join(", ")
-            )
+        let text = std::fs::read_to_string(path).map_err(|e| LoadError::Unknown {
+            name: name_or_path.to_owned(),
+            message: e.to_string(),
+            shipped: Self::builtin_names().collect::<Vec<_>>().join(", "),
         })?;
         LinkProfile::from_toml(&text, name_or_path, path.parent().unwrap_or(Path::new(".")))
     }
@@ -123,6 +127,7 @@ mod tests {
         assert!(loss_6g == 0.0 && p_6g < 0.3, "6g: loss {loss_6g}, p99.999 {p_6g} ms");
         assert!(loss_urllc < 1e-4 && p_urllc <= 1.0 + 0.25, "urllc: loss {loss_urllc}, p99.999 {p_urllc} ms");
         assert!(p_lte > 10.0 * p_urllc, "lte p99.999 {p_lte} ms");
-        assert!(LinkProfile::load("7g").unwrap_err().contains("5g-urllc"));
+        let e = LinkProfile::load("7g").unwrap_err();
+        assert!(matches!(e, LoadError::Unknown { .. }) && e.to_string().contains("5g-urllc"), "{e}");
     }
 }

@@ -39,13 +39,18 @@ impl std::fmt::Display for Transport {
     }
 }
 
+/// A name that is no transport.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown transport {0:?}: expected udp or tcp")]
+pub struct UnknownTransport(pub String);
+
 impl std::str::FromStr for Transport {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = UnknownTransport;
+    fn from_str(s: &str) -> Result<Self, UnknownTransport> {
         match s {
             "udp" => Ok(Transport::Udp),
             "tcp" => Ok(Transport::Tcp),
-            other => Err(format!("unknown transport {other:?}: expected udp or tcp")),
+            other => Err(UnknownTransport(other.to_owned())),
         }
     }
 }

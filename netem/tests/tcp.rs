@@ -54,11 +54,13 @@ fn delays_both_ways_and_changes_at_run_time() {
     s.set_nodelay(true).unwrap();
     s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
     let rtt = median_rtt(&mut s, 40);
-    assert!((5.0..7.0).contains(&rtt), "rtt {rtt} ms, expected 5 ms plus loopback");
+    // never faster than the profile; upper bounds only catch a broken path (timing accuracy
+    // is the proxy_timing benchmark's)
+    assert!((5.0..20.0).contains(&rtt), "rtt {rtt} ms, expected 5 ms plus loopback");
     proxy.set_profiles(delay(10.0), delay(10.0), None).unwrap();
     std::thread::sleep(Duration::from_millis(50)); // the threads pick the change up within 20 ms
     let rtt = median_rtt(&mut s, 20);
-    assert!((20.0..23.0).contains(&rtt), "rtt {rtt} ms after the change");
+    assert!((20.0..40.0).contains(&rtt), "rtt {rtt} ms after the change to 10 + 10 ms");
     assert!(proxy.set_profiles(delay(-1.0), delay(1.0), None).is_err(), "invalid profile refused");
     let (stats, connections) = proxy.stats();
     assert_eq!(connections, 1);

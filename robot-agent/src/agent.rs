@@ -6,8 +6,9 @@
 use std::future::Future;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::time::Duration;
 
+use cpml_endpoint::unix_now_ns;
 use tokio::time::Instant;
 use zenoh::qos::{CongestionControl, Priority};
 use zenoh::Wait;
@@ -67,11 +68,6 @@ pub struct AgentReport {
     pub max_lateness: Duration,
     /// The occupancy that came back (empty when `downlink` is off).
     pub downlink: DownlinkReport,
-}
-
-/// Wall-clock time, ns since the Unix epoch (the "true" time the simulated clocks drift from).
-pub fn unix_now_ns() -> i64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_nanos() as i64).unwrap_or(0)
 }
 
 /// What the agent publishes: simulated, or replayed from a recording.

@@ -1,5 +1,6 @@
-//! The agent's configuration: a TOML file, then command-line flags and `CPML_AGENT_*`
-//! environment variables over it. Errors name the field.
+//! The agent's configuration: a TOML file, overridden by `CPML_AGENT_*` / `CPML_*`
+//! environment variables, overridden by flags (clap reads a variable only where its flag is
+//! absent). Errors name the field.
 
 use std::path::Path;
 
@@ -135,7 +136,7 @@ impl AgentConfig {
         }
         self.clock.validate().map_err(|e| invalid("clock", e.to_string()))?;
         self.radar.validate().map_err(|e| invalid("radar", e.to_string()))?;
-        self.pose.validate().map_err(|e| invalid("pose", e))?;
+        self.pose.validate().map_err(|e| invalid("pose", e.to_string()))?;
         let layout = Layout::load(&self.layout).map_err(|e| invalid("layout", e.to_string()))?;
         Ok(SessionSpec {
             layout,

@@ -14,10 +14,7 @@ use prost::Message;
 
 use cpml_proto::v1::OccupancyFrame;
 use cpml_proto::SCHEMA_VERSION;
-use fusion_core::stats::{LatencyStats, Percentiles};
-
-/// Arrival latencies kept per source robot.
-const LATENCY_WINDOW: usize = 8192;
+use cpml_stats::{LatencyStats, Percentiles};
 
 /// What the downlink saw, returned in the agent's report.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -30,7 +27,7 @@ pub struct DownlinkReport {
     pub nearby_voxels: u64,
     /// Occupied voxels (above the frame's threshold) within the radius, summed over frames.
     pub nearby_occupied: u64,
-    /// Sensor capture (newest contributing frame) → arrival here, all frames.
+    /// Sensor capture (newest contributing frame) → arrival here, all frames of the run.
     pub latency: Percentiles,
     /// The same, by the robot whose radar frame was the newest in the occupancy.
     pub latency_by_source: BTreeMap<u32, Percentiles>,
@@ -62,7 +59,7 @@ impl Downlink {
             rejected: 0,
             nearby_voxels: 0,
             nearby_occupied: 0,
-            latency: LatencyStats::new(LATENCY_WINDOW),
+            latency: LatencyStats::default(),
             by_source: BTreeMap::new(),
         })))
     }
@@ -90,8 +87,8 @@ impl Downlink {
         s.frames += 1;
         if let Some(latency) = &frame.latency {
             let ns = received_ns - latency.sensor_timestamp_ns;
-            s.latency.record(ns);
-            s.by_source.entry(latency.sensor_robot_id).or_insert_with(|| LatencyStats::new(LATENCY_WINDOW)).record(ns);
+            s.latency.record(received_ns, ns);
+            s.by_source.entry(latency.sensor_robot_id).or_default().record(received_ns, ns);
         }
         if let Some([x, y]) = s.position_m {
             let (v, r2) = (f64::from(frame.voxel_size_m), s.radius_m * s.radius_m);
@@ -117,8 +114,8 @@ impl Downlink {
             rejected: s.rejected,
             nearby_voxels: s.nearby_voxels,
             nearby_occupied: s.nearby_occupied,
-            latency: s.latency.percentiles(),
-            latency_by_source: s.by_source.iter().map(|(r, l)| (*r, l.percentiles())).collect(),
+            latency: s.latency.all_time(),
+            latency_by_source: s.by_source.iter().map(|(r, l)| (*r, l.all_time())).collect(),
         }
     }
 }

@@ -13,7 +13,8 @@ use robot_agent::config::{AgentConfig, CodecName};
 /// Simulated CPML robot: publishes <prefix>/robot/<id>/radar (30 Hz) and <prefix>/robot/<id>/pose,
 /// answers clock-sync queries on <prefix>/robot/<id>/clock and holds <prefix>/alive/robot/<id>.
 ///
-/// Settings come from --config (TOML), then flags, then their environment variables.
+/// Settings: the --config file (TOML), overridden by environment variables (CPML_*),
+/// overridden by flags on the command line.
 #[derive(Debug, Parser)]
 #[command(version)]
 struct Cli {

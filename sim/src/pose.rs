@@ -44,6 +44,18 @@ impl Default for PoseConfig {
     }
 }
 
+/// A pose setting out of range.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("pose.{field} = {value}: {why}")]
+pub struct PoseConfigError {
+    /// The field of `[pose]`.
+    pub field: &'static str,
+    /// Its value.
+    pub value: f64,
+    /// What it must be.
+    pub why: &'static str,
+}
+
 impl PoseConfig {
     /// Odometry-grade defaults: 2 mm white noise on top of the drift.
     pub fn odometry() -> Self {
@@ -51,9 +63,9 @@ impl PoseConfig {
     }
 
     /// Checks ranges; the error names the field.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), PoseConfigError> {
         if !(self.rate_hz.is_finite() && (1.0..=1000.0).contains(&self.rate_hz)) {
-            return Err(format!("pose.rate_hz = {}: must be in [1, 1000]", self.rate_hz));
+            return Err(PoseConfigError { field: "rate_hz", value: self.rate_hz, why: "must be in [1, 1000]" });
         }
         for (field, v) in [
             ("sigma_m", self.sigma_m),
@@ -62,7 +74,7 @@ impl PoseConfig {
             ("drift_yaw_deg", self.drift_yaw_deg),
         ] {
             if !(v.is_finite() && v >= 0.0) {
-                return Err(format!("pose.{field} = {v}: must be a non-negative number"));
+                return Err(PoseConfigError { field, value: v, why: "must be a non-negative number" });
             }
         }
         Ok(())

@@ -72,14 +72,9 @@ pub struct RealismReport {
     pub filters: ThresholdFilters,
 }
 
-/// Linear-interpolated quantile `q` ∈ [0, 1] of an ascending slice (0 when empty).
+/// The nearest-rank quantile `q` of an ascending slice (0 when empty).
 fn percentile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return 0.0;
-    }
-    let rank = q * (sorted.len() - 1) as f64;
-    let (lo, hi) = (rank.floor() as usize, rank.ceil() as usize);
-    sorted[lo] + (sorted[hi] - sorted[lo]) * (rank - lo as f64)
+    cpml_stats::quantile(sorted, q).unwrap_or(0.0)
 }
 
 impl RealismReport {

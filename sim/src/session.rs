@@ -23,8 +23,8 @@ pub enum SimError {
     #[error(transparent)]
     Radar(#[from] RadarConfigError),
     /// A pose setting is out of range.
-    #[error("{0}")]
-    Pose(String),
+    #[error(transparent)]
+    Pose(#[from] crate::pose::PoseConfigError),
     /// No robots, or too many.
     #[error("robots = {0}: must be in 1..=64")]
     Robots(usize),
