@@ -1,5 +1,6 @@
-//! The server's configuration: a TOML file, then flags and `CPML_SERVER_*` / `CPML_*`
-//! environment variables over it. Errors name the field.
+//! The server's configuration: a TOML file, overridden by `CPML_SERVER_*` / `CPML_*`
+//! environment variables, overridden by flags (clap reads a variable only where its flag is
+//! absent). Errors name the field.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -124,7 +125,7 @@ impl FusionServerConfig {
         core.graph = self.graph;
         self.map.validate().map_err(|e| invalid(e.field, e.message))?;
         for f in &core.filters {
-            f.validate().map_err(|e| invalid("filters", e))?;
+            f.validate().map_err(|e| invalid("filters", e.to_string()))?;
         }
         for (id, map) in &self.axis_maps {
             let robot: u32 = id.parse().map_err(|_| invalid("axis_maps", format!("key {id:?} is not a robot id")))?;

@@ -2,15 +2,22 @@
 //!
 //! - [`config`]: settings (TOML file, flags, environment).
 //! - [`client`]: asking a running server for its statistics.
-//! - [`shell`]: subscribes to every robot's radar and pose, runs clock sync against each
-//!   agent's queryable, feeds the core, publishes a `GraphSummary` per fusion cycle on
-//!   `<prefix>/server/graph`, answers `<prefix>/server/stats` and holds `<prefix>/alive/server`.
+//! - [`shell`]: declares the server (subscribes to every robot's radar and pose, the
+//!   liveliness tokens and `<prefix>/server/stats`, holds `<prefix>/alive/server`), feeds the
+//!   core from one task, publishes a `GraphSummary` per fusion cycle on
+//!   `<prefix>/server/graph`, and drains on shutdown. Beside it: `clock_sync` (the NTP-style
+//!   exchanges with each agent), `worker` (the occupancy model of every cycle), `messages`
+//!   (summaries, stats answers, stage timing), `shared` (counters and latency figures).
 //! - [`occupancy`]: the model of every cycle and the `OccupancyFrame` it becomes.
 //! - [`map_service`]: the persistent occupancy map behind `<prefix>/occupancy/map`.
 #![deny(missing_docs)]
 
 pub mod client;
+mod clock_sync;
 pub mod config;
 pub mod map_service;
+mod messages;
 pub mod occupancy;
+mod shared;
 pub mod shell;
+mod worker;

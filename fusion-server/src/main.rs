@@ -13,7 +13,8 @@ use fusion_server::config::FusionServerConfig;
 /// clock, pairs, filters, labels and builds voxel graphs, runs the occupancy model; publishes
 /// <prefix>/server/graph and <prefix>/occupancy/frame and answers <prefix>/server/stats.
 ///
-/// Settings come from --config (TOML), then flags, then their environment variables.
+/// Settings: the --config file (TOML), overridden by environment variables (CPML_*),
+/// overridden by flags on the command line.
 #[derive(Debug, Parser)]
 #[command(version)]
 struct Cli {
@@ -35,8 +36,8 @@ struct Cli {
     /// Fusion deadline, ms.
     #[arg(long, env = "CPML_FUSION_DEADLINE_MS")]
     fusion_deadline_ms: Option<f64>,
-    /// Occupancy model file (.safetensors), or `shipped`; its architecture and window come
-    /// from the config's [model] table.
+    /// Occupancy model file (.safetensors), or `shipped`; the file says what it is (the
+    /// config's [model] table may check it, and must name it for a file that does not say).
     #[arg(long, env = "CPML_MODEL", value_name = "FILE")]
     model: Option<String>,
     /// Run no model: publish graph summaries only.

@@ -11,7 +11,9 @@ use cpml_proto::wire;
 use occupancy_map::query::{answer, MapQuery};
 use occupancy_map::OccupancyMap;
 
-use crate::shell::{lock, unix_now_ns, Shared};
+use cpml_endpoint::unix_now_ns;
+
+use crate::shared::{lock, Shared};
 
 /// Frames and queries waiting for the map task.
 pub(crate) const MAP_QUEUE: usize = 256;

@@ -8,17 +8,16 @@ use serde::{Deserialize, Serialize};
 
 use cpml_proto::v1;
 use cpml_proto::wire;
+use cpml_stats::Confusion;
 use fusion_core::server::Cycle;
-use fusion_core::stats::Confusion;
-use gnn::{Arch, Model, ModelSpec, Pass};
+use gnn::{Arch, Model, ModelFileSpec, ModelSpec, Pass};
 
 use crate::config::ConfigError;
 
 /// The model compiled into the binaries (`models/shipped.safetensors`, card in
-/// `models/README.md`), so the server and the demo predict occupancy out of the box.
+/// `models/README.md`), so the server and the demo predict occupancy out of the box. Like
+/// every model file this build writes, it says what it is in its metadata.
 pub static SHIPPED_MODEL: &[u8] = include_bytes!("../../models/shipped.safetensors");
-/// What the shipped model is (architecture, window, residual convolutions).
-pub const SHIPPED_SPEC: ModelSpec = ModelSpec { arch: Arch::ComplexGatv2, window: 1, residual: true };
 
 /// The `[model]` table of the server's config.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -28,67 +27,89 @@ pub struct ModelConfig {
     pub enabled: bool,
     /// `shipped` (the model compiled in) or a `.safetensors` file.
     pub file: String,
-    /// Architecture of the file: standard-gatv2, complex-gatv2, ecc or voxel-mlp.
-    pub arch: String,
-    /// Its temporal window (must equal `graph.window`).
-    pub window: usize,
-    /// GATv2 with residual convolutions.
-    pub residual: bool,
+    /// Architecture (standard-gatv2, complex-gatv2, ecc or voxel-mlp): a check on what the
+    /// file says it is, or, for a file that does not say (older builds, PyG), what it is.
+    pub arch: Option<String>,
+    /// Its temporal window (must equal `graph.window`); a check, or for a file that does not
+    /// say, what it is.
+    pub window: Option<usize>,
+    /// GATv2 with residual convolutions; a check, or for a file that does not say, what it is
+    /// (default false).
+    pub residual: Option<bool>,
     /// Decision threshold on the probability (default: the file's, else 0.5).
     pub threshold: Option<f64>,
 }
 
 impl Default for ModelConfig {
     fn default() -> Self {
-        ModelConfig {
-            enabled: true,
-            file: "shipped".into(),
-            arch: SHIPPED_SPEC.arch.name().into(),
-            window: SHIPPED_SPEC.window,
-            residual: SHIPPED_SPEC.residual,
-            threshold: None,
-        }
+        ModelConfig { enabled: true, file: "shipped".into(), arch: None, window: None, residual: None, threshold: None }
     }
 }
 
 impl ModelConfig {
-    /// Loads the model, or `None` when disabled; errors name the field.
+    /// What the settings say the model is, if they say it (`arch` and `window` both given).
+    fn expected(&self) -> Result<Option<ModelSpec>, ConfigError> {
+        let invalid = |field, message: String| ConfigError::Invalid { field, message };
+        let arch = self
+            .arch
+            .as_deref()
+            .map(str::parse::<Arch>)
+            .transpose()
+            .map_err(|e| invalid("model.arch", e.to_string()))?;
+        let field = if arch.is_some() && self.window.is_some() { "model.window" } else { "model.arch" };
+        ModelSpec::expected(arch, self.window, self.residual).map_err(|e| invalid(field, e.to_string()))
+    }
+
+    /// What the model is (the file's spec, checked against the settings) without building
+    /// it, or `None` when disabled: e.g. to build graphs of its window.
+    pub fn spec(&self) -> Result<Option<ModelSpec>, ConfigError> {
+        if !self.enabled {
+            return Ok(None);
+        }
+        let invalid = |message: String| ConfigError::Invalid { field: "model.file", message };
+        let (bytes, origin) = match self.file.as_str() {
+            "shipped" => (std::borrow::Cow::Borrowed(SHIPPED_MODEL), "the shipped model"),
+            file => (std::fs::read(file).map_err(|e| invalid(format!("{file}: {e}")))?.into(), file),
+        };
+        let stored = ModelFileSpec::read(&bytes, origin).map_err(|e| invalid(e.to_string()))?;
+        ModelFileSpec::resolve(stored.as_ref(), self.expected()?, origin).map(Some).map_err(|e| invalid(e.to_string()))
+    }
+
+    /// Loads the model, or `None` when disabled; errors name the field. The file's own spec
+    /// decides what it is; `arch`, `window` and `residual` check it (or name it, for a file
+    /// without one); its window must be `graph_window`.
     pub fn load(&self, graph_window: usize) -> Result<Option<OccupancyModel>, ConfigError> {
         if !self.enabled {
             return Ok(None);
         }
         let invalid = |field, message: String| ConfigError::Invalid { field, message };
-        let arch: Arch = self.arch.parse().map_err(|e| invalid("model.arch", e))?;
-        let spec = ModelSpec::new(arch, self.window)
-            .and_then(|s| s.with_residual(self.residual))
-            .map_err(|e| invalid("model.window", e.to_string()))?;
-        if self.window != graph_window {
+        let expected = self.expected()?;
+        let shipped = self.file == "shipped";
+        let model = if shipped {
+            Model::from_bytes(SHIPPED_MODEL, expected, "the shipped model", &Device::Cpu)
+        } else {
+            Model::load(Path::new(&self.file), expected, &Device::Cpu)
+        }
+        .map_err(|e| invalid("model.file", e.to_string()))?;
+        let spec = model.spec();
+        if let Some(residual) = self.residual.filter(|r| *r != spec.residual) {
+            return Err(invalid("model.residual", format!("{residual}, but the file is {spec}")));
+        }
+        if spec.window != graph_window {
             return Err(invalid(
                 "model.window",
-                format!("{} but graph.window is {graph_window}: the model needs graphs of its window", self.window),
-            ));
-        }
-        if self.file == "shipped" && spec != SHIPPED_SPEC {
-            return Err(invalid(
-                "model.arch",
                 format!(
-                    "{spec}, but the shipped model is {SHIPPED_SPEC} (arch, window and residual must match it); \
-                     for another model set model.file to its .safetensors file"
+                    "the model takes T{} graphs but graph.window is {graph_window}: set graph.window = {}",
+                    spec.window, spec.window
                 ),
             ));
         }
-        let model = if self.file == "shipped" {
-            Model::from_bytes(spec, SHIPPED_MODEL, "shipped model", &Device::Cpu)
-        } else {
-            Model::load(spec, Path::new(&self.file), &Device::Cpu)
-        }
-        .map_err(|e| invalid("model.file", e.to_string()))?;
         let model = match self.threshold {
             Some(t) if t > 0.0 && t < 1.0 => model.with_decision_threshold(t),
             Some(t) => return Err(invalid("model.threshold", format!("{t} must lie strictly between 0 and 1"))),
             None => model,
         };
-        let name = format!("{spec} ({})", if self.file == "shipped" { "shipped" } else { &self.file });
+        let name = format!("{spec} ({})", if shipped { "shipped" } else { &self.file });
         Ok(Some(OccupancyModel { model, name }))
     }
 }
@@ -203,31 +224,37 @@ mod tests {
 
     #[test]
     fn the_shipped_model_loads_and_bad_settings_name_the_field() {
-        let shipped = ModelConfig::default().load(SHIPPED_SPEC.window).unwrap().unwrap();
-        assert!(shipped.name().contains("shipped"));
+        let shipped = ModelConfig::default().load(1).unwrap().unwrap();
+        assert!(shipped.name().contains("shipped") && shipped.name().contains("complex-gatv2"), "{}", shipped.name());
         assert!(ModelConfig { enabled: false, ..Default::default() }.load(1).unwrap().is_none());
         let err = |c: ModelConfig, window: usize| c.load(window).unwrap_err().to_string();
-        let e =
-            err(ModelConfig { file: "/nonexistent/m.safetensors".into(), ..Default::default() }, SHIPPED_SPEC.window);
+        let e = err(ModelConfig { file: "/nonexistent/m.safetensors".into(), ..Default::default() }, 1);
         assert!(e.starts_with("model.file") && e.contains("/nonexistent/m.safetensors"), "{e}");
-        let e = err(ModelConfig::default(), SHIPPED_SPEC.window + 2);
-        assert!(e.starts_with("model.window") && e.contains("graph.window"), "{e}");
-        let e = err(ModelConfig { arch: "resnet".into(), ..Default::default() }, SHIPPED_SPEC.window);
+        let e = err(ModelConfig::default(), 3);
+        assert!(e.starts_with("model.window") && e.contains("set graph.window = 1"), "{e}");
+        let e = err(ModelConfig { arch: Some("resnet".into()), window: Some(1), ..Default::default() }, 1);
         assert!(e.starts_with("model.arch") && e.contains("resnet"), "{e}");
-        // "shipped" under another architecture names what the shipped model is
-        let e = err(ModelConfig { arch: "ecc".into(), residual: false, ..Default::default() }, SHIPPED_SPEC.window);
-        assert!(e.starts_with("model.arch") && e.contains("the shipped model is"), "{e}");
-        let e = err(ModelConfig { threshold: Some(1.5), ..Default::default() }, SHIPPED_SPEC.window);
+        let e = err(ModelConfig { arch: Some("ecc".into()), ..Default::default() }, 1);
+        assert!(e.starts_with("model.arch") && e.contains("together"), "{e}");
+        // settings that contradict the file name what the file is
+        let e = err(ModelConfig { arch: Some("ecc".into()), window: Some(1), ..Default::default() }, 1);
+        assert!(e.starts_with("model.file") && e.contains("the file is complex-gatv2"), "{e}");
+        let e = err(ModelConfig { residual: Some(false), ..Default::default() }, 1);
+        assert!(e.starts_with("model.residual"), "{e}");
+        let e = err(ModelConfig { threshold: Some(1.5), ..Default::default() }, 1);
         assert!(e.starts_with("model.threshold"), "{e}");
-        // the shipped weights as a file under another architecture: a tensor is missing
-        let path = std::env::temp_dir().join(format!("cpml-other-{}.safetensors", std::process::id()));
-        std::fs::write(&path, SHIPPED_MODEL).unwrap();
-        let file = path.display().to_string();
-        let e = err(ModelConfig { file: file.clone(), arch: "ecc".into(), residual: false, ..Default::default() }, 1);
-        assert!(e.starts_with("model.file") && e.contains("convs.0"), "{e}");
+        // settings that agree load
+        let agree = ModelConfig {
+            arch: Some("complex-gatv2".into()),
+            window: Some(1),
+            residual: Some(true),
+            ..Default::default()
+        };
+        assert!(agree.load(1).unwrap().is_some());
         // a truncated file
+        let path = std::env::temp_dir().join(format!("cpml-truncated-{}.safetensors", std::process::id()));
         std::fs::write(&path, &SHIPPED_MODEL[..SHIPPED_MODEL.len() / 2]).unwrap();
-        let e = err(ModelConfig { file, ..Default::default() }, SHIPPED_SPEC.window);
+        let e = err(ModelConfig { file: path.display().to_string(), ..Default::default() }, 1);
         assert!(e.starts_with("model.file"), "{e}");
         std::fs::remove_file(&path).unwrap();
     }

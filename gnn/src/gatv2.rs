@@ -299,13 +299,16 @@ mod tests {
             assert!(names.iter().any(|n| n == name), "{name} missing from {names:?}");
         }
         let spec = crate::ModelSpec::new(crate::Arch::StandardGatv2, 3).unwrap();
-        let loaded = crate::Model::load(spec, &path, &Device::Cpu).unwrap();
+        // a file without a spec in its metadata (as PyG writes them): loads when told what it is
+        let e = crate::Model::load(&path, None, &Device::Cpu).unwrap_err().to_string();
+        assert!(e.contains("does not say what it is") && e.contains("architecture, window and residual"), "{e}");
+        let loaded = crate::Model::load(&path, Some(spec), &Device::Cpu).unwrap();
         let after = loaded.forward(&x, Pass::Eval).unwrap();
         let diff = (before - after).unwrap().abs().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
         assert_eq!(diff, 0.0);
         // the wrong architecture for the file: a clear error naming the tensor
         let complex = crate::ModelSpec::new(crate::Arch::ComplexGatv2, 3).unwrap();
-        let e = crate::Model::load(complex, &path, &Device::Cpu).unwrap_err().to_string();
+        let e = crate::Model::load(&path, Some(complex), &Device::Cpu).unwrap_err().to_string();
         assert!(e.contains("m.safetensors") && e.contains("convs.0"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
     }

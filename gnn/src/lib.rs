@@ -20,7 +20,7 @@ pub mod loss;
 pub mod model;
 
 pub use layers::{training_rng, Pass};
-pub use model::{Arch, Model, ModelSpec};
+pub use model::{Arch, Model, ModelFileSpec, ModelSpec, UnknownArch};
 
 /// Sets up the process for candle's CPU work; call it at the start of `main`, before other
 /// threads exist (it sets an environment variable).

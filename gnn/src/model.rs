@@ -46,13 +46,15 @@ impl std::fmt::Display for Arch {
     }
 }
 
+/// A name that is no architecture.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown architecture {0:?}; expected one of standard-gatv2, complex-gatv2, ecc, voxel-mlp")]
+pub struct UnknownArch(pub String);
+
 impl std::str::FromStr for Arch {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        Arch::ALL.into_iter().find(|a| a.name() == s).ok_or_else(|| {
-            let names: Vec<&str> = Arch::ALL.iter().map(|a| a.name()).collect();
-            format!("unknown architecture {s:?}; expected one of {}", names.join(", "))
-        })
+    type Err = UnknownArch;
+    fn from_str(s: &str) -> Result<Self, UnknownArch> {
+        Arch::ALL.into_iter().find(|a| a.name() == s).ok_or_else(|| UnknownArch(s.to_owned()))
     }
 }
 
@@ -86,6 +88,22 @@ impl ModelSpec {
         Ok(ModelSpec { residual, ..self })
     }
 
+    /// What flags or settings say a model is: `None` when they say nothing (the file's own
+    /// spec decides); architecture and window must come together.
+    pub fn expected(
+        arch: Option<Arch>,
+        window: Option<usize>,
+        residual: Option<bool>,
+    ) -> Result<Option<Self>, GnnError> {
+        match (arch, window) {
+            (Some(arch), Some(window)) => {
+                Ok(Some(ModelSpec::new(arch, window)?.with_residual(residual.unwrap_or(false))?))
+            }
+            (None, None) => Ok(None),
+            _ => Err(GnnError::Input("give the architecture and the window together, or neither".into())),
+        }
+    }
+
     /// Node features the model takes.
     pub fn in_features(self) -> usize {
         if self.window == 1 {
@@ -99,6 +117,90 @@ impl ModelSpec {
 impl std::fmt::Display for ModelSpec {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(f, "{}{} T{}", self.arch, if self.residual { " (residual)" } else { "" }, self.window)
+    }
+}
+
+/// The node features a model was trained on. One set today: SPEC §5.5's two-robot features
+/// (16 for a single frame, 17 with a temporal window); the fleet's robot-count-free set will
+/// be another, so a file says which it takes.
+pub const FEATURE_SET: &str = "spec-5.5-two-robot";
+/// The graphs a model was trained on: complete graphs per window (the thesis's).
+pub const EDGES: &str = "complete";
+/// The safetensors metadata key holding a file's [`ModelFileSpec`] (JSON).
+pub const METADATA_KEY: &str = "cpml.model";
+/// The version of [`ModelFileSpec`] this build writes and reads.
+pub const FILE_FORMAT: u32 = 1;
+
+/// What a model file says it is, in its safetensors metadata under [`METADATA_KEY`]: enough
+/// to load and run it without being told (architecture, window, residual), and what it
+/// expects of its input (feature set, features per node, graph construction, whether it
+/// standardises its input) and its decision threshold.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ModelFileSpec {
+    /// [`FILE_FORMAT`] when written.
+    pub format: u32,
+    /// Architecture, window, residual.
+    #[serde(flatten)]
+    pub spec: ModelSpec,
+    /// [`FEATURE_SET`].
+    pub features: String,
+    /// Node features per node.
+    pub in_features: usize,
+    /// [`EDGES`].
+    pub edges: String,
+    /// Probability above which a node is called occupied.
+    pub threshold: f64,
+    /// Whether the file standardises its input (`input_norm.*` tensors).
+    pub input_norm: bool,
+}
+
+impl ModelFileSpec {
+    /// Reads the spec from a `.safetensors` file's bytes: `None` for a file without one (an
+    /// older file, or one from PyG).
+    pub fn read(bytes: &[u8], origin: &str) -> Result<Option<ModelFileSpec>, GnnError> {
+        let bad = |message: String| GnnError::Model { path: origin.to_owned(), message };
+        let (_, metadata) =
+            safetensors::SafeTensors::read_metadata(bytes).map_err(|e| bad(format!("not a safetensors file: {e}")))?;
+        let Some(text) = metadata.metadata().as_ref().and_then(|m| m.get(METADATA_KEY)) else { return Ok(None) };
+        let spec: ModelFileSpec =
+            serde_json::from_str(text).map_err(|e| bad(format!("metadata {METADATA_KEY} is not a model spec: {e}")))?;
+        if spec.format != FILE_FORMAT {
+            return Err(bad(format!("model file format {} (this build reads {FILE_FORMAT})", spec.format)));
+        }
+        if spec.features != FEATURE_SET || spec.edges != EDGES || spec.in_features != spec.spec.in_features() {
+            return Err(bad(format!(
+                "it takes {} features of set {:?} on {:?} graphs; this build runs {} of {FEATURE_SET:?} on {EDGES:?} graphs",
+                spec.in_features,
+                spec.features,
+                spec.edges,
+                spec.spec.in_features()
+            )));
+        }
+        ModelSpec::new(spec.spec.arch, spec.spec.window)
+            .and_then(|s| s.with_residual(spec.spec.residual))
+            .map_err(|e| bad(e.to_string()))?;
+        Ok(Some(spec))
+    }
+
+    /// The spec to load a file with: the file's own, checked against `expected` (from flags or
+    /// a config) when both exist; `expected` for a file without one.
+    pub fn resolve(
+        stored: Option<&ModelFileSpec>,
+        expected: Option<ModelSpec>,
+        origin: &str,
+    ) -> Result<ModelSpec, GnnError> {
+        match (stored, expected) {
+            (Some(s), Some(e)) if s.spec != e => Err(GnnError::Model {
+                path: origin.to_owned(),
+                message: format!("the file is {}, not {e} as asked (leave the architecture, window and residual out to take the file's)", s.spec),
+            }),
+            (Some(s), _) => Ok(s.spec),
+            (None, Some(e)) => Ok(e),
+            (None, None) => Err(GnnError::Model {
+                path: origin.to_owned(),
+                message: format!("the file does not say what it is (no {METADATA_KEY} metadata: saved by an older build or by PyG); give its architecture, window and residual"),
+            }),
+        }
     }
 }
 
@@ -233,18 +335,50 @@ impl Model {
 
     /// Loads a network from `.safetensors` (names in `docs/models.md`; extra tensors such as
     /// PyG's `num_batches_tracked` are ignored, a missing or misshaped one is an error naming
-    /// it).
-    pub fn load(spec: ModelSpec, path: &std::path::Path, device: &Device) -> Result<Model, GnnError> {
-        let bad = |e: candle_core::Error| GnnError::Model { path: path.display().to_string(), message: e.to_string() };
-        let tensors = candle_core::safetensors::load(path, device).map_err(bad)?;
-        Model::from_tensors(spec, tensors, &path.display().to_string(), device)
+    /// it). The file's own spec decides what it is; `expected` checks it, and is needed for a
+    /// file without one ([`ModelFileSpec::resolve`]).
+    pub fn load(path: &std::path::Path, expected: Option<ModelSpec>, device: &Device) -> Result<Model, GnnError> {
+        let origin = path.display().to_string();
+        let bytes =
+            std::fs::read(path).map_err(|e| GnnError::Model { path: origin.clone(), message: e.to_string() })?;
+        Model::from_bytes(&bytes, expected, &origin, device)
     }
 
     /// Loads a network from the bytes of a `.safetensors` file (`origin` names it in errors).
-    pub fn from_bytes(spec: ModelSpec, bytes: &[u8], origin: &str, device: &Device) -> Result<Model, GnnError> {
+    pub fn from_bytes(
+        bytes: &[u8],
+        expected: Option<ModelSpec>,
+        origin: &str,
+        device: &Device,
+    ) -> Result<Model, GnnError> {
+        let stored = ModelFileSpec::read(bytes, origin)?;
+        let spec = ModelFileSpec::resolve(stored.as_ref(), expected, origin)?;
         let tensors = candle_core::safetensors::load_buffer(bytes, device)
             .map_err(|e| GnnError::Model { path: origin.to_owned(), message: e.to_string() })?;
-        Model::from_tensors(spec, tensors, origin, device)
+        let model = Model::from_tensors(spec, tensors, origin, device)?;
+        match stored {
+            // the metadata and the tensor agree, or the file is inconsistent
+            Some(s) if (s.threshold - model.threshold).abs() > 1e-6 || s.input_norm != model.input_norm.is_some() => {
+                Err(GnnError::Model {
+                    path: origin.to_owned(),
+                    message: format!("its metadata ({s:?}) disagrees with its tensors"),
+                })
+            }
+            _ => Ok(model),
+        }
+    }
+
+    /// What [`Model::save`] writes into the file's metadata.
+    pub fn file_spec(&self) -> ModelFileSpec {
+        ModelFileSpec {
+            format: FILE_FORMAT,
+            spec: self.spec,
+            features: FEATURE_SET.to_owned(),
+            in_features: self.spec.in_features(),
+            edges: EDGES.to_owned(),
+            threshold: f64::from(self.threshold as f32),
+            input_norm: self.input_norm.is_some(),
+        }
     }
 
     fn from_tensors(
@@ -300,7 +434,8 @@ impl Model {
         (self.threshold / (1.0 - self.threshold)).ln() as f32
     }
 
-    /// Saves weights, input standardisation and decision threshold as one `.safetensors` file.
+    /// Saves weights, input standardisation and decision threshold as one `.safetensors` file,
+    /// with its [`ModelFileSpec`] in the metadata.
     pub fn save(&self, path: &std::path::Path) -> Result<(), GnnError> {
         let mut tensors: std::collections::HashMap<String, Tensor> = match &self.weights {
             Weights::Vars(v) => v
@@ -318,7 +453,9 @@ impl Model {
         }
         let threshold = Tensor::new(&[self.threshold as f32], mean_device(&tensors)).map_err(GnnError::candle)?;
         tensors.insert(THRESHOLD.into(), threshold);
-        candle_core::safetensors::save(&tensors, path)
+        let spec = serde_json::to_string(&self.file_spec()).map_err(|e| GnnError::Tensor(e.to_string()))?;
+        let metadata = std::collections::HashMap::from([(METADATA_KEY.to_owned(), spec)]);
+        safetensors::serialize_to_file(&tensors, Some(metadata), path)
             .map_err(|e| GnnError::Model { path: path.display().to_string(), message: e.to_string() })
     }
 
@@ -418,8 +555,9 @@ mod tests {
         }
     }
 
-    /// Standardisation and threshold travel with the weights; a residual file is not loaded as
-    /// a plain one; a bad threshold or window is refused.
+    /// Standardisation, threshold and spec travel with the weights (the file says what it is);
+    /// a claim that contradicts the file, a residual file taken for a plain one, a bad
+    /// threshold or window are refused.
     #[test]
     fn extras_round_trip_and_mismatches_are_refused() {
         let spec = ModelSpec::new(Arch::StandardGatv2, 1).unwrap().with_residual(true).unwrap();
@@ -429,16 +567,35 @@ mod tests {
         let path = std::env::temp_dir().join(format!("gnn-model-{}.safetensors", std::process::id()));
         model.save(&path).unwrap();
         let x = Tensor::randn(0f32, 5.0, (20, 16), &Device::Cpu).unwrap();
-        let back = Model::load(spec, &path, &Device::Cpu).unwrap();
-        assert_eq!((back.decision_threshold() as f32), 0.3);
+        let back = Model::load(&path, None, &Device::Cpu).unwrap();
+        assert_eq!((back.spec(), back.decision_threshold() as f32), (spec, 0.3));
+        assert_eq!(back.file_spec(), model.file_spec());
+        assert!(back.file_spec().input_norm && back.file_spec().in_features == 16);
         let (a, b) = (model.forward(&x, Pass::Eval).unwrap(), back.forward(&x, Pass::Eval).unwrap());
         assert_eq!(a.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
         let plain = ModelSpec::new(Arch::StandardGatv2, 1).unwrap();
-        let e = Model::load(plain, &path, &Device::Cpu).unwrap_err().to_string();
-        assert!(e.contains("residual"), "{e}");
+        let e = Model::load(&path, Some(plain), &Device::Cpu).unwrap_err().to_string();
+        assert!(e.contains("the file is standard-gatv2 (residual) T1"), "{e}");
         let bytes = std::fs::read(&path).unwrap();
-        assert!(Model::from_bytes(spec, &bytes, "bytes", &Device::Cpu).is_ok());
-        assert!(Model::from_bytes(spec, &bytes[..100], "bytes", &Device::Cpu)
+        assert!(Model::from_bytes(&bytes, Some(spec), "bytes", &Device::Cpu).is_ok());
+        // the same tensors without the metadata: only a claim loads them, and a wrong one fails
+        let tensors = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).unwrap();
+        candle_core::safetensors::save(&tensors, &path).unwrap();
+        let e = Model::load(&path, None, &Device::Cpu).unwrap_err().to_string();
+        assert!(e.contains("does not say what it is"), "{e}");
+        assert_eq!(Model::load(&path, Some(spec), &Device::Cpu).unwrap().decision_threshold() as f32, 0.3);
+        let e = Model::load(&path, Some(plain), &Device::Cpu).unwrap_err().to_string();
+        assert!(e.contains("residual"), "{e}");
+        // metadata from another feature set or a later format is refused, not guessed at
+        for (from, to) in [("spec-5.5-two-robot", "fleet-counts"), ("\"format\":1", "\"format\":9")] {
+            let mut other = model.file_spec();
+            other.features = "spec-5.5-two-robot".into();
+            let text = serde_json::to_string(&other).unwrap().replace(from, to);
+            let metadata = std::collections::HashMap::from([(METADATA_KEY.to_owned(), text)]);
+            safetensors::serialize_to_file(&tensors, Some(metadata), &path).unwrap();
+            assert!(Model::load(&path, None, &Device::Cpu).is_err(), "{to}");
+        }
+        assert!(Model::from_bytes(&bytes[..100], Some(spec), "bytes", &Device::Cpu)
             .unwrap_err()
             .to_string()
             .contains("bytes"));

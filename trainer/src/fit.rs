@@ -273,7 +273,7 @@ pub fn train(
     let f = config.spec.in_features();
     if train.manifest.num_features != f || val.manifest.num_features != f {
         return Err(TrainError::Data(format!(
-            "{} takes {f} features; the dataset has {} (build it with --window {})",
+            "{} takes {f} features; the dataset has {} (build it with window {})",
             config.spec, train.manifest.num_features, config.spec.window
         )));
     }
@@ -337,7 +337,7 @@ pub fn train(
             break;
         }
     }
-    let best = Model::load(config.spec, model_path, &device)?;
+    let best = Model::load(model_path, Some(config.spec), &device)?;
     let logits = predict(&best, &val.samples, 32, &device)?;
     let pr = pr_curve(&val.samples, &logits);
     let threshold = pr

@@ -56,7 +56,15 @@ fn training_learns_checkpoints_and_evaluates() {
         assert!(report.validation.f1 > 0.5, "{arch}: validation F1 {}", report.validation.f1);
 
         // the checkpoint is the best epoch's model, with its threshold, and reloads exactly
-        let model = Model::load(spec, &path, &Device::Cpu).unwrap();
+        // the file says what it is: it loads without being told, and refuses a wrong claim
+        let model = Model::load(&path, None, &Device::Cpu).unwrap();
+        assert_eq!(model.spec(), spec);
+        let file = model.file_spec();
+        assert_eq!((file.in_features, file.input_norm, file.edges.as_str()), (spec.in_features(), true, "complete"));
+        let other =
+            gnn::ModelSpec::new(if arch == Arch::Ecc { Arch::VoxelMlp } else { Arch::Ecc }, spec.window).unwrap();
+        let e = Model::load(&path, Some(other), &Device::Cpu).unwrap_err().to_string();
+        assert!(e.contains("the file is") && e.contains("not"), "{e}");
         assert_eq!(model.decision_threshold() as f32, report.threshold as f32);
         let a = predict(&model, &val_data.samples, 32, &Device::Cpu).unwrap();
         let b = predict(&model, &val_data.samples, 5, &Device::Cpu).unwrap();
@@ -98,6 +106,6 @@ fn training_learns_checkpoints_and_evaluates() {
     // a T3 model on T1 data is refused, naming the mismatch
     let t3 = TrainConfig::defaults(ModelSpec::new(Arch::StandardGatv2, 3).unwrap(), FeatureView::Full, 1);
     let e = train(&t3, &train_data, &val_data, &dir.join("x.safetensors"), |_| {}).unwrap_err().to_string();
-    assert!(e.contains("17 features") && e.contains("--window 3"), "{e}");
+    assert!(e.contains("17 features") && e.contains("window 3"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -1,0 +1,73 @@
+//! The server side of clock sync: every interval, one NTP-style exchange with each robot's
+//! clock queryable; the timestamps go to the core task, which owns the estimators.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::sync::mpsc;
+
+use cpml_endpoint::{unix_now_ns, Shutdown};
+use cpml_proto::keys::Keys;
+use cpml_proto::v1::ClockSyncRequest;
+use cpml_proto::{wire, SCHEMA_VERSION};
+use fusion_core::clock_sync::Exchange;
+
+use crate::shared::Input;
+
+/// Runs the exchanges until `shutdown` (or until the core task is gone); counts the requests
+/// that got no valid answer in `failures`.
+pub(crate) async fn clock_sync_loop(
+    zenoh: zenoh::Session,
+    keys: Keys,
+    robots: Vec<u32>,
+    interval: Duration,
+    tx: mpsc::Sender<Input>,
+    failures: Arc<AtomicU64>,
+    shutdown: Shutdown,
+) {
+    let mut seq = 0u64;
+    let mut tick = tokio::time::interval(interval);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let stopped = shutdown.signal();
+    tokio::pin!(stopped);
+    loop {
+        tokio::select! {
+            _ = tick.tick() => {}
+            _ = &mut stopped => return,
+        }
+        for &robot in &robots {
+            seq += 1;
+            let exchange = tokio::select! {
+                e = exchange(&zenoh, &keys, robot, seq, interval) => e,
+                _ = &mut stopped => return,
+            };
+            match exchange {
+                Some(exchange) => {
+                    if tx.send(Input::Clock { robot, exchange }).await.is_err() {
+                        return;
+                    }
+                }
+                None => {
+                    failures.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        }
+    }
+}
+
+/// One exchange with `robot`: its answer must echo our send time and name the robot.
+async fn exchange(zenoh: &zenoh::Session, keys: &Keys, robot: u32, seq: u64, timeout: Duration) -> Option<Exchange> {
+    let t1 = unix_now_ns();
+    let request = ClockSyncRequest { schema_version: SCHEMA_VERSION, seq, server_send_ns: t1 };
+    let replies = zenoh.get(keys.clock(robot)).payload(wire::encode(&request)).timeout(timeout).await.ok()?;
+    let reply = replies.recv_async().await.ok()?;
+    let t4 = unix_now_ns();
+    let resp = wire::decode_clock_response(&reply.result().ok()?.payload().to_bytes()).ok()?;
+    (resp.server_send_ns == t1 && resp.header.as_ref()?.robot_id == robot).then_some(Exchange {
+        t1,
+        t2: resp.robot_receive_ns,
+        t3: resp.robot_transmit_ns,
+        t4,
+    })
+}
