@@ -3,6 +3,8 @@
 
 use std::path::PathBuf;
 
+use clap::builder::TypedValueParser;
+
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -25,8 +27,8 @@ pub struct BuildArgs {
     /// Protocol: `thesis` (the shipped 34 sessions) or a protocol TOML file.
     #[arg(long, default_value = "thesis")]
     protocol: String,
-    /// Frames per graph: 1 (T1), 3 (T3) or 5 (T5).
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=16))]
+    /// Frames per graph: 1 (T1), 3 (T3) or 5 (T5), the windows models exist for.
+    #[arg(long, default_value = "1", value_parser = clap::builder::PossibleValuesParser::new(["1", "3", "5"]).map(|s| s.parse::<u8>().unwrap_or(1)))]
     window: u8,
     /// Seconds per session (overrides the protocol).
     #[arg(long)]
@@ -38,7 +40,7 @@ pub struct BuildArgs {
 
 pub fn run(cmd: DatasetCommand) -> anyhow::Result<()> {
     let DatasetCommand::Build(args) = cmd;
-    let mut protocol = Protocol::load(&args.protocol).map_err(anyhow::Error::msg)?;
+    let mut protocol = Protocol::load(&args.protocol)?;
     if let Some(n) = args.sessions {
         protocol.sessions.truncate(n);
     }

@@ -23,7 +23,7 @@ pub struct ModelArgs {
     pub residual: bool,
 }
 
-fn parse_arch(s: &str) -> Result<Arch, String> {
+fn parse_arch(s: &str) -> Result<Arch, gnn::UnknownArch> {
     s.parse()
 }
 
@@ -33,11 +33,34 @@ impl ModelArgs {
     }
 }
 
+/// What a model file is, for commands that load one: checks on what the file says it is, or
+/// for a file that does not say (older builds, PyG), what it is.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ModelCheckArgs {
+    /// Architecture (with --window): standard-gatv2, complex-gatv2, ecc, voxel-mlp.
+    #[arg(long, value_parser = clap::builder::ValueParser::new(parse_arch))]
+    pub arch: Option<Arch>,
+    /// Temporal window (with --arch): 1, 3 or 5.
+    #[arg(long)]
+    pub window: Option<usize>,
+    /// Residual GATv2 convolutions (with --arch and --window).
+    #[arg(long)]
+    pub residual: bool,
+}
+
+impl ModelCheckArgs {
+    /// The spec they name, if any.
+    pub fn expected(&self) -> anyhow::Result<Option<ModelSpec>> {
+        let residual = self.residual.then_some(true);
+        ModelSpec::expected(self.arch, self.window, residual).context("--arch / --window / --residual")
+    }
+}
+
 /// Arguments of `cpml infer`.
 #[derive(Debug, clap::Args)]
 pub struct InferArgs {
     #[command(flatten)]
-    model_args: ModelArgs,
+    check: ModelCheckArgs,
     /// Model weights (.safetensors, names as in docs/models.md).
     #[arg(long)]
     model: PathBuf,
@@ -68,12 +91,18 @@ fn read_graph(path: &std::path::Path) -> anyhow::Result<Tensor> {
 }
 
 pub fn run(args: InferArgs) -> anyhow::Result<()> {
-    let spec = args.model_args.spec()?;
+    let expected = args.check.expected()?;
     let x = read_graph(&args.graph)?;
-    // the graph first: a T3 graph given to a T1 model is the graph's problem, not the file's
-    gnn::check_features(&x, spec.in_features())
-        .with_context(|| format!("{} (--window {})", args.graph.display(), spec.window))?;
-    let net = Model::load(spec, &args.model, &Device::Cpu)?;
+    let check = |spec: ModelSpec| {
+        gnn::check_features(&x, spec.in_features()).with_context(|| format!("{} (for {spec})", args.graph.display()))
+    };
+    // the graph first when the flags name the model: a T3 graph given to a T1 model is the
+    // graph's problem, not the file's
+    if let Some(spec) = expected {
+        check(spec)?;
+    }
+    let net = Model::load(&args.model, expected, &Device::Cpu)?;
+    check(net.spec())?;
     let logits = net.forward(&x, Pass::Eval).with_context(|| format!("{}", args.graph.display()))?;
     println!("{}", serde_json::json!({ "logits": logits.to_vec1::<f32>()? }));
     Ok(())

@@ -17,17 +17,14 @@ mod client_args;
 mod dataset_cmd;
 mod demo;
 mod infer_cmd;
-mod model_plots;
 mod netem_cmd;
 mod ping_cmd;
-mod plot;
 mod query_cmd;
 mod router_cmd;
 mod session_args;
 mod sim_report;
 mod stats_cmd;
 mod sweep;
-mod sweep_metrics;
 mod train_cmd;
 
 use std::process::ExitCode;
@@ -59,7 +56,7 @@ enum Command {
     Train(train_cmd::TrainArgs),
     /// Evaluate training runs and the baselines on the test split (Markdown, JSON, figure).
     Eval(train_cmd::EvalArgs),
-    /// Redraw a training run's plots from its report.json.
+    /// Redraw a training run's plots from its report.json (a sweep's: `cpml sweep --replot DIR`).
     Replot(train_cmd::ReplotArgs),
     /// Run one graph through a model file and print its logits as JSON.
     Infer(infer_cmd::InferArgs),

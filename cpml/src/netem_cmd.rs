@@ -77,7 +77,7 @@ pub async fn run(cmd: NetemCommand) -> anyhow::Result<()> {
             let message = if LinkProfile::shipped(&profile).is_some() {
                 profile
             } else {
-                let p = LinkProfile::load(&profile).map_err(anyhow::Error::msg)?; // checked here first
+                let p = LinkProfile::load(&profile)?; // checked here first
                 toml::to_string(&p)?
             };
             let (keys, zenoh, timeout) = client.open().await?;

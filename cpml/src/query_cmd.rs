@@ -5,7 +5,6 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use plotters::prelude::*;
 use serde_json::{json, Value};
 
 use cpml_proto::v1::{self, occupancy_map_reply::Answer};
@@ -71,7 +70,7 @@ pub async fn run(args: QueryArgs) -> anyhow::Result<()> {
     close(zenoh).await?;
     let reply = reply.context("asking the occupancy map")?;
     if let (Some(path), Some(Answer::Grid(grid))) = (&args.png, &reply.answer) {
-        grid_png(path, grid).with_context(|| format!("drawing {}", path.display()))?;
+        cpml_plots::grid_png(path, grid)?;
         eprintln!("grid drawn to {}", path.display());
     }
     match args.format {
@@ -189,41 +188,4 @@ fn print_table(r: &v1::OccupancyMapReply) {
         }
         None => println!("(empty reply)"),
     }
-}
-
-/// Draws a grid: unknown cells light blue, known ones from white (free) to black (occupied).
-fn grid_png(path: &std::path::Path, g: &v1::MapGrid) -> anyhow::Result<()> {
-    crate::plot::ensure_font()?;
-    let (w, h) = (g.width.max(1), g.height.max(1));
-    let scale = (900 / w.max(h)).clamp(1, 40);
-    let draw = || -> Result<(), Box<dyn std::error::Error>> {
-        let root = BitMapBackend::new(path, (w * scale + 80, h * scale + 70)).into_drawing_area();
-        root.fill(&WHITE)?;
-        let r = f64::from(g.resolution_m);
-        let (x0, y0) = (g.origin_x_m, g.origin_y_m);
-        let mut chart = ChartBuilder::on(&root)
-            .caption(format!("occupancy grid, {} m cells", g.resolution_m), ("sans-serif", 18))
-            .margin(8)
-            .x_label_area_size(30)
-            .y_label_area_size(40)
-            .build_cartesian_2d(x0..x0 + f64::from(w) * r, y0..y0 + f64::from(h) * r)?;
-        chart.configure_mesh().disable_mesh().x_desc("x (m)").y_desc("y (m)").draw()?;
-        chart.draw_series(g.cells.iter().enumerate().map(|(i, c)| {
-            let (col, row) = ((i % w as usize) as f64, (i / w as usize) as f64);
-            let colour = match *c as i8 {
-                -1 => RGBColor(220, 232, 245),
-                p => {
-                    let v = (255.0 * (1.0 - f64::from(p) / 100.0)) as u8;
-                    RGBColor(v, v, v)
-                }
-            };
-            Rectangle::new(
-                [(x0 + col * r, y0 + row * r), (x0 + (col + 1.0) * r, y0 + (row + 1.0) * r)],
-                colour.filled(),
-            )
-        }))?;
-        root.present()?;
-        Ok(())
-    };
-    draw().map_err(|e| anyhow::anyhow!("{e}"))
 }

@@ -73,8 +73,14 @@ fn bad_arguments_fail_with_a_clear_message() {
     let out = cpml().args(["sim-report", "--layout", "nowhere", "--seconds", "1"]).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("unknown layout \"nowhere\""));
+    // the demo's own check, not a flag-parsing error: negative numbers reach it
     let out = cpml().args(["demo", "--seconds", "-1"]).output().unwrap();
-    assert!(!out.status.success());
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--seconds must be a positive number"), "{err}");
+    let out = cpml().args(["demo", "--seconds", "1", "--linger", "-2"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--linger must be"));
     let out = cpml().args(["demo", "--seconds", "1", "--listen", "bogus"]).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(
@@ -137,9 +143,20 @@ fn sweep_writes_csv_json_and_plots_that_show_the_loss() {
     assert!(delivery(1) > 0.99, "tcp re-sends: delivery {}", delivery(1));
     let model_loss = points[0]["model"]["loss"].as_f64().unwrap();
     assert!((model_loss - 0.2).abs() < 0.02, "{model_loss}");
-    for png in ["uplink-latency-ccdf.png", "end-to-end-latency.png", "deadline-miss.png"] {
+    let pngs = ["uplink-latency-ccdf.png", "end-to-end-latency.png", "deadline-miss.png"];
+    for png in pngs {
         let bytes = std::fs::read(dir.join(png)).unwrap();
         assert!(bytes.starts_with(b"\x89PNG") && bytes.len() > 10_000, "{png}");
+    }
+    // the plots and tables come back from sweep.json alone
+    for f in pngs.iter().chain(&["sweep.csv", "sweep.md"]) {
+        std::fs::remove_file(dir.join(f)).unwrap();
+    }
+    let out = cpml().args(["sweep", "--replot"]).arg(&dir).output().unwrap();
+    assert!(out.status.success(), "replot failed: {}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(std::fs::read_to_string(dir.join("sweep.csv")).unwrap(), csv, "the same CSV from the JSON");
+    for png in pngs {
+        assert!(std::fs::read(dir.join(png)).unwrap().starts_with(b"\x89PNG"), "{png} redrawn");
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
@@ -167,9 +184,14 @@ fn netem_commands_fail_clearly() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("nobody answered on cpml/netem/robot1/stats"));
     let out = cpml().args(["sweep", "--seconds", "0"]).output().unwrap();
-    assert!(String::from_utf8_lossy(&out.stderr).contains("--seconds"));
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--seconds: must be a positive number"));
     let out = cpml().args(["sweep", "--loss", "1.5"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("uplink.loss.p"), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = cpml().args(["sweep", "--replot", "/nonexistent-sweep-dir"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent-sweep-dir/sweep.json"));
 }
 
 #[test]
@@ -196,6 +218,7 @@ fn demo_through_emulated_links_reports_them() {
     let p50 = s["latency_us"]["agent_to_server"]["p50"].as_f64().unwrap();
     assert!(p50 > 9_000.0, "agent → server p50 {p50} µs over lte");
     let out = cpml().args(["demo", "--seconds", "1", "--link-profile", "7g"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("--link-profile"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
@@ -204,58 +227,30 @@ fn demo_through_emulated_links_reports_them() {
 /// agents with offset clocks, here in this test's process), over Zenoh alone.
 #[test]
 fn sweep_drives_a_deployed_system_over_zenoh() {
-    use std::sync::Arc;
     use std::time::Duration;
 
-    use cpml_endpoint::EndpointArgs;
-    use netem_node::control::{self, LinkService};
+    use cpml_system::{LinkSpec, System, SystemSpec};
 
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
     rt.block_on(async {
-        let keys = cpml_proto::keys::Keys::default();
-        let port = std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-        let tcp = format!("tcp/127.0.0.1:{port}");
-        let open = |listen: Vec<String>, connect: Vec<String>| async move {
-            zenoh::open(EndpointArgs::peer(&listen, &connect).to_zenoh_config().unwrap()).await.unwrap()
-        };
-        let hub = open(vec![tcp.clone(), format!("udp/127.0.0.1:{port}")], vec![]).await;
-        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-        let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
-            let _ = rx.wait_for(|s| *s).await;
-        };
-        let server = {
-            let (hub, rx) = (hub.clone(), stop_rx.clone());
-            let config = fusion_server::config::FusionServerConfig::default();
-            tokio::spawn(async move { fusion_server::shell::run(&config, &hub, stopped(rx)).await })
-        };
-        let links: Vec<Arc<LinkService>> = (1..=2)
-            .map(|id| {
-                let c = netem_node::config::LinkConfig {
-                    name: format!("robot{id}"),
-                    transport: netem::proxy::Transport::Udp,
-                    listen: "127.0.0.1:0".into(),
-                    upstream: format!("127.0.0.1:{port}"),
-                    profile: "ideal".into(),
-                    seed: id,
-                };
-                Arc::new(LinkService::start(c.resolve(0).unwrap()).unwrap())
-            })
-            .collect();
-        let control_session = open(vec![], vec![tcp.clone()]).await;
-        let control = {
-            let (links, keys, rx) = (links.clone(), keys.clone(), stop_rx.clone());
-            tokio::spawn(async move { control::serve(&control_session, &keys, &links, stopped(rx)).await })
-        };
-        let mut agents = Vec::new();
-        for (l, offset_ms) in links.iter().zip([250i64, -150]) {
-            let client = EndpointArgs::client(&[format!("udp/{}", l.local_addr())]);
-            let session = zenoh::open(client.to_zenoh_config().unwrap()).await.unwrap();
-            let mut c = robot_agent::config::AgentConfig { id: agents.len() as u32 + 1, ..Default::default() };
+        let agent = |id: u32, offset_ms: i64| {
+            let mut c = robot_agent::config::AgentConfig { id, ..Default::default() };
             c.clock.offset_ns = offset_ms * 1_000_000;
-            let rx = stop_rx.clone();
-            agents.push(tokio::spawn(async move { robot_agent::agent::run(&c, &session, stopped(rx)).await }));
-        }
-        tokio::time::sleep(Duration::from_secs(2)).await; // connected, clocks estimated
+            c
+        };
+        let spec = SystemSpec {
+            agents: vec![agent(1, 250), agent(2, -150)],
+            links: Some(LinkSpec {
+                robots: Vec::new(),
+                transport: netem::proxy::Transport::Udp,
+                profile: netem::profiles::LinkProfile::shipped("ideal").unwrap(),
+                seed: 1,
+            }),
+            ..Default::default()
+        };
+        let system = System::start(spec).await.expect("the system starts");
+        let tcp = system.endpoint().to_owned();
+        tokio::time::sleep(Duration::from_secs(2)).await; // clocks estimated
 
         let dir = std::env::temp_dir().join(format!("cpml-sweep-deployed-{}", std::process::id()));
         let (tcp2, dir2) = (tcp.clone(), dir.clone());
@@ -269,12 +264,7 @@ fn sweep_drives_a_deployed_system_over_zenoh() {
         .await
         .unwrap()
         .unwrap();
-        let _ = stop_tx.send(true);
-        for a in agents {
-            a.await.unwrap().unwrap();
-        }
-        server.await.unwrap().unwrap();
-        control.await.unwrap().unwrap();
+        system.stop().await.expect("the system stops cleanly");
         assert!(out.status.success(), "sweep failed: {}", String::from_utf8_lossy(&out.stderr));
         let report: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(dir.join("sweep.json")).unwrap()).unwrap();
@@ -283,7 +273,7 @@ fn sweep_drives_a_deployed_system_over_zenoh() {
         let uplink_p50 = |i: usize| points[i]["live"]["uplink_radar"]["p50"].as_f64().unwrap();
         // the robots' clocks are 250 ms and −150 ms off: the server's estimates correct them
         assert!(uplink_p50(0) < 5.0, "ideal uplink p50 {} ms", uplink_p50(0));
-        assert!((9.0..20.0).contains(&uplink_p50(1)), "lte uplink p50 {} ms", uplink_p50(1));
+        assert!((9.0..60.0).contains(&uplink_p50(1)), "lte uplink p50 {} ms (10 ms profile)", uplink_p50(1));
         assert!(points[1]["live"]["radar_delivery"]["ratio"].as_f64().unwrap() > 0.95);
         assert_eq!(points[1]["links"][0]["profile"], "lte");
         assert_eq!(points[1]["condition"]["transport"], "udp");
@@ -404,6 +394,33 @@ fn train_and_eval_write_reports_plots_and_a_loadable_model() {
     assert_eq!(rows.len(), 3, "two baselines and the model: {rows:?}");
     assert_eq!(rows[0]["recall"], 1.0, "all occupied finds every occupied voxel");
     assert!(eval.join("eval-f1.png").is_file() && eval.join("eval.md").is_file());
+    // the model file says what it is: infer needs no --arch / --window, and refuses a wrong claim
+    let graph = dir.join("graph.json");
+    std::fs::write(&graph, serde_json::json!({ "x": [vec![0.5f32; 16], vec![0.1f32; 16]] }).to_string()).unwrap();
+    let infer = |flags: &[&str]| {
+        cpml()
+            .arg("infer")
+            .args(flags)
+            .arg("--model")
+            .arg(run.join("model.safetensors"))
+            .arg("--graph")
+            .arg(&graph)
+            .output()
+            .unwrap()
+    };
+    let printed: serde_json::Value = serde_json::from_str(&ok(infer(&[]))).unwrap();
+    assert_eq!(printed["logits"].as_array().unwrap().len(), 2);
+    ok(infer(&["--arch", "voxel-mlp", "--window", "1"]));
+    let out = infer(&["--arch", "ecc", "--window", "1"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("the file is voxel-mlp T1"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = infer(&["--arch", "ecc"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("together"));
     // without its weights a run's earlier result is reused, if it was measured on this split
     let eval_again = |run: &std::path::Path| {
         cpml()

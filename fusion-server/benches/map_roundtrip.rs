@@ -7,10 +7,8 @@
 use std::time::{Duration, Instant};
 
 use cpml_endpoint::EndpointArgs;
-use cpml_proto::keys::Keys;
-use cpml_tests::{free_tcp_endpoint, join, open};
+use cpml_system::{System, SystemSpec};
 use fusion_server::client::query_map;
-use fusion_server::config::FusionServerConfig;
 use robot_agent::config::AgentConfig;
 
 const QUERIES: usize = 1000;
@@ -18,30 +16,14 @@ const QUERIES: usize = 1000;
 fn main() {
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().expect("runtime");
     rt.block_on(async {
-        let keys = Keys::default();
-        let endpoint = free_tcp_endpoint();
-        let hub = open(&EndpointArgs::peer(std::slice::from_ref(&endpoint), &[])).await;
-        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-        let server = {
-            let hub = hub.clone();
-            tokio::spawn(async move {
-                fusion_server::shell::run(&FusionServerConfig::default(), &hub, async {
-                    let _ = stop_rx.await;
-                })
-                .await
-            })
-        };
-        let agents = [join(&endpoint, &hub).await, join(&endpoint, &hub).await];
-        let configs: Vec<AgentConfig> = (1..=2)
-            .map(|id| AgentConfig { id, duration_s: Some(5.0), downlink: false, ..Default::default() })
-            .collect();
-        let (a, b) = tokio::join!(
-            robot_agent::agent::run(&configs[0], &agents[0], std::future::pending()),
-            robot_agent::agent::run(&configs[1], &agents[1], std::future::pending())
-        );
-        a.expect("agent 1");
-        b.expect("agent 2");
-        let client = open(&EndpointArgs::client(std::slice::from_ref(&endpoint))).await;
+        let agents = (1..=2).map(|id| AgentConfig { id, duration_s: Some(5.0), downlink: false, ..Default::default() });
+        let spec = SystemSpec { agents: agents.collect(), ..Default::default() };
+        let mut system = System::start(spec).await.expect("the system starts");
+        system.wait_agents().await.expect("the agents ran");
+        let keys = system.keys().clone();
+        let client = zenoh::open(EndpointArgs::client(&[system.endpoint().to_owned()]).to_zenoh_config().unwrap())
+            .await
+            .expect("a client session");
         tokio::time::sleep(Duration::from_millis(300)).await;
         let whole = query_map(&client, &keys, "min_p=0", Duration::from_secs(2)).await.expect("the map answers");
         println!(
@@ -65,10 +47,10 @@ fn main() {
                 bytes = prost::Message::encoded_len(&r);
             }
             us.sort_by(f64::total_cmp);
-            let q = |p: f64| us[((p * us.len() as f64) as usize).min(us.len() - 1)];
+            let q = |p: f64| cpml_stats::quantile(&us, p).unwrap_or(f64::NAN);
             println!("{name:<34} {:>9.1} {:>9.1} {:>9.1} {bytes:>11}", q(0.5), q(0.9), q(0.99));
         }
-        let _ = stop_tx.send(());
-        server.await.expect("server task").expect("server");
+        client.close().await.expect("closing the client");
+        system.stop().await.expect("the system stops cleanly");
     });
 }

@@ -9,7 +9,8 @@ use cpml_endpoint::EndpointArgs;
 use cpml_proto::keys::Keys;
 use cpml_proto::v1;
 use cpml_recording::{Direction, RecordingReader};
-use cpml_tests::{free_tcp_endpoint, join, open};
+use cpml_system::{System, SystemSpec};
+use cpml_tests::{free_tcp_endpoint, open};
 use prost::Message;
 use robot_agent::config::AgentConfig;
 
@@ -101,32 +102,15 @@ async fn a_killed_recorder_leaves_a_readable_file_that_replays() {
     assert!(records.windows(2).all(|w| w[0].time_ns <= w[1].time_ns + 50_000_000), "records in time order");
 
     // replay: agents publish the recorded frames to a fresh in-process server
-    let endpoint = free_tcp_endpoint();
-    let hub = open(&EndpointArgs::peer(std::slice::from_ref(&endpoint), &[])).await;
-    let replayers = [join(&endpoint, &hub).await, join(&endpoint, &hub).await];
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = {
-        let hub = hub.clone();
-        tokio::spawn(async move {
-            let config = fusion_server::config::FusionServerConfig::default();
-            fusion_server::shell::run(&config, &hub, async {
-                let _ = stop_rx.await;
-            })
-            .await
-        })
-    };
-    tokio::time::sleep(Duration::from_millis(300)).await;
     let replay = |id: u32| AgentConfig { id, replay: Some(file.clone()), ..Default::default() };
-    let (c1, c2) = (replay(1), replay(2));
-    let (a, b) = tokio::join!(
-        robot_agent::agent::run(&c1, &replayers[0], std::future::pending()),
-        robot_agent::agent::run(&c2, &replayers[1], std::future::pending())
-    );
-    let (a, b) = (a.unwrap(), b.unwrap());
+    let mut system = System::start(SystemSpec { agents: vec![replay(1), replay(2)], ..Default::default() })
+        .await
+        .expect("the replaying system starts");
+    let replayed = system.wait_agents().await.expect("the replays ran").to_vec();
+    let (a, b) = (&replayed[0], &replayed[1]);
     assert_eq!((a.radar_frames, b.radar_frames), (radar[1], radar[2]), "every recorded frame went out again");
     tokio::time::sleep(Duration::from_millis(300)).await;
-    let _ = stop_tx.send(());
-    let report = server.await.unwrap().unwrap();
+    let report = system.stop().await.expect("the system stops cleanly").server;
     let received = report.counters.radar_frames;
     println!(
         "replayed {} frames: received {received}, paired {}, cycles {}, occupancy {}",

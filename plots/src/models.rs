@@ -3,39 +3,20 @@
 
 use std::path::Path;
 
-use anyhow::{anyhow, Context};
 use plotters::prelude::*;
 use trainer::fit::TrainReport;
 
-use crate::plot::{ensure_font, PALETTE};
-use crate::train_cmd::Row;
+use trainer::report::Row;
 
-type PlotResult = Result<(), Box<dyn std::error::Error>>;
-
-fn draw(
-    path: &Path,
-    size: (u32, u32),
-    f: impl FnOnce(&DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>) -> PlotResult,
-) -> anyhow::Result<String> {
-    ensure_font()?;
-    let run = || -> PlotResult {
-        let root = BitMapBackend::new(path, size).into_drawing_area();
-        root.fill(&WHITE)?;
-        f(&root)?;
-        root.present()?;
-        Ok(())
-    };
-    run().map_err(|e| anyhow!("{e}")).with_context(|| format!("drawing {}", path.display()))?;
-    Ok(path.display().to_string())
-}
+use crate::draw::{draw_png, PlotError, PALETTE};
 
 /// loss.png, confusion.png and pr.png of a run; returns the files written.
-pub fn training_plots(dir: &Path, report: &TrainReport) -> anyhow::Result<Vec<String>> {
+pub fn training_plots(dir: &Path, report: &TrainReport) -> Result<Vec<String>, PlotError> {
     let mut written = Vec::new();
     let title = format!("{}, seed {}", report.config.spec, report.config.seed);
     let h = &report.history;
     let top = h.iter().flat_map(|e| [e.train_loss, e.val_loss]).filter(|v| v.is_finite()).fold(0.1f64, f64::max);
-    written.push(draw(&dir.join("loss.png"), (900, 560), |root| {
+    written.push(draw_png(&dir.join("loss.png"), (900, 560), |root| {
         let mut chart = ChartBuilder::on(root)
             .caption(format!("loss per epoch — {title}"), ("sans-serif", 20))
             .margin(14)
@@ -61,7 +42,7 @@ pub fn training_plots(dir: &Path, report: &TrainReport) -> anyhow::Result<Vec<St
         Ok(())
     })?);
     let c = report.validation.confusion;
-    written.push(draw(&dir.join("confusion.png"), (560, 520), |root| {
+    written.push(draw_png(&dir.join("confusion.png"), (560, 520), |root| {
         let mut chart = ChartBuilder::on(root)
             .caption(format!("validation confusion — {title}"), ("sans-serif", 16))
             .margin(14)
@@ -93,7 +74,7 @@ pub fn training_plots(dir: &Path, report: &TrainReport) -> anyhow::Result<Vec<St
         }
         Ok(())
     })?);
-    written.push(draw(&dir.join("pr.png"), (640, 560), |root| {
+    written.push(draw_png(&dir.join("pr.png"), (640, 560), |root| {
         let mut chart = ChartBuilder::on(root)
             .caption(format!("validation precision–recall — {title}"), ("sans-serif", 16))
             .margin(14)
@@ -124,12 +105,12 @@ fn short_name(name: &str, window: usize) -> String {
 
 /// eval-f1.png: test F1 of every trained model (mean, ± sd over seeds as whiskers, the value
 /// on top), one panel per window; the best untrained baseline dashed, the voxel MLP dotted.
-pub fn eval_plot(path: &Path, rows: &[Row]) -> anyhow::Result<String> {
+pub fn eval_plot(path: &Path, rows: &[Row]) -> Result<String, PlotError> {
     let mut windows: Vec<usize> = rows.iter().map(|r| r.window).collect();
     windows.dedup();
     let lowest = rows.iter().map(|r| r.f1.0).fold(1.0f64, f64::min);
     let bottom = ((lowest - 0.05) * 20.0).floor().max(0.0) / 20.0;
-    draw(path, (760 * windows.len().max(1) as u32, 560), |root| {
+    draw_png(path, (760 * windows.len().max(1) as u32, 560), |root| {
         for (area, w) in root.split_evenly((1, windows.len().max(1))).iter().zip(&windows) {
             let models: Vec<&Row> = rows.iter().filter(|r| r.window == *w && r.seeds > 0).collect();
             let baseline =

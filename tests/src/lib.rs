@@ -1,5 +1,6 @@
 //! Helpers shared by the integration tests in `tests/tests/`: loopback Zenoh sessions that find
-//! each other only through explicit endpoints (no multicast), on free ports.
+//! each other only through explicit endpoints (no multicast), on free ports. Whole systems
+//! (server, links, agents) come from `cpml_system::System`.
 #![deny(missing_docs)]
 
 use cpml_endpoint::EndpointArgs;
@@ -9,11 +10,9 @@ pub fn workspace_root() -> std::path::PathBuf {
     std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("the tests crate is in the workspace").to_owned()
 }
 
-/// A TCP endpoint on a currently free loopback port.
+/// A TCP endpoint on a free loopback port (the system's port allocator).
 pub fn free_tcp_endpoint() -> String {
-    let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("bind an ephemeral port");
-    let port = listener.local_addr().expect("local address").port();
-    format!("tcp/127.0.0.1:{port}")
+    cpml_system::ports::free_tcp_endpoint().expect("a free loopback port")
 }
 
 /// Opens a peer session connected to `hub` and waits until it is connected.
@@ -21,10 +20,12 @@ pub async fn join(hub_endpoint: &str, hub: &zenoh::Session) -> zenoh::Session {
     open_joined(&EndpointArgs::peer(&[], &[hub_endpoint.to_owned()]), hub).await
 }
 
-/// Opens a session from `args` and waits (up to 5 s) until it is connected to `hub`.
+/// Opens a session from `args` and waits (up to 5 s) until it is connected to `hub`; panics
+/// if it does not connect.
 pub async fn open_joined(args: &EndpointArgs, hub: &zenoh::Session) -> zenoh::Session {
     let s = open(args).await;
-    cpml_endpoint::wait_connected(&s, hub.zid(), std::time::Duration::from_secs(5)).await;
+    let connected = cpml_endpoint::wait_connected(&s, hub.zid(), std::time::Duration::from_secs(5)).await;
+    assert!(connected, "a session did not connect to the hub {} within 5 s", hub.zid());
     s
 }
 

@@ -6,11 +6,12 @@ use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+use cpml_endpoint::unix_now_ns;
 use cpml_proto::keys::Keys;
 use cpml_proto::v1::ClockSyncRequest;
 use cpml_proto::{wire, SCHEMA_VERSION};
 use cpml_tests::{free_tcp_endpoint, join, open};
-use robot_agent::agent::{self, unix_now_ns};
+use robot_agent::agent;
 use robot_agent::config::AgentConfig;
 use zenoh::sample::SampleKind;
 

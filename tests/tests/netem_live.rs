@@ -4,17 +4,13 @@
 //! are refused and counted while the link keeps its last good profile.
 
 use std::collections::HashMap;
-use std::sync::Arc;
 use std::time::Duration;
 
-use cpml_endpoint::EndpointArgs;
 use cpml_proto::keys::Keys;
-use cpml_tests::{join, open, open_joined};
-use fusion_server::config::FusionServerConfig;
+use cpml_system::{LinkSpec, System, SystemSpec};
+use netem::profiles::LinkProfile;
 use netem::proxy::Transport;
-use netem_node::config::LinkConfig;
-use netem_node::control::{self, LinkService};
-use robot_agent::agent::{self, unix_now_ns};
+use netem_node::control;
 use robot_agent::config::AgentConfig;
 
 const LOSS: f64 = 0.2;
@@ -31,62 +27,19 @@ fn loss(before: &HashMap<String, u64>, after: &HashMap<String, u64>, received: &
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn lossy_link_shows_in_server_counters_and_changes_at_run_time() {
-    let keys = Keys::default();
-    let port = std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let (tcp, udp) = (format!("tcp/127.0.0.1:{port}"), format!("udp/127.0.0.1:{port}"));
-    let hub = open(&EndpointArgs::peer(&[tcp.clone(), udp], &[])).await;
-
-    // one UDP link per robot in front of the server's udp listener, controlled over Zenoh
-    let links: Vec<Arc<LinkService>> = (1..=2)
-        .map(|id| {
-            let config = LinkConfig {
-                name: format!("robot{id}"),
-                transport: Transport::Udp,
-                listen: "127.0.0.1:0".into(),
-                upstream: format!("127.0.0.1:{port}"),
-                profile: "ideal".into(),
-                seed: id,
-            };
-            Arc::new(LinkService::start(config.resolve(0).unwrap()).unwrap())
-        })
-        .collect();
-    let control_session = join(&tcp, &hub).await;
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
-        let _ = rx.wait_for(|s| *s).await;
+    let agents = (1..=2).map(|id| AgentConfig { id, duration_s: Some(13.0), ..Default::default() }).collect();
+    let ideal = LinkProfile::shipped("ideal").unwrap();
+    let spec = SystemSpec {
+        agents,
+        // one UDP link per robot in front of the server's udp listener, controlled over Zenoh;
+        // the robots are clients behind them: their traffic goes through the link, never around it
+        links: Some(LinkSpec { robots: Vec::new(), transport: Transport::Udp, profile: ideal, seed: 0 }),
+        ..Default::default()
     };
-    let control = {
-        let (links, keys, rx) = (links.clone(), keys.clone(), stop_rx.clone());
-        tokio::spawn(async move { control::serve(&control_session, &keys, &links, stopped(rx)).await })
-    };
-    let server = {
-        let (hub, rx) = (hub.clone(), stop_rx.clone());
-        tokio::spawn(async move { fusion_server::shell::run(&FusionServerConfig::default(), &hub, stopped(rx)).await })
-    };
-    let mut agents = Vec::new();
-    for l in &links {
-        // clients: a robot's traffic goes through its link, never around it
-        agents.push(open_joined(&EndpointArgs::client(&[format!("udp/{}", l.local_addr())]), &hub).await);
-    }
-    let user = join(&tcp, &hub).await; // a client driving the links, as the sweep or CLI would
-    tokio::time::sleep(Duration::from_millis(500)).await;
-
-    let epoch = unix_now_ns();
-    let runs: Vec<_> = agents
-        .iter()
-        .cloned()
-        .enumerate()
-        .map(|(i, session)| {
-            let c = AgentConfig {
-                id: i as u32 + 1,
-                duration_s: Some(13.0),
-                session_epoch_unix_ns: epoch,
-                ..Default::default()
-            };
-            tokio::spawn(async move { agent::run(&c, &session, std::future::pending()).await })
-        })
-        .collect();
-
+    let mut system = System::start(spec).await.expect("the system starts");
+    let (keys, links) = (system.keys().clone(), system.links().to_vec());
+    let hub = system.hub().clone();
+    let user = system.join().await.expect("a client joins"); // drives the links, as the sweep or CLI would
     tokio::time::sleep(Duration::from_secs(3)).await;
     let ideal_start = counters(&hub, &keys).await;
     tokio::time::sleep(Duration::from_secs(2)).await;
@@ -118,14 +71,12 @@ async fn lossy_link_shows_in_server_counters_and_changes_at_run_time() {
     let ideal2_start = counters(&hub, &keys).await;
     tokio::time::sleep(Duration::from_secs(2)).await;
     let ideal2_end = counters(&hub, &keys).await;
-    for r in runs {
-        r.await.unwrap().unwrap();
-    }
-    let _ = stop_tx.send(true);
-    server.await.unwrap().unwrap();
-    control.await.unwrap().unwrap();
+    system.wait_agents().await.expect("the agents ran");
+    user.close().await.unwrap();
+    let report = system.stop().await.expect("the system stops cleanly");
+    assert_eq!(report.links.len(), 2);
 
-    let up = links[0].status().stats.uplink.link;
+    let up = report.links[0].stats.uplink.link;
     let link_loss = up.lost as f64 / up.sent as f64;
     let phases = [
         ("ideal", &ideal_start, &lossy_start),

@@ -11,8 +11,8 @@ use std::time::Duration;
 use cpml_endpoint::access::{router_config, Credentials, Role};
 use cpml_endpoint::EndpointArgs;
 use cpml_proto::keys::Keys;
+use cpml_system::{Network, System, SystemSpec};
 use cpml_tests::{free_tcp_endpoint, open};
-use fusion_server::config::FusionServerConfig;
 use robot_agent::config::AgentConfig;
 
 /// Counts the samples on `key` (and those equal to `marker`).
@@ -59,32 +59,28 @@ async fn the_router_authenticates_and_enforces_each_role() {
     let wrong = EndpointArgs { password: Some("not-the-password".into()), ..as_role(Role::Robot(1)) };
     assert!(zenoh::open(wrong.to_zenoh_config().unwrap()).await.is_err(), "a wrong password connected");
 
-    let server_session = open(&as_role(Role::Server)).await;
-    let robot1 = open(&as_role(Role::Robot(1))).await;
+    // the server and robot 1's agent: a system whose every session is a client of the router
+    let spec = SystemSpec {
+        agents: vec![AgentConfig { id: 1, duration_s: Some(3.0), ..Default::default() }],
+        network: Network::Router { server: as_role(Role::Server), robots: [(1, as_role(Role::Robot(1)))].into() },
+        ..Default::default()
+    };
+    let mut system = System::start(spec).await.expect("the secured system starts");
+    let server_session = system.hub().clone();
+    let robot1 = system.agent_session(1).expect("robot 1's session").clone();
     let robot2 = open(&as_role(Role::Robot(2))).await;
     let operator = open(&as_role(Role::Operator)).await;
 
     // the allowed paths: robot 1 → server (radar, pose, clock sync, liveliness), the server's
-    // occupancy to the robots and the operator, the map and stats to the operator
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = {
-        let s = server_session.clone();
-        tokio::spawn(async move {
-            fusion_server::shell::run(&FusionServerConfig::default(), &s, async {
-                let _ = stop_rx.await;
-            })
-            .await
-        })
-    };
-    // robot 1 watches occupancy while the operator and robot 2 try to forge it (a session sees
+    // occupancy to the robots and the operator, the map and stats to the operator.
+    // Robot 1 watches occupancy while the operator and robot 2 try to forge it (a session sees
     // its own puts locally, so the watcher must be another session)
     let (frames_at_robot1, forged_at_robot1, _sub_r1) = counter(&robot1, keys.occupancy_frame(), b"forged").await;
     let (frames_at_operator, _, _sub_op) = counter(&operator, keys.occupancy_frame(), b"forged").await;
     // a probe with the server's rights on robot 2's radar key
     let (robot2_radar, impersonated, _probe) = counter(&server_session, keys.radar(2), b"impersonation").await;
     tokio::time::sleep(Duration::from_millis(500)).await;
-    let agent = AgentConfig { id: 1, duration_s: Some(3.0), ..Default::default() };
-    let report = robot_agent::agent::run(&agent, &robot1, std::future::pending()).await.unwrap();
+    let report = system.wait_agents().await.expect("robot 1 ran")[0].clone();
 
     // refused: robot 1 publishing as robot 2; the operator and a robot publishing occupancy
     for _ in 0..20 {
@@ -107,8 +103,7 @@ async fn the_router_authenticates_and_enforces_each_role() {
         .await
         .expect("the map for the operator");
     let robot_map = fusion_server::client::query_map(&robot2, &keys, "limit=1", Duration::from_secs(2)).await;
-    let _ = stop_tx.send(());
-    let server_report = server.await.unwrap().unwrap();
+    let server_report = system.stop().await.expect("the system stops cleanly").server;
     println!(
         "robot 1 sent {} frames, server received {}; occupancy at robot 1 {}, at operator {}; probe {} (impersonated {})",
         report.radar_frames,
@@ -131,7 +126,7 @@ async fn the_router_authenticates_and_enforces_each_role() {
     // the server saw the 5 (undecodable) messages robot 2 put on its own key, not the 20 of robot 1
     assert_eq!(server_report.counters.rejected.values().sum::<u64>(), 5, "{:?}", server_report.counters.rejected);
 
-    for s in [server_session, robot1, robot2, operator, router] {
+    for s in [robot2, operator, router] {
         s.close().await.unwrap();
     }
     std::fs::remove_dir_all(&dir).unwrap();

@@ -3,13 +3,12 @@
 
 use std::time::Duration;
 
+use cpml_endpoint::unix_now_ns;
 use cpml_proto::codec::RadarPoint;
 use cpml_proto::keys::Keys;
 use cpml_proto::v1::{self, PointCodec};
 use cpml_proto::wire;
-use cpml_tests::{free_tcp_endpoint, join, open};
-use fusion_server::config::FusionServerConfig;
-use robot_agent::agent::{self, unix_now_ns};
+use cpml_system::{System, SystemSpec};
 use robot_agent::config::AgentConfig;
 
 async fn stats(session: &zenoh::Session, keys: &Keys) -> v1::ServerStats {
@@ -22,32 +21,20 @@ fn frame(robot: u32, seq: u64, stamp: i64, points: &[RadarPoint], codec: PointCo
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn hostile_messages_are_counted_and_fusion_continues() {
-    let keys = Keys::default();
-    let endpoint = free_tcp_endpoint();
-    let hub = open(&cpml_endpoint::EndpointArgs::peer(std::slice::from_ref(&endpoint), &[])).await;
-    let server_session = join(&endpoint, &hub).await;
-    let agents = [join(&endpoint, &hub).await, join(&endpoint, &hub).await];
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(async move {
-        let config = FusionServerConfig::default();
-        let r = fusion_server::shell::run(&config, &server_session, async {
-            let _ = stop_rx.await;
-        })
-        .await;
-        (r, server_session)
-    });
-    tokio::time::sleep(Duration::from_millis(500)).await;
-
-    let epoch = unix_now_ns();
-    let configs: Vec<AgentConfig> = [1u32, 2]
-        .map(|id| AgentConfig { id, duration_s: Some(6.0), session_epoch_unix_ns: epoch, ..Default::default() })
-        .into();
+    let agents = [1u32, 2].map(|id| AgentConfig { id, duration_s: Some(6.0), ..Default::default() }).into();
+    let mut system = System::start(SystemSpec { agents, ..Default::default() }).await.expect("the system starts");
+    let keys = system.keys().clone();
+    let hub = system.join().await.expect("a client joins");
     let attack = async {
         tokio::time::sleep(Duration::from_secs(2)).await;
         let before = stats(&hub, &keys).await;
         let good = [RadarPoint { x_m: 2.0, y_m: 0.0, z_m: 0.3, doppler_mps: 0.0, snr_db: 12.0, noise_db: 50.0 }];
-        let mut nan = good;
-        nan[0].y_m = f32::NAN;
+        let nan_pose = v1::Pose {
+            header: Some(wire::header(2, 1 << 40, unix_now_ns())),
+            x_m: f64::NAN,
+            qw: 1.0,
+            ..Default::default()
+        };
         let raw_nan = {
             let mut f = frame(1, 1 << 40, unix_now_ns(), &good, PointCodec::RawF32);
             let mut bytes = f.points.to_vec();
@@ -64,6 +51,7 @@ async fn hostile_messages_are_counted_and_fusion_continues() {
             (keys.pose(2), b"not a pose at all".to_vec()),
             (keys.radar(1), wire::encode(&old_schema)),
             (keys.radar(1), wire::encode(&raw_nan)),
+            (keys.pose(2), wire::encode(&nan_pose)),
             (keys.radar(1), wire::encode(&huge)),
             (keys.radar(9), wire::encode(&frame(9, 0, unix_now_ns(), &good, PointCodec::QuantDeltaRice))),
             (keys.radar(2), wire::encode(&frame(1, 1 << 43, unix_now_ns(), &good, PointCodec::QuantDeltaRice))),
@@ -72,30 +60,23 @@ async fn hostile_messages_are_counted_and_fusion_continues() {
             // robot 1's first sequence number again
             (keys.radar(1), wire::encode(&frame(1, 0, unix_now_ns(), &good, PointCodec::QuantDeltaRice))),
         ];
-        let publisher = open(&cpml_endpoint::EndpointArgs::peer(&[], std::slice::from_ref(&endpoint))).await;
+        let publisher = system.join().await.expect("the attacker joins");
         tokio::time::sleep(Duration::from_millis(300)).await;
         for _ in 0..3 {
             for (key, bytes) in &attacks {
                 publisher.put(key.as_str(), bytes.clone()).await.unwrap();
             }
         }
-        let _ = nan;
         tokio::time::sleep(Duration::from_millis(300)).await;
         publisher.close().await.unwrap();
         before
     };
-    let (a, b, before) = tokio::join!(
-        agent::run(&configs[0], &agents[0], std::future::pending()),
-        agent::run(&configs[1], &agents[1], std::future::pending()),
-        attack
-    );
-    a.unwrap();
-    b.unwrap();
+    let before = attack.await;
+    system.wait_agents().await.expect("the agents ran to the end");
     tokio::time::sleep(Duration::from_millis(300)).await;
     let after = stats(&hub, &keys).await;
-    let _ = stop_tx.send(());
-    let (report, _s) = server.await.unwrap();
-    report.expect("the server ran to the end");
+    hub.close().await.unwrap();
+    system.stop().await.expect("the server ran to the end");
 
     println!("rejected: {:?}", after.rejected);
     for kind in [
@@ -109,7 +90,7 @@ async fn hostile_messages_are_counted_and_fusion_continues() {
         "duplicate_seq",
     ] {
         let n = after.rejected.get(kind).copied().unwrap_or(0);
-        let expected = if kind == "decode" { 6 } else { 3 };
+        let expected = if kind == "decode" || kind == "non_finite" { 6 } else { 3 };
         assert_eq!(n, expected, "{kind}: {:?}", after.rejected);
     }
     let cycles_before = before.counters["cycles"];

@@ -5,12 +5,15 @@
 //! - [`fit`]: the training loop, its settings and report.
 //! - [`metrics`]: confusion matrix, P/R/F1, distance accuracy, latency summaries.
 //! - [`evaluate`]: test metrics of a model and the baselines that need no training.
+//! - [`report`]: `cpml eval`'s engine: runs evaluated (or their stored results reused), seeds
+//!   aggregated into rows beside the baselines, the Markdown table.
 #![deny(missing_docs)]
 
 pub mod data;
 pub mod evaluate;
 pub mod fit;
 pub mod metrics;
+pub mod report;
 
 /// Why training or evaluation failed.
 #[derive(Debug, thiserror::Error)]
@@ -30,6 +33,17 @@ pub enum TrainError {
     /// A tensor operation failed.
     #[error("tensor: {0}")]
     Tensor(#[from] candle_core::Error),
+    /// A file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// A report is unreadable or does not fit the data it is evaluated on.
+    #[error("{0}")]
+    Report(String),
     /// The loss became NaN or infinite.
     #[error("training diverged in epoch {epoch} (non-finite loss); lower the learning rate")]
     Diverged {

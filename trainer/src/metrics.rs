@@ -6,7 +6,7 @@ use crate::data::Sample;
 /// Distance thresholds of the distance accuracy, m.
 pub const DISTANCE_TAUS_M: [f32; 3] = [0.15, 0.25, 0.35];
 
-pub use fusion_core::stats::Confusion;
+pub use cpml_stats::Confusion;
 
 /// Every metric of one model on one split.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -99,7 +99,7 @@ impl LatencySummary {
             return LatencySummary::default();
         }
         ms.sort_by(f64::total_cmp);
-        let at = |q: f64| ms[((q * ms.len() as f64).ceil() as usize).clamp(1, ms.len()) - 1];
+        let at = |q: f64| cpml_stats::quantile(&ms, q).unwrap_or(0.0);
         LatencySummary {
             count: ms.len(),
             mean_ms: ms.iter().sum::<f64>() / ms.len() as f64,

@@ -4,39 +4,13 @@
 
 use std::collections::{BTreeMap, HashMap};
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use netem::link::{Link, Packet};
 use netem::profile::DirectionProfile;
 use netem::stream::StreamLink;
 
-/// A message seen arriving.
-#[derive(Debug, Clone, Copy)]
-pub struct Arrival {
-    /// Robot id.
-    pub robot: u32,
-    /// Sequence number.
-    pub seq: u64,
-    /// Sensor time, robot clock, ns.
-    pub stamp_ns: i64,
-    /// Arrival time, observer clock, ns.
-    pub received_ns: i64,
-    /// Payload size.
-    pub bytes: usize,
-}
-
-/// A fusion cycle's summary as seen by the observer.
-#[derive(Debug, Clone)]
-pub struct CycleSeen {
-    /// When the server published it (server clock).
-    pub published_ns: i64,
-    /// When the observer got it.
-    pub received_ns: i64,
-    /// Whether it fused a single robot's frame.
-    pub single_robot: bool,
-    /// Its frames: (robot, seq, sensor time in the robot's clock).
-    pub sources: Vec<(u32, u64, i64)>,
-}
+pub use crate::observer::{Arrival, CycleSeen};
 
 /// Everything one point observed.
 #[derive(Debug, Default)]
@@ -73,7 +47,7 @@ impl Observation {
 
 /// Latency percentiles, ms; a tail quantile q is given only when the sample has at least one
 /// value beyond it (n·(1 − q) ≥ 1).
-#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 pub struct LatencyMs {
     /// Samples.
     pub n: usize,
@@ -100,7 +74,7 @@ impl LatencyMs {
         let n = samples_ns.len();
         let q = |q: f64| {
             (n > 0 && n as f64 * (1.0 - q) >= 1.0 - 1e-9)
-                .then(|| fusion_core::stats::quantile_floor(samples_ns, q).map(|v| v as f64 / 1e6))
+                .then(|| cpml_stats::quantile(samples_ns, q).map(|v| v as f64 / 1e6))
                 .flatten()
         };
         LatencyMs {
@@ -117,7 +91,7 @@ impl LatencyMs {
 }
 
 /// Delivery of one stream in the window.
-#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq)]
 pub struct Delivery {
     /// Messages the robots sent (from their sequence numbers).
     pub sent: u64,
@@ -128,7 +102,7 @@ pub struct Delivery {
 }
 
 /// The study's figures for one point.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct PointMetrics {
     /// Radar frame delivery.
     pub radar_delivery: Delivery,
@@ -259,12 +233,12 @@ pub fn model_latency(
     period_ns: i64,
     n: usize,
     seed: u64,
-) -> Result<(LatencyMs, f64), String> {
+) -> Result<(LatencyMs, f64), netem::profile::ProfileError> {
     let mut delays = Vec::with_capacity(n);
     let mut lost = 0usize;
     match tcp_retransmit_ms {
         Some(rto) => {
-            let mut s = StreamLink::new(profile.clone(), seed, rto).map_err(|e| e.to_string())?;
+            let mut s = StreamLink::new(profile.clone(), seed, rto)?;
             for i in 0..n {
                 let now = i as i64 * period_ns;
                 let segments = bytes.div_ceil(netem::tcp::SEGMENT_BYTES).max(1);
@@ -278,7 +252,7 @@ pub fn model_latency(
             }
         }
         None => {
-            let mut link = Link::new(profile.clone(), seed).map_err(|e| e.to_string())?;
+            let mut link = Link::new(profile.clone(), seed)?;
             for i in 0..n {
                 let now = i as i64 * period_ns;
                 match link.send(now, Packet { bytes: vec![0; bytes.max(1)], flow: 0 }) {
@@ -310,7 +284,7 @@ mod tests {
     fn percentiles_only_where_the_sample_allows() {
         let mut v: Vec<i64> = (1..=1000).map(|i| i * 1_000_000).collect();
         let l = LatencyMs::of(&mut v);
-        assert_eq!((l.p50, l.p99, l.p99_9, l.p99_99), (Some(501.0), Some(991.0), Some(1000.0), None));
+        assert_eq!((l.p50, l.p99, l.p99_9, l.p99_99), (Some(500.0), Some(990.0), Some(999.0), None));
         assert_eq!(LatencyMs::of(&mut []).max, None);
     }
 

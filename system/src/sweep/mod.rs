@@ -1,0 +1,468 @@
+//! The sweep engine: the live system (agents → one netem link each → fusion server) under each
+//! network condition of a grid, and the report.
+//!
+//! In process, every point gets a fresh [`System`]: a server session listening on TCP and
+//! UDP, one link per robot (started ideal so the sessions connect and the clocks are
+//! estimated, then switched to the point's profile over Zenoh, as a deployed system would
+//! be), and agents whose clocks are exact, so sensor time is comparable with arrival time
+//! without the clock estimator's error. Against a deployed system, one session drives the
+//! deployment's links and observes it. Either way an observer on the server's side records
+//! every radar frame, pose and cycle summary with its arrival time; [`metrics`] turns that
+//! into the figures. Points run one after another.
+
+pub mod metrics;
+pub mod report;
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use cpml_endpoint::unix_now_ns;
+use cpml_proto::keys::Keys;
+use cpml_world::Scenario;
+use fusion_server::config::FusionServerConfig;
+use netem::profile::Loss;
+use netem::profiles::LinkProfile;
+use netem::proxy::Transport;
+use netem::stream::StreamLink;
+use netem_node::control::{self, NetemStatus};
+use robot_agent::config::AgentConfig;
+
+use crate::error::SystemError;
+use crate::observer::Observer;
+use crate::system::{LinkSpec, System, SystemSpec};
+use metrics::{measure, model_latency, Observation};
+use report::{Condition, ModelTail, PointResult, SweepReport};
+
+/// Why a sweep could not be planned or run.
+#[derive(Debug, thiserror::Error)]
+pub enum SweepError {
+    /// A setting is out of range (the field is named as the CLI spells it).
+    #[error("{field}: {message}")]
+    Invalid {
+        /// The setting.
+        field: &'static str,
+        /// What is wrong.
+        message: String,
+    },
+    /// The in-process system failed.
+    #[error(transparent)]
+    System(#[from] SystemError),
+    /// The deployed system did not answer as expected.
+    #[error("the deployed system: {0}")]
+    Deployed(String),
+    /// A report could not be written or read.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// A report could not be encoded or decoded.
+    #[error("report: {0}")]
+    Report(String),
+    /// A point failed.
+    #[error("point {label} over {transport}: {source}")]
+    Point {
+        /// The condition's label.
+        label: String,
+        /// Its transport.
+        transport: Transport,
+        /// The cause.
+        source: Box<SweepError>,
+    },
+}
+
+fn invalid(field: &'static str, message: impl Into<String>) -> SweepError {
+    SweepError::Invalid { field, message: message.into() }
+}
+
+/// A deployed system to drive: one session that reaches its links and server.
+pub struct Deployed {
+    /// The session.
+    pub session: zenoh::Session,
+    /// Its key layout.
+    pub keys: Keys,
+    /// The links to reconfigure (names in the netem service's config).
+    pub links: Vec<String>,
+    /// How long a query may take.
+    pub timeout: Duration,
+}
+
+/// What to sweep.
+#[derive(Debug, Clone)]
+pub struct SweepSpec {
+    /// Link profiles (shipped names or files).
+    pub profiles: Vec<String>,
+    /// Transports (in process; a deployment's links have theirs).
+    pub transports: Vec<Transport>,
+    /// Grid over the uplink base delay, ms (replaces each profile's); empty: the profiles'.
+    pub delay_ms: Vec<f64>,
+    /// Grid over uplink Bernoulli loss (replaces each profile's loss model); empty: theirs.
+    pub loss: Vec<f64>,
+    /// Measured seconds per point.
+    pub seconds: f64,
+    /// Seconds at each point's start left out of the figures.
+    pub warmup_s: f64,
+    /// Deadline budgets, ms.
+    pub budgets_ms: Vec<f64>,
+    /// Layout (shipped name or file).
+    pub layout: String,
+    /// Scenario.
+    pub scenario: Scenario,
+    /// Session seed (also the links').
+    pub seed: u64,
+    /// Simulated messages per point for the link model's own tail (p99.999).
+    pub model_messages: usize,
+}
+
+/// What a sweep tells its caller while it runs.
+pub trait SweepProgress: Sync {
+    /// Point `index` of `total` starts.
+    fn point_started(&self, index: usize, total: usize, condition: &Condition);
+    /// How far point `index` is, 0..=1.
+    fn point_fraction(&self, index: usize, fraction: f64);
+    /// Point `index` is done.
+    fn point_done(&self, index: usize, result: &PointResult);
+}
+
+/// A point planned: its condition and the profile it runs.
+pub type PlannedPoint = (Condition, LinkProfile);
+
+impl SweepSpec {
+    /// Validates the settings into the grid's points. For a deployed system, whose
+    /// transport is fixed, one point per distinct condition label.
+    pub fn plan(&self, deployed: bool) -> Result<Vec<PlannedPoint>, SweepError> {
+        if !(self.seconds.is_finite() && self.seconds > 0.0) {
+            return Err(invalid("--seconds", "must be a positive number"));
+        }
+        if !(self.warmup_s.is_finite() && self.warmup_s >= 0.0) {
+            return Err(invalid("--warmup-s", "must be a non-negative number"));
+        }
+        if self.budgets_ms.is_empty() || !self.budgets_ms.iter().all(|b| b.is_finite() && *b > 0.0) {
+            return Err(invalid("--budgets-ms", "must be positive numbers"));
+        }
+        if self.model_messages < 1000 {
+            return Err(invalid("--model-messages", "must be at least 1000"));
+        }
+        if self.profiles.is_empty() || self.transports.is_empty() {
+            return Err(invalid("--profiles / --transports", "name at least one each"));
+        }
+        cpml_world::Layout::load(&self.layout).map_err(|e| invalid("--layout", e.to_string()))?;
+        let delays: Vec<Option<f64>> =
+            if self.delay_ms.is_empty() { vec![None] } else { self.delay_ms.iter().copied().map(Some).collect() };
+        let losses: Vec<Option<f64>> =
+            if self.loss.is_empty() { vec![None] } else { self.loss.iter().copied().map(Some).collect() };
+        let transports = if deployed { &self.transports[..1] } else { &self.transports[..] };
+        let mut points: Vec<PlannedPoint> = Vec::new();
+        for name in &self.profiles {
+            let base = LinkProfile::load(name).map_err(|e| invalid("--profiles", e.to_string()))?;
+            for &transport in transports {
+                for &delay_ms in &delays {
+                    for &loss in &losses {
+                        let mut p = base.clone();
+                        if let Some(d) = delay_ms {
+                            p.uplink.delay_ms = d;
+                        }
+                        if let Some(l) = loss {
+                            p.uplink.loss = Loss::Bernoulli { p: l };
+                        }
+                        p.uplink.validate().map_err(|e| invalid("--delay-ms / --loss", format!("uplink.{e}")))?;
+                        let condition = Condition { profile: base.name.clone(), transport, delay_ms, loss };
+                        if !points.iter().any(|(c, _)| *c == condition) {
+                            points.push((condition, p));
+                        }
+                    }
+                }
+            }
+        }
+        Ok(points)
+    }
+
+    /// Wall seconds one point takes, about.
+    pub fn point_seconds(&self) -> f64 {
+        self.seconds + self.warmup_s + 3.0
+    }
+
+    /// Runs every point (in process, or against `deployed`) and reports.
+    pub async fn run(
+        &self,
+        deployed: Option<&Deployed>,
+        progress: &dyn SweepProgress,
+    ) -> Result<SweepReport, SweepError> {
+        let points = self.plan(deployed.is_some())?;
+        let deployment = match deployed {
+            Some(d) => Some(connect_deployed(d).await?),
+            None => None,
+        };
+        let mut results = Vec::new();
+        for (i, (condition, profile)) in points.iter().enumerate() {
+            let mut condition = condition.clone();
+            if let Some((_, transport)) = &deployment {
+                condition.transport = *transport;
+            }
+            progress.point_started(i, points.len(), &condition);
+            let tick = |f: f64| progress.point_fraction(i, f);
+            let result = match (&deployment, deployed) {
+                (Some((observer, _)), Some(d)) => self.deployed_point(d, observer, &condition, profile, &tick).await,
+                _ => self.in_process_point(&condition, profile, &tick).await,
+            };
+            let result = result.map_err(|e| SweepError::Point {
+                label: condition.label(),
+                transport: condition.transport,
+                source: Box::new(e),
+            })?;
+            progress.point_done(i, &result);
+            results.push(result);
+        }
+        Ok(SweepReport {
+            unix_time_s: unix_now_ns() / 1_000_000_000,
+            seconds: self.seconds,
+            budgets_ms: self.budgets_ms.clone(),
+            layout: self.layout.clone(),
+            scenario: self.scenario.to_string(),
+            points: results,
+        })
+    }
+
+    /// One point in process: a fresh server, links and agents.
+    async fn in_process_point(
+        &self,
+        condition: &Condition,
+        profile: &LinkProfile,
+        tick: &(dyn Fn(f64) + Sync),
+    ) -> Result<PointResult, SweepError> {
+        let run_s = self.warmup_s + self.seconds;
+        let agent = |id: u32| AgentConfig {
+            id,
+            layout: self.layout.clone(),
+            scenario: self.scenario,
+            seed: self.seed,
+            duration_s: Some(run_s),
+            ..AgentConfig::default()
+        };
+        let ideal = LinkProfile::shipped("ideal").ok_or_else(|| invalid("--profiles", "no shipped ideal profile"))?;
+        let spec = SystemSpec {
+            server: FusionServerConfig { layout: self.layout.clone(), ..Default::default() },
+            agents: vec![agent(1), agent(2)],
+            links: Some(LinkSpec {
+                robots: Vec::new(),
+                transport: condition.transport,
+                profile: ideal,
+                seed: self.seed,
+            }),
+            record_arrivals: true,
+            ..Default::default()
+        };
+        let mut system = System::start(spec).await?;
+        let epoch = system.epoch_ns();
+        let measured = async {
+            // the server holds a robot's messages until it knows its clock: switch the links
+            // once both clocks are estimated (over the ideal links), within the warm-up
+            system.wait_for_clocks(Duration::from_secs(5)).await?;
+            system.set_profile(profile).await?;
+            let switched = unix_now_ns();
+            let window_start = (epoch + (self.warmup_s * 1e9) as i64).max(switched + 100_000_000);
+            let window_end = epoch + (run_s * 1e9) as i64;
+            if window_end <= window_start {
+                return Err(invalid("--seconds / --warmup-s", "no measurement window left: raise either"));
+            }
+            system.wait_agents().await?;
+            tokio::time::sleep(Duration::from_millis(500)).await; // the last frames' deadlines
+            Ok((window_start, window_end))
+        };
+        let window = tokio::select! {
+            w = measured => w,
+            _ = ticker(epoch, run_s, tick) => unreachable!("the ticker never ends"),
+        };
+        let window = match window {
+            Ok(w) => w,
+            Err(e) => {
+                let _ = system.stop().await;
+                return Err(e);
+            }
+        };
+        let report = system.stop().await?;
+        let o = report.observed;
+        // the agents' clocks are exact: no offsets
+        let obs = Observation {
+            window_ns: window,
+            clock_offset_ns: BTreeMap::new(),
+            radar: o.radar,
+            poses: o.poses,
+            cycles: o.cycles,
+        };
+        self.point_result(condition, profile, &obs, report.links)
+    }
+
+    /// One point against a deployed system, over Zenoh alone: set the links' profile, wait the
+    /// warm-up, observe, read the links' status. The clock offsets come from the server's stats.
+    async fn deployed_point(
+        &self,
+        d: &Deployed,
+        observer: &Observer,
+        condition: &Condition,
+        profile: &LinkProfile,
+        tick: &(dyn Fn(f64) + Sync),
+    ) -> Result<PointResult, SweepError> {
+        let message = toml::to_string(profile).map_err(|e| SweepError::Report(e.to_string()))?;
+        for l in &d.links {
+            control::set_profile(&d.session, &d.keys, l, &message, Duration::from_secs(2))
+                .await
+                .map_err(|e| SweepError::Deployed(format!("setting link {l}'s profile: {e}")))?;
+        }
+        let started = unix_now_ns();
+        let observe = async {
+            tokio::time::sleep(Duration::from_secs_f64(self.warmup_s)).await;
+            observer.clear();
+            let t0 = unix_now_ns();
+            tokio::time::sleep(Duration::from_secs_f64(self.seconds)).await;
+            let t1 = unix_now_ns();
+            tokio::time::sleep(Duration::from_millis(500)).await; // in-window frames still on their way
+            (t0, t1)
+        };
+        let window = tokio::select! {
+            w = observe => w,
+            _ = ticker(started, self.warmup_s + self.seconds + 0.5, tick) => unreachable!("the ticker never ends"),
+        };
+        let stats = fusion_server::client::query_stats(&d.session, &d.keys, d.timeout)
+            .await
+            .map_err(|e| SweepError::Deployed(format!("the server's clocks: {e}")))?;
+        let offsets = stats.clocks.iter().map(|c| (c.robot_id, c.offset_ns.round() as i64)).collect();
+        let mut links = Vec::new();
+        for l in &d.links {
+            links.push(link_status(d, l, d.timeout).await?);
+        }
+        let o = observer.take();
+        // window in server time: what the robots stamped between t0 and t1
+        let obs = Observation {
+            window_ns: window,
+            clock_offset_ns: offsets,
+            radar: o.radar,
+            poses: o.poses,
+            cycles: o.cycles,
+        };
+        self.point_result(condition, profile, &obs, links)
+    }
+
+    /// The figures of one point from what the observer saw.
+    fn point_result(
+        &self,
+        condition: &Condition,
+        profile: &LinkProfile,
+        obs: &Observation,
+        links: Vec<NetemStatus>,
+    ) -> Result<PointResult, SweepError> {
+        let live = measure(obs, &self.budgets_ms);
+        let mut uplink: Vec<f64> = obs.uplink_ns(&obs.radar).into_iter().map(|ns| ns as f64 / 1e6).collect();
+        uplink.sort_by(f64::total_cmp);
+        let tcp_rto = (condition.transport == Transport::Tcp).then(|| {
+            profile
+                .retransmit_ms
+                .unwrap_or_else(|| StreamLink::default_retransmit_ms(&profile.uplink, &profile.downlink))
+        });
+        let bytes = live.radar_bytes_mean.round().max(1.0) as usize;
+        let (latency, loss) =
+            model_latency(&profile.uplink, tcp_rto, bytes, 33_333_333, self.model_messages, self.seed)
+                .map_err(|e| invalid("--profiles", format!("uplink.{e}")))?;
+        Ok(PointResult {
+            condition: condition.clone(),
+            live,
+            model: ModelTail { messages: self.model_messages, latency, loss },
+            links,
+            occupancy_f1: None,
+            uplink_cdf_ms: thin(&uplink, 400),
+        })
+    }
+}
+
+async fn link_status(d: &Deployed, link: &str, timeout: Duration) -> Result<NetemStatus, SweepError> {
+    control::status(&d.session, &d.keys, link, timeout)
+        .await
+        .map_err(|e| SweepError::Deployed(format!("link {link}: {e}")))
+}
+
+/// Waits until the deployment's links and server answer (a new session learns the system's
+/// queryables a moment after it connects), then declares the observer; the links' transport.
+async fn connect_deployed(d: &Deployed) -> Result<(Observer, Transport), SweepError> {
+    let deadline = tokio::time::Instant::now() + d.timeout;
+    let retry = Duration::from_millis(250);
+    let mut transport = None;
+    for l in &d.links {
+        let status = loop {
+            match link_status(d, l, retry).await {
+                Ok(s) => break s,
+                Err(_) if tokio::time::Instant::now() < deadline => {}
+                Err(e) => return Err(e),
+            }
+        };
+        transport = Some(status.transport);
+    }
+    while let Err(e) = fusion_server::client::query_stats(&d.session, &d.keys, retry).await {
+        if tokio::time::Instant::now() >= deadline {
+            return Err(SweepError::Deployed(format!("the server: {e}")));
+        }
+    }
+    let observer = Observer::declare(&d.session, &d.keys, true).await?;
+    Ok((observer, transport.ok_or_else(|| invalid("--links", "name at least one link"))?))
+}
+
+/// Reports a point's progress until cancelled.
+async fn ticker(start_ns: i64, total_s: f64, tick: &(dyn Fn(f64) + Sync)) {
+    loop {
+        tokio::time::sleep(Duration::from_millis(250)).await;
+        tick(((unix_now_ns() - start_ns) as f64 / (total_s * 1e9)).clamp(0.0, 1.0));
+    }
+}
+
+fn thin(sorted: &[f64], max: usize) -> Vec<f64> {
+    if sorted.len() <= max {
+        return sorted.to_vec();
+    }
+    (0..max).map(|i| sorted[i * (sorted.len() - 1) / (max - 1)]).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec() -> SweepSpec {
+        SweepSpec {
+            profiles: vec!["ideal".into(), "lte".into()],
+            transports: vec![Transport::Udp, Transport::Tcp],
+            delay_ms: vec![],
+            loss: vec![0.1, 0.2],
+            seconds: 1.0,
+            warmup_s: 0.5,
+            budgets_ms: vec![10.0],
+            layout: "layout1".into(),
+            scenario: Scenario::HorizontalDiagonal,
+            seed: 1,
+            model_messages: 1000,
+        }
+    }
+
+    #[test]
+    fn the_plan_is_the_grid_and_a_deployment_gets_each_condition_once() {
+        let s = spec();
+        assert_eq!(s.plan(false).unwrap().len(), 2 * 2 * 2);
+        let deployed = s.plan(true).unwrap();
+        let labels: Vec<String> = deployed.iter().map(|(c, _)| c.label()).collect();
+        assert_eq!(labels, ["ideal l0.1", "ideal l0.2", "lte l0.1", "lte l0.2"]);
+        let twice = SweepSpec { profiles: vec!["lte".into(), "ideal".into(), "lte".into()], loss: vec![], ..s };
+        assert_eq!(twice.plan(true).unwrap().len(), 2, "a profile named twice is one point");
+    }
+
+    #[test]
+    fn bad_settings_name_the_flag() {
+        let bad = |s: SweepSpec| s.plan(false).unwrap_err().to_string();
+        assert!(bad(SweepSpec { seconds: -1.0, ..spec() }).starts_with("--seconds"));
+        assert!(bad(SweepSpec { warmup_s: f64::NAN, ..spec() }).starts_with("--warmup-s"));
+        assert!(bad(SweepSpec { budgets_ms: vec![0.0], ..spec() }).starts_with("--budgets-ms"));
+        assert!(bad(SweepSpec { model_messages: 10, ..spec() }).starts_with("--model-messages"));
+        assert!(bad(SweepSpec { profiles: vec!["7g".into()], ..spec() }).starts_with("--profiles"));
+        assert!(bad(SweepSpec { loss: vec![1.5], ..spec() }).contains("uplink.loss"));
+        assert!(bad(SweepSpec { layout: "no-such-layout".into(), ..spec() }).starts_with("--layout"));
+    }
+}

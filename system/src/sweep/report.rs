@@ -1,0 +1,244 @@
+//! What a sweep reports (`sweep.json`, `sweep.csv`, `sweep.md`), as data: the CLI prints and
+//! plots it, and `cpml sweep --replot DIR` reads it back.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use netem::proxy::Transport;
+use netem_node::control::NetemStatus;
+
+use super::metrics::{LatencyMs, PointMetrics};
+use super::SweepError;
+
+/// One point of the grid.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Condition {
+    /// Profile name.
+    pub profile: String,
+    /// Transport.
+    pub transport: Transport,
+    /// Uplink delay override, ms.
+    pub delay_ms: Option<f64>,
+    /// Uplink loss override.
+    pub loss: Option<f64>,
+}
+
+impl Condition {
+    /// A short label without the transport, e.g. `wifi6` or `wifi6 d5 l0.01`.
+    pub fn label(&self) -> String {
+        let mut s = self.profile.clone();
+        if let Some(d) = self.delay_ms {
+            s += &format!(" d{d}");
+        }
+        if let Some(l) = self.loss {
+            s += &format!(" l{l}");
+        }
+        s
+    }
+}
+
+/// The link model's own latency for the point's radar frames, simulated.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ModelTail {
+    /// Messages simulated.
+    pub messages: usize,
+    /// One-way latency.
+    pub latency: LatencyMs,
+    /// Loss ratio (UDP; 0 for TCP, which re-sends).
+    pub loss: f64,
+}
+
+/// One point's result.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PointResult {
+    /// The condition.
+    pub condition: Condition,
+    /// What the live run measured.
+    pub live: PointMetrics,
+    /// The link model's tail for this traffic.
+    pub model: ModelTail,
+    /// The links' own counters at the end, in robot order.
+    pub links: Vec<NetemStatus>,
+    /// Occupancy F1 against ground truth (not yet measured by the sweep: the link study's).
+    pub occupancy_f1: Option<f64>,
+    /// Sorted uplink radar latencies, ms, thinned to ≤ 400 points, for CDF plots.
+    pub uplink_cdf_ms: Vec<f64>,
+}
+
+/// The whole sweep (sweep.json).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SweepReport {
+    /// When it ran (Unix s).
+    pub unix_time_s: i64,
+    /// Measured seconds per point.
+    pub seconds: f64,
+    /// Budgets, ms.
+    pub budgets_ms: Vec<f64>,
+    /// Layout.
+    pub layout: String,
+    /// Scenario.
+    pub scenario: String,
+    /// Points.
+    pub points: Vec<PointResult>,
+}
+
+fn ms(v: Option<f64>) -> String {
+    v.map_or("-".into(), |v| format!("{v:.3}"))
+}
+
+impl PointResult {
+    /// One line for the log while a sweep runs.
+    pub fn one_line(&self) -> String {
+        let m = &self.live;
+        format!(
+            "{:<24} {:<3} delivery {:.4} paired {:.3} uplink p50/p99 {}/{} ms e2e p99 {} ms",
+            self.condition.label(),
+            self.condition.transport,
+            m.radar_delivery.ratio,
+            m.pairing_success,
+            ms(m.uplink_radar.p50),
+            ms(m.uplink_radar.p99),
+            ms(m.end_to_end.p99)
+        )
+    }
+
+    /// The point's miss ratio for a budget of `budget_ms` (NaN if it was not a budget).
+    pub fn deadline_miss(&self, budget_ms: f64) -> f64 {
+        self.live.deadline_miss.get(&format!("{budget_ms}ms")).copied().unwrap_or(f64::NAN)
+    }
+}
+
+impl SweepReport {
+    /// The CSV, one row per point.
+    pub fn to_csv(&self) -> String {
+        let mut header: Vec<String> = [
+            "profile",
+            "transport",
+            "uplink_delay_ms_override",
+            "uplink_loss_override",
+            "radar_sent",
+            "radar_received",
+            "delivery_ratio",
+            "pose_delivery_ratio",
+            "pairing_success",
+            "uplink_p50_ms",
+            "uplink_p99_ms",
+            "uplink_p99_9_ms",
+            "uplink_max_ms",
+            "pose_uplink_p99_ms",
+            "pose_uplink_p99_9_ms",
+            "e2e_p50_ms",
+            "e2e_p99_ms",
+            "e2e_p99_9_ms",
+            "e2e_max_ms",
+            "e2e_newest_p50_ms",
+            "e2e_newest_p99_ms",
+            "aoi_mean_ms",
+            "aoi_p99_ms",
+            "model_uplink_p99_ms",
+            "model_uplink_p99_999_ms",
+            "model_loss",
+            "occupancy_f1",
+        ]
+        .into_iter()
+        .map(String::from)
+        .collect();
+        header.extend(self.budgets_ms.iter().map(|b| format!("deadline_miss_{b}ms")));
+        let mut out = header.join(",") + "\n";
+        let o = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v}"));
+        for p in &self.points {
+            let m = &p.live;
+            let mut row = vec![
+                p.condition.profile.clone(),
+                p.condition.transport.to_string(),
+                o(p.condition.delay_ms),
+                o(p.condition.loss),
+                m.radar_delivery.sent.to_string(),
+                m.radar_delivery.received.to_string(),
+                format!("{}", m.radar_delivery.ratio),
+                format!("{}", m.pose_delivery.ratio),
+                format!("{}", m.pairing_success),
+                o(m.uplink_radar.p50),
+                o(m.uplink_radar.p99),
+                o(m.uplink_radar.p99_9),
+                o(m.uplink_radar.max),
+                o(m.uplink_pose.p99),
+                o(m.uplink_pose.p99_9),
+                o(m.end_to_end.p50),
+                o(m.end_to_end.p99),
+                o(m.end_to_end.p99_9),
+                o(m.end_to_end.max),
+                o(m.end_to_end_newest.p50),
+                o(m.end_to_end_newest.p99),
+                o(m.aoi_mean_ms),
+                o(m.aoi_p99_ms),
+                o(p.model.latency.p99),
+                o(p.model.latency.p99_999),
+                format!("{}", p.model.loss),
+                o(p.occupancy_f1),
+            ];
+            row.extend(self.budgets_ms.iter().map(|b| format!("{}", p.deadline_miss(*b))));
+            out += &(row.join(",") + "\n");
+        }
+        out
+    }
+
+    /// The headline table as Markdown (sweep.md), for docs and reports.
+    pub fn to_markdown(&self) -> String {
+        let f = |v: Option<f64>, digits: usize| v.map_or("–".to_owned(), |v| format!("{v:.digits$}"));
+        let mut s = String::from(
+            "| profile | transport | delivery | paired | uplink p50 ms | uplink p99 ms | e2e newest p99 ms | e2e per frame p99 ms | AoI mean ms | AoI p99 ms | model uplink p99.999 ms | model loss |",
+        );
+        for b in &self.budgets_ms {
+            s += &format!(" miss {b} ms |");
+        }
+        s += "\n|";
+        s += &" --- |".repeat(12 + self.budgets_ms.len());
+        s += "\n";
+        for p in &self.points {
+            let m = &p.live;
+            s += &format!(
+                "| {} | {} | {:.4} | {:.3} | {} | {} | {} | {} | {} | {} | {} | {:.1e} |",
+                p.condition.label(),
+                p.condition.transport,
+                m.radar_delivery.ratio,
+                m.pairing_success,
+                f(m.uplink_radar.p50, 2),
+                f(m.uplink_radar.p99, 2),
+                f(m.end_to_end_newest.p99, 2),
+                f(m.end_to_end.p99, 2),
+                f(m.aoi_mean_ms, 1),
+                f(m.aoi_p99_ms, 1),
+                f(p.model.latency.p99_999, 2),
+                p.model.loss
+            );
+            for b in &self.budgets_ms {
+                s += &format!(" {:.3} |", p.deadline_miss(*b));
+            }
+            s += "\n";
+        }
+        s
+    }
+
+    /// Writes `sweep.json`, `sweep.csv` and `sweep.md` into `dir`; their paths.
+    pub fn write(&self, dir: &Path) -> Result<Vec<PathBuf>, SweepError> {
+        let json = serde_json::to_string_pretty(self).map_err(|e| SweepError::Report(e.to_string()))?;
+        let files = [("sweep.json", json), ("sweep.csv", self.to_csv()), ("sweep.md", self.to_markdown())];
+        files
+            .into_iter()
+            .map(|(name, text)| {
+                let path = dir.join(name);
+                std::fs::write(&path, text).map_err(|source| SweepError::Io { path: path.clone(), source })?;
+                Ok(path)
+            })
+            .collect()
+    }
+
+    /// Reads `dir/sweep.json` back.
+    pub fn read(dir: &Path) -> Result<SweepReport, SweepError> {
+        let path = dir.join("sweep.json");
+        let text = std::fs::read_to_string(&path).map_err(|source| SweepError::Io { path: path.clone(), source })?;
+        serde_json::from_str(&text).map_err(|e| SweepError::Report(format!("{}: {e}", path.display())))
+    }
+}
