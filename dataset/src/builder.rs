@@ -4,11 +4,11 @@
 //! - `manifest.json`: [`Manifest`] — format version, window, feature names, per-session and
 //!   per-split statistics, the clocks used, generation time;
 //! - `protocol.toml`: the protocol that was built (the split is this file);
-//! - `graphs/<session id>.bin`: bincode of [`SessionGraphs`] (graphs in cycle order; the
+//! - `graphs/<session id>.bin`: postcard of [`SessionGraphs`] (graphs in cycle order; the
 //!   first `window − 1` cycles of every session are trimmed).
 
 use std::collections::BTreeMap;
-use std::io::{BufReader, BufWriter};
+use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -16,16 +16,17 @@ use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use cpml_sim::{ClockModel, Session, SessionSpec};
+use cpml_stats::quantile;
 use cpml_world::Layout;
 use fusion_core::graph::{Graph, GraphConfig};
 use fusion_core::server::ServerConfig;
-use fusion_core::stats::quantile_floor;
 
 use crate::protocol::{Protocol, Split};
 use crate::replay::{replay, ReplayConfig, BASE_NS};
 
-/// Version of the on-disk format; readers refuse others.
-pub const FORMAT_VERSION: u32 = 1;
+/// Version of the on-disk format; readers refuse others. 1: graphs in bincode 1 (unmaintained,
+/// RUSTSEC-2025-0141, which covers bincode 2 as well); 2: graphs in postcard.
+pub const FORMAT_VERSION: u32 = 2;
 
 /// One session's graphs on disk.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -129,7 +130,7 @@ impl GraphStats {
 
 fn size_percentiles(mut sizes: Vec<usize>) -> [usize; 4] {
     sizes.sort_unstable();
-    let at = |q| quantile_floor(&sizes, q).unwrap_or(0);
+    let at = |q| quantile(&sizes, q).unwrap_or(0);
     [at(0.05), at(0.5), at(0.95), at(1.0)]
 }
 
@@ -321,7 +322,7 @@ pub fn build(options: &BuildOptions, mut progress: impl FnMut(Progress)) -> Resu
                 progress(Progress::Cycles(cycles));
             }
         })
-        .map_err(fail)?;
+        .map_err(|e| fail(e.to_string()))?;
         num_features = outcome.server.num_features();
         let stats = GraphStats::of(&graphs, graph_config.max_nodes, session.robot_ids().count());
         splits.entry(entry.split).or_default().add_counts(&stats);
@@ -337,8 +338,9 @@ pub fn build(options: &BuildOptions, mut progress: impl FnMut(Progress)) -> Resu
             graphs,
         };
         let w = BufWriter::new(std::fs::File::create(&path).map_err(io(&path))?);
-        bincode::serialize_into(w, &data)
+        let mut w = postcard::to_io(&data, w)
             .map_err(|e| DatasetError::Format { path: path.clone(), message: e.to_string() })?;
+        w.flush().map_err(io(&path))?;
         sessions.push(SessionManifest {
             id: entry.id.clone(),
             layout: entry.layout.clone(),
@@ -387,7 +389,10 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest, DatasetError> {
     if m.format_version != FORMAT_VERSION {
         return Err(DatasetError::Format {
             path,
-            message: format!("format version {} (this build reads {FORMAT_VERSION})", m.format_version),
+            message: format!(
+                "format version {} (this build reads {FORMAT_VERSION}); rebuild the dataset with `cpml dataset build`",
+                m.format_version
+            ),
         });
     }
     Ok(m)
@@ -396,9 +401,11 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest, DatasetError> {
 /// Reads one session's graphs.
 pub fn read_session(dir: &Path, session: &SessionManifest) -> Result<SessionGraphs, DatasetError> {
     let path = dir.join(&session.file);
-    let r = BufReader::new(std::fs::File::open(&path).map_err(io(&path))?);
-    let g: SessionGraphs = bincode::deserialize_from(r)
-        .map_err(|e| DatasetError::Format { path: path.clone(), message: e.to_string() })?;
+    let bytes = std::fs::read(&path).map_err(io(&path))?;
+    let g: SessionGraphs = postcard::from_bytes(&bytes).map_err(|e| DatasetError::Format {
+        path: path.clone(),
+        message: format!("{e}; rebuild the dataset with `cpml dataset build`"),
+    })?;
     if g.format_version != FORMAT_VERSION {
         return Err(DatasetError::Format { path, message: format!("format version {}", g.format_version) });
     }

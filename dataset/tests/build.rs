@@ -46,6 +46,15 @@ fn a_small_dataset_builds_and_reads_back() {
     // a damaged file is an error, not a panic
     let f = out.join(&back.sessions[1].file);
     std::fs::write(&f, b"\x01\x02").unwrap();
-    assert!(read_session(&out, &back.sessions[1]).is_err());
+    let e = read_session(&out, &back.sessions[1]).unwrap_err().to_string();
+    assert!(e.contains("rebuild the dataset"), "{e}");
+    // a dataset of an older format (bincode graphs) is refused with what to do
+    let text = std::fs::read_to_string(out.join("manifest.json")).unwrap();
+    let old =
+        text.replace(&format!("\"format_version\": {}", dataset::builder::FORMAT_VERSION), "\"format_version\": 1");
+    assert_ne!(old, text);
+    std::fs::write(out.join("manifest.json"), old).unwrap();
+    let e = read_manifest(&out).unwrap_err().to_string();
+    assert!(e.contains("format version 1") && e.contains("cpml dataset build"), "{e}");
     std::fs::remove_dir_all(&out).unwrap();
 }
