@@ -6,13 +6,12 @@ use std::path::Path;
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
+use cpml_endpoint::ConfigError;
 use cpml_proto::v1;
 use cpml_proto::wire;
 use cpml_stats::Confusion;
 use fusion_core::server::Cycle;
 use gnn::{Arch, Model, ModelFileSpec, ModelSpec, Pass};
-
-use crate::config::ConfigError;
 
 /// The model compiled into the binaries (`models/shipped.safetensors`, card in
 /// `models/README.md`), so the server and the demo predict occupancy out of the box. Like
