@@ -128,11 +128,12 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
 
     let bar = ProgressBar::new((args.seconds * 10.0) as u64)
         .with_style(ProgressStyle::with_template("{bar:30} {elapsed:>4} {msg}").context("progress style")?);
-    let mut rss_after_2s = None;
+    // resident memory 2 s in and halfway through the run
+    let mut rss = [None, None];
     let (hub, keys) = (system.hub().clone(), system.keys().clone());
     let agents_done = tokio::select! {
         r = system.wait_agents() => r.map(|_| ()),
-        _ = progress(&hub, &keys, &bar, &mut rss_after_2s) => unreachable!("the progress loop never ends"),
+        _ = progress(&hub, &keys, &bar, args.seconds, &mut rss) => unreachable!("the progress loop never ends"),
     };
     if let Err(e) = agents_done {
         let _ = system.stop().await;
@@ -174,7 +175,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     };
     // the system started the clocks' drift at its start
     let clocks = clocks.into_iter().map(|(id, c)| (id, ClockModel { epoch_ns: report.epoch_ns, ..c })).collect();
-    let summary = summarise(run, &clocks, &report, [rss_after_2s, rss_end], png);
+    let summary = summarise(run, &clocks, &report, [rss[0], rss[1], rss_end], png);
     print_summary(&summary);
     if let Some(path) = &args.json {
         std::fs::write(path, serde_json::to_string_pretty(&summary)?)
@@ -207,13 +208,15 @@ fn print_banner(args: &DemoArgs, system: &RunningSystem) {
 }
 
 /// Shows the server's counters on the bar every half second, from its stats queryable.
-async fn progress(hub: &zenoh::Session, keys: &Keys, bar: &ProgressBar, rss_after_2s: &mut Option<f64>) {
+async fn progress(hub: &zenoh::Session, keys: &Keys, bar: &ProgressBar, seconds: f64, rss: &mut [Option<f64>; 2]) {
     let started = Instant::now();
     loop {
         tokio::time::sleep(Duration::from_millis(500)).await;
         bar.set_position((started.elapsed().as_secs_f64() * 10.0) as u64);
-        if rss_after_2s.is_none() && started.elapsed() > Duration::from_secs(2) {
-            *rss_after_2s = resident_mib();
+        for (sample, after_s) in rss.iter_mut().zip([2.0, seconds / 2.0]) {
+            if sample.is_none() && started.elapsed().as_secs_f64() > after_s {
+                *sample = resident_mib();
+            }
         }
         let Ok(s) = fusion_server::client::query_stats(hub, keys, Duration::from_millis(500)).await else {
             continue;
@@ -301,8 +304,8 @@ fn print_summary(s: &DemoSummary) {
         "occupancy map: {} frames integrated ({} refused), {} voxels, {} queries answered, {} refused",
         m.frames, m.rejected_frames, m.voxels, m.queries, m.query_errors
     );
-    if let (Some(a), Some(b)) = (s.rss_mib_after_2s, s.rss_mib_at_end) {
-        println!("resident memory: {a:.1} MiB after 2 s, {b:.1} MiB at the end");
+    if let (Some(a), Some(h), Some(b)) = (s.rss_mib_after_2s, s.rss_mib_at_half, s.rss_mib_at_end) {
+        println!("resident memory: {a:.1} MiB after 2 s, {h:.1} MiB halfway, {b:.1} MiB at the end");
     }
     for l in &s.links {
         let (up, down) = (&l.stats.uplink.link, &l.stats.downlink.link);

@@ -101,9 +101,16 @@ fn demo_memory_stays_flat_over_a_minute() {
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
-    let (early, end) = (s["rss_mib_after_2s"].as_f64().unwrap(), s["rss_mib_at_end"].as_f64().unwrap());
-    println!("resident memory {early:.1} MiB after 2 s, {end:.1} MiB after 60 s");
-    assert!(end - early < 4.0, "memory grew from {early:.1} to {end:.1} MiB");
+    let rss = |k: &str| s[k].as_f64().unwrap();
+    let (early, half, end) = (rss("rss_mib_after_2s"), rss("rss_mib_at_half"), rss("rss_mib_at_end"));
+    println!("resident memory {early:.1} MiB after 2 s, {half:.1} MiB after 30 s, {end:.1} MiB after 60 s");
+    // the first ~25 s raise the allocator's high-water mark: freed memory stays in the process
+    // (gnn::tune_process) and the model's working set grows with the largest graph seen so far,
+    // up to the 500-node cap (alone: 28.7 → 32.0 MiB, flat from 24 s on; without the model
+    // 1.2 MiB). A leak keeps growing after that: 3 MiB over the last 30 s is ~1.7 KB per radar
+    // frame (measured 0.1 MiB alone, 1.6 MiB with the other CLI tests beside it)
+    assert!(end - half < 3.0, "memory grew from {half:.1} MiB at 30 s to {end:.1} MiB at 60 s");
+    assert!(end - early < 10.0, "memory grew from {early:.1} to {end:.1} MiB");
     let (sent, received) = (s["radar_sent"].as_u64().unwrap(), s["radar_received"].as_u64().unwrap());
     assert!(received as f64 >= 0.995 * sent as f64, "received {received} of {sent}");
     std::fs::remove_file(&json).unwrap();

@@ -147,6 +147,9 @@ pub struct DemoSummary {
     pub links: Vec<NetemStatus>,
     /// Resident memory 2 s into the run, MiB.
     pub rss_mib_after_2s: Option<f64>,
+    /// Resident memory halfway through the run, MiB (after the warm-up: the map has seen
+    /// the robots' paths, the allocator its working set).
+    pub rss_mib_at_half: Option<f64>,
     /// Resident memory at the end, MiB.
     pub rss_mib_at_end: Option<f64>,
     /// The fused frame drawn, if any.
@@ -161,12 +164,13 @@ pub fn resident_mib() -> Option<f64> {
     Some(kib / 1024.0)
 }
 
-/// The summary of a stopped demo system; `clocks` are the robots' simulated clocks.
+/// The summary of a stopped demo system; `clocks` are the robots' simulated clocks,
+/// `rss_mib` the resident memory 2 s in, halfway and at the end.
 pub fn summarise(
     run: DemoRun,
     clocks: &BTreeMap<u32, ClockModel>,
     report: &SystemReport,
-    rss_mib: [Option<f64>; 2],
+    rss_mib: [Option<f64>; 3],
     png: Option<PathBuf>,
 ) -> DemoSummary {
     let now = unix_now_ns();
@@ -238,7 +242,8 @@ pub fn summarise(
         graph_nodes_p50_p95_max: [at(0.5), at(0.95), at(1.0)],
         links: report.links.clone(),
         rss_mib_after_2s: rss_mib[0],
-        rss_mib_at_end: rss_mib[1],
+        rss_mib_at_half: rss_mib[1],
+        rss_mib_at_end: rss_mib[2],
         png,
     }
 }

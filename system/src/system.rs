@@ -129,7 +129,7 @@ impl System {
         for a in &agents {
             a.session_spec().map_err(|e| SystemError::Config(format!("robot {}: {e}", a.id)))?;
         }
-        let (hub, listen, mut agent_endpoints, links) = match &spec.network {
+        let (hub, listen, agent_endpoints, links) = match &spec.network {
             Network::Hub { listen } => {
                 let listen = hub_endpoints(listen, spec.links.as_ref())?;
                 let hub = open("the server's session", &EndpointArgs::peer(&listen, &[])).await?;
@@ -173,56 +173,30 @@ impl System {
             let (hub, config, signal) = (hub.clone(), spec.server.clone(), shutdown.signal());
             tokio::spawn(async move { fusion_server::shell::run(&config, &hub, signal).await })
         };
-        let control = match links.is_empty() {
-            true => None,
-            false => {
-                // the links' control on a session of its own, as the netem service would be
-                let session = open("the link control session", &EndpointArgs::peer(&[], &listen[..1])).await?;
-                connected(&session, &hub, "the link control session", &listen[0]).await?;
-                let (s, links, keys, signal) = (session.clone(), links.clone(), keys.clone(), shutdown.signal());
-                Some((session, tokio::spawn(async move { control::serve(&s, &keys, &links, signal).await })))
-            }
-        };
-        let mut agent_sessions = BTreeMap::new();
-        for a in &agents {
-            let args = agent_endpoints.remove(&a.id).unwrap_or_else(|| EndpointArgs::peer(&[], &listen[..1]));
-            let what = format!("robot {}'s session", a.id);
-            let session = open("an agent's session", &args).await?;
-            match &spec.network {
-                Network::Hub { .. } => connected(&session, &hub, &what, &listen[0]).await?,
-                Network::Router { .. } => connected_to_router(&session, &what, &args).await?,
-            }
-            agent_sessions.insert(a.id, session);
-        }
-        tokio::time::sleep(DECLARATIONS_PROPAGATE).await;
-        let epoch_ns = unix_now_ns();
-        let agents = agents
-            .into_iter()
-            .map(|mut c| {
-                if c.session_epoch_unix_ns == 0 {
-                    c.session_epoch_unix_ns = epoch_ns;
-                }
-                if c.clock.epoch_ns == 0 {
-                    c.clock.epoch_ns = epoch_ns;
-                }
-                let (session, signal) = (agent_sessions[&c.id].clone(), shutdown.signal());
-                (c.id, tokio::spawn(async move { agent::run(&c, &session, signal).await }))
-            })
-            .collect();
-        Ok(RunningSystem {
+        let mut system = RunningSystem {
             keys,
             hub,
             listen,
             shutdown,
             server,
             links,
-            control,
-            agent_sessions,
-            agents,
+            control: None,
+            agent_sessions: BTreeMap::new(),
+            agents: Vec::new(),
             agent_reports: Vec::new(),
             observer,
-            epoch_ns,
-        })
+            epoch_ns: 0,
+        };
+        // a part that fails to connect stops what already runs
+        match system.connect(&spec.network, agent_endpoints, agents).await {
+            Ok(()) => Ok(system),
+            Err(e) => {
+                if let Err(stopping) = system.stop().await {
+                    tracing::warn!("stopping a system that failed to start: {stopping}");
+                }
+                Err(e)
+            }
+        }
     }
 }
 
@@ -308,6 +282,50 @@ async fn connected_to_router(session: &zenoh::Session, what: &str, args: &Endpoi
 }
 
 impl RunningSystem {
+    /// Starts the links' control and connects every agent's session (each checked), then
+    /// starts the agents.
+    async fn connect(
+        &mut self,
+        network: &Network,
+        mut endpoints: BTreeMap<u32, EndpointArgs>,
+        agents: Vec<AgentConfig>,
+    ) -> Result<(), SystemError> {
+        let join_at = self.listen[..1].to_vec();
+        if !self.links.is_empty() {
+            // the links' control on a session of its own, as the netem service would be
+            let session = open("the link control session", &EndpointArgs::peer(&[], &join_at)).await?;
+            connected(&session, &self.hub, "the link control session", &join_at[0]).await?;
+            let (s, links, keys, signal) =
+                (session.clone(), self.links.clone(), self.keys.clone(), self.shutdown.signal());
+            self.control =
+                Some((session, tokio::spawn(async move { control::serve(&s, &keys, &links, signal).await })));
+        }
+        for a in &agents {
+            let args = endpoints.remove(&a.id).unwrap_or_else(|| EndpointArgs::peer(&[], &join_at));
+            let what = format!("robot {}'s session", a.id);
+            let session = open("an agent's session", &args).await?;
+            let ready = match network {
+                Network::Hub { .. } => connected(&session, &self.hub, &what, &join_at[0]).await,
+                Network::Router { .. } => connected_to_router(&session, &what, &args).await,
+            };
+            self.agent_sessions.insert(a.id, session);
+            ready?;
+        }
+        tokio::time::sleep(DECLARATIONS_PROPAGATE).await;
+        self.epoch_ns = unix_now_ns();
+        for mut c in agents {
+            if c.session_epoch_unix_ns == 0 {
+                c.session_epoch_unix_ns = self.epoch_ns;
+            }
+            if c.clock.epoch_ns == 0 {
+                c.clock.epoch_ns = self.epoch_ns;
+            }
+            let (session, signal) = (self.agent_sessions[&c.id].clone(), self.shutdown.signal());
+            self.agents.push((c.id, tokio::spawn(async move { agent::run(&c, &session, signal).await })));
+        }
+        Ok(())
+    }
+
     /// The key layout.
     pub fn keys(&self) -> &Keys {
         &self.keys
