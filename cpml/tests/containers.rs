@@ -142,20 +142,25 @@ fn the_compose_stack_builds_starts_serves_and_leaves_nothing_behind() {
     assert!(query.status.success(), "query: {}", String::from_utf8_lossy(&query.stderr));
     let map: Value = serde_json::from_slice(&query.stdout).unwrap();
     assert!(map["frames"].as_u64().unwrap() > 10 && map["voxels"]["total"].as_u64().unwrap() > 0, "{map}");
-    let before_p90 = latency_us(&stats, "agent_to_server", "p90_ns");
-    println!("before: {} frames paired; agent → server p90 {before_p90:.0} µs", counter(&stats, "paired_frames"));
+    let before_p50 = latency_us(&stats, "agent_to_server", "p50_ns");
+    println!("before: {} frames paired; agent → server p50 {before_p50:.0} µs", counter(&stats, "paired_frames"));
 
-    // robot 1's link becomes LTE (10 ms one-way): its frames arrive later at the server
-    let set = stack.cpml(&["netem", "set", "--link", "robot1", "lte"]);
-    assert!(set.status.success(), "netem set: {}", String::from_utf8_lossy(&set.stderr));
+    // both links become LTE (10 ms one-way): the robots' frames arrive later at the server.
+    // The stats' latency is over the last 10 s, so after 8 s most of it is LTE; the check is
+    // the change (four containers on two cores put several ms of their own into any absolute
+    // figure: p90 read 15–20 ms on the ideal links here)
+    for link in ["robot1", "robot2"] {
+        let set = stack.cpml(&["netem", "set", "--link", link, "lte"]);
+        assert!(set.status.success(), "netem set: {}", String::from_utf8_lossy(&set.stderr));
+    }
     let status = stack.cpml(&["netem", "status", "--link", "robot1", "--json"]);
     let status: Value = serde_json::from_slice(&status.stdout).expect("netem status JSON");
     assert_eq!(status["profile"], "lte", "{status}");
     std::thread::sleep(Duration::from_secs(8));
     let stats = stack.stats();
-    let after_p90 = latency_us(&stats, "agent_to_server", "p90_ns");
-    println!("after lte on robot 1: agent → server p90 {after_p90:.0} µs");
-    assert!(before_p90 < 8_000.0 && after_p90 > 8_000.0, "p90 {before_p90:.0} → {after_p90:.0} µs");
+    let after_p50 = latency_us(&stats, "agent_to_server", "p50_ns");
+    println!("after lte on both links: agent → server p50 {after_p50:.0} µs");
+    assert!(after_p50 > before_p50 + 7_000.0, "p50 {before_p50:.0} → {after_p50:.0} µs");
 
     // the sweep drives the deployment through Zenoh alone and writes the in-process report
     let out_dir = dir.join("sweep");

@@ -9,6 +9,33 @@
 //! - [`ports`]: the one loopback port allocator.
 //! - [`sweep`]: the sweep engine (grid, in-process and deployed points, metrics, report).
 //! - [`summary`]: the demo's summary of a stopped system.
+//!
+//! ```no_run
+//! # async fn example() -> Result<(), cpml_system::SystemError> {
+//! use cpml_system::{LinkSpec, System, SystemSpec};
+//! use netem::profiles::LinkProfile;
+//! use robot_agent::config::AgentConfig;
+//!
+//! let agent = |id| AgentConfig { id, duration_s: Some(10.0), ..Default::default() };
+//! let spec = SystemSpec {
+//!     agents: vec![agent(1), agent(2)],
+//!     links: Some(LinkSpec {
+//!         robots: vec![1], // robot 1 behind an emulated 5G link, robot 2 direct
+//!         transport: netem::proxy::Transport::Udp,
+//!         profile: LinkProfile::shipped("5g-urllc").expect("a shipped profile"),
+//!         seed: 1,
+//!     }),
+//!     ..Default::default()
+//! };
+//! let mut system = System::start(spec).await?;
+//! let client = system.join().await?; // any Zenoh client: queries, subscriptions
+//! system.wait_agents().await?;
+//! let report = system.stop().await?;
+//! println!("{} cycles, robot 1's link lost {}", report.server.counters.cycles, report.links[0].stats.uplink.link.lost);
+//! # drop(client);
+//! # Ok(())
+//! # }
+//! ```
 #![deny(missing_docs)]
 
 mod error;

@@ -126,8 +126,17 @@ impl System {
         let keys = spec.server.keys().map_err(|e| SystemError::Config(e.to_string()))?;
         let mut agents = spec.agents;
         agents.sort_by_key(|a| a.id);
-        for a in &agents {
+        for (i, a) in agents.iter().enumerate() {
             a.session_spec().map_err(|e| SystemError::Config(format!("robot {}: {e}", a.id)))?;
+            if agents[..i].iter().any(|b| b.id == a.id) {
+                return Err(SystemError::Config(format!("agents: robot {} appears twice", a.id)));
+            }
+            if !spec.server.robots.contains(&a.id) {
+                return Err(SystemError::Config(format!(
+                    "agents: robot {} is not one of the server's robots {:?} (server.robots)",
+                    a.id, spec.server.robots
+                )));
+            }
         }
         let (hub, listen, agent_endpoints, links) = match &spec.network {
             Network::Hub { listen } => {
@@ -162,6 +171,9 @@ impl System {
                 }
                 if let Some(id) = agents.iter().map(|a| a.id).find(|id| !robots.contains_key(id)) {
                     return Err(SystemError::Config(format!("network: no endpoint for robot {id}")));
+                }
+                if server.connect.is_empty() {
+                    return Err(SystemError::Config("network: the server's session names no router to connect to".into()));
                 }
                 let hub = open("the server's session", server).await?;
                 (hub, server.connect.clone(), robots.clone(), Vec::new())
@@ -371,7 +383,8 @@ impl RunningSystem {
         &self.shutdown
     }
 
-    /// A new peer session joined to the hub (connection checked); the caller closes it.
+    /// A new peer session joined to the hub (connection checked); the caller closes it. (Behind
+    /// a secured router, open sessions with the role's credentials instead.)
     pub async fn join(&self) -> Result<zenoh::Session, SystemError> {
         let session = open("a joining session", &EndpointArgs::peer(&[], &self.listen[..1])).await?;
         connected(&session, &self.hub, "a joining session", &self.listen[0]).await?;

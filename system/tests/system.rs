@@ -95,6 +95,13 @@ async fn a_bad_spec_fails_before_anything_starts_and_names_the_field() {
     let err = System::start(behind_router).await.err().unwrap();
     assert!(err.to_string().starts_with("links:"), "{err}");
 
+    let twice = SystemSpec { agents: vec![agent(1), agent(1)], ..Default::default() };
+    let err = System::start(twice).await.err().unwrap();
+    assert!(err.to_string().contains("robot 1 appears twice"), "{err}");
+    let stranger = SystemSpec { agents: vec![agent(3)], ..Default::default() };
+    let err = System::start(stranger).await.err().unwrap();
+    assert!(err.to_string().contains("server.robots"), "{err}");
+
     let bad_listen = SystemSpec { network: Network::Hub { listen: vec!["bogus".into()] }, ..Default::default() };
     let err = System::start(bad_listen).await.err().unwrap();
     assert!(err.to_string().contains("bogus"), "{err}");
