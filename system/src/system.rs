@@ -173,7 +173,9 @@ impl System {
                     return Err(SystemError::Config(format!("network: no endpoint for robot {id}")));
                 }
                 if server.connect.is_empty() {
-                    return Err(SystemError::Config("network: the server's session names no router to connect to".into()));
+                    return Err(SystemError::Config(
+                        "network: the server's session names no router to connect to".into(),
+                    ));
                 }
                 let hub = open("the server's session", server).await?;
                 (hub, server.connect.clone(), robots.clone(), Vec::new())

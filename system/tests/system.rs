@@ -98,7 +98,8 @@ async fn a_bad_spec_fails_before_anything_starts_and_names_the_field() {
     let twice = SystemSpec { agents: vec![agent(1), agent(1)], ..Default::default() };
     let err = System::start(twice).await.err().unwrap();
     assert!(err.to_string().contains("robot 1 appears twice"), "{err}");
-    let stranger = SystemSpec { agents: vec![agent(3)], ..Default::default() };
+    // a robot of a three-robot session that the (two-robot) server does not know
+    let stranger = SystemSpec { agents: vec![AgentConfig { robots: 3, ..agent(3) }], ..Default::default() };
     let err = System::start(stranger).await.err().unwrap();
     assert!(err.to_string().contains("server.robots"), "{err}");
 
