@@ -19,12 +19,15 @@ use zenoh::sample::SampleKind;
 struct Stream {
     seqs: Vec<u64>,
     stamps: Vec<i64>,
+    /// Wall-clock arrival times, ns.
+    arrivals: Vec<i64>,
     errors: Vec<String>,
 }
 
 type Streams = Arc<Mutex<BTreeMap<(u32, &'static str), Stream>>>;
 
 fn record(streams: &Streams, keys: &Keys, key: &str, payload: &[u8], kind: &'static str) {
+    let arrival_ns = unix_now_ns();
     let id = keys.robot_id_of(key).unwrap_or(0);
     let decoded = if kind == "radar" {
         wire::decode_radar_frame(payload).map(|(f, pts)| {
@@ -40,6 +43,7 @@ fn record(streams: &Streams, keys: &Keys, key: &str, payload: &[u8], kind: &'sta
         Ok(h) if h.robot_id == id && h.schema_version == SCHEMA_VERSION => {
             s.seqs.push(h.seq);
             s.stamps.push(h.source_timestamp_ns);
+            s.arrivals.push(arrival_ns);
         }
         Ok(h) => s.errors.push(format!("header {h:?} on {key}")),
         Err(e) => s.errors.push(format!("{key}: {e}")),
@@ -126,10 +130,13 @@ async fn two_agents_publish_decodable_gapless_streams() {
             assert_eq!(s.seqs, (0..sent).collect::<Vec<_>>(), "robot {id} {kind}: every message, in order, no gaps");
             assert!(s.stamps.windows(2).all(|w| w[1] > w[0]), "robot {id} {kind}: timestamps must increase");
         }
-        // stamps are in the agent's clock: ±0.3 s away from the wall clock
-        let first = streams[&(id, "radar")].stamps[0];
+        // stamps are in the agent's clock: ±0.3 s away from the wall clock at arrival (a
+        // loopback hop later; measured against arrival, not the start, so a slow start on a
+        // loaded machine is not taken for a wrong clock)
+        let radar = &streams[&(id, "radar")];
+        let ahead_ns = radar.stamps[0] - radar.arrivals[0];
         let expected = if id == 1 { 300_000_000 } else { -300_000_000 };
-        assert!((first - epoch - expected).abs() < 100_000_000, "robot {id} clock offset not applied");
+        assert!((ahead_ns - expected).abs() < 50_000_000, "robot {id} clock offset not applied: {ahead_ns} ns");
     }
 
     let mut events = Vec::new();
