@@ -16,6 +16,8 @@ use crate::worker::OccupancyCounts;
 /// Times the core's stages with the real clock.
 pub(crate) struct StageTimer<'a> {
     pub(crate) last: std::time::Instant,
+    /// The cycle's wall-clock time, stamped on every stage's sample (one clock read a cycle).
+    pub(crate) at_ns: i64,
     pub(crate) latency: &'a mut Latencies,
     pub(crate) total_ns: i64,
 }
@@ -32,7 +34,7 @@ impl Stopwatch for StageTimer<'_> {
             Stage::Labels => "labels",
             Stage::Graph => "graph",
         };
-        record(self.latency, name, unix_now_ns(), ns);
+        record(self.latency, name, self.at_ns, ns);
     }
 }
 

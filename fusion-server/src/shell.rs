@@ -457,11 +457,11 @@ impl State {
         loop {
             let (cycle, preprocessing_ns) = {
                 let mut latency = lock(&self.latency);
-                let mut timer =
-                    messages::StageTimer { last: std::time::Instant::now(), latency: &mut latency, total_ns: 0 };
+                let now = unix_now_ns();
+                let last = std::time::Instant::now();
+                let mut timer = messages::StageTimer { last, at_ns: now, latency: &mut latency, total_ns: 0 };
                 let Some(cycle) = self.core.poll_cycle(&mut timer) else { break };
                 let preprocessing_ns = timer.total_ns;
-                let now = unix_now_ns();
                 record(&mut latency, "preprocessing", now, preprocessing_ns);
                 for s in &cycle.sources {
                     record(&mut latency, "agent_to_server", now, s.received_ns - s.server_timestamp_ns);
