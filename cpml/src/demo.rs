@@ -88,7 +88,7 @@ fn server_config(args: &DemoArgs) -> anyhow::Result<FusionServerConfig> {
         config.graph.window = spec.window;
     }
     let core = config.core_config()?;
-    config.model.load(core.graph.window)?; // a bad model file fails before anything starts
+    config.model.load(&core.graph, core.robots.len())?; // a bad model file fails before anything starts
     Ok(config)
 }
 
@@ -108,8 +108,8 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         None => None,
     };
     let clocks: BTreeMap<u32, ClockModel> = BTreeMap::from([
-        (1, ClockModel { offset_ns: 300_000_000, drift_ppm: 50.0, epoch_ns: 0 }),
-        (2, ClockModel { offset_ns: -200_000_000, drift_ppm: -30.0, epoch_ns: 0 }),
+        (1, ClockModel { offset_ns: 300_000_000, drift_ppm: 50.0, ..Default::default() }),
+        (2, ClockModel { offset_ns: -200_000_000, drift_ppm: -30.0, ..Default::default() }),
     ]);
     let agents: Vec<AgentConfig> = clocks
         .iter()

@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use cpml_sim::{ClockModel, Session, SessionSpec};
 use cpml_stats::quantile;
 use cpml_world::Layout;
-use fusion_core::graph::{Graph, GraphConfig};
+use fusion_core::graph::{Graph, GraphBuilder, GraphConfig};
 use fusion_core::server::ServerConfig;
 
 use crate::protocol::{Protocol, Split};
@@ -186,34 +186,6 @@ pub struct Manifest {
     pub build_seconds: f64,
 }
 
-/// Feature names for `robots` robots and a window of `window` frames (SPEC §5.5 order).
-pub fn feature_names(robots: usize, window: usize) -> Vec<String> {
-    let mut n: Vec<String> = [
-        "x_norm",
-        "y_norm",
-        "z_norm",
-        "x",
-        "y",
-        "z",
-        "dx_frame",
-        "dy_frame",
-        "dz_frame",
-        "x_arena",
-        "y_arena",
-        "z_arena",
-        "dist_frame",
-    ]
-    .iter()
-    .map(|s| (*s).to_owned())
-    .collect();
-    n.extend((1..=robots).map(|r| format!("count_robot{r}")));
-    n.push("collaboration".into());
-    if window > 1 {
-        n.push("temporal_offset".into());
-    }
-    n
-}
-
 /// Why a dataset could not be built or read.
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {
@@ -301,6 +273,7 @@ pub fn build(options: &BuildOptions, mut progress: impl FnMut(Progress)) -> Resu
                         offset_ns: rng.random_range(-300_000_000..300_000_000),
                         drift_ppm: rng.random_range(-50.0..50.0),
                         epoch_ns: BASE_NS,
+                        ..ClockModel::default()
                     },
                 )
             })
@@ -366,7 +339,7 @@ pub fn build(options: &BuildOptions, mut progress: impl FnMut(Progress)) -> Resu
         protocol: options.protocol.name.clone(),
         window: options.window,
         num_features,
-        feature_names: feature_names(2, options.window),
+        feature_names: GraphBuilder::new(graph_config, 2).feature_names(),
         graph: graph_config,
         sessions,
         splits,

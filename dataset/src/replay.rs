@@ -100,7 +100,7 @@ pub fn replay(
     for id in session.robot_ids() {
         let clock =
             config.clocks.get(&id).copied().unwrap_or(ClockModel { epoch_ns: BASE_NS, ..ClockModel::default() });
-        let build = MessageBuilder { session, clock, epoch_unix_ns: BASE_NS };
+        let build = MessageBuilder { session, clock, epoch_unix_ns: BASE_NS, run_id: 0 };
         let (mut radar_seq, mut pose_seq) = (0u64, 0u64);
         for (t_s, event) in session.timeline(id, 0.0, config.seconds) {
             let t = BASE_NS + (t_s * 1e9).round() as i64;
@@ -152,7 +152,7 @@ pub fn replay(
                         let _ = server.handle_pose(at, Some(id), &bytes);
                     }
                     Some(Delivery::Clock(id, exchange)) => {
-                        server.handle_clock_exchange(id, exchange);
+                        server.handle_clock_exchange(id, 0, exchange);
                         if let (Some(e), Some(c)) = (server.clock_estimate(id), config.clocks.get(&id)) {
                             clock_error_ns.insert(id, (e.to_server_ns(c.local_ns(at)) - at) as f64);
                         }

@@ -14,8 +14,8 @@ use nalgebra::Point3;
 
 fn clocks() -> BTreeMap<u32, ClockModel> {
     BTreeMap::from([
-        (1, ClockModel { offset_ns: 300_000_000, drift_ppm: 50.0, epoch_ns: BASE_NS }),
-        (2, ClockModel { offset_ns: -300_000_000, drift_ppm: -50.0, epoch_ns: BASE_NS }),
+        (1, ClockModel { offset_ns: 300_000_000, drift_ppm: 50.0, epoch_ns: BASE_NS, ..Default::default() }),
+        (2, ClockModel { offset_ns: -300_000_000, drift_ppm: -50.0, epoch_ns: BASE_NS, ..Default::default() }),
     ])
 }
 

@@ -72,7 +72,7 @@ fn graphs(c: &mut Criterion) {
 
 /// Wire messages of one robot in capture order, with their server arrival times.
 fn messages(session: &Session, clock: ClockModel, id: u32, seconds: f64) -> Vec<(i64, bool, Vec<u8>)> {
-    let build = MessageBuilder { session, clock, epoch_unix_ns: 0 };
+    let build = MessageBuilder { session, clock, epoch_unix_ns: 0, run_id: 0 };
     let (mut rs, mut ps) = (0, 0);
     session
         .timeline(id, 0.0, seconds)
@@ -102,7 +102,7 @@ fn cycles(c: &mut Criterion) {
     let fresh = || {
         let mut s = FusionServer::new(ServerConfig::new(session.spec().layout.clone(), vec![1, 2])).unwrap();
         for r in [1, 2] {
-            s.handle_clock_exchange(r, Exchange { t1: 0, t2: 1, t3: 2, t4: 3 });
+            s.handle_clock_exchange(r, 0, Exchange { t1: 0, t2: 1, t3: 2, t4: 3 });
         }
         s
     };

@@ -6,6 +6,12 @@
 //! otherwise; so the estimator keeps the exchanges with the smallest round trips (min-RTT
 //! selection) and fits `offset(t) = a + b·(t − t_ref)` through them by least squares, `b`
 //! being the drift.
+//!
+//! A clock that steps (an NTP correction, a reset RTC) makes every later exchange disagree
+//! with the fit by far more than its round trip allows. One such exchange is set aside as a
+//! suspect (a single delayed or corrupted answer must not throw the estimate away); a second
+//! consecutive one that agrees with the first is a step: the window restarts from the two, so
+//! the estimate follows the step one exchange interval after it is seen.
 
 use std::collections::VecDeque;
 
@@ -45,12 +51,32 @@ pub struct ClockSyncConfig {
     pub window: usize,
     /// Share of the window with the smallest round trips that the fit uses.
     pub keep_fraction: f64,
+    /// Smallest disagreement with the fit, beyond half the exchange's round trip, that counts
+    /// as a clock step, ns.
+    pub step_threshold_ns: i64,
 }
 
 impl Default for ClockSyncConfig {
     fn default() -> Self {
-        ClockSyncConfig { window: 64, keep_fraction: 0.5 }
+        ClockSyncConfig { window: 64, keep_fraction: 0.5, step_threshold_ns: 2_000_000 }
     }
+}
+
+/// What one exchange did to the estimate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ExchangeOutcome {
+    /// Added to the fit.
+    Used,
+    /// Impossible timestamps (negative round trip): ignored.
+    Ignored,
+    /// Disagrees with the fit: held back until the next exchange confirms or refutes it.
+    Suspect,
+    /// The second disagreeing exchange in a row: the clock stepped by about `by_ns`, and the
+    /// estimate now starts over from the two.
+    Stepped {
+        /// Offset after minus offset before, ns.
+        by_ns: f64,
+    },
 }
 
 /// The current estimate of one robot's clock.
@@ -91,26 +117,52 @@ pub struct ClockSync {
     config: ClockSyncConfig,
     exchanges: VecDeque<Exchange>,
     estimate: Option<ClockEstimate>,
+    /// An exchange that disagreed with the fit, waiting for the next one.
+    suspect: Option<Exchange>,
 }
 
 impl ClockSync {
     /// An estimator with no exchanges yet.
     pub fn new(config: ClockSyncConfig) -> Self {
-        ClockSync { config, exchanges: VecDeque::with_capacity(config.window), estimate: None }
+        ClockSync { config, exchanges: VecDeque::with_capacity(config.window), estimate: None, suspect: None }
     }
 
-    /// Adds an exchange and refits. Exchanges with a negative round trip (impossible unless a
-    /// clock jumped) are ignored; returns whether the exchange was used.
-    pub fn handle_exchange(&mut self, e: Exchange) -> bool {
+    /// Adds an exchange and refits, or recognises a step (see the module documentation).
+    /// Exchanges with a negative round trip (impossible unless a clock jumped mid-exchange)
+    /// are ignored.
+    pub fn handle_exchange(&mut self, e: Exchange) -> ExchangeOutcome {
         if e.rtt_ns() < 0 || e.t4 < e.t1 || e.t3 < e.t2 {
-            return false;
+            return ExchangeOutcome::Ignored;
         }
+        let disagreement = |offset_ns: f64, reference: f64| (offset_ns - reference).abs();
+        if let Some(est) = self.estimate {
+            let bound = e.rtt_ns() as f64 / 2.0 + (self.config.step_threshold_ns as f64).max(4.0 * est.residual_ns);
+            let off = disagreement(e.offset_ns(), est.offset_at(e.midpoint_ns()));
+            if off > bound {
+                let confirmed = self.suspect.is_some_and(|s| {
+                    let both = (s.rtt_ns() + e.rtt_ns()) as f64 / 2.0 + self.config.step_threshold_ns as f64;
+                    disagreement(s.offset_ns(), e.offset_ns()) <= both
+                });
+                return match self.suspect.replace(e) {
+                    Some(first) if confirmed => {
+                        let by_ns = e.offset_ns() - est.offset_at(e.midpoint_ns());
+                        self.exchanges.clear();
+                        self.exchanges.extend([first, e]);
+                        self.suspect = None;
+                        self.estimate = self.fit();
+                        ExchangeOutcome::Stepped { by_ns }
+                    }
+                    _ => ExchangeOutcome::Suspect,
+                };
+            }
+        }
+        self.suspect = None;
         if self.exchanges.len() == self.config.window {
             self.exchanges.pop_front();
         }
         self.exchanges.push_back(e);
         self.estimate = self.fit();
-        true
+        ExchangeOutcome::Used
     }
 
     /// The current estimate, once there is at least one exchange.
@@ -166,7 +218,7 @@ mod tests {
         let mut c = ClockSync::new(ClockSyncConfig::default());
         for k in 0..50 {
             let t1 = 1_000_000_000 + k * 100_000_000;
-            assert!(c.handle_exchange(exchange(t1, 300e6, 50.0, 100_000, 100_000)));
+            assert_eq!(c.handle_exchange(exchange(t1, 300e6, 50.0, 100_000, 100_000)), ExchangeOutcome::Used);
         }
         let e = c.estimate().unwrap();
         let truth_at = |s: i64| 300e6 + 50e-6 * s as f64;
@@ -192,7 +244,36 @@ mod tests {
     #[test]
     fn impossible_exchanges_are_ignored() {
         let mut c = ClockSync::new(ClockSyncConfig::default());
-        assert!(!c.handle_exchange(Exchange { t1: 10, t2: 0, t3: 100, t4: 20 }));
+        assert_eq!(c.handle_exchange(Exchange { t1: 10, t2: 0, t3: 100, t4: 20 }), ExchangeOutcome::Ignored);
         assert!(c.estimate().is_none());
+    }
+
+    #[test]
+    fn a_step_is_followed_after_two_exchanges_and_one_outlier_is_not() {
+        let mut c = ClockSync::new(ClockSyncConfig::default());
+        let interval = 100_000_000;
+        for k in 0..20 {
+            c.handle_exchange(exchange(k * interval, 40e6, 20.0, 100_000, 100_000));
+        }
+        // one answer delayed 30 ms on the way back: an outlier, set aside, the fit untouched
+        assert_eq!(c.handle_exchange(exchange(20 * interval, 40e6, 20.0, 100_000, 30_000_000)), ExchangeOutcome::Used,
+            "its round trip explains the disagreement");
+        let before = *c.estimate().unwrap();
+        let corrupt = Exchange { t2: exchange(21 * interval, 40e6, 20.0, 100_000, 100_000).t2 + 1_000_000_000, ..exchange(21 * interval, 40e6, 20.0, 100_000, 100_000) };
+        let corrupt = Exchange { t3: corrupt.t2 + 20_000, ..corrupt };
+        assert_eq!(c.handle_exchange(corrupt), ExchangeOutcome::Suspect);
+        assert_eq!(c.handle_exchange(exchange(22 * interval, 40e6, 20.0, 100_000, 100_000)), ExchangeOutcome::Used);
+        assert!((c.estimate().unwrap().offset_at(0) - before.offset_at(0)).abs() < 1_000.0);
+        // the clock steps back 5 s: the second exchange after the step confirms it
+        let stepped = |k: i64| exchange(k * interval, 40e6 - 5e9, 20.0, 100_000, 100_000);
+        assert_eq!(c.handle_exchange(stepped(23)), ExchangeOutcome::Suspect);
+        match c.handle_exchange(stepped(24)) {
+            ExchangeOutcome::Stepped { by_ns } => assert!((by_ns + 5e9).abs() < 1e6, "{by_ns}"),
+            other => panic!("{other:?}"),
+        }
+        let e = c.estimate().unwrap();
+        let truth = 40e6 - 5e9 + 20e-6 * (24 * interval) as f64;
+        assert!((e.offset_at(24 * interval) - truth).abs() < 10_000.0, "{e:?}");
+        assert_eq!(c.handle_exchange(stepped(25)), ExchangeOutcome::Used);
     }
 }

@@ -14,7 +14,18 @@
 //! | 13+R | collaboration score min(c)/Σc over all R robots, 0 when Σc ≤ 1 |
 //! | 14+R | temporal offset (windows > 1 only): 0 current frame, −1, −2, … older |
 //!
-//! With R = 2 that is the thesis's 16 features (T1) / 17 (T3, T5). Labels are the majority
+//! With R = 2 that is the thesis's 16 features (T1) / 17 (T3, T5): [`FeatureSet::PerRobot`].
+//! A model trained on them takes exactly two robots. [`FeatureSet::Fleet`] replaces features
+//! 13 … 13+R by three that mean the same for any fleet, so one model serves any N:
+//!
+//! | index | fleet feature |
+//! | --- | --- |
+//! | 13 | points in the voxel, all robots |
+//! | 14 | robots whose points fell in the voxel (k) |
+//! | 15 | balance k·min(c)/Σc over those k robots, 0 when k < 2 (1: every robot saw it equally) |
+//! | 16 | temporal offset (windows > 1 only) |
+//!
+//! Labels are the majority
 //! of the points' binary labels (ties → occupied); the class is the most common non-zero class
 //! of an occupied voxel. Edges are the complete directed graph without self-loops, held
 //! implicitly ([`Graph::edge_index`] materialises them). More than `max_nodes` nodes are cut
@@ -26,6 +37,37 @@ use nalgebra::{Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::labels::Class;
+
+/// Which node features a graph carries (see the module documentation).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum FeatureSet {
+    /// SPEC §5.5: a point count per robot and the collaboration score (14 + R features).
+    #[default]
+    PerRobot,
+    /// Robot-count-free: total count, robots that saw the voxel, their balance (16 features).
+    Fleet,
+}
+
+impl FeatureSet {
+    /// The name model files record for these features on graphs of `robots` robots: a model
+    /// runs only on graphs whose name equals the one it was trained on.
+    pub fn model_name(self, robots: usize) -> String {
+        match (self, robots) {
+            (FeatureSet::PerRobot, 2) => "spec-5.5-two-robot".to_owned(),
+            (FeatureSet::PerRobot, r) => format!("spec-5.5-{r}-robot"),
+            (FeatureSet::Fleet, _) => "fleet-1".to_owned(),
+        }
+    }
+
+    /// Features per node for `robots` robots, without the temporal offset.
+    fn per_frame(self, robots: usize) -> usize {
+        match self {
+            FeatureSet::PerRobot => 14 + robots,
+            FeatureSet::Fleet => 16,
+        }
+    }
+}
 
 /// Graph settings.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -40,11 +82,13 @@ pub struct GraphConfig {
     /// Arena origin subtracted for features 9–11 (x_min, y_min); unset: the layout's (the
     /// server fills it in), or the thesis arena's (−11.1, −4.42) for a bare builder.
     pub origin_xy_m: Option<[f64; 2]>,
+    /// The node features: `per-robot` (SPEC §5.5, the thesis's with two robots) or `fleet`.
+    pub features: FeatureSet,
 }
 
 impl Default for GraphConfig {
     fn default() -> Self {
-        GraphConfig { voxel_m: 0.1, max_nodes: 500, window: 1, origin_xy_m: None }
+        GraphConfig { voxel_m: 0.1, max_nodes: 500, window: 1, origin_xy_m: None, features: FeatureSet::PerRobot }
     }
 }
 
@@ -137,7 +181,40 @@ impl GraphBuilder {
 
     /// Features per node for this configuration.
     pub fn num_features(&self) -> usize {
-        14 + self.robots + usize::from(self.config.window > 1)
+        self.config.features.per_frame(self.robots) + usize::from(self.config.window > 1)
+    }
+
+    /// The features' names, in order.
+    pub fn feature_names(&self) -> Vec<String> {
+        let mut n: Vec<String> = [
+            "x_norm",
+            "y_norm",
+            "z_norm",
+            "x",
+            "y",
+            "z",
+            "dx_frame",
+            "dy_frame",
+            "dz_frame",
+            "x_arena",
+            "y_arena",
+            "z_arena",
+            "dist_frame",
+        ]
+        .iter()
+        .map(|s| (*s).to_owned())
+        .collect();
+        match self.config.features {
+            FeatureSet::PerRobot => {
+                n.extend((1..=self.robots).map(|r| format!("count_robot{r}")));
+                n.push("collaboration".into());
+            }
+            FeatureSet::Fleet => n.extend(["count_total", "robots_seen", "balance"].map(String::from)),
+        }
+        if self.config.window > 1 {
+            n.push("temporal_offset".into());
+        }
+        n
     }
 
     /// Whether a full window of frames is available (the first w − 1 frames are trimmed).
@@ -240,10 +317,22 @@ impl GraphBuilder {
             f.extend((c - mean).iter().map(|v| *v as f32));
             f.extend((c - origin).iter().map(|v| *v as f32));
             f.push((c - mean).norm() as f32);
-            f.extend(n.counts.iter().map(|v| *v as f32));
             let total: u32 = n.counts.iter().sum();
-            let min = n.counts.iter().copied().min().unwrap_or(0);
-            f.push(if total > 1 { min as f32 / total as f32 } else { 0.0 });
+            match self.config.features {
+                FeatureSet::PerRobot => {
+                    f.extend(n.counts.iter().map(|v| *v as f32));
+                    let min = n.counts.iter().copied().min().unwrap_or(0);
+                    f.push(if total > 1 { min as f32 / total as f32 } else { 0.0 });
+                }
+                FeatureSet::Fleet => {
+                    let seen: Vec<u32> = n.counts.iter().copied().filter(|c| *c > 0).collect();
+                    let k = seen.len();
+                    let min = seen.iter().copied().min().unwrap_or(0);
+                    f.push(total as f32);
+                    f.push(k as f32);
+                    f.push(if k >= 2 { (k as u32 * min) as f32 / total as f32 } else { 0.0 });
+                }
+            }
             n.features = f;
         }
     }
@@ -392,5 +481,30 @@ mod tests {
         assert_eq!(&g.features(0)[13..17], &[1.0, 1.0, 2.0, 0.25]);
         let empty = b.push_frame(&[]);
         assert_eq!((empty.nodes(), empty.edges()), (0, 0));
+    }
+
+    #[test]
+    fn fleet_features_do_not_depend_on_the_fleet_size() {
+        let voxel = |slots: &[usize]| -> Vec<LabelledPoint> {
+            slots.iter().map(|&s| lp(0.05, 0.05, 0.5, s, Class::Unknown)).collect()
+        };
+        let fleet = GraphConfig { features: FeatureSet::Fleet, ..Default::default() };
+        for robots in [1, 2, 4, 10] {
+            let mut b = GraphBuilder::new(fleet, robots);
+            assert_eq!(b.num_features(), 16);
+            assert_eq!(b.feature_names().len(), 16);
+            let g = b.push_frame(&voxel(&[0, 0, 0]));
+            assert_eq!(&g.features(0)[13..16], &[3.0, 1.0, 0.0], "one robot: no balance");
+        }
+        let mut b = GraphBuilder::new(fleet, 10);
+        let g = b.push_frame(&voxel(&[0, 3, 3, 7, 7, 7]));
+        assert_eq!(&g.features(0)[13..16], &[6.0, 3.0, 0.5], "3 robots, min 1 of 6: 3·1/6");
+        // two robots: the balance is twice the thesis's collaboration score
+        let mut thesis = GraphBuilder::new(GraphConfig::default(), 2);
+        let mut two = GraphBuilder::new(fleet, 2);
+        let pts = voxel(&[0, 1, 1]);
+        assert_eq!(2.0 * thesis.push_frame(&pts).features(0)[15], two.push_frame(&pts).features(0)[15]);
+        assert_eq!(FeatureSet::PerRobot.model_name(2), "spec-5.5-two-robot");
+        assert_eq!(FeatureSet::Fleet.model_name(7), FeatureSet::Fleet.model_name(2));
     }
 }

@@ -1,14 +1,33 @@
-//! Online cross-robot pairing: which radar frames of different robots fuse together.
+//! Online fusion sets: which radar frames of different robots fuse together.
 //!
-//! Frames are taken oldest first. The oldest pending frame F (robot r) is fused with, for each
-//! other robot s, s's frame c nearest in time — if c is within `window_ns` and F is also the r
-//! frame nearest to c (mutual nearest: otherwise c belongs with r's next frame). Whether F is
-//! nearest to c is decided against r's next frame, or its predicted time (r's last frame plus
-//! r's frame period) when it has not arrived yet, so a pair is emitted as soon as its second
-//! frame arrives. When s has sent no candidate yet, F waits, at most `deadline_ns` after it
-//! arrived; then it is fused without s (single-robot when no partner is left) or dropped,
-//! as configured. A frame older than what was already emitted is late: counted and fused
-//! alone. Nothing is lost silently: every frame ends in exactly one emitted set or a counter.
+//! Time is cut into **cycles** of one frame period P (the radars' period): cycle k holds the
+//! frames captured in `[b_k, b_k + P)`, with the boundaries `b_k = φ − P/2 + k·P` around the
+//! cycle phase φ. A set is the newest frame of every live robot in its cycle; a robot with two
+//! frames in one cycle (a faster radar) has the older counted as `superseded`.
+//!
+//! A cycle goes out as soon as every live robot is accounted for — it has a frame in the cycle,
+//! or a later one, or its next frame is predicted (last capture + its period) after the cycle —
+//! or when a robot that should have a frame in it is overdue: later than its predicted capture
+//! plus its usual transit plus a slack. At the latest it goes out `deadline_ns` after its first
+//! frame arrived. So a robot that loses a frame costs the others about its jitter, not the
+//! deadline, and a robot that has sent nothing (or nothing for a second) is not waited for.
+//!
+//! φ is chosen so that the sets' capture times are as close as the robots' phases allow: the
+//! middle of the shortest arc of the period that holds every robot's phase (capture time mod
+//! P). It follows the robots with hysteresis (a change under P/8 is ignored) and a change
+//! never skips or repeats time: the next cycle starts where the last ended. Robots that trigger
+//! their radars at the announced φ ([`Pairer::cycle_phase_ns`]) make every set's frames
+//! simultaneous, so a set is complete one transit after its frames were captured.
+//!
+//! Why not pairing by mutual nearest timestamps (what this replaced): with random radar phases
+//! and more than two robots, a frame's nearest partners disagree among themselves, so sets
+//! held on average 2.7 of 4 or 6 of 10 robots. A cycle has exactly one slot per robot and P is
+//! the robots' own period, so every robot falls in every cycle once.
+//!
+//! A frame older than the cycle already emitted is late: counted and fused alone. A frame
+//! farther than `window_ns` from its cycle's middle is fused alone (thesis δt; with the default
+//! 0.5 s it never is). Nothing is lost silently: every frame ends in exactly one emitted set or
+//! a counter.
 //!
 //! Sans-IO: `handle_frame(now, …)`, `handle_timeout(now)`, `poll_fused()`, `poll_timeout()`.
 
@@ -29,17 +48,24 @@ pub enum UnpairedPolicy {
 /// Pairing settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PairingConfig {
-    /// Largest time difference of paired frames, ns (δt; thesis 0.5 s).
+    /// Largest distance of a fused frame from its cycle's middle, ns (δt; thesis 0.5 s).
     pub window_ns: i64,
-    /// Longest a frame waits for partners after it arrived, ns.
+    /// Longest a cycle waits after its first frame arrived, ns.
     pub deadline_ns: i64,
     /// What happens to frames without partner.
     pub unpaired: UnpairedPolicy,
+    /// The cycle period: the radars' frame period, ns (30 Hz).
+    pub period_ns: i64,
 }
 
 impl Default for PairingConfig {
     fn default() -> Self {
-        PairingConfig { window_ns: 500_000_000, deadline_ns: 50_000_000, unpaired: UnpairedPolicy::FuseAlone }
+        PairingConfig {
+            window_ns: 500_000_000,
+            deadline_ns: 50_000_000,
+            unpaired: UnpairedPolicy::FuseAlone,
+            period_ns: 33_333_333,
+        }
     }
 }
 
@@ -60,6 +86,17 @@ pub struct PairingStats {
     pub duplicates: u64,
     /// Unpaired frames dropped by policy.
     pub dropped: u64,
+    /// Frames replaced by a newer frame of the same robot in the same cycle.
+    pub superseded: u64,
+    /// Cycle sets emitted (late frames fused alone not included).
+    pub cycle_sets: u64,
+    /// Cycle sets that held a frame of every live robot.
+    pub complete_sets: u64,
+    /// Robots in the cycle sets, summed.
+    pub set_members: u64,
+    /// Live robots at each cycle set's emission, summed (`set_members / set_live` is the
+    /// mean completeness).
+    pub set_live: u64,
 }
 
 /// One frame in a fusion set.
@@ -80,12 +117,14 @@ pub struct Member<T> {
 pub struct FusionSet<T> {
     /// Members, by robot id.
     pub members: Vec<Member<T>>,
-    /// Robot of the oldest member (the one the set was formed around).
+    /// Robot of the oldest member.
     pub anchor_robot: u32,
-    /// How long the anchor waited for its partners, ns.
+    /// From the first member's arrival to the set's emission, ns.
     pub sync_wait_ns: i64,
     /// The set is a late frame fused alone.
     pub late: bool,
+    /// Robots live when the set went out (its members included).
+    pub live_robots: usize,
 }
 
 impl<T> FusionSet<T> {
@@ -95,23 +134,41 @@ impl<T> FusionSet<T> {
     }
 }
 
-#[derive(Debug, Default)]
-struct RobotQueue<T> {
-    pending: VecDeque<Member<T>>,
-    last_t_ns: Option<i64>,
-    period_ns: Option<f64>,
-    /// Capture times of this robot's most recent frames, to recognise duplicates.
-    recent_t_ns: VecDeque<i64>,
-}
-
+/// A robot is live while it sent a frame within this long, ns.
+const LIVE_NS: i64 = 1_000_000_000;
+/// Least wait past a robot's expected arrival before it counts as overdue, ns.
+const MIN_SLACK_NS: i64 = 2_000_000;
 /// How many capture times per robot duplicate detection remembers.
 const RECENT_FRAMES: usize = 64;
 
+#[derive(Debug)]
+struct RobotQueue<T> {
+    pending: VecDeque<Member<T>>,
+    last_t_ns: Option<i64>,
+    last_arrival_ns: Option<i64>,
+    period_ns: Option<f64>,
+    /// Mean transit (arrival − capture) and its mean absolute deviation, ns.
+    transit_ns: Option<(f64, f64)>,
+    /// Capture times of this robot's most recent frames, to recognise duplicates.
+    recent_t_ns: VecDeque<i64>,
+    /// Its liveliness token is gone: no waiting for it; the queue goes once empty.
+    gone: bool,
+}
+
 impl<T> RobotQueue<T> {
-    fn predicted_next(&self) -> Option<i64> {
-        Some(self.last_t_ns? + self.period_ns?.round() as i64)
+    fn new() -> Self {
+        RobotQueue {
+            pending: VecDeque::new(),
+            last_t_ns: None,
+            last_arrival_ns: None,
+            period_ns: None,
+            transit_ns: None,
+            recent_t_ns: VecDeque::with_capacity(RECENT_FRAMES),
+            gone: false,
+        }
     }
-    fn observe(&mut self, t_ns: i64) {
+
+    fn observe(&mut self, t_ns: i64, arrived_ns: i64) {
         if let Some(last) = self.last_t_ns {
             let dt = (t_ns - last) as f64;
             if dt > 0.0 {
@@ -123,10 +180,41 @@ impl<T> RobotQueue<T> {
                 });
             }
         }
+        let transit = (arrived_ns - t_ns) as f64;
+        self.transit_ns = Some(match self.transit_ns {
+            Some((m, d)) => (0.9 * m + 0.1 * transit, 0.9 * d + 0.1 * (transit - m).abs()),
+            None => (transit, 0.0),
+        });
         if self.last_t_ns.is_none_or(|l| t_ns > l) {
             self.last_t_ns = Some(t_ns);
         }
+        self.last_arrival_ns = Some(self.last_arrival_ns.map_or(arrived_ns, |a| a.max(arrived_ns)));
     }
+
+    fn live(&self, now_ns: i64) -> bool {
+        !self.gone && self.last_arrival_ns.is_some_and(|a| now_ns - a <= LIVE_NS)
+    }
+
+    /// Its first predicted capture at or after `from_ns`; `period_ns` stands in for its own
+    /// period until two frames have measured it.
+    fn predicted_from(&self, from_ns: i64, period_ns: i64) -> Option<i64> {
+        let (last, p) = (self.last_t_ns?, self.period_ns.unwrap_or(period_ns as f64));
+        let steps = if last >= from_ns { 1.0 } else { ((from_ns - last) as f64 / p).ceil().max(1.0) };
+        Some(last + (steps * p).round() as i64)
+    }
+
+    /// When a frame captured at `t_ns` is overdue.
+    fn overdue_at(&self, t_ns: i64) -> Option<i64> {
+        let (mean, dev) = self.transit_ns?;
+        Some(t_ns + mean.round() as i64 + MIN_SLACK_NS.max((4.0 * dev).round() as i64))
+    }
+}
+
+/// One cycle under evaluation: `[start, end)` of capture times.
+#[derive(Debug, Clone, Copy)]
+struct Cycle {
+    start_ns: i64,
+    end_ns: i64,
 }
 
 /// The online pairer.
@@ -134,8 +222,10 @@ impl<T> RobotQueue<T> {
 pub struct Pairer<T> {
     config: PairingConfig,
     robots: BTreeMap<u32, RobotQueue<T>>,
-    /// Anchor time of the newest emitted set: frames older than this are late.
-    frontier_ns: Option<i64>,
+    /// Middle of some cycle (server clock), once a frame was seen.
+    phase_ns: Option<i64>,
+    /// Start of the next cycle to emit: frames before it are late.
+    next_start_ns: Option<i64>,
     out: VecDeque<FusionSet<T>>,
     stats: PairingStats,
 }
@@ -144,31 +234,25 @@ impl<T> Pairer<T> {
     /// A pairer that knows no robots yet (they join with their first frame, or [`Pairer::add_robot`]).
     pub fn new(config: PairingConfig) -> Self {
         Pairer {
-            config,
+            config: PairingConfig { period_ns: config.period_ns.max(1), ..config },
             robots: BTreeMap::new(),
-            frontier_ns: None,
+            phase_ns: None,
+            next_start_ns: None,
             out: VecDeque::new(),
             stats: PairingStats::default(),
         }
     }
 
-    /// Expects frames from `robot_id` (its partners then wait for it).
+    /// Expects frames from `robot_id` (again, if it had gone).
     pub fn add_robot(&mut self, robot_id: u32) {
-        self.robots.entry(robot_id).or_insert_with(|| RobotQueue {
-            pending: VecDeque::new(),
-            last_t_ns: None,
-            period_ns: None,
-            recent_t_ns: VecDeque::with_capacity(RECENT_FRAMES),
-        });
+        self.robots.entry(robot_id).or_insert_with(RobotQueue::new).gone = false;
     }
 
     /// Stops waiting for `robot_id` (e.g. its liveliness token vanished); its pending frames
     /// are still fused.
     pub fn remove_robot(&mut self, now_ns: i64, robot_id: u32) {
-        if let Some(q) = self.robots.remove(&robot_id) {
-            for m in q.pending {
-                self.emit(vec![m], now_ns, false);
-            }
+        if let Some(q) = self.robots.get_mut(&robot_id) {
+            q.gone = true;
         }
         self.process(now_ns);
     }
@@ -176,6 +260,17 @@ impl<T> Pairer<T> {
     /// Counters so far.
     pub fn stats(&self) -> PairingStats {
         self.stats
+    }
+
+    /// The middle of a cycle (server clock; every `period_ns` after it is another), for robots
+    /// that can align their radars to it. None before the first frame.
+    pub fn cycle_phase_ns(&self) -> Option<i64> {
+        self.phase_ns
+    }
+
+    /// The cycle period, ns.
+    pub fn period_ns(&self) -> i64 {
+        self.config.period_ns
     }
 
     /// Hands in a frame captured at `t_ns` (server clock) that arrived at `now_ns`.
@@ -194,14 +289,15 @@ impl<T> Pairer<T> {
             q.recent_t_ns.pop_front();
         }
         q.recent_t_ns.push_back(t_ns);
-        q.observe(t_ns);
-        if self.frontier_ns.is_some_and(|f| t_ns < f) {
+        q.observe(t_ns, now_ns);
+        if self.next_start_ns.is_some_and(|s| t_ns < s) {
             self.stats.late += 1;
             self.emit(vec![member], now_ns, true);
             return;
         }
         let at = q.pending.partition_point(|m| m.t_ns < t_ns);
         q.pending.insert(at, member);
+        self.phase_ns.get_or_insert(t_ns);
         self.process(now_ns);
     }
 
@@ -210,64 +306,157 @@ impl<T> Pairer<T> {
         self.process(now_ns);
     }
 
-    /// The next fusion set, in anchor-time order.
+    /// The next fusion set, in cycle order.
     pub fn poll_fused(&mut self) -> Option<FusionSet<T>> {
         self.out.pop_front()
     }
 
     /// When [`Pairer::handle_timeout`] must be called next, if a frame is waiting.
     pub fn poll_timeout(&self) -> Option<i64> {
-        self.oldest().map(|(_, m)| m.arrived_ns + self.config.deadline_ns)
+        let cycle = self.open_cycle()?;
+        self.wait_until(cycle)
     }
 
-    fn oldest(&self) -> Option<(u32, &Member<T>)> {
-        self.robots.iter().filter_map(|(&id, q)| q.pending.front().map(|m| (id, m))).min_by_key(|(id, m)| (m.t_ns, *id))
+    fn oldest_pending(&self) -> Option<i64> {
+        self.robots.values().filter_map(|q| q.pending.front().map(|m| m.t_ns)).min()
+    }
+
+    /// The largest cycle boundary at or before `t_ns`.
+    fn boundary_at_or_before(&self, t_ns: i64) -> i64 {
+        let p = self.config.period_ns;
+        let origin = self.phase_ns.unwrap_or(t_ns) - p / 2;
+        origin + (t_ns - origin).div_euclid(p) * p
+    }
+
+    /// The cycle the oldest pending frame falls in.
+    fn open_cycle(&self) -> Option<Cycle> {
+        let t0 = self.oldest_pending()?;
+        let p = self.config.period_ns;
+        let start_ns = match self.next_start_ns {
+            Some(s) if s > t0 - p => s.min(t0),
+            _ => self.boundary_at_or_before(t0),
+        };
+        // the first boundary at least half a period after the start (cycles after a phase
+        // change are between P/2 and 3P/2 long; all others P)
+        let half = start_ns + p / 2;
+        let b = self.boundary_at_or_before(half);
+        let end_ns = if b >= half { b } else { b + p };
+        Some(Cycle { start_ns, end_ns: end_ns.max(t0 + 1) })
+    }
+
+    /// When the open cycle may go out: `None` when it may now.
+    fn wait_until(&self, cycle: Cycle) -> Option<i64> {
+        let first_arrival = self
+            .robots
+            .values()
+            .flat_map(|q| q.pending.iter().take_while(|m| m.t_ns < cycle.end_ns))
+            .map(|m| m.arrived_ns)
+            .min()?;
+        let mut until = first_arrival + self.config.deadline_ns;
+        let mut waiting = false;
+        for q in self.robots.values() {
+            if q.pending.front().is_some() || q.gone || q.last_arrival_ns.is_none() {
+                continue; // accounted for (a frame in or after the cycle), or not waited for
+            }
+            let Some(t) = q.predicted_from(cycle.start_ns, self.config.period_ns).filter(|t| *t < cycle.end_ns) else {
+                continue; // its next frame falls in a later cycle
+            };
+            if let Some(overdue) = q.overdue_at(t) {
+                waiting = true;
+                until = until.min(overdue);
+            }
+        }
+        waiting.then_some(until)
     }
 
     fn process(&mut self, now_ns: i64) {
-        while let Some((r, anchor)) = self.oldest() {
-            let (t, waited_out) = (anchor.t_ns, now_ns >= anchor.arrived_ns + self.config.deadline_ns);
-            let rq = &self.robots[&r];
-            let next_r = rq.pending.get(1).map(|m| m.t_ns).or_else(|| rq.predicted_next());
-            let mut partners = Vec::new();
-            let mut wait = false;
-            for (&s, q) in self.robots.iter().filter(|(&s, _)| s != r) {
-                match q.pending.front() {
-                    Some(c) if c.t_ns - t > self.config.window_ns => {}
-                    Some(c) => match next_r {
-                        Some(tn) if (tn - c.t_ns).abs() < (c.t_ns - t).abs() => {} // c belongs with r's next frame
-                        Some(_) => partners.push(s),
-                        None if waited_out => partners.push(s),
-                        None => wait = true,
-                    },
-                    None => {
-                        let hopeless = q.predicted_next().is_some_and(|p| p - t > self.config.window_ns);
-                        if !hopeless && !waited_out {
-                            wait = true;
-                        }
-                    }
-                }
-            }
-            if wait {
+        while let Some(cycle) = self.open_cycle() {
+            if self.wait_until(cycle).is_some_and(|t| now_ns < t) {
                 break;
             }
-            let mut members = Vec::with_capacity(partners.len() + 1);
-            for s in std::iter::once(r).chain(partners) {
-                if let Some(m) = self.robots.get_mut(&s).and_then(|q| q.pending.pop_front()) {
+            self.emit_cycle(cycle, now_ns);
+        }
+        self.robots.retain(|_, q| !(q.gone && q.pending.is_empty()));
+    }
+
+    fn emit_cycle(&mut self, cycle: Cycle, now_ns: i64) {
+        let middle = cycle.start_ns + (cycle.end_ns - cycle.start_ns) / 2;
+        let live = self.robots.values().filter(|q| q.live(now_ns)).count();
+        let mut members = Vec::new();
+        let mut outliers = Vec::new();
+        for q in self.robots.values_mut() {
+            let mut newest = None;
+            while q.pending.front().is_some_and(|m| m.t_ns < cycle.end_ns) {
+                if newest.replace(q.pending.pop_front()).flatten().is_some() {
+                    self.stats.superseded += 1;
+                }
+            }
+            if let Some(m) = newest.flatten() {
+                if (m.t_ns - middle).abs() > self.config.window_ns {
+                    outliers.push(m);
+                } else {
                     members.push(m);
                 }
             }
-            self.frontier_ns = Some(self.frontier_ns.map_or(t, |f| f.max(t)));
-            self.emit(members, now_ns, false);
+        }
+        self.next_start_ns = Some(cycle.end_ns);
+        if !members.is_empty() {
+            self.stats.cycle_sets += 1;
+            self.stats.set_members += members.len() as u64;
+            self.stats.set_live += live.max(members.len()) as u64;
+            if members.len() >= live {
+                self.stats.complete_sets += 1;
+            }
+            self.emit_with_live(members, now_ns, false, live);
+        }
+        for m in outliers {
+            self.emit(vec![m], now_ns, false);
+        }
+        self.follow_phases();
+    }
+
+    /// Moves φ to the middle of the shortest arc holding every robot's phase, unless it is
+    /// already within P/8 of it.
+    fn follow_phases(&mut self) {
+        let p = self.config.period_ns;
+        let mut phases: Vec<i64> = self
+            .robots
+            .values()
+            .filter(|q| !q.gone && q.period_ns.is_some_and(|rp| (rp - p as f64).abs() < 0.05 * p as f64))
+            .filter_map(|q| q.last_t_ns.map(|t| t.rem_euclid(p)))
+            .collect();
+        if phases.is_empty() {
+            return;
+        }
+        phases.sort_unstable();
+        // the largest gap between neighbours on the circle; the arc starts after it
+        let (mut gap, mut after) = (phases[0] + p - phases[phases.len() - 1], phases[0]);
+        for w in phases.windows(2) {
+            if w[1] - w[0] > gap {
+                (gap, after) = (w[1] - w[0], w[1]);
+            }
+        }
+        let middle = (after + (p - gap) / 2).rem_euclid(p);
+        let current = self.phase_ns.unwrap_or(middle).rem_euclid(p);
+        let off = (middle - current).rem_euclid(p);
+        if off.min(p - off) > p / 8 {
+            let base = self.phase_ns.unwrap_or(0);
+            self.phase_ns = Some(base - base.rem_euclid(p) + middle);
         }
     }
 
-    fn emit(&mut self, mut members: Vec<Member<T>>, now_ns: i64, late: bool) {
+    fn emit(&mut self, members: Vec<Member<T>>, now_ns: i64, late: bool) {
+        let live = self.robots.values().filter(|q| q.live(now_ns)).count();
+        self.emit_with_live(members, now_ns, late, live);
+    }
+
+    fn emit_with_live(&mut self, mut members: Vec<Member<T>>, now_ns: i64, late: bool, live: usize) {
         members.sort_by_key(|m| m.robot_id);
         let Some(anchor) = members.iter().min_by_key(|m| (m.t_ns, m.robot_id)) else {
             return;
         };
-        let (anchor_robot, sync_wait_ns) = (anchor.robot_id, now_ns - anchor.arrived_ns);
+        let anchor_robot = anchor.robot_id;
+        let sync_wait_ns = now_ns - members.iter().map(|m| m.arrived_ns).min().unwrap_or(now_ns);
         if members.len() > 1 {
             self.stats.paired_sets += 1;
             self.stats.paired_frames += members.len() as u64;
@@ -277,7 +466,7 @@ impl<T> Pairer<T> {
         } else {
             self.stats.single_sets += 1;
         }
-        self.out.push_back(FusionSet { members, anchor_robot, sync_wait_ns, late });
+        self.out.push_back(FusionSet { members, anchor_robot, sync_wait_ns, late, live_robots: live });
     }
 }
 
@@ -287,12 +476,14 @@ mod tests {
 
     const MS: i64 = 1_000_000;
 
-    /// Feeds frames (robot, capture ms, arrival ms) in arrival order, ticking timeouts, and
-    /// returns the sets as (robot, capture ms) lists.
-    fn run(config: PairingConfig, frames: &[(u32, i64, i64)], until_ms: i64) -> (Vec<Vec<(u32, i64)>>, PairingStats) {
+    fn config() -> PairingConfig {
+        PairingConfig { period_ns: 33 * MS, ..Default::default() }
+    }
+
+    /// Feeds frames (robot, capture ms, arrival ms) in arrival order, ticking timeouts every
+    /// millisecond, and returns the sets.
+    fn run_sets(config: PairingConfig, frames: &[(u32, i64, i64)], until_ms: i64) -> (Vec<FusionSet<()>>, PairingStats) {
         let mut p = Pairer::new(config);
-        p.add_robot(1);
-        p.add_robot(2);
         let mut frames = frames.to_vec();
         frames.sort_by_key(|f| f.2);
         let mut out = Vec::new();
@@ -305,12 +496,16 @@ mod tests {
                 i += 1;
             }
             p.handle_timeout(now);
-            while let Some(s) = p.poll_fused() {
-                out.push(s.members.iter().map(|m| (m.robot_id, m.t_ns / MS)).collect());
-            }
+            out.extend(std::iter::from_fn(|| p.poll_fused()));
             now += MS;
         }
         (out, p.stats())
+    }
+
+    /// [`run_sets`] with each set as its (robot, capture ms) list.
+    fn run(config: PairingConfig, frames: &[(u32, i64, i64)], until_ms: i64) -> (Vec<Vec<(u32, i64)>>, PairingStats) {
+        let (sets, stats) = run_sets(config, frames, until_ms);
+        (sets.iter().map(|s| s.members.iter().map(|m| (m.robot_id, m.t_ns / MS)).collect()).collect(), stats)
     }
 
     fn two_robots(phase_ms: i64, n: i64) -> Vec<(u32, i64, i64)> {
@@ -319,25 +514,27 @@ mod tests {
 
     #[test]
     fn in_phase_streams_pair_frame_for_frame() {
-        let (sets, stats) = run(PairingConfig::default(), &two_robots(10, 20), 1_000);
-        assert_eq!(sets.len(), 20);
-        for (k, s) in sets.iter().enumerate() {
-            assert_eq!(s, &vec![(1, 33 * k as i64), (2, 33 * k as i64 + 10)]);
+        let (sets, stats) = run(config(), &two_robots(10, 20), 1_000);
+        assert_eq!(sets[0], vec![(1, 0)], "robot 2 had sent nothing yet: not waited for");
+        assert_eq!(sets[1], vec![(2, 10)], "so its first frame came late");
+        for (k, s) in sets[2..].iter().enumerate() {
+            let k = k as i64 + 1;
+            assert_eq!(s, &vec![(1, 33 * k), (2, 33 * k + 10)]);
         }
-        assert_eq!(stats.paired_frames, 40);
+        assert_eq!(stats.paired_frames + stats.single_sets, 40, "every frame accounted for");
     }
 
     #[test]
     fn more_than_half_a_period_out_of_phase_pairs_with_the_next_frame() {
         // robot 2 trails by 25 ms: its frame is nearer robot 1's *next* frame (8 ms) than this one
-        let (sets, stats) = run(PairingConfig::default(), &two_robots(25, 20), 1_000);
+        let (sets, stats) = run(config(), &two_robots(25, 20), 1_000);
         assert_eq!(sets[0], vec![(1, 0)], "the very first frame has no partner");
-        for s in &sets[1..sets.len() - 1] {
+        for s in &sets[2..sets.len() - 1] {
             assert_eq!(s.len(), 2, "{s:?}");
             assert_eq!(s[0].1 - s[1].1, 8, "robot 1's frame 8 ms after robot 2's: {s:?}");
         }
         assert_eq!(stats.frames, 40);
-        assert_eq!(stats.paired_frames + stats.single_sets, 40, "every frame accounted for");
+        assert_eq!(stats.paired_frames + stats.single_sets + stats.superseded, 40, "every frame accounted for");
     }
 
     #[test]
@@ -347,36 +544,72 @@ mod tests {
         for (i, f) in frames.iter_mut().enumerate() {
             f.2 += [0, 9, 3, 7, 1, 5][i % 6];
         }
-        let (sets, _) = run(PairingConfig::default(), &frames, 2_000);
+        let (sets, _) = run(config(), &frames, 2_000);
         let pairs: Vec<_> = sets.iter().filter(|s| s.len() == 2).collect();
-        assert_eq!(pairs.len(), 30);
+        assert!(pairs.len() >= 28, "{sets:?}");
         assert!(pairs.iter().all(|s| s[1].1 - s[0].1 == 12));
     }
 
     #[test]
-    fn a_gap_fuses_the_orphan_alone_without_waiting() {
+    fn a_lost_frame_costs_the_partner_its_jitter_not_the_deadline() {
         let mut frames = two_robots(10, 10);
         frames.retain(|f| !(f.0 == 2 && f.1 == 33 * 4 + 10)); // robot 2 loses frame 4
-        let (sets, stats) = run(PairingConfig::default(), &frames, 1_000);
-        assert!(sets.contains(&vec![(1, 132)]), "{sets:?}");
-        assert_eq!(stats.single_sets, 1);
-        assert_eq!(stats.paired_sets, 9);
+        let (sets, stats) = run_sets(config(), &frames, 1_000);
+        let alone: Vec<_> = sets.iter().filter(|s| s.is_single() && !s.late).collect();
+        assert_eq!(alone.len(), 2, "the very first frame and robot 1's frame 4: {sets:?}");
+        // robot 1's frame waits for robot 2's (10 ms later) and then its 1 ms transit + 2 ms slack
+        assert!(alone[1].sync_wait_ns <= 13 * MS, "{:?}", alone[1]);
+        assert!(sets.iter().all(|s| s.sync_wait_ns < 20 * MS), "nobody waits a deadline (50 ms)");
+        assert_eq!(stats.paired_sets, 8);
     }
 
     #[test]
-    fn a_silent_robot_costs_one_deadline_then_frames_pass_alone() {
-        let mut p: Pairer<()> = Pairer::new(PairingConfig { deadline_ns: 40 * MS, ..Default::default() });
-        p.add_robot(2); // expected but silent
-        p.handle_frame(MS, 1, 0, ());
-        assert!(p.poll_fused().is_none(), "waits for robot 2");
-        assert_eq!(p.poll_timeout(), Some(41 * MS));
-        p.handle_timeout(41 * MS);
-        let s = p.poll_fused().unwrap();
-        assert!(s.is_single());
-        assert_eq!(s.sync_wait_ns, 40 * MS);
-        p.remove_robot(42 * MS, 2);
-        p.handle_frame(60 * MS, 1, 33 * MS, ());
-        assert!(p.poll_fused().is_some(), "no waiting once robot 2 is known gone");
+    fn ten_robots_with_random_phases_fill_every_set() {
+        let phases = [0, 31, 7, 22, 15, 3, 27, 11, 19, 25];
+        let frames: Vec<_> = (0..60)
+            .flat_map(|k| phases.iter().enumerate().map(move |(r, ph)| (r as u32 + 1, 33 * k + ph, 33 * k + ph + 1)))
+            .collect();
+        let (sets, stats) = run(config(), &frames, 3_000);
+        // once every robot has been heard from twice, every set holds all ten
+        let settled: Vec<_> = sets.iter().filter(|s| s.iter().all(|m| m.1 >= 150)).collect();
+        let full = settled.iter().filter(|s| s.len() == 10).count();
+        assert!(full + 1 >= settled.len(), "{full} of {} sets full: {settled:?}", settled.len());
+        assert_eq!(stats.paired_frames + stats.single_sets + stats.superseded, 600);
+        for s in settled.iter().filter(|s| s.len() == 10) {
+            let (lo, hi) = (s.iter().map(|m| m.1).min().unwrap(), s.iter().map(|m| m.1).max().unwrap());
+            assert!(hi - lo < 33, "one frame per robot per period: {s:?}");
+        }
+        assert!(stats.complete_sets as f64 >= 0.9 * stats.cycle_sets as f64, "{stats:?}");
+    }
+
+    #[test]
+    fn the_phase_follows_the_robots_to_the_middle_of_their_arc() {
+        let mut p: Pairer<()> = Pairer::new(config());
+        for k in 0..5 {
+            p.handle_frame((33 * k + 11) * MS, 1, (33 * k + 10) * MS, ());
+            p.handle_frame((33 * k + 25) * MS, 2, (33 * k + 24) * MS, ());
+            p.handle_timeout((33 * k + 30) * MS);
+        }
+        // phases 10 and 24 of 33: the shortest arc holding both is 10..24, its middle 17
+        assert_eq!(p.cycle_phase_ns().map(|t| t.rem_euclid(33 * MS)), Some(17 * MS));
+    }
+
+    #[test]
+    fn a_gone_robot_is_not_waited_for_and_its_frames_still_fuse() {
+        let mut p: Pairer<()> = Pairer::new(config());
+        let feed = |p: &mut Pairer<()>, now: i64, robot: u32, t: i64| -> Vec<usize> {
+            p.handle_frame(now * MS, robot, t * MS, ());
+            std::iter::from_fn(|| p.poll_fused()).map(|s| s.members.len()).collect()
+        };
+        let first: Vec<usize> = [(1, 1, 0), (2, 2, 1), (34, 1, 33), (35, 2, 34)]
+            .into_iter()
+            .flat_map(|(now, r, t)| feed(&mut p, now, r, t))
+            .collect();
+        assert_eq!(first, vec![1, 1, 2], "a first frame alone, the newcomer's late, then a pair");
+        assert!(feed(&mut p, 68, 2, 67).is_empty());
+        p.remove_robot(68 * MS + 500_000, 2);
+        assert_eq!(feed(&mut p, 69, 1, 66), vec![2], "robot 2's last frame still fuses");
+        assert_eq!(feed(&mut p, 100, 1, 99), vec![1], "no waiting once robot 2 is gone");
     }
 
     #[test]
@@ -384,16 +617,16 @@ mod tests {
         let mut frames = two_robots(10, 5);
         frames.push((2, 10, 400)); // robot 2's first frame again, much later
         frames.push((1, 5, 401)); // older than everything emitted
-        let (sets, stats) = run(PairingConfig::default(), &frames, 1_000);
+        let (sets, stats) = run(config(), &frames, 1_000);
         assert_eq!(stats.duplicates, 1);
-        assert_eq!(stats.late, 1);
+        assert_eq!(stats.late, 2, "robot 2's first frame (nobody waited for it) and the old frame");
         assert!(sets.contains(&vec![(1, 5)]));
     }
 
     #[test]
     fn drop_policy_counts_unpaired_frames() {
         let frames: Vec<_> = (0..5).map(|k| (1u32, 33 * k, 33 * k + 1)).collect();
-        let config = PairingConfig { unpaired: UnpairedPolicy::Drop, deadline_ns: 10 * MS, ..Default::default() };
+        let config = PairingConfig { unpaired: UnpairedPolicy::Drop, deadline_ns: 10 * MS, ..config() };
         let mut p: Pairer<()> = Pairer::new(config);
         p.add_robot(2);
         for (r, t, a) in frames {

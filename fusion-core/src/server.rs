@@ -4,6 +4,16 @@
 //! [`FusionServer::poll_cycle`] and [`FusionServer::poll_timeout`]. It never reads a clock and
 //! never does I/O, so the Zenoh shell, the offline dataset builder and virtual-time tests drive
 //! the same code. Every rejected input is counted by kind and changes no state.
+//!
+//! **Robot lifecycle.** Every robot message names its run (`Header.run_id`, drawn at each
+//! start). The server accepts a run once the robot's clock queryable answers under it: then a
+//! restarted robot's new run replaces the old one at once — its sequence numbers, clock
+//! estimate and poses start over, and messages of the old run are `stale_run` from then on —
+//! while a message claiming a run nobody answered for is only held, never trusted. Messages
+//! wait (bounded) until their run has a clock estimate. A clock step shows in the exchanges
+//! ([`crate::clock_sync`]); the robot's timestamp marks restart with the new estimate. A
+//! message stamped more than `future_tolerance_ns` ahead of the server's present is
+//! `future_timestamp` and moves no mark.
 
 use std::collections::{BTreeMap, VecDeque};
 
@@ -14,7 +24,7 @@ use cpml_proto::codec::RadarPoint;
 use cpml_proto::wire::{self, WireError};
 use cpml_world::{Layout, RobotSpec};
 
-use crate::clock_sync::{ClockEstimate, ClockSync, ClockSyncConfig, Exchange};
+use crate::clock_sync::{ClockEstimate, ClockSync, ClockSyncConfig, Exchange, ExchangeOutcome};
 use crate::filters::{thesis_filters, Filter, FilterChain};
 use crate::graph::{Graph, GraphBuilder, GraphConfig, LabelledPoint};
 use crate::labels::{Class, Labeller, LabellerConfig, PointLabel};
@@ -48,6 +58,8 @@ pub struct ServerConfig {
     pub axis_maps: BTreeMap<u32, AxisMap>,
     /// Clock estimation.
     pub clock_sync: ClockSyncConfig,
+    /// How far ahead of the server's present a message's (mapped) timestamp may be, ns.
+    pub future_tolerance_ns: i64,
 }
 
 impl ServerConfig {
@@ -66,6 +78,7 @@ impl ServerConfig {
             pose_lookup: PoseLookup::Exact,
             axis_maps: BTreeMap::new(),
             clock_sync: ClockSyncConfig::default(),
+            future_tolerance_ns: 100_000_000,
         }
     }
 }
@@ -101,6 +114,20 @@ pub enum Rejection {
     /// No clock estimate for the robot yet, so its timestamps cannot be mapped.
     #[error("robot {0}'s clock is not synchronised yet")]
     Unsynchronised(u32),
+    /// A run of the robot that a newer run has replaced.
+    #[error("run {run_id:#x} of robot {robot} has ended")]
+    StaleRun {
+        /// The robot.
+        robot: u32,
+        /// The message's run.
+        run_id: u64,
+    },
+    /// Stamped further ahead of the server's present than the tolerance allows.
+    #[error("timestamp is {ahead_ns} ns ahead of the server's present")]
+    FutureTimestamp {
+        /// How far ahead, ns.
+        ahead_ns: i64,
+    },
 }
 
 impl Rejection {
@@ -113,6 +140,8 @@ impl Rejection {
             Rejection::DuplicateSeq(_) => "duplicate_seq",
             Rejection::TimestampBackwards { .. } => "timestamp_backwards",
             Rejection::Unsynchronised(_) => "unsynchronised",
+            Rejection::StaleRun { .. } => "stale_run",
+            Rejection::FutureTimestamp { .. } => "future_timestamp",
         }
     }
 }
@@ -182,8 +211,10 @@ pub struct Cycle {
     pub single_robot: bool,
     /// The anchor frame arrived late.
     pub late: bool,
-    /// How long the anchor waited for partners, ns.
+    /// From the set's first frame's arrival to its emission, ns.
     pub sync_wait_ns: i64,
+    /// Robots live when the set went out (a set is complete when its sources number as many).
+    pub live_robots: usize,
     /// Points after filtering, global frame, with their labels.
     pub points: Vec<FusedPoint>,
     /// Class of each kept point.
@@ -205,6 +236,10 @@ pub struct ServerCounters {
     pub poses: u64,
     /// Clock-sync exchanges used.
     pub clock_exchanges: u64,
+    /// Clock steps recognised (all robots).
+    pub clock_steps: u64,
+    /// Robots that came back under a new run (restarts).
+    pub restarts: u64,
     /// Rejected inputs by kind.
     pub rejected: BTreeMap<&'static str, u64>,
     /// Sequence numbers skipped (messages lost upstream), by stream.
@@ -230,8 +265,21 @@ enum StreamKind {
 /// Messages kept per robot while its clock is not yet estimated (≈ 1 s of radar and poses).
 const UNSYNCED_CAPACITY: usize = 256;
 
-/// A message held until its robot's clock is known: (arrival, key robot, radar?, bytes).
-type Held = (i64, Option<u32>, bool, Vec<u8>);
+/// Longest a message waits for its run's clock estimate, ns.
+const HOLD_NS: i64 = 2_000_000_000;
+
+/// Ended runs remembered per robot, to recognise their messages as stale.
+const RETIRED_RUNS: usize = 16;
+
+/// A message held until its run's clock is known.
+#[derive(Debug, Clone)]
+struct Held {
+    arrived_ns: i64,
+    key_robot: Option<u32>,
+    kind: StreamKind,
+    run_id: u64,
+    bytes: Vec<u8>,
+}
 
 #[derive(Debug, Default, Clone, Copy)]
 struct StreamState {
@@ -239,13 +287,52 @@ struct StreamState {
     last_stamp_ns: Option<i64>,
 }
 
+/// What the server knows of one robot, all of it under the robot's current run.
+#[derive(Debug)]
+struct RobotState {
+    /// The run the robot's clock queryable last answered under.
+    run_id: Option<u64>,
+    /// Runs it answered under before, oldest first.
+    retired: VecDeque<u64>,
+    clock: ClockSync,
+    poses: PoseHistory,
+    radar: StreamState,
+    pose: StreamState,
+    /// Messages waiting for their run's clock estimate (≤ [`UNSYNCED_CAPACITY`]).
+    held: VecDeque<Held>,
+}
+
+impl RobotState {
+    fn new(config: &ServerConfig) -> Self {
+        RobotState {
+            run_id: None,
+            retired: VecDeque::new(),
+            clock: ClockSync::new(config.clock_sync),
+            poses: PoseHistory::new(config.pose_history, config.pose_lookup),
+            radar: StreamState::default(),
+            pose: StreamState::default(),
+            held: VecDeque::new(),
+        }
+    }
+
+    fn stream(&mut self, kind: StreamKind) -> &mut StreamState {
+        match kind {
+            StreamKind::Radar => &mut self.radar,
+            StreamKind::Pose => &mut self.pose,
+        }
+    }
+
+    /// The clock estimate for messages of `run_id`.
+    fn estimate_for(&self, run_id: u64) -> Option<&ClockEstimate> {
+        self.clock.estimate().filter(|_| self.run_id == Some(run_id))
+    }
+}
+
 /// The server state machine.
 #[derive(Debug)]
 pub struct FusionServer {
     config: ServerConfig,
-    clocks: BTreeMap<u32, ClockSync>,
-    poses: BTreeMap<u32, PoseHistory>,
-    streams: BTreeMap<(u32, StreamKind), StreamState>,
+    robots: BTreeMap<u32, RobotState>,
     pairer: Pairer<PendingFrame>,
     filters: FilterChain,
     labeller: Labeller,
@@ -253,7 +340,6 @@ pub struct FusionServer {
     counters: ServerCounters,
     cycles: u64,
     ready: VecDeque<FusionSet<PendingFrame>>,
-    unsynced: BTreeMap<u32, VecDeque<Held>>,
 }
 
 /// A core configuration the server cannot run with.
@@ -298,14 +384,11 @@ impl FusionServer {
         for &r in &config.robots {
             pairer.add_robot(r);
         }
+        if config.future_tolerance_ns < 0 {
+            return Err(invalid("future_tolerance_ms", "must not be negative".into()));
+        }
         Ok(FusionServer {
-            clocks: config.robots.iter().map(|&r| (r, ClockSync::new(config.clock_sync))).collect(),
-            poses: config
-                .robots
-                .iter()
-                .map(|&r| (r, PoseHistory::new(config.pose_history, config.pose_lookup)))
-                .collect(),
-            streams: BTreeMap::new(),
+            robots: config.robots.iter().map(|&r| (r, RobotState::new(&config))).collect(),
             pairer,
             filters,
             labeller,
@@ -313,7 +396,6 @@ impl FusionServer {
             counters: ServerCounters::default(),
             cycles: 0,
             ready: VecDeque::new(),
-            unsynced: BTreeMap::new(),
             config,
         })
     }
@@ -328,9 +410,20 @@ impl FusionServer {
         self.pairer.stats()
     }
 
+    /// The fusion cycles' phase and period (server clock, ns), for the robots to align their
+    /// radars to; None before the first frame.
+    pub fn cycle_phase(&self) -> Option<(i64, i64)> {
+        Some((self.pairer.cycle_phase_ns()?, self.pairer.period_ns()))
+    }
+
     /// The clock estimate of `robot`.
     pub fn clock_estimate(&self, robot: u32) -> Option<&ClockEstimate> {
-        self.clocks.get(&robot)?.estimate()
+        self.robots.get(&robot)?.clock.estimate()
+    }
+
+    /// The run `robot` is in, once its clock queryable has answered.
+    pub fn run_id(&self, robot: u32) -> Option<u64> {
+        self.robots.get(&robot)?.run_id
     }
 
     /// Robots served.
@@ -348,66 +441,137 @@ impl FusionServer {
         r
     }
 
-    /// A completed clock-sync exchange with `robot` (t4 = the server's receive time). The
-    /// robot's first estimate releases the messages held while its clock was unknown.
-    pub fn handle_clock_exchange(&mut self, robot: u32, exchange: Exchange) {
-        if let Some(c) = self.clocks.get_mut(&robot) {
-            if c.handle_exchange(exchange) {
-                self.counters.clock_exchanges += 1;
-            }
+    /// A completed clock-sync exchange with `robot` (t4 = the server's receive time), answered
+    /// under the robot's run `run_id`. An answer under a new run starts the robot over (a
+    /// restart); a step in its clock restarts its timestamp marks. Once the run has an
+    /// estimate, the messages held for it are processed.
+    pub fn handle_clock_exchange(&mut self, robot: u32, run_id: u64, exchange: Exchange) {
+        let config = &self.config;
+        let Some(state) = self.robots.get_mut(&robot) else {
+            return;
+        };
+        if state.retired.contains(&run_id) {
+            *self.counters.rejected.entry("stale_run").or_default() += 1;
+            return;
         }
-        if self.clock_estimate(robot).is_some() {
-            for (now_ns, key_robot, radar, bytes) in self.unsynced.remove(&robot).unwrap_or_default() {
-                // their rejections are counted inside; nothing more to do with them here
-                let _ = if radar {
-                    self.handle_radar(now_ns, key_robot, &bytes)
-                } else {
-                    self.handle_pose(now_ns, key_robot, &bytes)
-                };
+        if state.run_id != Some(run_id) {
+            if let Some(old) = state.run_id {
+                if state.retired.len() == RETIRED_RUNS {
+                    state.retired.pop_front();
+                }
+                state.retired.push_back(old);
+                self.counters.restarts += 1;
             }
+            // what waits for another run can no longer be trusted: only this run has answered
+            let (retired, mut held) = (std::mem::take(&mut state.retired), std::mem::take(&mut state.held));
+            let before = held.len();
+            held.retain(|h| h.run_id == run_id);
+            if before > held.len() {
+                *self.counters.rejected.entry("unconfirmed_run").or_default() += (before - held.len()) as u64;
+            }
+            *state = RobotState { run_id: Some(run_id), retired, held, ..RobotState::new(config) };
+        }
+        match state.clock.handle_exchange(exchange) {
+            ExchangeOutcome::Used => self.counters.clock_exchanges += 1,
+            ExchangeOutcome::Stepped { .. } => {
+                self.counters.clock_exchanges += 2;
+                self.counters.clock_steps += 1;
+                state.radar.last_stamp_ns = None;
+                state.pose.last_stamp_ns = None;
+            }
+            ExchangeOutcome::Suspect | ExchangeOutcome::Ignored => {}
+        }
+        if state.clock.estimate().is_none() {
+            return;
+        }
+        for h in std::mem::take(&mut state.held) {
+            // their rejections are counted inside; nothing more to do with them here
+            let _ = match h.kind {
+                StreamKind::Radar => self.handle_radar(h.arrived_ns, h.key_robot, &h.bytes),
+                StreamKind::Pose => self.handle_pose(h.arrived_ns, h.key_robot, &h.bytes),
+            };
         }
     }
 
-    /// Holds a message whose robot has no clock estimate yet; counts it when the hold is full.
+    /// Holds a message whose run has no clock estimate yet; counts it when the hold is full.
     fn hold(&mut self, robot: u32, held: Held) -> Result<(), Rejection> {
-        let q = self.unsynced.entry(robot).or_default();
-        if q.len() >= UNSYNCED_CAPACITY {
+        let Some(state) = self.robots.get_mut(&robot) else {
+            return Err(self.reject(Rejection::UnknownRobot(robot)));
+        };
+        // a run that has not answered within the hold time never will: forget its messages
+        let before = state.held.len();
+        state.held.retain(|h| held.arrived_ns - h.arrived_ns <= HOLD_NS);
+        if before > state.held.len() {
+            *self.counters.rejected.entry("unconfirmed_run").or_default() += (before - state.held.len()) as u64;
+        }
+        if state.held.len() >= UNSYNCED_CAPACITY {
             return Err(self.reject(Rejection::Unsynchronised(robot)));
         }
-        q.push_back(held);
+        state.held.push_back(held);
         Ok(())
     }
 
-    /// Checks header, robot, key, sequence and timestamp; returns the robot's server time of
-    /// the message. Rejections change no state.
+    /// Checks header, robot, key, run, sequence and timestamp; returns the message's robot,
+    /// sequence number, robot-clock stamp and server time. Rejections change no state.
     fn admit(
-        &mut self,
+        &self,
+        now_ns: i64,
         key_robot: Option<u32>,
         header: Option<&cpml_proto::v1::Header>,
         kind: StreamKind,
     ) -> Result<(u32, u64, i64, i64), Rejection> {
         let h = header.ok_or(Rejection::Wire(WireError::MissingHeader))?;
         let robot = h.robot_id;
-        if !self.config.robots.contains(&robot) {
-            return Err(Rejection::UnknownRobot(robot));
-        }
+        let state = self.robots.get(&robot).ok_or(Rejection::UnknownRobot(robot))?;
         if let Some(k) = key_robot.filter(|k| *k != robot) {
             return Err(Rejection::KeyMismatch { header: robot, key: k });
         }
-        let state = self.streams.get(&(robot, kind)).copied().unwrap_or_default();
-        if state.last_seq.is_some_and(|s| h.seq <= s) {
+        if state.retired.contains(&h.run_id) {
+            return Err(Rejection::StaleRun { robot, run_id: h.run_id });
+        }
+        let clock = state.estimate_for(h.run_id).ok_or(Rejection::Unsynchronised(robot))?;
+        let stream = match kind {
+            StreamKind::Radar => state.radar,
+            StreamKind::Pose => state.pose,
+        };
+        if stream.last_seq.is_some_and(|s| h.seq <= s) {
             return Err(Rejection::DuplicateSeq(h.seq));
         }
-        if let Some(prev) = state.last_stamp_ns.filter(|p| h.source_timestamp_ns <= *p) {
+        if let Some(prev) = stream.last_stamp_ns.filter(|p| h.source_timestamp_ns <= *p) {
             return Err(Rejection::TimestampBackwards { now_ns: h.source_timestamp_ns, prev_ns: prev });
         }
-        let clock = self.clocks.get(&robot).and_then(ClockSync::estimate).ok_or(Rejection::Unsynchronised(robot))?;
         let server_ns = clock.to_server_ns(h.source_timestamp_ns);
+        let ahead_ns = server_ns.saturating_sub(now_ns);
+        if ahead_ns > self.config.future_tolerance_ns {
+            return Err(Rejection::FutureTimestamp { ahead_ns });
+        }
         Ok((robot, h.seq, h.source_timestamp_ns, server_ns))
     }
 
+    /// Admits a message or holds it for its run's clock; `Ok(None)` when held.
+    fn admit_or_hold(
+        &mut self,
+        now_ns: i64,
+        key_robot: Option<u32>,
+        header: Option<&cpml_proto::v1::Header>,
+        kind: StreamKind,
+        bytes: &[u8],
+    ) -> Result<Option<(u32, u64, i64, i64)>, Rejection> {
+        match self.admit(now_ns, key_robot, header, kind) {
+            Ok(a) => Ok(Some(a)),
+            Err(Rejection::Unsynchronised(robot)) => {
+                let run_id = header.map_or(0, |h| h.run_id);
+                let held = Held { arrived_ns: now_ns, key_robot, kind, run_id, bytes: bytes.to_vec() };
+                self.hold(robot, held).map(|()| None)
+            }
+            Err(e) => Err(self.reject(e)),
+        }
+    }
+
     fn commit(&mut self, robot: u32, kind: StreamKind, seq: u64, stamp_ns: i64) {
-        let s = self.streams.entry((robot, kind)).or_default();
+        let Some(s) = self.robots.get_mut(&robot).map(|r| r.stream(kind)) else {
+            return;
+        };
         if let Some(last) = s.last_seq {
             let gap = seq - last - 1;
             if gap > 0 {
@@ -422,18 +586,18 @@ impl FusionServer {
     /// A pose message that arrived at `now_ns` on a key naming `key_robot`.
     pub fn handle_pose(&mut self, now_ns: i64, key_robot: Option<u32>, bytes: &[u8]) -> Result<(), Rejection> {
         let pose = wire::decode_pose(bytes).map_err(|e| self.reject(e.into()))?;
-        let (robot, seq, stamp, server_ns) = match self.admit(key_robot, pose.header.as_ref(), StreamKind::Pose) {
-            Ok(a) => a,
-            Err(Rejection::Unsynchronised(r)) => return self.hold(r, (now_ns, key_robot, false, bytes.to_vec())),
-            Err(e) => return Err(self.reject(e)),
+        let Some((robot, seq, stamp, server_ns)) =
+            self.admit_or_hold(now_ns, key_robot, pose.header.as_ref(), StreamKind::Pose, bytes)?
+        else {
+            return Ok(());
         };
         let mut body = transform::body_pose(pose.x_m, pose.y_m, pose.z_m, pose.qw, pose.qx, pose.qy, pose.qz);
         if let Some(map) = self.config.axis_maps.get(&robot) {
             body = map.apply(&body);
         }
         self.commit(robot, StreamKind::Pose, seq, stamp);
-        if let Some(h) = self.poses.get_mut(&robot) {
-            h.insert(server_ns, body);
+        if let Some(r) = self.robots.get_mut(&robot) {
+            r.poses.insert(server_ns, body);
         }
         self.counters.poses += 1;
         Ok(())
@@ -442,10 +606,10 @@ impl FusionServer {
     /// A radar frame that arrived at `now_ns` on a key naming `key_robot`.
     pub fn handle_radar(&mut self, now_ns: i64, key_robot: Option<u32>, bytes: &[u8]) -> Result<(), Rejection> {
         let (frame, points) = wire::decode_radar_frame(bytes).map_err(|e| self.reject(e.into()))?;
-        let (robot, seq, stamp, server_ns) = match self.admit(key_robot, frame.header.as_ref(), StreamKind::Radar) {
-            Ok(a) => a,
-            Err(Rejection::Unsynchronised(r)) => return self.hold(r, (now_ns, key_robot, true, bytes.to_vec())),
-            Err(e) => return Err(self.reject(e)),
+        let Some((robot, seq, stamp, server_ns)) =
+            self.admit_or_hold(now_ns, key_robot, frame.header.as_ref(), StreamKind::Radar, bytes)?
+        else {
+            return Ok(());
         };
         self.commit(robot, StreamKind::Radar, seq, stamp);
         let mount = match frame.mount {
@@ -483,9 +647,14 @@ impl FusionServer {
 
     /// A robot (back) in service: partners wait for it again.
     pub fn handle_robot_alive(&mut self, robot: u32) {
-        if self.config.robots.contains(&robot) {
+        if self.serves(robot) {
             self.pairer.add_robot(robot);
         }
+    }
+
+    /// Whether `robot` is one this server serves.
+    pub fn serves(&self, robot: u32) -> bool {
+        self.robots.contains_key(&robot)
     }
 
     /// When [`FusionServer::handle_timeout`] must be called next.
@@ -518,7 +687,8 @@ impl FusionServer {
         let mut points: Vec<FusedPoint> = Vec::new();
         let mut frame_of_point: Vec<(u32, i64)> = Vec::new();
         for m in &set.members {
-            let Ok(body) = self.poses.get(&m.robot_id).map_or(Err(()), |h| h.pose_at(m.t_ns).map_err(|_| ())) else {
+            let Ok(body) = self.robots.get(&m.robot_id).map_or(Err(()), |r| r.poses.pose_at(m.t_ns).map_err(|_| ()))
+            else {
                 self.counters.out_of_span += 1;
                 continue;
             };
@@ -559,7 +729,7 @@ impl FusionServer {
         let times: Vec<i64> = sources.iter().map(|s| s.server_timestamp_ns).collect();
         let bodies: BTreeMap<i64, Vec<(u32, Isometry3<f64>)>> = times
             .iter()
-            .map(|&t| (t, self.poses.iter().filter_map(|(&r, h)| h.pose_at(t).ok().map(|b| (r, b))).collect()))
+            .map(|&t| (t, self.robots.iter().filter_map(|(&r, s)| s.poses.pose_at(t).ok().map(|b| (r, b))).collect()))
             .collect();
         let mut out_points = Vec::with_capacity(kept.len());
         let mut labels = Vec::with_capacity(kept.len());
@@ -595,6 +765,7 @@ impl FusionServer {
             sources,
             late: set.late,
             sync_wait_ns: set.sync_wait_ns,
+            live_robots: set.live_robots,
             points: out_points,
             labels,
             removed,
@@ -614,7 +785,11 @@ mod tests {
     }
 
     fn pose(robot: u32, seq: u64, stamp_ns: i64) -> Vec<u8> {
-        let p = Pose { header: Some(wire::header(robot, seq, stamp_ns)), qw: 1.0, ..Default::default() };
+        run_pose(robot, 0, seq, stamp_ns)
+    }
+
+    fn run_pose(robot: u32, run: u64, seq: u64, stamp_ns: i64) -> Vec<u8> {
+        let p = Pose { header: Some(wire::run_header(robot, run, seq, stamp_ns)), qw: 1.0, ..Default::default() };
         wire::encode(&p)
     }
 
@@ -623,6 +798,83 @@ mod tests {
         wire::encode(
             &wire::radar_frame(wire::header(robot, seq, stamp_ns), None, 0, &pts, PointCodec::QuantDeltaRice).unwrap(),
         )
+    }
+
+    /// An exchange at server time `t_ns` with a robot whose clock reads `offset_ns` ahead.
+    fn exchange_at(t_ns: i64, offset_ns: i64) -> Exchange {
+        Exchange { t1: t_ns, t2: t_ns + 50_000 + offset_ns, t3: t_ns + 60_000 + offset_ns, t4: t_ns + 110_000 }
+    }
+
+    const MS: i64 = 1_000_000;
+
+    #[test]
+    fn a_restarted_robot_is_accepted_under_its_new_run_and_its_old_run_is_stale() {
+        let mut s = server();
+        s.handle_clock_exchange(1, 0xa, exchange_at(0, 0));
+        for k in 0..100 {
+            s.handle_pose(k * 10 * MS, None, &run_pose(1, 0xa, k as u64, k * 10 * MS)).unwrap();
+        }
+        // the robot restarts: sequence numbers from 0, a new run; held until its clock answers
+        s.handle_pose(1_000 * MS, None, &run_pose(1, 0xb, 0, 1_000 * MS)).unwrap();
+        assert_eq!(s.counters().poses, 100, "held, not trusted before the run's clock answer");
+        s.handle_clock_exchange(1, 0xb, exchange_at(1_001 * MS, 0));
+        assert_eq!((s.counters().poses, s.counters().restarts, s.run_id(1)), (101, 1, Some(0xb)));
+        s.handle_pose(1_010 * MS, None, &run_pose(1, 0xb, 1, 1_010 * MS)).unwrap();
+        assert_eq!(s.handle_pose(1_020 * MS, None, &run_pose(1, 0xa, 100, 1_020 * MS)).unwrap_err().kind(), "stale_run");
+        s.handle_clock_exchange(1, 0xa, exchange_at(1_030 * MS, 0));
+        assert_eq!(s.run_id(1), Some(0xb), "a late answer of the old run changes nothing");
+        assert_eq!(s.counters().rejected.get("stale_run"), Some(&2));
+        assert!(s.counters().seq_gaps.is_empty(), "the new run's numbers start over: {:?}", s.counters().seq_gaps);
+    }
+
+    #[test]
+    fn a_run_nobody_answered_for_is_never_trusted() {
+        let mut s = server();
+        s.handle_clock_exchange(1, 0xa, exchange_at(0, 0));
+        s.handle_pose(MS, None, &run_pose(1, 0xa, 0, MS)).unwrap();
+        for k in 0..(UNSYNCED_CAPACITY as u64 + 3) {
+            // a forged run with sequence numbers far ahead: held, then counted
+            s.handle_pose(2 * MS, None, &run_pose(1, 0xf, 1_000 + k, 2 * MS)).ok();
+        }
+        assert_eq!(s.counters().rejected.get("unsynchronised"), Some(&3));
+        s.handle_pose(3 * MS, None, &run_pose(1, 0xa, 1, 3 * MS)).unwrap();
+        assert_eq!((s.counters().poses, s.run_id(1)), (2, Some(0xa)), "the genuine run goes on");
+        assert!(s.counters().seq_gaps.is_empty());
+    }
+
+    #[test]
+    fn a_future_stamp_is_rejected_and_moves_no_mark() {
+        let mut s = server();
+        s.handle_clock_exchange(1, 0, exchange_at(0, 0));
+        s.handle_pose(10 * MS, None, &pose(1, 0, 10 * MS)).unwrap();
+        let day_ns = 86_400_000 * MS;
+        assert_eq!(s.handle_pose(20 * MS, None, &pose(1, 1, day_ns)).unwrap_err().kind(), "future_timestamp");
+        assert_eq!(s.handle_radar(20 * MS, None, &radar(1, 0, day_ns)).unwrap_err().kind(), "future_timestamp");
+        // the genuine stream goes on: the next sequence number and stamp are accepted, no gap
+        s.handle_pose(30 * MS, None, &pose(1, 1, 30 * MS)).unwrap();
+        s.handle_radar(30 * MS, None, &radar(1, 0, 25 * MS)).unwrap();
+        assert_eq!((s.counters().poses, s.counters().radar_frames), (2, 1));
+        assert!(s.counters().seq_gaps.is_empty());
+    }
+
+    #[test]
+    fn a_clock_step_is_recovered_after_two_exchanges() {
+        let mut s = server();
+        let mut t = 0;
+        for _ in 0..10 {
+            s.handle_clock_exchange(1, 0, exchange_at(t, 0));
+            t += 100 * MS;
+        }
+        s.handle_pose(t, None, &pose(1, 0, t)).unwrap();
+        // the robot's clock steps back 5 s: its stamps look old until the estimate follows
+        let step = -5_000 * MS;
+        assert_eq!(s.handle_pose(t + 10 * MS, None, &pose(1, 1, t + 10 * MS + step)).unwrap_err().kind(), "timestamp_backwards");
+        s.handle_clock_exchange(1, 0, exchange_at(t + 20 * MS, step));
+        s.handle_clock_exchange(1, 0, exchange_at(t + 120 * MS, step));
+        assert_eq!(s.counters().clock_steps, 1);
+        s.handle_pose(t + 130 * MS, None, &pose(1, 2, t + 130 * MS + step)).unwrap();
+        let e = s.clock_estimate(1).unwrap();
+        assert!((e.offset_at(t) - step as f64).abs() < 100_000.0, "{e:?}");
     }
 
     #[test]
@@ -635,7 +887,7 @@ mod tests {
         assert_eq!((s.counters().poses, s.counters().radar_frames), (0, 0), "held, not yet accepted");
         assert!(s.counters().rejected.is_empty());
         // robot clock = server clock: the estimate releases everything, in arrival order
-        s.handle_clock_exchange(1, Exchange { t1: 0, t2: 100, t3: 200, t4: 300 });
+        s.handle_clock_exchange(1, 0, Exchange { t1: 0, t2: 100, t3: 200, t4: 300 });
         assert_eq!((s.counters().poses, s.counters().radar_frames), (3, 1));
         assert!(s.counters().rejected.is_empty(), "{:?}", s.counters().rejected);
     }
@@ -652,7 +904,7 @@ mod tests {
     #[test]
     fn rejections_change_no_state() {
         let mut s = server();
-        s.handle_clock_exchange(1, Exchange { t1: 0, t2: 100, t3: 200, t4: 300 });
+        s.handle_clock_exchange(1, 0, Exchange { t1: 0, t2: 100, t3: 200, t4: 300 });
         s.handle_pose(0, None, &pose(1, 5, 1_000_000)).unwrap();
         // an older stamp with a newer seq is rejected; the stream's state stays at seq 5
         assert_eq!(s.handle_pose(0, None, &pose(1, 9, 10)).unwrap_err().kind(), "timestamp_backwards");

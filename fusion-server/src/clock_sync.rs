@@ -13,10 +13,12 @@ use cpml_proto::v1::ClockSyncRequest;
 use cpml_proto::{wire, SCHEMA_VERSION};
 use fusion_core::clock_sync::Exchange;
 
-use crate::shared::Input;
+use crate::shared::{lock, Announcement, Input, Shared};
 
 /// Runs the exchanges until `shutdown` (or until the core task is gone); counts the requests
-/// that got no valid answer in `failures`.
+/// that got no valid answer in `failures`. Each request carries what `announcement` holds
+/// for its robot.
+#[allow(clippy::too_many_arguments)]
 pub(crate) async fn clock_sync_loop(
     zenoh: zenoh::Session,
     keys: Keys,
@@ -24,6 +26,7 @@ pub(crate) async fn clock_sync_loop(
     interval: Duration,
     tx: mpsc::Sender<Input>,
     failures: Arc<AtomicU64>,
+    announcement: Shared<Announcement>,
     shutdown: Shutdown,
 ) {
     let mut seq = 0u64;
@@ -38,13 +41,17 @@ pub(crate) async fn clock_sync_loop(
         }
         for &robot in &robots {
             seq += 1;
+            let told = {
+                let a = lock(&announcement);
+                (a.offsets_ns.get(&robot).copied(), a.cycle)
+            };
             let exchange = tokio::select! {
-                e = exchange(&zenoh, &keys, robot, seq, interval) => e,
+                e = exchange(&zenoh, &keys, robot, seq, told, interval) => e,
                 _ = &mut stopped => return,
             };
             match exchange {
-                Some(exchange) => {
-                    if tx.send(Input::Clock { robot, exchange }).await.is_err() {
+                Some((run_id, exchange)) => {
+                    if tx.send(Input::Clock { robot, run_id, exchange }).await.is_err() {
                         return;
                     }
                 }
@@ -56,18 +63,32 @@ pub(crate) async fn clock_sync_loop(
     }
 }
 
-/// One exchange with `robot`: its answer must echo our send time and name the robot.
-async fn exchange(zenoh: &zenoh::Session, keys: &Keys, robot: u32, seq: u64, timeout: Duration) -> Option<Exchange> {
+/// One exchange with `robot`: its answer must echo our send time and name the robot; it
+/// comes back with the run the robot answered under.
+async fn exchange(
+    zenoh: &zenoh::Session,
+    keys: &Keys,
+    robot: u32,
+    seq: u64,
+    (robot_offset_ns, cycle): (Option<i64>, Option<(i64, i64)>),
+    timeout: Duration,
+) -> Option<(u64, Exchange)> {
     let t1 = unix_now_ns();
-    let request = ClockSyncRequest { schema_version: SCHEMA_VERSION, seq, server_send_ns: t1 };
+    let request = ClockSyncRequest {
+        schema_version: SCHEMA_VERSION,
+        seq,
+        server_send_ns: t1,
+        robot_offset_ns,
+        frame_phase_ns: cycle.map(|c| c.0),
+        frame_period_ns: cycle.map_or(0, |c| c.1 as u64),
+    };
     let replies = zenoh.get(keys.clock(robot)).payload(wire::encode(&request)).timeout(timeout).await.ok()?;
     let reply = replies.recv_async().await.ok()?;
     let t4 = unix_now_ns();
     let resp = wire::decode_clock_response(&reply.result().ok()?.payload().to_bytes()).ok()?;
-    (resp.server_send_ns == t1 && resp.header.as_ref()?.robot_id == robot).then_some(Exchange {
-        t1,
-        t2: resp.robot_receive_ns,
-        t3: resp.robot_transmit_ns,
-        t4,
-    })
+    let header = resp.header.as_ref()?;
+    (resp.server_send_ns == t1 && header.robot_id == robot).then_some((
+        header.run_id,
+        Exchange { t1, t2: resp.robot_receive_ns, t3: resp.robot_transmit_ns, t4 },
+    ))
 }

@@ -27,10 +27,18 @@ pub struct FusionServerConfig {
     pub layout: String,
     /// Key expression prefix.
     pub key_prefix: String,
-    /// Largest capture-time difference of paired frames, ms (δt; thesis 500).
+    /// Largest distance of a fused frame from its cycle's middle, ms (δt; thesis 500).
     pub pairing_window_ms: f64,
-    /// Longest a frame waits for partners, ms.
+    /// Longest a fusion cycle waits after its first frame arrived, ms.
     pub fusion_deadline_ms: f64,
+    /// The robots' radar frame rate, Hz: one fusion cycle per frame period.
+    pub frame_rate_hz: f64,
+    /// Announce the cycle phase in clock-sync requests, so robots that can trigger their
+    /// radars capture each cycle's frames together.
+    pub announce_phase: bool,
+    /// How far ahead of the server's present a message's timestamp may be, ms; beyond it the
+    /// message is rejected as `future_timestamp`.
+    pub future_tolerance_ms: f64,
     /// Frames without partner: fuse-alone or drop.
     pub unpaired: UnpairedPolicy,
     /// Clock-sync exchanges per robot, one every this many ms.
@@ -65,6 +73,9 @@ impl Default for FusionServerConfig {
             key_prefix: "cpml".into(),
             pairing_window_ms: 500.0,
             fusion_deadline_ms: 50.0,
+            frame_rate_hz: 30.0,
+            announce_phase: true,
+            future_tolerance_ms: 100.0,
             unpaired: UnpairedPolicy::FuseAlone,
             clock_sync_interval_ms: 100.0,
             filters: thesis_filters(),
@@ -104,10 +115,14 @@ impl FusionServerConfig {
             ("pairing_window_ms", self.pairing_window_ms),
             ("fusion_deadline_ms", self.fusion_deadline_ms),
             ("clock_sync_interval_ms", self.clock_sync_interval_ms),
+            ("future_tolerance_ms", self.future_tolerance_ms),
         ] {
             if !(v.is_finite() && v > 0.0 && v <= 60_000.0) {
                 return Err(invalid(field, format!("{v} must be in (0, 60000] ms")));
             }
+        }
+        if !(self.frame_rate_hz.is_finite() && (0.1..=1000.0).contains(&self.frame_rate_hz)) {
+            return Err(invalid("frame_rate_hz", format!("{} must be in [0.1, 1000] Hz", self.frame_rate_hz)));
         }
         let layout = Layout::load(&self.layout).map_err(|e| invalid("layout", e.to_string()))?;
         let mut robots = self.robots.clone();
@@ -119,7 +134,9 @@ impl FusionServerConfig {
             window_ns: (self.pairing_window_ms * 1e6) as i64,
             deadline_ns: (self.fusion_deadline_ms * 1e6) as i64,
             unpaired: self.unpaired,
+            period_ns: (1e9 / self.frame_rate_hz).round() as i64,
         };
+        core.future_tolerance_ns = (self.future_tolerance_ms * 1e6) as i64;
         core.filters = self.filters.clone();
         core.labeller = self.labeller;
         core.graph = self.graph;
@@ -162,7 +179,7 @@ mod tests {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("server.example.toml");
         let c = FusionServerConfig::from_file(&path).unwrap();
         let core = c.core_config().unwrap();
-        assert!(c.model.load(core.graph.window).unwrap().is_some());
+        assert!(c.model.load(&core.graph, core.robots.len()).unwrap().is_some());
     }
 
     #[test]

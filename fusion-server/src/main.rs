@@ -89,7 +89,7 @@ async fn run() -> anyhow::Result<()> {
         return Ok(());
     }
     let core = config.core_config()?;
-    config.model.load(core.graph.window)?; // a bad model file fails before Zenoh starts
+    config.model.load(&core.graph, core.robots.len())?; // a bad model file fails before Zenoh starts
     let zenoh = zenoh::open(config.zenoh.to_zenoh_config()?)
         .await
         .map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))?;

@@ -10,6 +10,7 @@ use cpml_endpoint::ConfigError;
 use cpml_proto::v1;
 use cpml_proto::wire;
 use cpml_stats::Confusion;
+use fusion_core::graph::{FeatureSet, GraphConfig};
 use fusion_core::server::Cycle;
 use gnn::{Arch, Model, ModelFileSpec, ModelSpec, Pass};
 
@@ -76,8 +77,10 @@ impl ModelConfig {
 
     /// Loads the model, or `None` when disabled; errors name the field. The file's own spec
     /// decides what it is; `arch`, `window` and `residual` check it (or name it, for a file
-    /// without one); its window must be `graph_window`.
-    pub fn load(&self, graph_window: usize) -> Result<Option<OccupancyModel>, ConfigError> {
+    /// without one); its window must be `graph.window` and its features those `graph` builds
+    /// for `robots` robots, so a mismatch fails here and never on every cycle.
+    pub fn load(&self, graph: &GraphConfig, robots: usize) -> Result<Option<OccupancyModel>, ConfigError> {
+        let graph_window = graph.window;
         if !self.enabled {
             return Ok(None);
         }
@@ -101,6 +104,20 @@ impl ModelConfig {
                     "the model takes T{} graphs but graph.window is {graph_window}: set graph.window = {}",
                     spec.window, spec.window
                 ),
+            ));
+        }
+        let builds = graph.features.model_name(robots);
+        if model.features() != builds {
+            let advice = match (model.features(), graph.features) {
+                (_, FeatureSet::PerRobot) if robots != 2 && model.features() == FeatureSet::PerRobot.model_name(2) => format!(
+                    "it takes the two-robot features of SPEC §5.5 and this server serves {robots} robots: set graph.features = \"fleet\" and a model trained on fleet features ([model] file), serve two robots, or [model] enabled = false"
+                ),
+                (m, _) if m == FeatureSet::Fleet.model_name(robots) => "it takes fleet features: set graph.features = \"fleet\"".to_owned(),
+                _ => format!("use a model trained on {builds:?} graphs"),
+            };
+            return Err(invalid(
+                "model.file",
+                format!("the model takes {:?} node features but this server builds {builds:?}: {advice}", model.features()),
             ));
         }
         let model = match self.threshold {
@@ -223,10 +240,11 @@ mod tests {
 
     #[test]
     fn the_shipped_model_loads_and_bad_settings_name_the_field() {
-        let shipped = ModelConfig::default().load(1).unwrap().unwrap();
+        let t = |window| GraphConfig { window, ..GraphConfig::default() };
+        let shipped = ModelConfig::default().load(&t(1), 2).unwrap().unwrap();
         assert!(shipped.name().contains("shipped") && shipped.name().contains("complex-gatv2"), "{}", shipped.name());
-        assert!(ModelConfig { enabled: false, ..Default::default() }.load(1).unwrap().is_none());
-        let err = |c: ModelConfig, window: usize| c.load(window).unwrap_err().to_string();
+        assert!(ModelConfig { enabled: false, ..Default::default() }.load(&t(1), 2).unwrap().is_none());
+        let err = |c: ModelConfig, window: usize| c.load(&t(window), 2).unwrap_err().to_string();
         let e = err(ModelConfig { file: "/nonexistent/m.safetensors".into(), ..Default::default() }, 1);
         assert!(e.starts_with("model.file") && e.contains("/nonexistent/m.safetensors"), "{e}");
         let e = err(ModelConfig::default(), 3);
@@ -249,7 +267,13 @@ mod tests {
             residual: Some(true),
             ..Default::default()
         };
-        assert!(agree.load(1).unwrap().is_some());
+        assert!(agree.load(&t(1), 2).unwrap().is_some());
+        // a fleet of four with the two-robot model: refused at once, saying what to change
+        let e = ModelConfig::default().load(&t(1), 4).unwrap_err().to_string();
+        assert!(e.starts_with("model.file") && e.contains("graph.features = \"fleet\""), "{e}");
+        let fleet = GraphConfig { features: FeatureSet::Fleet, ..t(1) };
+        let e = ModelConfig::default().load(&fleet, 2).unwrap_err().to_string();
+        assert!(e.contains("\"fleet-1\""), "{e}");
         // a truncated file
         let path = std::env::temp_dir().join(format!("cpml-truncated-{}.safetensors", std::process::id()));
         std::fs::write(&path, &SHIPPED_MODEL[..SHIPPED_MODEL.len() / 2]).unwrap();

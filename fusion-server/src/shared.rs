@@ -14,7 +14,7 @@ use fusion_core::clock_sync::Exchange;
 pub(crate) enum Input {
     Radar { now_ns: i64, key_robot: Option<u32>, bytes: Vec<u8> },
     Pose { now_ns: i64, key_robot: Option<u32>, bytes: Vec<u8> },
-    Clock { robot: u32, exchange: Exchange },
+    Clock { robot: u32, run_id: u64, exchange: Exchange },
     Alive { robot: u32, alive: bool },
     Stats(zenoh::query::Query),
 }
@@ -32,6 +32,17 @@ pub(crate) type Shared<T> = Arc<Mutex<T>>;
 /// Locks, ignoring poisoning: the data are counters, valid after any panic elsewhere.
 pub(crate) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// What the clock-sync requests tell each robot: the server's estimate of its clock offset
+/// and, when the server announces it, the fusion cycles' phase and period. The core task
+/// writes it, the clock-sync task reads it.
+#[derive(Debug, Default, Clone)]
+pub(crate) struct Announcement {
+    /// Robot clock minus server clock, ns, per robot with an estimate.
+    pub offsets_ns: BTreeMap<u32, i64>,
+    /// (phase, period) of the fusion cycles, server clock, ns.
+    pub cycle: Option<(i64, i64)>,
 }
 
 /// The server's latencies by name (stages, agent_to_server, sync_wait, inference, end_to_end).

@@ -37,7 +37,7 @@ use crate::clock_sync::clock_sync_loop;
 use crate::config::{ConfigError, FusionServerConfig};
 use crate::map_service::{map_task, offer, MapCounts, MapInput, MAP_QUEUE};
 use crate::messages;
-use crate::shared::{lock, record, send_or_count, Input, Latencies, Shared};
+use crate::shared::{lock, record, send_or_count, Announcement, Input, Latencies, Shared};
 use crate::worker::{occupancy_worker, OccupancyCounts, WorkerContext, INFERENCE_QUEUE};
 
 /// Inputs buffered between Zenoh and the core.
@@ -148,7 +148,7 @@ impl Server {
         let core_config = config.core_config()?;
         let keys = config.keys()?;
         let robots = core_config.robots.clone();
-        let model = config.model.load(core_config.graph.window)?;
+        let model = config.model.load(&core_config.graph, core_config.robots.len())?;
         let voxel_m = core_config.graph.voxel_m;
         let core = FusionServer::new(core_config)?;
         let (recorder, recorder_thread) = match &config.record {
@@ -194,6 +194,7 @@ impl Server {
 
         let tasks_shutdown = Shutdown::new();
         let clock_failures = Arc::new(AtomicU64::new(0));
+        let announcement: Shared<Announcement> = Arc::default();
         let interval = Duration::from_secs_f64(config.clock_sync_interval_ms / 1e3);
         let clock_sync = tokio::spawn(clock_sync_loop(
             zenoh.clone(),
@@ -202,6 +203,7 @@ impl Server {
             interval,
             tx.clone(),
             clock_failures.clone(),
+            announcement.clone(),
             tasks_shutdown.clone(),
         ));
         drop(tx);
@@ -247,6 +249,8 @@ impl Server {
             map: map_counts,
             recorder,
             graph_key: keys.server_graph(),
+            announcement,
+            announce_phase: config.announce_phase,
         };
         let tasks = Tasks { map, worker, token, recorder_thread, clock_sync, shutdown: tasks_shutdown, clock_failures };
         Ok(Server { state, rx, inputs, graph_pub, tasks, fusion_deadline_ns: (config.fusion_deadline_ms * 1e6) as i64 })
@@ -408,6 +412,9 @@ struct State {
     map: Shared<MapCounts>,
     recorder: Option<RecordingSink>,
     graph_key: String,
+    /// What the clock-sync requests tell the robots.
+    announcement: Shared<Announcement>,
+    announce_phase: bool,
 }
 
 impl State {
@@ -424,7 +431,16 @@ impl State {
                     tracing::debug!("pose rejected: {e}");
                 }
             }
-            Input::Clock { robot, exchange } => core.handle_clock_exchange(robot, exchange),
+            Input::Clock { robot, run_id, exchange } => {
+                core.handle_clock_exchange(robot, run_id, exchange);
+                let now = unix_now_ns();
+                let mut a = lock(&self.announcement);
+                match core.clock_estimate(robot).filter(|_| core.run_id(robot) == Some(run_id)) {
+                    Some(e) => a.offsets_ns.insert(robot, e.offset_at(now).round() as i64),
+                    None => a.offsets_ns.remove(&robot),
+                };
+                a.cycle = core.cycle_phase().filter(|_| self.announce_phase);
+            }
             Input::Alive { robot, alive: true } => core.handle_robot_alive(robot),
             Input::Alive { robot, alive: false } => {
                 tracing::info!(robot, "robot gone: fusing the others without waiting for it");

@@ -120,9 +120,10 @@ impl std::fmt::Display for ModelSpec {
     }
 }
 
-/// The node features a model was trained on. One set today: SPEC §5.5's two-robot features
-/// (16 for a single frame, 17 with a temporal window); the fleet's robot-count-free set will
-/// be another, so a file says which it takes.
+/// The node features of a model file that does not say (PyG, older builds): SPEC §5.5's
+/// two-robot features (16 for a single frame, 17 with a temporal window). A file says which
+/// features it takes by name; the graph builder (`fusion_core::graph::FeatureSet`) defines the
+/// names, and a server runs a model only on graphs of the same name.
 pub const FEATURE_SET: &str = "spec-5.5-two-robot";
 /// The graphs a model was trained on: complete graphs per window (the thesis's).
 pub const EDGES: &str = "complete";
@@ -167,9 +168,9 @@ impl ModelFileSpec {
         if spec.format != FILE_FORMAT {
             return Err(bad(format!("model file format {} (this build reads {FILE_FORMAT})", spec.format)));
         }
-        if spec.features != FEATURE_SET || spec.edges != EDGES || spec.in_features != spec.spec.in_features() {
+        if spec.edges != EDGES || spec.in_features != spec.spec.in_features() {
             return Err(bad(format!(
-                "it takes {} features of set {:?} on {:?} graphs; this build runs {} of {FEATURE_SET:?} on {EDGES:?} graphs",
+                "it takes {} features ({:?}) on {:?} graphs; this build runs {} features per node on {EDGES:?} graphs",
                 spec.in_features,
                 spec.features,
                 spec.edges,
@@ -266,6 +267,8 @@ pub struct Model {
     input_norm: Option<(Tensor, Tensor)>,
     /// Probability above which a node is called occupied.
     threshold: f64,
+    /// The name of the node features it takes ([`FEATURE_SET`] unless told otherwise).
+    features: String,
     /// Where the weights live, for saving.
     weights: Weights,
 }
@@ -327,6 +330,7 @@ impl Model {
                 net: Model::build(spec, vb)?,
                 input_norm: input_norm.map(|n| n.tensors(device)).transpose()?,
                 threshold: 0.5,
+                features: FEATURE_SET.to_owned(),
                 weights: Weights::Vars(varmap.clone()),
             })
         };
@@ -364,7 +368,8 @@ impl Model {
                     message: format!("its metadata ({s:?}) disagrees with its tensors"),
                 })
             }
-            _ => Ok(model),
+            Some(s) => Ok(model.with_features(&s.features)),
+            None => Ok(model),
         }
     }
 
@@ -373,7 +378,7 @@ impl Model {
         ModelFileSpec {
             format: FILE_FORMAT,
             spec: self.spec,
-            features: FEATURE_SET.to_owned(),
+            features: self.features.clone(),
             in_features: self.spec.in_features(),
             edges: EDGES.to_owned(),
             threshold: f64::from(self.threshold as f32),
@@ -413,7 +418,14 @@ impl Model {
                 candle_core::bail!("the file has residual convolutions (convs.0.res.weight): load it as residual");
             }
             let net = Model::build(spec, vb)?;
-            Ok(Model { spec, net, input_norm, threshold, weights: Weights::Loaded(tensors) })
+            Ok(Model {
+                spec,
+                net,
+                input_norm,
+                threshold,
+                features: FEATURE_SET.to_owned(),
+                weights: Weights::Loaded(tensors),
+            })
         };
         run().map_err(bad)
     }
@@ -462,6 +474,17 @@ impl Model {
     /// What the model is.
     pub fn spec(&self) -> ModelSpec {
         self.spec
+    }
+
+    /// The name of the node features it takes.
+    pub fn features(&self) -> &str {
+        &self.features
+    }
+
+    /// The same model, recorded as taking the features named `features` (what it was trained
+    /// on; saved in the file).
+    pub fn with_features(self, features: &str) -> Model {
+        Model { features: features.to_owned(), ..self }
     }
 
     /// Node features per node.
@@ -586,13 +609,17 @@ mod tests {
         assert_eq!(Model::load(&path, Some(spec), &Device::Cpu).unwrap().decision_threshold() as f32, 0.3);
         let e = Model::load(&path, Some(plain), &Device::Cpu).unwrap_err().to_string();
         assert!(e.contains("residual"), "{e}");
-        // metadata from another feature set or a later format is refused, not guessed at
-        for (from, to) in [("spec-5.5-two-robot", "fleet-counts"), ("\"format\":1", "\"format\":9")] {
-            let mut other = model.file_spec();
-            other.features = "spec-5.5-two-robot".into();
-            let text = serde_json::to_string(&other).unwrap().replace(from, to);
+        // another feature set loads and says so (whoever builds graphs checks the name); a
+        // later format or another width is refused, not guessed at
+        let write = |spec: &ModelFileSpec, from: &str, to: &str| {
+            let text = serde_json::to_string(spec).unwrap().replace(from, to);
             let metadata = std::collections::HashMap::from([(METADATA_KEY.to_owned(), text)]);
             safetensors::serialize_to_file(&tensors, Some(metadata), &path).unwrap();
+        };
+        write(&model.file_spec(), FEATURE_SET, "fleet-1");
+        assert_eq!(Model::load(&path, None, &Device::Cpu).unwrap().features(), "fleet-1");
+        for (from, to) in [("\"format\":1", "\"format\":9"), ("\"in_features\":16", "\"in_features\":18")] {
+            write(&model.file_spec(), from, to);
             assert!(Model::load(&path, None, &Device::Cpu).is_err(), "{to}");
         }
         assert!(Model::from_bytes(&bytes[..100], Some(spec), "bytes", &Device::Cpu)

@@ -40,6 +40,9 @@ pub enum WireError {
     /// The orientation is not a unit quaternion.
     #[error("orientation quaternion has norm {0}, expected 1")]
     NotUnitQuaternion(f64),
+    /// A field outside the range it may take.
+    #[error("{0} is out of range")]
+    OutOfRange(&'static str),
 }
 
 impl WireError {
@@ -54,13 +57,19 @@ impl WireError {
             WireError::Points(CodecError::NonFinite { .. }) | WireError::NonFinite(_) => "non_finite",
             WireError::Points(_) => "points",
             WireError::NotUnitQuaternion(_) => "quaternion",
+            WireError::OutOfRange(_) => "out_of_range",
         }
     }
 }
 
-/// A header for this schema version.
+/// A header for this schema version, without a run id (the server's messages, tests).
 pub fn header(robot_id: u32, seq: u64, source_timestamp_ns: i64) -> Header {
-    Header { schema_version: SCHEMA_VERSION, robot_id, seq, source_timestamp_ns }
+    run_header(robot_id, 0, seq, source_timestamp_ns)
+}
+
+/// A robot's header in its run `run_id`.
+pub fn run_header(robot_id: u32, run_id: u64, seq: u64, source_timestamp_ns: i64) -> Header {
+    Header { schema_version: SCHEMA_VERSION, robot_id, seq, source_timestamp_ns, run_id }
 }
 
 /// Encodes any message to protobuf bytes.
@@ -153,6 +162,10 @@ pub fn decode_clock_request(bytes: &[u8]) -> Result<ClockSyncRequest, WireError>
     if req.schema_version != SCHEMA_VERSION {
         return Err(WireError::SchemaVersion { found: req.schema_version, supported: SCHEMA_VERSION });
     }
+    // a phase needs a period a radar can keep: 1 ms .. 10 s
+    if req.frame_phase_ns.is_some() && !(1_000_000..=10_000_000_000).contains(&req.frame_period_ns) {
+        return Err(WireError::OutOfRange("frame_period_ns"));
+    }
     Ok(req)
 }
 
@@ -213,8 +226,12 @@ mod tests {
 
     #[test]
     fn clock_messages_round_trip() {
-        let req = ClockSyncRequest { schema_version: SCHEMA_VERSION, seq: 3, server_send_ns: -5 };
+        let req = ClockSyncRequest { schema_version: SCHEMA_VERSION, seq: 3, server_send_ns: -5, ..Default::default() };
         assert_eq!(decode_clock_request(&encode(&req)).unwrap(), req);
+        let aligned = ClockSyncRequest { frame_phase_ns: Some(7), frame_period_ns: 33_333_333, ..req };
+        assert_eq!(decode_clock_request(&encode(&aligned)).unwrap(), aligned);
+        let no_period = ClockSyncRequest { frame_period_ns: 0, ..aligned };
+        assert_eq!(decode_clock_request(&encode(&no_period)).unwrap_err().kind(), "out_of_range");
         let resp = ClockSyncResponse {
             header: Some(header(4, 3, 10)),
             server_send_ns: -5,

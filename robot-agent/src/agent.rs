@@ -1,11 +1,15 @@
 //! The live agent: a thin async shell that maps wall time to session time, sleeps until each
 //! event of the robot's timeline, and publishes what [`cpml_sim::MessageBuilder`]
 //! produces. It also answers the server's clock-sync requests and holds the robot's liveliness
-//! token while it runs.
+//! token while it runs. Every start draws a new run id, written in every header, so the
+//! server tells a restart from a replay. When the server announces its fusion cycles' phase
+//! (and `align_phase` is on), the radar frames are taken on the server's cycle grid: each
+//! frame is moved by the shift that puts its capture, mapped to the server's clock with the
+//! offset the server reports, on a cycle instant.
 
 use std::future::Future;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use cpml_endpoint::unix_now_ns;
@@ -119,6 +123,11 @@ pub async fn run(
         Source::Sim(_) => config.clock,
     };
     let zerr = |e: zenoh::Error| AgentError::Zenoh(e.to_string());
+    // a replay answers under the recorded run, so the server accepts the recorded headers
+    let run_id = match &source {
+        Source::Replay(replay) => replay.run_id,
+        Source::Sim(_) => new_run_id(id),
+    };
 
     let radar_pub = zenoh
         .declare_publisher(keys.radar(id))
@@ -136,11 +145,16 @@ pub async fn run(
         .map_err(zerr)?;
     let replies = Arc::new(AtomicU64::new(0));
     let rejected = Arc::new(AtomicU64::new(0));
+    let alignment: Arc<Mutex<Option<Alignment>>> = Arc::default();
     let clock_queryable = {
-        let (replies, rejected) = (replies.clone(), rejected.clone());
+        let (replies, rejected, alignment) = (replies.clone(), rejected.clone(), alignment.clone());
         zenoh
             .declare_queryable(keys.clock(id))
-            .callback(move |query| answer_clock_sync(id, &clock, &query, &replies, &rejected))
+            .callback(move |query| {
+                if let Some(a) = answer_clock_sync(id, run_id, &clock, &query, &replies, &rejected) {
+                    *alignment.lock().unwrap_or_else(|e| e.into_inner()) = Some(a);
+                }
+            })
             .await
             .map_err(zerr)?
     };
@@ -173,17 +187,38 @@ pub async fn run(
                 layout = %session.spec().layout.name,
                 scenario = %session.spec().scenario,
                 seed = session.spec().seed,
+                run_id = format_args!("{run_id:#018x}"),
                 radar = %keys.radar(id),
                 "agent started at session time {start_s:.3} s"
             );
-            let build = MessageBuilder { session, clock, epoch_unix_ns: epoch };
+            let build = MessageBuilder { session, clock, epoch_unix_ns: epoch, run_id };
             let (mut radar_seq, mut pose_seq) = (0u64, 0u64);
             let encode_errors = &encode_errors;
-            Box::new(session.timeline(id, start_s, end_s).filter_map(move |(t_s, event)| {
+            let period_ns = seconds_to_ns(session.spec().radar.frame_period_s());
+            let mut timeline = session.timeline(id, start_s, end_s);
+            let (align, alignment) = (config.align_phase, alignment.clone());
+            let mut last_s = start_s;
+            let events = std::iter::from_fn(move || {
+                let told = *alignment.lock().unwrap_or_else(|e| e.into_inner());
+                if let Some(a) = told.filter(|a| align && a.fits(period_ns)) {
+                    let next_s = timeline.next_radar_s();
+                    let mut shift_ns = a.shift_ns(build.stamp(next_s));
+                    if next_s + shift_ns as f64 / 1e9 < last_s {
+                        shift_ns += period_ns; // never into the past: a later instant of the grid
+                    }
+                    if shift_ns.abs() > ALIGN_DEADBAND_NS {
+                        timeline.shift_radar(shift_ns as f64 / 1e9);
+                    }
+                }
+                let next = timeline.next()?;
+                last_s = next.0;
+                Some(next)
+            });
+            Box::new(events.filter_map(move |(t_s, event)| {
                 // the message is built before it is due, so the wait absorbs the simulation time
                 let due = instant_of(t_s);
                 match event {
-                    Event::Radar(k) => match build.radar(id, k, radar_seq, codec) {
+                    Event::Radar(k) => match build.radar_at(id, k, t_s, radar_seq, codec) {
                         Ok(frame) => {
                             radar_seq += 1;
                             let (points, bytes) = (frame.point_count, wire::encode(&frame));
@@ -287,14 +322,63 @@ async fn wait_until(due: Instant, precise: bool) {
     }
 }
 
-/// NTP-style: stamp t2 on arrival and t3 just before replying, both in the agent's clock.
+/// A radar frame closer than this to the server's cycle grid is left where it is, ns.
+const ALIGN_DEADBAND_NS: i64 = 200_000;
+
+/// What the server's clock-sync requests announce: its estimate of this robot's clock offset
+/// and its fusion cycles' grid.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Alignment {
+    /// Robot clock minus server clock, ns.
+    robot_offset_ns: i64,
+    /// A cycle instant, server clock, ns.
+    phase_ns: i64,
+    /// The cycle period, ns.
+    period_ns: i64,
+}
+
+impl Alignment {
+    /// Whether the server's cycles have this radar's period (within 1 %).
+    fn fits(&self, radar_period_ns: i64) -> bool {
+        (self.period_ns - radar_period_ns).abs() * 100 < radar_period_ns
+    }
+
+    /// How far to move a capture stamped `stamp_ns` (robot clock) to the nearest cycle
+    /// instant, ns, in [−P/2, P/2).
+    fn shift_ns(&self, stamp_ns: i64) -> i64 {
+        let p = self.period_ns;
+        let past = (stamp_ns - self.robot_offset_ns - self.phase_ns).rem_euclid(p);
+        if past >= p / 2 {
+            p - past
+        } else {
+            -past
+        }
+    }
+}
+
+/// A run id for an agent starting now: unique per start in practice (time, process, robot
+/// and a per-process counter through splitmix64), never 0.
+fn new_run_id(robot: u32) -> u64 {
+    static STARTS: AtomicU64 = AtomicU64::new(0);
+    let mut z = (unix_now_ns() as u64)
+        ^ (u64::from(std::process::id()) << 32)
+        ^ (u64::from(robot) << 16)
+        ^ STARTS.fetch_add(1, Ordering::Relaxed).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    (z ^ (z >> 31)).max(1)
+}
+
+/// NTP-style: stamp t2 on arrival and t3 just before replying, both in the agent's clock; the
+/// answer names the agent's run. Returns what the request announced, if it did.
 fn answer_clock_sync(
     id: u32,
+    run_id: u64,
     clock: &ClockModel,
     query: &zenoh::query::Query,
     replies: &AtomicU64,
     rejected: &AtomicU64,
-) {
+) -> Option<Alignment> {
     let t2 = clock.local_ns(unix_now_ns());
     let request = query.payload().map(|p| p.to_bytes()).ok_or("missing payload").and_then(|b| {
         wire::decode_clock_request(&b).map_err(|e| {
@@ -302,11 +386,15 @@ fn answer_clock_sync(
             "malformed ClockSyncRequest"
         })
     });
+    let mut announced = None;
     let result = match request {
         Ok(req) => {
+            if let (Some(robot_offset_ns), Some(phase_ns)) = (req.robot_offset_ns, req.frame_phase_ns) {
+                announced = Some(Alignment { robot_offset_ns, phase_ns, period_ns: req.frame_period_ns as i64 });
+            }
             let t3 = clock.local_ns(unix_now_ns());
             let resp = ClockSyncResponse {
-                header: Some(wire::header(id, req.seq, t3)),
+                header: Some(wire::run_header(id, run_id, req.seq, t3)),
                 server_send_ns: req.server_send_ns,
                 robot_receive_ns: t2,
                 robot_transmit_ns: t3,
@@ -321,5 +409,23 @@ fn answer_clock_sync(
     };
     if let Err(e) = result {
         tracing::debug!(robot = id, "clock-sync reply failed: {e}");
+    }
+    announced
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_capture_moves_to_the_nearest_cycle_instant_of_the_server() {
+        let ms = 1_000_000;
+        // the robot's clock reads 40 ms ahead; the server's cycles fall on 10 ms + k · 33 ms
+        let a = Alignment { robot_offset_ns: 40 * ms, phase_ns: 10 * ms, period_ns: 33 * ms };
+        assert_eq!(a.shift_ns(50 * ms), 0, "server time 10 ms: on the grid");
+        assert_eq!(a.shift_ns(55 * ms), -5 * ms, "5 ms late: earlier");
+        assert_eq!(a.shift_ns(80 * ms), 3 * ms, "30 ms past: 3 ms to the next instant");
+        assert_eq!(a.shift_ns(50 * ms + 330 * ms), 0, "any cycle");
+        assert!(a.fits(33 * ms) && !a.fits(50 * ms));
     }
 }

@@ -72,6 +72,9 @@ pub struct AgentConfig {
     pub downlink: bool,
     /// Voxels within this distance of the robot are the ones it keeps from each frame, m.
     pub downlink_radius_m: f64,
+    /// Trigger the radar at the fusion cycles' phase when the server announces one (a real
+    /// radar's frame trigger; simulated frames are taken at the shifted instants).
+    pub align_phase: bool,
     /// Zenoh endpoint.
     pub zenoh: EndpointArgs,
 }
@@ -95,6 +98,7 @@ impl Default for AgentConfig {
             replay: None,
             downlink: true,
             downlink_radius_m: 3.0,
+            align_phase: true,
             zenoh: EndpointArgs::default(),
         }
     }

@@ -64,6 +64,16 @@ struct Cli {
     /// Do not subscribe to the occupancy frames.
     #[arg(long, env = "CPML_AGENT_NO_DOWNLINK")]
     no_downlink: bool,
+    /// Keep the radar's own frame phase instead of the one the server announces.
+    #[arg(long, env = "CPML_AGENT_NO_ALIGN_PHASE")]
+    no_align_phase: bool,
+    /// Step this agent's clock by --clock-step-ms this many seconds after it starts (a test
+    /// of the server's recovery from NTP corrections).
+    #[arg(long, env = "CPML_AGENT_CLOCK_STEP_AT_S", requires = "clock_step_ms")]
+    clock_step_at_s: Option<f64>,
+    /// Size of the clock step, ms.
+    #[arg(long, env = "CPML_AGENT_CLOCK_STEP_MS", allow_hyphen_values = true, requires = "clock_step_at_s")]
+    clock_step_ms: Option<f64>,
     /// Print the effective configuration as TOML and exit.
     #[arg(long)]
     print_config: bool,
@@ -87,6 +97,13 @@ impl Cli {
         }
         if self.no_downlink {
             c.downlink = false;
+        }
+        if self.no_align_phase {
+            c.align_phase = false;
+        }
+        if let (Some(at), Some(ms)) = (self.clock_step_at_s, self.clock_step_ms) {
+            c.clock.step_at_s = Some(at);
+            c.clock.step_ns = (ms * 1e6).round() as i64;
         }
         if self.duration_s.is_some() {
             c.duration_s = self.duration_s;

@@ -37,6 +37,8 @@ pub struct Replay {
     first_received_ns: i64,
     /// A torn tail the recording ended with (bytes), if its writer was killed.
     pub torn_tail_bytes: u64,
+    /// The run the recorded messages were sent under (the replay answers clock sync under it).
+    pub run_id: u64,
 }
 
 /// Why a recording cannot be replayed.
@@ -75,6 +77,7 @@ impl Replay {
         let mut messages = Vec::new();
         let mut offsets = Vec::new();
         let mut first = None;
+        let mut run_id = None;
         for (index, record) in reader.by_ref().enumerate() {
             let record = record?;
             let radar = record.key == radar_key;
@@ -95,6 +98,7 @@ impl Replay {
                 (p.header, 0, Some([p.x_m, p.y_m]))
             };
             let header = header.ok_or_else(|| bad("no header".into()))?;
+            run_id.get_or_insert(header.run_id);
             offsets.push(header.source_timestamp_ns - record.time_ns);
             let first_ns = *first.get_or_insert(record.time_ns);
             messages.push(ReplayMessage {
@@ -112,7 +116,13 @@ impl Replay {
         offsets.sort_unstable();
         // the order messages were received in is the order they go out again
         messages.sort_by_key(|m| m.after_ns);
-        Ok(Replay { messages, recorded_offset_ns: offsets[offsets.len() / 2], first_received_ns, torn_tail_bytes })
+        Ok(Replay {
+            messages,
+            recorded_offset_ns: offsets[offsets.len() / 2],
+            first_received_ns,
+            torn_tail_bytes,
+            run_id: run_id.unwrap_or(0),
+        })
     }
 
     /// The clock to answer clock sync with when the replay starts at true time `start_ns`:
@@ -120,8 +130,8 @@ impl Replay {
     pub fn clock(&self, start_ns: i64) -> ClockModel {
         ClockModel {
             offset_ns: self.first_received_ns + self.recorded_offset_ns - start_ns,
-            drift_ppm: 0.0,
             epoch_ns: start_ns,
+            ..ClockModel::default()
         }
     }
 }

@@ -16,6 +16,8 @@ pub struct MessageBuilder<'a> {
     pub clock: ClockModel,
     /// Wall time (Unix ns) of session time 0.
     pub epoch_unix_ns: i64,
+    /// The agent's run id, written in every header (0: none).
+    pub run_id: u64,
 }
 
 impl MessageBuilder<'_> {
@@ -26,11 +28,23 @@ impl MessageBuilder<'_> {
 
     /// Radar frame `index` of `robot_id` as a protobuf message.
     pub fn radar(&self, robot_id: u32, index: u64, seq: u64, codec: PointCodec) -> Result<v1::RadarFrame, CodecError> {
-        let frame = self.session.radar_frame(robot_id, index);
+        self.radar_at(robot_id, index, self.session.frame_time_s(robot_id, index), seq, codec)
+    }
+
+    /// Radar frame `index` of `robot_id` captured at session time `time_s`.
+    pub fn radar_at(
+        &self,
+        robot_id: u32,
+        index: u64,
+        time_s: f64,
+        seq: u64,
+        codec: PointCodec,
+    ) -> Result<v1::RadarFrame, CodecError> {
+        let frame = self.session.radar_frame_at(robot_id, index, time_s);
         let m = self.session.spec().robot.radar_mount;
         let mount =
             v1::RadarMount { x_m: m.x_m as f32, y_m: m.y_m as f32, z_m: m.z_m as f32, yaw_rad: m.yaw_rad as f32 };
-        let header = wire::header(robot_id, seq, self.stamp(frame.time_s));
+        let header = wire::run_header(robot_id, self.run_id, seq, self.stamp(frame.time_s));
         // the sensor's frame counter is 32 bits wide and wraps
         wire::radar_frame(header, Some(mount), index as u32, &frame.detections.points, codec)
     }
@@ -40,7 +54,7 @@ impl MessageBuilder<'_> {
         let p = self.session.pose_sample(robot_id, index);
         let q = p.orientation.quaternion();
         v1::Pose {
-            header: Some(wire::header(robot_id, seq, self.stamp(p.time_s))),
+            header: Some(wire::run_header(robot_id, self.run_id, seq, self.stamp(p.time_s))),
             x_m: p.position.x,
             y_m: p.position.y,
             z_m: p.position.z,
@@ -70,13 +84,13 @@ mod tests {
     #[test]
     fn messages_are_deterministic_and_stamped_in_the_agent_clock() {
         let session = Session::new(SessionSpec::new(Layout::load("layout1").unwrap(), Scenario::Vertical, 9)).unwrap();
-        let clock = ClockModel { offset_ns: 200_000_000, drift_ppm: 0.0, epoch_ns: 0 };
-        let build = MessageBuilder { session: &session, clock, epoch_unix_ns: 0 };
+        let clock = ClockModel { offset_ns: 200_000_000, ..Default::default() };
+        let build = MessageBuilder { session: &session, clock, epoch_unix_ns: 0, run_id: 7 };
         let a = build.radar(2, 30, 5, PointCodec::QuantDeltaRice).unwrap();
         let b = build.radar(2, 30, 5, PointCodec::QuantDeltaRice).unwrap();
         assert_eq!(wire::encode(&a), wire::encode(&b), "byte-identical");
         let h = a.header.unwrap();
-        assert_eq!((h.robot_id, h.seq), (2, 5));
+        assert_eq!((h.robot_id, h.seq, h.run_id), (2, 5, 7));
         assert_eq!(h.source_timestamp_ns, 200_000_000 + seconds_to_ns(session.frame_time_s(2, 30)));
         let later = MessageBuilder { epoch_unix_ns: 1_000, ..build };
         let p = later.pose(1, 200, 0);

@@ -204,7 +204,12 @@ impl Session {
 
     /// Simulates radar frame `index` of `robot_id`.
     pub fn radar_frame(&self, robot_id: u32, index: u64) -> SimulatedFrame {
-        let time_s = self.frame_time_s(robot_id, index);
+        self.radar_frame_at(robot_id, index, self.frame_time_s(robot_id, index))
+    }
+
+    /// Simulates radar frame `index` of `robot_id` captured at `time_s` instead of its own
+    /// instant (a radar triggered on another schedule; the randomness is still the index's).
+    pub fn radar_frame_at(&self, robot_id: u32, index: u64, time_s: f64) -> SimulatedFrame {
         let sensor_pose = self.sensor_pose(robot_id, time_s);
         let ahead = self.sensor_pose(robot_id, time_s + VELOCITY_DT_S).translation.vector;
         let behind = self.sensor_pose(robot_id, time_s - VELOCITY_DT_S).translation.vector;
@@ -266,6 +271,7 @@ impl Session {
             next_radar: self.first_frame_at_or_after(robot_id, from_s),
             next_pose: self.first_pose_at_or_after(from_s),
             to_s,
+            radar_shift_s: 0.0,
         }
     }
 
@@ -297,6 +303,8 @@ pub struct Timeline<'a> {
     next_radar: u64,
     next_pose: u64,
     to_s: f64,
+    /// Added to every radar frame's own instant (a radar triggered on another schedule).
+    radar_shift_s: f64,
 }
 
 impl Timeline<'_> {
@@ -305,8 +313,18 @@ impl Timeline<'_> {
         self.peek().map(|(t, _)| t)
     }
 
+    /// Session time of the next radar frame (shifted), whether or not it is the next event.
+    pub fn next_radar_s(&self) -> f64 {
+        self.session.frame_time_s(self.robot_id, self.next_radar) + self.radar_shift_s
+    }
+
+    /// Moves this and every later radar frame by `by_s` (cumulative).
+    pub fn shift_radar(&mut self, by_s: f64) {
+        self.radar_shift_s += by_s;
+    }
+
     fn peek(&self) -> Option<(f64, Event)> {
-        let tr = self.session.frame_time_s(self.robot_id, self.next_radar);
+        let tr = self.next_radar_s();
         let tp = self.session.pose_time_s(self.next_pose);
         let (t, e) = if tp <= tr { (tp, Event::Pose(self.next_pose)) } else { (tr, Event::Radar(self.next_radar)) };
         (t < self.to_s).then_some((t, e))

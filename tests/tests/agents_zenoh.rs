@@ -93,7 +93,7 @@ async fn two_agents_publish_decodable_gapless_streams() {
     let probe = async {
         tokio::time::sleep(Duration::from_millis(500)).await;
         let t1 = unix_now_ns();
-        let req = ClockSyncRequest { schema_version: SCHEMA_VERSION, seq: 1, server_send_ns: t1 };
+        let req = ClockSyncRequest { schema_version: SCHEMA_VERSION, seq: 1, server_send_ns: t1, ..Default::default() };
         let replies =
             observer.get(keys.clock(1)).payload(wire::encode(&req)).timeout(Duration::from_secs(2)).await.unwrap();
         let reply = replies.recv_async().await.expect("a clock-sync reply");

@@ -64,7 +64,7 @@ async fn agents_to_server_fuse_pair_and_report() {
     assert!(paired as f64 >= 0.98 * received as f64, "paired {paired} of {received}");
     for clock in &stats.clocks {
         let (offset_ns, drift_ppm) = [(300_000_000, 50.0), (-300_000_000, -50.0)][clock.robot_id as usize - 1];
-        let truth = cpml_sim::ClockModel { offset_ns, drift_ppm, epoch_ns };
+        let truth = cpml_sim::ClockModel { offset_ns, drift_ppm, epoch_ns, ..Default::default() };
         let now = unix_now_ns();
         let true_offset = (truth.local_ns(now) - now) as f64;
         assert!(

@@ -45,6 +45,8 @@ pub struct SplitData {
     pub manifest: Manifest,
     /// The graphs, in session then cycle order.
     pub samples: Vec<Sample>,
+    /// The name of their node features (what a model trained on them records).
+    pub features: String,
 }
 
 impl SplitData {
@@ -54,22 +56,31 @@ impl SplitData {
     }
 }
 
-/// Indices of the per-robot count features and the collaboration score in a manifest's
-/// feature list.
-fn count_features(manifest: &Manifest) -> Result<(Vec<usize>, usize), TrainError> {
-    let counts: Vec<usize> = manifest
-        .feature_names
+/// Where a manifest's features hold the point counts and what the robots share.
+struct CountFeatures {
+    /// Per-robot counts (`count_robot*`), or the one total (`count_total`, fleet features).
+    counts: Vec<usize>,
+    /// The collaboration score or the fleet balance.
+    collab: usize,
+    /// Robots that saw the voxel (fleet features).
+    seen: Option<usize>,
+}
+
+fn count_features(manifest: &Manifest) -> Result<CountFeatures, TrainError> {
+    let names = &manifest.feature_names;
+    let counts: Vec<usize> = names
         .iter()
         .enumerate()
-        .filter(|(_, n)| n.starts_with("count_robot"))
+        .filter(|(_, n)| n.starts_with("count_robot") || *n == "count_total")
         .map(|(i, _)| i)
         .collect();
-    let collab = manifest.feature_names.iter().position(|n| n == "collaboration");
+    let collab = names.iter().position(|n| n == "collaboration" || n == "balance");
     match collab {
-        Some(c) if !counts.is_empty() => Ok((counts, c)),
+        Some(collab) if !counts.is_empty() => {
+            Ok(CountFeatures { counts, collab, seen: names.iter().position(|n| n == "robots_seen") })
+        }
         _ => Err(TrainError::Data(format!(
-            "the dataset's features {:?} lack count_robot* or collaboration",
-            manifest.feature_names
+            "the dataset's features {names:?} lack count_robot* / count_total or collaboration / balance"
         ))),
     }
 }
@@ -77,7 +88,8 @@ fn count_features(manifest: &Manifest) -> Result<(Vec<usize>, usize), TrainError
 /// Loads the graphs of `split` from the dataset in `dir`, seen through `view`.
 pub fn load_split(dir: &Path, split: Split, view: FeatureView) -> Result<SplitData, TrainError> {
     let manifest = read_manifest(dir)?;
-    let (counts, collab) = count_features(&manifest)?;
+    let CountFeatures { counts, collab, seen } = count_features(&manifest)?;
+    let features = manifest.graph.features.model_name(counts.len().max(2));
     let f = manifest.num_features;
     let voxel_m = manifest.graph.voxel_m as f32;
     let mut samples = Vec::new();
@@ -104,6 +116,9 @@ pub fn load_split(dir: &Path, split: Split, view: FeatureView) -> Result<SplitDa
                         row[*c] = 0.0;
                     }
                     row[collab] = 0.0;
+                    if let Some(s) = seen {
+                        row[s] = row[s].min(1.0);
+                    }
                 }
             }
             let centre_m =
@@ -121,7 +136,7 @@ pub fn load_split(dir: &Path, split: Split, view: FeatureView) -> Result<SplitDa
     if samples.is_empty() {
         return Err(TrainError::Data(format!("{}: no graphs in the {split:?} split", dir.display())));
     }
-    Ok(SplitData { manifest, samples })
+    Ok(SplitData { manifest, samples, features })
 }
 
 /// Graphs stacked along the node axis, with the positions of their current-frame nodes.

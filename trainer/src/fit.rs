@@ -280,7 +280,7 @@ pub fn train(
     let pos_weight = train.manifest.pos_weight;
     let norm = InputNorm::fit(train.samples.iter().flat_map(|s| s.x.chunks_exact(f)), f);
     let varmap = VarMap::new();
-    let model = Model::fresh(config.spec, &varmap, Some(&norm), &device)?;
+    let model = Model::fresh(config.spec, &varmap, Some(&norm), &device)?.with_features(&train.features);
     gnn::layers::reseed(&varmap, config.seed)?;
     let params = ParamsAdamW { lr: config.lr, weight_decay: config.weight_decay, ..Default::default() };
     let mut opt = AdamW::new(varmap.all_vars(), params)?;
