@@ -10,6 +10,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use dataset::builder::{build, BuildOptions, Progress};
 use dataset::protocol::Protocol;
+use fusion_core::graph::FeatureSet;
 
 /// `cpml dataset …`
 #[derive(Debug, clap::Subcommand)]
@@ -36,6 +37,18 @@ pub struct BuildArgs {
     /// Only the first N sessions of the protocol.
     #[arg(long)]
     sessions: Option<usize>,
+    /// Node features: per-robot (SPEC §5.5, the thesis's) or fleet (robot-count-free: a
+    /// model trained on them serves any number of robots).
+    #[arg(long, default_value = "per-robot", value_parser = parse_features)]
+    features: FeatureSet,
+}
+
+fn parse_features(s: &str) -> Result<FeatureSet, String> {
+    match s {
+        "per-robot" => Ok(FeatureSet::PerRobot),
+        "fleet" => Ok(FeatureSet::Fleet),
+        other => Err(format!("{other:?}: expected per-robot or fleet")),
+    }
 }
 
 pub fn run(cmd: DatasetCommand) -> anyhow::Result<()> {
@@ -56,8 +69,13 @@ pub fn run(cmd: DatasetCommand) -> anyhow::Result<()> {
     );
     let mut done_before = 0u64;
     let mut in_session = 0u64;
-    let options =
-        BuildOptions { protocol, window: usize::from(args.window), seconds: args.seconds, out: args.out.clone() };
+    let options = BuildOptions {
+        protocol,
+        window: usize::from(args.window),
+        seconds: args.seconds,
+        out: args.out.clone(),
+        features: args.features,
+    };
     let manifest = build(&options, |p| match p {
         Progress::Session(i, n, id) => {
             done_before += in_session;

@@ -72,9 +72,24 @@ pub struct DemoArgs {
     linger: f64,
 }
 
-/// The server's configuration for the demo's flags.
+/// The server's configuration for the demo's flags. A fleet of other than two robots gets the
+/// robot-count-free features, and a model only if `--model` names one trained on them.
 fn server_config(args: &DemoArgs) -> anyhow::Result<FusionServerConfig> {
-    let mut config = FusionServerConfig { layout: args.session.layout.clone(), ..Default::default() };
+    let robots = args.session.robots;
+    let mut config = FusionServerConfig {
+        layout: args.session.layout.clone(),
+        robots: (1..=robots).collect(),
+        ..Default::default()
+    };
+    if robots != 2 {
+        config.graph.features = fusion_core::graph::FeatureSet::Fleet;
+        if args.model.is_none() && !args.no_model {
+            println!(
+                "{robots} robots: fleet features; the shipped model takes two robots' features, so this demo runs without a model (--model FILE: one trained on `cpml dataset build --features fleet`)"
+            );
+            config.model.enabled = false;
+        }
+    }
     if let Some(file) = &args.model {
         let m = &mut config.model;
         m.file = file.display().to_string();
@@ -82,7 +97,7 @@ fn server_config(args: &DemoArgs) -> anyhow::Result<FusionServerConfig> {
         m.window = args.model_window;
         m.residual = args.model_residual.then_some(true);
     }
-    config.model.enabled = !args.no_model;
+    config.model.enabled &= !args.no_model;
     // the graphs are of the model's window
     if let Some(spec) = config.model.spec().context("--model")? {
         config.graph.window = spec.window;
@@ -107,10 +122,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         }),
         None => None,
     };
-    let clocks: BTreeMap<u32, ClockModel> = BTreeMap::from([
-        (1, ClockModel { offset_ns: 300_000_000, drift_ppm: 50.0, ..Default::default() }),
-        (2, ClockModel { offset_ns: -200_000_000, drift_ppm: -30.0, ..Default::default() }),
-    ]);
+    let clocks: BTreeMap<u32, ClockModel> = (1..=args.session.robots).map(|id| (id, demo_clock(id))).collect();
     let agents: Vec<AgentConfig> = clocks
         .iter()
         .map(|(&id, &clock)| AgentConfig { codec: args.codec, clock, ..args.session.agent(id, 0, args.seconds) })
@@ -185,9 +197,27 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Robot `id`'s clock in the demo: robots 1 and 2 as they always were, the others spread over
+/// ±400 ms and ±60 ppm.
+fn demo_clock(id: u32) -> ClockModel {
+    match id {
+        1 => ClockModel { offset_ns: 300_000_000, drift_ppm: 50.0, ..Default::default() },
+        2 => ClockModel { offset_ns: -200_000_000, drift_ppm: -30.0, ..Default::default() },
+        _ => {
+            let k = i64::from(id);
+            ClockModel {
+                offset_ns: ((k * 37) % 81 - 40) * 10_000_000,
+                drift_ppm: ((k * 23) % 121 - 60) as f64,
+                ..Default::default()
+            }
+        }
+    }
+}
+
 fn print_banner(args: &DemoArgs, system: &RunningSystem) {
     println!(
-        "cpml demo: fusion server + 2 robots on {} / {} (seed {}), {} s; other programs can join at {}",
+        "cpml demo: fusion server + {} robots on {} / {} (seed {}), {} s; other programs can join at {}",
+        args.session.robots,
         args.session.layout,
         args.session.scenario,
         args.session.seed,
@@ -261,6 +291,11 @@ fn print_summary(s: &DemoSummary) {
         s.late_frames,
         s.out_of_span,
         s.rejected
+    );
+    println!(
+        "sets: {:.1} % held every live robot, {:.1} % of the live robots per set on average",
+        100.0 * s.complete_set_share,
+        100.0 * s.set_completeness
     );
     println!("{:<16} {:>10} {:>10} {:>10}", "latency µs", "p50", "p99", "max");
     for (stage, l) in &s.latency_us {

@@ -15,6 +15,10 @@ pub struct SessionArgs {
     /// Session seed.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Robots in the session, 1..=64 (ids 1..=N; what each scenario does with N:
+    /// docs/fleets.md).
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=64))]
+    pub robots: u32,
 }
 
 impl SessionArgs {
@@ -25,6 +29,7 @@ impl SessionArgs {
             layout: self.layout.clone(),
             scenario: self.scenario,
             seed: self.seed,
+            robots: self.robots as usize,
             session_epoch_unix_ns: epoch_unix_ns,
             duration_s: Some(duration_s),
             ..AgentConfig::default()

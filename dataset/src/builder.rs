@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use cpml_sim::{ClockModel, Session, SessionSpec};
 use cpml_stats::quantile;
 use cpml_world::Layout;
-use fusion_core::graph::{Graph, GraphBuilder, GraphConfig};
+use fusion_core::graph::{FeatureSet, Graph, GraphBuilder, GraphConfig};
 use fusion_core::server::ServerConfig;
 
 use crate::protocol::{Protocol, Split};
@@ -230,6 +230,8 @@ pub struct BuildOptions {
     pub seconds: Option<f64>,
     /// Output directory (created).
     pub out: PathBuf,
+    /// Node features.
+    pub features: FeatureSet,
 }
 
 /// Progress reports for the caller's progress bar.
@@ -250,7 +252,7 @@ pub fn build(options: &BuildOptions, mut progress: impl FnMut(Progress)) -> Resu
     let text = toml::to_string_pretty(&options.protocol)
         .map_err(|e| DatasetError::Format { path: protocol_path.clone(), message: e.to_string() })?;
     std::fs::write(&protocol_path, text).map_err(io(&protocol_path))?;
-    let graph_config = GraphConfig { window: options.window, ..GraphConfig::default() };
+    let graph_config = GraphConfig { window: options.window, features: options.features, ..GraphConfig::default() };
     let mut sessions = Vec::new();
     let mut splits: BTreeMap<Split, GraphStats> = BTreeMap::new();
     let mut split_sizes: BTreeMap<Split, Vec<usize>> = BTreeMap::new();

@@ -14,11 +14,14 @@ fn a_small_dataset_builds_and_reads_back() {
     .unwrap();
     let out = std::env::temp_dir().join(format!("cpml-dataset-{}", std::process::id()));
     let mut sessions_seen = 0;
-    let manifest = build(&BuildOptions { protocol, window: 3, seconds: None, out: out.clone() }, |p| {
-        if let Progress::Session(..) = p {
-            sessions_seen += 1;
-        }
-    })
+    let manifest = build(
+        &BuildOptions { protocol, window: 3, seconds: None, out: out.clone(), features: Default::default() },
+        |p| {
+            if let Progress::Session(..) = p {
+                sessions_seen += 1;
+            }
+        },
+    )
     .unwrap();
     assert_eq!(sessions_seen, 2);
     assert_eq!((manifest.window, manifest.num_features, manifest.feature_names.len()), (3, 17, 17));

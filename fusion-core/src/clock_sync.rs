@@ -256,10 +256,16 @@ mod tests {
             c.handle_exchange(exchange(k * interval, 40e6, 20.0, 100_000, 100_000));
         }
         // one answer delayed 30 ms on the way back: an outlier, set aside, the fit untouched
-        assert_eq!(c.handle_exchange(exchange(20 * interval, 40e6, 20.0, 100_000, 30_000_000)), ExchangeOutcome::Used,
-            "its round trip explains the disagreement");
+        assert_eq!(
+            c.handle_exchange(exchange(20 * interval, 40e6, 20.0, 100_000, 30_000_000)),
+            ExchangeOutcome::Used,
+            "its round trip explains the disagreement"
+        );
         let before = *c.estimate().unwrap();
-        let corrupt = Exchange { t2: exchange(21 * interval, 40e6, 20.0, 100_000, 100_000).t2 + 1_000_000_000, ..exchange(21 * interval, 40e6, 20.0, 100_000, 100_000) };
+        let corrupt = Exchange {
+            t2: exchange(21 * interval, 40e6, 20.0, 100_000, 100_000).t2 + 1_000_000_000,
+            ..exchange(21 * interval, 40e6, 20.0, 100_000, 100_000)
+        };
         let corrupt = Exchange { t3: corrupt.t2 + 20_000, ..corrupt };
         assert_eq!(c.handle_exchange(corrupt), ExchangeOutcome::Suspect);
         assert_eq!(c.handle_exchange(exchange(22 * interval, 40e6, 20.0, 100_000, 100_000)), ExchangeOutcome::Used);

@@ -8,14 +8,15 @@
 //! A cycle goes out as soon as every live robot is accounted for — it has a frame in the cycle,
 //! or a later one, or its next frame is predicted (last capture + its period) after the cycle —
 //! or when a robot that should have a frame in it is overdue: later than its predicted capture
-//! plus its usual transit plus a slack. At the latest it goes out `deadline_ns` after its first
+//! plus the longest transit among its last 32 frames plus 1 ms (a tail bound: a mean plus a
+//! few deviations gave up on 5 % of the frames of a loaded machine, which then came late). At the latest it goes out `deadline_ns` after its first
 //! frame arrived. So a robot that loses a frame costs the others about its jitter, not the
 //! deadline, and a robot that has sent nothing (or nothing for a second) is not waited for.
 //!
 //! φ is chosen so that the sets' capture times are as close as the robots' phases allow: the
 //! middle of the shortest arc of the period that holds every robot's phase (capture time mod
-//! P). It follows the robots with hysteresis (a change under P/8 is ignored) and a change
-//! never skips or repeats time: the next cycle starts where the last ended. Robots that trigger
+//! P). It moves only when a robot's phase nears a cycle boundary (within P/8) and the middle
+//! is clearly better, and a change never skips or repeats time: the next cycle starts where the last ended. Robots that trigger
 //! their radars at the announced φ ([`Pairer::cycle_phase_ns`]) make every set's frames
 //! simultaneous, so a set is complete one transit after its frames were captured.
 //!
@@ -136,8 +137,10 @@ impl<T> FusionSet<T> {
 
 /// A robot is live while it sent a frame within this long, ns.
 const LIVE_NS: i64 = 1_000_000_000;
-/// Least wait past a robot's expected arrival before it counts as overdue, ns.
-const MIN_SLACK_NS: i64 = 2_000_000;
+/// Wait past a robot's longest recent transit before it counts as overdue, ns.
+const SLACK_NS: i64 = 1_000_000;
+/// Transits (arrival − capture) remembered per robot for its overdue bound.
+const RECENT_TRANSITS: usize = 32;
 /// How many capture times per robot duplicate detection remembers.
 const RECENT_FRAMES: usize = 64;
 
@@ -147,8 +150,8 @@ struct RobotQueue<T> {
     last_t_ns: Option<i64>,
     last_arrival_ns: Option<i64>,
     period_ns: Option<f64>,
-    /// Mean transit (arrival − capture) and its mean absolute deviation, ns.
-    transit_ns: Option<(f64, f64)>,
+    /// Its latest transits (arrival − capture), ns.
+    transits_ns: VecDeque<i64>,
     /// Capture times of this robot's most recent frames, to recognise duplicates.
     recent_t_ns: VecDeque<i64>,
     /// Its liveliness token is gone: no waiting for it; the queue goes once empty.
@@ -162,7 +165,7 @@ impl<T> RobotQueue<T> {
             last_t_ns: None,
             last_arrival_ns: None,
             period_ns: None,
-            transit_ns: None,
+            transits_ns: VecDeque::with_capacity(RECENT_TRANSITS),
             recent_t_ns: VecDeque::with_capacity(RECENT_FRAMES),
             gone: false,
         }
@@ -180,11 +183,10 @@ impl<T> RobotQueue<T> {
                 });
             }
         }
-        let transit = (arrived_ns - t_ns) as f64;
-        self.transit_ns = Some(match self.transit_ns {
-            Some((m, d)) => (0.9 * m + 0.1 * transit, 0.9 * d + 0.1 * (transit - m).abs()),
-            None => (transit, 0.0),
-        });
+        if self.transits_ns.len() == RECENT_TRANSITS {
+            self.transits_ns.pop_front();
+        }
+        self.transits_ns.push_back(arrived_ns - t_ns);
         if self.last_t_ns.is_none_or(|l| t_ns > l) {
             self.last_t_ns = Some(t_ns);
         }
@@ -205,8 +207,7 @@ impl<T> RobotQueue<T> {
 
     /// When a frame captured at `t_ns` is overdue.
     fn overdue_at(&self, t_ns: i64) -> Option<i64> {
-        let (mean, dev) = self.transit_ns?;
-        Some(t_ns + mean.round() as i64 + MIN_SLACK_NS.max((4.0 * dev).round() as i64))
+        Some(t_ns + self.transits_ns.iter().max()? + SLACK_NS)
     }
 }
 
@@ -415,8 +416,11 @@ impl<T> Pairer<T> {
         self.follow_phases();
     }
 
-    /// Moves φ to the middle of the shortest arc holding every robot's phase, unless it is
-    /// already within P/8 of it.
+    /// Moves φ to the middle of the shortest arc holding every robot's phase when a robot's
+    /// phase has come within P/8 of a cycle boundary and the middle keeps every robot at least
+    /// P/8 further from one. Robots that align to the announced φ stay near it, so φ stays put
+    /// (following them closely made φ and the robots chase each other, one clock-sync interval
+    /// apart).
     fn follow_phases(&mut self) {
         let p = self.config.period_ns;
         let mut phases: Vec<i64> = self
@@ -438,8 +442,13 @@ impl<T> Pairer<T> {
         }
         let middle = (after + (p - gap) / 2).rem_euclid(p);
         let current = self.phase_ns.unwrap_or(middle).rem_euclid(p);
-        let off = (middle - current).rem_euclid(p);
-        if off.min(p - off) > p / 8 {
+        let distance = |a: i64, b: i64| {
+            let d = (a - b).rem_euclid(p);
+            d.min(p - d)
+        };
+        let farthest = phases.iter().map(|&ph| distance(ph, current)).max().unwrap_or(0);
+        let farthest_from_middle = (p - gap) / 2;
+        if farthest > 3 * p / 8 && farthest_from_middle < farthest - p / 8 {
             let base = self.phase_ns.unwrap_or(0);
             self.phase_ns = Some(base - base.rem_euclid(p) + middle);
         }
@@ -482,7 +491,11 @@ mod tests {
 
     /// Feeds frames (robot, capture ms, arrival ms) in arrival order, ticking timeouts every
     /// millisecond, and returns the sets.
-    fn run_sets(config: PairingConfig, frames: &[(u32, i64, i64)], until_ms: i64) -> (Vec<FusionSet<()>>, PairingStats) {
+    fn run_sets(
+        config: PairingConfig,
+        frames: &[(u32, i64, i64)],
+        until_ms: i64,
+    ) -> (Vec<FusionSet<()>>, PairingStats) {
         let mut p = Pairer::new(config);
         let mut frames = frames.to_vec();
         frames.sort_by_key(|f| f.2);
@@ -557,8 +570,8 @@ mod tests {
         let (sets, stats) = run_sets(config(), &frames, 1_000);
         let alone: Vec<_> = sets.iter().filter(|s| s.is_single() && !s.late).collect();
         assert_eq!(alone.len(), 2, "the very first frame and robot 1's frame 4: {sets:?}");
-        // robot 1's frame waits for robot 2's (10 ms later) and then its 1 ms transit + 2 ms slack
-        assert!(alone[1].sync_wait_ns <= 13 * MS, "{:?}", alone[1]);
+        // robot 1's frame waits for robot 2's (10 ms later) and then its 1 ms transit + 1 ms slack
+        assert!(alone[1].sync_wait_ns <= 12 * MS, "{:?}", alone[1]);
         assert!(sets.iter().all(|s| s.sync_wait_ns < 20 * MS), "nobody waits a deadline (50 ms)");
         assert_eq!(stats.paired_sets, 8);
     }
@@ -601,7 +614,7 @@ mod tests {
             p.handle_frame(now * MS, robot, t * MS, ());
             std::iter::from_fn(|| p.poll_fused()).map(|s| s.members.len()).collect()
         };
-        let first: Vec<usize> = [(1, 1, 0), (2, 2, 1), (34, 1, 33), (35, 2, 34)]
+        let first: Vec<usize> = [(2, 1, 0), (3, 2, 1), (36, 1, 33), (37, 2, 34)]
             .into_iter()
             .flat_map(|(now, r, t)| feed(&mut p, now, r, t))
             .collect();

@@ -446,6 +446,7 @@ impl FusionServer {
     /// restart); a step in its clock restarts its timestamp marks. Once the run has an
     /// estimate, the messages held for it are processed.
     pub fn handle_clock_exchange(&mut self, robot: u32, run_id: u64, exchange: Exchange) {
+        self.expire_held(robot, exchange.t4);
         let config = &self.config;
         let Some(state) = self.robots.get_mut(&robot) else {
             return;
@@ -493,17 +494,25 @@ impl FusionServer {
         }
     }
 
-    /// Holds a message whose run has no clock estimate yet; counts it when the hold is full.
-    fn hold(&mut self, robot: u32, held: Held) -> Result<(), Rejection> {
+    /// Forgets (and counts as `unconfirmed_run`) what `robot` holds for longer than the hold
+    /// time: a run that has not answered by then never will.
+    fn expire_held(&mut self, robot: u32, now_ns: i64) {
         let Some(state) = self.robots.get_mut(&robot) else {
-            return Err(self.reject(Rejection::UnknownRobot(robot)));
+            return;
         };
-        // a run that has not answered within the hold time never will: forget its messages
         let before = state.held.len();
-        state.held.retain(|h| held.arrived_ns - h.arrived_ns <= HOLD_NS);
+        state.held.retain(|h| now_ns - h.arrived_ns <= HOLD_NS);
         if before > state.held.len() {
             *self.counters.rejected.entry("unconfirmed_run").or_default() += (before - state.held.len()) as u64;
         }
+    }
+
+    /// Holds a message whose run has no clock estimate yet; counts it when the hold is full.
+    fn hold(&mut self, robot: u32, held: Held) -> Result<(), Rejection> {
+        self.expire_held(robot, held.arrived_ns);
+        let Some(state) = self.robots.get_mut(&robot) else {
+            return Err(self.reject(Rejection::UnknownRobot(robot)));
+        };
         if state.held.len() >= UNSYNCED_CAPACITY {
             return Err(self.reject(Rejection::Unsynchronised(robot)));
         }
@@ -820,7 +829,10 @@ mod tests {
         s.handle_clock_exchange(1, 0xb, exchange_at(1_001 * MS, 0));
         assert_eq!((s.counters().poses, s.counters().restarts, s.run_id(1)), (101, 1, Some(0xb)));
         s.handle_pose(1_010 * MS, None, &run_pose(1, 0xb, 1, 1_010 * MS)).unwrap();
-        assert_eq!(s.handle_pose(1_020 * MS, None, &run_pose(1, 0xa, 100, 1_020 * MS)).unwrap_err().kind(), "stale_run");
+        assert_eq!(
+            s.handle_pose(1_020 * MS, None, &run_pose(1, 0xa, 100, 1_020 * MS)).unwrap_err().kind(),
+            "stale_run"
+        );
         s.handle_clock_exchange(1, 0xa, exchange_at(1_030 * MS, 0));
         assert_eq!(s.run_id(1), Some(0xb), "a late answer of the old run changes nothing");
         assert_eq!(s.counters().rejected.get("stale_run"), Some(&2));
@@ -868,7 +880,10 @@ mod tests {
         s.handle_pose(t, None, &pose(1, 0, t)).unwrap();
         // the robot's clock steps back 5 s: its stamps look old until the estimate follows
         let step = -5_000 * MS;
-        assert_eq!(s.handle_pose(t + 10 * MS, None, &pose(1, 1, t + 10 * MS + step)).unwrap_err().kind(), "timestamp_backwards");
+        assert_eq!(
+            s.handle_pose(t + 10 * MS, None, &pose(1, 1, t + 10 * MS + step)).unwrap_err().kind(),
+            "timestamp_backwards"
+        );
         s.handle_clock_exchange(1, 0, exchange_at(t + 20 * MS, step));
         s.handle_clock_exchange(1, 0, exchange_at(t + 120 * MS, step));
         assert_eq!(s.counters().clock_steps, 1);

@@ -87,8 +87,6 @@ async fn exchange(
     let t4 = unix_now_ns();
     let resp = wire::decode_clock_response(&reply.result().ok()?.payload().to_bytes()).ok()?;
     let header = resp.header.as_ref()?;
-    (resp.server_send_ns == t1 && header.robot_id == robot).then_some((
-        header.run_id,
-        Exchange { t1, t2: resp.robot_receive_ns, t3: resp.robot_transmit_ns, t4 },
-    ))
+    (resp.server_send_ns == t1 && header.robot_id == robot)
+        .then_some((header.run_id, Exchange { t1, t2: resp.robot_receive_ns, t3: resp.robot_transmit_ns, t4 }))
 }

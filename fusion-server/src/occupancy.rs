@@ -117,7 +117,10 @@ impl ModelConfig {
             };
             return Err(invalid(
                 "model.file",
-                format!("the model takes {:?} node features but this server builds {builds:?}: {advice}", model.features()),
+                format!(
+                    "the model takes {:?} node features but this server builds {builds:?}: {advice}",
+                    model.features()
+                ),
             ));
         }
         let model = match self.threshold {

@@ -343,12 +343,14 @@ impl Alignment {
         (self.period_ns - radar_period_ns).abs() * 100 < radar_period_ns
     }
 
-    /// How far to move a capture stamped `stamp_ns` (robot clock) to the nearest cycle
-    /// instant, ns, in [−P/2, P/2).
+    /// How far to move a capture stamped `stamp_ns` (robot clock) onto a cycle instant, ns:
+    /// back only within the first quarter period after an instant (so the frame stays in its
+    /// cycle, which may be about to go out), otherwise forward — a frame moved back into a
+    /// cycle the server already emitted would be late.
     fn shift_ns(&self, stamp_ns: i64) -> i64 {
         let p = self.period_ns;
         let past = (stamp_ns - self.robot_offset_ns - self.phase_ns).rem_euclid(p);
-        if past >= p / 2 {
+        if past > p / 4 {
             p - past
         } else {
             -past
@@ -425,6 +427,7 @@ mod tests {
         assert_eq!(a.shift_ns(50 * ms), 0, "server time 10 ms: on the grid");
         assert_eq!(a.shift_ns(55 * ms), -5 * ms, "5 ms late: earlier");
         assert_eq!(a.shift_ns(80 * ms), 3 * ms, "30 ms past: 3 ms to the next instant");
+        assert_eq!(a.shift_ns(60 * ms), 23 * ms, "10 ms past: forward, never back into an emitted cycle");
         assert_eq!(a.shift_ns(50 * ms + 330 * ms), 0, "any cycle");
         assert!(a.fits(33 * ms) && !a.fits(50 * ms));
     }

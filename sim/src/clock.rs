@@ -74,14 +74,18 @@ impl ClockModel {
     pub fn local_ns(&self, true_ns: i64) -> i64 {
         let elapsed = (true_ns - self.epoch_ns) as f64;
         let stepped = self.step_at_s.is_some_and(|s| elapsed >= s * 1e9);
-        true_ns + self.offset_ns + (elapsed * self.drift_ppm * 1e-6).round() as i64 + if stepped { self.step_ns } else { 0 }
+        true_ns
+            + self.offset_ns
+            + (elapsed * self.drift_ppm * 1e-6).round() as i64
+            + if stepped { self.step_ns } else { 0 }
     }
 
     /// True time at which the local clock reads `local_ns` (inverse of [`ClockModel::local_ns`];
     /// around a backward step two true times read the same, and this gives the later one).
     pub fn true_ns(&self, local_ns: i64) -> i64 {
         let rate = 1.0 + self.drift_ppm * 1e-6;
-        let unstepped = |local: i64| self.epoch_ns + ((local - self.offset_ns - self.epoch_ns) as f64 / rate).round() as i64;
+        let unstepped =
+            |local: i64| self.epoch_ns + ((local - self.offset_ns - self.epoch_ns) as f64 / rate).round() as i64;
         match self.step_at_s {
             Some(s) if unstepped(local_ns - self.step_ns) - self.epoch_ns >= (s * 1e9) as i64 => {
                 unstepped(local_ns - self.step_ns)

@@ -121,6 +121,10 @@ pub struct DemoSummary {
     pub paired_frames: u64,
     /// Cycles with one robot's frame.
     pub single_robot_cycles: u64,
+    /// Share of the cycles' sets that held a frame of every live robot.
+    pub complete_set_share: f64,
+    /// Robots per set over robots live, averaged over the sets.
+    pub set_completeness: f64,
     /// Frames that arrived after their set was emitted.
     pub late_frames: u64,
     /// Cycles without a pose in span.
@@ -216,6 +220,8 @@ pub fn summarise(
         radar_received: c.radar_frames,
         paired_frames: server.pairing.paired_frames,
         single_robot_cycles: server.pairing.single_sets,
+        complete_set_share: server.pairing.complete_sets as f64 / server.pairing.cycle_sets.max(1) as f64,
+        set_completeness: server.pairing.set_members as f64 / server.pairing.set_live.max(1) as f64,
         late_frames: server.pairing.late,
         out_of_span: c.out_of_span,
         cycles: c.cycles,

@@ -1,5 +1,6 @@
 //! Hostile inputs on the real keys while the server fuses two live agents: each is rejected
-//! and counted by kind, and fusion goes on.
+//! and counted by kind, and fusion goes on. The attacks that need a trusted run (sequence
+//! numbers, timestamps) use the genuine agents' run ids, read off their own frames.
 
 use std::time::Duration;
 
@@ -15,8 +16,16 @@ async fn stats(session: &zenoh::Session, keys: &Keys) -> v1::ServerStats {
     fusion_server::client::query_stats(session, keys, Duration::from_secs(2)).await.expect("stats reply")
 }
 
-fn frame(robot: u32, seq: u64, stamp: i64, points: &[RadarPoint], codec: PointCodec) -> v1::RadarFrame {
-    wire::radar_frame(wire::header(robot, seq, stamp), None, 0, points, codec).unwrap()
+fn run_frame(robot: u32, run: u64, seq: u64, stamp: i64, points: &[RadarPoint], codec: PointCodec) -> v1::RadarFrame {
+    wire::radar_frame(wire::run_header(robot, run, seq, stamp), None, 0, points, codec).unwrap()
+}
+
+/// The run id robot `robot` publishes under, from its next radar frame.
+async fn run_id_of(session: &zenoh::Session, keys: &Keys, robot: u32) -> u64 {
+    let sub = session.declare_subscriber(keys.radar(robot)).await.unwrap();
+    let sample = tokio::time::timeout(Duration::from_secs(5), sub.recv_async()).await.expect("a frame").unwrap();
+    let (frame, _) = wire::decode_radar_frame(&sample.payload().to_bytes()).unwrap();
+    frame.header.unwrap().run_id
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -28,9 +37,14 @@ async fn hostile_messages_are_counted_and_fusion_continues() {
     let attack = async {
         tokio::time::sleep(Duration::from_secs(2)).await;
         let before = stats(&hub, &keys).await;
+        let (run1, run2) = (run_id_of(&hub, &keys, 1).await, run_id_of(&hub, &keys, 2).await);
+        assert!(run1 != 0 && run2 != 0 && run1 != run2, "each start draws its own run id");
+        let frame = |robot, seq, stamp, points: &[RadarPoint], codec| {
+            run_frame(robot, if robot == 2 { run2 } else { run1 }, seq, stamp, points, codec)
+        };
         let good = [RadarPoint { x_m: 2.0, y_m: 0.0, z_m: 0.3, doppler_mps: 0.0, snr_db: 12.0, noise_db: 50.0 }];
         let nan_pose = v1::Pose {
-            header: Some(wire::header(2, 1 << 40, unix_now_ns())),
+            header: Some(wire::run_header(2, run2, 1 << 40, unix_now_ns())),
             x_m: f64::NAN,
             qw: 1.0,
             ..Default::default()
@@ -59,6 +73,24 @@ async fn hostile_messages_are_counted_and_fusion_continues() {
             (keys.radar(1), wire::encode(&frame(1, 1 << 44, 1_000, &good, PointCodec::QuantDeltaRice))),
             // robot 1's first sequence number again
             (keys.radar(1), wire::encode(&frame(1, 0, unix_now_ns(), &good, PointCodec::QuantDeltaRice))),
+            // stamped a day ahead (a stepped clock, a buggy driver): must move no mark
+            (
+                keys.radar(1),
+                wire::encode(&frame(1, 1 << 45, unix_now_ns() + DAY_NS, &good, PointCodec::QuantDeltaRice)),
+            ),
+            (
+                keys.pose(2),
+                wire::encode(&v1::Pose {
+                    header: Some(wire::run_header(2, run2, 1 << 45, unix_now_ns() + DAY_NS)),
+                    qw: 1.0,
+                    ..Default::default()
+                }),
+            ),
+            // a run nobody answered for, far ahead in sequence: held, never trusted, then counted
+            (
+                keys.radar(2),
+                wire::encode(&run_frame(2, 0x5eed, 1 << 46, unix_now_ns(), &good, PointCodec::QuantDeltaRice)),
+            ),
         ];
         let publisher = system.join().await.expect("the attacker joins");
         tokio::time::sleep(Duration::from_millis(300)).await;
@@ -88,6 +120,7 @@ async fn hostile_messages_are_counted_and_fusion_continues() {
         "key_mismatch",
         "timestamp_backwards",
         "duplicate_seq",
+        "unconfirmed_run",
     ] {
         let n = after.rejected.get(kind).copied().unwrap_or(0);
         let expected = if kind == "decode" || kind == "non_finite" { 6 } else { 3 };
@@ -96,5 +129,13 @@ async fn hostile_messages_are_counted_and_fusion_continues() {
     let cycles_before = before.counters["cycles"];
     let cycles_after = after.counters["cycles"];
     assert!(cycles_after > cycles_before + 80, "fusion went on: {cycles_before} → {cycles_after}");
+    assert_eq!(after.rejected.get("future_timestamp"), Some(&6), "{:?}", after.rejected);
     assert!(after.counters["paired_frames"] as f64 >= 0.98 * after.counters["radar_frames"] as f64);
+    // no rejected message moved a mark: both streams went on without a gap or a restart
+    assert_eq!(after.counters["restarts"], 0);
+    for stream in ["seq_gaps_radar", "seq_gaps_pose"] {
+        assert!(!after.counters.contains_key(stream), "a forged number moved a mark: {:?}", after.counters);
+    }
 }
+
+const DAY_NS: i64 = 86_400_000_000_000;

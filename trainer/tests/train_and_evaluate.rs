@@ -19,7 +19,11 @@ fn small_dataset(dir: &std::path::Path) {
         "mini",
     )
     .unwrap();
-    build(&BuildOptions { protocol, window: 1, seconds: None, out: dir.to_path_buf() }, |_| {}).unwrap();
+    build(
+        &BuildOptions { protocol, window: 1, seconds: None, out: dir.to_path_buf(), features: Default::default() },
+        |_| {},
+    )
+    .unwrap();
 }
 
 #[test]
