@@ -73,7 +73,7 @@ pub struct DemoArgs {
 }
 
 /// The server's configuration for the demo's flags. A fleet of other than two robots gets the
-/// robot-count-free features, and a model only if `--model` names one trained on them.
+/// robot-count-free features and the model shipped for them (or `--model`, trained on them).
 fn server_config(args: &DemoArgs) -> anyhow::Result<FusionServerConfig> {
     let robots = args.session.robots;
     let mut config = FusionServerConfig {
@@ -82,13 +82,9 @@ fn server_config(args: &DemoArgs) -> anyhow::Result<FusionServerConfig> {
         ..Default::default()
     };
     if robots != 2 {
+        // the thesis's features count per robot; the fleet's serve any N (and so does the
+        // model shipped for them)
         config.graph.features = fusion_core::graph::FeatureSet::Fleet;
-        if args.model.is_none() && !args.no_model {
-            println!(
-                "{robots} robots: fleet features; the shipped model takes two robots' features, so this demo runs without a model (--model FILE: one trained on `cpml dataset build --features fleet`)"
-            );
-            config.model.enabled = false;
-        }
     }
     if let Some(file) = &args.model {
         let m = &mut config.model;
@@ -99,7 +95,7 @@ fn server_config(args: &DemoArgs) -> anyhow::Result<FusionServerConfig> {
     }
     config.model.enabled &= !args.no_model;
     // the graphs are of the model's window
-    if let Some(spec) = config.model.spec().context("--model")? {
+    if let Some(spec) = config.model.spec(config.graph.features).context("--model")? {
         config.graph.window = spec.window;
     }
     let core = config.core_config()?;

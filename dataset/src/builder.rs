@@ -81,10 +81,9 @@ impl GraphStats {
             for c in &g.class[..g.current_nodes] {
                 s.class_nodes[usize::from(*c).min(4)] += 1;
             }
-            // feature 13 + R is the collaboration score, > 0 only when every robot has points
-            let collaboration = 13 + robots;
             for i in 0..g.current_nodes {
-                if robots > 1 && g.features(i).get(collaboration).is_some_and(|v| *v > 0.0) {
+                let seen_by = g.robot_slots.get(i).map_or(0, |m| m.count_ones() as usize);
+                if robots > 1 && seen_by == robots {
                     s.shared += 1;
                     s.shared_occupied += usize::from(g.y[i] == 1);
                 }

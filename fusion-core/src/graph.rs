@@ -120,6 +120,10 @@ pub struct Graph {
     pub frame_offset: Vec<i8>,
     /// Nodes of the current frame (they come first; loss and metrics use only these).
     pub current_nodes: usize,
+    /// Per node, the robots (bit = robot slot, sorted ids) whose points fell in it, whatever
+    /// the feature set. Built live; not stored in datasets.
+    #[serde(skip)]
+    pub robot_slots: Vec<u64>,
 }
 
 impl Graph {
@@ -374,6 +378,12 @@ impl GraphBuilder {
             voxel: chosen.iter().map(|(_, n)| n.voxel).collect(),
             frame_offset: chosen.iter().map(|(o, _)| *o).collect(),
             current_nodes,
+            robot_slots: chosen
+                .iter()
+                .map(|(_, n)| {
+                    n.counts.iter().enumerate().filter(|(_, c)| **c > 0).fold(0, |m, (s, _)| m | 1u64 << s.min(63))
+                })
+                .collect(),
         }
     }
 }
@@ -499,6 +509,7 @@ mod tests {
         let mut b = GraphBuilder::new(fleet, 10);
         let g = b.push_frame(&voxel(&[0, 3, 3, 7, 7, 7]));
         assert_eq!(&g.features(0)[13..16], &[6.0, 3.0, 0.5], "3 robots, min 1 of 6: 3·1/6");
+        assert_eq!(g.robot_slots, vec![1 | 1 << 3 | 1 << 7], "which robots saw it, for any feature set");
         // two robots: the balance is twice the thesis's collaboration score
         let mut thesis = GraphBuilder::new(GraphConfig::default(), 2);
         let mut two = GraphBuilder::new(fleet, 2);

@@ -8,10 +8,13 @@
 //! A cycle goes out as soon as every live robot is accounted for — it has a frame in the cycle,
 //! or a later one, or its next frame is predicted (last capture + its period) after the cycle —
 //! or when a robot that should have a frame in it is overdue: later than its predicted capture
-//! plus the longest transit among its last 32 frames plus 1 ms (a tail bound: a mean plus a
-//! few deviations gave up on 5 % of the frames of a loaded machine, which then came late). At the latest it goes out `deadline_ns` after its first
-//! frame arrived. So a robot that loses a frame costs the others about its jitter, not the
-//! deadline, and a robot that has sent nothing (or nothing for a second) is not waited for.
+//! plus 1.5 × the longest transit among its last 32 frames plus 1 ms (a tail bound: a mean
+//! plus a few deviations gave up on 5 % of the frames of a loaded machine, which then came
+//! late). At the latest it goes out
+//! `deadline_ns` after its first frame arrived. So a robot that loses a frame costs the others
+//! about its jitter, not the deadline. A robot expected but silent is waited for (up to the
+//! deadline per cycle) during its first second — a starting robot's first frames wait for its
+//! clock estimate — and not after; nor is one that has been silent for a second.
 //!
 //! φ is chosen so that the sets' capture times are as close as the robots' phases allow: the
 //! middle of the shortest arc of the period that holds every robot's phase (capture time mod
@@ -156,6 +159,10 @@ struct RobotQueue<T> {
     recent_t_ns: VecDeque<i64>,
     /// Its liveliness token is gone: no waiting for it; the queue goes once empty.
     gone: bool,
+    /// Until when a robot that has sent nothing yet is waited for (a deadline per cycle, for
+    /// [`LIVE_NS`] after it became expected: a robot starting up, whose first frames wait for
+    /// its clock estimate).
+    expected_until_ns: Option<i64>,
 }
 
 impl<T> RobotQueue<T> {
@@ -168,6 +175,7 @@ impl<T> RobotQueue<T> {
             transits_ns: VecDeque::with_capacity(RECENT_TRANSITS),
             recent_t_ns: VecDeque::with_capacity(RECENT_FRAMES),
             gone: false,
+            expected_until_ns: None,
         }
     }
 
@@ -207,7 +215,7 @@ impl<T> RobotQueue<T> {
 
     /// When a frame captured at `t_ns` is overdue.
     fn overdue_at(&self, t_ns: i64) -> Option<i64> {
-        Some(t_ns + self.transits_ns.iter().max()? + SLACK_NS)
+        Some(t_ns + self.transits_ns.iter().max()? * 3 / 2 + SLACK_NS)
     }
 }
 
@@ -356,8 +364,15 @@ impl<T> Pairer<T> {
         let mut until = first_arrival + self.config.deadline_ns;
         let mut waiting = false;
         for q in self.robots.values() {
-            if q.pending.front().is_some() || q.gone || q.last_arrival_ns.is_none() {
+            if q.pending.front().is_some() || q.gone {
                 continue; // accounted for (a frame in or after the cycle), or not waited for
+            }
+            if q.last_arrival_ns.is_none() {
+                // starting up: its frames may come late, but come; a deadline at most
+                if q.expected_until_ns.is_some_and(|u| u > first_arrival) {
+                    waiting = true;
+                }
+                continue;
             }
             let Some(t) = q.predicted_from(cycle.start_ns, self.config.period_ns).filter(|t| *t < cycle.end_ns) else {
                 continue; // its next frame falls in a later cycle
@@ -371,6 +386,9 @@ impl<T> Pairer<T> {
     }
 
     fn process(&mut self, now_ns: i64) {
+        for q in self.robots.values_mut().filter(|q| q.last_arrival_ns.is_none()) {
+            q.expected_until_ns.get_or_insert(now_ns + LIVE_NS);
+        }
         while let Some(cycle) = self.open_cycle() {
             if self.wait_until(cycle).is_some_and(|t| now_ns < t) {
                 break;

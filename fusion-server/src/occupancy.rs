@@ -18,6 +18,16 @@ use gnn::{Arch, Model, ModelFileSpec, ModelSpec, Pass};
 /// `models/README.md`), so the server and the demo predict occupancy out of the box. Like
 /// every model file this build writes, it says what it is in its metadata.
 pub static SHIPPED_MODEL: &[u8] = include_bytes!("../../models/shipped.safetensors");
+/// The model for fleet features (`models/fleet.safetensors`): any number of robots.
+pub static SHIPPED_FLEET_MODEL: &[u8] = include_bytes!("../../models/fleet.safetensors");
+
+/// The shipped model for graphs of `features`, and how errors name it.
+fn shipped_model(features: FeatureSet) -> (&'static [u8], &'static str) {
+    match features {
+        FeatureSet::PerRobot => (SHIPPED_MODEL, "the shipped model"),
+        FeatureSet::Fleet => (SHIPPED_FLEET_MODEL, "the shipped fleet model"),
+    }
+}
 
 /// The `[model]` table of the server's config.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -25,7 +35,8 @@ pub static SHIPPED_MODEL: &[u8] = include_bytes!("../../models/shipped.safetenso
 pub struct ModelConfig {
     /// Run a model on every cycle (off: only graph summaries are published).
     pub enabled: bool,
-    /// `shipped` (the model compiled in) or a `.safetensors` file.
+    /// `shipped` (the model compiled in for `graph.features`: two-robot or fleet) or a
+    /// `.safetensors` file.
     pub file: String,
     /// Architecture (standard-gatv2, complex-gatv2, ecc or voxel-mlp): a check on what the
     /// file says it is, or, for a file that does not say (older builds, PyG), what it is.
@@ -61,14 +72,18 @@ impl ModelConfig {
     }
 
     /// What the model is (the file's spec, checked against the settings) without building
-    /// it, or `None` when disabled: e.g. to build graphs of its window.
-    pub fn spec(&self) -> Result<Option<ModelSpec>, ConfigError> {
+    /// it, or `None` when disabled: e.g. to build graphs of its window; `features` chooses
+    /// the shipped model.
+    pub fn spec(&self, features: FeatureSet) -> Result<Option<ModelSpec>, ConfigError> {
         if !self.enabled {
             return Ok(None);
         }
         let invalid = |message: String| ConfigError::Invalid { field: "model.file", message };
         let (bytes, origin) = match self.file.as_str() {
-            "shipped" => (std::borrow::Cow::Borrowed(SHIPPED_MODEL), "the shipped model"),
+            "shipped" => {
+                let (bytes, origin) = shipped_model(features);
+                (std::borrow::Cow::Borrowed(bytes), origin)
+            }
             file => (std::fs::read(file).map_err(|e| invalid(format!("{file}: {e}")))?.into(), file),
         };
         let stored = ModelFileSpec::read(&bytes, origin).map_err(|e| invalid(e.to_string()))?;
@@ -88,7 +103,8 @@ impl ModelConfig {
         let expected = self.expected()?;
         let shipped = self.file == "shipped";
         let model = if shipped {
-            Model::from_bytes(SHIPPED_MODEL, expected, "the shipped model", &Device::Cpu)
+            let (bytes, origin) = shipped_model(graph.features);
+            Model::from_bytes(bytes, expected, origin, &Device::Cpu)
         } else {
             Model::load(Path::new(&self.file), expected, &Device::Cpu)
         }
@@ -214,13 +230,12 @@ pub fn frame_message(
     timing: &FrameTiming,
 ) -> v1::OccupancyFrame {
     let g = &cycle.graph;
-    let f = g.num_features;
     let voxels = (0..g.current_nodes)
         .map(|i| {
             let [ix, iy, iz] = g.voxel[i];
-            // features 13 .. 13 + R are the per-robot point counts (SPEC §5.5)
+            let seen = g.robot_slots.get(i).copied().unwrap_or(0);
             let robot_ids =
-                robots.iter().enumerate().filter(|(slot, _)| g.x[i * f + 13 + slot] > 0.0).map(|(_, r)| *r).collect();
+                robots.iter().enumerate().filter(|(slot, _)| seen >> slot & 1 == 1).map(|(_, r)| *r).collect();
             v1::OccupiedVoxel { ix, iy, iz, probability: probabilities[i], class_id: u32::from(g.class[i]), robot_ids }
         })
         .collect();
@@ -275,8 +290,19 @@ mod tests {
         let e = ModelConfig::default().load(&t(1), 4).unwrap_err().to_string();
         assert!(e.starts_with("model.file") && e.contains("graph.features = \"fleet\""), "{e}");
         let fleet = GraphConfig { features: FeatureSet::Fleet, ..t(1) };
-        let e = ModelConfig::default().load(&fleet, 2).unwrap_err().to_string();
-        assert!(e.contains("\"fleet-1\""), "{e}");
+        let e = ModelConfig { file: "/tmp/none".into(), ..Default::default() }.load(&fleet, 2).unwrap_err();
+        assert!(e.to_string().starts_with("model.file"), "{e}");
+        // the shipped model for fleet features runs for any number of robots
+        for robots in [1, 2, 10] {
+            let m = ModelConfig::default().load(&fleet, robots).unwrap().unwrap();
+            assert!(m.name().contains("shipped"), "{}", m.name());
+        }
+        let fleet_file = std::env::temp_dir().join(format!("cpml-fleet-{}.safetensors", std::process::id()));
+        std::fs::write(&fleet_file, SHIPPED_FLEET_MODEL).unwrap();
+        let e =
+            ModelConfig { file: fleet_file.display().to_string(), ..Default::default() }.load(&t(1), 2).unwrap_err();
+        assert!(e.to_string().contains("set graph.features = \"fleet\""), "{e}");
+        std::fs::remove_file(&fleet_file).unwrap();
         // a truncated file
         let path = std::env::temp_dir().join(format!("cpml-truncated-{}.safetensors", std::process::id()));
         std::fs::write(&path, &SHIPPED_MODEL[..SHIPPED_MODEL.len() / 2]).unwrap();
