@@ -39,16 +39,8 @@ pub struct BuildArgs {
     sessions: Option<usize>,
     /// Node features: per-robot (SPEC §5.5, the thesis's) or fleet (robot-count-free: a
     /// model trained on them serves any number of robots).
-    #[arg(long, default_value = "per-robot", value_parser = parse_features)]
+    #[arg(long, default_value = "per-robot", value_parser = clap::builder::ValueParser::new(|s: &str| s.parse::<FeatureSet>()))]
     features: FeatureSet,
-}
-
-fn parse_features(s: &str) -> Result<FeatureSet, String> {
-    match s {
-        "per-robot" => Ok(FeatureSet::PerRobot),
-        "fleet" => Ok(FeatureSet::Fleet),
-        other => Err(format!("{other:?}: expected per-robot or fleet")),
-    }
 }
 
 pub fn run(cmd: DatasetCommand) -> anyhow::Result<()> {

@@ -29,13 +29,21 @@ fn demo_runs_and_writes_a_complete_summary() {
     // radar publishers drop rather than queue under congestion (freshness first): allow a
     // frame or two on a loaded machine; the server counts any gap
     assert!(s["radar_received"].as_u64().unwrap() as f64 >= 0.99 * sent as f64, "{s}");
-    assert!(s["paired_frames"].as_u64().unwrap() as f64 >= 0.97 * sent as f64, "{s}");
+    // a 3 s run pays the start-up whole: each robot's first frames wait for its clock estimate
+    // and come late, and the radars move onto the announced phase (measured: 176 of 179 paired
+    // alone, 170 of 179 beside the other CLI tests)
+    assert!(s["paired_frames"].as_u64().unwrap() as f64 >= 0.92 * sent as f64, "{s}");
+    assert!(s["complete_set_share"].as_f64().unwrap() >= 0.85, "{s}");
     assert!(s["rejected"].as_object().unwrap().is_empty(), "{s}");
     assert!(s["graph_summaries_seen_over_zenoh"].as_u64().unwrap() >= s["cycles"].as_u64().unwrap() - 2, "{s}");
     // the shipped model ran on every cycle and is scored against the geometric ground truth
     let occ = &s["occupancy"];
     assert!(occ["model"].as_str().unwrap().contains("shipped"), "{s}");
-    assert!(occ["frames_seen_over_zenoh"].as_u64().unwrap() >= s["cycles"].as_u64().unwrap() - 2, "{s}");
+    // every cycle's occupancy went out, or was dropped and counted (the worker never delays the
+    // core: beside the other CLI tests inference took 36 ms p50 instead of 5)
+    let seen = occ["frames_seen_over_zenoh"].as_u64().unwrap() + occ["inference_dropped"].as_u64().unwrap();
+    assert!(seen >= s["cycles"].as_u64().unwrap() - 2, "{s}");
+    assert!(occ["inference_dropped"].as_u64().unwrap() * 4 <= s["cycles"].as_u64().unwrap(), "{s}");
     assert!(occ["f1"].as_f64().unwrap() > 0.6 && occ["precision"].as_f64().unwrap() > 0.5, "{s}");
     assert!(stdout.contains("online vs geometric ground truth") && stdout.contains("end-to-end"), "{stdout}");
     for stage in

@@ -49,6 +49,17 @@ pub enum FeatureSet {
     Fleet,
 }
 
+impl std::str::FromStr for FeatureSet {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "per-robot" => Ok(FeatureSet::PerRobot),
+            "fleet" => Ok(FeatureSet::Fleet),
+            other => Err(format!("{other:?}: expected per-robot or fleet")),
+        }
+    }
+}
+
 impl FeatureSet {
     /// The name model files record for these features on graphs of `robots` robots: a model
     /// runs only on graphs whose name equals the one it was trained on.

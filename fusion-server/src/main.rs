@@ -36,6 +36,10 @@ struct Cli {
     /// Fusion deadline, ms.
     #[arg(long, env = "CPML_FUSION_DEADLINE_MS")]
     fusion_deadline_ms: Option<f64>,
+    /// Graph node features: per-robot (SPEC §5.5; two robots for the shipped model) or fleet
+    /// (any number of robots; the shipped fleet model).
+    #[arg(long, env = "CPML_GRAPH_FEATURES", value_parser = clap::builder::ValueParser::new(|s: &str| s.parse::<fusion_core::graph::FeatureSet>()))]
+    features: Option<fusion_core::graph::FeatureSet>,
     /// Occupancy model file (.safetensors), or `shipped`; the file says what it is (the
     /// config's [model] table may check it, and must name it for a file that does not say).
     #[arg(long, env = "CPML_MODEL", value_name = "FILE")]
@@ -73,6 +77,9 @@ async fn run() -> anyhow::Result<()> {
     }
     if let Some(v) = cli.fusion_deadline_ms {
         config.fusion_deadline_ms = v;
+    }
+    if let Some(v) = cli.features {
+        config.graph.features = v;
     }
     if let Some(v) = cli.model {
         config.model.file = v;
