@@ -126,7 +126,7 @@ impl ModelConfig {
         if model.features() != builds {
             let advice = match (model.features(), graph.features) {
                 (_, FeatureSet::PerRobot) if robots != 2 && model.features() == FeatureSet::PerRobot.model_name(2) => format!(
-                    "it takes the two-robot features of SPEC §5.5 and this server serves {robots} robots: set graph.features = \"fleet\" and a model trained on fleet features ([model] file), serve two robots, or [model] enabled = false"
+                    "it takes the two-robot features of SPEC §5.5 and this server serves {robots} robots: set graph.features = \"fleet\" (fusion-server --features fleet; file = \"shipped\" then loads the shipped fleet model), serve two robots, or set [model] enabled = false"
                 ),
                 (m, _) if m == FeatureSet::Fleet.model_name(robots) => "it takes fleet features: set graph.features = \"fleet\"".to_owned(),
                 _ => format!("use a model trained on {builds:?} graphs"),
