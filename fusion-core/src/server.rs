@@ -296,8 +296,8 @@ struct RobotState {
     retired: VecDeque<u64>,
     clock: ClockSync,
     poses: PoseHistory,
-    radar: StreamState,
-    pose: StreamState,
+    /// Radar and pose streams, indexed by [`StreamKind`].
+    streams: [StreamState; 2],
     /// Messages waiting for their run's clock estimate (≤ [`UNSYNCED_CAPACITY`]).
     held: VecDeque<Held>,
 }
@@ -309,17 +309,16 @@ impl RobotState {
             retired: VecDeque::new(),
             clock: ClockSync::new(config.clock_sync),
             poses: PoseHistory::new(config.pose_history, config.pose_lookup),
-            radar: StreamState::default(),
-            pose: StreamState::default(),
+            streams: [StreamState::default(); 2],
             held: VecDeque::new(),
         }
     }
 
-    fn stream(&mut self, kind: StreamKind) -> &mut StreamState {
-        match kind {
-            StreamKind::Radar => &mut self.radar,
-            StreamKind::Pose => &mut self.pose,
-        }
+    /// Drops the held messages `keep` refuses; returns how many.
+    fn drop_held(&mut self, keep: impl Fn(&Held) -> bool) -> u64 {
+        let before = self.held.len();
+        self.held.retain(keep);
+        (before - self.held.len()) as u64
     }
 
     /// The clock estimate for messages of `run_id`.
@@ -464,21 +463,21 @@ impl FusionServer {
                 self.counters.restarts += 1;
             }
             // what waits for another run can no longer be trusted: only this run has answered
-            let (retired, mut held) = (std::mem::take(&mut state.retired), std::mem::take(&mut state.held));
-            let before = held.len();
-            held.retain(|h| h.run_id == run_id);
-            if before > held.len() {
-                *self.counters.rejected.entry("unconfirmed_run").or_default() += (before - held.len()) as u64;
-            }
+            let (retired, held) = (std::mem::take(&mut state.retired), std::mem::take(&mut state.held));
             *state = RobotState { run_id: Some(run_id), retired, held, ..RobotState::new(config) };
+            let dropped = state.drop_held(|h| h.run_id == run_id);
+            if dropped > 0 {
+                *self.counters.rejected.entry("unconfirmed_run").or_default() += dropped;
+            }
         }
         match state.clock.handle_exchange(exchange) {
             ExchangeOutcome::Used => self.counters.clock_exchanges += 1,
             ExchangeOutcome::Stepped { .. } => {
                 self.counters.clock_exchanges += 2;
                 self.counters.clock_steps += 1;
-                state.radar.last_stamp_ns = None;
-                state.pose.last_stamp_ns = None;
+                for stream in &mut state.streams {
+                    stream.last_stamp_ns = None;
+                }
             }
             ExchangeOutcome::Suspect | ExchangeOutcome::Ignored => {}
         }
@@ -500,10 +499,9 @@ impl FusionServer {
         let Some(state) = self.robots.get_mut(&robot) else {
             return;
         };
-        let before = state.held.len();
-        state.held.retain(|h| now_ns - h.arrived_ns <= HOLD_NS);
-        if before > state.held.len() {
-            *self.counters.rejected.entry("unconfirmed_run").or_default() += (before - state.held.len()) as u64;
+        let dropped = state.drop_held(|h| now_ns - h.arrived_ns <= HOLD_NS);
+        if dropped > 0 {
+            *self.counters.rejected.entry("unconfirmed_run").or_default() += dropped;
         }
     }
 
@@ -539,10 +537,7 @@ impl FusionServer {
             return Err(Rejection::StaleRun { robot, run_id: h.run_id });
         }
         let clock = state.estimate_for(h.run_id).ok_or(Rejection::Unsynchronised(robot))?;
-        let stream = match kind {
-            StreamKind::Radar => state.radar,
-            StreamKind::Pose => state.pose,
-        };
+        let stream = state.streams[kind as usize];
         if stream.last_seq.is_some_and(|s| h.seq <= s) {
             return Err(Rejection::DuplicateSeq(h.seq));
         }
@@ -578,7 +573,7 @@ impl FusionServer {
     }
 
     fn commit(&mut self, robot: u32, kind: StreamKind, seq: u64, stamp_ns: i64) {
-        let Some(s) = self.robots.get_mut(&robot).map(|r| r.stream(kind)) else {
+        let Some(s) = self.robots.get_mut(&robot).map(|r| &mut r.streams[kind as usize]) else {
             return;
         };
         if let Some(last) = s.last_seq {

@@ -197,11 +197,17 @@ pub async fn run(
             let period_ns = seconds_to_ns(session.spec().radar.frame_period_s());
             let mut timeline = session.timeline(id, start_s, end_s);
             let (align, alignment) = (config.align_phase, alignment.clone());
-            let mut last_s = start_s;
+            let (mut last_s, mut checked_s) = (start_s, f64::NAN);
             let events = std::iter::from_fn(move || {
-                let told = *alignment.lock().unwrap_or_else(|e| e.into_inner());
-                if let Some(a) = told.filter(|a| align && a.fits(period_ns)) {
-                    let next_s = timeline.next_radar_s();
+                // once per upcoming radar frame (the pose events between frames change nothing)
+                let next_s = timeline.next_radar_s();
+                let told = if align && next_s != checked_s {
+                    checked_s = next_s;
+                    *alignment.lock().unwrap_or_else(|e| e.into_inner())
+                } else {
+                    None
+                };
+                if let Some(a) = told.filter(|a| a.fits(period_ns)) {
                     let mut shift_ns = a.shift_ns(build.stamp(next_s));
                     if next_s + shift_ns as f64 / 1e9 < last_s {
                         shift_ns += period_ns; // never into the past: a later instant of the grid

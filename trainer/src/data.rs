@@ -89,7 +89,8 @@ fn count_features(manifest: &Manifest) -> Result<CountFeatures, TrainError> {
 pub fn load_split(dir: &Path, split: Split, view: FeatureView) -> Result<SplitData, TrainError> {
     let manifest = read_manifest(dir)?;
     let CountFeatures { counts, collab, seen } = count_features(&manifest)?;
-    let features = manifest.graph.features.model_name(counts.len().max(2));
+    // per-robot features name their robot count (one count each); fleet features do not
+    let features = manifest.graph.features.model_name(counts.len());
     let f = manifest.num_features;
     let voxel_m = manifest.graph.voxel_m as f32;
     let mut samples = Vec::new();
