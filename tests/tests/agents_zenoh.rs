@@ -51,7 +51,7 @@ fn record(streams: &Streams, keys: &Keys, key: &str, payload: &[u8], kind: &'sta
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn two_agents_publish_decodable_gapless_streams() {
+async fn two_agents_publish_decodable_ordered_streams() {
     let keys = Keys::default();
     let hub = free_tcp_endpoint();
     let observer = open(&cpml_endpoint::EndpointArgs::peer(std::slice::from_ref(&hub), &[])).await;
@@ -127,7 +127,14 @@ async fn two_agents_publish_decodable_gapless_streams() {
         for (kind, sent) in [("radar", report.radar_frames), ("pose", report.poses)] {
             let s = &streams[&(id, kind)];
             assert!(s.errors.is_empty(), "robot {id} {kind}: {:?}", s.errors);
-            assert_eq!(s.seqs, (0..sent).collect::<Vec<_>>(), "robot {id} {kind}: every message, in order, no gaps");
+            // the agent numbers every message it sends without a gap: nothing received is
+            // numbered at or past what it sent, and numbers only go up. Its publishers drop
+            // rather than queue under congestion (freshness first; Zenoh waits 1 ms for room),
+            // so a CPU-starved CI machine may lose one: allow 1 %, never a reordering.
+            assert!(s.seqs.windows(2).all(|w| w[1] > w[0]), "robot {id} {kind}: sequence numbers out of order");
+            assert!(s.seqs.iter().all(|&seq| seq < sent), "robot {id} {kind}: numbered past the {sent} sent");
+            let lost = sent - s.seqs.len() as u64;
+            assert!(lost * 100 <= sent, "robot {id} {kind}: {lost} of {sent} lost: {:?}", s.seqs);
             assert!(s.stamps.windows(2).all(|w| w[1] > w[0]), "robot {id} {kind}: timestamps must increase");
         }
         // stamps are in the agent's clock: ±0.3 s away from the wall clock at arrival (a
