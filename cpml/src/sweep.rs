@@ -72,6 +72,7 @@ impl SweepArgs {
             layout: self.session.layout.clone(),
             scenario: self.session.scenario,
             seed: self.session.seed,
+            robots: self.session.robots,
             model_messages: self.model_messages,
         }
     }

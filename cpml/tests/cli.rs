@@ -141,7 +141,7 @@ fn stats_without_a_server_fails_clearly() {
 fn sweep_writes_csv_json_and_plots_that_show_the_loss() {
     let dir = std::env::temp_dir().join(format!("cpml-sweep-{}", std::process::id()));
     let out = cpml()
-        .args(["sweep", "--profiles", "ideal", "--transports", "udp,tcp", "--loss", "0.2"])
+        .args(["sweep", "--profiles", "ideal", "--transports", "udp,tcp", "--loss", "0.2", "--robots", "3"])
         .args(["--seconds", "3", "--warmup-s", "0.5", "--model-messages", "20000", "--out"])
         .arg(&dir)
         .output()
@@ -156,6 +156,12 @@ fn sweep_writes_csv_json_and_plots_that_show_the_loss() {
     assert_eq!(points[0]["condition"]["transport"], "udp");
     assert!((0.7..0.9).contains(&delivery(0)), "udp delivery {} under 20 % loss", delivery(0));
     assert!(delivery(1) > 0.99, "tcp re-sends: delivery {}", delivery(1));
+    // three robots, each behind its own lossy link: over UDP a set misses a robot whenever
+    // one of the three frames is lost (about 1 − 0.8³ ≈ 49 % of the sets); TCP re-sends
+    assert_eq!(report["robots"], 3);
+    let complete = |i: usize| points[i]["live"]["complete_set_share"].as_f64().unwrap();
+    assert!((0.2..0.85).contains(&complete(0)), "udp complete sets {}", complete(0));
+    assert!(complete(1) > complete(0), "tcp complete sets {} vs udp {}", complete(1), complete(0));
     let model_loss = points[0]["model"]["loss"].as_f64().unwrap();
     assert!((model_loss - 0.2).abs() < 0.02, "{model_loss}");
     let pngs = ["uplink-latency-ccdf.png", "end-to-end-latency.png", "deadline-miss.png"];
@@ -286,12 +292,17 @@ fn sweep_drives_a_deployed_system_over_zenoh() {
         let points = report["points"].as_array().unwrap();
         assert_eq!(points.len(), 2);
         let uplink_p50 = |i: usize| points[i]["live"]["uplink_radar"]["p50"].as_f64().unwrap();
-        // the robots' clocks are 250 ms and −150 ms off: the server's estimates correct them
-        assert!(uplink_p50(0) < 5.0, "ideal uplink p50 {} ms", uplink_p50(0));
+        // the robots' clocks are 250 ms and −150 ms off: the server's estimates correct them.
+        // The profile took effect: ideal stays well under the 10 ms LTE uplink (measured ≈ 5 ms
+        // in a debug build; 5.19 ms once on a loaded machine)
+        assert!(uplink_p50(0) < 8.0, "ideal uplink p50 {} ms", uplink_p50(0));
         assert!((9.0..60.0).contains(&uplink_p50(1)), "lte uplink p50 {} ms (10 ms profile)", uplink_p50(1));
         assert!(points[1]["live"]["radar_delivery"]["ratio"].as_f64().unwrap() > 0.95);
         assert_eq!(points[1]["links"][0]["profile"], "lte");
         assert_eq!(points[1]["condition"]["transport"], "udp");
+        // the deployment's fleet is the robots whose clocks the server knows
+        assert_eq!(report["robots"], 2);
+        assert!(points[0]["live"]["complete_set_share"].as_f64().unwrap() > 0.8, "{}", points[0]["live"]);
         std::fs::remove_dir_all(&dir).unwrap();
     });
 }

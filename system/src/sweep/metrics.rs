@@ -17,6 +17,8 @@ pub use crate::observer::{Arrival, CycleSeen};
 pub struct Observation {
     /// Frames whose sensor time (server clock) falls in [start, end) count.
     pub window_ns: (i64, i64),
+    /// Robots in the fleet: a set with a frame of each is complete.
+    pub robots: usize,
     /// Robot clock minus observer/server clock, ns (0 for the in-process sweep's ideal clocks).
     pub clock_offset_ns: BTreeMap<u32, i64>,
     /// Radar frames.
@@ -110,6 +112,13 @@ pub struct PointMetrics {
     pub pose_delivery: Delivery,
     /// Fraction of sent radar frames that took part in a multi-robot fusion cycle.
     pub pairing_success: f64,
+    /// Robots in the fleet.
+    #[serde(default)]
+    pub robots: usize,
+    /// Share of the window's fusion sets holding a frame of every robot (with two robots,
+    /// the share of pairs).
+    #[serde(default)]
+    pub complete_set_share: f64,
     /// Radar frame uplink latency: sensor time → arrival at the server side.
     pub uplink_radar: LatencyMs,
     /// Pose uplink latency.
@@ -177,6 +186,14 @@ pub fn measure(obs: &Observation, budgets_ms: &[f64]) -> PointMetrics {
         .map(|(p, g)| p - g)
         .collect();
     let paired = fused.values().filter(|(_, p)| *p).count() as f64;
+    // a set counts in the window of its newest frame, as the end-to-end figures do
+    let sets: Vec<usize> = obs
+        .cycles
+        .iter()
+        .filter(|c| c.sources.iter().map(|(r, _, s)| s - offset(*r)).max().is_some_and(in_window))
+        .map(|c| c.sources.len())
+        .collect();
+    let complete = sets.iter().filter(|&&n| n >= obs.robots.max(1)).count();
     let sent = radar_delivery.sent.max(fused.len() as u64) as f64;
     let deadline_miss = budgets_ms
         .iter()
@@ -212,6 +229,8 @@ pub fn measure(obs: &Observation, budgets_ms: &[f64]) -> PointMetrics {
         radar_delivery,
         pose_delivery: delivery(&poses),
         pairing_success: if sent > 0.0 { paired / sent } else { 0.0 },
+        robots: obs.robots,
+        complete_set_share: if sets.is_empty() { 0.0 } else { complete as f64 / sets.len() as f64 },
         uplink_radar: uplink(&obs.radar),
         uplink_pose: uplink(&obs.poses),
         end_to_end: LatencyMs::of(&mut e2e),
@@ -293,7 +312,7 @@ mod tests {
     /// sensor time; seq 9 of robot 1 is fused alone 30 ms late.
     #[test]
     fn delivery_pairing_deadlines_and_age_of_information() {
-        let mut obs = Observation { window_ns: (0, 100_000_000), ..Default::default() };
+        let mut obs = Observation { window_ns: (0, 100_000_000), robots: 2, ..Default::default() };
         for seq in 0..10u64 {
             let t = seq as i64 * 10;
             if seq != 3 {
@@ -319,6 +338,8 @@ mod tests {
         assert_eq!(m.uplink_radar.p50, Some(2.0));
         // 18 paired frames (seq 3 of robot 2 went alone, seq 3 of robot 1 never arrived)
         assert!((m.pairing_success - 18.0 / 20.0).abs() < 1e-12);
+        // 9 of the 10 sets hold both robots (seq 3's held robot 2's frame alone)
+        assert!((m.complete_set_share - 0.9).abs() < 1e-12, "{}", m.complete_set_share);
         assert_eq!(m.deadline_miss["1ms"], 1.0);
         // within 10 ms: 19 fused minus the two frames of seq 9 (30 ms)
         assert!((m.deadline_miss["10ms"] - (1.0 - 17.0 / 20.0)).abs() < 1e-12);

@@ -20,6 +20,7 @@ use std::time::Duration;
 use cpml_endpoint::unix_now_ns;
 use cpml_proto::keys::Keys;
 use cpml_world::Scenario;
+use fusion_core::graph::FeatureSet;
 use fusion_server::config::FusionServerConfig;
 use netem::profile::Loss;
 use netem::profiles::LinkProfile;
@@ -113,6 +114,9 @@ pub struct SweepSpec {
     pub scenario: Scenario,
     /// Session seed (also the links').
     pub seed: u64,
+    /// Robots in process (ids 1..=robots, each behind its own link; a deployed system has
+    /// its own fleet).
+    pub robots: u32,
     /// Simulated messages per point for the link model's own tail (p99.999).
     pub model_messages: usize,
 }
@@ -145,6 +149,9 @@ impl SweepSpec {
         }
         if self.model_messages < 1000 {
             return Err(invalid("--model-messages", "must be at least 1000"));
+        }
+        if !(1..=64).contains(&self.robots) {
+            return Err(invalid("--robots", "1 to 64 robots"));
         }
         if self.profiles.is_empty() || self.transports.is_empty() {
             return Err(invalid("--profiles / --transports", "name at least one each"));
@@ -222,6 +229,10 @@ impl SweepSpec {
             budgets_ms: self.budgets_ms.clone(),
             layout: self.layout.clone(),
             scenario: self.scenario.to_string(),
+            robots: match deployment {
+                Some(_) => results.iter().map(|p| p.live.robots).max().unwrap_or(0) as u32,
+                None => self.robots,
+            },
             points: results,
         })
     }
@@ -239,13 +250,20 @@ impl SweepSpec {
             layout: self.layout.clone(),
             scenario: self.scenario,
             seed: self.seed,
+            robots: self.robots as usize,
             duration_s: Some(run_s),
             ..AgentConfig::default()
         };
         let ideal = LinkProfile::shipped("ideal").ok_or_else(|| invalid("--profiles", "no shipped ideal profile"))?;
+        let mut server = FusionServerConfig {
+            layout: self.layout.clone(),
+            robots: (1..=self.robots).collect(),
+            ..Default::default()
+        };
+        server.graph.features = FeatureSet::shipped_for(self.robots as usize);
         let spec = SystemSpec {
-            server: FusionServerConfig { layout: self.layout.clone(), ..Default::default() },
-            agents: vec![agent(1), agent(2)],
+            server,
+            agents: (1..=self.robots).map(agent).collect(),
             links: Some(LinkSpec {
                 robots: Vec::new(),
                 transport: condition.transport,
@@ -288,6 +306,7 @@ impl SweepSpec {
         // the agents' clocks are exact: no offsets
         let obs = Observation {
             window_ns: window,
+            robots: self.robots as usize,
             clock_offset_ns: BTreeMap::new(),
             radar: o.radar,
             poses: o.poses,
@@ -329,15 +348,18 @@ impl SweepSpec {
         let stats = fusion_server::client::query_stats(&d.session, &d.keys, d.timeout)
             .await
             .map_err(|e| SweepError::Deployed(format!("the server's clocks: {e}")))?;
-        let offsets = stats.clocks.iter().map(|c| (c.robot_id, c.offset_ns.round() as i64)).collect();
+        let offsets: BTreeMap<u32, i64> =
+            stats.clocks.iter().map(|c| (c.robot_id, c.offset_ns.round() as i64)).collect();
         let mut links = Vec::new();
         for l in &d.links {
             links.push(link_status(d, l, d.timeout).await?);
         }
         let o = observer.take();
         // window in server time: what the robots stamped between t0 and t1
+        // the deployment's fleet: the robots whose clocks the server estimates
         let obs = Observation {
             window_ns: window,
+            robots: offsets.len(),
             clock_offset_ns: offsets,
             radar: o.radar,
             poses: o.poses,
@@ -439,6 +461,7 @@ mod tests {
             layout: "layout1".into(),
             scenario: Scenario::HorizontalDiagonal,
             seed: 1,
+            robots: 2,
             model_messages: 1000,
         }
     }
@@ -464,5 +487,6 @@ mod tests {
         assert!(bad(SweepSpec { profiles: vec!["7g".into()], ..spec() }).starts_with("--profiles"));
         assert!(bad(SweepSpec { loss: vec![1.5], ..spec() }).contains("uplink.loss"));
         assert!(bad(SweepSpec { layout: "no-such-layout".into(), ..spec() }).starts_with("--layout"));
+        assert!(bad(SweepSpec { robots: 0, ..spec() }).starts_with("--robots"));
     }
 }

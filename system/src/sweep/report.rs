@@ -79,8 +79,15 @@ pub struct SweepReport {
     pub layout: String,
     /// Scenario.
     pub scenario: String,
+    /// Robots in the fleet (reports from before fleets: two).
+    #[serde(default = "two")]
+    pub robots: u32,
     /// Points.
     pub points: Vec<PointResult>,
+}
+
+fn two() -> u32 {
+    2
 }
 
 fn ms(v: Option<f64>) -> String {
@@ -92,11 +99,12 @@ impl PointResult {
     pub fn one_line(&self) -> String {
         let m = &self.live;
         format!(
-            "{:<24} {:<3} delivery {:.4} paired {:.3} uplink p50/p99 {}/{} ms e2e p99 {} ms",
+            "{:<24} {:<3} delivery {:.4} paired {:.3} complete sets {:.3} uplink p50/p99 {}/{} ms e2e p99 {} ms",
             self.condition.label(),
             self.condition.transport,
             m.radar_delivery.ratio,
             m.pairing_success,
+            m.complete_set_share,
             ms(m.uplink_radar.p50),
             ms(m.uplink_radar.p99),
             ms(m.end_to_end.p99)
@@ -122,6 +130,8 @@ impl SweepReport {
             "delivery_ratio",
             "pose_delivery_ratio",
             "pairing_success",
+            "robots",
+            "complete_set_share",
             "uplink_p50_ms",
             "uplink_p99_ms",
             "uplink_p99_9_ms",
@@ -159,6 +169,8 @@ impl SweepReport {
                 format!("{}", m.radar_delivery.ratio),
                 format!("{}", m.pose_delivery.ratio),
                 format!("{}", m.pairing_success),
+                m.robots.to_string(),
+                format!("{}", m.complete_set_share),
                 o(m.uplink_radar.p50),
                 o(m.uplink_radar.p99),
                 o(m.uplink_radar.p99_9),
@@ -188,22 +200,23 @@ impl SweepReport {
     pub fn to_markdown(&self) -> String {
         let f = |v: Option<f64>, digits: usize| v.map_or("–".to_owned(), |v| format!("{v:.digits$}"));
         let mut s = String::from(
-            "| profile | transport | delivery | paired | uplink p50 ms | uplink p99 ms | e2e newest p99 ms | e2e per frame p99 ms | AoI mean ms | AoI p99 ms | model uplink p99.999 ms | model loss |",
+            "| profile | transport | delivery | paired | complete sets | uplink p50 ms | uplink p99 ms | e2e newest p99 ms | e2e per frame p99 ms | AoI mean ms | AoI p99 ms | model uplink p99.999 ms | model loss |",
         );
         for b in &self.budgets_ms {
             s += &format!(" miss {b} ms |");
         }
         s += "\n|";
-        s += &" --- |".repeat(12 + self.budgets_ms.len());
+        s += &" --- |".repeat(13 + self.budgets_ms.len());
         s += "\n";
         for p in &self.points {
             let m = &p.live;
             s += &format!(
-                "| {} | {} | {:.4} | {:.3} | {} | {} | {} | {} | {} | {} | {} | {:.1e} |",
+                "| {} | {} | {:.4} | {:.3} | {:.3} | {} | {} | {} | {} | {} | {} | {} | {:.1e} |",
                 p.condition.label(),
                 p.condition.transport,
                 m.radar_delivery.ratio,
                 m.pairing_success,
+                m.complete_set_share,
                 f(m.uplink_radar.p50, 2),
                 f(m.uplink_radar.p99, 2),
                 f(m.end_to_end_newest.p99, 2),
