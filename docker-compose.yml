@@ -1,16 +1,19 @@
-# CPML on a private network: a Zenoh router, the fusion server, two robot agents and one
+# CPML on a private network: a Zenoh router, the fusion server, 2 robot agents and one
 # emulated link (netem) per robot on the path between that robot and the router. Every
 # participant authenticates to the router and is limited to its role (docs/security.md).
-# Works with docker-compose 1.29 (Compose Specification, no `version:` key).
+# Written by `cpml deploy init --robots 1,2` (the repository's docker-compose.yml is the file
+# for robots 1 and 2); works with docker-compose 1.29 (Compose Specification, no `version:`).
 #
 #   docker/build-local.sh                                   # images without a registry
-#   cargo run --release -p cpml -- deploy init --out deploy/secrets
-#   docker-compose --env-file deploy/secrets/credentials.env up -d
+#   cargo run --release -p cpml -- deploy init --out deploy/secrets   # [--robots 1..N]
+#   docker-compose -f FILE --env-file deploy/secrets/credentials.env up -d
 #   cpml query --connect tcp/127.0.0.1:7447 --mode client --zenoh-user operator \
 #        --zenoh-password "$(grep OPERATOR deploy/secrets/credentials.env | cut -d= -f2)"
-#   docker-compose --env-file deploy/secrets/credentials.env down -v
+#   docker-compose -f FILE --env-file deploy/secrets/credentials.env down -v
+# FILE: this file (the repository's docker-compose.yml is compose's default; deploy init writes
+# deploy/secrets/docker-compose.yml for its robots).
 #
-# Settings (environment or the --env-file): CPML_LINK_PROFILE_1 / _2 (ideal; any shipped
+# Settings (environment or the --env-file): CPML_LINK_PROFILE_<robot> (ideal; any shipped
 # profile: 6g-hrllc, 5g-urllc, 5g-embb, wifi6, wifi6-congested, lte), CPML_LAYOUT (layout1),
 # CPML_SCENARIO (horizontal-diagonal), CPML_SEED (1), CPML_ROUTER_PORT (7447, on 127.0.0.1),
 # CPML_SECRETS_DIR (./deploy/secrets), CPML_IMAGE_TAG (local), RUST_LOG (info).
@@ -97,7 +100,7 @@ services:
   agent1:
     image: cpml/robot-agent:${CPML_IMAGE_TAG:-local}
     # through its link: a client, so its traffic cannot go around the link
-    command: ["--id", "1", "--mode", "client", "--connect", "tcp/netem1:7447", "--no-multicast-scouting", "--clock-offset-ms", "120", "--clock-drift-ppm", "30"]
+    command: ["--id", "1", "--mode", "client", "--connect", "tcp/netem1:7447", "--no-multicast-scouting", "--clock-offset-ms", "300", "--clock-drift-ppm", "50"]
     environment: &agent
       RUST_LOG: ${RUST_LOG:-info}
       CPML_LAYOUT: ${CPML_LAYOUT:-layout1}
@@ -118,7 +121,7 @@ services:
 
   agent2:
     image: cpml/robot-agent:${CPML_IMAGE_TAG:-local}
-    command: ["--id", "2", "--mode", "client", "--connect", "tcp/netem2:7447", "--no-multicast-scouting", "--clock-offset-ms", "-80", "--clock-drift-ppm", "-20"]
+    command: ["--id", "2", "--mode", "client", "--connect", "tcp/netem2:7447", "--no-multicast-scouting", "--clock-offset-ms", "-200", "--clock-drift-ppm", "-30"]
     environment:
       <<: *agent
       CPML_ZENOH_USER: robot2

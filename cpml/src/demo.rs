@@ -81,11 +81,7 @@ fn server_config(args: &DemoArgs) -> anyhow::Result<FusionServerConfig> {
         robots: (1..=robots).collect(),
         ..Default::default()
     };
-    if robots != 2 {
-        // the thesis's features count per robot; the fleet's serve any N (and so does the
-        // model shipped for them)
-        config.graph.features = fusion_core::graph::FeatureSet::Fleet;
-    }
+    config.graph.features = fusion_core::graph::FeatureSet::shipped_for(robots as usize);
     if let Some(file) = &args.model {
         let m = &mut config.model;
         m.file = file.display().to_string();
@@ -118,7 +114,8 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         }),
         None => None,
     };
-    let clocks: BTreeMap<u32, ClockModel> = (1..=args.session.robots).map(|id| (id, demo_clock(id))).collect();
+    let clocks: BTreeMap<u32, ClockModel> =
+        (1..=args.session.robots).map(|id| (id, ClockModel::of_robot(id))).collect();
     let agents: Vec<AgentConfig> = clocks
         .iter()
         .map(|(&id, &clock)| AgentConfig { codec: args.codec, clock, ..args.session.agent(id, 0, args.seconds) })
@@ -191,23 +188,6 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         println!("summary written to {}", path.display());
     }
     Ok(())
-}
-
-/// Robot `id`'s clock in the demo: robots 1 and 2 as they always were, the others spread over
-/// ±400 ms and ±60 ppm.
-fn demo_clock(id: u32) -> ClockModel {
-    match id {
-        1 => ClockModel { offset_ns: 300_000_000, drift_ppm: 50.0, ..Default::default() },
-        2 => ClockModel { offset_ns: -200_000_000, drift_ppm: -30.0, ..Default::default() },
-        _ => {
-            let k = i64::from(id);
-            ClockModel {
-                offset_ns: ((k * 37) % 81 - 40) * 10_000_000,
-                drift_ppm: ((k * 23) % 121 - 60) as f64,
-                ..Default::default()
-            }
-        }
-    }
 }
 
 fn print_banner(args: &DemoArgs, system: &RunningSystem) {

@@ -42,12 +42,14 @@ pub enum DeployCommand {
 /// Arguments of `cpml deploy init`.
 #[derive(Debug, clap::Args)]
 pub struct InitArgs {
-    /// Directory to write router.json5, credentials.txt and credentials.env into.
+    /// Directory to write router.json5, credentials.txt, credentials.env and the Compose file
+    /// (docker-compose.yml) into.
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
-    /// Robot ids (comma-separated).
-    #[arg(long, value_delimiter = ',', default_value = "1,2")]
-    robots: Vec<u32>,
+    /// Robot ids: a list (1,2,5), a range (1..10) or both; each gets a user, a link and an
+    /// agent.
+    #[arg(long, default_value = "1,2", value_parser = |s: &str| cpml_system::compose::parse_robots(s).map_err(|e| e.to_string()))]
+    robots: std::vec::Vec<u32>,
     /// Key expression prefix.
     #[arg(long, default_value = "cpml")]
     key_prefix: String,
@@ -64,7 +66,7 @@ pub struct InitArgs {
 
 pub fn run_deploy(cmd: DeployCommand) -> anyhow::Result<()> {
     let DeployCommand::Init(args) = cmd;
-    anyhow::ensure!(!args.robots.is_empty() && !args.robots.contains(&0), "--robots: at least one id, none 0");
+    let compose = cpml_system::compose::compose_file(&args.robots, ".")?;
     cpml_proto::keys::Keys::new(&args.key_prefix).context("--key-prefix")?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let dictionary = args.out.join("credentials.txt");
@@ -101,5 +103,6 @@ pub fn run_deploy(cmd: DeployCommand) -> anyhow::Result<()> {
         })
         .collect();
     write("credentials.env", env, true)?;
+    write("docker-compose.yml", compose, false)?;
     Ok(())
 }

@@ -1,6 +1,6 @@
 //! The container deployment as a user runs it, on this machine's Docker with no registry:
 //! images from this build's binaries (`docker/build-local.sh`), a secured deployment
-//! (`cpml deploy init`), `docker-compose.yml` up; from the host through the router: health,
+//! (`cpml deploy init`, which writes the Compose file too), the stack up; from the host through the router: health,
 //! statistics, occupancy; one link's profile changed at run time and seen in the server's
 //! latency; one agent stopped and the server fusing the other alone; then everything down,
 //! leaving no container, network or volume of the project behind.
@@ -37,10 +37,13 @@ struct Stack {
 impl Stack {
     fn compose(&self) -> Command {
         let mut c = Command::new("docker-compose");
-        c.current_dir(cpml_tests::workspace_root())
-            .args(["-p", &self.project, "-f", "docker-compose.yml", "--env-file"])
+        // the Compose file `cpml deploy init` wrote beside the credentials (the repository's
+        // docker-compose.yml is the same file for robots 1 and 2: a unit test keeps them equal)
+        c.args(["-p", &self.project, "-f"])
+            .arg(self.secrets.join("docker-compose.yml"))
+            .arg("--env-file")
             .arg(self.secrets.join("credentials.env"))
-            .env("CPML_SECRETS_DIR", &self.secrets)
+            .env_remove("CPML_SECRETS_DIR")
             .env("CPML_ROUTER_PORT", self.port.to_string())
             .env("CPML_IMAGE_TAG", TAG);
         c

@@ -61,6 +61,16 @@ impl std::str::FromStr for FeatureSet {
 }
 
 impl FeatureSet {
+    /// The features a shipped model serves `robots` robots with: SPEC §5.5's (the thesis's)
+    /// for two, the robot-count-free ones for any other number.
+    pub fn shipped_for(robots: usize) -> FeatureSet {
+        if robots == 2 {
+            FeatureSet::PerRobot
+        } else {
+            FeatureSet::Fleet
+        }
+    }
+
     /// The name model files record for these features on graphs of `robots` robots: a model
     /// runs only on graphs whose name equals the one it was trained on.
     pub fn model_name(self, robots: usize) -> String {

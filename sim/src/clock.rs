@@ -53,6 +53,21 @@ pub enum ClockError {
 }
 
 impl ClockModel {
+    /// A clock of its own for robot `id`, the same every time: the demo's and the container
+    /// deployment's robots get these, so every robot's offset and drift differ (within ±0.4 s
+    /// and ±60 ppm) and the server has something to estimate.
+    pub fn of_robot(id: u32) -> ClockModel {
+        let (offset_ns, drift_ppm) = match id {
+            1 => (300_000_000, 50.0),
+            2 => (-200_000_000, -30.0),
+            _ => {
+                let k = i64::from(id);
+                (((k * 37) % 81 - 40) * 10_000_000, ((k * 23) % 121 - 60) as f64)
+            }
+        };
+        ClockModel { offset_ns, drift_ppm, ..ClockModel::default() }
+    }
+
     /// Checks the configured ranges.
     pub fn validate(&self) -> Result<(), ClockError> {
         if self.offset_ns.abs() > MAX_OFFSET_NS {

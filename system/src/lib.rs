@@ -6,6 +6,7 @@
 //!   control, the agents on their own sessions (every connection checked), an [`Observer`] on
 //!   the hub. [`RunningSystem::stop`] → [`SystemReport`]: one shutdown signal, every part
 //!   drained, every join checked.
+//! - [`compose`]: the container deployment (Compose file) for any set of robots.
 //! - [`ports`]: the one loopback port allocator.
 //! - [`sweep`]: the sweep engine (grid, in-process and deployed points, metrics, report).
 //! - [`summary`]: the demo's summary of a stopped system.
@@ -38,6 +39,7 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod compose;
 mod error;
 pub mod observer;
 pub mod ports;
