@@ -25,7 +25,8 @@ pub struct BuildArgs {
     /// Output directory.
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
-    /// Protocol: `thesis` (the shipped 34 sessions) or a protocol TOML file.
+    /// Protocol: `thesis` (the shipped 34 sessions), `fleet` (the same with 2, 4 and 8
+    /// robots; needs --features fleet) or a protocol TOML file.
     #[arg(long, default_value = "thesis")]
     protocol: String,
     /// Frames per graph: 1 (T1), 3 (T3) or 5 (T5), the windows models exist for.
@@ -41,6 +42,10 @@ pub struct BuildArgs {
     /// model trained on them serves any number of robots).
     #[arg(long, default_value = "per-robot", value_parser = clap::builder::ValueParser::new(|s: &str| s.parse::<FeatureSet>()))]
     features: FeatureSet,
+    /// Robots in every session, 1..=64 (overrides the protocol's; anything but two needs
+    /// --features fleet).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=64))]
+    robots: Option<u32>,
 }
 
 pub fn run(cmd: DatasetCommand) -> anyhow::Result<()> {
@@ -67,6 +72,7 @@ pub fn run(cmd: DatasetCommand) -> anyhow::Result<()> {
         seconds: args.seconds,
         out: args.out.clone(),
         features: args.features,
+        robots: args.robots.map(|r| r as usize),
     };
     let manifest = build(&options, |p| match p {
         Progress::Session(i, n, id) => {

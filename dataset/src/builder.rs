@@ -158,6 +158,13 @@ pub struct SessionManifest {
     pub single_robot_cycles: u64,
     /// Graph statistics.
     pub stats: GraphStats,
+    /// Robots in the session (datasets from before fleets: two).
+    #[serde(default = "two_robots")]
+    pub robots: usize,
+}
+
+fn two_robots() -> usize {
+    2
 }
 
 /// The dataset's manifest.
@@ -231,6 +238,8 @@ pub struct BuildOptions {
     pub out: PathBuf,
     /// Node features.
     pub features: FeatureSet,
+    /// Robots in every session, overriding the protocol's.
+    pub robots: Option<usize>,
 }
 
 /// Progress reports for the caller's progress bar.
@@ -261,8 +270,13 @@ pub fn build(options: &BuildOptions, mut progress: impl FnMut(Progress)) -> Resu
         progress(Progress::Session(i, total, entry.id.clone()));
         let fail = |message: String| DatasetError::Session { id: entry.id.clone(), message };
         let layout = Layout::load(&entry.layout).map_err(|e| fail(e.to_string()))?;
-        let session = Session::new(SessionSpec::new(layout.clone(), entry.scenario, entry.seed))
-            .map_err(|e| fail(e.to_string()))?;
+        let robots = options.robots.or(entry.robots).unwrap_or(2);
+        if options.features == FeatureSet::PerRobot && robots != 2 {
+            // SPEC §5.5's per-robot counts make a graph's width depend on its robots
+            return Err(fail(format!("{robots} robots with per-robot features: build fleets with --features fleet")));
+        }
+        let spec = SessionSpec { robots, ..SessionSpec::new(layout.clone(), entry.scenario, entry.seed) };
+        let session = Session::new(spec).map_err(|e| fail(e.to_string()))?;
         // clock errors drawn per session within SPEC's ranges, recorded in the manifest
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(entry.seed ^ 0xc10c);
         let clocks: BTreeMap<u32, ClockModel> = session
@@ -327,6 +341,7 @@ pub fn build(options: &BuildOptions, mut progress: impl FnMut(Progress)) -> Resu
             cycles,
             single_robot_cycles: single,
             stats,
+            robots,
         });
     }
     for (split, sizes) in split_sizes {

@@ -35,6 +35,9 @@ pub struct SessionEntry {
     /// Seconds, overriding the protocol's.
     #[serde(default)]
     pub seconds: Option<f64>,
+    /// Robots in the session (1..=64; two if unset).
+    #[serde(default)]
+    pub robots: Option<usize>,
 }
 
 /// A protocol: sessions and their split.
@@ -52,6 +55,9 @@ pub struct Protocol {
 
 /// The thesis protocol shipped in `datasets/thesis-protocol.toml`.
 pub const THESIS_PROTOCOL: &str = include_str!("../../datasets/thesis-protocol.toml");
+/// The fleet protocol shipped in `datasets/fleet-protocol.toml`: the thesis's sessions with
+/// 2, 4 and 8 robots in turn.
+pub const FLEET_PROTOCOL: &str = include_str!("../../datasets/fleet-protocol.toml");
 
 /// A protocol that cannot be read or used; the message names the file and field.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -82,14 +88,19 @@ impl Protocol {
             if let Some(sec) = s.seconds.filter(|v| !(v.is_finite() && *v > 0.0)) {
                 return Err(bad(format!("session[{i}].seconds = {sec} must be positive")));
             }
+            if let Some(r) = s.robots.filter(|r| !(1..=64).contains(r)) {
+                return Err(bad(format!("session[{i}].robots = {r} must be 1 to 64")));
+            }
         }
         Ok(p)
     }
 
-    /// Reads a protocol file, or the shipped thesis protocol for `thesis`.
+    /// Reads a protocol file, or a shipped protocol: `thesis` or `fleet`.
     pub fn load(name_or_path: &str) -> Result<Protocol, ProtocolError> {
-        if name_or_path == "thesis" {
-            return Protocol::from_toml(THESIS_PROTOCOL, "thesis-protocol.toml");
+        match name_or_path {
+            "thesis" => return Protocol::from_toml(THESIS_PROTOCOL, "thesis-protocol.toml"),
+            "fleet" => return Protocol::from_toml(FLEET_PROTOCOL, "fleet-protocol.toml"),
+            _ => {}
         }
         let text = std::fs::read_to_string(Path::new(name_or_path))
             .map_err(|e| ProtocolError { origin: name_or_path.to_owned(), message: format!("reading it: {e}") })?;
@@ -123,6 +134,18 @@ mod tests {
             [count("layout1", Split::Test), count("layout2", Split::Test), count("layout3", Split::Test)],
             [3, 2, 2]
         );
+    }
+
+    #[test]
+    fn the_fleet_protocol_is_the_thesis_split_with_larger_fleets() {
+        let (thesis, fleet) = (Protocol::load("thesis").unwrap(), Protocol::load("fleet").unwrap());
+        assert_eq!(fleet.sessions.len(), thesis.sessions.len());
+        for (t, f) in thesis.sessions.iter().zip(&fleet.sessions) {
+            assert_eq!((&t.id, &t.layout, t.seed, t.split), (&f.id, &f.layout, f.seed, f.split));
+        }
+        for n in [2, 4, 8] {
+            assert!(fleet.sessions.iter().any(|s| s.robots == Some(n) && s.split == Split::Train), "{n} robots");
+        }
     }
 
     #[test]

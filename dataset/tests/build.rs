@@ -15,7 +15,14 @@ fn a_small_dataset_builds_and_reads_back() {
     let out = std::env::temp_dir().join(format!("cpml-dataset-{}", std::process::id()));
     let mut sessions_seen = 0;
     let manifest = build(
-        &BuildOptions { protocol, window: 3, seconds: None, out: out.clone(), features: Default::default() },
+        &BuildOptions {
+            protocol,
+            window: 3,
+            seconds: None,
+            out: out.clone(),
+            features: Default::default(),
+            robots: None,
+        },
         |p| {
             if let Progress::Session(..) = p {
                 sessions_seen += 1;
@@ -59,5 +66,42 @@ fn a_small_dataset_builds_and_reads_back() {
     std::fs::write(out.join("manifest.json"), old).unwrap();
     let e = read_manifest(&out).unwrap_err().to_string();
     assert!(e.contains("format version 1") && e.contains("cpml dataset build"), "{e}");
+    std::fs::remove_dir_all(&out).unwrap();
+}
+
+/// A fleet dataset: a session of four robots with the robot-count-free features has the same
+/// width as two robots', and per-robot features for four are refused before any simulation.
+#[test]
+fn fleet_sessions_build_with_fleet_features_only() {
+    let protocol = Protocol::from_toml(
+        "name = 'fleet'\nseconds = 1.0\n\
+         [[session]]\nid = 'f'\nlayout = 'layout1'\nscenario = 'horizontal'\nseed = 3\nsplit = 'train'\nrobots = 4\n",
+        "fleet",
+    )
+    .unwrap();
+    let out = std::env::temp_dir().join(format!("cpml-dataset-fleet-{}", std::process::id()));
+    let options = |features| BuildOptions {
+        protocol: protocol.clone(),
+        window: 1,
+        seconds: None,
+        out: out.clone(),
+        features,
+        robots: None,
+    };
+    let e = build(&options(fusion_core::graph::FeatureSet::PerRobot), |_| {}).unwrap_err().to_string();
+    assert!(e.contains("4 robots") && e.contains("--features fleet"), "{e}");
+    let manifest = build(&options(fusion_core::graph::FeatureSet::Fleet), |_| {}).unwrap();
+    assert_eq!((manifest.num_features, manifest.sessions[0].robots), (16, 4));
+    let s = read_session(&out, &manifest.sessions[0]).unwrap();
+    // feature 14: how many robots saw the voxel — some voxels were seen by more than two
+    let most = s.graphs.iter().flat_map(|g| (0..g.current_nodes).map(|i| g.features(i)[14])).fold(0.0f32, f32::max);
+    assert!((2.0..=4.0).contains(&most), "at most {most} robots saw a voxel");
+    let bad = Protocol::from_toml(
+        "name = 'x'\nseconds = 1.0\n[[session]]\nid = 'a'\nlayout = 'layout1'\nscenario = 'random'\nseed = 1\nsplit = 'train'\nrobots = 65\n",
+        "x",
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(bad.contains("session[0].robots = 65"), "{bad}");
     std::fs::remove_dir_all(&out).unwrap();
 }

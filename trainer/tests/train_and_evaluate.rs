@@ -20,7 +20,14 @@ fn small_dataset(dir: &std::path::Path) {
     )
     .unwrap();
     build(
-        &BuildOptions { protocol, window: 1, seconds: None, out: dir.to_path_buf(), features: Default::default() },
+        &BuildOptions {
+            protocol,
+            window: 1,
+            seconds: None,
+            out: dir.to_path_buf(),
+            features: Default::default(),
+            robots: None,
+        },
         |_| {},
     )
     .unwrap();
@@ -64,7 +71,10 @@ fn training_learns_checkpoints_and_evaluates() {
         let model = Model::load(&path, None, &Device::Cpu).unwrap();
         assert_eq!(model.spec(), spec);
         let file = model.file_spec();
-        assert_eq!((file.in_features, file.input_norm, file.edges.as_str()), (spec.in_features(), true, "complete"));
+        assert_eq!(
+            (file.in_features, file.input_norm, file.spec.edges),
+            (spec.in_features(), true, gnn::Edges::Complete)
+        );
         let other =
             gnn::ModelSpec::new(if arch == Arch::Ecc { Arch::VoxelMlp } else { Arch::Ecc }, spec.window).unwrap();
         let e = Model::load(&path, Some(other), &Device::Cpu).unwrap_err().to_string();
