@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use candle_core::{Device, Tensor};
 
-use gnn::{Arch, Model, ModelSpec, Pass};
+use gnn::{Arch, Edges, Model, ModelSpec, Pass};
 
 /// Which model: architecture and temporal window (shared by `infer`, `train` and `eval`).
 #[derive(Debug, Clone, clap::Args)]
@@ -21,6 +21,10 @@ pub struct ModelArgs {
     /// definition, see docs/models.md).
     #[arg(long)]
     pub residual: bool,
+    /// Graph edges: complete (the thesis's) or knn:K (each node's K nearest nodes by centroid
+    /// and itself; the GATv2 models only).
+    #[arg(long, default_value = "complete", value_parser = clap::builder::ValueParser::new(|s: &str| s.parse::<Edges>()))]
+    pub edges: Edges,
 }
 
 fn parse_arch(s: &str) -> Result<Arch, gnn::UnknownArch> {
@@ -29,7 +33,7 @@ fn parse_arch(s: &str) -> Result<Arch, gnn::UnknownArch> {
 
 impl ModelArgs {
     pub fn spec(&self) -> anyhow::Result<ModelSpec> {
-        Ok(ModelSpec::new(self.arch, self.window.parse()?)?.with_residual(self.residual)?)
+        Ok(ModelSpec::new(self.arch, self.window.parse()?)?.with_residual(self.residual)?.with_edges(self.edges)?)
     }
 }
 
@@ -65,9 +69,13 @@ pub struct InferArgs {
     #[arg(long)]
     model: PathBuf,
     /// The graph: `{"x": [[f0, f1, ...], ...]}`, one row of SPEC §5.5 features per node
-    /// (complete graph implied).
+    /// (edges implied: the complete graph, or the model's neighbourhoods of features 3–5).
     #[arg(long)]
     graph: PathBuf,
+    /// Run the model this many times in this process and print the latency distribution
+    /// (warm: the way the server runs it) instead of the logits.
+    #[arg(long, value_name = "K", value_parser = clap::value_parser!(u32).range(1..=100_000))]
+    repeat: Option<u32>,
 }
 
 #[derive(serde::Deserialize)]
@@ -103,7 +111,31 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     }
     let net = Model::load(&args.model, expected, &Device::Cpu)?;
     check(net.spec())?;
-    let logits = net.forward(&x, Pass::Eval).with_context(|| format!("{}", args.graph.display()))?;
-    println!("{}", serde_json::json!({ "logits": logits.to_vec1::<f32>()? }));
+    let run = || -> anyhow::Result<Vec<f32>> {
+        let logits = net.forward(&x, Pass::Eval).with_context(|| format!("{}", args.graph.display()))?;
+        Ok(logits.to_vec1::<f32>()?)
+    };
+    let logits = run()?; // also the warm-up of a timing
+    let Some(repeat) = args.repeat else {
+        println!("{}", serde_json::json!({ "logits": logits }));
+        return Ok(());
+    };
+    let mut ms = Vec::with_capacity(repeat as usize);
+    for _ in 0..repeat {
+        let t = std::time::Instant::now();
+        run()?;
+        ms.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    ms.sort_by(f64::total_cmp);
+    let q = |p: f64| ms[((ms.len() - 1) as f64 * p).round() as usize];
+    println!(
+        "{}",
+        serde_json::json!({
+            "model": net.spec().to_string(),
+            "nodes": logits.len(),
+            "runs": ms.len(),
+            "latency_ms": { "min": ms[0], "p50": q(0.5), "p90": q(0.9), "p99": q(0.99), "max": ms[ms.len() - 1] },
+        })
+    );
     Ok(())
 }

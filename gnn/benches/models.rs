@@ -1,6 +1,8 @@
 //! Whole-network inference (eval) of the three architectures at N = 100 and 500 nodes (thesis
 //! anchor: 5 ms mean on a GPU; goals here: Standard ≤ 1 ms at 100, ≤ 15 ms at 500), one
-//! training step's forward + backward of Standard GATv2 T3 at 250 nodes, and the peak heap an
+//! training step's forward + backward of Standard GATv2 T3 at 250 nodes, Standard GATv2 +
+//! residual T1 on complete and kNN-16 graphs (inference at 100 / 500, a training step of
+//! 16 × 320 nodes), and the peak heap an
 //! ECC forward pass allocates at N = 500 (per-edge weight matrices would need N²·64·64 floats).
 
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -9,7 +11,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
 use criterion::{criterion_group, criterion_main, Criterion};
-use gnn::{training_rng, Arch, Model, ModelSpec, Pass};
+use gnn::{training_rng, Arch, Edges, Model, ModelSpec, Pass};
 
 /// The system allocator, counting the bytes in use and their peak.
 struct Counting;
@@ -81,6 +83,28 @@ fn bench(c: &mut Criterion) {
     g.bench_function("standard-gatv2_t3_train_step_n250", |b| {
         b.iter(|| net.forward(&x, Pass::Train(&mut rng)).unwrap().sqr().unwrap().sum_all().unwrap().backward().unwrap())
     });
+    // the shipped fleet model's shape (Standard + residual, T1) on complete graphs and on
+    // kNN-16 neighbourhoods (built inside the forward pass, as the server runs it)
+    for edges in [Edges::Complete, Edges::Knn(16)] {
+        let spec =
+            ModelSpec::new(Arch::StandardGatv2, 1).unwrap().with_residual(true).unwrap().with_edges(edges).unwrap();
+        let net = Model::fresh(spec, &VarMap::new(), None, &dev).unwrap();
+        for n in [100, 500] {
+            let x = Tensor::randn(0f32, 1.0, (n, 16), &dev).unwrap();
+            let name = format!("standard-gatv2-res_t1_{}_forward_n{n}", edges.to_string().replace(':', ""));
+            g.bench_function(name, |b| b.iter(|| net.forward(&x, Pass::Eval).unwrap()));
+        }
+        let x = Tensor::randn(0f32, 1.0, (16 * 320, 16), &dev).unwrap();
+        let offsets: Vec<usize> = (0..=16).map(|k| k * 320).collect();
+        let mut rng = training_rng(1);
+        let name = format!("standard-gatv2-res_t1_{}_train_step_16x320", edges.to_string().replace(':', ""));
+        g.bench_function(name, |b| {
+            b.iter(|| {
+                let logits = net.forward_batch(&x, &offsets, Pass::Train(&mut rng)).unwrap();
+                logits.sqr().unwrap().sum_all().unwrap().backward().unwrap()
+            })
+        });
+    }
     g.finish();
 }
 

@@ -4,8 +4,8 @@
 //! Structure: `input_proj` Linear(in → hidden) · `layers` × [`convs.k` GATv2Conv(hidden, C,
 //! heads H, concat) → `norms.k` BatchNorm(hidden) → ELU → dropout] · (`layer_norm`, Complex
 //! only) · `head.0` Linear(hidden → head) → ReLU → Dropout(0.5) → `head.3` Linear(head → 1).
-//! Every graph is complete with self-loops, so the convolution is the fused
-//! [`crate::attention`] kernel.
+//! A graph is complete with self-loops (the fused [`crate::attention`] kernel) or a
+//! neighbourhood graph ([`crate::neighbourhood`]), as the model was trained.
 
 use candle_core::{DType, Device, Module, ModuleT, Tensor};
 use candle_nn::{BatchNorm, BatchNormConfig, Init, Linear, VarBuilder, VarMap};
@@ -13,6 +13,7 @@ use rand::Rng;
 
 use crate::attention::{batched_complete_gatv2, CompleteGatv2};
 use crate::layers::{glorot_linear, Pass};
+use crate::neighbourhood::{neighbour_gatv2, Graphs};
 use crate::GnnError;
 
 /// Sizes and regularisation of a GATv2 network.
@@ -120,16 +121,17 @@ impl Gatv2Conv {
         })
     }
 
-    /// `x [N, in]` → `[N, H·C]` over the graphs delimited by `offsets`; `attention` carries
-    /// the dropout settings.
-    fn forward(&self, x: &Tensor, offsets: &[usize], attention: CompleteGatv2) -> candle_core::Result<Tensor> {
+    /// `x [N, in]` → `[N, H·C]` over `graphs`; `attention` carries the dropout settings.
+    fn forward(&self, x: &Tensor, graphs: Graphs<'_>, attention: CompleteGatv2) -> candle_core::Result<Tensor> {
         let n = x.dim(0)?;
         let xl = self.lin_l.forward(x)?.reshape((n, self.heads, self.channels))?;
         let xr = self.lin_r.forward(x)?.reshape((n, self.heads, self.channels))?;
         let att = self.att.reshape((self.heads, self.channels))?;
-        let out = batched_complete_gatv2(&xl, &xr, &att, attention, offsets)?
-            .reshape((n, self.heads * self.channels))?
-            .broadcast_add(&self.bias)?;
+        let out = match graphs {
+            Graphs::Complete(offsets) => batched_complete_gatv2(&xl, &xr, &att, attention, offsets)?,
+            Graphs::Neighbours(g) => neighbour_gatv2(&xl, &xr, &att, attention, g)?,
+        };
+        let out = out.reshape((n, self.heads * self.channels))?.broadcast_add(&self.bias)?;
         match &self.res {
             Some(res) => out + res.forward(x)?,
             None => Ok(out),
@@ -216,21 +218,21 @@ impl Gatv2Net {
     /// are over the whole batch (as in PyG) → one logit per node.
     pub fn forward_batch(&self, x: &Tensor, offsets: &[usize], pass: Pass<'_>) -> Result<Tensor, GnnError> {
         crate::check_features(x, self.config.in_features)?;
-        self.forward_checked(x, offsets, pass).map_err(GnnError::candle)
+        self.forward_checked(x, Graphs::Complete(offsets), pass).map_err(GnnError::candle)
     }
 
-    /// [`Self::forward_batch`] on features already checked (the `Model` checks once).
+    /// The network over `graphs`, on features already checked (the `Model` checks once).
     pub(crate) fn forward_checked(
         &self,
         x: &Tensor,
-        offsets: &[usize],
+        graphs: Graphs<'_>,
         mut pass: Pass<'_>,
     ) -> candle_core::Result<Tensor> {
         {
             let mut h = self.input_proj.forward(x)?;
             for (conv, norm) in self.convs.iter().zip(&self.norms) {
                 let attention = attention_settings(&mut pass, self.config.attention_dropout);
-                h = conv.forward(&h, offsets, attention)?;
+                h = conv.forward(&h, graphs, attention)?;
                 h = norm.forward_t(&h, pass.train())?.elu(1.0)?;
                 h = pass.dropout(&h, self.config.layer_dropout)?;
             }

@@ -2,6 +2,8 @@
 //!
 //! - [`attention`]: the fused GATv2 attention kernel for complete voxel graphs (a candle
 //!   `CustomOp3` with its own backward).
+//! - [`neighbourhood`]: k-nearest-neighbour graphs (CSR) and the fused GATv2 attention over
+//!   them, O(N·k) per layer instead of O(N²).
 //! - [`gatv2`]: the Standard and Complex GATv2 networks with PyTorch Geometric's parameter
 //!   names, loadable from `.safetensors`.
 //! - [`edge_conv`]: the fused ECC message step (no per-edge weight matrices).
@@ -18,9 +20,11 @@ mod kernels;
 pub mod layers;
 pub mod loss;
 pub mod model;
+pub mod neighbourhood;
 
 pub use layers::{training_rng, Pass};
 pub use model::{Arch, Model, ModelFileSpec, ModelSpec, UnknownArch};
+pub use neighbourhood::Edges;
 
 /// Sets up the process for candle's CPU work; call it at the start of `main`, before other
 /// threads exist (it sets an environment variable).

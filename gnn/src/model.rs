@@ -7,6 +7,7 @@ use candle_nn::VarMap;
 use crate::ecc::{EccConfig, EccNet};
 use crate::gatv2::{Gatv2Config, Gatv2Net};
 use crate::layers::Pass;
+use crate::neighbourhood::{Edges, Graphs, Neighbours, CENTROID_COLUMN};
 use crate::GnnError;
 
 /// The architectures of SPEC §6.1.
@@ -69,6 +70,10 @@ pub struct ModelSpec {
     /// `convs.k.res.weight`), off in SPEC §6.1's definition.
     #[serde(default)]
     pub residual: bool,
+    /// The graphs it was trained on: complete (the thesis's) or k-nearest neighbourhoods,
+    /// which the model builds from the nodes' centroids. Not for ECC (complete only).
+    #[serde(default)]
+    pub edges: Edges,
 }
 
 impl ModelSpec {
@@ -77,7 +82,16 @@ impl ModelSpec {
         if ![1, 3, 5].contains(&window) {
             return Err(GnnError::Input(format!("window {window}: models exist for windows 1, 3 and 5")));
         }
-        Ok(ModelSpec { arch, window, residual: false })
+        Ok(ModelSpec { arch, window, residual: false, edges: Edges::Complete })
+    }
+
+    /// The same spec on `edges` (neighbourhoods are the GATv2 models': ECC's fused message
+    /// step is for complete graphs, and the voxel MLP passes no messages).
+    pub fn with_edges(self, edges: Edges) -> Result<Self, GnnError> {
+        if edges != Edges::Complete && matches!(self.arch, Arch::Ecc | Arch::VoxelMlp) {
+            return Err(GnnError::Input(format!("{}: complete graphs only, not {edges}", self.arch)));
+        }
+        Ok(ModelSpec { edges, ..self })
     }
 
     /// The same spec with residual GATv2 convolutions (refused for the other architectures).
@@ -116,7 +130,11 @@ impl ModelSpec {
 
 impl std::fmt::Display for ModelSpec {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{}{} T{}", self.arch, if self.residual { " (residual)" } else { "" }, self.window)
+        write!(f, "{}{} T{}", self.arch, if self.residual { " (residual)" } else { "" }, self.window)?;
+        match self.edges {
+            Edges::Complete => Ok(()),
+            e => write!(f, " {e}"),
+        }
     }
 }
 
@@ -125,30 +143,26 @@ impl std::fmt::Display for ModelSpec {
 /// features it takes by name; the graph builder (`fusion_core::graph::FeatureSet`) defines the
 /// names, and a server runs a model only on graphs of the same name.
 pub const FEATURE_SET: &str = "spec-5.5-two-robot";
-/// The graphs a model was trained on: complete graphs per window (the thesis's).
-pub const EDGES: &str = "complete";
 /// The safetensors metadata key holding a file's [`ModelFileSpec`] (JSON).
 pub const METADATA_KEY: &str = "cpml.model";
 /// The version of [`ModelFileSpec`] this build writes and reads.
 pub const FILE_FORMAT: u32 = 1;
 
 /// What a model file says it is, in its safetensors metadata under [`METADATA_KEY`]: enough
-/// to load and run it without being told (architecture, window, residual), and what it
-/// expects of its input (feature set, features per node, graph construction, whether it
-/// standardises its input) and its decision threshold.
+/// to load and run it without being told (architecture, window, residual, graph
+/// construction: `edges` in the flattened spec), and what it expects of its input (feature
+/// set, features per node, whether it standardises its input) and its decision threshold.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ModelFileSpec {
     /// [`FILE_FORMAT`] when written.
     pub format: u32,
-    /// Architecture, window, residual.
+    /// Architecture, window, residual, edges.
     #[serde(flatten)]
     pub spec: ModelSpec,
     /// [`FEATURE_SET`].
     pub features: String,
     /// Node features per node.
     pub in_features: usize,
-    /// [`EDGES`].
-    pub edges: String,
     /// Probability above which a node is called occupied.
     pub threshold: f64,
     /// Whether the file standardises its input (`input_norm.*` tensors).
@@ -168,30 +182,32 @@ impl ModelFileSpec {
         if spec.format != FILE_FORMAT {
             return Err(bad(format!("model file format {} (this build reads {FILE_FORMAT})", spec.format)));
         }
-        if spec.edges != EDGES || spec.in_features != spec.spec.in_features() {
+        if spec.in_features != spec.spec.in_features() {
             return Err(bad(format!(
-                "it takes {} features ({:?}) on {:?} graphs; this build runs {} features per node on {EDGES:?} graphs",
+                "it takes {} features ({:?}); this build runs {} features per node for {}",
                 spec.in_features,
                 spec.features,
-                spec.edges,
-                spec.spec.in_features()
+                spec.spec.in_features(),
+                spec.spec
             )));
         }
         ModelSpec::new(spec.spec.arch, spec.spec.window)
             .and_then(|s| s.with_residual(spec.spec.residual))
+            .and_then(|s| s.with_edges(spec.spec.edges))
             .map_err(|e| bad(e.to_string()))?;
         Ok(Some(spec))
     }
 
     /// The spec to load a file with: the file's own, checked against `expected` (from flags or
-    /// a config) when both exist; `expected` for a file without one.
+    /// a config; architecture, window and residual — the file says its edges) when both
+    /// exist; `expected` for a file without one.
     pub fn resolve(
         stored: Option<&ModelFileSpec>,
         expected: Option<ModelSpec>,
         origin: &str,
     ) -> Result<ModelSpec, GnnError> {
         match (stored, expected) {
-            (Some(s), Some(e)) if s.spec != e => Err(GnnError::Model {
+            (Some(s), Some(e)) if s.spec != ModelSpec { edges: s.spec.edges, ..e } => Err(GnnError::Model {
                 path: origin.to_owned(),
                 message: format!("the file is {}, not {e} as asked (leave the architecture, window and residual out to take the file's)", s.spec),
             }),
@@ -380,7 +396,6 @@ impl Model {
             spec: self.spec,
             features: self.features.clone(),
             in_features: self.spec.in_features(),
-            edges: EDGES.to_owned(),
             threshold: f64::from(self.threshold as f32),
             input_norm: self.input_norm.is_some(),
         }
@@ -499,15 +514,34 @@ impl Model {
     }
 
     /// A batch of graphs stacked along the node axis (graph g is nodes
-    /// `offsets[g]..offsets[g + 1]`; each graph complete on its own) → one logit per node.
+    /// `offsets[g]..offsets[g + 1]`) → one logit per node. Each graph is complete on its own,
+    /// or, for a neighbourhood model, split into the neighbourhoods of its nodes' centroids
+    /// (features 3–5, before standardisation).
     pub fn forward_batch(&self, x: &Tensor, offsets: &[usize], pass: Pass<'_>) -> Result<Tensor, GnnError> {
         crate::check_features(x, self.in_features())?;
+        let neighbours = match self.spec.edges {
+            Edges::Complete => None,
+            Edges::Knn(k) => {
+                let n = x.dim(0).map_err(GnnError::candle)?;
+                crate::kernels::graph_spans("knn", offsets, n).map_err(|e| GnnError::Input(e.to_string()))?;
+                let centroids = x
+                    .narrow(1, CENTROID_COLUMN, 3)
+                    .and_then(|c| c.to_dtype(candle_core::DType::F32)?.to_vec2::<f32>())
+                    .map_err(GnnError::candle)?;
+                let centroids: Vec<[f32; 3]> = centroids.iter().map(|r| [r[0], r[1], r[2]]).collect();
+                Some(std::sync::Arc::new(Neighbours::knn(&centroids, offsets, usize::from(k))))
+            }
+        };
+        let graphs = match &neighbours {
+            Some(g) => Graphs::Neighbours(g),
+            None => Graphs::Complete(offsets),
+        };
         let x = match &self.input_norm {
             Some((mean, std)) => x.broadcast_sub(mean).and_then(|t| t.broadcast_div(std)).map_err(GnnError::candle)?,
             None => x.clone(),
         };
         match &self.net {
-            Net::Gatv2(n) => n.forward_checked(&x, offsets, pass),
+            Net::Gatv2(n) => n.forward_checked(&x, graphs, pass),
             Net::Ecc(n) => n.forward_checked(&x, offsets, pass),
             Net::Mlp(n) => n.forward(&x, pass),
         }
@@ -558,6 +592,12 @@ mod tests {
         let specs = Arch::ALL.iter().map(|a| ModelSpec::new(*a, 3).unwrap()).chain([
             ModelSpec::new(Arch::StandardGatv2, 3).unwrap().with_residual(true).unwrap(),
             ModelSpec::new(Arch::ComplexGatv2, 1).unwrap().with_residual(true).unwrap(),
+            ModelSpec::new(Arch::StandardGatv2, 1)
+                .unwrap()
+                .with_residual(true)
+                .unwrap()
+                .with_edges(Edges::Knn(4))
+                .unwrap(),
         ]);
         for spec in specs {
             let varmap = VarMap::new();
@@ -626,6 +666,23 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("bytes"));
+        // a neighbourhood model says so in its file, and its logits come back the same; the
+        // flags name the network, the file its edges
+        let knn = spec.with_edges(Edges::Knn(8)).unwrap();
+        let model = Model::fresh(knn, &VarMap::new(), Some(&norm), &Device::Cpu).unwrap();
+        model.save(&path).unwrap();
+        let back = Model::load(&path, Some(spec), &Device::Cpu).unwrap();
+        assert_eq!((back.spec(), back.spec().to_string().as_str()), (knn, "standard-gatv2 (residual) T1 knn:8"));
+        let (a, b) = (model.forward(&x, Pass::Eval).unwrap(), back.forward(&x, Pass::Eval).unwrap());
+        assert_eq!(a.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
+        let complete = Model::fresh(spec, &varmap, Some(&norm), &Device::Cpu).unwrap();
+        assert_ne!(complete.forward(&x, Pass::Eval).unwrap().to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
+        for bad in [("\"edges\":\"knn:8\"", "\"edges\":\"knn:0\""), ("\"arch\":\"standard-gatv2\"", "\"arch\":\"ecc\"")]
+        {
+            write(&model.file_spec(), bad.0, bad.1);
+            assert!(Model::load(&path, None, &Device::Cpu).is_err(), "{}", bad.1);
+        }
+        assert!(ModelSpec::new(Arch::Ecc, 1).unwrap().with_edges(Edges::Knn(16)).is_err());
         assert!(ModelSpec::new(Arch::Ecc, 2).is_err());
         assert!(ModelSpec::new(Arch::Ecc, 1).unwrap().with_residual(true).is_err());
         let wrong = InputNorm { mean: vec![0.0; 17], std: vec![1.0; 17] };

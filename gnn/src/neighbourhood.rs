@@ -1,0 +1,440 @@
+//! Neighbourhood graphs: each node attends to its k nearest nodes (and itself) instead of to
+//! every node of its graph, so a layer costs O(N·k) instead of O(N²).
+//!
+//! - [`Edges`]: the graph construction a model was trained with (`complete`, the thesis's, or
+//!   `knn:K`), recorded in its file.
+//! - [`Neighbours`]: the sources of every target node in CSR form, built from the nodes'
+//!   centroids (SPEC §5.5 features 3–5, metres in the global frame) within each graph of a
+//!   batch, so the same graphs serve complete and neighbourhood models.
+//! - [`neighbour_gatv2`]: GATv2 attention over those sources as one fused candle op with its
+//!   own backward (the complete-graph kernel's arithmetic and dropout mask, gathered per
+//!   target); [`neighbour_gatv2_composed`] is the op-by-op reference it is tested against.
+
+use std::sync::Arc;
+
+use candle_core::{Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use crate::attention::CompleteGatv2;
+use crate::kernels::{Fused3, FusedOp, Real};
+
+/// Which nodes a node's messages come from.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(into = "String", try_from = "String")]
+pub enum Edges {
+    /// Every node of its graph (the thesis's complete graph, with self-loops).
+    #[default]
+    Complete,
+    /// Its `k` nearest nodes by centroid distance, and itself.
+    Knn(u16),
+}
+
+/// Largest k a neighbourhood takes.
+pub const MAX_K: u16 = 256;
+
+impl std::fmt::Display for Edges {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Edges::Complete => f.write_str("complete"),
+            Edges::Knn(k) => write!(f, "knn:{k}"),
+        }
+    }
+}
+
+impl std::str::FromStr for Edges {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let bad = || format!("{s:?}: expected complete or knn:K (1 ≤ K ≤ {MAX_K})");
+        match s.split_once(':') {
+            None if s == "complete" => Ok(Edges::Complete),
+            Some(("knn", k)) => match k.parse::<u16>() {
+                Ok(k) if (1..=MAX_K).contains(&k) => Ok(Edges::Knn(k)),
+                _ => Err(bad()),
+            },
+            _ => Err(bad()),
+        }
+    }
+}
+
+impl From<Edges> for String {
+    fn from(e: Edges) -> String {
+        e.to_string()
+    }
+}
+
+impl TryFrom<String> for Edges {
+    type Error = String;
+    fn try_from(s: String) -> std::result::Result<Self, String> {
+        s.parse()
+    }
+}
+
+/// Column of the first centroid coordinate among the node features (SPEC §5.5: 3–5).
+pub const CENTROID_COLUMN: usize = 3;
+
+/// The sources of every target node, CSR: target i reads `sources[starts[i]..starts[i + 1]]`
+/// (node indices of the batch, its own graph only, itself included).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Neighbours {
+    starts: Vec<usize>,
+    sources: Vec<u32>,
+}
+
+impl Neighbours {
+    /// Each node's `k` nearest nodes of its graph (graph g = nodes `offsets[g]..offsets[g+1]`)
+    /// by Euclidean distance between `centroids`, plus itself; ties go to the lower index, so
+    /// the result depends on the graphs alone. A graph of at most k + 1 nodes is complete.
+    pub fn knn(centroids: &[[f32; 3]], offsets: &[usize], k: usize) -> Neighbours {
+        let n = centroids.len();
+        let mut starts = Vec::with_capacity(n + 1);
+        let mut sources = Vec::with_capacity(n * (k + 1));
+        starts.push(0);
+        let mut order: Vec<(f32, u32)> = Vec::new();
+        for w in offsets.windows(2) {
+            let (lo, hi) = (w[0], w[1].min(n));
+            for i in lo..hi {
+                order.clear();
+                let c = centroids[i];
+                order.extend((lo..hi).filter(|&j| j != i).map(|j| {
+                    let d = [0, 1, 2].map(|a| centroids[j][a] - c[a]);
+                    (d[0] * d[0] + d[1] * d[1] + d[2] * d[2], j as u32)
+                }));
+                // NaN distances (rejected upstream) sort last instead of panicking
+                let key = |a: &(f32, u32), b: &(f32, u32)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
+                if order.len() > k {
+                    order.select_nth_unstable_by(k, key);
+                    order.truncate(k);
+                }
+                order.sort_unstable_by(key);
+                sources.push(i as u32);
+                sources.extend(order.iter().map(|&(_, j)| j));
+                starts.push(sources.len());
+            }
+        }
+        Neighbours { starts, sources }
+    }
+
+    /// Target nodes.
+    pub fn nodes(&self) -> usize {
+        self.starts.len() - 1
+    }
+
+    /// Directed edges (self-loops included).
+    pub fn edges(&self) -> usize {
+        self.sources.len()
+    }
+
+    /// Sources of target `i`.
+    pub fn of(&self, i: usize) -> &[u32] {
+        &self.sources[self.starts[i]..self.starts[i + 1]]
+    }
+}
+
+/// The graphs of a batch as a convolution sees them.
+#[derive(Debug, Clone, Copy)]
+pub enum Graphs<'a> {
+    /// Complete graphs: graph g is nodes `offsets[g]..offsets[g + 1]`.
+    Complete(&'a [usize]),
+    /// Neighbourhoods within the graphs.
+    Neighbours(&'a Arc<Neighbours>),
+}
+
+/// The fused op: settings and the neighbourhoods.
+struct NeighbourOp {
+    settings: CompleteGatv2,
+    graph: Arc<Neighbours>,
+}
+
+#[derive(Clone, Copy)]
+struct Dims {
+    n: usize,
+    h: usize,
+    c: usize,
+}
+
+fn dims(shapes: [&Shape; 3], graph: &Neighbours) -> Result<Dims> {
+    let (n, h, c) = shapes[0].dims3()?;
+    if shapes[1].dims() != [n, h, c] || shapes[2].dims() != [h, c] {
+        candle_core::bail!(
+            "neighbour-gatv2: shapes xl {:?}, xr {:?}, att {:?}; expected [N,H,C], [N,H,C], [H,C]",
+            shapes[0],
+            shapes[1],
+            shapes[2]
+        );
+    }
+    if graph.nodes() != n || graph.sources.iter().any(|&j| j as usize >= n) {
+        candle_core::bail!("neighbour-gatv2: {n} nodes but neighbourhoods for {}", graph.nodes());
+    }
+    Ok(Dims { n, h, c })
+}
+
+impl NeighbourOp {
+    /// Attention of target `i`, head `h` over its sources into `alpha` (softmax, then the
+    /// dropout factors into `keep`; `keep` all 1 without dropout).
+    #[inline(always)]
+    fn attention<T: Real>(&self, x: [&[T]; 3], d: Dims, i: usize, h: usize, alpha: &mut [T], keep: &mut [T]) {
+        let (xl, xr, att) = (x[0], x[1], x[2]);
+        let slope = T::of(self.settings.negative_slope);
+        let xr_ih = &xr[(i * d.h + h) * d.c..][..d.c];
+        let att_h = &att[h * d.c..][..d.c];
+        for ((a, k), &j) in alpha.iter_mut().zip(keep.iter_mut()).zip(self.graph.of(i)) {
+            let xl_jh = &xl[(j as usize * d.h + h) * d.c..][..d.c];
+            let mut s = T::ZERO;
+            for c in 0..d.c {
+                let z = xl_jh[c] + xr_ih[c];
+                s += att_h[c] * z.fast_max(slope * z);
+            }
+            *a = s;
+            *k = T::of(self.settings.keep_scale(d.h, i, j as usize, h));
+        }
+        let max = alpha.iter().copied().fold(alpha[0], T::fast_max);
+        let mut total = T::ZERO;
+        for a in alpha.iter_mut() {
+            *a = (*a - max).exp();
+            total += *a;
+        }
+        let inv = T::of(1.0) / total;
+        alpha.iter_mut().for_each(|a| *a = *a * inv);
+    }
+
+    fn forward_rows<T: Real>(&self, x: [&[T]; 3], d: Dims) -> Vec<T> {
+        let hc = d.h * d.c;
+        let mut out = vec![T::ZERO; d.n * hc];
+        out.par_chunks_mut(hc).enumerate().for_each_init(
+            || (Vec::new(), Vec::new()),
+            |(alpha, keep): &mut (Vec<T>, Vec<T>), (i, row)| {
+                let sources = self.graph.of(i);
+                alpha.resize(sources.len(), T::ZERO);
+                keep.resize(sources.len(), T::ZERO);
+                for h in 0..d.h {
+                    self.attention(x, d, i, h, alpha, keep);
+                    let out_h = &mut row[h * d.c..][..d.c];
+                    for ((a, k), &j) in alpha.iter().zip(keep.iter()).zip(sources) {
+                        let w = *a * *k;
+                        let xl_jh = &x[0][(j as usize * d.h + h) * d.c..][..d.c];
+                        out_h.iter_mut().zip(xl_jh).for_each(|(o, v)| *o += w * *v);
+                    }
+                }
+            },
+        );
+        out
+    }
+
+    /// Gradients of xl, xr, att from the output gradient `g`: targets in one chunk per
+    /// thread, each with its own d xl (sources are shared between targets).
+    fn backward_rows<T: Real>(&self, x: [&[T]; 3], d: Dims, g: &[T]) -> [Vec<T>; 3] {
+        let hc = d.h * d.c;
+        let slope = T::of(self.settings.negative_slope);
+        let one = T::of(1.0);
+        let chunk = d.n.div_ceil(rayon::current_num_threads().max(1)).max(1);
+        let parts: Vec<(Vec<T>, Vec<T>, Vec<T>)> = (0..d.n.div_ceil(chunk))
+            .into_par_iter()
+            .map(|p| {
+                let (mut dxl, mut dxr, mut datt) =
+                    (vec![T::ZERO; d.n * hc], vec![T::ZERO; d.n * hc], vec![T::ZERO; hc]);
+                let (mut alpha, mut keep, mut dalpha) = (Vec::new(), Vec::new(), Vec::new());
+                for i in p * chunk..((p + 1) * chunk).min(d.n) {
+                    let sources = self.graph.of(i);
+                    alpha.resize(sources.len(), T::ZERO);
+                    keep.resize(sources.len(), T::ZERO);
+                    dalpha.resize(sources.len(), T::ZERO);
+                    for h in 0..d.h {
+                        self.attention(x, d, i, h, &mut alpha, &mut keep);
+                        let g_ih = &g[(i * d.h + h) * d.c..][..d.c];
+                        // out = Σ_e a'_e xl_j with a' = alpha · keep
+                        let mut weighted = T::ZERO;
+                        for (e, &j) in sources.iter().enumerate() {
+                            let xl_jh = &x[0][(j as usize * d.h + h) * d.c..][..d.c];
+                            let mut da = T::ZERO;
+                            for c in 0..d.c {
+                                da += g_ih[c] * xl_jh[c];
+                            }
+                            dalpha[e] = da * keep[e];
+                            weighted += alpha[e] * dalpha[e];
+                            let w = alpha[e] * keep[e];
+                            let dxl_jh = &mut dxl[(j as usize * d.h + h) * d.c..][..d.c];
+                            dxl_jh.iter_mut().zip(g_ih).for_each(|(o, v)| *o += w * *v);
+                        }
+                        // through the softmax, then the scores
+                        let xr_ih = &x[1][(i * d.h + h) * d.c..][..d.c];
+                        let att_h = &x[2][h * d.c..][..d.c];
+                        for (e, &j) in sources.iter().enumerate() {
+                            let ds = alpha[e] * (dalpha[e] - weighted);
+                            let base = (j as usize * d.h + h) * d.c;
+                            for c in 0..d.c {
+                                let z = x[0][base + c] + xr_ih[c];
+                                datt[h * d.c + c] += ds * z.fast_max(slope * z);
+                                let dz = ds * att_h[c] * if z > T::ZERO { one } else { slope };
+                                dxl[base + c] += dz;
+                                dxr[(i * d.h + h) * d.c + c] += dz;
+                            }
+                        }
+                    }
+                }
+                (dxl, dxr, datt)
+            })
+            .collect();
+        let (mut dxl, mut dxr, mut datt) = (vec![T::ZERO; d.n * hc], vec![T::ZERO; d.n * hc], vec![T::ZERO; hc]);
+        for (a, b, c) in parts {
+            dxl.iter_mut().zip(&a).for_each(|(o, v)| *o += *v);
+            dxr.iter_mut().zip(&b).for_each(|(o, v)| *o += *v);
+            datt.iter_mut().zip(&c).for_each(|(o, v)| *o += *v);
+        }
+        [dxl, dxr, datt]
+    }
+}
+
+impl Fused3 for NeighbourOp {
+    const NAME: &'static str = "neighbour-gatv2";
+
+    fn forward<T: Real>(&self, x: [&[T]; 3], layouts: [&Layout; 3]) -> Result<(Vec<T>, Shape)> {
+        let d = dims(layouts.map(|l| l.shape()), &self.graph)?;
+        Ok((self.forward_rows(x, d), layouts[0].shape().clone()))
+    }
+
+    fn backward<T: Real>(&self, x: [&[T]; 3], shapes: [&Shape; 3], g: &[T]) -> Result<[Vec<T>; 3]> {
+        let d = dims(shapes, &self.graph)?;
+        Ok(self.backward_rows(x, d, g))
+    }
+}
+
+/// GATv2 attention of every node over its sources in `graph`: `xl`, `xr` `[N,H,C]`, `att`
+/// `[H,C]` → `[N,H,C]`. For target i, head h: `s_ij = Σ_c att[h,c] · LeakyReLU(xl[j,h,c] +
+/// xr[i,h,c])` over its sources j, `α = softmax_j(s)`, `out[i,h,:] = Σ_j dropout(α_ij) xl[j,h,:]`
+/// (PyG `GATv2Conv` on the same edges).
+pub fn neighbour_gatv2(
+    xl: &Tensor,
+    xr: &Tensor,
+    att: &Tensor,
+    op: CompleteGatv2,
+    graph: &Arc<Neighbours>,
+) -> Result<Tensor> {
+    let op = NeighbourOp { settings: op, graph: graph.clone() };
+    xl.contiguous()?.apply_op3(&xr.contiguous()?, &att.contiguous()?, FusedOp(op))
+}
+
+/// The same from candle ops over a dense `[N, N, H]` score tensor with the non-edges masked
+/// out: the reference the fused op is tested against (small graphs only). `mask`, if given,
+/// is the `[N,N,H]` dropout factor.
+pub fn neighbour_gatv2_composed(
+    xl: &Tensor,
+    xr: &Tensor,
+    att: &Tensor,
+    negative_slope: f64,
+    graph: &Neighbours,
+    mask: Option<&Tensor>,
+) -> Result<Tensor> {
+    let (n, h, c) = xl.dims3()?;
+    let mut bias = vec![-1e30f32; n * n * h];
+    for i in 0..n {
+        for &j in graph.of(i) {
+            for k in 0..h {
+                bias[(i * n + j as usize) * h + k] = 0.0;
+            }
+        }
+    }
+    let bias = Tensor::from_vec(bias, (n, n, h), xl.device())?.to_dtype(xl.dtype())?;
+    let z = xl.unsqueeze(0)?.broadcast_add(&xr.unsqueeze(1)?)?; // [i, j, h, c]
+    let lrelu = candle_nn::ops::leaky_relu(&z, negative_slope)?;
+    let scores = (lrelu.broadcast_mul(&att.reshape((1, 1, h, c))?)?.sum(3)? + bias)?;
+    let mut alpha = candle_nn::ops::softmax(&scores, 1)?;
+    if let Some(m) = mask {
+        alpha = (alpha * m)?;
+    }
+    let a = alpha.permute((2, 0, 1))?.contiguous()?; // [h, i, j]
+    let x = xl.permute((1, 0, 2))?.contiguous()?; // [h, j, c]
+    a.matmul(&x)?.permute((1, 0, 2))?.contiguous()?.reshape((n, h, c))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kernels::test_util::{max_abs_diff, random};
+    use candle_core::{DType, Device, Var};
+
+    fn centroids(n: usize, seed: u64) -> Vec<[f32; 3]> {
+        let v = random(&[n, 3], seed, DType::F32).to_vec2::<f32>().unwrap();
+        v.into_iter().map(|r| [r[0] * 5.0, r[1] * 5.0, r[2]]).collect()
+    }
+
+    fn inputs(n: usize, h: usize, c: usize, dtype: DType) -> [Tensor; 3] {
+        [random(&[n, h, c], 1, dtype), random(&[n, h, c], 2, dtype), random(&[h, c], 3, dtype)]
+    }
+
+    fn dropout_mask(op: &CompleteGatv2, n: usize, h: usize, dtype: DType) -> Tensor {
+        let mut v = Vec::with_capacity(n * n * h);
+        for i in 0..n {
+            for j in 0..n {
+                for k in 0..h {
+                    v.push(op.keep_scale(h, i, j, k));
+                }
+            }
+        }
+        Tensor::from_vec(v, (n, n, h), &Device::Cpu).unwrap().to_dtype(dtype).unwrap()
+    }
+
+    #[test]
+    fn knn_takes_the_nearest_within_each_graph_and_itself() {
+        // on a line: 0, 1, 2, 10 (graph one), 20, 21 (graph two)
+        let c: Vec<[f32; 3]> = [0.0, 1.0, 2.0, 10.0, 20.0, 21.0].iter().map(|&x| [x, 0.0, 0.0]).collect();
+        let g = Neighbours::knn(&c, &[0, 4, 6], 2);
+        assert_eq!(g.of(0), [0, 1, 2]);
+        assert_eq!(g.of(1), [1, 0, 2], "ties go to the lower index");
+        assert_eq!(g.of(3), [3, 2, 1]);
+        assert_eq!(g.of(4), [4, 5], "a small graph is complete, never another graph's nodes");
+        assert_eq!((g.nodes(), g.edges()), (6, 4 * 3 + 2 * 2));
+    }
+
+    #[test]
+    fn edges_parse_and_print() {
+        assert_eq!("knn:16".parse::<Edges>(), Ok(Edges::Knn(16)));
+        assert_eq!("complete".parse::<Edges>(), Ok(Edges::Complete));
+        assert_eq!(Edges::Knn(8).to_string(), "knn:8");
+        for bad in ["knn:0", "knn:", "knn:999", "radius:0.5", "full"] {
+            assert!(bad.parse::<Edges>().unwrap_err().contains("expected complete or knn:K"), "{bad}");
+        }
+        assert_eq!(serde_json::to_string(&Edges::Knn(16)).unwrap(), "\"knn:16\"");
+    }
+
+    #[test]
+    fn the_fused_op_matches_the_composed_reference_forward_and_backward() {
+        let (n, h, c) = (23, 2, 5);
+        let graph = Arc::new(Neighbours::knn(&centroids(n, 7), &[0, 15, n], 4));
+        let train = CompleteGatv2 { negative_slope: 0.2, dropout: 0.3, seed: Some(11) };
+        for op in [CompleteGatv2::eval(0.2), train] {
+            let vars = inputs(n, h, c, DType::F64).map(|t| Var::from_tensor(&t).unwrap());
+            let mask = op.seed.map(|_| dropout_mask(&op, n, h, DType::F64));
+            let t = vars.each_ref().map(|v| v.as_tensor().clone());
+            let fused = neighbour_gatv2(&t[0], &t[1], &t[2], op, &graph).unwrap();
+            let composed = neighbour_gatv2_composed(&t[0], &t[1], &t[2], 0.2, &graph, mask.as_ref()).unwrap();
+            assert!(max_abs_diff(&fused, &composed) < 1e-10, "forward differs");
+            // a weighted sum so every output element has its own gradient
+            let w = random(&[n, h, c], 9, DType::F64);
+            let gf = (fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
+            let gc = (composed * &w).unwrap().sum_all().unwrap().backward().unwrap();
+            for (k, v) in vars.iter().enumerate() {
+                let (a, b) = (gf.get(v).unwrap(), gc.get(v).unwrap());
+                assert!(max_abs_diff(a, b) < 1e-9, "gradient {k} differs by {}", max_abs_diff(a, b));
+            }
+        }
+    }
+
+    #[test]
+    fn with_k_at_least_the_graph_it_is_the_complete_graph() {
+        let (n, h, c) = (12, 2, 4);
+        let [xl, xr, att] = inputs(n, h, c, DType::F32);
+        let graph = Arc::new(Neighbours::knn(&centroids(n, 3), &[0, n], 64));
+        let op = CompleteGatv2::eval(0.2);
+        let knn = neighbour_gatv2(&xl, &xr, &att, op, &graph).unwrap();
+        let complete = crate::attention::complete_gatv2(&xl, &xr, &att, op).unwrap();
+        assert!(max_abs_diff(&knn, &complete) < 1e-5);
+    }
+
+    #[test]
+    fn mismatched_neighbourhoods_are_refused() {
+        let [xl, xr, att] = inputs(5, 1, 2, DType::F32);
+        let graph = Arc::new(Neighbours::knn(&centroids(4, 1), &[0, 4], 2));
+        let e = neighbour_gatv2(&xl, &xr, &att, CompleteGatv2::eval(0.2), &graph).unwrap_err();
+        assert!(e.to_string().contains("neighbourhoods for 4"), "{e}");
+    }
+}
