@@ -425,12 +425,13 @@ pub fn complete_gatv2_composed(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::kernels::test_util::{max_abs_diff, random};
     use candle_core::{DType, Device, Var};
 
-    fn mask(op: &CompleteGatv2, n: usize, h: usize, dtype: DType) -> Tensor {
+    /// The `[N,N,H]` dropout factors of `op` (for the composed references).
+    pub(crate) fn mask(op: &CompleteGatv2, n: usize, h: usize, dtype: DType) -> Tensor {
         let mut v = Vec::with_capacity(n * n * h);
         for i in 0..n {
             for j in 0..n {

@@ -16,7 +16,7 @@ use candle_core::{Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use crate::attention::CompleteGatv2;
-use crate::kernels::{Fused3, FusedOp, Real};
+use crate::kernels::{axpy, dot, Fused3, FusedOp, Real, Simd};
 
 /// Which nodes a node's messages come from.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
@@ -86,30 +86,56 @@ impl Neighbours {
     /// the result depends on the graphs alone. A graph of at most k + 1 nodes is complete.
     pub fn knn(centroids: &[[f32; 3]], offsets: &[usize], k: usize) -> Neighbours {
         let n = centroids.len();
-        let mut starts = Vec::with_capacity(n + 1);
-        let mut sources = Vec::with_capacity(n * (k + 1));
-        starts.push(0);
-        let mut order: Vec<(f32, u32)> = Vec::new();
-        for w in offsets.windows(2) {
-            let (lo, hi) = (w[0], w[1].min(n));
-            for i in lo..hi {
-                order.clear();
-                let c = centroids[i];
-                order.extend((lo..hi).filter(|&j| j != i).map(|j| {
-                    let d = [0, 1, 2].map(|a| centroids[j][a] - c[a]);
-                    (d[0] * d[0] + d[1] * d[1] + d[2] * d[2], j as u32)
-                }));
-                // NaN distances (rejected upstream) sort last instead of panicking
-                let key = |a: &(f32, u32), b: &(f32, u32)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
-                if order.len() > k {
-                    order.select_nth_unstable_by(k, key);
-                    order.truncate(k);
+        // coordinates apart, so a row of distances is one vectorised loop
+        let axis = |a: usize| centroids.iter().map(|c| c[a]).collect::<Vec<f32>>();
+        let (xs, ys, zs) = (axis(0), axis(1), axis(2));
+        let simd = Simd::detect();
+        let row = |(dist, best): &mut (Vec<f32>, Vec<(f32, u32)>), lo: usize, hi: usize, i: usize| {
+            simd.run(|| {
+                let (x, y, z) = (xs[i], ys[i], zs[i]);
+                dist.clear();
+                dist.extend(
+                    xs[lo..hi]
+                        .iter()
+                        .zip(&ys[lo..hi])
+                        .zip(&zs[lo..hi])
+                        .map(|((a, b), c)| (a - x) * (a - x) + (b - y) * (b - y) + (c - z) * (c - z)),
+                );
+                // the k best so far, nearest first: a candidate farther than the last costs
+                // one compare; NaN (rejected upstream) never beats a number, and an equal
+                // distance keeps the lower index, which came first
+                best.clear();
+                for (off, &d) in dist.iter().enumerate() {
+                    let j = lo + off;
+                    let full = best.len() == k;
+                    if j == i || (full && best.last().is_none_or(|&(worst, _)| d.total_cmp(&worst).is_ge())) {
+                        continue;
+                    }
+                    let at = best.partition_point(|&(b, _)| b.total_cmp(&d).is_le());
+                    if best.len() == k {
+                        best.pop();
+                    }
+                    best.insert(at, (d, j as u32));
                 }
-                order.sort_unstable_by(key);
-                sources.push(i as u32);
-                sources.extend(order.iter().map(|&(_, j)| j));
-                starts.push(sources.len());
-            }
+                std::iter::once(i as u32).chain(best.iter().map(|&(_, j)| j)).collect::<Vec<u32>>()
+            })
+        };
+        let rows: Vec<Vec<u32>> = offsets
+            .windows(2)
+            .flat_map(|w| {
+                let (lo, hi) = (w[0], w[1].min(n));
+                (lo..hi)
+                    .into_par_iter()
+                    .map_init(|| (Vec::new(), Vec::with_capacity(k + 1)), move |buf, i| row(buf, lo, hi, i))
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        let mut starts = Vec::with_capacity(n + 1);
+        starts.push(0);
+        let mut sources = Vec::with_capacity(n * (k + 1));
+        for r in rows {
+            sources.extend(r);
+            starts.push(sources.len());
         }
         Neighbours { starts, sources }
     }
@@ -137,6 +163,30 @@ pub enum Graphs<'a> {
     Complete(&'a [usize]),
     /// Neighbourhoods within the graphs.
     Neighbours(&'a Arc<Neighbours>),
+}
+
+/// Per-thread scratch of one target row.
+struct Buffers<T> {
+    /// Attention over the row's sources.
+    alpha: Vec<T>,
+    /// Dropout factors of the row's edges.
+    keep: Vec<T>,
+    /// Gradient of the attention (backward).
+    dalpha: Vec<T>,
+    /// LeakyReLU of one source's score terms, per channel.
+    lrelu: Vec<T>,
+}
+
+impl<T: Real> Buffers<T> {
+    fn new() -> Self {
+        Buffers { alpha: Vec::new(), keep: Vec::new(), dalpha: Vec::new(), lrelu: Vec::new() }
+    }
+
+    fn fit(&mut self, sources: usize) {
+        self.alpha.resize(sources, T::ZERO);
+        self.keep.resize(sources, T::ZERO);
+        self.dalpha.resize(sources, T::ZERO);
+    }
 }
 
 /// The fused op: settings and the neighbourhoods.
@@ -172,19 +222,21 @@ impl NeighbourOp {
     /// Attention of target `i`, head `h` over its sources into `alpha` (softmax, then the
     /// dropout factors into `keep`; `keep` all 1 without dropout).
     #[inline(always)]
-    fn attention<T: Real>(&self, x: [&[T]; 3], d: Dims, i: usize, h: usize, alpha: &mut [T], keep: &mut [T]) {
+    fn attention<T: Real>(&self, x: [&[T]; 3], d: Dims, i: usize, h: usize, buf: &mut Buffers<T>) {
         let (xl, xr, att) = (x[0], x[1], x[2]);
         let slope = T::of(self.settings.negative_slope);
         let xr_ih = &xr[(i * d.h + h) * d.c..][..d.c];
         let att_h = &att[h * d.c..][..d.c];
+        let Buffers { alpha, keep, lrelu, .. } = buf;
+        lrelu.resize(d.c, T::ZERO);
         for ((a, k), &j) in alpha.iter_mut().zip(keep.iter_mut()).zip(self.graph.of(i)) {
             let xl_jh = &xl[(j as usize * d.h + h) * d.c..][..d.c];
-            let mut s = T::ZERO;
-            for c in 0..d.c {
-                let z = xl_jh[c] + xr_ih[c];
-                s += att_h[c] * z.fast_max(slope * z);
+            // element-wise, then a lane-split dot: a running sum here would stay scalar
+            for ((l, v), r) in lrelu.iter_mut().zip(xl_jh).zip(xr_ih) {
+                let z = *v + *r;
+                *l = z.fast_max(slope * z);
             }
-            *a = s;
+            *a = dot(att_h, lrelu);
             *k = T::of(self.settings.keep_scale(d.h, i, j as usize, h));
         }
         let max = alpha.iter().copied().fold(alpha[0], T::fast_max);
@@ -194,29 +246,26 @@ impl NeighbourOp {
             total += *a;
         }
         let inv = T::of(1.0) / total;
-        alpha.iter_mut().for_each(|a| *a = *a * inv);
+        alpha.iter_mut().for_each(|a| *a *= inv);
     }
 
     fn forward_rows<T: Real>(&self, x: [&[T]; 3], d: Dims) -> Vec<T> {
         let hc = d.h * d.c;
         let mut out = vec![T::ZERO; d.n * hc];
-        out.par_chunks_mut(hc).enumerate().for_each_init(
-            || (Vec::new(), Vec::new()),
-            |(alpha, keep): &mut (Vec<T>, Vec<T>), (i, row)| {
+        let simd = Simd::detect();
+        out.par_chunks_mut(hc).enumerate().for_each_init(Buffers::new, |buf, (i, row)| {
+            simd.run(|| {
                 let sources = self.graph.of(i);
-                alpha.resize(sources.len(), T::ZERO);
-                keep.resize(sources.len(), T::ZERO);
+                buf.fit(sources.len());
                 for h in 0..d.h {
-                    self.attention(x, d, i, h, alpha, keep);
+                    self.attention(x, d, i, h, buf);
                     let out_h = &mut row[h * d.c..][..d.c];
-                    for ((a, k), &j) in alpha.iter().zip(keep.iter()).zip(sources) {
-                        let w = *a * *k;
-                        let xl_jh = &x[0][(j as usize * d.h + h) * d.c..][..d.c];
-                        out_h.iter_mut().zip(xl_jh).for_each(|(o, v)| *o += w * *v);
+                    for ((a, k), &j) in buf.alpha.iter().zip(&buf.keep).zip(sources) {
+                        axpy(out_h, *a * *k, &x[0][(j as usize * d.h + h) * d.c..][..d.c]);
                     }
                 }
-            },
-        );
+            })
+        });
         out
     }
 
@@ -227,51 +276,47 @@ impl NeighbourOp {
         let slope = T::of(self.settings.negative_slope);
         let one = T::of(1.0);
         let chunk = d.n.div_ceil(rayon::current_num_threads().max(1)).max(1);
+        let simd = Simd::detect();
         let parts: Vec<(Vec<T>, Vec<T>, Vec<T>)> = (0..d.n.div_ceil(chunk))
             .into_par_iter()
             .map(|p| {
-                let (mut dxl, mut dxr, mut datt) =
-                    (vec![T::ZERO; d.n * hc], vec![T::ZERO; d.n * hc], vec![T::ZERO; hc]);
-                let (mut alpha, mut keep, mut dalpha) = (Vec::new(), Vec::new(), Vec::new());
-                for i in p * chunk..((p + 1) * chunk).min(d.n) {
-                    let sources = self.graph.of(i);
-                    alpha.resize(sources.len(), T::ZERO);
-                    keep.resize(sources.len(), T::ZERO);
-                    dalpha.resize(sources.len(), T::ZERO);
-                    for h in 0..d.h {
-                        self.attention(x, d, i, h, &mut alpha, &mut keep);
-                        let g_ih = &g[(i * d.h + h) * d.c..][..d.c];
-                        // out = Σ_e a'_e xl_j with a' = alpha · keep
-                        let mut weighted = T::ZERO;
-                        for (e, &j) in sources.iter().enumerate() {
-                            let xl_jh = &x[0][(j as usize * d.h + h) * d.c..][..d.c];
-                            let mut da = T::ZERO;
-                            for c in 0..d.c {
-                                da += g_ih[c] * xl_jh[c];
+                simd.run(|| {
+                    let (mut dxl, mut dxr, mut datt) =
+                        (vec![T::ZERO; d.n * hc], vec![T::ZERO; d.n * hc], vec![T::ZERO; hc]);
+                    let mut buf = Buffers::new();
+                    for i in p * chunk..((p + 1) * chunk).min(d.n) {
+                        let sources = self.graph.of(i);
+                        buf.fit(sources.len());
+                        for h in 0..d.h {
+                            self.attention(x, d, i, h, &mut buf);
+                            let Buffers { alpha, keep, dalpha, .. } = &mut buf;
+                            let g_ih = &g[(i * d.h + h) * d.c..][..d.c];
+                            // out = Σ_e a'_e xl_j with a' = alpha · keep
+                            let mut weighted = T::ZERO;
+                            for (e, &j) in sources.iter().enumerate() {
+                                let da = dot(g_ih, &x[0][(j as usize * d.h + h) * d.c..][..d.c]);
+                                dalpha[e] = da * keep[e];
+                                weighted += alpha[e] * dalpha[e];
+                                axpy(&mut dxl[(j as usize * d.h + h) * d.c..][..d.c], alpha[e] * keep[e], g_ih);
                             }
-                            dalpha[e] = da * keep[e];
-                            weighted += alpha[e] * dalpha[e];
-                            let w = alpha[e] * keep[e];
-                            let dxl_jh = &mut dxl[(j as usize * d.h + h) * d.c..][..d.c];
-                            dxl_jh.iter_mut().zip(g_ih).for_each(|(o, v)| *o += w * *v);
-                        }
-                        // through the softmax, then the scores
-                        let xr_ih = &x[1][(i * d.h + h) * d.c..][..d.c];
-                        let att_h = &x[2][h * d.c..][..d.c];
-                        for (e, &j) in sources.iter().enumerate() {
-                            let ds = alpha[e] * (dalpha[e] - weighted);
-                            let base = (j as usize * d.h + h) * d.c;
-                            for c in 0..d.c {
-                                let z = x[0][base + c] + xr_ih[c];
-                                datt[h * d.c + c] += ds * z.fast_max(slope * z);
-                                let dz = ds * att_h[c] * if z > T::ZERO { one } else { slope };
-                                dxl[base + c] += dz;
-                                dxr[(i * d.h + h) * d.c + c] += dz;
+                            // through the softmax, then the scores
+                            let xr_ih = &x[1][(i * d.h + h) * d.c..][..d.c];
+                            let att_h = &x[2][h * d.c..][..d.c];
+                            for (e, &j) in sources.iter().enumerate() {
+                                let ds = alpha[e] * (dalpha[e] - weighted);
+                                let base = (j as usize * d.h + h) * d.c;
+                                for c in 0..d.c {
+                                    let z = x[0][base + c] + xr_ih[c];
+                                    datt[h * d.c + c] += ds * z.fast_max(slope * z);
+                                    let dz = ds * att_h[c] * if z > T::ZERO { one } else { slope };
+                                    dxl[base + c] += dz;
+                                    dxr[(i * d.h + h) * d.c + c] += dz;
+                                }
                             }
                         }
                     }
-                }
-                (dxl, dxr, datt)
+                    (dxl, dxr, datt)
+                })
             })
             .collect();
         let (mut dxl, mut dxr, mut datt) = (vec![T::ZERO; d.n * hc], vec![T::ZERO; d.n * hc], vec![T::ZERO; hc]);
@@ -349,8 +394,9 @@ pub fn neighbour_gatv2_composed(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::attention::tests::mask;
     use crate::kernels::test_util::{max_abs_diff, random};
-    use candle_core::{DType, Device, Var};
+    use candle_core::{DType, Var};
 
     fn centroids(n: usize, seed: u64) -> Vec<[f32; 3]> {
         let v = random(&[n, 3], seed, DType::F32).to_vec2::<f32>().unwrap();
@@ -359,18 +405,6 @@ mod tests {
 
     fn inputs(n: usize, h: usize, c: usize, dtype: DType) -> [Tensor; 3] {
         [random(&[n, h, c], 1, dtype), random(&[n, h, c], 2, dtype), random(&[h, c], 3, dtype)]
-    }
-
-    fn dropout_mask(op: &CompleteGatv2, n: usize, h: usize, dtype: DType) -> Tensor {
-        let mut v = Vec::with_capacity(n * n * h);
-        for i in 0..n {
-            for j in 0..n {
-                for k in 0..h {
-                    v.push(op.keep_scale(h, i, j, k));
-                }
-            }
-        }
-        Tensor::from_vec(v, (n, n, h), &Device::Cpu).unwrap().to_dtype(dtype).unwrap()
     }
 
     #[test]
@@ -383,6 +417,20 @@ mod tests {
         assert_eq!(g.of(3), [3, 2, 1]);
         assert_eq!(g.of(4), [4, 5], "a small graph is complete, never another graph's nodes");
         assert_eq!((g.nodes(), g.edges()), (6, 4 * 3 + 2 * 2));
+        assert_eq!(Neighbours::knn(&c, &[0, 6], 0).edges(), 6, "k = 0: self-loops only");
+        // against sorting every candidate, on random centroids with repeated positions
+        let mut c = centroids(60, 5);
+        c[7] = c[3];
+        c[8] = c[3];
+        let g = Neighbours::knn(&c, &[0, 25, 60], 5);
+        for i in 0..60 {
+            let (lo, hi) = if i < 25 { (0, 25) } else { (25, 60) };
+            let d = |j: usize| (0..3).map(|a| (c[j][a] - c[i][a]).powi(2)).sum::<f32>();
+            let mut all: Vec<usize> = (lo..hi).filter(|&j| j != i).collect();
+            all.sort_by(|&a, &b| d(a).total_cmp(&d(b)).then(a.cmp(&b)));
+            let expected: Vec<u32> = std::iter::once(i).chain(all.into_iter().take(5)).map(|j| j as u32).collect();
+            assert_eq!(g.of(i), expected, "node {i}");
+        }
     }
 
     #[test]
@@ -403,7 +451,7 @@ mod tests {
         let train = CompleteGatv2 { negative_slope: 0.2, dropout: 0.3, seed: Some(11) };
         for op in [CompleteGatv2::eval(0.2), train] {
             let vars = inputs(n, h, c, DType::F64).map(|t| Var::from_tensor(&t).unwrap());
-            let mask = op.seed.map(|_| dropout_mask(&op, n, h, DType::F64));
+            let mask = op.seed.map(|_| mask(&op, n, h, DType::F64));
             let t = vars.each_ref().map(|v| v.as_tensor().clone());
             let fused = neighbour_gatv2(&t[0], &t[1], &t[2], op, &graph).unwrap();
             let composed = neighbour_gatv2_composed(&t[0], &t[1], &t[2], 0.2, &graph, mask.as_ref()).unwrap();
