@@ -176,10 +176,14 @@ impl SplitCache {
     }
 }
 
-/// What a run is, e.g. "standard-gatv2 T3" or "standard-gatv2 residual T3 single-robot".
+/// What a run is, e.g. "standard-gatv2 T3", "standard-gatv2 residual T3 single-robot" or
+/// "standard-gatv2 residual T1 knn:16".
 pub fn run_name(r: &TrainReport) -> String {
     let res = if r.config.spec.residual { " residual" } else { "" };
-    let base = format!("{}{res} T{}", r.config.spec.arch, r.config.spec.window);
+    let mut base = format!("{}{res} T{}", r.config.spec.arch, r.config.spec.window);
+    if r.config.spec.edges != gnn::Edges::Complete {
+        base += &format!(" {}", r.config.spec.edges);
+    }
     match r.config.view {
         FeatureView::Full => base,
         FeatureView::SingleRobot => format!("{base} single-robot"),
