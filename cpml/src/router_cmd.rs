@@ -48,7 +48,7 @@ pub struct InitArgs {
     out: PathBuf,
     /// Robot ids: a list (1,2,5), a range (1..10) or both; each gets a user, a link and an
     /// agent.
-    #[arg(long, default_value = "1,2", value_parser = |s: &str| cpml_system::compose::parse_robots(s).map_err(|e| e.to_string()))]
+    #[arg(long, default_value = "1,2", value_parser = |s: &str| cpml_system::compose::parse_robots(s).map_err(|cpml_system::compose::ComposeError::Robots(why)| why))]
     robots: std::vec::Vec<u32>,
     /// Key expression prefix.
     #[arg(long, default_value = "cpml")]
