@@ -410,10 +410,26 @@ pub fn complete_gatv2_composed(
     negative_slope: f64,
     mask: Option<&Tensor>,
 ) -> Result<Tensor> {
+    gatv2_composed(xl, xr, att, negative_slope, None, mask)
+}
+
+/// The composed attention with an optional `[N,N,H]` bias added to the scores before the
+/// softmax (a large negative value removes an edge) and an optional dropout factor.
+pub(crate) fn gatv2_composed(
+    xl: &Tensor,
+    xr: &Tensor,
+    att: &Tensor,
+    negative_slope: f64,
+    score_bias: Option<&Tensor>,
+    mask: Option<&Tensor>,
+) -> Result<Tensor> {
     let (n, h, c) = xl.dims3()?;
     let z = xl.unsqueeze(0)?.broadcast_add(&xr.unsqueeze(1)?)?; // [i, j, h, c]
     let lrelu = candle_nn::ops::leaky_relu(&z, negative_slope)?;
-    let scores = lrelu.broadcast_mul(&att.reshape((1, 1, h, c))?)?.sum(3)?; // [i, j, h]
+    let mut scores = lrelu.broadcast_mul(&att.reshape((1, 1, h, c))?)?.sum(3)?; // [i, j, h]
+    if let Some(b) = score_bias {
+        scores = (scores + b)?;
+    }
     let mut alpha = candle_nn::ops::softmax(&scores, 1)?;
     if let Some(m) = mask {
         alpha = (alpha * m)?;

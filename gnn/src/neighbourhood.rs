@@ -369,7 +369,7 @@ pub fn neighbour_gatv2_composed(
     graph: &Neighbours,
     mask: Option<&Tensor>,
 ) -> Result<Tensor> {
-    let (n, h, c) = xl.dims3()?;
+    let (n, h, _) = xl.dims3()?;
     let mut bias = vec![-1e30f32; n * n * h];
     for i in 0..n {
         for &j in graph.of(i) {
@@ -379,16 +379,7 @@ pub fn neighbour_gatv2_composed(
         }
     }
     let bias = Tensor::from_vec(bias, (n, n, h), xl.device())?.to_dtype(xl.dtype())?;
-    let z = xl.unsqueeze(0)?.broadcast_add(&xr.unsqueeze(1)?)?; // [i, j, h, c]
-    let lrelu = candle_nn::ops::leaky_relu(&z, negative_slope)?;
-    let scores = (lrelu.broadcast_mul(&att.reshape((1, 1, h, c))?)?.sum(3)? + bias)?;
-    let mut alpha = candle_nn::ops::softmax(&scores, 1)?;
-    if let Some(m) = mask {
-        alpha = (alpha * m)?;
-    }
-    let a = alpha.permute((2, 0, 1))?.contiguous()?; // [h, i, j]
-    let x = xl.permute((1, 0, 2))?.contiguous()?; // [h, j, c]
-    a.matmul(&x)?.permute((1, 0, 2))?.contiguous()?.reshape((n, h, c))
+    crate::attention::gatv2_composed(xl, xr, att, negative_slope, Some(&bias), mask)
 }
 
 #[cfg(test)]

@@ -74,7 +74,9 @@ async fn two_robots_one_link_start_stop_and_report() {
     // the observer on the hub saw every summary the server published
     let seen = report.observed.counts;
     assert!(seen.graph_summaries + 2 >= server.published && seen.graph_summaries > 50, "{seen:?}");
-    assert!(seen.radar > 0 && seen.radar <= received, "{seen:?}");
+    // the server stops before the observer does: a frame still on robot 1's 2 ms link when the
+    // agents end reaches only the observer (it happened once in a full run: 227 seen, 226)
+    assert!(seen.radar > 0 && seen.radar <= received + 2, "{seen:?}");
     assert!(report.observed.radar.is_empty(), "arrivals are recorded only when asked");
     assert!(report.epoch_ns > 0);
 }
