@@ -115,7 +115,16 @@ fn check_endpoint(field: &str, e: &str) -> Result<(), EndpointError> {
     Ok(())
 }
 
+/// What `--print-config` shows instead of a password.
+pub const REDACTED: &str = "<redacted>";
+
 impl EndpointArgs {
+    /// The same settings with the password replaced by [`REDACTED`], for printing: a
+    /// configuration shown on a terminal or in a log never carries the secret.
+    pub fn redacted(&self) -> EndpointArgs {
+        EndpointArgs { password: self.password.as_ref().map(|_| REDACTED.to_owned()), ..self.clone() }
+    }
+
     /// `self` (the command line) over `file` (the config file): every setting given on the
     /// command line wins; lists replace, they do not append.
     pub fn overridden_by(self, cli: EndpointArgs) -> EndpointArgs {
@@ -323,6 +332,14 @@ pub fn init_tracing_with_default(filter: &str) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_printed_config_never_carries_the_password() {
+        let args = EndpointArgs { user: Some("robot1".into()), password: Some("hunter2".into()), ..Default::default() };
+        let shown = toml::to_string(&args.redacted()).unwrap();
+        assert!(!shown.contains("hunter2") && shown.contains(REDACTED) && shown.contains("robot1"), "{shown}");
+        assert_eq!(EndpointArgs::default().redacted().password, None, "no password, nothing to hide");
+    }
 
     #[test]
     fn cli_overrides_file_and_lists_replace() {

@@ -92,7 +92,8 @@ async fn run() -> anyhow::Result<()> {
     }
     config.zenoh = config.zenoh.overridden_by(cli.endpoint);
     if cli.print_config {
-        print!("{}", toml::to_string_pretty(&config).context("serialising the configuration")?);
+        let shown = FusionServerConfig { zenoh: config.zenoh.redacted(), ..config };
+        print!("{}", toml::to_string_pretty(&shown).context("serialising the configuration")?);
         return Ok(());
     }
     let core = config.core_config()?;

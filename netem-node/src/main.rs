@@ -95,7 +95,8 @@ async fn run() -> anyhow::Result<()> {
     let print = cli.print_config;
     let config = cli.into_config()?;
     if print {
-        print!("{}", toml::to_string_pretty(&config).context("serialising the configuration")?);
+        let shown = NetemConfig { zenoh: config.zenoh.redacted(), ..config };
+        print!("{}", toml::to_string_pretty(&shown).context("serialising the configuration")?);
         return Ok(());
     }
     let keys = Keys::new(&config.key_prefix).context("key_prefix")?;

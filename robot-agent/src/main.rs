@@ -122,7 +122,8 @@ impl Cli {
 async fn run() -> anyhow::Result<()> {
     let (config, print) = Cli::parse().into_config()?;
     if print {
-        print!("{}", toml::to_string_pretty(&config).context("serialising the configuration")?);
+        let shown = AgentConfig { zenoh: config.zenoh.redacted(), ..config };
+        print!("{}", toml::to_string_pretty(&shown).context("serialising the configuration")?);
         return Ok(());
     }
     config.session_spec()?; // fail before opening a session

@@ -16,10 +16,12 @@ fn flags_and_env_override_the_file() {
         .arg(&path)
         .args(["--seed", "9", "--clock-offset-ms", "-250", "--print-config"])
         .env("CPML_LAYOUT", "layout3")
+        .env("CPML_ZENOH_PASSWORD", "s3cret-never-printed")
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let printed = String::from_utf8_lossy(&out.stdout);
+    assert!(!printed.contains("s3cret") && printed.contains("password = \"<redacted>\""), "{printed}");
     for line in [
         "id = 2",
         "seed = 9",
