@@ -77,6 +77,7 @@ enum Command {
 
 fn main() -> ExitCode {
     gnn::tune_process(); // before any thread exists: it sets an environment variable
+    cpml_endpoint::quiet_broken_pipe();
     let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
         Ok(rt) => rt,
         Err(e) => return cpml_endpoint::exit_code("cpml", Err(anyhow::anyhow!("starting the async runtime: {e}"))),

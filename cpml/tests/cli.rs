@@ -533,3 +533,20 @@ fn deploy_init_writes_config_and_keeps_passwords_when_a_robot_is_added() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A closed standard output (`cpml netem profiles | head -0`) ends the program quietly with
+/// exit code 0, like any Unix tool, not with a panic report and exit code 101.
+#[test]
+fn a_closed_pipe_ends_quietly() {
+    let dir = std::env::temp_dir().join(format!("cpml-pipe-{}", std::process::id()));
+    let dir_arg = dir.to_str().expect("a UTF-8 temp dir");
+    for args in [&["netem", "profiles"][..], &["deploy", "init", "--out", dir_arg][..]] {
+        let (reader, writer) = std::io::pipe().unwrap();
+        drop(reader); // closed before the program writes: its first write fails
+        let out = cpml().args(args).stdout(writer).stderr(std::process::Stdio::piped()).output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(0), "{args:?}: {stderr}");
+        assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}

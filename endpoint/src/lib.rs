@@ -305,6 +305,25 @@ pub async fn shutdown_signal() {
     tracing::info!("shutting down");
 }
 
+/// Makes a closed standard output (`cpml … | head`) end the program quietly with exit code 0,
+/// as Unix tools do, instead of a panic report and exit code 101: Rust ignores SIGPIPE, so a
+/// write to a closed pipe fails, and `println!` panics on it. Call it first in `main`.
+pub fn quiet_broken_pipe() {
+    let default = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let message = info
+            .payload()
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| info.payload().downcast_ref::<&str>().copied())
+            .unwrap_or("");
+        if message.starts_with("failed printing to stdout") && message.contains("Broken pipe") {
+            std::process::exit(0);
+        }
+        default(info);
+    }));
+}
+
 /// A binary's exit: success, or the error with its causes (`{:#}`) on stderr and exit code 2.
 pub fn exit_code<E: std::fmt::Display>(program: &str, result: Result<(), E>) -> std::process::ExitCode {
     match result {

@@ -109,6 +109,7 @@ async fn run() -> anyhow::Result<()> {
 
 fn main() -> ExitCode {
     gnn::tune_process(); // before any thread exists: it sets an environment variable
+    cpml_endpoint::quiet_broken_pipe();
     cpml_endpoint::init_tracing();
     let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
         Ok(rt) => rt,

@@ -128,6 +128,7 @@ async fn run() -> anyhow::Result<()> {
 
 #[tokio::main]
 async fn main() -> ExitCode {
+    cpml_endpoint::quiet_broken_pipe();
     cpml_endpoint::init_tracing();
     cpml_endpoint::exit_code("netem", run().await)
 }
