@@ -314,11 +314,14 @@ impl RobotState {
         }
     }
 
-    /// Drops the held messages `keep` refuses; returns how many.
-    fn drop_held(&mut self, keep: impl Fn(&Held) -> bool) -> u64 {
+    /// Drops the held messages `keep` refuses, counting them as `unconfirmed_run` rejections.
+    fn drop_held(&mut self, keep: impl Fn(&Held) -> bool, rejected: &mut BTreeMap<&'static str, u64>) {
         let before = self.held.len();
         self.held.retain(keep);
-        (before - self.held.len()) as u64
+        let dropped = (before - self.held.len()) as u64;
+        if dropped > 0 {
+            *rejected.entry("unconfirmed_run").or_default() += dropped;
+        }
     }
 
     /// The clock estimate for messages of `run_id`.
@@ -465,10 +468,7 @@ impl FusionServer {
             // what waits for another run can no longer be trusted: only this run has answered
             let (retired, held) = (std::mem::take(&mut state.retired), std::mem::take(&mut state.held));
             *state = RobotState { run_id: Some(run_id), retired, held, ..RobotState::new(config) };
-            let dropped = state.drop_held(|h| h.run_id == run_id);
-            if dropped > 0 {
-                *self.counters.rejected.entry("unconfirmed_run").or_default() += dropped;
-            }
+            state.drop_held(|h| h.run_id == run_id, &mut self.counters.rejected);
         }
         match state.clock.handle_exchange(exchange) {
             ExchangeOutcome::Used => self.counters.clock_exchanges += 1,
@@ -496,12 +496,8 @@ impl FusionServer {
     /// Forgets (and counts as `unconfirmed_run`) what `robot` holds for longer than the hold
     /// time: a run that has not answered by then never will.
     fn expire_held(&mut self, robot: u32, now_ns: i64) {
-        let Some(state) = self.robots.get_mut(&robot) else {
-            return;
-        };
-        let dropped = state.drop_held(|h| now_ns - h.arrived_ns <= HOLD_NS);
-        if dropped > 0 {
-            *self.counters.rejected.entry("unconfirmed_run").or_default() += dropped;
+        if let Some(state) = self.robots.get_mut(&robot) {
+            state.drop_held(|h| now_ns - h.arrived_ns <= HOLD_NS, &mut self.counters.rejected);
         }
     }
 

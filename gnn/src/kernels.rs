@@ -161,13 +161,20 @@ unsafe fn with_avx2<R>(f: impl FnOnce() -> R) -> R {
     f()
 }
 
-/// Per node, the `[lo, hi)` node span of its graph in a batch stacked along the node axis
-/// (`offsets` must start at 0, rise strictly and end at `n`).
-pub(crate) fn graph_spans(op: &str, offsets: &[usize], n: usize) -> Result<Vec<(usize, usize)>> {
+/// Checks the graph offsets of a batch of `n` nodes: they start at 0, rise strictly and end
+/// at `n`.
+pub(crate) fn check_offsets(op: &str, offsets: &[usize], n: usize) -> Result<()> {
     let valid = offsets.first() == Some(&0) && offsets.last() == Some(&n) && offsets.windows(2).all(|w| w[0] < w[1]);
     if !valid {
         candle_core::bail!("{op}: graph offsets {offsets:?} must start at 0, rise strictly and end at {n}");
     }
+    Ok(())
+}
+
+/// Per node, the `[lo, hi)` node span of its graph in a batch stacked along the node axis
+/// (offsets as [`check_offsets`] wants them).
+pub(crate) fn graph_spans(op: &str, offsets: &[usize], n: usize) -> Result<Vec<(usize, usize)>> {
+    check_offsets(op, offsets, n)?;
     Ok(offsets.windows(2).flat_map(|w| std::iter::repeat_n((w[0], w[1]), w[1] - w[0])).collect())
 }
 

@@ -523,7 +523,7 @@ impl Model {
             Edges::Complete => None,
             Edges::Knn(k) => {
                 let n = x.dim(0).map_err(GnnError::candle)?;
-                crate::kernels::graph_spans("knn", offsets, n).map_err(|e| GnnError::Input(e.to_string()))?;
+                crate::kernels::check_offsets("knn", offsets, n).map_err(|e| GnnError::Input(e.to_string()))?;
                 let centroids = x
                     .narrow(1, CENTROID_COLUMN, 3)
                     .and_then(|c| c.to_dtype(candle_core::DType::F32)?.to_vec2::<f32>())

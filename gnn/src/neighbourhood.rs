@@ -212,7 +212,8 @@ fn dims(shapes: [&Shape; 3], graph: &Neighbours) -> Result<Dims> {
             shapes[2]
         );
     }
-    if graph.nodes() != n || graph.sources.iter().any(|&j| j as usize >= n) {
+    // sources lie within the nodes [`Neighbours::knn`] was given: the node count suffices
+    if graph.nodes() != n {
         candle_core::bail!("neighbour-gatv2: {n} nodes but neighbourhoods for {}", graph.nodes());
     }
     Ok(Dims { n, h, c })
@@ -270,7 +271,8 @@ impl NeighbourOp {
     }
 
     /// Gradients of xl, xr, att from the output gradient `g`: targets in one chunk per
-    /// thread, each with its own d xl (sources are shared between targets).
+    /// thread, each with its own d xl (sources are shared between targets) and the d xr rows
+    /// of its targets only.
     fn backward_rows<T: Real>(&self, x: [&[T]; 3], d: Dims, g: &[T]) -> [Vec<T>; 3] {
         let hc = d.h * d.c;
         let slope = T::of(self.settings.negative_slope);
@@ -281,10 +283,11 @@ impl NeighbourOp {
             .into_par_iter()
             .map(|p| {
                 simd.run(|| {
+                    let targets = p * chunk..((p + 1) * chunk).min(d.n);
                     let (mut dxl, mut dxr, mut datt) =
-                        (vec![T::ZERO; d.n * hc], vec![T::ZERO; d.n * hc], vec![T::ZERO; hc]);
+                        (vec![T::ZERO; d.n * hc], vec![T::ZERO; targets.len() * hc], vec![T::ZERO; hc]);
                     let mut buf = Buffers::new();
-                    for i in p * chunk..((p + 1) * chunk).min(d.n) {
+                    for i in targets.clone() {
                         let sources = self.graph.of(i);
                         buf.fit(sources.len());
                         for h in 0..d.h {
@@ -310,7 +313,7 @@ impl NeighbourOp {
                                     datt[h * d.c + c] += ds * z.fast_max(slope * z);
                                     let dz = ds * att_h[c] * if z > T::ZERO { one } else { slope };
                                     dxl[base + c] += dz;
-                                    dxr[(i * d.h + h) * d.c + c] += dz;
+                                    dxr[((i - targets.start) * d.h + h) * d.c + c] += dz;
                                 }
                             }
                         }
@@ -319,10 +322,11 @@ impl NeighbourOp {
                 })
             })
             .collect();
-        let (mut dxl, mut dxr, mut datt) = (vec![T::ZERO; d.n * hc], vec![T::ZERO; d.n * hc], vec![T::ZERO; hc]);
+        // the parts' d xr rows are consecutive, in target order
+        let (mut dxl, mut dxr, mut datt) = (vec![T::ZERO; d.n * hc], Vec::with_capacity(d.n * hc), vec![T::ZERO; hc]);
         for (a, b, c) in parts {
             dxl.iter_mut().zip(&a).for_each(|(o, v)| *o += *v);
-            dxr.iter_mut().zip(&b).for_each(|(o, v)| *o += *v);
+            dxr.extend(b);
             datt.iter_mut().zip(&c).for_each(|(o, v)| *o += *v);
         }
         [dxl, dxr, datt]
