@@ -23,9 +23,7 @@ impl ClientArgs {
     /// The keys, the open session and the timeout.
     pub async fn open(&self) -> anyhow::Result<(Keys, zenoh::Session, Duration)> {
         let keys = Keys::new(&self.key_prefix)?;
-        let zenoh = zenoh::open(self.endpoint.to_zenoh_config()?)
-            .await
-            .map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))?;
+        let zenoh = self.endpoint.open_session(self.endpoint.to_zenoh_config()?, Duration::ZERO).await?;
         Ok((keys, zenoh, Duration::from_millis(self.timeout_ms)))
     }
 }

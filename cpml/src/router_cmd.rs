@@ -25,7 +25,7 @@ pub async fn run(args: RouterArgs) -> anyhow::Result<()> {
     if endpoint.listen.is_empty() && endpoint.zenoh_config.is_none() {
         endpoint.listen = vec!["tcp/0.0.0.0:7447".into()];
     }
-    let config = endpoint.to_zenoh_config()?;
+    let config = endpoint.to_receiving_zenoh_config()?;
     let router = zenoh::open(config).await.map_err(|e| anyhow::anyhow!("starting the router: {e}"))?;
     tracing::info!(zid = %router.zid(), "router up");
     cpml_endpoint::shutdown_signal().await;

@@ -74,6 +74,11 @@ pub struct EndpointArgs {
     /// command line, where other users of the machine can read it).
     #[arg(long = "zenoh-password", env = "CPML_ZENOH_PASSWORD", value_name = "PASSWORD", hide_env_values = true)]
     pub password: Option<String>,
+    /// Seconds to keep trying when the session cannot connect at start (a client whose
+    /// router is not up yet) [default: 30 for the servers, agents and links; 0 for cpml's
+    /// commands].
+    #[arg(long = "connect-retry-s", env = "CPML_CONNECT_RETRY_S", value_name = "SECONDS")]
+    pub connect_retry_s: Option<f64>,
 }
 
 /// An endpoint setting Zenoh refused.
@@ -87,6 +92,9 @@ pub enum EndpointError {
         /// Zenoh's message.
         message: String,
     },
+    /// The session did not open (the message says what to check).
+    #[error("{0}")]
+    Open(String),
     /// A field has an invalid value.
     #[error("{field} = {value}: {message}")]
     Field {
@@ -137,6 +145,7 @@ impl EndpointArgs {
             no_multicast_scouting: cli.no_multicast_scouting || self.no_multicast_scouting,
             user: cli.user.or(self.user),
             password: cli.password.or(self.password),
+            connect_retry_s: cli.connect_retry_s.or(self.connect_retry_s),
         }
     }
 
@@ -200,6 +209,39 @@ impl EndpointArgs {
     }
 }
 
+/// The largest message a CPML server or router reassembles from the network, bytes. Zenoh's
+/// own default is 1 GiB; every CPML message is far below this, so a larger one can only be a
+/// mistake or an attack, and Zenoh's defragmenter drops it before it takes that memory.
+pub const MAX_MESSAGE_BYTES: usize = 1 << 20;
+
+const MAX_MESSAGE_KEY: &str = "transport/link/rx/max_message_size";
+
+/// Lowers Zenoh's receive limit (`transport/link/rx/max_message_size`) to
+/// [`MAX_MESSAGE_BYTES`] unless the configuration (a file or `--cfg`) already set its own.
+pub fn limit_message_size(config: &mut zenoh::Config) -> Result<(), EndpointError> {
+    let zenoh_default = (1usize << 30).to_string();
+    let current = config.get_json(MAX_MESSAGE_KEY).unwrap_or_default();
+    if current == zenoh_default {
+        config.insert_json5(MAX_MESSAGE_KEY, &MAX_MESSAGE_BYTES.to_string()).map_err(|e| EndpointError::Field {
+            field: MAX_MESSAGE_KEY.to_owned(),
+            value: MAX_MESSAGE_BYTES.to_string(),
+            message: e.to_string(),
+        })?;
+    }
+    Ok(())
+}
+
+impl EndpointArgs {
+    /// The Zenoh configuration of a session that receives from robots it cannot trust (the
+    /// fusion server, a router): [`EndpointArgs::to_zenoh_config`] with
+    /// [`limit_message_size`].
+    pub fn to_receiving_zenoh_config(&self) -> Result<zenoh::Config, EndpointError> {
+        let mut config = self.to_zenoh_config()?;
+        limit_message_size(&mut config)?;
+        Ok(config)
+    }
+}
+
 impl EndpointArgs {
     /// A peer that finds others only through `listen` / `connect` (no multicast scouting):
     /// what in-process demos and loopback tests use.
@@ -224,6 +266,66 @@ impl EndpointArgs {
             connect: connect.to_vec(),
             no_multicast_scouting: true,
             ..Default::default()
+        }
+    }
+}
+
+/// How long the long-running binaries keep trying to connect at start unless told otherwise.
+pub const DEFAULT_CONNECT_RETRY: std::time::Duration = std::time::Duration::from_secs(30);
+
+impl EndpointArgs {
+    /// Opens the session `config` describes (built from these args), trying again with a
+    /// growing pause (0.25 s doubling to 4 s) for `connect_retry_s` seconds, or `default_retry`
+    /// when unset, while it cannot connect; each failed try is logged with what to check.
+    pub async fn open_session(
+        &self,
+        config: zenoh::Config,
+        default_retry: std::time::Duration,
+    ) -> Result<zenoh::Session, EndpointError> {
+        let retry = match self.connect_retry_s {
+            Some(s) if s.is_finite() && (0.0..=86_400.0).contains(&s) => std::time::Duration::from_secs_f64(s),
+            Some(s) => {
+                return Err(EndpointError::Field {
+                    field: "connect-retry-s".into(),
+                    value: s.to_string(),
+                    message: "must be a number of seconds in [0, 86400]".into(),
+                })
+            }
+            None => default_retry,
+        };
+        let deadline = tokio::time::Instant::now() + retry;
+        let mut pause = std::time::Duration::from_millis(250);
+        loop {
+            match zenoh::open(config.clone()).await {
+                Ok(session) => return Ok(session),
+                Err(e) => {
+                    let message = self.explain_open_failure(&e.to_string());
+                    if tokio::time::Instant::now() + pause > deadline {
+                        return Err(EndpointError::Open(message));
+                    }
+                    tracing::warn!("{message}; trying again in {:.2} s", pause.as_secs_f64());
+                    tokio::time::sleep(pause).await;
+                    pause = (pause * 2).min(std::time::Duration::from_secs(4));
+                }
+            }
+        }
+    }
+
+    /// Zenoh's message for a session that did not open, with what to check: a client that
+    /// cannot connect may have the wrong endpoint, a router that is not up, or a login the
+    /// router refused (Zenoh reports all three alike).
+    fn explain_open_failure(&self, zenoh: &str) -> String {
+        let endpoints = self.connect.join(",");
+        match (zenoh.contains("Unable to connect"), &self.user) {
+            (true, Some(user)) => format!(
+                "cannot connect to {endpoints} as user {user:?}: is the router up there, and are the user and \
+                 password the router's (a refused login looks like an unreachable router)? Zenoh: {zenoh}"
+            ),
+            (true, None) => format!(
+                "cannot connect to {endpoints}: is a router or peer listening there (a router that requires a \
+                 login refuses sessions without --zenoh-user)? Zenoh: {zenoh}"
+            ),
+            (false, _) => format!("opening the zenoh session: {zenoh}"),
         }
     }
 }
@@ -401,5 +503,15 @@ mod tests {
         assert_eq!(get("listen/endpoints"), "[\"tcp/127.0.0.1:0\",\"udp/127.0.0.1:0\"]");
         assert_eq!(get("scouting/multicast/enabled"), "false");
         assert_eq!(get("timestamping/enabled"), "true");
+    }
+
+    #[test]
+    fn receiving_sessions_reassemble_at_most_a_mebibyte_unless_told_otherwise() {
+        let limit = |args: &EndpointArgs| args.to_receiving_zenoh_config().unwrap().get_json(MAX_MESSAGE_KEY).unwrap();
+        assert_eq!(limit(&EndpointArgs::default()), MAX_MESSAGE_BYTES.to_string());
+        let own = EndpointArgs { cfg: vec![format!("{MAX_MESSAGE_KEY}:4096")], ..Default::default() };
+        assert_eq!(limit(&own), "4096", "the operator's own limit stands");
+        let plain = EndpointArgs::default().to_zenoh_config().unwrap().get_json(MAX_MESSAGE_KEY).unwrap();
+        assert_eq!(plain, (1u64 << 30).to_string(), "other sessions keep Zenoh's default");
     }
 }

@@ -70,8 +70,8 @@ fn graphs(c: &mut Criterion) {
     });
 }
 
-/// Wire messages of one robot in capture order, with their server arrival times.
-fn messages(session: &Session, clock: ClockModel, id: u32, seconds: f64) -> Vec<(i64, bool, Vec<u8>)> {
+/// Wire messages of one robot in capture order: (server arrival time, robot, radar?, bytes).
+fn messages(session: &Session, clock: ClockModel, id: u32, seconds: f64) -> Vec<(i64, u32, bool, Vec<u8>)> {
     let build = MessageBuilder { session, clock, epoch_unix_ns: 0, run_id: 0 };
     let (mut rs, mut ps) = (0, 0);
     session
@@ -81,11 +81,11 @@ fn messages(session: &Session, clock: ClockModel, id: u32, seconds: f64) -> Vec<
             match e {
                 Event::Radar(k) => {
                     rs += 1;
-                    (at, true, wire::encode(&build.radar(id, k, rs - 1, PointCodec::QuantDeltaRice).unwrap()))
+                    (at, id, true, wire::encode(&build.radar(id, k, rs - 1, PointCodec::QuantDeltaRice).unwrap()))
                 }
                 Event::Pose(k) => {
                     ps += 1;
-                    (at, false, wire::encode(&build.pose(id, k, ps - 1)))
+                    (at, id, false, wire::encode(&build.pose(id, k, ps - 1)))
                 }
             }
         })
@@ -96,7 +96,7 @@ fn cycles(c: &mut Criterion) {
     let session =
         Session::new(SessionSpec::new(Layout::load("layout1").unwrap(), Scenario::HorizontalDiagonal, 2)).unwrap();
     let clock = ClockModel::default();
-    let mut all: Vec<(i64, bool, Vec<u8>)> =
+    let mut all: Vec<(i64, u32, bool, Vec<u8>)> =
         session.robot_ids().flat_map(|id| messages(&session, clock, id, 30.0)).collect();
     all.sort_by_key(|m| m.0);
     let fresh = || {
@@ -110,11 +110,11 @@ fn cycles(c: &mut Criterion) {
     let mut n_cycles = 0usize;
     {
         let mut s = fresh();
-        for (at, radar, bytes) in &all {
+        for (at, robot, radar, bytes) in &all {
             if *radar {
-                s.handle_radar(*at, None, bytes).unwrap();
+                s.handle_radar(*at, Some(*robot), bytes).unwrap();
             } else {
-                s.handle_pose(*at, None, bytes).unwrap();
+                s.handle_pose(*at, Some(*robot), bytes).unwrap();
             }
             while let Some(cy) = s.poll_cycle(&mut ()) {
                 points += cy.sources.iter().map(|s| s.points).sum::<usize>();
@@ -131,11 +131,11 @@ fn cycles(c: &mut Criterion) {
                 let mut s = fresh();
                 let start = Instant::now();
                 let mut produced = 0u64;
-                for (at, radar, bytes) in &all {
+                for (at, robot, radar, bytes) in &all {
                     if *radar {
-                        let _ = s.handle_radar(*at, None, bytes);
+                        let _ = s.handle_radar(*at, Some(*robot), bytes);
                     } else {
-                        let _ = s.handle_pose(*at, None, bytes);
+                        let _ = s.handle_pose(*at, Some(*robot), bytes);
                     }
                     while let Some(cy) = s.poll_cycle(&mut ()) {
                         black_box(&cy);

@@ -92,6 +92,9 @@ pub enum Rejection {
     /// A robot the server does not serve.
     #[error("robot {0} is not served here")]
     UnknownRobot(u32),
+    /// The key names no robot (its id part is not a robot id written canonically).
+    #[error("the key names no robot")]
+    BadKey,
     /// The header's robot id differs from the key's.
     #[error("header says robot {header} but the key says robot {key}")]
     KeyMismatch {
@@ -136,6 +139,7 @@ impl Rejection {
         match self {
             Rejection::Wire(e) => e.kind(),
             Rejection::UnknownRobot(_) => "unknown_robot",
+            Rejection::BadKey => "bad_key",
             Rejection::KeyMismatch { .. } => "key_mismatch",
             Rejection::DuplicateSeq(_) => "duplicate_seq",
             Rejection::TimestampBackwards { .. } => "timestamp_backwards",
@@ -526,8 +530,10 @@ impl FusionServer {
         let h = header.ok_or(Rejection::Wire(WireError::MissingHeader))?;
         let robot = h.robot_id;
         let state = self.robots.get(&robot).ok_or(Rejection::UnknownRobot(robot))?;
-        if let Some(k) = key_robot.filter(|k| *k != robot) {
-            return Err(Rejection::KeyMismatch { header: robot, key: k });
+        match key_robot {
+            Some(k) if k == robot => {}
+            Some(k) => return Err(Rejection::KeyMismatch { header: robot, key: k }),
+            None => return Err(Rejection::BadKey),
         }
         if state.retired.contains(&h.run_id) {
             return Err(Rejection::StaleRun { robot, run_id: h.run_id });
@@ -583,8 +589,20 @@ impl FusionServer {
         s.last_stamp_ns = Some(stamp_ns);
     }
 
-    /// A pose message that arrived at `now_ns` on a key naming `key_robot`.
+    /// Checks the robot a message's key names before its bytes are looked at: a key that
+    /// names no robot is `bad_key`, one naming a robot not served here `unknown_robot`.
+    fn check_key(&mut self, key_robot: Option<u32>) -> Result<(), Rejection> {
+        match key_robot {
+            None => Err(self.reject(Rejection::BadKey)),
+            Some(robot) if !self.serves(robot) => Err(self.reject(Rejection::UnknownRobot(robot))),
+            Some(_) => Ok(()),
+        }
+    }
+
+    /// A pose message that arrived at `now_ns` on a key naming `key_robot` (`None`: a key
+    /// whose id part names no robot, rejected as `bad_key`).
     pub fn handle_pose(&mut self, now_ns: i64, key_robot: Option<u32>, bytes: &[u8]) -> Result<(), Rejection> {
+        self.check_key(key_robot)?;
         let pose = wire::decode_pose(bytes).map_err(|e| self.reject(e.into()))?;
         let Some((robot, seq, stamp, server_ns)) =
             self.admit_or_hold(now_ns, key_robot, pose.header.as_ref(), StreamKind::Pose, bytes)?
@@ -603,8 +621,10 @@ impl FusionServer {
         Ok(())
     }
 
-    /// A radar frame that arrived at `now_ns` on a key naming `key_robot`.
+    /// A radar frame that arrived at `now_ns` on a key naming `key_robot` (`None`: a key
+    /// whose id part names no robot, rejected as `bad_key`).
     pub fn handle_radar(&mut self, now_ns: i64, key_robot: Option<u32>, bytes: &[u8]) -> Result<(), Rejection> {
+        self.check_key(key_robot)?;
         let (frame, points) = wire::decode_radar_frame(bytes).map_err(|e| self.reject(e.into()))?;
         let Some((robot, seq, stamp, server_ns)) =
             self.admit_or_hold(now_ns, key_robot, frame.header.as_ref(), StreamKind::Radar, bytes)?
@@ -812,16 +832,16 @@ mod tests {
         let mut s = server();
         s.handle_clock_exchange(1, 0xa, exchange_at(0, 0));
         for k in 0..100 {
-            s.handle_pose(k * 10 * MS, None, &run_pose(1, 0xa, k as u64, k * 10 * MS)).unwrap();
+            s.handle_pose(k * 10 * MS, Some(1), &run_pose(1, 0xa, k as u64, k * 10 * MS)).unwrap();
         }
         // the robot restarts: sequence numbers from 0, a new run; held until its clock answers
-        s.handle_pose(1_000 * MS, None, &run_pose(1, 0xb, 0, 1_000 * MS)).unwrap();
+        s.handle_pose(1_000 * MS, Some(1), &run_pose(1, 0xb, 0, 1_000 * MS)).unwrap();
         assert_eq!(s.counters().poses, 100, "held, not trusted before the run's clock answer");
         s.handle_clock_exchange(1, 0xb, exchange_at(1_001 * MS, 0));
         assert_eq!((s.counters().poses, s.counters().restarts, s.run_id(1)), (101, 1, Some(0xb)));
-        s.handle_pose(1_010 * MS, None, &run_pose(1, 0xb, 1, 1_010 * MS)).unwrap();
+        s.handle_pose(1_010 * MS, Some(1), &run_pose(1, 0xb, 1, 1_010 * MS)).unwrap();
         assert_eq!(
-            s.handle_pose(1_020 * MS, None, &run_pose(1, 0xa, 100, 1_020 * MS)).unwrap_err().kind(),
+            s.handle_pose(1_020 * MS, Some(1), &run_pose(1, 0xa, 100, 1_020 * MS)).unwrap_err().kind(),
             "stale_run"
         );
         s.handle_clock_exchange(1, 0xa, exchange_at(1_030 * MS, 0));
@@ -834,13 +854,13 @@ mod tests {
     fn a_run_nobody_answered_for_is_never_trusted() {
         let mut s = server();
         s.handle_clock_exchange(1, 0xa, exchange_at(0, 0));
-        s.handle_pose(MS, None, &run_pose(1, 0xa, 0, MS)).unwrap();
+        s.handle_pose(MS, Some(1), &run_pose(1, 0xa, 0, MS)).unwrap();
         for k in 0..(UNSYNCED_CAPACITY as u64 + 3) {
             // a forged run with sequence numbers far ahead: held, then counted
-            s.handle_pose(2 * MS, None, &run_pose(1, 0xf, 1_000 + k, 2 * MS)).ok();
+            s.handle_pose(2 * MS, Some(1), &run_pose(1, 0xf, 1_000 + k, 2 * MS)).ok();
         }
         assert_eq!(s.counters().rejected.get("unsynchronised"), Some(&3));
-        s.handle_pose(3 * MS, None, &run_pose(1, 0xa, 1, 3 * MS)).unwrap();
+        s.handle_pose(3 * MS, Some(1), &run_pose(1, 0xa, 1, 3 * MS)).unwrap();
         assert_eq!((s.counters().poses, s.run_id(1)), (2, Some(0xa)), "the genuine run goes on");
         assert!(s.counters().seq_gaps.is_empty());
     }
@@ -849,13 +869,13 @@ mod tests {
     fn a_future_stamp_is_rejected_and_moves_no_mark() {
         let mut s = server();
         s.handle_clock_exchange(1, 0, exchange_at(0, 0));
-        s.handle_pose(10 * MS, None, &pose(1, 0, 10 * MS)).unwrap();
+        s.handle_pose(10 * MS, Some(1), &pose(1, 0, 10 * MS)).unwrap();
         let day_ns = 86_400_000 * MS;
-        assert_eq!(s.handle_pose(20 * MS, None, &pose(1, 1, day_ns)).unwrap_err().kind(), "future_timestamp");
-        assert_eq!(s.handle_radar(20 * MS, None, &radar(1, 0, day_ns)).unwrap_err().kind(), "future_timestamp");
+        assert_eq!(s.handle_pose(20 * MS, Some(1), &pose(1, 1, day_ns)).unwrap_err().kind(), "future_timestamp");
+        assert_eq!(s.handle_radar(20 * MS, Some(1), &radar(1, 0, day_ns)).unwrap_err().kind(), "future_timestamp");
         // the genuine stream goes on: the next sequence number and stamp are accepted, no gap
-        s.handle_pose(30 * MS, None, &pose(1, 1, 30 * MS)).unwrap();
-        s.handle_radar(30 * MS, None, &radar(1, 0, 25 * MS)).unwrap();
+        s.handle_pose(30 * MS, Some(1), &pose(1, 1, 30 * MS)).unwrap();
+        s.handle_radar(30 * MS, Some(1), &radar(1, 0, 25 * MS)).unwrap();
         assert_eq!((s.counters().poses, s.counters().radar_frames), (2, 1));
         assert!(s.counters().seq_gaps.is_empty());
     }
@@ -868,17 +888,17 @@ mod tests {
             s.handle_clock_exchange(1, 0, exchange_at(t, 0));
             t += 100 * MS;
         }
-        s.handle_pose(t, None, &pose(1, 0, t)).unwrap();
+        s.handle_pose(t, Some(1), &pose(1, 0, t)).unwrap();
         // the robot's clock steps back 5 s: its stamps look old until the estimate follows
         let step = -5_000 * MS;
         assert_eq!(
-            s.handle_pose(t + 10 * MS, None, &pose(1, 1, t + 10 * MS + step)).unwrap_err().kind(),
+            s.handle_pose(t + 10 * MS, Some(1), &pose(1, 1, t + 10 * MS + step)).unwrap_err().kind(),
             "timestamp_backwards"
         );
         s.handle_clock_exchange(1, 0, exchange_at(t + 20 * MS, step));
         s.handle_clock_exchange(1, 0, exchange_at(t + 120 * MS, step));
         assert_eq!(s.counters().clock_steps, 1);
-        s.handle_pose(t + 130 * MS, None, &pose(1, 2, t + 130 * MS + step)).unwrap();
+        s.handle_pose(t + 130 * MS, Some(1), &pose(1, 2, t + 130 * MS + step)).unwrap();
         let e = s.clock_estimate(1).unwrap();
         assert!((e.offset_at(t) - step as f64).abs() < 100_000.0, "{e:?}");
     }
@@ -887,9 +907,9 @@ mod tests {
     fn messages_before_the_first_clock_estimate_are_held_then_replayed() {
         let mut s = server();
         for k in 0..3 {
-            s.handle_pose(1_000 + k, None, &pose(1, k as u64, 10_000_000 * k)).unwrap();
+            s.handle_pose(1_000 + k, Some(1), &pose(1, k as u64, 10_000_000 * k)).unwrap();
         }
-        s.handle_radar(2_000, None, &radar(1, 0, 5_000_000)).unwrap();
+        s.handle_radar(2_000, Some(1), &radar(1, 0, 5_000_000)).unwrap();
         assert_eq!((s.counters().poses, s.counters().radar_frames), (0, 0), "held, not yet accepted");
         assert!(s.counters().rejected.is_empty());
         // robot clock = server clock: the estimate releases everything, in arrival order
@@ -902,7 +922,7 @@ mod tests {
     fn the_hold_is_bounded_and_counts_what_it_cannot_keep() {
         let mut s = server();
         for k in 0..(UNSYNCED_CAPACITY as u64 + 10) {
-            s.handle_pose(k as i64, None, &pose(2, k, k as i64 * 5_000_000)).ok();
+            s.handle_pose(k as i64, Some(2), &pose(2, k, k as i64 * 5_000_000)).ok();
         }
         assert_eq!(s.counters().rejected.get("unsynchronised"), Some(&10));
     }
@@ -911,13 +931,20 @@ mod tests {
     fn rejections_change_no_state() {
         let mut s = server();
         s.handle_clock_exchange(1, 0, Exchange { t1: 0, t2: 100, t3: 200, t4: 300 });
-        s.handle_pose(0, None, &pose(1, 5, 1_000_000)).unwrap();
+        s.handle_pose(0, Some(1), &pose(1, 5, 1_000_000)).unwrap();
         // an older stamp with a newer seq is rejected; the stream's state stays at seq 5
-        assert_eq!(s.handle_pose(0, None, &pose(1, 9, 10)).unwrap_err().kind(), "timestamp_backwards");
-        s.handle_pose(0, None, &pose(1, 6, 2_000_000)).unwrap();
+        assert_eq!(s.handle_pose(0, Some(1), &pose(1, 9, 10)).unwrap_err().kind(), "timestamp_backwards");
+        s.handle_pose(0, Some(1), &pose(1, 6, 2_000_000)).unwrap();
         assert!(s.counters().seq_gaps.is_empty(), "seq 6 follows 5: the rejected 9 left no trace");
         assert_eq!(s.handle_pose(0, Some(2), &pose(1, 7, 3_000_000)).unwrap_err().kind(), "key_mismatch");
-        assert_eq!(s.handle_radar(0, None, &radar(3, 0, 0)).unwrap_err().kind(), "unknown_robot");
-        assert_eq!(s.counters().poses, 2);
+        assert_eq!(s.handle_radar(0, Some(3), &radar(3, 0, 0)).unwrap_err().kind(), "unknown_robot");
+        // a key that names no robot, carrying robot 1's next message: refused before decoding
+        assert_eq!(s.handle_pose(0, None, &pose(1, 100, 9_000_000)).unwrap_err().kind(), "bad_key");
+        // an unknown robot's key is refused before its bytes are looked at
+        assert_eq!(s.handle_radar(0, Some(3), b"garbage").unwrap_err().kind(), "unknown_robot");
+        s.handle_pose(0, Some(1), &pose(1, 7, 4_000_000)).unwrap();
+        assert!(s.counters().seq_gaps.is_empty(), "the refused seq 100 moved no mark");
+        assert_eq!(s.counters().poses, 3);
+        assert!(!s.counters().rejected.contains_key("decode"));
     }
 }

@@ -58,6 +58,8 @@ pub struct FusionServerConfig {
     pub model: crate::occupancy::ModelConfig,
     /// The persistent occupancy map and its queries.
     pub map: occupancy_map::MapConfig,
+    /// Where the map survives a restart (off unless `file` is set).
+    pub map_snapshot: crate::map_service::SnapshotConfig,
     /// Record every message received and published to this file (docs/recording.md); an
     /// existing recording is appended to.
     pub record: Option<std::path::PathBuf>,
@@ -85,6 +87,7 @@ impl Default for FusionServerConfig {
             axis_maps: BTreeMap::new(),
             model: crate::occupancy::ModelConfig::default(),
             map: occupancy_map::MapConfig::default(),
+            map_snapshot: Default::default(),
             record: None,
             zenoh: EndpointArgs::default(),
         }
@@ -141,6 +144,7 @@ impl FusionServerConfig {
         core.labeller = self.labeller;
         core.graph = self.graph;
         self.map.validate().map_err(|e| invalid(e.field, e.message))?;
+        self.map_snapshot.validate()?;
         for f in &core.filters {
             f.validate().map_err(|e| invalid("filters", e.to_string()))?;
         }

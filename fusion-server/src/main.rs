@@ -50,6 +50,10 @@ struct Cli {
     /// Record every message received and published to this file (appended if it exists).
     #[arg(long, env = "CPML_SERVER_RECORD", value_name = "FILE")]
     record: Option<PathBuf>,
+    /// Keep the occupancy map in this file across restarts: restored at start, written every
+    /// `[map_snapshot] interval_s` (5 s) and at shutdown.
+    #[arg(long, env = "CPML_MAP_SNAPSHOT", value_name = "FILE")]
+    map_snapshot: Option<PathBuf>,
     /// Print the effective configuration as TOML and exit.
     #[arg(long)]
     print_config: bool,
@@ -90,6 +94,9 @@ async fn run() -> anyhow::Result<()> {
     if cli.record.is_some() {
         config.record = cli.record;
     }
+    if cli.map_snapshot.is_some() {
+        config.map_snapshot.file = cli.map_snapshot;
+    }
     config.zenoh = config.zenoh.overridden_by(cli.endpoint);
     if cli.print_config {
         let shown = FusionServerConfig { zenoh: config.zenoh.redacted(), ..config };
@@ -98,9 +105,10 @@ async fn run() -> anyhow::Result<()> {
     }
     let core = config.core_config()?;
     config.model.load(&core.graph, core.robots.len())?; // a bad model file fails before Zenoh starts
-    let zenoh = zenoh::open(config.zenoh.to_zenoh_config()?)
-        .await
-        .map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))?;
+    let zenoh = config
+        .zenoh
+        .open_session(config.zenoh.to_receiving_zenoh_config()?, cpml_endpoint::DEFAULT_CONNECT_RETRY)
+        .await?;
     let report = fusion_server::shell::run(&config, &zenoh, cpml_endpoint::shutdown_signal()).await?;
     zenoh.close().await.map_err(|e| anyhow::anyhow!("closing the zenoh session: {e}"))?;
     tracing::info!(cycles = report.counters.cycles, rejected = ?report.counters.rejected, "done");

@@ -2,7 +2,17 @@
 //! [`occupancy_map::OccupancyMap`], integrates every published occupancy frame and answers the
 //! `<prefix>/occupancy/map` queryable (parameters in `docs/map.md`). Frames and queries reach it
 //! through one bounded channel, so a query sees the map after every frame published before it.
+//!
+//! With `[map_snapshot] file` set, the map is restored from that file at start and written to
+//! it every `interval_s` (when it changed) and once more when the server stops, each time to a
+//! temporary file that is synced and then renamed over the old one: a crash at any moment
+//! leaves the previous snapshot or the new one, never a torn file, and a restart loses at most
+//! one interval of frames.
 
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
 use tokio::sync::mpsc;
 use zenoh::Wait;
 
@@ -43,6 +53,105 @@ pub struct MapCounts {
     pub query_errors: u64,
     /// Frames or queries dropped because the task was behind.
     pub dropped: u64,
+    /// Voxels restored from the snapshot at start (0: the map started empty).
+    pub restored_voxels: u64,
+    /// Snapshots written.
+    pub snapshots: u64,
+    /// Snapshots that could not be written (logged; the previous one stays).
+    pub snapshot_failures: u64,
+    /// Snapshot files refused at start (set aside as `<file>.refused`, logged).
+    pub snapshot_refused: u64,
+}
+
+/// The `[map_snapshot]` table: where the map survives a restart.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SnapshotConfig {
+    /// The snapshot file; none: the map lives only in memory.
+    pub file: Option<PathBuf>,
+    /// Seconds between snapshots (only when the map changed).
+    pub interval_s: f64,
+}
+
+impl Default for SnapshotConfig {
+    fn default() -> Self {
+        SnapshotConfig { file: None, interval_s: 5.0 }
+    }
+}
+
+impl SnapshotConfig {
+    /// Checks the interval (0.1 s .. 1 h).
+    pub fn validate(&self) -> Result<(), crate::config::ConfigError> {
+        match self.interval_s.is_finite() && (0.1..=3600.0).contains(&self.interval_s) {
+            true => Ok(()),
+            false => Err(crate::config::ConfigError::Invalid {
+                field: "map_snapshot.interval_s",
+                message: format!("{} must be in [0.1, 3600] s", self.interval_s),
+            }),
+        }
+    }
+}
+
+/// Why the map could not start from, or keep, its snapshot file.
+#[derive(Debug, thiserror::Error)]
+#[error("map_snapshot.file {path}: {message}")]
+pub struct SnapshotFileError {
+    path: String,
+    message: String,
+}
+
+/// Writes `bytes` to `path` so that a crash leaves either the old file or the new one.
+fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    use std::io::Write;
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    let mut file = std::fs::File::create(&tmp)?;
+    file.write_all(bytes)?;
+    file.sync_all()?;
+    std::fs::rename(&tmp, path)?;
+    // the rename itself is durable once the directory is synced
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::File::open(dir)?.sync_all()?;
+    }
+    Ok(())
+}
+
+/// The map to start with: restored from the snapshot file when there is one that fits
+/// (one that does not is set aside as `<file>.refused` and the map starts empty), checked
+/// writable by writing it back at once, so a bad path fails the start, not the first snapshot.
+pub(crate) fn initial_map(
+    config: &SnapshotConfig,
+    map_config: occupancy_map::MapConfig,
+    voxel_m: f64,
+    counts: &mut MapCounts,
+) -> Result<OccupancyMap, SnapshotFileError> {
+    let empty = || OccupancyMap::new(map_config, voxel_m);
+    let invalid = |e: occupancy_map::MapConfigError| SnapshotFileError { path: "-".into(), message: e.to_string() };
+    let Some(path) = &config.file else { return empty().map_err(invalid) };
+    let failed = |message: String| SnapshotFileError { path: path.display().to_string(), message };
+    let map = match std::fs::read(path) {
+        Ok(bytes) => match OccupancyMap::restore(map_config, voxel_m, &bytes) {
+            Ok(map) => {
+                (counts.restored_voxels, counts.voxels) = (map.len() as u64, map.len() as u64);
+                counts.frames = 0;
+                tracing::info!(file = %path.display(), voxels = map.len(), frames = map.frames(), "map restored");
+                map
+            }
+            Err(e) => {
+                let mut aside = path.as_os_str().to_owned();
+                aside.push(".refused");
+                std::fs::rename(path, &aside).map_err(|io| failed(format!("{e}; setting it aside failed: {io}")))?;
+                counts.snapshot_refused += 1;
+                tracing::error!(file = %path.display(), "map snapshot refused, kept as {}: {e}; starting empty", PathBuf::from(&aside).display());
+                empty().map_err(invalid)?
+            }
+        },
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => empty().map_err(invalid)?,
+        Err(e) => return Err(failed(format!("cannot read it: {e}"))),
+    };
+    write_atomic(path, &map.snapshot()).map_err(|e| failed(format!("cannot write it: {e}")))?;
+    Ok(map)
 }
 
 /// Hands an input to the map task without waiting; a query that does not fit gets an error
@@ -56,9 +165,48 @@ pub(crate) fn offer(tx: &mpsc::Sender<MapInput>, input: MapInput, counts: &Share
     }
 }
 
-/// Owns the map until every sender is gone.
-pub(crate) async fn map_task(mut map: OccupancyMap, mut inputs: mpsc::Receiver<MapInput>, counts: Shared<MapCounts>) {
-    while let Some(input) = inputs.recv().await {
+/// Writes a snapshot of `map` to `path` on the blocking pool; counts the outcome.
+async fn write_snapshot(map: &OccupancyMap, path: &Path, counts: &Shared<MapCounts>) {
+    let (bytes, target) = (map.snapshot(), path.to_owned());
+    let written = tokio::task::spawn_blocking(move || write_atomic(&target, &bytes)).await;
+    let mut c = lock(counts);
+    match written {
+        Ok(Ok(())) => c.snapshots += 1,
+        Ok(Err(e)) => {
+            c.snapshot_failures += 1;
+            tracing::warn!(file = %path.display(), "map snapshot not written (the previous one stays): {e}");
+        }
+        Err(e) => {
+            c.snapshot_failures += 1;
+            tracing::warn!("the map snapshot writer failed: {e}");
+        }
+    }
+}
+
+/// Owns the map until every sender is gone, snapshotting it as `snapshot` says (and once
+/// more at the end).
+pub(crate) async fn map_task(
+    mut map: OccupancyMap,
+    mut inputs: mpsc::Receiver<MapInput>,
+    counts: Shared<MapCounts>,
+    snapshot: SnapshotConfig,
+) {
+    let mut tick = tokio::time::interval(Duration::from_secs_f64(snapshot.interval_s));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    tick.reset(); // the start already wrote one
+    let mut snapshotted_frames = map.frames();
+    loop {
+        let input = tokio::select! {
+            input = inputs.recv() => input,
+            _ = tick.tick(), if snapshot.file.is_some() => {
+                if let Some(path) = snapshot.file.as_deref().filter(|_| map.frames() != snapshotted_frames) {
+                    write_snapshot(&map, path, &counts).await;
+                    snapshotted_frames = map.frames();
+                }
+                continue;
+            }
+        };
+        let Some(input) = input else { break };
         match input {
             MapInput::Frame(frame) => {
                 let result = map.integrate(&frame);
@@ -92,5 +240,8 @@ pub(crate) async fn map_task(mut map: OccupancyMap, mut inputs: mpsc::Receiver<M
                 }
             }
         }
+    }
+    if let Some(path) = &snapshot.file {
+        write_snapshot(&map, path, &counts).await;
     }
 }

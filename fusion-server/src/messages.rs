@@ -10,7 +10,7 @@ use fusion_core::server::{Cycle, FusionServer, Stage, Stopwatch};
 
 use crate::map_service::MapCounts;
 use crate::occupancy::{latency_breakdown, source_frames, FrameTiming};
-use crate::shared::{record, Latencies};
+use crate::shared::{record, Intake, Latencies, INPUT_KINDS};
 use crate::worker::OccupancyCounts;
 
 /// Times the core's stages with the real clock.
@@ -61,6 +61,18 @@ pub(crate) fn summary_message(cycle: &Cycle, preprocessing_ns: i64) -> v1::Graph
     }
 }
 
+/// The core's rejections by kind, with the oversize payloads the callbacks refused before the
+/// core saw them (one count, whoever refused).
+fn rejections(c: &fusion_core::server::ServerCounters, intake: &Intake) -> std::collections::HashMap<String, u64> {
+    let mut rejected: std::collections::HashMap<String, u64> =
+        c.rejected.iter().map(|(k, v)| ((*k).to_owned(), *v)).collect();
+    let oversize = intake.oversize.load(Ordering::Relaxed);
+    if oversize > 0 {
+        *rejected.entry("oversize".to_owned()).or_default() += oversize;
+    }
+    rejected
+}
+
 /// The answer to a stats query: counters, rejections, the live latency window, clocks.
 pub(crate) fn stats_message(
     core: &FusionServer,
@@ -69,7 +81,7 @@ pub(crate) fn stats_message(
     map: &MapCounts,
     recording: Option<&cpml_recording::RecordingCounts>,
     started: i64,
-    overload: u64,
+    intake: &Intake,
 ) -> v1::ServerStats {
     let c = core.counters();
     let p = core.pairing();
@@ -93,7 +105,8 @@ pub(crate) fn stats_message(
         ("dropped_unpaired", p.dropped),
         ("out_of_span", c.out_of_span),
         ("self_detections", c.self_detections),
-        ("overload", overload),
+        ("overload", intake.overload_total()),
+        ("alive_ignored", intake.alive_ignored.load(Ordering::Relaxed)),
         ("occupancy_frames", occupancy.published),
         ("inference_failures", occupancy.failures),
         ("inference_dropped", occupancy.dropped),
@@ -108,6 +121,10 @@ pub(crate) fn stats_message(
         ("map_queries", map.queries),
         ("map_query_errors", map.query_errors),
         ("map_dropped", map.dropped),
+        ("map_restored_voxels", map.restored_voxels),
+        ("map_snapshots", map.snapshots),
+        ("map_snapshot_failures", map.snapshot_failures),
+        ("map_snapshot_refused", map.snapshot_refused),
     ]
     .into_iter()
     .map(|(k, v)| (k.to_owned(), v))
@@ -118,6 +135,9 @@ pub(crate) fn stats_message(
         {
             counters.insert(name.to_owned(), n.load(Ordering::Relaxed));
         }
+    }
+    for (input, n) in INPUT_KINDS.iter().zip(&intake.overload) {
+        counters.insert(format!("overload_{input}"), n.load(Ordering::Relaxed));
     }
     for (stream, gaps) in &c.seq_gaps {
         counters.insert(format!("seq_gaps_{stream}"), *gaps);
@@ -133,7 +153,7 @@ pub(crate) fn stats_message(
         header: Some(wire::header(0, 0, now)),
         uptime_ns: (now - started).max(0) as u64,
         counters,
-        rejected: c.rejected.iter().map(|(k, v)| ((*k).to_owned(), *v)).collect(),
+        rejected: rejections(c, intake),
         latency: latency
             .iter()
             .map(|(stage, s)| {

@@ -10,19 +10,82 @@ use tokio::sync::mpsc;
 use cpml_stats::LatencyStats;
 use fusion_core::clock_sync::Exchange;
 
-/// What reaches the core task.
+/// What reaches the core task through its bounded channel. Liveliness changes take another
+/// path ([`AliveChanges`]): they are never dropped.
 pub(crate) enum Input {
     Radar { now_ns: i64, key_robot: Option<u32>, bytes: Vec<u8> },
     Pose { now_ns: i64, key_robot: Option<u32>, bytes: Vec<u8> },
     Clock { robot: u32, run_id: u64, exchange: Exchange },
-    Alive { robot: u32, alive: bool },
     Stats(zenoh::query::Query),
 }
 
-/// Sends an input to the core task, or counts it as overload when the channel is full.
-pub(crate) fn send_or_count(tx: &mpsc::Sender<Input>, overload: &AtomicU64, input: Input) {
+impl Input {
+    /// The input's name in the `overload_*` counters.
+    fn kind(&self) -> usize {
+        match self {
+            Input::Radar { .. } => 0,
+            Input::Pose { .. } => 1,
+            Input::Clock { .. } => 2,
+            Input::Stats(_) => 3,
+        }
+    }
+}
+
+/// Names of the inputs, by [`Input::kind`].
+pub(crate) const INPUT_KINDS: [&str; 4] = ["radar", "pose", "clock", "stats"];
+
+/// What the Zenoh callbacks refuse before the core sees it.
+#[derive(Debug, Default)]
+pub(crate) struct Intake {
+    /// Radar and pose payloads larger than any valid message of their type: neither copied
+    /// nor queued (counted with the core's own rejections as `oversize`).
+    pub oversize: AtomicU64,
+    /// Inputs that found the core's channel full, by [`INPUT_KINDS`].
+    pub overload: [AtomicU64; 4],
+    /// Liveliness tokens of robots not served here, or on keys that name no robot.
+    pub alive_ignored: AtomicU64,
+}
+
+impl Intake {
+    /// Every overloaded input, whatever its kind.
+    pub fn overload_total(&self) -> u64 {
+        self.overload.iter().map(|n| n.load(Ordering::Relaxed)).sum()
+    }
+}
+
+/// Sends an input to the core task, or counts it as overload (by kind) when the channel is
+/// full: a flood cannot grow memory.
+pub(crate) fn send_or_count(tx: &mpsc::Sender<Input>, intake: &Intake, input: Input) {
+    let kind = input.kind();
     if tx.try_send(input).is_err() {
-        overload.fetch_add(1, Ordering::Relaxed);
+        intake.overload[kind].fetch_add(1, Ordering::Relaxed);
+    }
+}
+
+/// Liveliness changes for the core task, coalesced per robot: the newest state of each
+/// robot waits in a map (bounded by the robots served), so a change is never dropped however
+/// full the input channel is, and a flapping token costs one entry.
+#[derive(Debug, Default)]
+pub(crate) struct AliveChanges {
+    pending: Mutex<BTreeMap<u32, bool>>,
+    ready: tokio::sync::Notify,
+}
+
+impl AliveChanges {
+    /// Robot `robot` appeared (`true`) or vanished.
+    pub fn push(&self, robot: u32, alive: bool) {
+        lock(&self.pending).insert(robot, alive);
+        self.ready.notify_one();
+    }
+
+    /// Waits until a change is pending (returns at once when one already is).
+    pub async fn ready(&self) {
+        self.ready.notified().await
+    }
+
+    /// Takes every pending change, robots in id order.
+    pub fn take(&self) -> BTreeMap<u32, bool> {
+        std::mem::take(&mut *lock(&self.pending))
     }
 }
 

@@ -5,11 +5,13 @@
 //! processed, waiting frames passed their deadline, every accepted cycle classified and
 //! integrated, tasks ended by closing their queues or by the shutdown signal — none aborted).
 //!
-//! Zenoh callbacks (radar, pose, liveliness, stats queries) and the clock-sync task only send
-//! [`Input`]s into a bounded channel; the task feeds them to the core with the server clock's
-//! `now`, sleeps until the core's `poll_timeout`, publishes a `GraphSummary` per fusion cycle
-//! and answers stats queries. A full channel drops the input and counts it (`overload`), so a
-//! flood cannot grow memory.
+//! Zenoh callbacks (radar, pose, stats queries) and the clock-sync task only send [`Input`]s
+//! into a bounded channel; the task feeds them to the core with the server clock's `now`,
+//! sleeps until the core's `poll_timeout`, publishes a `GraphSummary` per fusion cycle and
+//! answers stats queries. A full channel drops the input and counts it by kind
+//! (`overload_<input>`), so a flood cannot grow memory; a payload larger than any valid
+//! message of its key's type is counted as `oversize` and never copied. Liveliness changes
+//! take a path of their own that never drops one ([`AliveChanges`]).
 
 use std::collections::BTreeMap;
 use std::future::Future;
@@ -35,9 +37,9 @@ use fusion_core::server::{Cycle, FusionServer, ServerCounters};
 
 use crate::clock_sync::clock_sync_loop;
 use crate::config::{ConfigError, FusionServerConfig};
-use crate::map_service::{map_task, offer, MapCounts, MapInput, MAP_QUEUE};
+use crate::map_service::{initial_map, map_task, offer, MapCounts, MapInput, SnapshotFileError, MAP_QUEUE};
 use crate::messages;
-use crate::shared::{lock, record, send_or_count, Announcement, Input, Latencies, Shared};
+use crate::shared::{lock, record, send_or_count, AliveChanges, Announcement, Input, Intake, Latencies, Shared};
 use crate::worker::{occupancy_worker, OccupancyCounts, WorkerContext, INFERENCE_QUEUE};
 
 /// Inputs buffered between Zenoh and the core.
@@ -58,6 +60,9 @@ pub enum ServerError {
     /// The recording file could not be opened.
     #[error("record: {0}")]
     Recording(#[from] cpml_recording::RecordingError),
+    /// The map's snapshot file can be neither read nor written.
+    #[error(transparent)]
+    Snapshot(#[from] SnapshotFileError),
 }
 
 fn zenoh_error(e: zenoh::Error) -> ServerError {
@@ -160,8 +165,9 @@ impl Server {
             None => (None, None),
         };
         let (tx, rx) = mpsc::channel::<Input>(CHANNEL_CAPACITY);
-        let overload = Arc::new(AtomicU64::new(0));
-        let inputs = declare_inputs(zenoh, &keys, &tx, &overload, recorder.as_ref()).await?;
+        let intake = Arc::new(Intake::default());
+        let alive = Arc::new(AliveChanges::default());
+        let inputs = declare_inputs(zenoh, &keys, &tx, &intake, &alive, &robots, recorder.as_ref()).await?;
         let publisher = |key: String| {
             zenoh
                 .declare_publisher(key)
@@ -174,8 +180,7 @@ impl Server {
         let map_counts: Shared<MapCounts> = Arc::default();
         let map = match config.map.enabled {
             true => {
-                let map = occupancy_map::OccupancyMap::new(config.map, voxel_m)
-                    .map_err(|e| ConfigError::Invalid { field: e.field, message: e.message })?;
+                let map = initial_map(&config.map_snapshot, config.map, voxel_m, &mut lock(&map_counts))?;
                 let (tx, rx) = mpsc::channel(MAP_QUEUE);
                 let queryable = {
                     let (tx, counts) = (tx.clone(), map_counts.clone());
@@ -185,7 +190,7 @@ impl Server {
                         .await
                         .map_err(zenoh_error)?
                 };
-                let task = tokio::spawn(map_task(map, rx, map_counts.clone()));
+                let task = tokio::spawn(map_task(map, rx, map_counts.clone(), config.map_snapshot.clone()));
                 Some(MapService { tx, _queryable: queryable, task })
             }
             false => None,
@@ -245,7 +250,8 @@ impl Server {
             occupancy,
             report,
             started: unix_now_ns(),
-            overload,
+            intake,
+            alive,
             map: map_counts,
             recorder,
             graph_key: keys.server_graph(),
@@ -262,12 +268,15 @@ impl Server {
         let instant_of = |t_ns: i64| base_instant + Duration::from_nanos((t_ns - base_ns).max(0) as u64);
         tokio::pin!(shutdown);
         loop {
+            self.state.apply_alive_changes();
             let deadline = self.state.core.poll_timeout().map(instant_of);
+            let alive = self.state.alive.clone();
             tokio::select! {
                 input = self.rx.recv() => match input {
                     Some(input) => self.state.handle(input).await,
                     None => break,
                 },
+                _ = alive.ready() => {}
                 _ = async { match deadline { Some(d) => tokio::time::sleep_until(d).await, None => std::future::pending().await } } => {
                     self.state.core.handle_timeout(unix_now_ns());
                 }
@@ -291,11 +300,11 @@ impl Server {
         while let Ok(input) = rx.try_recv() {
             state.handle(input).await;
         }
+        state.apply_alive_changes();
         state.core.handle_timeout(unix_now_ns() + fusion_deadline_ns);
         state.publish_cycles(&graph_pub).await;
-        let State {
-            core, robots, mut report, cycle_tx, recorder, latency, occupancy, overload, map: map_counts, ..
-        } = state;
+        let State { core, robots, mut report, cycle_tx, recorder, latency, occupancy, intake, map: map_counts, .. } =
+            state;
         drop(cycle_tx); // the worker finishes the queued cycles, then stops
         if let Some(worker) = worker {
             if let Err(e) = worker.await {
@@ -333,7 +342,11 @@ impl Server {
             .iter()
             .filter_map(|r| core.clock_estimate(*r).map(|e| (*r, (e.offset_at(now), e.drift_ppm, e.residual_ns))))
             .collect();
-        report.overload = overload.load(Ordering::Relaxed);
+        report.overload = intake.overload_total();
+        let oversize = intake.oversize.load(Ordering::Relaxed);
+        if oversize > 0 {
+            *report.counters.rejected.entry("oversize").or_default() += oversize;
+        }
         report.clock_failures = clock_failures.load(Ordering::Relaxed);
         tracing::info!(cycles = report.counters.cycles, published = report.published, "fusion server stopped");
         Ok(report)
@@ -341,22 +354,31 @@ impl Server {
 }
 
 /// The radar and pose subscribers, the liveliness subscriber and the stats queryable: each
-/// only forwards to the core task (a full channel counts as overload, whatever the input).
+/// only forwards to the core task (a full channel counts as overload, by input). A radar or
+/// pose payload larger than any valid message is counted as `oversize` here, before it is
+/// copied, recorded or queued.
 async fn declare_inputs(
     zenoh: &zenoh::Session,
     keys: &Keys,
     tx: &mpsc::Sender<Input>,
-    overload: &Arc<AtomicU64>,
+    intake: &Arc<Intake>,
+    alive_changes: &Arc<AliveChanges>,
+    robots: &[u32],
     recorder: Option<&RecordingSink>,
 ) -> Result<(Vec<Subscriber<()>>, Subscriber<()>, Queryable<()>), ServerError> {
     let mut subscribers = Vec::new();
     for radar in [true, false] {
-        let (tx, overload, k, recorder) = (tx.clone(), overload.clone(), keys.clone(), recorder.cloned());
+        let (tx, intake, k, recorder) = (tx.clone(), intake.clone(), keys.clone(), recorder.cloned());
         let key = keys.all_robots(if radar { "radar" } else { "pose" });
+        let max_bytes = if radar { wire::MAX_RADAR_FRAME_BYTES } else { wire::MAX_POSE_BYTES };
         subscribers.push(
             zenoh
                 .declare_subscriber(key)
                 .callback(move |s| {
+                    if s.payload().len() > max_bytes {
+                        intake.oversize.fetch_add(1, Ordering::Relaxed);
+                        return;
+                    }
                     let (now_ns, key_robot, bytes) =
                         (unix_now_ns(), k.robot_id_of(s.key_expr().as_str()), s.payload().to_bytes().into_owned());
                     if let Some(r) = &recorder {
@@ -367,31 +389,30 @@ async fn declare_inputs(
                     } else {
                         Input::Pose { now_ns, key_robot, bytes }
                     };
-                    send_or_count(&tx, &overload, input);
+                    send_or_count(&tx, &intake, input);
                 })
                 .await
                 .map_err(zenoh_error)?,
         );
     }
     let alive = {
-        let (tx, overload, k) = (tx.clone(), overload.clone(), keys.clone());
+        let (changes, k, intake, robots) = (alive_changes.clone(), keys.clone(), intake.clone(), robots.to_vec());
         zenoh
             .liveliness()
             .declare_subscriber(keys.alive_robots())
             .history(true)
-            .callback(move |s| {
-                if let Some(robot) = k.robot_id_of(s.key_expr().as_str()) {
-                    send_or_count(&tx, &overload, Input::Alive { robot, alive: s.kind() == SampleKind::Put });
-                }
+            .callback(move |s| match k.robot_id_of(s.key_expr().as_str()).filter(|r| robots.contains(r)) {
+                Some(robot) => changes.push(robot, s.kind() == SampleKind::Put),
+                None => _ = intake.alive_ignored.fetch_add(1, Ordering::Relaxed),
             })
             .await
             .map_err(zenoh_error)?
     };
     let stats = {
-        let (tx, overload) = (tx.clone(), overload.clone());
+        let (tx, intake) = (tx.clone(), intake.clone());
         zenoh
             .declare_queryable(keys.server_stats())
-            .callback(move |q| send_or_count(&tx, &overload, Input::Stats(q)))
+            .callback(move |q| send_or_count(&tx, &intake, Input::Stats(q)))
             .await
             .map_err(zenoh_error)?
     };
@@ -408,7 +429,8 @@ struct State {
     occupancy: Shared<OccupancyCounts>,
     report: ServerReport,
     started: i64,
-    overload: Arc<AtomicU64>,
+    intake: Arc<Intake>,
+    alive: Arc<AliveChanges>,
     map: Shared<MapCounts>,
     recorder: Option<RecordingSink>,
     graph_key: String,
@@ -418,6 +440,19 @@ struct State {
 }
 
 impl State {
+    /// Hands the core every pending liveliness change (of served robots only).
+    fn apply_alive_changes(&mut self) {
+        for (robot, alive) in self.alive.take() {
+            match alive {
+                true => self.core.handle_robot_alive(robot),
+                false => {
+                    tracing::info!(robot, "robot gone: fusing the others without waiting for it");
+                    self.core.handle_robot_gone(unix_now_ns(), robot);
+                }
+            }
+        }
+    }
+
     async fn handle(&mut self, input: Input) {
         let core = &mut self.core;
         match input {
@@ -441,13 +476,7 @@ impl State {
                 };
                 a.cycle = core.cycle_phase().filter(|_| self.announce_phase);
             }
-            Input::Alive { robot, alive: true } => core.handle_robot_alive(robot),
-            Input::Alive { robot, alive: false } => {
-                tracing::info!(robot, "robot gone: fusing the others without waiting for it");
-                core.handle_robot_gone(unix_now_ns(), robot);
-            }
             Input::Stats(q) => {
-                let overload = self.overload.load(Ordering::Relaxed);
                 let counts = *lock(&self.occupancy);
                 let map = *lock(&self.map);
                 let recording = self.recorder.as_ref().map(RecordingSink::counts);
@@ -458,7 +487,7 @@ impl State {
                     &map,
                     recording,
                     self.started,
-                    overload,
+                    &self.intake,
                 );
                 if let Err(e) = q.reply(q.key_expr().clone(), wire::encode(&stats)).await {
                     tracing::debug!("stats reply failed: {e}");

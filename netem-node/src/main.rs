@@ -101,9 +101,8 @@ async fn run() -> anyhow::Result<()> {
     }
     let keys = Keys::new(&config.key_prefix).context("key_prefix")?;
     let links = config.resolve()?;
-    let zenoh = zenoh::open(config.zenoh.to_zenoh_config()?)
-        .await
-        .map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))?;
+    let zenoh =
+        config.zenoh.open_session(config.zenoh.to_zenoh_config()?, cpml_endpoint::DEFAULT_CONNECT_RETRY).await?;
     let mut services = Vec::new();
     for link in links {
         let (name, transport, upstream) = (link.config.name.clone(), link.config.transport, link.upstream);

@@ -153,13 +153,19 @@ pub struct VoxelState {
 }
 
 #[derive(Debug, Clone, Copy)]
-struct Cell {
-    log_odds: f32,
+pub(crate) struct Cell {
+    pub(crate) log_odds: f32,
     /// Map time of the last update (decay runs from here).
-    updated_ns: i64,
-    observed_ns: i64,
+    pub(crate) updated_ns: i64,
+    pub(crate) observed_ns: i64,
     /// Bit i = `robots[i]` contributed.
-    robots: u64,
+    pub(crate) robots: u64,
+}
+
+/// The cells and robot registry of a map, for its snapshot.
+pub(crate) struct Parts<'a> {
+    pub(crate) cells: &'a BTreeMap<VoxelKey, Cell>,
+    pub(crate) robots: &'a [u32],
 }
 
 /// Robots a map can name per voxel (bits of a `u64`).
@@ -378,6 +384,30 @@ impl OccupancyMap {
             done.added += usize::from(before.is_none());
         }
         Ok(done)
+    }
+
+    pub(crate) fn parts(&self) -> Parts<'_> {
+        Parts { cells: &self.cells, robots: &self.robots }
+    }
+
+    /// The lowest and highest log-odds a voxel can hold.
+    pub(crate) fn clamp_bounds(&self) -> (f32, f32) {
+        (self.l_min, self.l_max)
+    }
+
+    /// Replaces the whole state with a checked snapshot's: cells, robot registry,
+    /// `[map time, newest frame]` and `[frames, refused voxels, unnamed robots]`.
+    pub(crate) fn restore_parts(
+        &mut self,
+        cells: BTreeMap<VoxelKey, Cell>,
+        robots: Vec<u32>,
+        [map_time_ns, newest_frame_ns]: [i64; 2],
+        [frames, refused_voxels, unnamed_robots]: [u64; 3],
+    ) {
+        self.cells = cells;
+        self.robots = robots;
+        (self.map_time_ns, self.newest_frame_ns) = (map_time_ns, newest_frame_ns);
+        (self.frames, self.refused_voxels, self.unnamed_robots) = (frames, refused_voxels, unnamed_robots);
     }
 
     /// Drops the voxels whose evidence has decayed away.

@@ -101,7 +101,19 @@ impl Keys {
         let rest = key.strip_prefix(&self.prefix)?.strip_prefix('/')?;
         let rest = rest.strip_prefix("alive/").unwrap_or(rest);
         let id = rest.strip_prefix("robot/")?.split('/').next()?;
-        id.parse().ok()
+        canonical_id(id)
+    }
+}
+
+/// A robot id written the one way the agents write it: decimal digits, no sign, no leading
+/// zero, within `u32`. `01`, `+1` and `1.0` name no robot, so one robot cannot be reached
+/// under several keys (a key-based access rule would miss all but one of them).
+fn canonical_id(id: &str) -> Option<u32> {
+    let digits = id.bytes().all(|b| b.is_ascii_digit());
+    let leading_zero = id.len() > 1 && id.starts_with('0');
+    match digits && !leading_zero {
+        true => id.parse().ok(),
+        false => None,
     }
 }
 
@@ -117,6 +129,11 @@ mod tests {
         assert_eq!(k.robot_id_of("cpml/robot/17/pose"), Some(17));
         assert_eq!(k.robot_id_of("cpml/alive/robot/3"), Some(3));
         assert_eq!(k.robot_id_of("cpml/robot/x/pose"), None);
+        for odd in ["01", "+1", "1.0", "", "-1", "4294967296", " 1"] {
+            assert_eq!(k.robot_id_of(&format!("cpml/robot/{odd}/pose")), None, "{odd:?}");
+        }
+        assert_eq!(k.robot_id_of("cpml/robot/0/pose"), Some(0));
+        assert_eq!(k.robot_id_of("cpml/robot/4294967295/radar"), Some(u32::MAX));
         assert_eq!(k.robot_id_of("other/robot/1/pose"), None);
         assert_eq!(Keys::new("lab/cpml").unwrap().pose(1), "lab/cpml/robot/1/pose");
     }

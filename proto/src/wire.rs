@@ -9,7 +9,7 @@ use prost::Message;
 
 use crate::codec::{self, CodecError, RadarPoint};
 use crate::v1::{ClockSyncRequest, ClockSyncResponse, Header, PointCodec, Pose, RadarFrame, RadarMount};
-use crate::SCHEMA_VERSION;
+use crate::{MAX_POINTS, SCHEMA_VERSION};
 
 /// Why a received message was rejected.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -43,6 +43,14 @@ pub enum WireError {
     /// A field outside the range it may take.
     #[error("{0} is out of range")]
     OutOfRange(&'static str),
+    /// Larger than any valid message of its type; refused before it is decoded.
+    #[error("{len} bytes is more than the {max} a valid message of this type can take")]
+    Oversize {
+        /// The payload's size, bytes.
+        len: usize,
+        /// The limit ([`MAX_RADAR_FRAME_BYTES`], [`MAX_POSE_BYTES`]).
+        max: usize,
+    },
 }
 
 impl WireError {
@@ -58,7 +66,26 @@ impl WireError {
             WireError::Points(_) => "points",
             WireError::NotUnitQuaternion(_) => "quaternion",
             WireError::OutOfRange(_) => "out_of_range",
+            WireError::Oversize { .. } => "oversize",
         }
+    }
+}
+
+/// The largest radar frame a receiver accepts, bytes: [`MAX_POINTS`] points in the widest codec
+/// (raw `f32`, 24 bytes a point) plus room for the header, the mount and fields a newer schema
+/// may add. Anything larger cannot be a valid frame and is refused before decoding.
+pub const MAX_RADAR_FRAME_BYTES: usize = MAX_POINTS * 24 + 4096;
+
+/// The largest pose a receiver accepts, bytes (a valid pose takes about 130).
+pub const MAX_POSE_BYTES: usize = 1024;
+
+/// The largest clock-sync request or response a receiver accepts, bytes.
+pub const MAX_CLOCK_MESSAGE_BYTES: usize = 1024;
+
+fn check_size(bytes: &[u8], max: usize) -> Result<(), WireError> {
+    match bytes.len() > max {
+        true => Err(WireError::Oversize { len: bytes.len(), max }),
+        false => Ok(()),
     }
 }
 
@@ -119,8 +146,9 @@ fn finite(field: &'static str, v: f64) -> Result<(), WireError> {
     }
 }
 
-/// Decodes and validates a radar frame and its points.
+/// Decodes and validates a radar frame and its points (at most [`MAX_RADAR_FRAME_BYTES`]).
 pub fn decode_radar_frame(bytes: &[u8]) -> Result<(RadarFrame, Vec<RadarPoint>), WireError> {
+    check_size(bytes, MAX_RADAR_FRAME_BYTES)?;
     let frame = RadarFrame::decode(bytes)?;
     check_robot_header(frame.header.as_ref())?;
     if let Some(m) = &frame.mount {
@@ -134,8 +162,9 @@ pub fn decode_radar_frame(bytes: &[u8]) -> Result<(RadarFrame, Vec<RadarPoint>),
     Ok((frame, points))
 }
 
-/// Decodes and validates a pose: finite position, unit quaternion (within 1e-3).
+/// Decodes and validates a pose (at most [`MAX_POSE_BYTES`]): finite position, unit quaternion (within 1e-3).
 pub fn decode_pose(bytes: &[u8]) -> Result<Pose, WireError> {
+    check_size(bytes, MAX_POSE_BYTES)?;
     let pose = Pose::decode(bytes)?;
     check_robot_header(pose.header.as_ref())?;
     for (field, v) in [
@@ -158,6 +187,7 @@ pub fn decode_pose(bytes: &[u8]) -> Result<Pose, WireError> {
 
 /// Decodes a clock-sync request (sent by the server; no robot header).
 pub fn decode_clock_request(bytes: &[u8]) -> Result<ClockSyncRequest, WireError> {
+    check_size(bytes, MAX_CLOCK_MESSAGE_BYTES)?;
     let req = ClockSyncRequest::decode(bytes)?;
     if req.schema_version != SCHEMA_VERSION {
         return Err(WireError::SchemaVersion { found: req.schema_version, supported: SCHEMA_VERSION });
@@ -171,6 +201,7 @@ pub fn decode_clock_request(bytes: &[u8]) -> Result<ClockSyncRequest, WireError>
 
 /// Decodes a clock-sync response from a robot.
 pub fn decode_clock_response(bytes: &[u8]) -> Result<ClockSyncResponse, WireError> {
+    check_size(bytes, MAX_CLOCK_MESSAGE_BYTES)?;
     let resp = ClockSyncResponse::decode(bytes)?;
     check_robot_header(resp.header.as_ref())?;
     Ok(resp)
@@ -222,6 +253,31 @@ mod tests {
         let mut f = radar_frame(header(1, 0, 0), None, 0, &[], PointCodec::QuantDeltaLz4).unwrap();
         f.point_count = 1_000_000;
         assert_eq!(decode_radar_frame(&encode(&f)).unwrap_err().kind(), "too_many_points");
+    }
+
+    #[test]
+    fn the_largest_valid_messages_fit_their_limits_and_larger_ones_are_oversize() {
+        let extreme = RadarPoint { x_m: -1e30, y_m: 1e30, z_m: -1e30, doppler_mps: 1e30, snr_db: 1e30, noise_db: 1e30 };
+        let mount = RadarMount { x_m: 1e30, y_m: -1e30, z_m: 1e30, yaw_rad: 3.0 };
+        let widest = radar_frame(
+            run_header(u32::MAX, u64::MAX, u64::MAX, i64::MIN),
+            Some(mount),
+            u32::MAX,
+            &vec![extreme; MAX_POINTS],
+            PointCodec::RawF32,
+        )
+        .unwrap();
+        let bytes = encode(&widest);
+        assert!(bytes.len() <= MAX_RADAR_FRAME_BYTES, "{} bytes", bytes.len());
+        assert!(decode_radar_frame(&bytes).is_ok());
+        let mut padded = bytes.clone();
+        padded.resize(MAX_RADAR_FRAME_BYTES + 1, 0);
+        assert_eq!(decode_radar_frame(&padded).unwrap_err().kind(), "oversize");
+        let mut p = pose(1.0);
+        p.header = Some(run_header(u32::MAX, u64::MAX, u64::MAX, i64::MIN));
+        assert!(encode(&p).len() <= MAX_POSE_BYTES / 4);
+        assert_eq!(decode_pose(&vec![0; MAX_POSE_BYTES + 1]).unwrap_err().kind(), "oversize");
+        assert_eq!(decode_clock_response(&vec![0; MAX_CLOCK_MESSAGE_BYTES + 1]).unwrap_err().kind(), "oversize");
     }
 
     #[test]

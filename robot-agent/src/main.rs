@@ -128,7 +128,7 @@ async fn run() -> anyhow::Result<()> {
     }
     config.session_spec()?; // fail before opening a session
     let zenoh_config = config.zenoh.to_zenoh_config()?;
-    let zenoh = zenoh::open(zenoh_config).await.map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))?;
+    let zenoh = config.zenoh.open_session(zenoh_config, cpml_endpoint::DEFAULT_CONNECT_RETRY).await?;
     let report = robot_agent::agent::run(&config, &zenoh, cpml_endpoint::shutdown_signal()).await?;
     zenoh.close().await.map_err(|e| anyhow::anyhow!("closing the zenoh session: {e}"))?;
     tracing::info!(?report, "done");

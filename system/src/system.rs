@@ -141,7 +141,7 @@ impl System {
         let (hub, listen, agent_endpoints, links) = match &spec.network {
             Network::Hub { listen } => {
                 let listen = hub_endpoints(listen, spec.links.as_ref())?;
-                let hub = open("the server's session", &EndpointArgs::peer(&listen, &[])).await?;
+                let hub = open_hub(&EndpointArgs::peer(&listen, &[])).await?;
                 let links = match &spec.links {
                     Some(l) => {
                         let behind =
@@ -177,7 +177,7 @@ impl System {
                         "network: the server's session names no router to connect to".into(),
                     ));
                 }
-                let hub = open("the server's session", server).await?;
+                let hub = open_hub(server).await?;
                 (hub, server.connect.clone(), robots.clone(), Vec::new())
             }
         };
@@ -270,6 +270,13 @@ fn start_links(
 async fn open(what: &'static str, args: &EndpointArgs) -> Result<zenoh::Session, SystemError> {
     let config = args.to_zenoh_config().map_err(|e| SystemError::Config(e.to_string()))?;
     zenoh::open(config).await.map_err(zenoh_error(what))
+}
+
+/// The server's session: it receives from robots, so it reassembles no message larger than
+/// [`cpml_endpoint::MAX_MESSAGE_BYTES`].
+async fn open_hub(args: &EndpointArgs) -> Result<zenoh::Session, SystemError> {
+    let config = args.to_receiving_zenoh_config().map_err(|e| SystemError::Config(e.to_string()))?;
+    zenoh::open(config).await.map_err(zenoh_error("the server's session"))
 }
 
 async fn connected(

@@ -1,8 +1,15 @@
-//! Hostile inputs on the real keys while the server fuses two live agents: each is rejected
-//! and counted by kind, and fusion goes on. The attacks that need a trusted run (sequence
-//! numbers, timestamps) use the genuine agents' run ids, read off their own frames.
+//! The hostile-input suite: two live agents fuse with the shipped model while an attacker on
+//! the same Zenoh network sends every kind of bad input it can think of. Each kind must be
+//! counted exactly, under its own name; none may move a genuine robot's marks (sequence
+//! numbers, timestamps, runs); and the genuine robots' pairing rate and online F1 in the
+//! window of the attack must match the windows before and after it. The attacks that need a
+//! trusted run (sequence numbers, timestamps) use the genuine agents' run ids, read off their
+//! own frames.
 
+use std::collections::HashMap;
 use std::time::Duration;
+
+use zenoh::qos::CongestionControl;
 
 use cpml_endpoint::unix_now_ns;
 use cpml_proto::codec::RadarPoint;
@@ -20,122 +27,335 @@ fn run_frame(robot: u32, run: u64, seq: u64, stamp: i64, points: &[RadarPoint], 
     wire::radar_frame(wire::run_header(robot, run, seq, stamp), None, 0, points, codec).unwrap()
 }
 
-/// The run id robot `robot` publishes under, from its next radar frame.
-async fn run_id_of(session: &zenoh::Session, keys: &Keys, robot: u32) -> u64 {
+/// Robot `robot`'s next radar frame as published, and its run id.
+async fn genuine_frame(session: &zenoh::Session, keys: &Keys, robot: u32) -> (Vec<u8>, u64) {
     let sub = session.declare_subscriber(keys.radar(robot)).await.unwrap();
     let sample = tokio::time::timeout(Duration::from_secs(5), sub.recv_async()).await.expect("a frame").unwrap();
-    let (frame, _) = wire::decode_radar_frame(&sample.payload().to_bytes()).unwrap();
-    frame.header.unwrap().run_id
+    let bytes = sample.payload().to_bytes().into_owned();
+    let (frame, _) = wire::decode_radar_frame(&bytes).unwrap();
+    (bytes, frame.header.unwrap().run_id)
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn hostile_messages_are_counted_and_fusion_continues() {
-    let agents = [1u32, 2].map(|id| AgentConfig { id, duration_s: Some(6.0), ..Default::default() }).into();
-    let mut system = System::start(SystemSpec { agents, ..Default::default() }).await.expect("the system starts");
-    let keys = system.keys().clone();
-    let hub = system.join().await.expect("a client joins");
-    let attack = async {
-        tokio::time::sleep(Duration::from_secs(2)).await;
-        let before = stats(&hub, &keys).await;
-        let (run1, run2) = (run_id_of(&hub, &keys, 1).await, run_id_of(&hub, &keys, 2).await);
-        assert!(run1 != 0 && run2 != 0 && run1 != run2, "each start draws its own run id");
-        let frame = |robot, seq, stamp, points: &[RadarPoint], codec| {
-            run_frame(robot, if robot == 2 { run2 } else { run1 }, seq, stamp, points, codec)
-        };
-        let good = [RadarPoint { x_m: 2.0, y_m: 0.0, z_m: 0.3, doppler_mps: 0.0, snr_db: 12.0, noise_db: 50.0 }];
-        let nan_pose = v1::Pose {
-            header: Some(wire::run_header(2, run2, 1 << 40, unix_now_ns())),
-            x_m: f64::NAN,
-            qw: 1.0,
-            ..Default::default()
-        };
-        let raw_nan = {
-            let mut f = frame(1, 1 << 40, unix_now_ns(), &good, PointCodec::RawF32);
-            let mut bytes = f.points.to_vec();
-            bytes[4..8].copy_from_slice(&f32::NAN.to_le_bytes());
-            f.points = bytes.into();
-            f
-        };
-        let mut huge = frame(1, 1 << 41, unix_now_ns(), &good, PointCodec::QuantDeltaRice);
-        huge.point_count = 1_000_000;
-        let mut old_schema = frame(1, 1 << 42, unix_now_ns(), &good, PointCodec::QuantDeltaRice);
-        old_schema.header.as_mut().unwrap().schema_version = 99;
-        let attacks: Vec<(String, Vec<u8>)> = vec![
-            (keys.radar(1), vec![0xde, 0xad, 0xbe, 0xef, 0x01]),
-            (keys.pose(2), b"not a pose at all".to_vec()),
-            (keys.radar(1), wire::encode(&old_schema)),
-            (keys.radar(1), wire::encode(&raw_nan)),
-            (keys.pose(2), wire::encode(&nan_pose)),
-            (keys.radar(1), wire::encode(&huge)),
-            (keys.radar(9), wire::encode(&frame(9, 0, unix_now_ns(), &good, PointCodec::QuantDeltaRice))),
-            (keys.radar(2), wire::encode(&frame(1, 1 << 43, unix_now_ns(), &good, PointCodec::QuantDeltaRice))),
-            // a huge sequence number with a stamp from 1970: timestamps going backwards
-            (keys.radar(1), wire::encode(&frame(1, 1 << 44, 1_000, &good, PointCodec::QuantDeltaRice))),
-            // robot 1's first sequence number again
-            (keys.radar(1), wire::encode(&frame(1, 0, unix_now_ns(), &good, PointCodec::QuantDeltaRice))),
-            // stamped a day ahead (a stepped clock, a buggy driver): must move no mark
-            (
-                keys.radar(1),
-                wire::encode(&frame(1, 1 << 45, unix_now_ns() + DAY_NS, &good, PointCodec::QuantDeltaRice)),
-            ),
-            (
-                keys.pose(2),
-                wire::encode(&v1::Pose {
-                    header: Some(wire::run_header(2, run2, 1 << 45, unix_now_ns() + DAY_NS)),
-                    qw: 1.0,
-                    ..Default::default()
-                }),
-            ),
-            // a run nobody answered for, far ahead in sequence: held, never trusted, then counted
-            (
-                keys.radar(2),
-                wire::encode(&run_frame(2, 0x5eed, 1 << 46, unix_now_ns(), &good, PointCodec::QuantDeltaRice)),
-            ),
-        ];
-        let publisher = system.join().await.expect("the attacker joins");
-        tokio::time::sleep(Duration::from_millis(300)).await;
-        for _ in 0..3 {
-            for (key, bytes) in &attacks {
-                publisher.put(key.as_str(), bytes.clone()).await.unwrap();
-            }
-        }
-        tokio::time::sleep(Duration::from_millis(300)).await;
-        publisher.close().await.unwrap();
-        before
-    };
-    let before = attack.await;
-    system.wait_agents().await.expect("the agents ran to the end");
-    tokio::time::sleep(Duration::from_millis(300)).await;
-    let after = stats(&hub, &keys).await;
-    hub.close().await.unwrap();
-    system.stop().await.expect("the server ran to the end");
+/// What the genuine robots got in a window between two stats answers.
+#[derive(Debug)]
+struct Window {
+    radar_frames: u64,
+    pairing: f64,
+    f1: f64,
+    cycles: u64,
+}
 
-    println!("rejected: {:?}", after.rejected);
-    for kind in [
-        "decode",
-        "schema_version",
-        "non_finite",
-        "too_many_points",
-        "unknown_robot",
-        "key_mismatch",
-        "timestamp_backwards",
-        "duplicate_seq",
-        "unconfirmed_run",
-    ] {
-        let n = after.rejected.get(kind).copied().unwrap_or(0);
-        let expected = if kind == "decode" || kind == "non_finite" { 6 } else { 3 };
-        assert_eq!(n, expected, "{kind}: {:?}", after.rejected);
+fn window(a: &v1::ServerStats, b: &v1::ServerStats) -> Window {
+    let d = |k: &str| b.counters.get(k).copied().unwrap_or(0) - a.counters.get(k).copied().unwrap_or(0);
+    let (tp, fp, fn_) = (d("online_tp") as f64, d("online_fp") as f64, d("online_fn") as f64);
+    Window {
+        radar_frames: d("radar_frames"),
+        pairing: d("paired_frames") as f64 / d("radar_frames").max(1) as f64,
+        f1: 2.0 * tp / (2.0 * tp + fp + fn_).max(1.0),
+        cycles: d("cycles"),
     }
-    let cycles_before = before.counters["cycles"];
-    let cycles_after = after.counters["cycles"];
-    assert!(cycles_after > cycles_before + 80, "fusion went on: {cycles_before} → {cycles_after}");
-    assert_eq!(after.rejected.get("future_timestamp"), Some(&6), "{:?}", after.rejected);
-    assert!(after.counters["paired_frames"] as f64 >= 0.98 * after.counters["radar_frames"] as f64);
-    // no rejected message moved a mark: both streams went on without a gap or a restart
-    assert_eq!(after.counters["restarts"], 0);
-    for stream in ["seq_gaps_radar", "seq_gaps_pose"] {
-        assert!(!after.counters.contains_key(stream), "a forged number moved a mark: {:?}", after.counters);
-    }
+}
+
+/// One kind of attack: what is sent where, how often, and the counter it must land in.
+struct Attack {
+    what: &'static str,
+    key: String,
+    bytes: Vec<u8>,
+    times: usize,
+    counted_as: &'static str,
 }
 
 const DAY_NS: i64 = 86_400_000_000_000;
+const FLOOD: usize = 5_000;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_kind_of_hostile_input_is_counted_and_the_genuine_robots_are_unaffected() {
+    let agents = [1u32, 2].map(|id| AgentConfig { id, duration_s: Some(12.0), ..Default::default() }).into();
+    let mut system = System::start(SystemSpec { agents, ..Default::default() }).await.expect("the system starts");
+    let keys = system.keys().clone();
+    let hub = system.join().await.expect("a client joins");
+    let attacker = system.join().await.expect("the attacker joins");
+
+    tokio::time::sleep(Duration::from_millis(2500)).await;
+    let s0 = stats(&hub, &keys).await;
+    let ((replayed, run1), (_, run2)) = (genuine_frame(&hub, &keys, 1).await, genuine_frame(&hub, &keys, 2).await);
+    assert!(run1 != 0 && run2 != 0 && run1 != run2, "each start draws its own run id");
+    tokio::time::sleep(Duration::from_millis(2500)).await;
+    let s1 = stats(&hub, &keys).await;
+
+    let now = unix_now_ns();
+    let good = [RadarPoint { x_m: 2.0, y_m: 0.0, z_m: 0.3, doppler_mps: 0.0, snr_db: 12.0, noise_db: 50.0 }];
+    let frame = |robot: u32, seq: u64, stamp: i64| {
+        run_frame(robot, if robot == 2 { run2 } else { run1 }, seq, stamp, &good, PointCodec::QuantDeltaRice)
+    };
+    let pose = |robot: u32, seq: u64, stamp: i64| v1::Pose {
+        header: Some(wire::run_header(robot, if robot == 2 { run2 } else { run1 }, seq, stamp)),
+        qw: 1.0,
+        ..Default::default()
+    };
+    // far-ahead sequence numbers with a current stamp: accepted, any of these would move a mark
+    let next = |k: u64| (1u64 << 40) + k;
+    let raw_nan = {
+        let mut f = run_frame(1, run1, next(1), now, &good, PointCodec::RawF32);
+        let mut bytes = f.points.to_vec();
+        bytes[4..8].copy_from_slice(&f32::NAN.to_le_bytes());
+        f.points = bytes.into();
+        f
+    };
+    let infinite_mount = {
+        let mut f = frame(1, next(2), now);
+        f.mount = Some(v1::RadarMount { x_m: f32::INFINITY, ..Default::default() });
+        f
+    };
+    let huge_count = {
+        let mut f = frame(1, next(3), now);
+        f.point_count = 1_000_000;
+        f
+    };
+    let old_schema = {
+        let mut f = frame(1, next(4), now);
+        f.header.as_mut().unwrap().schema_version = 99;
+        f
+    };
+    let server_id = {
+        let mut f = frame(1, next(5), now);
+        f.header.as_mut().unwrap().robot_id = 0;
+        f
+    };
+    let headerless = v1::Pose { header: None, qw: 1.0, ..pose(2, next(6), now) };
+    let whole = wire::encode(&frame(1, next(7), now));
+    let attacks = vec![
+        Attack {
+            what: "garbage radar",
+            key: keys.radar(1),
+            bytes: vec![0xde, 0xad, 0xbe, 0xef, 0x01],
+            times: 3,
+            counted_as: "decode",
+        },
+        Attack {
+            what: "garbage pose",
+            key: keys.pose(2),
+            bytes: b"not a pose at all".to_vec(),
+            times: 3,
+            counted_as: "decode",
+        },
+        Attack {
+            what: "truncated frame",
+            key: keys.radar(1),
+            bytes: whole[..whole.len() / 2].to_vec(),
+            times: 3,
+            counted_as: "decode",
+        },
+        Attack { what: "empty payload", key: keys.radar(2), bytes: Vec::new(), times: 3, counted_as: "missing_header" },
+        Attack {
+            what: "pose without header",
+            key: keys.pose(2),
+            bytes: wire::encode(&headerless),
+            times: 3,
+            counted_as: "missing_header",
+        },
+        Attack {
+            what: "schema 99",
+            key: keys.radar(1),
+            bytes: wire::encode(&old_schema),
+            times: 3,
+            counted_as: "schema_version",
+        },
+        Attack {
+            what: "robot id 0",
+            key: keys.radar(1),
+            bytes: wire::encode(&server_id),
+            times: 3,
+            counted_as: "robot_id",
+        },
+        Attack {
+            what: "NaN point",
+            key: keys.radar(1),
+            bytes: wire::encode(&raw_nan),
+            times: 3,
+            counted_as: "non_finite",
+        },
+        Attack {
+            what: "infinite mount",
+            key: keys.radar(1),
+            bytes: wire::encode(&infinite_mount),
+            times: 3,
+            counted_as: "non_finite",
+        },
+        Attack {
+            what: "NaN pose",
+            key: keys.pose(2),
+            bytes: wire::encode(&v1::Pose { x_m: f64::NAN, ..pose(2, next(8), now) }),
+            times: 3,
+            counted_as: "non_finite",
+        },
+        Attack {
+            what: "non-unit quaternion",
+            key: keys.pose(2),
+            bytes: wire::encode(&v1::Pose { qw: 2.0, ..pose(2, next(9), now) }),
+            times: 3,
+            counted_as: "quaternion",
+        },
+        Attack {
+            what: "a million points",
+            key: keys.radar(1),
+            bytes: wire::encode(&huge_count),
+            times: 3,
+            counted_as: "too_many_points",
+        },
+        Attack {
+            what: "200 kB radar payload",
+            key: keys.radar(1),
+            bytes: vec![0x0a; 200_000],
+            times: 3,
+            counted_as: "oversize",
+        },
+        Attack {
+            what: "2 kB pose payload",
+            key: keys.pose(2),
+            bytes: vec![0x0a; 2_000],
+            times: 3,
+            counted_as: "oversize",
+        },
+        Attack {
+            what: "non-numeric key",
+            key: format!("{}/robot/x/radar", keys.prefix()),
+            bytes: wire::encode(&frame(1, next(10), now)),
+            times: 3,
+            counted_as: "bad_key",
+        },
+        Attack {
+            what: "leading-zero key",
+            key: format!("{}/robot/01/pose", keys.prefix()),
+            bytes: wire::encode(&pose(1, next(11), now)),
+            times: 3,
+            counted_as: "bad_key",
+        },
+        Attack {
+            what: "robot not served",
+            key: keys.radar(9),
+            bytes: wire::encode(&run_frame(9, 1, 0, now, &good, PointCodec::QuantDeltaRice)),
+            times: 3,
+            counted_as: "unknown_robot",
+        },
+        Attack {
+            what: "robot 1's frame on robot 2's key",
+            key: keys.radar(2),
+            bytes: wire::encode(&frame(1, next(12), now)),
+            times: 3,
+            counted_as: "key_mismatch",
+        },
+        // a huge sequence number with a stamp from 1970
+        Attack {
+            what: "stamp from 1970",
+            key: keys.radar(1),
+            bytes: wire::encode(&frame(1, next(13), 1_000)),
+            times: 3,
+            counted_as: "timestamp_backwards",
+        },
+        Attack {
+            what: "replayed genuine frame",
+            key: keys.radar(1),
+            bytes: replayed,
+            times: 3,
+            counted_as: "duplicate_seq",
+        },
+        Attack {
+            what: "sequence 0 again",
+            key: keys.radar(1),
+            bytes: wire::encode(&frame(1, 0, now)),
+            times: 3,
+            counted_as: "duplicate_seq",
+        },
+        // a stepped clock, a buggy driver: must move no mark
+        Attack {
+            what: "stamped a day ahead (radar)",
+            key: keys.radar(1),
+            bytes: wire::encode(&frame(1, next(14), now + DAY_NS)),
+            times: 3,
+            counted_as: "future_timestamp",
+        },
+        Attack {
+            what: "stamped a day ahead (pose)",
+            key: keys.pose(2),
+            bytes: wire::encode(&pose(2, next(15), now + DAY_NS)),
+            times: 3,
+            counted_as: "future_timestamp",
+        },
+        // a run nobody answered for, far ahead in sequence: held, never trusted, then counted
+        Attack {
+            what: "unanswered run",
+            key: keys.radar(2),
+            bytes: wire::encode(&run_frame(2, 0x5eed, next(16), now, &good, PointCodec::QuantDeltaRice)),
+            times: 3,
+            counted_as: "unconfirmed_run",
+        },
+        Attack {
+            what: "flood on a robot not served",
+            key: keys.radar(7),
+            bytes: wire::encode(&run_frame(7, 1, 0, now, &good, PointCodec::QuantDeltaRice)),
+            times: FLOOD,
+            counted_as: "unknown_robot",
+        },
+    ];
+    let started = std::time::Instant::now();
+    for a in &attacks {
+        let publisher =
+            attacker.declare_publisher(a.key.clone()).congestion_control(CongestionControl::Block).await.unwrap();
+        for _ in 0..a.times {
+            publisher.put(a.bytes.clone()).await.unwrap();
+        }
+    }
+    // a liveliness token for a robot nobody serves, and map queries no map can answer
+    let token = attacker.liveliness().declare_token(format!("{}/alive/robot/9", keys.prefix())).await.unwrap();
+    for selector in ["?box=1,2", "?grid=banana", "?nonsense=1", "?min_p=NaN"] {
+        let replies = attacker.get(format!("{}{selector}", keys.occupancy_map())).await.unwrap();
+        let reply = replies.recv_async().await.expect("an answer");
+        assert!(reply.result().is_err(), "{selector} was answered with a map");
+    }
+    let attack_s = started.elapsed().as_secs_f64();
+    tokio::time::sleep(Duration::from_millis(2500)).await;
+    let s2 = stats(&hub, &keys).await;
+    tokio::time::sleep(Duration::from_millis(2500)).await;
+    let s3 = stats(&hub, &keys).await;
+    token.undeclare().await.unwrap();
+    attacker.close().await.unwrap();
+    system.wait_agents().await.expect("the agents ran to the end");
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let end = stats(&hub, &keys).await;
+    hub.close().await.unwrap();
+    system.stop().await.expect("the server ran to the end");
+
+    let mut expected: HashMap<&str, u64> = HashMap::new();
+    for a in &attacks {
+        *expected.entry(a.counted_as).or_default() += a.times as u64;
+    }
+    let overload = end.counters["overload_radar"] + end.counters["overload_pose"];
+    let rejected_since =
+        |kind: &str| end.rejected.get(kind).copied().unwrap_or(0) - s1.rejected.get(kind).copied().unwrap_or(0);
+    println!("attack took {attack_s:.2} s; overload {overload}; rejected: {:?}", end.rejected);
+    for (kind, n) in &expected {
+        let counted = rejected_since(kind) + if *kind == "unknown_robot" { overload } else { 0 };
+        assert_eq!(counted, *n, "{kind}: {:?}", end.rejected);
+    }
+    assert_eq!(overload, 0, "the flood of rejected keys filled the core's queue: {:?}", end.counters);
+    let kinds = attacks.iter().map(|a| a.what).collect::<std::collections::BTreeSet<_>>().len();
+    assert!(kinds >= 20 && expected.len() >= 15, "{kinds} kinds of attack, {} counters", expected.len());
+    assert_eq!(end.counters["alive_ignored"], 2, "the token's appearance and its end: {:?}", end.counters);
+    assert!(end.counters["map_query_errors"] >= 4, "{:?}", end.counters);
+
+    // no rejected message moved a mark: both streams went on without a gap or a restart
+    assert_eq!(end.counters["restarts"], 0);
+    for stream in ["seq_gaps_radar", "seq_gaps_pose"] {
+        assert!(!end.counters.contains_key(stream), "a forged number moved a mark: {:?}", end.counters);
+    }
+    // and the genuine robots saw no difference
+    let (before, during, after) = (window(&s0, &s1), window(&s1, &s2), window(&s2, &s3));
+    println!("before {before:?}\nduring {during:?}\nafter  {after:?}");
+    for w in [&before, &during, &after] {
+        assert!(w.radar_frames >= 100 && w.cycles >= 50, "fusion went on: {w:?}");
+        assert!(w.pairing >= 0.97, "pairing: {w:?}");
+    }
+    assert!((during.f1 - before.f1).abs() <= 0.06 && (after.f1 - before.f1).abs() <= 0.06, "F1 moved");
+    assert!(during.pairing >= before.pairing - 0.02, "pairing dropped during the attack");
+}
