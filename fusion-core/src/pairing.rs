@@ -86,6 +86,10 @@ pub struct PairingStats {
     pub single_sets: u64,
     /// Frames older than what had already been emitted.
     pub late: u64,
+    /// Frames that arrived more than the pairing window after their capture (e.g. the
+    /// backlog a reliable link delivers after an outage): too old to fuse with anything
+    /// current, dropped without a cycle.
+    pub stale: u64,
     /// Frames with a timestamp their robot had already sent.
     pub duplicates: u64,
     /// Unpaired frames dropped by policy.
@@ -286,6 +290,10 @@ impl<T> Pairer<T> {
     pub fn handle_frame(&mut self, now_ns: i64, robot_id: u32, t_ns: i64, item: T) {
         self.stats.frames += 1;
         self.add_robot(robot_id);
+        if now_ns - t_ns > self.config.window_ns {
+            self.stats.stale += 1;
+            return;
+        }
         let member = Member { robot_id, t_ns, arrived_ns: now_ns, item };
         let Some(q) = self.robots.get_mut(&robot_id) else {
             return;
@@ -652,6 +660,20 @@ mod tests {
         assert_eq!(stats.duplicates, 1);
         assert_eq!(stats.late, 2, "robot 2's first frame (nobody waited for it) and the old frame");
         assert!(sets.contains(&vec![(1, 5)]));
+    }
+
+    #[test]
+    fn frames_older_than_the_window_at_arrival_are_stale_and_make_no_cycle() {
+        // robot 1's backlog after an outage: captured at 100..400 ms, all delivered at 1 s
+        let mut frames = two_robots(10, 40);
+        frames.retain(|f| f.0 == 2 || !(100..=400).contains(&f.1));
+        frames.extend((0..10).map(|k| (1u32, 99 + 33 * k, 1_000)));
+        let window_ns = 500 * MS;
+        let (sets, stats) = run(PairingConfig { window_ns, ..config() }, &frames, 2_000);
+        assert_eq!(stats.stale, 10, "every backlog frame is 604..901 ms old at arrival");
+        let fused = sets.iter().flatten().filter(|(r, t)| *r == 1 && (100..=400).contains(t)).count();
+        assert_eq!(fused, 0, "no stale frame was fused");
+        assert!(sets.iter().flatten().any(|(r, t)| *r == 1 && *t > 1_000), "robot 1's fresh frames fuse again");
     }
 
     #[test]

@@ -96,6 +96,7 @@ pub(crate) fn stats_message(
         ("paired_frames", p.paired_frames),
         ("single_sets", p.single_sets),
         ("late", p.late),
+        ("stale", p.stale),
         ("pairing_duplicates", p.duplicates),
         ("superseded", p.superseded),
         ("cycle_sets", p.cycle_sets),
