@@ -13,6 +13,11 @@
 # FILE: this file (the repository's docker-compose.yml is compose's default; deploy init writes
 # deploy/secrets/docker-compose.yml for its robots).
 #
+# Every service restarts unless stopped; the server keeps its map in the `server-state`
+# volume across restarts (`down -v` removes it). credentials.env also carries
+# CPML_SECRETS_DIR (where deploy init wrote) and CPML_ROUTER_PORT, so later commands need
+# nothing else.
+#
 # Settings (environment or the --env-file): CPML_LINK_PROFILE_<robot> (ideal; any shipped
 # profile: 6g-hrllc, 5g-urllc, 5g-embb, wifi6, wifi6-congested, lte), CPML_LAYOUT (layout1),
 # CPML_SCENARIO (horizontal-diagonal), CPML_SEED (1), CPML_ROUTER_PORT (7447, on 127.0.0.1),
@@ -27,6 +32,7 @@ x-health: &health
 services:
   router:
     image: cpml/router:${CPML_IMAGE_TAG:-local}
+    restart: unless-stopped
     command: ["--zenoh-config", "/etc/cpml/router.json5"]
     volumes:
       - ${CPML_SECRETS_DIR:-./deploy/secrets}:/etc/cpml:ro
@@ -44,6 +50,7 @@ services:
 
   server:
     image: cpml/fusion-server:${CPML_IMAGE_TAG:-local}
+    restart: unless-stopped
     command: ["--mode", "client", "--connect", "tcp/router:7447", "--no-multicast-scouting"]
     environment:
       RUST_LOG: ${RUST_LOG:-info}
@@ -51,6 +58,10 @@ services:
       CPML_ROBOT_IDS: "1,2"
       CPML_ZENOH_USER: server
       CPML_ZENOH_PASSWORD: ${CPML_PASSWORD_SERVER:?run cpml deploy init and pass --env-file}
+      # the map survives a crash or an upgrade: restored at start, written every 5 s
+      CPML_MAP_SNAPSHOT: /var/lib/cpml/map.snapshot
+    volumes:
+      - server-state:/var/lib/cpml
     depends_on:
       router:
         condition: service_healthy
@@ -61,6 +72,7 @@ services:
 
   netem1:
     image: cpml/netem:${CPML_IMAGE_TAG:-local}
+    restart: unless-stopped
     environment: &netem
       RUST_LOG: ${RUST_LOG:-info}
       CPML_NETEM_LINK: robot1
@@ -84,6 +96,7 @@ services:
 
   netem2:
     image: cpml/netem:${CPML_IMAGE_TAG:-local}
+    restart: unless-stopped
     environment:
       <<: *netem
       CPML_NETEM_LINK: robot2
@@ -99,6 +112,7 @@ services:
 
   agent1:
     image: cpml/robot-agent:${CPML_IMAGE_TAG:-local}
+    restart: unless-stopped
     # through its link: a client, so its traffic cannot go around the link
     command: ["--id", "1", "--mode", "client", "--connect", "tcp/netem1:7447", "--no-multicast-scouting", "--clock-offset-ms", "300", "--clock-drift-ppm", "50"]
     environment: &agent
@@ -121,6 +135,7 @@ services:
 
   agent2:
     image: cpml/robot-agent:${CPML_IMAGE_TAG:-local}
+    restart: unless-stopped
     command: ["--id", "2", "--mode", "client", "--connect", "tcp/netem2:7447", "--no-multicast-scouting", "--clock-offset-ms", "-200", "--clock-drift-ppm", "-30"]
     environment:
       <<: *agent
@@ -135,6 +150,9 @@ services:
       <<: *health
       test: ["CMD", "/usr/local/bin/cpml", "ping", "--mode", "client", "--connect", "tcp/router:7447", "--no-multicast-scouting", "--alive", "cpml/alive/robot/2"]
     networks: [cpml]
+
+volumes:
+  server-state: {}
 
 networks:
   cpml:

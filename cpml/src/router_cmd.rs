@@ -95,13 +95,18 @@ pub fn run_deploy(cmd: DeployCommand) -> anyhow::Result<()> {
     };
     write("router.json5", serde_json::to_string_pretty(&config)? + "\n", false)?;
     write("credentials.txt", credentials.dictionary(), true)?;
-    let env: String = Role::all(&args.robots)
-        .into_iter()
-        .filter_map(|role| {
-            let user = role.user();
-            credentials.password(role).map(|p| format!("CPML_PASSWORD_{}={p}\n", user.to_uppercase()))
-        })
-        .collect();
+    // what every later compose command needs, so `--env-file credentials.env` is all it takes
+    // (the shell's environment still wins over the file)
+    let secrets_dir = std::fs::canonicalize(&args.out).with_context(|| format!("resolving {}", args.out.display()))?;
+    let mut env = format!(
+        "# written by cpml deploy init: pass it to every docker-compose command with --env-file\n\
+         CPML_SECRETS_DIR={}\nCPML_ROUTER_PORT=7447\n",
+        secrets_dir.display()
+    );
+    env.extend(Role::all(&args.robots).into_iter().filter_map(|role| {
+        let user = role.user();
+        credentials.password(role).map(|p| format!("CPML_PASSWORD_{}={p}\n", user.to_uppercase()))
+    }));
     write("credentials.env", env, true)?;
     write("docker-compose.yml", compose, false)?;
     Ok(())

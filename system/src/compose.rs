@@ -85,6 +85,11 @@ pub fn compose_file(robots: &[u32], secrets_dir: &str) -> Result<String, Compose
 # FILE: this file (the repository's docker-compose.yml is compose's default; deploy init writes
 # deploy/secrets/docker-compose.yml for its robots).
 #
+# Every service restarts unless stopped; the server keeps its map in the `server-state`
+# volume across restarts (`down -v` removes it). credentials.env also carries
+# CPML_SECRETS_DIR (where deploy init wrote) and CPML_ROUTER_PORT, so later commands need
+# nothing else.
+#
 # Settings (environment or the --env-file): CPML_LINK_PROFILE_<robot> (ideal; any shipped
 # profile: 6g-hrllc, 5g-urllc, 5g-embb, wifi6, wifi6-congested, lte), CPML_LAYOUT (layout1),
 # CPML_SCENARIO (horizontal-diagonal), CPML_SEED (1), CPML_ROUTER_PORT (7447, on 127.0.0.1),
@@ -99,6 +104,7 @@ x-health: &health
 services:
   router:
     image: cpml/router:${{CPML_IMAGE_TAG:-local}}
+    restart: unless-stopped
     command: ["--zenoh-config", "/etc/cpml/router.json5"]
     volumes:
       - ${{CPML_SECRETS_DIR:-{secrets_dir}}}:/etc/cpml:ro
@@ -116,6 +122,7 @@ services:
 
   server:
     image: cpml/fusion-server:${{CPML_IMAGE_TAG:-local}}
+    restart: unless-stopped
     command: ["--mode", "client", "--connect", "tcp/router:7447", "--no-multicast-scouting"]
     environment:
       RUST_LOG: ${{RUST_LOG:-info}}
@@ -130,6 +137,10 @@ services:
     }
     w(r#"      CPML_ZENOH_USER: server
       CPML_ZENOH_PASSWORD: ${CPML_PASSWORD_SERVER:?run cpml deploy init and pass --env-file}
+      # the map survives a crash or an upgrade: restored at start, written every 5 s
+      CPML_MAP_SNAPSHOT: /var/lib/cpml/map.snapshot
+    volumes:
+      - server-state:/var/lib/cpml
     depends_on:
       router:
         condition: service_healthy
@@ -172,6 +183,7 @@ services:
             r#"
   netem{id}:
     image: cpml/netem:${{CPML_IMAGE_TAG:-local}}
+    restart: unless-stopped
 {netem_env}    depends_on:
       router:
         condition: service_healthy
@@ -226,6 +238,7 @@ services:
             r#"
   agent{id}:
     image: cpml/robot-agent:${{CPML_IMAGE_TAG:-local}}
+    restart: unless-stopped
 {why}    command: {command}
 {agent_env}    depends_on:
       server:
@@ -239,7 +252,7 @@ services:
 "#
         ));
     }
-    w("\nnetworks:\n  cpml:\n    driver: bridge\n".into());
+    w("\nvolumes:\n  server-state: {}\n\nnetworks:\n  cpml:\n    driver: bridge\n".into());
     Ok(f)
 }
 
