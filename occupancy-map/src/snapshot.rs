@@ -49,11 +49,10 @@ struct SnapshotCell {
 struct Body {
     voxel_m: f64,
     robots: Vec<u32>,
-    map_time_ns: i64,
-    newest_frame_ns: i64,
-    frames: u64,
-    refused_voxels: u64,
-    unnamed_robots: u64,
+    /// Map time and newest frame time, ns.
+    times_ns: [i64; 2],
+    /// Frames integrated, voxels refused, unnamed robot contributions.
+    counts: [u64; 3],
     cells: Vec<SnapshotCell>,
 }
 
@@ -64,11 +63,8 @@ impl OccupancyMap {
         let body = Body {
             voxel_m: self.voxel_m(),
             robots: parts.robots.to_vec(),
-            map_time_ns: self.time_ns(),
-            newest_frame_ns: self.newest_frame_ns(),
-            frames: self.frames(),
-            refused_voxels: self.refused_voxels(),
-            unnamed_robots: self.unnamed_robots(),
+            times_ns: [self.time_ns(), self.newest_frame_ns()],
+            counts: [self.frames(), self.refused_voxels(), self.unnamed_robots()],
             cells: parts
                 .cells
                 .iter()
@@ -134,12 +130,7 @@ impl OccupancyMap {
                 return Err(SnapshotError::Corrupt(format!("voxel {:?} appears twice", c.key)));
             }
         }
-        map.restore_parts(
-            cells,
-            body.robots,
-            [body.map_time_ns, body.newest_frame_ns],
-            [body.frames, body.refused_voxels, body.unnamed_robots],
-        );
+        map.restore_parts(cells, body.robots, body.times_ns, body.counts);
         Ok(map)
     }
 }

@@ -65,6 +65,13 @@ struct Attack {
     counted_as: &'static str,
 }
 
+impl Attack {
+    /// Sent three times.
+    fn three(what: &'static str, key: String, bytes: Vec<u8>, counted_as: &'static str) -> Attack {
+        Attack { what, key, bytes, times: 3, counted_as }
+    }
+}
+
 const DAY_NS: i64 = 86_400_000_000_000;
 const FLOOD: usize = 5_000;
 
@@ -125,171 +132,83 @@ async fn every_kind_of_hostile_input_is_counted_and_the_genuine_robots_are_unaff
     let headerless = v1::Pose { header: None, qw: 1.0, ..pose(2, next(6), now) };
     let whole = wire::encode(&frame(1, next(7), now));
     let attacks = vec![
-        Attack {
-            what: "garbage radar",
-            key: keys.radar(1),
-            bytes: vec![0xde, 0xad, 0xbe, 0xef, 0x01],
-            times: 3,
-            counted_as: "decode",
-        },
-        Attack {
-            what: "garbage pose",
-            key: keys.pose(2),
-            bytes: b"not a pose at all".to_vec(),
-            times: 3,
-            counted_as: "decode",
-        },
-        Attack {
-            what: "truncated frame",
-            key: keys.radar(1),
-            bytes: whole[..whole.len() / 2].to_vec(),
-            times: 3,
-            counted_as: "decode",
-        },
-        Attack { what: "empty payload", key: keys.radar(2), bytes: Vec::new(), times: 3, counted_as: "missing_header" },
-        Attack {
-            what: "pose without header",
-            key: keys.pose(2),
-            bytes: wire::encode(&headerless),
-            times: 3,
-            counted_as: "missing_header",
-        },
-        Attack {
-            what: "schema 99",
-            key: keys.radar(1),
-            bytes: wire::encode(&old_schema),
-            times: 3,
-            counted_as: "schema_version",
-        },
-        Attack {
-            what: "robot id 0",
-            key: keys.radar(1),
-            bytes: wire::encode(&server_id),
-            times: 3,
-            counted_as: "robot_id",
-        },
-        Attack {
-            what: "NaN point",
-            key: keys.radar(1),
-            bytes: wire::encode(&raw_nan),
-            times: 3,
-            counted_as: "non_finite",
-        },
-        Attack {
-            what: "infinite mount",
-            key: keys.radar(1),
-            bytes: wire::encode(&infinite_mount),
-            times: 3,
-            counted_as: "non_finite",
-        },
-        Attack {
-            what: "NaN pose",
-            key: keys.pose(2),
-            bytes: wire::encode(&v1::Pose { x_m: f64::NAN, ..pose(2, next(8), now) }),
-            times: 3,
-            counted_as: "non_finite",
-        },
-        Attack {
-            what: "non-unit quaternion",
-            key: keys.pose(2),
-            bytes: wire::encode(&v1::Pose { qw: 2.0, ..pose(2, next(9), now) }),
-            times: 3,
-            counted_as: "quaternion",
-        },
-        Attack {
-            what: "a million points",
-            key: keys.radar(1),
-            bytes: wire::encode(&huge_count),
-            times: 3,
-            counted_as: "too_many_points",
-        },
-        Attack {
-            what: "200 kB radar payload",
-            key: keys.radar(1),
-            bytes: vec![0x0a; 200_000],
-            times: 3,
-            counted_as: "oversize",
-        },
-        Attack {
-            what: "2 kB pose payload",
-            key: keys.pose(2),
-            bytes: vec![0x0a; 2_000],
-            times: 3,
-            counted_as: "oversize",
-        },
-        Attack {
-            what: "non-numeric key",
-            key: format!("{}/robot/x/radar", keys.prefix()),
-            bytes: wire::encode(&frame(1, next(10), now)),
-            times: 3,
-            counted_as: "bad_key",
-        },
-        Attack {
-            what: "leading-zero key",
-            key: format!("{}/robot/01/pose", keys.prefix()),
-            bytes: wire::encode(&pose(1, next(11), now)),
-            times: 3,
-            counted_as: "bad_key",
-        },
-        Attack {
-            what: "robot not served",
-            key: keys.radar(9),
-            bytes: wire::encode(&run_frame(9, 1, 0, now, &good, PointCodec::QuantDeltaRice)),
-            times: 3,
-            counted_as: "unknown_robot",
-        },
-        Attack {
-            what: "robot 1's frame on robot 2's key",
-            key: keys.radar(2),
-            bytes: wire::encode(&frame(1, next(12), now)),
-            times: 3,
-            counted_as: "key_mismatch",
-        },
+        Attack::three("garbage radar", keys.radar(1), vec![0xde, 0xad, 0xbe, 0xef, 0x01], "decode"),
+        Attack::three("garbage pose", keys.pose(2), b"not a pose at all".to_vec(), "decode"),
+        Attack::three("truncated frame", keys.radar(1), whole[..whole.len() / 2].to_vec(), "decode"),
+        Attack::three("empty payload", keys.radar(2), Vec::new(), "missing_header"),
+        Attack::three("pose without header", keys.pose(2), wire::encode(&headerless), "missing_header"),
+        Attack::three("schema 99", keys.radar(1), wire::encode(&old_schema), "schema_version"),
+        Attack::three("robot id 0", keys.radar(1), wire::encode(&server_id), "robot_id"),
+        Attack::three("NaN point", keys.radar(1), wire::encode(&raw_nan), "non_finite"),
+        Attack::three("infinite mount", keys.radar(1), wire::encode(&infinite_mount), "non_finite"),
+        Attack::three(
+            "NaN pose",
+            keys.pose(2),
+            wire::encode(&v1::Pose { x_m: f64::NAN, ..pose(2, next(8), now) }),
+            "non_finite",
+        ),
+        Attack::three(
+            "non-unit quaternion",
+            keys.pose(2),
+            wire::encode(&v1::Pose { qw: 2.0, ..pose(2, next(9), now) }),
+            "quaternion",
+        ),
+        Attack::three("a million points", keys.radar(1), wire::encode(&huge_count), "too_many_points"),
+        Attack::three("200 kB radar payload", keys.radar(1), vec![0x0a; 200_000], "oversize"),
+        Attack::three("2 kB pose payload", keys.pose(2), vec![0x0a; 2_000], "oversize"),
+        Attack::three(
+            "non-numeric key",
+            format!("{}/robot/x/radar", keys.prefix()),
+            wire::encode(&frame(1, next(10), now)),
+            "bad_key",
+        ),
+        Attack::three(
+            "leading-zero key",
+            format!("{}/robot/01/pose", keys.prefix()),
+            wire::encode(&pose(1, next(11), now)),
+            "bad_key",
+        ),
+        Attack::three(
+            "robot not served",
+            keys.radar(9),
+            wire::encode(&run_frame(9, 1, 0, now, &good, PointCodec::QuantDeltaRice)),
+            "unknown_robot",
+        ),
+        Attack::three(
+            "robot 1's frame on robot 2's key",
+            keys.radar(2),
+            wire::encode(&frame(1, next(12), now)),
+            "key_mismatch",
+        ),
         // a huge sequence number with a stamp from 1970
-        Attack {
-            what: "stamp from 1970",
-            key: keys.radar(1),
-            bytes: wire::encode(&frame(1, next(13), 1_000)),
-            times: 3,
-            counted_as: "timestamp_backwards",
-        },
-        Attack {
-            what: "replayed genuine frame",
-            key: keys.radar(1),
-            bytes: replayed,
-            times: 3,
-            counted_as: "duplicate_seq",
-        },
-        Attack {
-            what: "sequence 0 again",
-            key: keys.radar(1),
-            bytes: wire::encode(&frame(1, 0, now)),
-            times: 3,
-            counted_as: "duplicate_seq",
-        },
+        Attack::three(
+            "stamp from 1970",
+            keys.radar(1),
+            wire::encode(&frame(1, next(13), 1_000)),
+            "timestamp_backwards",
+        ),
+        Attack::three("replayed genuine frame", keys.radar(1), replayed, "duplicate_seq"),
+        Attack::three("sequence 0 again", keys.radar(1), wire::encode(&frame(1, 0, now)), "duplicate_seq"),
         // a stepped clock, a buggy driver: must move no mark
-        Attack {
-            what: "stamped a day ahead (radar)",
-            key: keys.radar(1),
-            bytes: wire::encode(&frame(1, next(14), now + DAY_NS)),
-            times: 3,
-            counted_as: "future_timestamp",
-        },
-        Attack {
-            what: "stamped a day ahead (pose)",
-            key: keys.pose(2),
-            bytes: wire::encode(&pose(2, next(15), now + DAY_NS)),
-            times: 3,
-            counted_as: "future_timestamp",
-        },
+        Attack::three(
+            "stamped a day ahead (radar)",
+            keys.radar(1),
+            wire::encode(&frame(1, next(14), now + DAY_NS)),
+            "future_timestamp",
+        ),
+        Attack::three(
+            "stamped a day ahead (pose)",
+            keys.pose(2),
+            wire::encode(&pose(2, next(15), now + DAY_NS)),
+            "future_timestamp",
+        ),
         // a run nobody answered for, far ahead in sequence: held, never trusted, then counted
-        Attack {
-            what: "unanswered run",
-            key: keys.radar(2),
-            bytes: wire::encode(&run_frame(2, 0x5eed, next(16), now, &good, PointCodec::QuantDeltaRice)),
-            times: 3,
-            counted_as: "unconfirmed_run",
-        },
+        Attack::three(
+            "unanswered run",
+            keys.radar(2),
+            wire::encode(&run_frame(2, 0x5eed, next(16), now, &good, PointCodec::QuantDeltaRice)),
+            "unconfirmed_run",
+        ),
         Attack {
             what: "flood on a robot not served",
             key: keys.radar(7),
