@@ -263,10 +263,15 @@ async fn every_kind_of_hostile_input_is_counted_and_the_genuine_robots_are_unaff
     assert_eq!(end.counters["alive_ignored"], 2, "the token's appearance and its end: {:?}", end.counters);
     assert!(end.counters["map_query_errors"] >= 4, "{:?}", end.counters);
 
-    // no rejected message moved a mark: both streams went on without a gap or a restart
+    // no rejected message moved a mark: every forged number is 2^40 or more ahead, so one
+    // accepted would show as a gap that large. The agents publish with CongestionControl::Drop,
+    // so on a loaded machine a few genuine messages are lost at their publisher (measured: up
+    // to 6 poses and 3 frames of ≈ 5 500 with a release build running beside the test); those
+    // show as small gaps, at most 1 % of the stream.
     assert_eq!(end.counters["restarts"], 0);
-    for stream in ["seq_gaps_radar", "seq_gaps_pose"] {
-        assert!(!end.counters.contains_key(stream), "a forged number moved a mark: {:?}", end.counters);
+    for (stream, sent) in [("seq_gaps_radar", "radar_frames"), ("seq_gaps_pose", "poses")] {
+        let gaps = end.counters.get(stream).copied().unwrap_or(0);
+        assert!(gaps * 100 <= end.counters[sent], "{stream}: a forged number moved a mark: {:?}", end.counters);
     }
     // and the genuine robots saw no difference
     let (before, during, after) = (window(&s0, &s1), window(&s1, &s2), window(&s2, &s3));
