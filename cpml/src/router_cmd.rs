@@ -39,6 +39,9 @@ pub enum DeployCommand {
     Init(InitArgs),
 }
 
+/// Where a deployment's router listens unless told otherwise (with --tls: `tls/` instead).
+const DEFAULT_LISTEN: &str = "tcp/0.0.0.0:7447";
+
 /// Arguments of `cpml deploy init`.
 #[derive(Debug, clap::Args)]
 pub struct InitArgs {
@@ -54,14 +57,25 @@ pub struct InitArgs {
     #[arg(long, default_value = "cpml")]
     key_prefix: String,
     /// Endpoints the router listens on.
-    #[arg(long, value_delimiter = ',', default_value = "tcp/0.0.0.0:7447")]
+    #[arg(long, value_delimiter = ',', default_value = DEFAULT_LISTEN)]
     listen: Vec<String>,
     /// Where the router will find credentials.txt (its path inside the router's container).
     #[arg(long, default_value = "/etc/cpml/credentials.txt")]
     dictionary_path: String,
-    /// Make new passwords even if credentials.txt exists (every participant needs the new ones).
+    /// Make new passwords even if credentials.txt exists (every participant needs the new
+    /// ones), and with --tls a new certificate authority.
     #[arg(long)]
     rotate: bool,
+    /// Encrypt every link to the router with TLS: writes a certificate authority (ca.pem,
+    /// ca-key.pem) and the router's certificate (router.pem, router-key.pem) for the names
+    /// in --tls-names, and makes the router listen on tls/ (default tls/0.0.0.0:7447).
+    #[arg(long)]
+    tls: bool,
+    /// Names and addresses the sessions reach the router by (the router certificate's
+    /// subject alternative names) [default: router, localhost, 127.0.0.1 and netem<i> for
+    /// each robot's link].
+    #[arg(long, value_delimiter = ',', requires = "tls")]
+    tls_names: Vec<String>,
 }
 
 pub fn run_deploy(cmd: DeployCommand) -> anyhow::Result<()> {
@@ -81,7 +95,11 @@ pub fn run_deploy(cmd: DeployCommand) -> anyhow::Result<()> {
     for (user, password) in fresh.0 {
         credentials.0.entry(user).or_insert(password);
     }
-    let config = router_config(&args.key_prefix, &args.robots, &args.listen, &args.dictionary_path);
+    let listen = match (args.tls, args.listen.as_slice()) {
+        (true, [only]) if only == DEFAULT_LISTEN => vec![only.replacen("tcp/", "tls/", 1)],
+        _ => args.listen.clone(),
+    };
+    let mut config = router_config(&args.key_prefix, &args.robots, &listen, &args.dictionary_path);
     let write = |name: &str, text: String, private: bool| -> anyhow::Result<()> {
         let path = args.out.join(name);
         std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
@@ -93,6 +111,32 @@ pub fn run_deploy(cmd: DeployCommand) -> anyhow::Result<()> {
         println!("wrote {}", path.display());
         Ok(())
     };
+    if args.tls {
+        let ca_path = args.out.join("ca.pem");
+        let ca = match (std::fs::read_to_string(&ca_path), std::fs::read_to_string(args.out.join("ca-key.pem"))) {
+            (Ok(certificate), Ok(private_key)) if !args.rotate => cpml_endpoint::tls::Pem { certificate, private_key },
+            _ => cpml_endpoint::tls::new_ca()?,
+        };
+        let names = match args.tls_names.is_empty() {
+            true => ["router", "localhost", "127.0.0.1"]
+                .map(str::to_owned)
+                .into_iter()
+                .chain(args.robots.iter().map(|id| format!("netem{id}")))
+                .collect(),
+            false => args.tls_names.clone(),
+        };
+        // a new router certificate every time, so added robots' link names are in it
+        let router = cpml_endpoint::tls::router_certificate(&ca, &names)?;
+        write("ca.pem", ca.certificate, false)?;
+        write("ca-key.pem", ca.private_key, true)?;
+        write("router.pem", router.certificate, false)?;
+        write("router-key.pem", router.private_key, true)?;
+        let dir = std::path::Path::new(&args.dictionary_path).parent().unwrap_or(std::path::Path::new("."));
+        config["transport"]["link"] = serde_json::json!({ "tls": {
+            "listen_certificate": dir.join("router.pem"),
+            "listen_private_key": dir.join("router-key.pem"),
+        }});
+    }
     write("router.json5", serde_json::to_string_pretty(&config)? + "\n", false)?;
     write("credentials.txt", credentials.dictionary(), true)?;
     // what every later compose command needs, so `--env-file credentials.env` is all it takes

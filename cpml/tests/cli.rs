@@ -534,6 +534,73 @@ fn deploy_init_writes_config_and_keeps_passwords_when_a_robot_is_added() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// `cpml deploy init --tls` makes a deployment whose router speaks only TLS: `cpml router`
+/// runs its config, a client with the CA and a login gets in, a plaintext client and a client
+/// without the CA do not, and a wrong password says what to check.
+#[test]
+fn a_tls_deployment_lets_in_only_its_own_clients() {
+    let dir = std::env::temp_dir().join(format!("cpml-deploy-tls-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let out = cpml()
+        .args(["deploy", "init", "--tls", "--listen", &format!("tls/127.0.0.1:{port}"), "--dictionary-path"])
+        .arg(dir.join("credentials.txt"))
+        .arg("--out")
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    for f in ["ca.pem", "ca-key.pem", "router.pem", "router-key.pem"] {
+        assert!(dir.join(f).exists(), "{f} missing");
+    }
+    let router_config = std::fs::read_to_string(dir.join("router.json5")).unwrap();
+    assert!(router_config.contains("listen_certificate"), "{router_config}");
+    let router = cpml().args(["router", "--zenoh-config"]).arg(dir.join("router.json5")).spawn().unwrap();
+    let router = ChildGuard(router);
+    let password =
+        cpml_endpoint::access::Credentials::parse(&std::fs::read_to_string(dir.join("credentials.txt")).unwrap())
+            .unwrap()
+            .0["operator"]
+            .clone();
+    let ping = |endpoint: &str, ca: bool, password: &str| {
+        let mut c = cpml();
+        c.args(["ping", "--mode", "client", "--no-multicast-scouting", "--connect", endpoint]).args([
+            "--zenoh-user",
+            "operator",
+            "--zenoh-password",
+            password,
+        ]);
+        if ca {
+            c.arg("--tls-ca").arg(dir.join("ca.pem"));
+        }
+        c.output().unwrap()
+    };
+    let tls = format!("tls/127.0.0.1:{port}");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+    while !ping(&tls, true, &password).status.success() {
+        assert!(std::time::Instant::now() < deadline, "no TLS session with the router within 10 s");
+        std::thread::sleep(std::time::Duration::from_millis(200));
+    }
+    assert!(!ping(&format!("tcp/127.0.0.1:{port}"), false, &password).status.success(), "plaintext got in");
+    let no_ca = ping(&tls, false, &password);
+    assert!(String::from_utf8_lossy(&no_ca.stderr).contains("--tls-ca"), "{}", String::from_utf8_lossy(&no_ca.stderr));
+    let wrong = ping(&tls, true, "not-the-password");
+    let err = String::from_utf8_lossy(&wrong.stderr);
+    assert!(!wrong.status.success() && err.contains("operator") && err.contains("password"), "{err}");
+    drop(router);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Kills the child when dropped.
+struct ChildGuard(std::process::Child);
+
+impl Drop for ChildGuard {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
 /// A closed standard output (`cpml netem profiles | head -0`) ends the program quietly with
 /// exit code 0, like any Unix tool, not with a panic report and exit code 101.
 #[test]

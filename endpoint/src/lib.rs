@@ -20,6 +20,7 @@ use serde::{Deserialize, Serialize};
 pub mod access;
 pub mod query;
 mod shutdown;
+pub mod tls;
 
 pub use shutdown::{unix_now_ns, Shutdown};
 
@@ -79,6 +80,16 @@ pub struct EndpointArgs {
     /// commands].
     #[arg(long = "connect-retry-s", env = "CPML_CONNECT_RETRY_S", value_name = "SECONDS")]
     pub connect_retry_s: Option<f64>,
+    /// The CA certificate (PEM) that signed the router's: sessions connecting to `tls/…`
+    /// endpoints accept only a router it vouches for (`cpml deploy init --tls` writes ca.pem).
+    #[arg(long = "tls-ca", env = "CPML_TLS_CA", value_name = "FILE")]
+    pub tls_ca: Option<PathBuf>,
+    /// This session's certificate (PEM), presented on its `tls/…` listen endpoints.
+    #[arg(long = "tls-cert", env = "CPML_TLS_CERT", value_name = "FILE", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// The private key (PEM) of `--tls-cert`.
+    #[arg(long = "tls-key", env = "CPML_TLS_KEY", value_name = "FILE", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
 }
 
 /// An endpoint setting Zenoh refused.
@@ -114,8 +125,8 @@ fn check_endpoint(field: &str, e: &str) -> Result<(), EndpointError> {
         message: message.to_owned(),
     };
     let (proto, addr) = e.split_once('/').ok_or_else(|| bad("expected PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447"))?;
-    if !["tcp", "udp"].contains(&proto) {
-        return Err(bad("this build supports the tcp and udp transports"));
+    if !["tcp", "udp", "tls"].contains(&proto) {
+        return Err(bad("this build supports the tcp, udp and tls transports"));
     }
     if addr.is_empty() || !addr.contains(':') {
         return Err(bad("expected HOST:PORT after the protocol"));
@@ -127,6 +138,45 @@ fn check_endpoint(field: &str, e: &str) -> Result<(), EndpointError> {
 pub const REDACTED: &str = "<redacted>";
 
 impl EndpointArgs {
+    /// The TLS settings: each file must exist; a `tls/` endpoint needs its side's files.
+    fn set_tls(
+        &self,
+        set: &mut impl FnMut(&str, &str, String) -> Result<(), EndpointError>,
+    ) -> Result<(), EndpointError> {
+        let uses_tls = |list: &[String]| list.iter().any(|e| e.starts_with("tls/"));
+        let missing = |field: &str, value: &str, message: &str| EndpointError::Field {
+            field: field.to_owned(),
+            value: value.to_owned(),
+            message: message.to_owned(),
+        };
+        if uses_tls(&self.connect) && self.tls_ca.is_none() {
+            return Err(missing(
+                "connect",
+                &self.connect.join(","),
+                "a tls/ endpoint needs --tls-ca, the CA that signed the router's certificate",
+            ));
+        }
+        if uses_tls(&self.listen) && self.tls_cert.is_none() {
+            return Err(missing("listen", &self.listen.join(","), "a tls/ endpoint needs --tls-cert and --tls-key"));
+        }
+        if self.tls_cert.is_some() != self.tls_key.is_some() {
+            return Err(missing("tls-cert", "", "--tls-cert and --tls-key go together"));
+        }
+        for (field, key, file) in [
+            ("tls-ca", "transport/link/tls/root_ca_certificate", &self.tls_ca),
+            ("tls-cert", "transport/link/tls/listen_certificate", &self.tls_cert),
+            ("tls-key", "transport/link/tls/listen_private_key", &self.tls_key),
+        ] {
+            let Some(path) = file else { continue };
+            let shown = path.display().to_string();
+            if !path.is_file() {
+                return Err(missing(field, &shown, "no such file"));
+            }
+            set(field, key, serde_json::Value::from(shown.as_str()).to_string())?;
+        }
+        Ok(())
+    }
+
     /// The same settings with the password replaced by [`REDACTED`], for printing: a
     /// configuration shown on a terminal or in a log never carries the secret.
     pub fn redacted(&self) -> EndpointArgs {
@@ -146,6 +196,9 @@ impl EndpointArgs {
             user: cli.user.or(self.user),
             password: cli.password.or(self.password),
             connect_retry_s: cli.connect_retry_s.or(self.connect_retry_s),
+            tls_ca: cli.tls_ca.or(self.tls_ca),
+            tls_cert: cli.tls_cert.or(self.tls_cert),
+            tls_key: cli.tls_key.or(self.tls_key),
         }
     }
 
@@ -179,6 +232,7 @@ impl EndpointArgs {
                 set(field, &format!("{field}/endpoints"), json)?;
             }
         }
+        self.set_tls(&mut set)?;
         if self.no_multicast_scouting {
             set("no_multicast_scouting", "scouting/multicast/enabled", "false".to_owned())?;
         }
