@@ -39,7 +39,8 @@ services:
     ports:
       - "127.0.0.1:${CPML_ROUTER_PORT:-7447}:7447"
     environment:
-      RUST_LOG: ${RUST_LOG:-info}
+      # refused logins are logged (Zenoh reports them at debug)
+      RUST_LOG: ${RUST_LOG:-info,zenoh_transport::unicast::establishment::accept=debug}
       # the health check connects as the operator
       CPML_ZENOH_USER: operator
       CPML_ZENOH_PASSWORD: ${CPML_PASSWORD_OPERATOR:?run cpml deploy init and pass --env-file}

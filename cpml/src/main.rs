@@ -75,6 +75,10 @@ enum Command {
     Deploy(router_cmd::DeployCommand),
 }
 
+/// The router's default log filter: info, and the transport's session establishment at debug,
+/// where Zenoh says which login it refused and why.
+const ROUTER_LOG: &str = "info,zenoh_transport::unicast::establishment::accept=debug";
+
 fn main() -> ExitCode {
     gnn::tune_process(); // before any thread exists: it sets an environment variable
     cpml_endpoint::quiet_broken_pipe();
@@ -89,6 +93,8 @@ async fn run(cli: Cli) -> ExitCode {
     match cli.command {
         // many components log in one process: keep the progress readable
         Command::Sweep(_) => cpml_endpoint::init_tracing_with_default("warn,zenoh=error,zenoh_transport=error"),
+        // Zenoh reports a refused login ("Invalid password", "Invalid user") only at debug
+        Command::Router(_) => cpml_endpoint::init_tracing_with_default(ROUTER_LOG),
         _ => cpml_endpoint::init_tracing(),
     }
     let result = match cli.command {
