@@ -35,12 +35,12 @@ pub async fn run(args: RouterArgs) -> anyhow::Result<()> {
 /// `cpml deploy …`
 #[derive(Debug, clap::Subcommand)]
 pub enum DeployCommand {
-    /// Write a secured deployment's router config, credentials dictionary and env file.
+    /// Write a secured deployment: router config, credentials, TLS certificates, env and Compose file.
     Init(InitArgs),
 }
 
-/// Where a deployment's router listens unless told otherwise (with --tls: `tls/` instead).
-const DEFAULT_LISTEN: &str = "tcp/0.0.0.0:7447";
+/// Where a deployment's router listens unless told otherwise.
+const DEFAULT_LISTEN: &str = "tls/0.0.0.0:7447";
 
 /// Arguments of `cpml deploy init`.
 #[derive(Debug, clap::Args)]
@@ -56,25 +56,21 @@ pub struct InitArgs {
     /// Key expression prefix.
     #[arg(long, default_value = "cpml")]
     key_prefix: String,
-    /// Endpoints the router listens on.
+    /// Endpoints the router listens on (every link is TLS: tcp/ here means tls/ on that
+    /// address).
     #[arg(long, value_delimiter = ',', default_value = DEFAULT_LISTEN)]
     listen: Vec<String>,
     /// Where the router will find credentials.txt (its path inside the router's container).
     #[arg(long, default_value = "/etc/cpml/credentials.txt")]
     dictionary_path: String,
     /// Make new passwords even if credentials.txt exists (every participant needs the new
-    /// ones), and with --tls a new certificate authority.
+    /// ones) and a new certificate authority.
     #[arg(long)]
     rotate: bool,
-    /// Encrypt every link to the router with TLS: writes a certificate authority (ca.pem,
-    /// ca-key.pem) and the router's certificate (router.pem, router-key.pem) for the names
-    /// in --tls-names, and makes the router listen on tls/ (default tls/0.0.0.0:7447).
-    #[arg(long)]
-    tls: bool,
     /// Names and addresses the sessions reach the router by (the router certificate's
     /// subject alternative names) [default: router, localhost, 127.0.0.1 and netem<i> for
     /// each robot's link].
-    #[arg(long, value_delimiter = ',', requires = "tls")]
+    #[arg(long, value_delimiter = ',')]
     tls_names: Vec<String>,
 }
 
@@ -95,10 +91,7 @@ pub fn run_deploy(cmd: DeployCommand) -> anyhow::Result<()> {
     for (user, password) in fresh.0 {
         credentials.0.entry(user).or_insert(password);
     }
-    let listen = match (args.tls, args.listen.as_slice()) {
-        (true, [only]) if only == DEFAULT_LISTEN => vec![only.replacen("tcp/", "tls/", 1)],
-        _ => args.listen.clone(),
-    };
+    let listen: Vec<String> = args.listen.iter().map(|e| e.replacen("tcp/", "tls/", 1)).collect();
     let mut config = router_config(&args.key_prefix, &args.robots, &listen, &args.dictionary_path);
     let write = |name: &str, text: String, private: bool| -> anyhow::Result<()> {
         let path = args.out.join(name);
@@ -111,8 +104,10 @@ pub fn run_deploy(cmd: DeployCommand) -> anyhow::Result<()> {
         println!("wrote {}", path.display());
         Ok(())
     };
-    if args.tls {
-        let ca_path = args.out.join("ca.pem");
+    {
+        // the CA certificate alone in ca/, which every container mounts; its key stays here
+        std::fs::create_dir_all(args.out.join("ca")).with_context(|| format!("creating {}/ca", args.out.display()))?;
+        let ca_path = args.out.join("ca/ca.pem");
         let ca = match (std::fs::read_to_string(&ca_path), std::fs::read_to_string(args.out.join("ca-key.pem"))) {
             (Ok(certificate), Ok(private_key)) if !args.rotate => cpml_endpoint::tls::Pem { certificate, private_key },
             _ => cpml_endpoint::tls::new_ca()?,
@@ -127,7 +122,7 @@ pub fn run_deploy(cmd: DeployCommand) -> anyhow::Result<()> {
         };
         // a new router certificate every time, so added robots' link names are in it
         let router = cpml_endpoint::tls::router_certificate(&ca, &names)?;
-        write("ca.pem", ca.certificate, false)?;
+        write("ca/ca.pem", ca.certificate, false)?;
         write("ca-key.pem", ca.private_key, true)?;
         write("router.pem", router.certificate, false)?;
         write("router-key.pem", router.private_key, true)?;

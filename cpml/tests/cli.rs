@@ -534,7 +534,7 @@ fn deploy_init_writes_config_and_keeps_passwords_when_a_robot_is_added() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-/// `cpml deploy init --tls` makes a deployment whose router speaks only TLS: `cpml router`
+/// `cpml deploy init` makes a deployment whose router speaks only TLS: `cpml router`
 /// runs its config, a client with the CA and a login gets in, a plaintext client and a client
 /// without the CA do not, and a wrong password says what to check.
 #[test]
@@ -543,14 +543,14 @@ fn a_tls_deployment_lets_in_only_its_own_clients() {
     let _ = std::fs::remove_dir_all(&dir);
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let out = cpml()
-        .args(["deploy", "init", "--tls", "--listen", &format!("tls/127.0.0.1:{port}"), "--dictionary-path"])
+        .args(["deploy", "init", "--listen", &format!("tcp/127.0.0.1:{port}"), "--dictionary-path"])
         .arg(dir.join("credentials.txt"))
         .arg("--out")
         .arg(&dir)
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    for f in ["ca.pem", "ca-key.pem", "router.pem", "router-key.pem"] {
+    for f in ["ca/ca.pem", "ca-key.pem", "router.pem", "router-key.pem"] {
         assert!(dir.join(f).exists(), "{f} missing");
     }
     let router_config = std::fs::read_to_string(dir.join("router.json5")).unwrap();
@@ -571,7 +571,7 @@ fn a_tls_deployment_lets_in_only_its_own_clients() {
             password,
         ]);
         if ca {
-            c.arg("--tls-ca").arg(dir.join("ca.pem"));
+            c.arg("--tls-ca").arg(dir.join("ca/ca.pem"));
         }
         c.output().unwrap()
     };

@@ -70,7 +70,9 @@ impl Stack {
             .expect("the operator's password");
         Command::new(env!("CARGO_BIN_EXE_cpml"))
             .args(args)
-            .args(["--connect", &format!("tcp/127.0.0.1:{}", self.port), "--mode", "client", "--no-multicast-scouting"])
+            .args(["--connect", &format!("tls/127.0.0.1:{}", self.port), "--mode", "client", "--no-multicast-scouting"])
+            .arg("--tls-ca")
+            .arg(self.secrets.join("ca/ca.pem"))
             .args(["--zenoh-user", "operator"])
             .env("CPML_ZENOH_PASSWORD", password)
             .output()
@@ -132,6 +134,13 @@ fn the_compose_stack_builds_starts_serves_and_leaves_nothing_behind() {
         std::thread::sleep(Duration::from_millis(500));
     }
     println!("stack healthy {:.1} s after `up`", up.elapsed().as_secs_f64());
+    // every link is TLS: a plaintext session on the router's port gets nowhere
+    let plaintext = Command::new(env!("CARGO_BIN_EXE_cpml"))
+        .args(["ping", "--mode", "client", "--no-multicast-scouting", "--connect"])
+        .arg(format!("tcp/127.0.0.1:{}", stack.port))
+        .output()
+        .expect("run cpml");
+    assert!(!plaintext.status.success(), "a plaintext session reached the router");
 
     // the system works, seen from the host through the router
     let mut stats = stack.stats();

@@ -72,14 +72,16 @@ pub fn compose_file(robots: &[u32], secrets_dir: &str) -> Result<String, Compose
     w(format!(
         r#"# CPML on a private network: a Zenoh router, the fusion server, {n} robot agent{s} and one
 # emulated link (netem) per robot on the path between that robot and the router. Every
-# participant authenticates to the router and is limited to its role (docs/security.md).
+# participant authenticates to the router and is limited to its role, and every Zenoh link
+# runs on TLS with the deployment's own certificates (docs/security.md).
 # Written by `cpml deploy init --robots {ids}` (the repository's docker-compose.yml is the file
 # for robots 1 and 2); works with docker-compose 1.29 (Compose Specification, no `version:`).
 #
 #   docker/build-local.sh                                   # images without a registry
 #   cargo run --release -p cpml -- deploy init --out deploy/secrets   # [--robots 1..N]
 #   docker-compose -f FILE --env-file deploy/secrets/credentials.env up -d
-#   cpml query --connect tcp/127.0.0.1:7447 --mode client --zenoh-user operator \
+#   cpml query --connect tls/127.0.0.1:7447 --tls-ca deploy/secrets/ca/ca.pem --mode client \
+#        --zenoh-user operator \
 #        --zenoh-password "$(grep OPERATOR deploy/secrets/credentials.env | cut -d= -f2)"
 #   docker-compose -f FILE --env-file deploy/secrets/credentials.env down -v
 # FILE: this file (the repository's docker-compose.yml is compose's default; deploy init writes
@@ -113,20 +115,22 @@ services:
     environment:
       # refused logins are logged (Zenoh reports them at debug)
       RUST_LOG: ${{RUST_LOG:-info,zenoh_transport::unicast::establishment::accept=debug}}
-      # the health check connects as the operator
+      # the health check connects as the operator, over TLS
+      CPML_TLS_CA: /etc/cpml/ca/ca.pem
       CPML_ZENOH_USER: operator
       CPML_ZENOH_PASSWORD: ${{CPML_PASSWORD_OPERATOR:?run cpml deploy init and pass --env-file}}
     healthcheck:
       <<: *health
-      test: ["CMD", "/usr/local/bin/cpml", "ping", "--mode", "client", "--connect", "tcp/127.0.0.1:7447", "--no-multicast-scouting"]
+      test: ["CMD", "/usr/local/bin/cpml", "ping", "--mode", "client", "--connect", "tls/127.0.0.1:7447", "--no-multicast-scouting"]
     networks: [cpml]
 
   server:
     image: cpml/fusion-server:${{CPML_IMAGE_TAG:-local}}
     restart: unless-stopped
-    command: ["--mode", "client", "--connect", "tcp/router:7447", "--no-multicast-scouting"]
+    command: ["--mode", "client", "--connect", "tls/router:7447", "--no-multicast-scouting"]
     environment:
       RUST_LOG: ${{RUST_LOG:-info}}
+      CPML_TLS_CA: /etc/cpml-ca/ca.pem
       CPML_LAYOUT: ${{CPML_LAYOUT:-layout1}}
       CPML_ROBOT_IDS: "{ids}"
 "#,
@@ -142,16 +146,19 @@ services:
       CPML_MAP_SNAPSHOT: /var/lib/cpml/map.snapshot
     volumes:
       - server-state:/var/lib/cpml
+      - ${CPML_SECRETS_DIR:-@SECRETS@}/ca:/etc/cpml-ca:ro
     depends_on:
       router:
         condition: service_healthy
     healthcheck:
       <<: *health
-      test: ["CMD", "/usr/local/bin/cpml", "ping", "--mode", "client", "--connect", "tcp/router:7447", "--no-multicast-scouting", "--query", "cpml/server/stats"]
+      test: ["CMD", "/usr/local/bin/cpml", "ping", "--mode", "client", "--connect", "tls/router:7447", "--no-multicast-scouting", "--query", "cpml/server/stats"]
     networks: [cpml]
 "#
-    .into());
+    .replace("@SECRETS@", secrets_dir));
 
+    // the deployment's CA certificate, alone: the rest of the secrets stay with the router
+    let ca_volume = format!("    volumes:\n      - ${{CPML_SECRETS_DIR:-{secrets_dir}}}/ca:/etc/cpml-ca:ro\n");
     for (k, &id) in robots.iter().enumerate() {
         let netem_env = if k == 0 {
             format!(
@@ -164,7 +171,8 @@ services:
       CPML_NETEM_PROFILE: ${{CPML_LINK_PROFILE_{id}:-ideal}}
       CPML_NETEM_SEED: "{id}"
       CPML_MODE: client
-      CPML_CONNECT: tcp/router:7447
+      CPML_CONNECT: tls/router:7447
+      CPML_TLS_CA: /etc/cpml-ca/ca.pem
       CPML_NO_MULTICAST_SCOUTING: "true"
       CPML_ZENOH_USER: netem
       CPML_ZENOH_PASSWORD: ${{CPML_PASSWORD_NETEM:?run cpml deploy init and pass --env-file}}
@@ -185,7 +193,7 @@ services:
   netem{id}:
     image: cpml/netem:${{CPML_IMAGE_TAG:-local}}
     restart: unless-stopped
-{netem_env}    depends_on:
+{netem_env}{ca_volume}    depends_on:
       router:
         condition: service_healthy
     healthcheck:
@@ -199,7 +207,7 @@ services:
     for (k, &id) in robots.iter().enumerate() {
         let clock = ClockModel::of_robot(id);
         let mut command = format!(
-            r#"["--id", "{id}", "--mode", "client", "--connect", "tcp/netem{id}:7447", "--no-multicast-scouting", "--clock-offset-ms", "{}", "--clock-drift-ppm", "{}""#,
+            r#"["--id", "{id}", "--mode", "client", "--connect", "tls/netem{id}:7447", "--no-multicast-scouting", "--clock-offset-ms", "{}", "--clock-drift-ppm", "{}""#,
             clock.offset_ns / 1_000_000,
             clock.drift_ppm
         );
@@ -215,6 +223,7 @@ services:
       CPML_LAYOUT: ${{CPML_LAYOUT:-layout1}}
       CPML_SCENARIO: ${{CPML_SCENARIO:-horizontal-diagonal}}
       CPML_SEED: ${{CPML_SEED:-1}}
+      CPML_TLS_CA: /etc/cpml-ca/ca.pem
       CPML_ZENOH_USER: robot{id}
       CPML_ZENOH_PASSWORD: ${{CPML_PASSWORD_ROBOT{id}:?run cpml deploy init and pass --env-file}}
 "#
@@ -241,14 +250,14 @@ services:
     image: cpml/robot-agent:${{CPML_IMAGE_TAG:-local}}
     restart: unless-stopped
 {why}    command: {command}
-{agent_env}    depends_on:
+{agent_env}{ca_volume}    depends_on:
       server:
         condition: service_healthy
       netem{id}:
         condition: service_healthy
     healthcheck:
       <<: *health
-{why_health}      test: ["CMD", "/usr/local/bin/cpml", "ping", "--mode", "client", "--connect", "tcp/router:7447", "--no-multicast-scouting", "--alive", "cpml/alive/robot/{id}"]
+{why_health}      test: ["CMD", "/usr/local/bin/cpml", "ping", "--mode", "client", "--connect", "tls/router:7447", "--no-multicast-scouting", "--alive", "cpml/alive/robot/{id}"]
     networks: [cpml]
 "#
         ));
@@ -280,7 +289,7 @@ mod tests {
                 format!("\n  agent{id}:\n"),
                 format!("CPML_NETEM_LINK: robot{id}\n"),
                 format!("CPML_PASSWORD_ROBOT{id}:?"),
-                format!("\"tcp/netem{id}:7447\""),
+                format!("\"tls/netem{id}:7447\""),
                 format!("cpml/alive/robot/{id}\""),
             ] {
                 assert_eq!(f.matches(&needle).count(), 1, "{needle:?} once in\n{f}");

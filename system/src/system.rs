@@ -54,8 +54,8 @@ pub enum Network {
     /// Every session is a client of a router (a secured deployment): the server's session
     /// and robot `id`'s session are opened from these arguments. No links.
     Router {
-        /// The server's session.
-        server: EndpointArgs,
+        /// The server's session (boxed: the arguments are large beside `Hub`'s).
+        server: Box<EndpointArgs>,
         /// Each robot's session.
         robots: BTreeMap<u32, EndpointArgs>,
     },

@@ -62,7 +62,10 @@ async fn the_router_authenticates_and_enforces_each_role() {
     // the server and robot 1's agent: a system whose every session is a client of the router
     let spec = SystemSpec {
         agents: vec![AgentConfig { id: 1, duration_s: Some(3.0), ..Default::default() }],
-        network: Network::Router { server: as_role(Role::Server), robots: [(1, as_role(Role::Robot(1)))].into() },
+        network: Network::Router {
+            server: Box::new(as_role(Role::Server)),
+            robots: [(1, as_role(Role::Robot(1)))].into(),
+        },
         ..Default::default()
     };
     let mut system = System::start(spec).await.expect("the secured system starts");
