@@ -46,8 +46,8 @@ fn print_status(s: &NetemStatus) {
     for (name, d) in [("uplink", &s.stats.uplink), ("downlink", &s.stats.downlink)] {
         let l = &d.link;
         print!(
-            "  {name:<9} sent {} delivered {} lost {} queue drops {} outage drops {} HARQ re-tx {} HARQ losses {}",
-            l.sent, l.delivered, l.lost, l.queue_drops, l.outage_drops, l.harq_retransmissions, l.harq_losses
+            "  {name:<9} sent {} delivered {} lost {} queue drops {} outage drops {} HARQ re-tx {} HARQ losses {} instrument drops {}",
+            l.sent, l.delivered, l.lost, l.queue_drops, l.outage_drops, l.harq_retransmissions, l.harq_losses, l.instrument_drops
         );
         match &d.stream {
             Some(st) => println!(

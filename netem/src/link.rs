@@ -60,6 +60,12 @@ pub struct LinkStats {
     pub harq_retransmissions: u64,
     /// Bytes sent in.
     pub bytes_sent: u64,
+    /// Datagrams the instrument lost, not the emulated link: those the kernel dropped before
+    /// the proxy could read them (a full receive buffer) and those the proxy could not send
+    /// on. The link never sees them; the UDP front-end fills this field from the sockets'
+    /// kernel drop counters and its own failed sends.
+    #[serde(default)]
+    pub instrument_drops: u64,
 }
 
 impl std::ops::AddAssign for LinkStats {
@@ -73,6 +79,7 @@ impl std::ops::AddAssign for LinkStats {
         self.harq_losses += o.harq_losses;
         self.harq_retransmissions += o.harq_retransmissions;
         self.bytes_sent += o.bytes_sent;
+        self.instrument_drops += o.instrument_drops;
     }
 }
 

@@ -150,7 +150,7 @@ impl Proxy {
     /// Stops it.
     pub fn stop(self) {
         match self {
-            Proxy::Udp(p) => p.stop(),
+            Proxy::Udp(p) => drop(p.stop()),
             Proxy::Tcp(p) => p.stop(),
         }
     }

@@ -79,6 +79,67 @@ impl ArrivalClock {
     }
 }
 
+// asm-generic/socket.h (x86-64, arm64); the libc crate does not define them for Linux
+const SO_RCVBUFFORCE: libc::c_int = 33;
+const SO_MEMINFO: libc::c_int = 55;
+
+/// The receive buffer every input socket of a proxy asks for, bytes: at 10 K datagrams/s of
+/// 1.5 kB, 250 ms of traffic waits there if the proxy's thread stalls.
+pub const RECEIVE_BUFFER_BYTES: usize = 4 << 20;
+
+fn set_int(fd: RawFd, option: libc::c_int, value: libc::c_int) -> bool {
+    // SAFETY: a valid socket fd and a c_int option value of the right size.
+    unsafe {
+        libc::setsockopt(
+            fd,
+            libc::SOL_SOCKET,
+            option,
+            &value as *const libc::c_int as *const libc::c_void,
+            std::mem::size_of::<libc::c_int>() as libc::socklen_t,
+        ) == 0
+    }
+}
+
+/// Gives `fd` a receive buffer of `bytes` — past the system's `rmem_max` where the process
+/// may (`SO_RCVBUFFORCE`, CAP_NET_ADMIN), else as much as `SO_RCVBUF` grants — and returns
+/// the size the kernel reports (it doubles the request for its bookkeeping).
+pub fn size_receive_buffer(fd: RawFd, bytes: usize) -> usize {
+    let want = libc::c_int::try_from(bytes).unwrap_or(libc::c_int::MAX);
+    if !set_int(fd, SO_RCVBUFFORCE, want) {
+        set_int(fd, libc::SO_RCVBUF, want);
+    }
+    let mut got: libc::c_int = 0;
+    let mut len = std::mem::size_of::<libc::c_int>() as libc::socklen_t;
+    // SAFETY: `got` and `len` are live locals of the sizes given.
+    let ok = unsafe {
+        libc::getsockopt(
+            fd,
+            libc::SOL_SOCKET,
+            libc::SO_RCVBUF,
+            &mut got as *mut libc::c_int as *mut libc::c_void,
+            &mut len,
+        )
+    } == 0;
+    if ok {
+        got.max(0) as usize
+    } else {
+        0
+    }
+}
+
+/// Datagrams the kernel has dropped at `fd` because its receive buffer was full
+/// (`SO_MEMINFO`, `SK_MEMINFO_DROPS`), if the kernel tells.
+pub fn socket_drops(fd: RawFd) -> Option<u64> {
+    let mut info = [0u32; 16];
+    let mut len = std::mem::size_of_val(&info) as libc::socklen_t;
+    // SAFETY: `info` and `len` are live locals; the kernel writes at most `len` bytes.
+    let ok =
+        unsafe { libc::getsockopt(fd, libc::SOL_SOCKET, SO_MEMINFO, info.as_mut_ptr() as *mut libc::c_void, &mut len) }
+            == 0;
+    let drops = libc::SK_MEMINFO_DROPS as usize;
+    (ok && (len as usize) > drops * 4).then(|| u64::from(info[drops]))
+}
+
 /// Asks the kernel to stamp each datagram received on `fd` (`SO_TIMESTAMPNS`).
 pub fn enable_receive_timestamps(fd: RawFd) {
     let on: libc::c_int = 1;

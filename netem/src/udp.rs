@@ -18,8 +18,18 @@ use std::time::Instant;
 use crate::link::{Link, LinkStats, Packet};
 use crate::profile::{DirectionProfile, ProfileError};
 use crate::sched::{
-    enable_receive_timestamps, precise_timers_for_this_thread, recv_stamped, wait_ns, wait_readable, ArrivalClock,
+    enable_receive_timestamps, precise_timers_for_this_thread, recv_stamped, size_receive_buffer, socket_drops,
+    wait_ns, wait_readable, ArrivalClock, RECEIVE_BUFFER_BYTES,
 };
+
+/// How often a direction reads its input sockets' kernel drop counters, ns.
+const DROP_CHECK_NS: i64 = 20_000_000;
+
+/// Prepares an input socket: kernel receive stamps and a receive buffer of `bytes`.
+fn prepare_input(sock: &UdpSocket, bytes: usize) {
+    enable_receive_timestamps(sock.as_raw_fd());
+    size_receive_buffer(sock.as_raw_fd(), bytes);
+}
 
 /// Largest datagram carried.
 const MAX_DATAGRAM: usize = 65_536;
@@ -30,12 +40,23 @@ enum Control {
     Stop,
 }
 
-/// Where a direction's scheduler sends what its link delivers.
-type Deliver = Box<dyn FnMut(Packet) + Send>;
+/// Where a direction's scheduler sends what its link delivers; false when the datagram could
+/// not be sent (counted with the instrument's drops).
+type Deliver = Box<dyn FnMut(Packet) -> bool + Send>;
+
+/// Reads each input socket's kernel drop counter into `drops`. The sockets are the proxy's
+/// own, made for it, so their counters start at 0 with the proxy.
+fn read_drops(inputs: &[(u32, Arc<UdpSocket>)], drops: &mut [u64]) {
+    for ((_, s), seen) in inputs.iter().zip(drops.iter_mut()) {
+        *seen = socket_drops(s.as_raw_fd()).unwrap_or(*seen);
+    }
+}
 
 /// One direction: a single thread owns the link and its input sockets, sleeping in `ppoll`
 /// until the next delivery or arrival, so a datagram passes no thread hand-off.
+#[allow(clippy::too_many_arguments)]
 fn direction(
+    receive_buffer_bytes: usize,
     mut link: Link,
     epoch: Instant,
     inbox: Inbox,
@@ -48,16 +69,23 @@ fn direction(
     let now = || epoch.elapsed().as_nanos() as i64;
     let clock = ArrivalClock::new(now());
     for (_, s) in &inputs {
-        enable_receive_timestamps(s.as_raw_fd());
+        prepare_input(s, receive_buffer_bytes);
     }
     let mut buf = vec![0u8; MAX_DATAGRAM];
+    let mut drops = vec![0u64; inputs.len()];
+    let mut drops_checked = now() - DROP_CHECK_NS;
+    let mut failed_sends = 0u64;
     loop {
         let t = now();
         while let Some(p) = link.poll_transmit(t) {
-            deliver(p);
+            failed_sends += u64::from(!deliver(p));
+        }
+        if t - drops_checked >= DROP_CHECK_NS {
+            drops_checked = t;
+            read_drops(&inputs, &mut drops);
         }
         if let Ok(mut s) = stats.lock() {
-            *s = link.stats();
+            *s = LinkStats { instrument_drops: drops.iter().sum::<u64>() + failed_sends, ..link.stats() };
         }
         let mut fds: Vec<_> = inputs.iter().map(|(_, s)| s.as_raw_fd()).collect();
         fds.push(inbox.wake.as_raw_fd());
@@ -80,10 +108,18 @@ fn direction(
                         let _ = link.set_profile(*p);
                     }
                     Control::Flow(flow, sock) => {
-                        enable_receive_timestamps(sock.as_raw_fd());
+                        prepare_input(&sock, receive_buffer_bytes);
+                        drops.push(0);
                         inputs.push((flow, sock));
                     }
-                    Control::Stop => return,
+                    Control::Stop => {
+                        // the last drops, so a stopped proxy's counters are complete
+                        read_drops(&inputs, &mut drops);
+                        if let Ok(mut s) = stats.lock() {
+                            s.instrument_drops = drops.iter().sum::<u64>() + failed_sends;
+                        }
+                        return;
+                    }
                 }
             }
         }
@@ -130,13 +166,26 @@ pub struct UdpProxy {
 
 impl UdpProxy {
     /// Listens on `listen` for clients and forwards to `upstream` through `uplink`; replies come
-    /// back through `downlink`. Seeds: `seed` (uplink) and `seed + 1` (downlink).
+    /// back through `downlink`. Seeds: `seed` (uplink) and `seed + 1` (downlink). Input
+    /// sockets get [`RECEIVE_BUFFER_BYTES`] of receive buffer.
     pub fn start(
         listen: SocketAddr,
         upstream: SocketAddr,
         uplink: DirectionProfile,
         downlink: DirectionProfile,
         seed: u64,
+    ) -> io::Result<UdpProxy> {
+        UdpProxy::start_with_receive_buffer(listen, upstream, uplink, downlink, seed, RECEIVE_BUFFER_BYTES)
+    }
+
+    /// [`UdpProxy::start`] with `receive_buffer_bytes` of receive buffer per input socket.
+    pub fn start_with_receive_buffer(
+        listen: SocketAddr,
+        upstream: SocketAddr,
+        uplink: DirectionProfile,
+        downlink: DirectionProfile,
+        seed: u64,
+        receive_buffer_bytes: usize,
     ) -> io::Result<UdpProxy> {
         let invalid = |e: ProfileError| io::Error::new(io::ErrorKind::InvalidInput, e.to_string());
         let up_link = Link::new(uplink, seed).map_err(invalid)?;
@@ -165,10 +214,10 @@ impl UdpProxy {
                     None => {
                         let Ok(s) = UdpSocket::bind(("127.0.0.1", 0)).or_else(|_| UdpSocket::bind(("0.0.0.0", 0)))
                         else {
-                            return;
+                            return false;
                         };
                         if s.connect(upstream).is_err() || s.set_nonblocking(true).is_err() {
-                            return;
+                            return false;
                         }
                         let s = Arc::new(s);
                         // the downlink reads the upstream's replies from this socket
@@ -177,7 +226,7 @@ impl UdpProxy {
                         s
                     }
                 };
-                let _ = sock.send(&p.bytes);
+                sock.send(&p.bytes).is_ok()
             });
             let flow_of = move |from: SocketAddr| {
                 let mut f = flows.lock().unwrap_or_else(|p| p.into_inner());
@@ -192,6 +241,7 @@ impl UdpProxy {
             let inputs = vec![(u32::MAX, client_sock.clone())];
             threads.push(std::thread::Builder::new().name("netem-udp-uplink".into()).spawn(move || {
                 direction(
+                    receive_buffer_bytes,
                     up_link,
                     epoch,
                     Inbox { wake: up_wake_rx, control: up_ctl_rx },
@@ -208,12 +258,11 @@ impl UdpProxy {
             let (sock, flows, stats) = (client_sock, flows.clone(), stats[1].clone());
             let deliver: Deliver = Box::new(move |p: Packet| {
                 let to = flows.lock().unwrap_or_else(|p| p.into_inner()).get(p.flow as usize).copied();
-                if let Some(to) = to {
-                    let _ = sock.send_to(&p.bytes, to);
-                }
+                to.is_some_and(|to| sock.send_to(&p.bytes, to).is_ok())
             });
             threads.push(std::thread::Builder::new().name("netem-udp-downlink".into()).spawn(move || {
                 direction(
+                    receive_buffer_bytes,
                     down_link,
                     epoch,
                     Inbox { wake: down_wake_rx, control: down_ctl_rx },
@@ -252,9 +301,11 @@ impl UdpProxy {
         (get(&self.stats[0]), get(&self.stats[1]))
     }
 
-    /// Stops every thread and waits for them.
-    pub fn stop(mut self) {
+    /// Stops every thread, waits for them and returns the final counters of (uplink,
+    /// downlink), the instrument's last drops included.
+    pub fn stop(mut self) -> (LinkStats, LinkStats) {
         self.shutdown();
+        self.stats()
     }
 
     fn shutdown(&mut self) {

@@ -81,3 +81,45 @@ fn proxy_delays_drops_and_reconfigures() {
     quit.send_to(b"quit", upstream).unwrap();
     echo.join().unwrap();
 }
+
+/// Every datagram is accounted for: what the upstream received plus what the emulated link
+/// lost plus what the instrument itself lost (kernel receive-buffer overflows, failed sends)
+/// is what was sent. A tiny receive buffer and a burst faster than the proxy reads make the
+/// kernel drop some, and the proxy must count exactly those.
+#[test]
+fn the_instrument_counts_every_datagram_the_kernel_dropped() {
+    let upstream = UdpSocket::bind("127.0.0.1:0").unwrap();
+    netem::sched::size_receive_buffer(std::os::fd::AsRawFd::as_raw_fd(&upstream), 64 << 20);
+    upstream.set_read_timeout(Some(Duration::from_millis(500))).unwrap();
+    let ideal = DirectionProfile::default();
+    let proxy = UdpProxy::start_with_receive_buffer(
+        "127.0.0.1:0".parse().unwrap(),
+        upstream.local_addr().unwrap(),
+        ideal.clone(),
+        ideal,
+        3,
+        4096,
+    )
+    .unwrap();
+    let counting = std::thread::spawn(move || {
+        let (mut buf, mut n) = ([0u8; 2048], 0u64);
+        while upstream.recv(&mut buf).is_ok() {
+            n += 1;
+        }
+        n
+    });
+    let client = UdpSocket::bind("127.0.0.1:0").unwrap();
+    client.connect(proxy.local_addr()).unwrap();
+    const SENT: u64 = 20_000;
+    for i in 0..SENT {
+        client.send(&[i as u8; 200]).unwrap();
+    }
+    std::thread::sleep(Duration::from_millis(200));
+    let received = counting.join().unwrap();
+    let (up, _) = proxy.stop();
+    println!("sent {SENT}, upstream received {received}, instrument drops {}, link {up:?}", up.instrument_drops);
+    assert!(up.instrument_drops > 0, "a 4 KiB buffer and a burst of {SENT} should overflow");
+    assert_eq!(up.lost + up.queue_drops + up.outage_drops, 0, "the ideal link loses nothing");
+    assert_eq!(received + up.instrument_drops, SENT, "{received} received + {} dropped", up.instrument_drops);
+    assert!(up.sent + up.instrument_drops >= SENT, "the link saw what the kernel did not drop");
+}

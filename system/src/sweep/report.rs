@@ -108,7 +108,17 @@ impl PointResult {
             ms(m.uplink_radar.p50),
             ms(m.uplink_radar.p99),
             ms(m.end_to_end.p99)
-        )
+        ) + &match self.instrument_drops() {
+            0 => String::new(),
+            n => format!(" — the instrument lost {n} datagrams"),
+        }
+    }
+
+    /// Datagrams the links' instrument itself lost at this point (kernel receive-buffer
+    /// overflows, failed sends), both directions of every link: a point with any is measured
+    /// with packets its link never saw, and says so.
+    pub fn instrument_drops(&self) -> u64 {
+        self.links.iter().map(|l| l.stats.uplink.link.instrument_drops + l.stats.downlink.link.instrument_drops).sum()
     }
 
     /// The point's miss ratio for a budget of `budget_ms` (NaN if it was not a budget).
@@ -150,6 +160,7 @@ impl SweepReport {
             "model_uplink_p99_999_ms",
             "model_loss",
             "occupancy_f1",
+            "instrument_drops",
         ]
         .into_iter()
         .map(String::from)
@@ -189,6 +200,7 @@ impl SweepReport {
                 o(p.model.latency.p99_999),
                 format!("{}", p.model.loss),
                 o(p.occupancy_f1),
+                p.instrument_drops().to_string(),
             ];
             row.extend(self.budgets_ms.iter().map(|b| format!("{}", p.deadline_miss(*b))));
             out += &(row.join(",") + "\n");
@@ -212,7 +224,10 @@ impl SweepReport {
             let m = &p.live;
             s += &format!(
                 "| {} | {} | {:.4} | {:.3} | {:.3} | {} | {} | {} | {} | {} | {} | {} | {:.1e} |",
-                p.condition.label(),
+                match p.instrument_drops() {
+                    0 => p.condition.label(),
+                    n => format!("{} (instrument lost {n})", p.condition.label()),
+                },
                 p.condition.transport,
                 m.radar_delivery.ratio,
                 m.pairing_success,
