@@ -162,6 +162,11 @@ fn sweep_writes_csv_json_and_plots_that_show_the_loss() {
     let complete = |i: usize| points[i]["live"]["complete_set_share"].as_f64().unwrap();
     assert!((0.2..0.85).contains(&complete(0)), "udp complete sets {}", complete(0));
     assert!(complete(1) > complete(0), "tcp complete sets {} vs udp {}", complete(1), complete(0));
+    // the server's online F1 over each point's window (the shipped fleet model for 3 robots)
+    for p in points {
+        let f1 = p["occupancy_f1"].as_f64().unwrap_or(f64::NAN);
+        assert!(f1 > 0.5 && f1 <= 1.0, "occupancy_f1 {f1}");
+    }
     let model_loss = points[0]["model"]["loss"].as_f64().unwrap();
     assert!((model_loss - 0.2).abs() < 0.02, "{model_loss}");
     let pngs = ["uplink-latency-ccdf.png", "end-to-end-latency.png", "deadline-miss.png"];

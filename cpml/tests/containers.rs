@@ -180,7 +180,7 @@ fn the_compose_stack_builds_starts_serves_and_leaves_nothing_behind() {
         "sweep",
         "--deployed",
         "--profiles",
-        "ideal,lte",
+        "lte,ideal",
         "--seconds",
         "2",
         "--warmup-s",
@@ -193,8 +193,18 @@ fn the_compose_stack_builds_starts_serves_and_leaves_nothing_behind() {
     assert!(sweep.status.success(), "sweep: {}", String::from_utf8_lossy(&sweep.stderr));
     let report: Value = serde_json::from_str(&std::fs::read_to_string(out_dir.join("sweep.json")).unwrap()).unwrap();
     let uplink_p50 = |i: usize| report["points"][i]["live"]["uplink_radar"]["p50"].as_f64().unwrap();
-    println!("sweep over the containers: uplink p50 ideal {:.2} ms, lte {:.2} ms", uplink_p50(0), uplink_p50(1));
-    assert!(uplink_p50(0) < 5.0 && uplink_p50(1) > 9.0, "{report}");
+    println!("sweep over the containers: uplink p50 lte {:.2} ms, ideal {:.2} ms", uplink_p50(0), uplink_p50(1));
+    assert!(uplink_p50(1) < 5.0 && uplink_p50(0) > 9.0, "{report}");
+    for p in report["points"].as_array().unwrap() {
+        let f1 = p["occupancy_f1"].as_f64().unwrap_or(f64::NAN);
+        assert!(f1 > 0.5 && f1 <= 1.0, "the server's online F1 over the point's window: {p}");
+    }
+    // the sweep ended on ideal; the links are back on the lte they had before it
+    for link in ["robot1", "robot2"] {
+        let status = stack.cpml(&["netem", "status", "--link", link, "--json"]);
+        let status: Value = serde_json::from_slice(&status.stdout).expect("netem status JSON");
+        assert_eq!(status["profile"], "lte", "{link} not restored: {status}");
+    }
     for f in ["sweep.csv", "sweep.md", "uplink-latency-ccdf.png"] {
         assert!(out_dir.join(f).exists(), "{f}");
     }

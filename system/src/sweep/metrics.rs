@@ -153,6 +153,18 @@ fn delivery(arrivals: &[&Arrival]) -> Delivery {
     Delivery { sent, received, ratio: if sent == 0 { 0.0 } else { received as f64 / sent as f64 } }
 }
 
+/// The server's online F1 between two stats answers: the model's per-voxel predictions
+/// against the labeller's geometric ground truth (`online_tp/fp/fn`) of the cycles in
+/// between. None when no cycle was classified (no model, or none in the window).
+pub fn online_f1(before: &cpml_proto::v1::ServerStats, after: &cpml_proto::v1::ServerStats) -> Option<f64> {
+    let delta = |k: &str| {
+        after.counters.get(k).copied().unwrap_or(0).saturating_sub(before.counters.get(k).copied().unwrap_or(0))
+    };
+    let confusion =
+        cpml_stats::Confusion { tp: delta("online_tp"), fp: delta("online_fp"), fn_: delta("online_fn"), tn: 0 };
+    (confusion.tp + confusion.fp + confusion.fn_ > 0).then(|| confusion.f1())
+}
+
 /// The figures of `obs` for deadlines `budgets_ms`.
 pub fn measure(obs: &Observation, budgets_ms: &[f64]) -> PointMetrics {
     let offset = |robot: u32| obs.clock_offset_ns.get(&robot).copied().unwrap_or(0);
@@ -287,6 +299,22 @@ pub fn model_latency(
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn online_f1_is_the_confusion_of_the_cycles_between_two_answers() {
+        let stats = |tp: u64, fp: u64, fn_: u64| cpml_proto::v1::ServerStats {
+            counters: [("online_tp", tp), ("online_fp", fp), ("online_fn", fn_), ("online_tn", 999)]
+                .into_iter()
+                .map(|(k, v)| (k.to_owned(), v))
+                .collect(),
+            ..Default::default()
+        };
+        // 80 tp, 10 fp, 30 fn in the window: F1 = 160 / (160 + 40)
+        let f1 = super::online_f1(&stats(100, 20, 50), &stats(180, 30, 80)).unwrap();
+        assert!((f1 - 0.8).abs() < 1e-12, "{f1}");
+        assert_eq!(super::online_f1(&stats(5, 5, 5), &stats(5, 5, 5)), None, "no cycle classified");
+        assert_eq!(super::online_f1(&Default::default(), &Default::default()), None, "no model");
+    }
     use super::*;
 
     fn arrival(robot: u32, seq: u64, stamp_ms: i64, latency_ms: i64) -> Arrival {

@@ -32,7 +32,7 @@ use robot_agent::config::AgentConfig;
 use crate::error::SystemError;
 use crate::observer::Observer;
 use crate::system::{LinkSpec, System, SystemSpec};
-use metrics::{measure, model_latency, Observation};
+use metrics::{measure, model_latency, online_f1, Observation};
 use report::{Condition, ModelTail, PointResult, SweepReport};
 
 /// Why a sweep could not be planned or run.
@@ -203,26 +203,47 @@ impl SweepSpec {
             Some(d) => Some(connect_deployed(d).await?),
             None => None,
         };
-        let mut results = Vec::new();
-        for (i, (condition, profile)) in points.iter().enumerate() {
-            let mut condition = condition.clone();
-            if let Some((_, transport)) = &deployment {
-                condition.transport = *transport;
+        // a deployment's links go back to the profiles they had, whatever happens to the points
+        let mut originals = Vec::new();
+        if let Some(d) = deployed {
+            for l in &d.links {
+                originals.push((l.clone(), link_status(d, l, d.timeout).await?.profile));
             }
-            progress.point_started(i, points.len(), &condition);
-            let tick = |f: f64| progress.point_fraction(i, f);
-            let result = match (&deployment, deployed) {
-                (Some((observer, _)), Some(d)) => self.deployed_point(d, observer, &condition, profile, &tick).await,
-                _ => self.in_process_point(&condition, profile, &tick).await,
-            };
-            let result = result.map_err(|e| SweepError::Point {
-                label: condition.label(),
-                transport: condition.transport,
-                source: Box::new(e),
-            })?;
-            progress.point_done(i, &result);
-            results.push(result);
         }
+        let measured = async {
+            let mut results = Vec::new();
+            for (i, (condition, profile)) in points.iter().enumerate() {
+                let mut condition = condition.clone();
+                if let Some((_, transport)) = &deployment {
+                    condition.transport = *transport;
+                }
+                progress.point_started(i, points.len(), &condition);
+                let tick = |f: f64| progress.point_fraction(i, f);
+                let result = match (&deployment, deployed) {
+                    (Some((observer, _)), Some(d)) => {
+                        self.deployed_point(d, observer, &condition, profile, &tick).await
+                    }
+                    _ => self.in_process_point(&condition, profile, &tick).await,
+                };
+                let result = result.map_err(|e| SweepError::Point {
+                    label: condition.label(),
+                    transport: condition.transport,
+                    source: Box::new(e),
+                })?;
+                progress.point_done(i, &result);
+                results.push(result);
+            }
+            Ok::<_, SweepError>(results)
+        }
+        .await;
+        if let Some(d) = deployed {
+            // a link that cannot be restored (a profile known only by a name this service does
+            // not ship) is reported, not allowed to throw the measured points away
+            if let Err(e) = restore_links(d, &originals).await {
+                tracing::warn!("{e}");
+            }
+        }
+        let results = measured?;
         Ok(SweepReport {
             unix_time_s: unix_now_ns() / 1_000_000_000,
             seconds: self.seconds,
@@ -275,6 +296,7 @@ impl SweepSpec {
         };
         let mut system = System::start(spec).await?;
         let epoch = system.epoch_ns();
+        let keys = system.keys().clone();
         let measured = async {
             // the server holds a robot's messages until it knows its clock: switch the links
             // once both clocks are estimated (over the ideal links), within the warm-up
@@ -286,15 +308,20 @@ impl SweepSpec {
             if window_end <= window_start {
                 return Err(invalid("--seconds / --warmup-s", "no measurement window left: raise either"));
             }
+            let client = system.join().await?;
+            tokio::time::sleep(Duration::from_nanos((window_start - unix_now_ns()).max(0) as u64)).await;
+            let before = server_stats(&client, &keys).await?;
             system.wait_agents().await?;
             tokio::time::sleep(Duration::from_millis(500)).await; // the last frames' deadlines
-            Ok((window_start, window_end))
+            let f1 = online_f1(&before, &server_stats(&client, &keys).await?);
+            client.close().await.map_err(|e| SweepError::Deployed(format!("closing a session: {e}")))?;
+            Ok(((window_start, window_end), f1))
         };
         let window = tokio::select! {
             w = measured => w,
             _ = ticker(epoch, run_s, tick) => unreachable!("the ticker never ends"),
         };
-        let window = match window {
+        let (window, f1) = match window {
             Ok(w) => w,
             Err(e) => {
                 let _ = system.stop().await;
@@ -312,7 +339,7 @@ impl SweepSpec {
             poses: o.poses,
             cycles: o.cycles,
         };
-        self.point_result(condition, profile, &obs, report.links)
+        self.point_result(condition, profile, &obs, report.links, f1)
     }
 
     /// One point against a deployed system, over Zenoh alone: set the links' profile, wait the
@@ -335,19 +362,19 @@ impl SweepSpec {
         let observe = async {
             tokio::time::sleep(Duration::from_secs_f64(self.warmup_s)).await;
             observer.clear();
+            let before = server_stats(&d.session, &d.keys).await;
             let t0 = unix_now_ns();
             tokio::time::sleep(Duration::from_secs_f64(self.seconds)).await;
             let t1 = unix_now_ns();
             tokio::time::sleep(Duration::from_millis(500)).await; // in-window frames still on their way
-            (t0, t1)
+            (before, (t0, t1))
         };
-        let window = tokio::select! {
+        let (before, window) = tokio::select! {
             w = observe => w,
             _ = ticker(started, self.warmup_s + self.seconds + 0.5, tick) => unreachable!("the ticker never ends"),
         };
-        let stats = fusion_server::client::query_stats(&d.session, &d.keys, d.timeout)
-            .await
-            .map_err(|e| SweepError::Deployed(format!("the server's clocks: {e}")))?;
+        let stats = server_stats(&d.session, &d.keys).await?;
+        let f1 = online_f1(&before?, &stats);
         let offsets: BTreeMap<u32, i64> =
             stats.clocks.iter().map(|c| (c.robot_id, c.offset_ns.round() as i64)).collect();
         let mut links = Vec::new();
@@ -365,7 +392,7 @@ impl SweepSpec {
             poses: o.poses,
             cycles: o.cycles,
         };
-        self.point_result(condition, profile, &obs, links)
+        self.point_result(condition, profile, &obs, links, f1)
     }
 
     /// The figures of one point from what the observer saw.
@@ -375,6 +402,7 @@ impl SweepSpec {
         profile: &LinkProfile,
         obs: &Observation,
         links: Vec<NetemStatus>,
+        occupancy_f1: Option<f64>,
     ) -> Result<PointResult, SweepError> {
         let live = measure(obs, &self.budgets_ms);
         let mut uplink: Vec<f64> = obs.uplink_ns(&obs.radar).into_iter().map(|ns| ns as f64 / 1e6).collect();
@@ -393,10 +421,28 @@ impl SweepSpec {
             live,
             model: ModelTail { messages: self.model_messages, latency, loss },
             links,
-            occupancy_f1: None,
+            occupancy_f1,
             uplink_cdf_ms: thin(&uplink, 400),
         })
     }
+}
+
+/// Sets each link back to the profile it had before the sweep (by name: a shipped profile, or
+/// one the netem service has under that name).
+async fn restore_links(d: &Deployed, originals: &[(String, String)]) -> Result<(), SweepError> {
+    for (link, profile) in originals {
+        control::set_profile(&d.session, &d.keys, link, profile, Duration::from_secs(2))
+            .await
+            .map_err(|e| SweepError::Deployed(format!("restoring link {link}'s profile {profile:?}: {e}")))?;
+    }
+    Ok(())
+}
+
+/// The server's stats answer (counters, clocks).
+async fn server_stats(session: &zenoh::Session, keys: &Keys) -> Result<cpml_proto::v1::ServerStats, SweepError> {
+    fusion_server::client::query_stats(session, keys, Duration::from_secs(2))
+        .await
+        .map_err(|e| SweepError::Deployed(format!("the server's stats: {e}")))
 }
 
 async fn link_status(d: &Deployed, link: &str, timeout: Duration) -> Result<NetemStatus, SweepError> {

@@ -212,18 +212,18 @@ impl SweepReport {
     pub fn to_markdown(&self) -> String {
         let f = |v: Option<f64>, digits: usize| v.map_or("–".to_owned(), |v| format!("{v:.digits$}"));
         let mut s = String::from(
-            "| profile | transport | delivery | paired | complete sets | uplink p50 ms | uplink p99 ms | e2e newest p99 ms | e2e per frame p99 ms | AoI mean ms | AoI p99 ms | model uplink p99.999 ms | model loss |",
+            "| profile | transport | delivery | paired | complete sets | occupancy F1 | uplink p50 ms | uplink p99 ms | e2e newest p99 ms | e2e per frame p99 ms | AoI mean ms | AoI p99 ms | model uplink p99.999 ms | model loss |",
         );
         for b in &self.budgets_ms {
             s += &format!(" miss {b} ms |");
         }
         s += "\n|";
-        s += &" --- |".repeat(13 + self.budgets_ms.len());
+        s += &" --- |".repeat(14 + self.budgets_ms.len());
         s += "\n";
         for p in &self.points {
             let m = &p.live;
             s += &format!(
-                "| {} | {} | {:.4} | {:.3} | {:.3} | {} | {} | {} | {} | {} | {} | {} | {:.1e} |",
+                "| {} | {} | {:.4} | {:.3} | {:.3} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1e} |",
                 match p.instrument_drops() {
                     0 => p.condition.label(),
                     n => format!("{} (instrument lost {n})", p.condition.label()),
@@ -232,6 +232,7 @@ impl SweepReport {
                 m.radar_delivery.ratio,
                 m.pairing_success,
                 m.complete_set_share,
+                f(p.occupancy_f1, 3),
                 f(m.uplink_radar.p50, 2),
                 f(m.uplink_radar.p99, 2),
                 f(m.end_to_end_newest.p99, 2),
