@@ -45,7 +45,8 @@ const DEFAULT_LISTEN: &str = "tls/0.0.0.0:7447";
 /// Arguments of `cpml deploy init`.
 #[derive(Debug, clap::Args)]
 pub struct InitArgs {
-    /// Directory to write router.json5, credentials.txt, credentials.env and the Compose file
+    /// Directory to write router.json5, credentials.txt, credentials.env, the TLS certificates
+    /// (ca/ca.pem, ca-key.pem, router.pem, router-key.pem) and the Compose file
     /// (docker-compose.yml) into.
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
