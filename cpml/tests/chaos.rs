@@ -5,12 +5,13 @@
 //! every session must find it again and occupancy flow within 5 s.
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use cpml_endpoint::EndpointArgs;
 use cpml_proto::keys::Keys;
 use cpml_proto::v1;
+use cpml_tests::KillOnDrop;
 
 fn binary(name: &str) -> PathBuf {
     let dir = Path::new(env!("CARGO_BIN_EXE_cpml")).parent().expect("the binaries' directory").to_owned();
@@ -19,40 +20,25 @@ fn binary(name: &str) -> PathBuf {
     path
 }
 
-/// A child process killed (SIGKILL) when dropped, so a failing test leaves nothing behind.
-struct Process(Child);
-
-impl Process {
-    fn spawn(command: &mut Command) -> Process {
-        Process(command.stdout(Stdio::null()).stderr(Stdio::null()).spawn().expect("the binary starts"))
-    }
-
-    fn kill(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-impl Drop for Process {
-    fn drop(&mut self) {
-        self.kill();
-    }
+/// A binary started with its output discarded, killed when dropped.
+fn spawn(command: &mut Command) -> KillOnDrop {
+    KillOnDrop(command.stdout(Stdio::null()).stderr(Stdio::null()).spawn().expect("the binary starts"))
 }
 
 fn client_flags(endpoint: &str) -> [&str; 5] {
     ["--mode", "client", "--connect", endpoint, "--no-multicast-scouting"]
 }
 
-fn router(endpoint: &str) -> Process {
-    Process::spawn(Command::new(binary("cpml")).args(["router", "--listen", endpoint, "--no-multicast-scouting"]))
+fn router(endpoint: &str) -> KillOnDrop {
+    spawn(Command::new(binary("cpml")).args(["router", "--listen", endpoint, "--no-multicast-scouting"]))
 }
 
-fn server(endpoint: &str, config: &Path) -> Process {
-    Process::spawn(Command::new(binary("fusion-server")).arg("--config").arg(config).args(client_flags(endpoint)))
+fn server(endpoint: &str, config: &Path) -> KillOnDrop {
+    spawn(Command::new(binary("fusion-server")).arg("--config").arg(config).args(client_flags(endpoint)))
 }
 
-fn agent(endpoint: &str, id: u32) -> Process {
-    Process::spawn(Command::new(binary("robot-agent")).args(["--id", &id.to_string()]).args(client_flags(endpoint)))
+fn agent(endpoint: &str, id: u32) -> KillOnDrop {
+    spawn(Command::new(binary("robot-agent")).args(["--id", &id.to_string()]).args(client_flags(endpoint)))
 }
 
 /// Waits for the next occupancy frame on `sub` for at most `limit`; how long it took.

@@ -561,7 +561,7 @@ fn a_tls_deployment_lets_in_only_its_own_clients() {
     let router_config = std::fs::read_to_string(dir.join("router.json5")).unwrap();
     assert!(router_config.contains("listen_certificate"), "{router_config}");
     let router = cpml().args(["router", "--zenoh-config"]).arg(dir.join("router.json5")).spawn().unwrap();
-    let router = ChildGuard(router);
+    let router = cpml_tests::KillOnDrop(router);
     let password =
         cpml_endpoint::access::Credentials::parse(&std::fs::read_to_string(dir.join("credentials.txt")).unwrap())
             .unwrap()
@@ -594,16 +594,6 @@ fn a_tls_deployment_lets_in_only_its_own_clients() {
     assert!(!wrong.status.success() && err.contains("operator") && err.contains("password"), "{err}");
     drop(router);
     std::fs::remove_dir_all(&dir).unwrap();
-}
-
-/// Kills the child when dropped.
-struct ChildGuard(std::process::Child);
-
-impl Drop for ChildGuard {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
 }
 
 /// A closed standard output (`cpml netem profiles | head -0`) ends the program quietly with

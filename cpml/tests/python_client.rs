@@ -8,7 +8,7 @@
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::mpsc;
 use std::time::Duration;
 
@@ -93,16 +93,6 @@ fn assert_same(a: &Value, b: &Value, path: &str) {
     }
 }
 
-/// Kills the demo however the test ends.
-struct Demo(Child);
-
-impl Drop for Demo {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
 #[test]
 fn the_python_example_agrees_with_the_cli_on_a_live_map() {
     let py = python();
@@ -114,7 +104,7 @@ fn the_python_example_agrees_with_the_cli_on_a_live_map() {
         .spawn()
         .expect("start the demo");
     let stdout = child.stdout.take().expect("the demo's stdout");
-    let _demo = Demo(child);
+    let _demo = cpml_tests::KillOnDrop(child); // however the test ends
     let (tx, lines) = mpsc::channel::<String>();
     std::thread::spawn(move || {
         for line in BufReader::new(stdout).lines().map_while(Result::ok) {

@@ -272,7 +272,7 @@ const MAX_MESSAGE_KEY: &str = "transport/link/rx/max_message_size";
 
 /// Lowers Zenoh's receive limit (`transport/link/rx/max_message_size`) to
 /// [`MAX_MESSAGE_BYTES`] unless the configuration (a file or `--cfg`) already set its own.
-pub fn limit_message_size(config: &mut zenoh::Config) -> Result<(), EndpointError> {
+fn limit_message_size(config: &mut zenoh::Config) -> Result<(), EndpointError> {
     let zenoh_default = (1usize << 30).to_string();
     let current = config.get_json(MAX_MESSAGE_KEY).unwrap_or_default();
     if current == zenoh_default {
@@ -287,8 +287,8 @@ pub fn limit_message_size(config: &mut zenoh::Config) -> Result<(), EndpointErro
 
 impl EndpointArgs {
     /// The Zenoh configuration of a session that receives from robots it cannot trust (the
-    /// fusion server, a router): [`EndpointArgs::to_zenoh_config`] with
-    /// [`limit_message_size`].
+    /// fusion server, a router): [`EndpointArgs::to_zenoh_config`] with Zenoh's receive limit
+    /// lowered to [`MAX_MESSAGE_BYTES`] (unless the configuration sets its own).
     pub fn to_receiving_zenoh_config(&self) -> Result<zenoh::Config, EndpointError> {
         let mut config = self.to_zenoh_config()?;
         limit_message_size(&mut config)?;

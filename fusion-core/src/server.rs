@@ -279,7 +279,7 @@ const RETIRED_RUNS: usize = 16;
 #[derive(Debug, Clone)]
 struct Held {
     arrived_ns: i64,
-    key_robot: Option<u32>,
+    key_robot: u32,
     kind: StreamKind,
     run_id: u64,
     bytes: Vec<u8>,
@@ -491,8 +491,8 @@ impl FusionServer {
         for h in std::mem::take(&mut state.held) {
             // their rejections are counted inside; nothing more to do with them here
             let _ = match h.kind {
-                StreamKind::Radar => self.handle_radar(h.arrived_ns, h.key_robot, &h.bytes),
-                StreamKind::Pose => self.handle_pose(h.arrived_ns, h.key_robot, &h.bytes),
+                StreamKind::Radar => self.handle_radar(h.arrived_ns, Some(h.key_robot), &h.bytes),
+                StreamKind::Pose => self.handle_pose(h.arrived_ns, Some(h.key_robot), &h.bytes),
             };
         }
     }
@@ -523,17 +523,15 @@ impl FusionServer {
     fn admit(
         &self,
         now_ns: i64,
-        key_robot: Option<u32>,
+        key_robot: u32,
         header: Option<&cpml_proto::v1::Header>,
         kind: StreamKind,
     ) -> Result<(u32, u64, i64, i64), Rejection> {
         let h = header.ok_or(Rejection::Wire(WireError::MissingHeader))?;
         let robot = h.robot_id;
         let state = self.robots.get(&robot).ok_or(Rejection::UnknownRobot(robot))?;
-        match key_robot {
-            Some(k) if k == robot => {}
-            Some(k) => return Err(Rejection::KeyMismatch { header: robot, key: k }),
-            None => return Err(Rejection::BadKey),
+        if key_robot != robot {
+            return Err(Rejection::KeyMismatch { header: robot, key: key_robot });
         }
         if state.retired.contains(&h.run_id) {
             return Err(Rejection::StaleRun { robot, run_id: h.run_id });
@@ -558,7 +556,7 @@ impl FusionServer {
     fn admit_or_hold(
         &mut self,
         now_ns: i64,
-        key_robot: Option<u32>,
+        key_robot: u32,
         header: Option<&cpml_proto::v1::Header>,
         kind: StreamKind,
         bytes: &[u8],
@@ -591,18 +589,18 @@ impl FusionServer {
 
     /// Checks the robot a message's key names before its bytes are looked at: a key that
     /// names no robot is `bad_key`, one naming a robot not served here `unknown_robot`.
-    fn check_key(&mut self, key_robot: Option<u32>) -> Result<(), Rejection> {
+    fn check_key(&mut self, key_robot: Option<u32>) -> Result<u32, Rejection> {
         match key_robot {
             None => Err(self.reject(Rejection::BadKey)),
             Some(robot) if !self.serves(robot) => Err(self.reject(Rejection::UnknownRobot(robot))),
-            Some(_) => Ok(()),
+            Some(robot) => Ok(robot),
         }
     }
 
     /// A pose message that arrived at `now_ns` on a key naming `key_robot` (`None`: a key
     /// whose id part names no robot, rejected as `bad_key`).
     pub fn handle_pose(&mut self, now_ns: i64, key_robot: Option<u32>, bytes: &[u8]) -> Result<(), Rejection> {
-        self.check_key(key_robot)?;
+        let key_robot = self.check_key(key_robot)?;
         let pose = wire::decode_pose(bytes).map_err(|e| self.reject(e.into()))?;
         let Some((robot, seq, stamp, server_ns)) =
             self.admit_or_hold(now_ns, key_robot, pose.header.as_ref(), StreamKind::Pose, bytes)?
@@ -624,7 +622,7 @@ impl FusionServer {
     /// A radar frame that arrived at `now_ns` on a key naming `key_robot` (`None`: a key
     /// whose id part names no robot, rejected as `bad_key`).
     pub fn handle_radar(&mut self, now_ns: i64, key_robot: Option<u32>, bytes: &[u8]) -> Result<(), Rejection> {
-        self.check_key(key_robot)?;
+        let key_robot = self.check_key(key_robot)?;
         let (frame, points) = wire::decode_radar_frame(bytes).map_err(|e| self.reject(e.into()))?;
         let Some((robot, seq, stamp, server_ns)) =
             self.admit_or_hold(now_ns, key_robot, frame.header.as_ref(), StreamKind::Radar, bytes)?

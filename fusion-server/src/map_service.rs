@@ -117,24 +117,20 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     Ok(())
 }
 
-/// The map to start with: restored from the snapshot file when there is one that fits
-/// (one that does not is set aside as `<file>.refused` and the map starts empty), checked
-/// writable by writing it back at once, so a bad path fails the start, not the first snapshot.
+/// The map to start with: `empty`, or the snapshot file's map when there is one that fits
+/// `empty`'s settings (one that does not is set aside as `<file>.refused`); checked writable
+/// by writing it back at once, so a bad path fails the start, not the first snapshot.
 pub(crate) fn initial_map(
     config: &SnapshotConfig,
-    map_config: occupancy_map::MapConfig,
-    voxel_m: f64,
+    empty: OccupancyMap,
     counts: &mut MapCounts,
 ) -> Result<OccupancyMap, SnapshotFileError> {
-    let empty = || OccupancyMap::new(map_config, voxel_m);
-    let invalid = |e: occupancy_map::MapConfigError| SnapshotFileError { path: "-".into(), message: e.to_string() };
-    let Some(path) = &config.file else { return empty().map_err(invalid) };
+    let Some(path) = &config.file else { return Ok(empty) };
     let failed = |message: String| SnapshotFileError { path: path.display().to_string(), message };
     let map = match std::fs::read(path) {
-        Ok(bytes) => match OccupancyMap::restore(map_config, voxel_m, &bytes) {
+        Ok(bytes) => match OccupancyMap::restore(*empty.config(), empty.voxel_m(), &bytes) {
             Ok(map) => {
                 (counts.restored_voxels, counts.voxels) = (map.len() as u64, map.len() as u64);
-                counts.frames = 0;
                 tracing::info!(file = %path.display(), voxels = map.len(), frames = map.frames(), "map restored");
                 map
             }
@@ -144,10 +140,10 @@ pub(crate) fn initial_map(
                 std::fs::rename(path, &aside).map_err(|io| failed(format!("{e}; setting it aside failed: {io}")))?;
                 counts.snapshot_refused += 1;
                 tracing::error!(file = %path.display(), "map snapshot refused, kept as {}: {e}; starting empty", PathBuf::from(&aside).display());
-                empty().map_err(invalid)?
+                empty
             }
         },
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => empty().map_err(invalid)?,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => empty,
         Err(e) => return Err(failed(format!("cannot read it: {e}"))),
     };
     write_atomic(path, &map.snapshot()).map_err(|e| failed(format!("cannot write it: {e}")))?;

@@ -61,18 +61,6 @@ pub(crate) fn summary_message(cycle: &Cycle, preprocessing_ns: i64) -> v1::Graph
     }
 }
 
-/// The core's rejections by kind, with the oversize payloads the callbacks refused before the
-/// core saw them (one count, whoever refused).
-fn rejections(c: &fusion_core::server::ServerCounters, intake: &Intake) -> std::collections::HashMap<String, u64> {
-    let mut rejected: std::collections::HashMap<String, u64> =
-        c.rejected.iter().map(|(k, v)| ((*k).to_owned(), *v)).collect();
-    let oversize = intake.oversize.load(Ordering::Relaxed);
-    if oversize > 0 {
-        *rejected.entry("oversize".to_owned()).or_default() += oversize;
-    }
-    rejected
-}
-
 /// The answer to a stats query: counters, rejections, the live latency window, clocks.
 pub(crate) fn stats_message(
     core: &FusionServer,
@@ -154,7 +142,7 @@ pub(crate) fn stats_message(
         header: Some(wire::header(0, 0, now)),
         uptime_ns: (now - started).max(0) as u64,
         counters,
-        rejected: rejections(c, intake),
+        rejected: intake.rejected(&c.rejected).into_iter().map(|(k, v)| (k.to_owned(), v)).collect(),
         latency: latency
             .iter()
             .map(|(stage, s)| {

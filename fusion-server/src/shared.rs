@@ -47,6 +47,17 @@ pub(crate) struct Intake {
 }
 
 impl Intake {
+    /// The core's rejections by kind with the oversize payloads refused here added (one count
+    /// per kind, whoever refused).
+    pub fn rejected(&self, core: &BTreeMap<&'static str, u64>) -> BTreeMap<&'static str, u64> {
+        let mut all = core.clone();
+        match self.oversize.load(Ordering::Relaxed) {
+            0 => {}
+            n => *all.entry("oversize").or_default() += n,
+        }
+        all
+    }
+
     /// Every overloaded input, whatever its kind.
     pub fn overload_total(&self) -> u64 {
         self.overload.iter().map(|n| n.load(Ordering::Relaxed)).sum()

@@ -180,7 +180,9 @@ impl Server {
         let map_counts: Shared<MapCounts> = Arc::default();
         let map = match config.map.enabled {
             true => {
-                let map = initial_map(&config.map_snapshot, config.map, voxel_m, &mut lock(&map_counts))?;
+                let empty = occupancy_map::OccupancyMap::new(config.map, voxel_m)
+                    .map_err(|e| ConfigError::Invalid { field: e.field, message: e.message })?;
+                let map = initial_map(&config.map_snapshot, empty, &mut lock(&map_counts))?;
                 let (tx, rx) = mpsc::channel(MAP_QUEUE);
                 let queryable = {
                     let (tx, counts) = (tx.clone(), map_counts.clone());
@@ -268,7 +270,6 @@ impl Server {
         let instant_of = |t_ns: i64| base_instant + Duration::from_nanos((t_ns - base_ns).max(0) as u64);
         tokio::pin!(shutdown);
         loop {
-            self.state.apply_alive_changes();
             let deadline = self.state.core.poll_timeout().map(instant_of);
             let alive = self.state.alive.clone();
             tokio::select! {
@@ -276,7 +277,7 @@ impl Server {
                     Some(input) => self.state.handle(input).await,
                     None => break,
                 },
-                _ = alive.ready() => {}
+                _ = alive.ready() => self.state.apply_alive_changes(),
                 _ = async { match deadline { Some(d) => tokio::time::sleep_until(d).await, None => std::future::pending().await } } => {
                     self.state.core.handle_timeout(unix_now_ns());
                 }
@@ -343,10 +344,7 @@ impl Server {
             .filter_map(|r| core.clock_estimate(*r).map(|e| (*r, (e.offset_at(now), e.drift_ppm, e.residual_ns))))
             .collect();
         report.overload = intake.overload_total();
-        let oversize = intake.oversize.load(Ordering::Relaxed);
-        if oversize > 0 {
-            *report.counters.rejected.entry("oversize").or_default() += oversize;
-        }
+        report.counters.rejected = intake.rejected(&report.counters.rejected);
         report.clock_failures = clock_failures.load(Ordering::Relaxed);
         tracing::info!(cycles = report.counters.cycles, published = report.published, "fusion server stopped");
         Ok(report)

@@ -52,6 +52,13 @@ fn read_drops(inputs: &[(u32, Arc<UdpSocket>)], drops: &mut [u64]) {
     }
 }
 
+/// Shares the link's counters with `instrument_drops` datagrams lost by the proxy itself.
+fn publish(stats: &Mutex<LinkStats>, link: &Link, instrument_drops: u64) {
+    if let Ok(mut s) = stats.lock() {
+        *s = LinkStats { instrument_drops, ..link.stats() };
+    }
+}
+
 /// One direction: a single thread owns the link and its input sockets, sleeping in `ppoll`
 /// until the next delivery or arrival, so a datagram passes no thread hand-off.
 #[allow(clippy::too_many_arguments)]
@@ -84,9 +91,7 @@ fn direction(
             drops_checked = t;
             read_drops(&inputs, &mut drops);
         }
-        if let Ok(mut s) = stats.lock() {
-            *s = LinkStats { instrument_drops: drops.iter().sum::<u64>() + failed_sends, ..link.stats() };
-        }
+        publish(&stats, &link, drops.iter().sum::<u64>() + failed_sends);
         let mut fds: Vec<_> = inputs.iter().map(|(_, s)| s.as_raw_fd()).collect();
         fds.push(inbox.wake.as_raw_fd());
         let ready = wait_readable(&fds, wait_ns(link.poll_timeout(), now()));
@@ -115,9 +120,7 @@ fn direction(
                     Control::Stop => {
                         // the last drops, so a stopped proxy's counters are complete
                         read_drops(&inputs, &mut drops);
-                        if let Ok(mut s) = stats.lock() {
-                            s.instrument_drops = drops.iter().sum::<u64>() + failed_sends;
-                        }
+                        publish(&stats, &link, drops.iter().sum::<u64>() + failed_sends);
                         return;
                     }
                 }

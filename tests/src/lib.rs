@@ -34,3 +34,21 @@ pub async fn open(args: &EndpointArgs) -> zenoh::Session {
     let config = args.to_zenoh_config().expect("valid endpoint config");
     zenoh::open(config).await.expect("open zenoh session")
 }
+
+/// A child process that is killed (SIGKILL) and reaped when dropped, so a test that fails
+/// half-way leaves no process behind.
+pub struct KillOnDrop(pub std::process::Child);
+
+impl KillOnDrop {
+    /// Kills the process now (SIGKILL, no shutdown) and reaps it.
+    pub fn kill(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}

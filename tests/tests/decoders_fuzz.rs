@@ -131,7 +131,7 @@ proptest! {
         }
         b
     })) {
-        let mut file = tempfile_in_target();
+        let mut file = fresh_temp_file();
         file.1.write_all(&bytes).unwrap();
         drop(file.1);
         if let Ok(reader) = cpml_recording::RecordingReader::open(&file.0) {
@@ -162,8 +162,8 @@ proptest! {
     }
 }
 
-/// A fresh file under the target directory (no temp-file crate needed).
-fn tempfile_in_target() -> (std::path::PathBuf, std::fs::File) {
+/// A fresh file in the system temp directory (no temp-file crate needed).
+fn fresh_temp_file() -> (std::path::PathBuf, std::fs::File) {
     use std::sync::atomic::{AtomicU64, Ordering};
     static N: AtomicU64 = AtomicU64::new(0);
     let dir = std::env::temp_dir().join(format!("cpml-fuzz-{}", std::process::id()));

@@ -30,7 +30,7 @@ struct Outcome {
     /// From the end of the outage to robot 1's first frame in a fusion set.
     back: Duration,
     before: v1::ServerStats,
-    /// One live window (10 s) after robot 1 was back.
+    /// One live window (10 s) after robot 1's backlog was through.
     after: v1::ServerStats,
     /// The run's largest agent → server latency, ms.
     all_time_max_ms: f64,
@@ -73,7 +73,9 @@ async fn outage_of_robot1(transport: Transport) -> Outcome {
     };
     // a subscriber nobody reads fills its channel and then stalls the session: gone first
     summaries.undeclare().await.unwrap();
-    tokio::time::sleep(Duration::from_secs(11)).await;
+    // "back" is robot 1's first frame in a set; over TCP the rest of its backlog that is still
+    // within the pairing window is fused in the next ≈ 0.5 s: wait a window past that too
+    tokio::time::sleep(Duration::from_secs(12)).await;
     let after = stats(&hub, &keys).await;
     hub.close().await.unwrap();
     let report = system.stop().await.expect("the system stops");
@@ -103,7 +105,7 @@ async fn after_a_five_second_outage_the_robot_is_back_soon_and_the_figures_forge
             assert!(a <= (3.0 * b).max(b + 30.0), "{transport:?} {stage}: p99 {b:.1} ms before, {a:.1} ms after");
         }
         let cycles = |s: &v1::ServerStats| s.counters["cycles"];
-        let per_s = (cycles(&o.after) - cycles(&o.before)) as f64 / (10.0 + o.back.as_secs_f64() + 11.0);
+        let per_s = (cycles(&o.after) - cycles(&o.before)) as f64 / (10.0 + o.back.as_secs_f64() + 12.0);
         assert!(per_s < 33.0, "{transport:?}: {per_s:.1} cycles/s: the backlog made cycles of its own");
         if transport == Transport::Tcp {
             assert!(o.after.counters["stale"] >= 100, "the backlog was fused: {:?}", o.after.counters);

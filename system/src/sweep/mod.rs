@@ -203,24 +203,17 @@ impl SweepSpec {
             Some(d) => Some(connect_deployed(d).await?),
             None => None,
         };
-        // a deployment's links go back to the profiles they had, whatever happens to the points
-        let mut originals = Vec::new();
-        if let Some(d) = deployed {
-            for l in &d.links {
-                originals.push((l.clone(), link_status(d, l, d.timeout).await?.profile));
-            }
-        }
         let measured = async {
             let mut results = Vec::new();
             for (i, (condition, profile)) in points.iter().enumerate() {
                 let mut condition = condition.clone();
-                if let Some((_, transport)) = &deployment {
+                if let Some((_, transport, _)) = &deployment {
                     condition.transport = *transport;
                 }
                 progress.point_started(i, points.len(), &condition);
                 let tick = |f: f64| progress.point_fraction(i, f);
                 let result = match (&deployment, deployed) {
-                    (Some((observer, _)), Some(d)) => {
+                    (Some((observer, _, _)), Some(d)) => {
                         self.deployed_point(d, observer, &condition, profile, &tick).await
                     }
                     _ => self.in_process_point(&condition, profile, &tick).await,
@@ -236,10 +229,11 @@ impl SweepSpec {
             Ok::<_, SweepError>(results)
         }
         .await;
-        if let Some(d) = deployed {
-            // a link that cannot be restored (a profile known only by a name this service does
-            // not ship) is reported, not allowed to throw the measured points away
-            if let Err(e) = restore_links(d, &originals).await {
+        // a deployment's links go back to the profiles they had, whatever happened to the
+        // points; one that cannot (a profile known only by a name this service does not ship)
+        // is reported, not allowed to throw the measured points away
+        if let (Some(d), Some((_, _, originals))) = (deployed, &deployment) {
+            if let Err(e) = restore_links(d, originals).await {
                 tracing::warn!("{e}");
             }
         }
@@ -451,12 +445,17 @@ async fn link_status(d: &Deployed, link: &str, timeout: Duration) -> Result<Nete
         .map_err(|e| SweepError::Deployed(format!("link {link}: {e}")))
 }
 
+/// A deployment as the sweep found it: its observer, its links' transport, and each link's
+/// profile before the sweep (link name, profile name), to put back at the end.
+type Connected = (Observer, Transport, Vec<(String, String)>);
+
 /// Waits until the deployment's links and server answer (a new session learns the system's
-/// queryables a moment after it connects), then declares the observer; the links' transport.
-async fn connect_deployed(d: &Deployed) -> Result<(Observer, Transport), SweepError> {
+/// queryables a moment after it connects), then declares the observer.
+async fn connect_deployed(d: &Deployed) -> Result<Connected, SweepError> {
     let deadline = tokio::time::Instant::now() + d.timeout;
     let retry = Duration::from_millis(250);
     let mut transport = None;
+    let mut profiles = Vec::new();
     for l in &d.links {
         let status = loop {
             match link_status(d, l, retry).await {
@@ -466,6 +465,7 @@ async fn connect_deployed(d: &Deployed) -> Result<(Observer, Transport), SweepEr
             }
         };
         transport = Some(status.transport);
+        profiles.push((l.clone(), status.profile));
     }
     while let Err(e) = fusion_server::client::query_stats(&d.session, &d.keys, retry).await {
         if tokio::time::Instant::now() >= deadline {
@@ -473,7 +473,7 @@ async fn connect_deployed(d: &Deployed) -> Result<(Observer, Transport), SweepEr
         }
     }
     let observer = Observer::declare(&d.session, &d.keys, true).await?;
-    Ok((observer, transport.ok_or_else(|| invalid("--links", "name at least one link"))?))
+    Ok((observer, transport.ok_or_else(|| invalid("--links", "name at least one link"))?, profiles))
 }
 
 /// Reports a point's progress until cancelled.
