@@ -20,6 +20,10 @@ pub mod codec;
 pub mod keys;
 pub mod wire;
 
+/// The schema as a binary `FileDescriptorSet` (what MCAP's protobuf profile stores as a
+/// channel's schema, and what any protobuf runtime builds message classes from).
+pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/cpml.fds"));
+
 /// Generated protobuf types (package `cpml.v1`).
 #[allow(missing_docs, clippy::all)]
 pub mod v1 {
