@@ -63,6 +63,8 @@ pub struct FusionServerConfig {
     /// Record every message received and published to this file (docs/recording.md); an
     /// existing recording is appended to.
     pub record: Option<std::path::PathBuf>,
+    /// ROS 2 topics on rmw_zenoh's key expressions (off by default; docs/ros2.md).
+    pub ros2: crate::ros2_bridge::Ros2Config,
     /// Zenoh endpoint.
     pub zenoh: EndpointArgs,
 }
@@ -89,6 +91,7 @@ impl Default for FusionServerConfig {
             map: occupancy_map::MapConfig::default(),
             map_snapshot: Default::default(),
             record: None,
+            ros2: Default::default(),
             zenoh: EndpointArgs::default(),
         }
     }
@@ -145,6 +148,7 @@ impl FusionServerConfig {
         core.graph = self.graph;
         self.map.validate().map_err(|e| invalid(e.field, e.message))?;
         self.map_snapshot.validate()?;
+        self.ros2.validate()?;
         for f in &core.filters {
             f.validate().map_err(|e| invalid("filters", e.to_string()))?;
         }
@@ -201,6 +205,18 @@ mod tests {
         let c: FusionServerConfig =
             toml::from_str("[axis_maps.7]\nmatrix = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]\n").unwrap();
         assert!(c.core_config().unwrap_err().to_string().contains("robot 7"));
+        for (table, field) in [
+            ("[ros2]\ndomain_id = 300\n", "ros2.domain_id"),
+            ("[ros2]\nnode = 'fusion-server'\n", "ros2.node"),
+            ("[ros2]\nnamespace = 'warehouse'\n", "ros2.namespace"),
+            ("[ros2]\ngrid_interval_s = 0.0\n", "ros2.grid_interval_s"),
+        ] {
+            let c: FusionServerConfig = toml::from_str(table).unwrap();
+            assert!(c.core_config().unwrap_err().to_string().starts_with(field), "{table}");
+        }
+        let c: FusionServerConfig = toml::from_str("[ros2]\nenabled = true\nnamespace = '/hall_a'\n").unwrap();
+        c.core_config().unwrap();
+        assert_eq!(c.ros2.topic("map"), "/hall_a/map");
         let c = FusionServerConfig { robots: vec![], ..Default::default() };
         assert!(c.core_config().unwrap_err().to_string().starts_with("robots"));
     }

@@ -10,6 +10,7 @@
 //!   (summaries, stats answers, stage timing), `shared` (counters and latency figures).
 //! - [`occupancy`]: the model of every cycle and the `OccupancyFrame` it becomes.
 //! - [`map_service`]: the persistent occupancy map behind `<prefix>/occupancy/map`.
+//! - [`ros2_bridge`]: ROS 2 topics on rmw_zenoh's key expressions (optional).
 #![deny(missing_docs)]
 
 pub mod client;
@@ -18,6 +19,7 @@ pub mod config;
 pub mod map_service;
 mod messages;
 pub mod occupancy;
+pub mod ros2_bridge;
 mod shared;
 pub mod shell;
 mod worker;

@@ -54,6 +54,13 @@ struct Cli {
     /// `[map_snapshot] interval_s` (5 s) and at shutdown.
     #[arg(long, env = "CPML_MAP_SNAPSHOT", value_name = "FILE")]
     map_snapshot: Option<PathBuf>,
+    /// Publish occupancy grid, occupied voxels and robot poses as ROS 2 topics on rmw_zenoh's
+    /// key expressions (`[ros2]` in the config; docs/ros2.md).
+    #[arg(long, env = "CPML_ROS2")]
+    ros2: bool,
+    /// ROS domain id of those topics.
+    #[arg(long, env = "ROS_DOMAIN_ID")]
+    ros_domain_id: Option<u32>,
     /// Print the effective configuration as TOML and exit.
     #[arg(long)]
     print_config: bool,
@@ -96,6 +103,12 @@ async fn run() -> anyhow::Result<()> {
     }
     if cli.map_snapshot.is_some() {
         config.map_snapshot.file = cli.map_snapshot;
+    }
+    if cli.ros2 {
+        config.ros2.enabled = true;
+    }
+    if let Some(v) = cli.ros_domain_id {
+        config.ros2.domain_id = v;
     }
     config.zenoh = config.zenoh.overridden_by(cli.endpoint);
     if cli.print_config {

@@ -10,6 +10,7 @@
 //! one interval of frames.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
@@ -23,6 +24,7 @@ use occupancy_map::OccupancyMap;
 
 use cpml_endpoint::unix_now_ns;
 
+use crate::ros2_bridge::Ros2Bridge;
 use crate::shared::{lock, Shared};
 
 /// Frames and queries waiting for the map task.
@@ -180,13 +182,18 @@ async fn write_snapshot(map: &OccupancyMap, path: &Path, counts: &Shared<MapCoun
 }
 
 /// Owns the map until every sender is gone, snapshotting it as `snapshot` says (and once
-/// more at the end).
+/// more at the end) and, with `ros2`, publishing its grid at the bridge's interval while it
+/// changes.
 pub(crate) async fn map_task(
     mut map: OccupancyMap,
     mut inputs: mpsc::Receiver<MapInput>,
     counts: Shared<MapCounts>,
     snapshot: SnapshotConfig,
+    ros2: Option<Arc<Ros2Bridge>>,
 ) {
+    let mut grid_tick = tokio::time::interval(ros2.as_ref().map_or(Duration::from_secs(3600), |r| r.grid_interval));
+    grid_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut grid_frames = None;
     let mut tick = tokio::time::interval(Duration::from_secs_f64(snapshot.interval_s));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     tick.reset(); // the start already wrote one
@@ -198,6 +205,16 @@ pub(crate) async fn map_task(
                 if let Some(path) = snapshot.file.as_deref().filter(|_| map.frames() != snapshotted_frames) {
                     write_snapshot(&map, path, &counts).await;
                     snapshotted_frames = map.frames();
+                }
+                continue;
+            }
+            _ = grid_tick.tick(), if ros2.is_some() => {
+                if let Some(bridge) = ros2.as_ref().filter(|_| grid_frames != Some(map.frames())) {
+                    // the grid is built here, where the map is; the bridge only sends it
+                    if let Some(grid) = cpml_ros2::convert::occupancy_grid(&map, unix_now_ns()) {
+                        bridge.publish_grid(&grid).await;
+                        grid_frames = Some(map.frames());
+                    }
                 }
                 continue;
             }

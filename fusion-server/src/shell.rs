@@ -39,6 +39,7 @@ use crate::clock_sync::clock_sync_loop;
 use crate::config::{ConfigError, FusionServerConfig};
 use crate::map_service::{initial_map, map_task, offer, MapCounts, MapInput, SnapshotFileError, MAP_QUEUE};
 use crate::messages;
+use crate::ros2_bridge::Ros2Bridge;
 use crate::shared::{lock, record, send_or_count, AliveChanges, Announcement, Input, Intake, Latencies, Shared};
 use crate::worker::{occupancy_worker, OccupancyCounts, WorkerContext, INFERENCE_QUEUE};
 
@@ -65,7 +66,7 @@ pub enum ServerError {
     Snapshot(#[from] SnapshotFileError),
 }
 
-fn zenoh_error(e: zenoh::Error) -> ServerError {
+pub(crate) fn zenoh_error(e: zenoh::Error) -> ServerError {
     ServerError::Zenoh(e.to_string())
 }
 
@@ -177,6 +178,7 @@ impl Server {
         };
         let graph_pub = publisher(keys.server_graph()).await.map_err(zenoh_error)?;
         let occupancy_pub = publisher(keys.occupancy_frame()).await.map_err(zenoh_error)?;
+        let ros2 = Ros2Bridge::declare(zenoh, &config.ros2, &robots).await?.map(Arc::new);
         let map_counts: Shared<MapCounts> = Arc::default();
         let map = match config.map.enabled {
             true => {
@@ -192,7 +194,8 @@ impl Server {
                         .await
                         .map_err(zenoh_error)?
                 };
-                let task = tokio::spawn(map_task(map, rx, map_counts.clone(), config.map_snapshot.clone()));
+                let task =
+                    tokio::spawn(map_task(map, rx, map_counts.clone(), config.map_snapshot.clone(), ros2.clone()));
                 Some(MapService { tx, _queryable: queryable, task })
             }
             false => None,
@@ -239,6 +242,7 @@ impl Server {
                     map: map.as_ref().map(|m| (m.tx.clone(), map_counts.clone())),
                     recorder: recorder.clone(),
                     key: keys.occupancy_frame(),
+                    ros2: ros2.clone(),
                 };
                 (Some(tx), Some(tokio::spawn(occupancy_worker(context, rx, occupancy_pub))))
             }
@@ -259,6 +263,7 @@ impl Server {
             graph_key: keys.server_graph(),
             announcement,
             announce_phase: config.announce_phase,
+            ros2,
         };
         let tasks = Tasks { map, worker, token, recorder_thread, clock_sync, shutdown: tasks_shutdown, clock_failures };
         Ok(Server { state, rx, inputs, graph_pub, tasks, fusion_deadline_ns: (config.fusion_deadline_ms * 1e6) as i64 })
@@ -435,6 +440,8 @@ struct State {
     /// What the clock-sync requests tell the robots.
     announcement: Shared<Announcement>,
     announce_phase: bool,
+    /// ROS 2 publication of accepted poses (when enabled).
+    ros2: Option<Arc<Ros2Bridge>>,
 }
 
 impl State {
@@ -459,11 +466,17 @@ impl State {
                     tracing::debug!("radar frame rejected: {e}");
                 }
             }
-            Input::Pose { now_ns, key_robot, bytes } => {
-                if let Err(e) = core.handle_pose(now_ns, key_robot, &bytes) {
-                    tracing::debug!("pose rejected: {e}");
+            Input::Pose { now_ns, key_robot, bytes } => match core.handle_pose(now_ns, key_robot, &bytes) {
+                Ok(()) => {
+                    if let (Some(ros2), Some(robot), Ok(pose)) = (&self.ros2, key_robot, wire::decode_pose(&bytes)) {
+                        // in the server's clock, so every topic lines up in ROS 2
+                        let stamp = pose.header.as_ref().map_or(now_ns, |h| h.source_timestamp_ns);
+                        let stamp = core.clock_estimate(robot).map_or(now_ns, |e| e.to_server_ns(stamp));
+                        ros2.publish_pose(robot, &pose, stamp).await;
+                    }
                 }
-            }
+                Err(e) => tracing::debug!("pose rejected: {e}"),
+            },
             Input::Clock { robot, run_id, exchange } => {
                 core.handle_clock_exchange(robot, run_id, exchange);
                 let now = unix_now_ns();

@@ -1,6 +1,7 @@
 //! The occupancy worker: runs the model on each cycle in order (on tokio's blocking pool, so
 //! the core task keeps taking radar frames and pairing them while a graph is being
-//! classified), publishes the `OccupancyFrame` and hands it to the map.
+//! classified), publishes the `OccupancyFrame` (and, when enabled, its ROS 2 form) and hands
+//! it to the map.
 
 use std::sync::Arc;
 
@@ -14,6 +15,7 @@ use fusion_core::server::Cycle;
 
 use crate::map_service::{offer, MapCounts, MapInput};
 use crate::occupancy::{frame_message, score, FrameTiming, OccupancyModel};
+use crate::ros2_bridge::Ros2Bridge;
 use crate::shared::{lock, record, Latencies, Shared};
 
 /// Cycles waiting for the model; beyond this the core does not wait, it drops (counted).
@@ -41,6 +43,8 @@ pub(crate) struct WorkerContext {
     pub(crate) recorder: Option<RecordingSink>,
     /// The occupancy frame key (for the recording).
     pub(crate) key: String,
+    /// ROS 2 publication of each frame's occupied voxels (when enabled).
+    pub(crate) ros2: Option<Arc<Ros2Bridge>>,
 }
 
 /// Classifies and publishes every cycle it is given; ends when the sender is dropped and
@@ -92,6 +96,9 @@ pub(crate) async fn occupancy_worker(
                 Ok(()) => counts.published += 1,
                 Err(e) => tracing::warn!("publishing an occupancy frame failed: {e}"),
             }
+        }
+        if let Some(ros2) = &cx.ros2 {
+            ros2.publish_voxels(&frame).await;
         }
         if let Some((tx, map_counts)) = &cx.map {
             offer(tx, MapInput::Frame(frame), map_counts);
