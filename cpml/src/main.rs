@@ -11,6 +11,7 @@
 //! - `cpml infer`: one graph through a model file, logits as JSON.
 //! - `cpml netem`: a running system's emulated links (status, profile changes), over Zenoh.
 //! - `cpml sweep`: the live system under each network condition of a grid, with a report.
+//! - `cpml export`, `cpml import`: recordings to and from MCAP (ROS 2, Foxglove).
 //! - `cpml router`, `cpml deploy init`: a Zenoh router and a secured deployment's config.
 
 mod client_args;
@@ -20,6 +21,7 @@ mod infer_cmd;
 mod netem_cmd;
 mod ping_cmd;
 mod query_cmd;
+mod ros2_cmd;
 mod router_cmd;
 mod session_args;
 mod sim_report;
@@ -66,6 +68,12 @@ enum Command {
     /// Run the live system under each network condition of a grid and report latency,
     /// delivery, pairing, deadline misses and age of information (CSV, JSON, plots).
     Sweep(sweep::SweepArgs),
+    /// Export a recording to MCAP (ROS 2 messages in CDR, and the native protobuf ones) for
+    /// Foxglove, rosbag2 and ROS 2 tools.
+    Export(ros2_cmd::ExportArgs),
+    /// Import a ROS 2 MCAP bag (point clouds and poses per robot) as a recording that
+    /// `robot-agent --replay` plays into the live system.
+    Import(ros2_cmd::ImportArgs),
     /// Check that a Zenoh session opens (and a token exists or a queryable answers): health checks.
     Ping(ping_cmd::PingArgs),
     /// Run a Zenoh router (for deployments across hosts or containers).
@@ -112,6 +120,8 @@ async fn run(cli: Cli) -> ExitCode {
         Command::Router(args) => router_cmd::run(args).await,
         Command::Ping(args) => ping_cmd::run(args).await,
         Command::Deploy(cmd) => router_cmd::run_deploy(cmd),
+        Command::Export(args) => ros2_cmd::run_export(args),
+        Command::Import(args) => ros2_cmd::run_import(args),
     };
     cpml_endpoint::exit_code("cpml", result)
 }

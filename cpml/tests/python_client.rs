@@ -14,33 +14,8 @@ use std::time::Duration;
 
 use serde_json::Value;
 
-/// An interpreter with the example's requirements.
 fn python() -> PathBuf {
-    if let Ok(p) = std::env::var("CPML_PYTHON") {
-        return p.into();
-    }
-    let venv = Path::new(env!("CARGO_TARGET_TMPDIR")).join("py-venv");
-    let py = venv.join("bin").join("python");
-    let ready = |py: &Path| {
-        Command::new(py)
-            .args(["-c", "import zenoh, google.protobuf, grpc_tools"])
-            .stderr(Stdio::null())
-            .status()
-            .is_ok_and(|s| s.success())
-    };
-    if !ready(&py) {
-        let host = std::env::var("CPML_HOST_PYTHON").unwrap_or_else(|_| "python3".into());
-        let made = Command::new(&host).args(["-m", "venv"]).arg(&venv).status();
-        assert!(made.is_ok_and(|s| s.success()), "`{host} -m venv {}` failed", venv.display());
-        let out = Command::new(&py)
-            .args(["-m", "pip", "install", "-q", "-r"])
-            .arg(cpml_tests::workspace_root().join("examples/python/requirements.txt"))
-            .output()
-            .expect("run pip");
-        assert!(out.status.success(), "pip install failed: {}", String::from_utf8_lossy(&out.stderr));
-        assert!(ready(&py), "the virtual environment lacks the example's packages");
-    }
-    py
+    cpml_tests::python(env!("CARGO_TARGET_TMPDIR"))
 }
 
 fn example(py: &Path, endpoint: &str, args: &[&str]) -> std::process::Output {

@@ -35,6 +35,38 @@ pub async fn open(args: &EndpointArgs) -> zenoh::Session {
     zenoh::open(config).await.expect("open zenoh session")
 }
 
+/// A Python interpreter with `examples/python/requirements.txt`: `CPML_PYTHON`, or a virtual
+/// environment under `target_tmp` made on first use (PyPI must be reachable). A failed
+/// installation fails the test, it never skips.
+pub fn python(target_tmp: &str) -> std::path::PathBuf {
+    use std::process::{Command, Stdio};
+    if let Ok(p) = std::env::var("CPML_PYTHON") {
+        return p.into();
+    }
+    let venv = std::path::Path::new(target_tmp).join("py-venv");
+    let py = venv.join("bin").join("python");
+    let ready = |py: &std::path::Path| {
+        Command::new(py)
+            .args(["-c", "import zenoh, google.protobuf, grpc_tools, mcap, mcap_ros2, rosbags, numpy"])
+            .stderr(Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success())
+    };
+    if !ready(&py) {
+        let host = std::env::var("CPML_HOST_PYTHON").unwrap_or_else(|_| "python3".into());
+        let made = Command::new(&host).args(["-m", "venv"]).arg(&venv).status();
+        assert!(made.is_ok_and(|s| s.success()), "`{host} -m venv {}` failed", venv.display());
+        let out = Command::new(&py)
+            .args(["-m", "pip", "install", "-q", "-r"])
+            .arg(workspace_root().join("examples/python/requirements.txt"))
+            .output()
+            .expect("run pip");
+        assert!(out.status.success(), "pip install failed: {}", String::from_utf8_lossy(&out.stderr));
+        assert!(ready(&py), "the virtual environment lacks the examples' packages");
+    }
+    py
+}
+
 /// A child process that is killed (SIGKILL) and reaped when dropped, so a test that fails
 /// half-way leaves no process behind.
 pub struct KillOnDrop(pub std::process::Child);
