@@ -31,6 +31,11 @@ pub struct SweepArgs {
     /// Seconds at each point's start left out of the figures.
     #[arg(long, default_value_t = 1.0)]
     warmup_s: f64,
+    /// Robots whose link keeps one profile at every point while the others' is swept:
+    /// `robot1=lte` (comma-separated, repeatable). With --deployed the link must be among
+    /// --links.
+    #[arg(long = "link", value_name = "robotN=PROFILE", value_delimiter = ',', value_parser = parse_pin)]
+    links_pinned: Vec<(u32, String)>,
     /// Deadline budgets, ms, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1,10,25,50")]
     budgets_ms: Vec<f64>,
@@ -74,8 +79,20 @@ impl SweepArgs {
             seed: self.session.seed,
             robots: self.session.robots,
             model_messages: self.model_messages,
+            robot_links: self.links_pinned.iter().cloned().collect(),
         }
     }
+}
+
+fn parse_pin(s: &str) -> Result<(u32, String), String> {
+    let usage = || format!("{s:?}: expected robotN=PROFILE (e.g. robot1=lte)");
+    let (robot, profile) = s.split_once('=').ok_or_else(usage)?;
+    let id = robot.trim().strip_prefix("robot").unwrap_or(robot.trim());
+    let id: u32 = id.parse().map_err(|_| usage())?;
+    if id == 0 || profile.trim().is_empty() {
+        return Err(usage());
+    }
+    Ok((id, profile.trim().to_owned()))
 }
 
 /// The progress bar: 100 steps per point.

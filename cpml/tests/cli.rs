@@ -135,6 +135,46 @@ fn stats_without_a_server_fails_clearly() {
     assert!(err.contains("fusion server") && err.contains("nobody answered on cpml/server/stats"), "{err}");
 }
 
+/// Robot 1 pinned to a lossy link while robot 2's is the swept ideal one: robot 1's own
+/// figures show the loss, robot 2's do not.
+#[test]
+fn a_lossy_robot1_link_leaves_robot2_unchanged() {
+    let dir = std::env::temp_dir().join(format!("cpml-sweep-pin-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let lossy = dir.join("lossy.toml");
+    std::fs::write(&lossy, "name = \"lossy30\"\n[uplink]\nloss = { model = \"bernoulli\", p = 0.3 }\n[downlink]\n")
+        .unwrap();
+    let out = cpml()
+        .args(["sweep", "--profiles", "ideal", "--transports", "udp", "--robots", "2", "--link"])
+        .arg(format!("robot1={}", lossy.display()))
+        .args(["--seconds", "3", "--warmup-s", "0.5", "--model-messages", "20000", "--out"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "sweep failed: {}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("sweep.json")).unwrap()).unwrap();
+    let point = &report["points"][0];
+    assert_eq!(point["condition"]["pinned"]["1"], "lossy30", "{}", point["condition"]);
+    let robot =
+        |r: &str, field: &str| point["live"]["per_robot"][r]["radar_delivery"][field].as_f64().unwrap_or(f64::NAN);
+    assert!((0.6..0.8).contains(&robot("1", "ratio")), "robot 1 behind 30 % loss: {}", robot("1", "ratio"));
+    assert!(robot("2", "ratio") > 0.98, "robot 2 on the ideal link: {}", robot("2", "ratio"));
+    let p50 = point["live"]["per_robot"]["2"]["uplink_radar"]["p50"].as_f64().unwrap();
+    assert!(p50 < 5.0, "robot 2's uplink p50 {p50} ms");
+    let md = std::fs::read_to_string(dir.join("sweep.md")).unwrap();
+    assert!(md.contains("ideal [robot1=lossy30]") && md.contains("Per robot"), "{md}");
+    // a pin on a robot the sweep does not run is refused before anything starts
+    let out = cpml()
+        .args(["sweep", "--profiles", "ideal", "--robots", "2", "--link", "robot9=lte", "--out"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("--link") && err.contains("robot9"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// A small real sweep: a lossy UDP grid point and a TCP one, with every output file written
 /// and the loss visible where it should be (UDP loses frames; TCP delivers them late).
 #[test]

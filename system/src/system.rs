@@ -402,13 +402,19 @@ impl RunningSystem {
 
     /// Sets `profile` on every link over Zenoh, as any client of the link service would.
     pub async fn set_profile(&self, profile: &LinkProfile) -> Result<(), SystemError> {
-        let message = toml::to_string(profile).map_err(|e| SystemError::Control(format!("serialising: {e}")))?;
         for l in &self.links {
-            control::set_profile(&self.hub, &self.keys, l.name(), &message, Duration::from_secs(2))
-                .await
-                .map_err(|e| SystemError::Control(format!("setting link {}'s profile: {e}", l.name())))?;
+            self.set_link_profile(l.name(), profile).await?;
         }
         Ok(())
+    }
+
+    /// Switches one link (`robot<id>`) to `profile`, over Zenoh.
+    pub async fn set_link_profile(&self, link: &str, profile: &LinkProfile) -> Result<(), SystemError> {
+        let message = toml::to_string(profile).map_err(|e| SystemError::Control(format!("serialising: {e}")))?;
+        control::set_profile(&self.hub, &self.keys, link, &message, Duration::from_secs(2))
+            .await
+            .map(drop)
+            .map_err(|e| SystemError::Control(format!("setting link {link}'s profile: {e}")))
     }
 
     /// Waits until the server has estimated every robot's clock (it holds a robot's messages

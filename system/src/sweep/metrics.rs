@@ -137,6 +137,22 @@ pub struct PointMetrics {
     pub aoi_p99_ms: Option<f64>,
     /// Mean radar message size, bytes.
     pub radar_bytes_mean: f64,
+    /// Each robot's own figures (a robot on a worse link shows here, not in the others').
+    #[serde(default)]
+    pub per_robot: BTreeMap<u32, RobotMetrics>,
+}
+
+/// One robot's figures at a point.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+pub struct RobotMetrics {
+    /// Its radar frames' delivery.
+    pub radar_delivery: Delivery,
+    /// Fraction of its sent radar frames that took part in a multi-robot fusion cycle.
+    pub pairing_success: f64,
+    /// Its radar frames' uplink latency.
+    pub uplink_radar: LatencyMs,
+    /// Its fused frames' sensor time → fused output published.
+    pub end_to_end: LatencyMs,
 }
 
 /// Sent and received of one stream: per robot, the sequence range of arrivals in the window.
@@ -236,6 +252,28 @@ pub fn measure(obs: &Observation, budgets_ms: &[f64]) -> PointMetrics {
         t += 1_000_000;
     }
     let aoi = LatencyMs::of(&mut ages);
+    let mut robots: Vec<u32> = radar.iter().map(|a| a.robot).collect();
+    robots.sort_unstable();
+    robots.dedup();
+    let per_robot = robots
+        .into_iter()
+        .map(|r| {
+            let own: Vec<&Arrival> = radar.iter().copied().filter(|a| a.robot == r).collect();
+            let radar_delivery = delivery(&own);
+            let fused_own: Vec<&(i64, bool)> = fused.iter().filter(|((fr, _), _)| *fr == r).map(|(_, v)| v).collect();
+            let sent = radar_delivery.sent.max(fused_own.len() as u64) as f64;
+            let paired = fused_own.iter().filter(|(_, p)| *p).count() as f64;
+            let mut uplink: Vec<i64> = own.iter().map(|a| a.received_ns - obs.server_stamp(a)).collect();
+            let mut e2e: Vec<i64> = fused_own.iter().map(|(l, _)| *l).collect();
+            let m = RobotMetrics {
+                radar_delivery,
+                pairing_success: if sent > 0.0 { paired / sent } else { 0.0 },
+                uplink_radar: LatencyMs::of(&mut uplink),
+                end_to_end: LatencyMs::of(&mut e2e),
+            };
+            (r, m)
+        })
+        .collect();
     let aoi_mean_ms = (!ages.is_empty()).then(|| ages.iter().map(|a| *a as f64).sum::<f64>() / ages.len() as f64 / 1e6);
     PointMetrics {
         radar_delivery,
@@ -251,6 +289,7 @@ pub fn measure(obs: &Observation, budgets_ms: &[f64]) -> PointMetrics {
         aoi_mean_ms,
         aoi_p99_ms: aoi.p99,
         radar_bytes_mean: radar.iter().map(|a| a.bytes as f64).sum::<f64>() / radar.len().max(1) as f64,
+        per_robot,
     }
 }
 
@@ -375,6 +414,12 @@ mod tests {
         // the age runs 5 → 15 ms between updates every 10 ms: mean ≈ 10 ms
         let aoi = m.aoi_mean_ms.unwrap();
         assert!((9.0..12.0).contains(&aoi), "{aoi}");
+        // per robot: robot 1 lost seq 3, robot 2 lost nothing; each has 9 of 10 frames paired
+        let (r1, r2) = (&m.per_robot[&1], &m.per_robot[&2]);
+        assert_eq!(r1.radar_delivery, Delivery { sent: 10, received: 9, ratio: 0.9 });
+        assert_eq!(r2.radar_delivery, Delivery { sent: 10, received: 10, ratio: 1.0 });
+        assert!((r1.pairing_success - 0.9).abs() < 1e-12 && (r2.pairing_success - 0.9).abs() < 1e-12);
+        assert_eq!((r1.uplink_radar.p50, r1.end_to_end.p50, r1.end_to_end.max), (Some(2.0), Some(5.0), Some(30.0)));
     }
 
     #[test]

@@ -119,6 +119,9 @@ pub struct SweepSpec {
     pub robots: u32,
     /// Simulated messages per point for the link model's own tail (p99.999).
     pub model_messages: usize,
+    /// Robots whose link keeps one profile at every point (robot → shipped name or file),
+    /// e.g. one robot on LTE while the others' link is swept.
+    pub robot_links: BTreeMap<u32, String>,
 }
 
 /// What a sweep tells its caller while it runs.
@@ -161,6 +164,11 @@ impl SweepSpec {
             if self.delay_ms.is_empty() { vec![None] } else { self.delay_ms.iter().copied().map(Some).collect() };
         let losses: Vec<Option<f64>> =
             if self.loss.is_empty() { vec![None] } else { self.loss.iter().copied().map(Some).collect() };
+        let pinned = self.pinned_profiles()?;
+        if let Some(r) = pinned.keys().find(|r| !deployed && **r > self.robots) {
+            return Err(invalid("--link", format!("robot{r}: the sweep runs robots 1..={}", self.robots)));
+        }
+        let pinned: BTreeMap<u32, String> = pinned.iter().map(|(r, p)| (*r, p.name.clone())).collect();
         let transports = if deployed { &self.transports[..1] } else { &self.transports[..] };
         let mut points: Vec<PlannedPoint> = Vec::new();
         for name in &self.profiles {
@@ -176,7 +184,8 @@ impl SweepSpec {
                             p.uplink.loss = Loss::Bernoulli { p: l };
                         }
                         p.uplink.validate().map_err(|e| invalid("--delay-ms / --loss", format!("uplink.{e}")))?;
-                        let condition = Condition { profile: base.name.clone(), transport, delay_ms, loss };
+                        let condition =
+                            Condition { profile: base.name.clone(), transport, delay_ms, loss, pinned: pinned.clone() };
                         if !points.iter().any(|(c, _)| *c == condition) {
                             points.push((condition, p));
                         }
@@ -185,6 +194,21 @@ impl SweepSpec {
             }
         }
         Ok(points)
+    }
+
+    /// The profiles of the robots whose link is pinned, loaded (in process: robots
+    /// 1..=robots).
+    pub fn pinned_profiles(&self) -> Result<BTreeMap<u32, LinkProfile>, SweepError> {
+        self.robot_links
+            .iter()
+            .map(|(robot, name)| {
+                if *robot == 0 {
+                    return Err(invalid("--link", "robot0: robot ids start at 1"));
+                }
+                let p = LinkProfile::load(name).map_err(|e| invalid("--link", format!("robot{robot}: {e}")))?;
+                Ok((*robot, p))
+            })
+            .collect()
     }
 
     /// Wall seconds one point takes, about.
@@ -260,6 +284,7 @@ impl SweepSpec {
         tick: &(dyn Fn(f64) + Sync),
     ) -> Result<PointResult, SweepError> {
         let run_s = self.warmup_s + self.seconds;
+        let pinned = self.pinned_profiles()?;
         let agent = |id: u32| AgentConfig {
             id,
             layout: self.layout.clone(),
@@ -296,6 +321,9 @@ impl SweepSpec {
             // once both clocks are estimated (over the ideal links), within the warm-up
             system.wait_for_clocks(Duration::from_secs(5)).await?;
             system.set_profile(profile).await?;
+            for (robot, pinned) in &pinned {
+                system.set_link_profile(&format!("robot{robot}"), pinned).await?;
+            }
             let switched = unix_now_ns();
             let window_start = (epoch + (self.warmup_s * 1e9) as i64).max(switched + 100_000_000);
             let window_end = epoch + (run_s * 1e9) as i64;
@@ -346,8 +374,13 @@ impl SweepSpec {
         profile: &LinkProfile,
         tick: &(dyn Fn(f64) + Sync),
     ) -> Result<PointResult, SweepError> {
-        let message = toml::to_string(profile).map_err(|e| SweepError::Report(e.to_string()))?;
+        let pinned = self.pinned_profiles()?;
+        if let Some(r) = pinned.keys().find(|r| !d.links.contains(&format!("robot{r}"))) {
+            return Err(invalid("--link", format!("robot{r}: the deployment has no link robot{r} (--links)")));
+        }
         for l in &d.links {
+            let chosen = l.strip_prefix("robot").and_then(|r| r.parse().ok()).and_then(|r: u32| pinned.get(&r));
+            let message = toml::to_string(chosen.unwrap_or(profile)).map_err(|e| SweepError::Report(e.to_string()))?;
             control::set_profile(&d.session, &d.keys, l, &message, Duration::from_secs(2))
                 .await
                 .map_err(|e| SweepError::Deployed(format!("setting link {l}'s profile: {e}")))?;
@@ -509,6 +542,7 @@ mod tests {
             seed: 1,
             robots: 2,
             model_messages: 1000,
+            robot_links: BTreeMap::new(),
         }
     }
 
@@ -534,5 +568,13 @@ mod tests {
         assert!(bad(SweepSpec { loss: vec![1.5], ..spec() }).contains("uplink.loss"));
         assert!(bad(SweepSpec { layout: "no-such-layout".into(), ..spec() }).starts_with("--layout"));
         assert!(bad(SweepSpec { robots: 0, ..spec() }).starts_with("--robots"));
+        let pin = |r: u32, p: &str| SweepSpec { robot_links: [(r, p.to_owned())].into(), ..spec() };
+        assert!(bad(pin(3, "lte")).starts_with("--link: robot3"), "only robots 1..=2 run");
+        assert!(bad(pin(1, "7g")).starts_with("--link: robot1"));
+        assert!(bad(pin(0, "lte")).starts_with("--link"));
+        // a pinned robot shows in every point's condition; a deployment may pin any link
+        let planned = pin(1, "lte").plan(false).unwrap();
+        assert!(planned.iter().all(|(c, _)| c.label().ends_with("[robot1=lte]")), "{:?}", planned[0].0);
+        pin(5, "lte").plan(true).unwrap();
     }
 }

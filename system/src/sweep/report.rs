@@ -1,6 +1,7 @@
 //! What a sweep reports (`sweep.json`, `sweep.csv`, `sweep.md`), as data: the CLI prints and
 //! plots it, and `cpml sweep --replot DIR` reads it back.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -22,6 +23,10 @@ pub struct Condition {
     pub delay_ms: Option<f64>,
     /// Uplink loss override.
     pub loss: Option<f64>,
+    /// Robots whose link keeps its own profile at this point (robot → profile name); the
+    /// others run `profile`.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub pinned: BTreeMap<u32, String>,
 }
 
 impl Condition {
@@ -33,6 +38,10 @@ impl Condition {
         }
         if let Some(l) = self.loss {
             s += &format!(" l{l}");
+        }
+        if !self.pinned.is_empty() {
+            let pins: Vec<String> = self.pinned.iter().map(|(r, p)| format!("robot{r}={p}")).collect();
+            s += &format!(" [{}]", pins.join(","));
         }
         s
     }
@@ -60,7 +69,8 @@ pub struct PointResult {
     pub model: ModelTail,
     /// The links' own counters at the end, in robot order.
     pub links: Vec<NetemStatus>,
-    /// Occupancy F1 against ground truth (not yet measured by the sweep: the link study's).
+    /// The server's online occupancy F1 over the point's window (the model's per-voxel
+    /// predictions against the labeller's geometric ground truth); none without a model.
     pub occupancy_f1: Option<f64>,
     /// Sorted uplink radar latencies, ms, thinned to ≤ 400 points, for CDF plots.
     pub uplink_cdf_ms: Vec<f64>,
@@ -161,6 +171,7 @@ impl SweepReport {
             "model_loss",
             "occupancy_f1",
             "instrument_drops",
+            "pinned_links",
         ]
         .into_iter()
         .map(String::from)
@@ -201,6 +212,7 @@ impl SweepReport {
                 format!("{}", p.model.loss),
                 o(p.occupancy_f1),
                 p.instrument_drops().to_string(),
+                p.condition.pinned.iter().map(|(r, n)| format!("robot{r}={n}")).collect::<Vec<_>>().join(";"),
             ];
             row.extend(self.budgets_ms.iter().map(|b| format!("{}", p.deadline_miss(*b))));
             out += &(row.join(",") + "\n");
@@ -246,6 +258,23 @@ impl SweepReport {
                 s += &format!(" {:.3} |", p.deadline_miss(*b));
             }
             s += "\n";
+        }
+        s += "\nPer robot (a robot on a worse link shows in its own row):\n\n";
+        s += "| profile | transport | robot | delivery | paired | uplink p50 ms | uplink p99 ms | e2e per frame p99 ms |\n";
+        s += &format!("|{}\n", " --- |".repeat(8));
+        for p in &self.points {
+            for (robot, r) in &p.live.per_robot {
+                s += &format!(
+                    "| {} | {} | {robot} | {:.4} | {:.3} | {} | {} | {} |\n",
+                    p.condition.label(),
+                    p.condition.transport,
+                    r.radar_delivery.ratio,
+                    r.pairing_success,
+                    f(r.uplink_radar.p50, 2),
+                    f(r.uplink_radar.p99, 2),
+                    f(r.end_to_end.p99, 2)
+                );
+            }
         }
         s
     }
