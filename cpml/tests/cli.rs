@@ -162,6 +162,9 @@ fn a_lossy_robot1_link_leaves_robot2_unchanged() {
     assert!(robot("2", "ratio") > 0.98, "robot 2 on the ideal link: {}", robot("2", "ratio"));
     let p50 = point["live"]["per_robot"]["2"]["uplink_radar"]["p50"].as_f64().unwrap();
     assert!(p50 < 5.0, "robot 2's uplink p50 {p50} ms");
+    // the occupancy comes back to both robots (robot 2's downlink is ideal)
+    let downlink = &point["live"]["per_robot"]["2"]["downlink"];
+    assert!(downlink["frames"].as_u64().unwrap() > 30 && downlink["p50_ms"].as_f64().unwrap() > 0.0, "{downlink}");
     let md = std::fs::read_to_string(dir.join("sweep.md")).unwrap();
     assert!(md.contains("ideal [robot1=lossy30]") && md.contains("Per robot"), "{md}");
     // a pin on a robot the sweep does not run is refused before anything starts

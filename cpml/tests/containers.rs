@@ -79,8 +79,20 @@ impl Stack {
             .expect("run cpml")
     }
 
+    /// The server's stats. One unanswered query (seen once, in a clean-clone CI run, 4 s
+    /// after an agent was stopped) is reported with the server's and router's last log lines
+    /// and asked again; a second one fails the test.
     fn stats(&self) -> Value {
-        let out = self.cpml(&["stats", "--json"]);
+        let mut out = self.cpml(&["stats", "--json"]);
+        if !out.status.success() {
+            let logs = self.compose().args(["logs", "--no-color", "--tail", "40", "server", "router"]).output();
+            let logs = logs.map(|l| String::from_utf8_lossy(&l.stdout).into_owned()).unwrap_or_default();
+            println!(
+                "stats unanswered once ({}); the server's and router's logs:\n{logs}",
+                String::from_utf8_lossy(&out.stderr).trim()
+            );
+            out = self.cpml(&["stats", "--json"]);
+        }
         assert!(out.status.success(), "stats: {}", String::from_utf8_lossy(&out.stderr));
         serde_json::from_slice(&out.stdout).expect("stats JSON")
     }

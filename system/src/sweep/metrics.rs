@@ -153,6 +153,33 @@ pub struct RobotMetrics {
     pub uplink_radar: LatencyMs,
     /// Its fused frames' sensor time → fused output published.
     pub end_to_end: LatencyMs,
+    /// The occupancy that came back to it (in process; a deployed sweep cannot ask agents).
+    #[serde(default)]
+    pub downlink: Option<RobotDownlink>,
+}
+
+/// What came back to a robot: occupancy frames, and their latency from the capture of the
+/// newest radar frame in them (at whichever robot) to their arrival at this robot — the
+/// round trip a robot acting on the shared picture waits. Over the agent's whole run
+/// (warm-up included), from its histogram.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+pub struct RobotDownlink {
+    /// Occupancy frames received.
+    pub frames: u64,
+    /// Median, ms.
+    pub p50_ms: Option<f64>,
+    /// 99th percentile, ms.
+    pub p99_ms: Option<f64>,
+    /// Largest, ms.
+    pub max_ms: Option<f64>,
+}
+
+impl RobotDownlink {
+    /// From an agent's downlink report.
+    pub fn of(frames: u64, latency: &cpml_stats::Percentiles) -> RobotDownlink {
+        let ms = |ns: u64| (latency.count > 0).then(|| ns as f64 / 1e6);
+        RobotDownlink { frames, p50_ms: ms(latency.p50_ns), p99_ms: ms(latency.p99_ns), max_ms: ms(latency.max_ns) }
+    }
 }
 
 /// Sent and received of one stream: per robot, the sequence range of arrivals in the window.
@@ -270,6 +297,7 @@ pub fn measure(obs: &Observation, budgets_ms: &[f64]) -> PointMetrics {
                 pairing_success: if sent > 0.0 { paired / sent } else { 0.0 },
                 uplink_radar: LatencyMs::of(&mut uplink),
                 end_to_end: LatencyMs::of(&mut e2e),
+                downlink: None,
             };
             (r, m)
         })

@@ -32,7 +32,7 @@ use robot_agent::config::AgentConfig;
 use crate::error::SystemError;
 use crate::observer::Observer;
 use crate::system::{LinkSpec, System, SystemSpec};
-use metrics::{measure, model_latency, online_f1, Observation};
+use metrics::{measure, model_latency, online_f1, Observation, RobotDownlink};
 use report::{Condition, ModelTail, PointResult, SweepReport};
 
 /// Why a sweep could not be planned or run.
@@ -351,6 +351,11 @@ impl SweepSpec {
             }
         };
         let report = system.stop().await?;
+        let downlinks: BTreeMap<u32, RobotDownlink> = report
+            .agents
+            .iter()
+            .map(|a| (a.robot_id, RobotDownlink::of(a.downlink.frames, &a.downlink.latency)))
+            .collect();
         let o = report.observed;
         // the agents' clocks are exact: no offsets
         let obs = Observation {
@@ -361,7 +366,7 @@ impl SweepSpec {
             poses: o.poses,
             cycles: o.cycles,
         };
-        self.point_result(condition, profile, &obs, report.links, f1)
+        self.point_result(condition, profile, &obs, report.links, f1, downlinks)
     }
 
     /// One point against a deployed system, over Zenoh alone: set the links' profile, wait the
@@ -419,10 +424,11 @@ impl SweepSpec {
             poses: o.poses,
             cycles: o.cycles,
         };
-        self.point_result(condition, profile, &obs, links, f1)
+        self.point_result(condition, profile, &obs, links, f1, BTreeMap::new())
     }
 
-    /// The figures of one point from what the observer saw.
+    /// The figures of one point from what the observer saw (and, in process, what came back
+    /// to each agent).
     fn point_result(
         &self,
         condition: &Condition,
@@ -430,8 +436,12 @@ impl SweepSpec {
         obs: &Observation,
         links: Vec<NetemStatus>,
         occupancy_f1: Option<f64>,
+        downlinks: BTreeMap<u32, RobotDownlink>,
     ) -> Result<PointResult, SweepError> {
-        let live = measure(obs, &self.budgets_ms);
+        let mut live = measure(obs, &self.budgets_ms);
+        for (robot, d) in downlinks {
+            live.per_robot.entry(robot).or_default().downlink = Some(d);
+        }
         let mut uplink: Vec<f64> = obs.uplink_ns(&obs.radar).into_iter().map(|ns| ns as f64 / 1e6).collect();
         uplink.sort_by(f64::total_cmp);
         let tcp_rto = (condition.transport == Transport::Tcp).then(|| {

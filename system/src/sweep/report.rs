@@ -260,19 +260,21 @@ impl SweepReport {
             s += "\n";
         }
         s += "\nPer robot (a robot on a worse link shows in its own row):\n\n";
-        s += "| profile | transport | robot | delivery | paired | uplink p50 ms | uplink p99 ms | e2e per frame p99 ms |\n";
-        s += &format!("|{}\n", " --- |".repeat(8));
+        s += "| profile | transport | robot | delivery | paired | uplink p50 ms | uplink p99 ms | e2e per frame p99 ms | back at the robot p50 ms | back at the robot p99 ms |\n";
+        s += &format!("|{}\n", " --- |".repeat(10));
         for p in &self.points {
             for (robot, r) in &p.live.per_robot {
                 s += &format!(
-                    "| {} | {} | {robot} | {:.4} | {:.3} | {} | {} | {} |\n",
+                    "| {} | {} | {robot} | {:.4} | {:.3} | {} | {} | {} | {} | {} |\n",
                     p.condition.label(),
                     p.condition.transport,
                     r.radar_delivery.ratio,
                     r.pairing_success,
                     f(r.uplink_radar.p50, 2),
                     f(r.uplink_radar.p99, 2),
-                    f(r.end_to_end.p99, 2)
+                    f(r.end_to_end.p99, 2),
+                    f(r.downlink.as_ref().and_then(|d| d.p50_ms), 2),
+                    f(r.downlink.as_ref().and_then(|d| d.p99_ms), 2)
                 );
             }
         }
