@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use cpml_system::sweep::report::{Condition, PointResult, SweepReport};
+use cpml_system::sweep::report::{Condition, LinkEvent, PointResult, SweepReport};
 use cpml_system::sweep::{Deployed, SweepProgress, SweepSpec};
 use netem::proxy::Transport;
 
@@ -36,6 +36,11 @@ pub struct SweepArgs {
     /// --links.
     #[arg(long = "link", value_name = "robotN=PROFILE", value_delimiter = ',', value_parser = parse_pin)]
     links_pinned: Vec<(u32, String)>,
+    /// Timed link changes at every point, s after the window starts: `robot1=outage@2-4`
+    /// (robot 1's link on the `outage` profile from 2 s to 4 s; comma-separated, repeatable;
+    /// in process).
+    #[arg(long, value_name = "robotN=PROFILE@FROM-TO", value_delimiter = ',', value_parser = parse_event)]
+    schedule: Vec<LinkEvent>,
     /// Deadline budgets, ms, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1,10,25,50")]
     budgets_ms: Vec<f64>,
@@ -80,6 +85,7 @@ impl SweepArgs {
             robots: self.session.robots,
             model_messages: self.model_messages,
             robot_links: self.links_pinned.iter().cloned().collect(),
+            schedule: self.schedule.clone(),
         }
     }
 }
@@ -93,6 +99,15 @@ fn parse_pin(s: &str) -> Result<(u32, String), String> {
         return Err(usage());
     }
     Ok((id, profile.trim().to_owned()))
+}
+
+fn parse_event(s: &str) -> Result<LinkEvent, String> {
+    let usage = || format!("{s:?}: expected robotN=PROFILE@FROM-TO (e.g. robot1=outage@2-4)");
+    let (pin, times) = s.rsplit_once('@').ok_or_else(usage)?;
+    let (robot, profile) = parse_pin(pin).map_err(|_| usage())?;
+    let (from, to) = times.split_once('-').ok_or_else(usage)?;
+    let (from_s, to_s) = (from.trim().parse().map_err(|_| usage())?, to.trim().parse().map_err(|_| usage())?);
+    Ok(LinkEvent { robot, profile, from_s, to_s })
 }
 
 /// The progress bar: 100 steps per point.

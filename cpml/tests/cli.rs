@@ -178,6 +178,46 @@ fn a_lossy_robot1_link_leaves_robot2_unchanged() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// A scheduled outage of robot 1's link: its frames captured during it are lost, it is
+/// fused again soon after, and robot 2 does not notice.
+#[test]
+fn a_scheduled_outage_costs_its_robot_the_outage_and_nothing_more() {
+    let dir = std::env::temp_dir().join(format!("cpml-sweep-outage-{}", std::process::id()));
+    let out = cpml()
+        .args([
+            "sweep",
+            "--profiles",
+            "ideal",
+            "--transports",
+            "udp",
+            "--robots",
+            "2",
+            "--schedule",
+            "robot1=outage@1-2",
+        ])
+        .args(["--seconds", "3.5", "--warmup-s", "0.5", "--model-messages", "20000", "--out"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "sweep failed: {}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("sweep.json")).unwrap()).unwrap();
+    let point = &report["points"][0];
+    let event = &point["events"][0];
+    assert_eq!(event["event"]["profile"], "outage", "{point}");
+    let during = event["delivery_during"].as_f64().unwrap();
+    assert!(during < 0.1, "frames captured during the outage got through: {during}");
+    let back = event["back_after_ms"].as_f64().unwrap();
+    assert!((0.0..500.0).contains(&back), "robot 1 fused again {back} ms after the outage");
+    let delivery = |r: &str| point["live"]["per_robot"][r]["radar_delivery"]["ratio"].as_f64().unwrap();
+    // 1 s of 3.5 lost
+    assert!((0.6..0.8).contains(&delivery("1")), "robot 1: {}", delivery("1"));
+    assert!(delivery("2") > 0.98, "robot 2: {}", delivery("2"));
+    let md = std::fs::read_to_string(dir.join("sweep.md")).unwrap();
+    assert!(md.contains("Link events") && md.contains("robot1=outage@1-2"), "{md}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// A small real sweep: a lossy UDP grid point and a TCP one, with every output file written
 /// and the loss visible where it should be (UDP loses frames; TCP delivers them late).
 #[test]

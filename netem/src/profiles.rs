@@ -28,7 +28,7 @@ pub struct LinkProfile {
     pub retransmit_ms: Option<f64>,
 }
 
-const BUILTIN: [(&str, &str); 7] = [
+const BUILTIN: [(&str, &str); 8] = [
     ("ideal", include_str!("../profiles/ideal.toml")),
     ("6g-hrllc", include_str!("../profiles/6g-hrllc.toml")),
     ("5g-urllc", include_str!("../profiles/5g-urllc.toml")),
@@ -36,6 +36,7 @@ const BUILTIN: [(&str, &str); 7] = [
     ("wifi6", include_str!("../profiles/wifi6.toml")),
     ("wifi6-congested", include_str!("../profiles/wifi6-congested.toml")),
     ("lte", include_str!("../profiles/lte.toml")),
+    ("outage", include_str!("../profiles/outage.toml")),
 ];
 
 impl LinkProfile {

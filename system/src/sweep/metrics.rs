@@ -321,6 +321,33 @@ pub fn measure(obs: &Observation, budgets_ms: &[f64]) -> PointMetrics {
     }
 }
 
+/// What a link event from `start_ns` to `end_ns` (server clock) did to `robot`: the delivery
+/// of its radar frames captured during it (sent counted from the sequence numbers around it), and the ms from its end to the first fused cycle
+/// holding a frame the robot captured after it.
+pub fn event_outcome(obs: &Observation, robot: u32, start_ns: i64, end_ns: i64) -> (Option<f64>, Option<f64>) {
+    let offset = obs.clock_offset_ns.get(&robot).copied().unwrap_or(0);
+    let during: Vec<&Arrival> =
+        obs.radar.iter().filter(|a| a.robot == robot && (start_ns..end_ns).contains(&obs.server_stamp(a))).collect();
+    // sent during the event: the frame period from the robot's frames around it
+    let seqs: Vec<(u64, i64)> =
+        obs.radar.iter().filter(|a| a.robot == robot).map(|a| (a.seq, obs.server_stamp(a))).collect();
+    let before = seqs.iter().filter(|(_, t)| *t < start_ns).map(|(s, _)| *s).max();
+    let after = seqs.iter().filter(|(_, t)| *t >= end_ns).map(|(s, _)| *s).min();
+    // none when no frame arrived after the event (the count sent during it is unknown)
+    let delivery = match (before, after) {
+        (Some(b), Some(a)) => Some(if a > b + 1 { during.len() as f64 / (a - b - 1) as f64 } else { 1.0 }),
+        _ => None,
+    };
+    let back = obs
+        .cycles
+        .iter()
+        .filter(|c| c.sources.iter().any(|(r, _, s)| *r == robot && s - offset >= end_ns))
+        .map(|c| c.published_ns - end_ns)
+        .min()
+        .map(|ns| ns as f64 / 1e6);
+    (delivery, back)
+}
+
 /// The link model's own one-way latency for `n` messages of `bytes` every `period_ns`, in
 /// simulated time: the tail (p99.999) a short live run cannot sample. TCP through a
 /// [`StreamLink`] (lost segments re-sent); UDP loses them. Returns (latency, loss ratio).

@@ -33,7 +33,7 @@ use crate::error::SystemError;
 use crate::observer::Observer;
 use crate::system::{LinkSpec, System, SystemSpec};
 use metrics::{measure, model_latency, online_f1, Observation, RobotDownlink};
-use report::{Condition, ModelTail, PointResult, SweepReport};
+use report::{Condition, EventOutcome, LinkEvent, ModelTail, PointResult, SweepReport};
 
 /// Why a sweep could not be planned or run.
 #[derive(Debug, thiserror::Error)]
@@ -122,6 +122,8 @@ pub struct SweepSpec {
     /// Robots whose link keeps one profile at every point (robot → shipped name or file),
     /// e.g. one robot on LTE while the others' link is swept.
     pub robot_links: BTreeMap<u32, String>,
+    /// Timed link changes at every point (in process): an outage, a handover burst.
+    pub schedule: Vec<LinkEvent>,
 }
 
 /// What a sweep tells its caller while it runs.
@@ -169,6 +171,7 @@ impl SweepSpec {
             return Err(invalid("--link", format!("robot{r}: the sweep runs robots 1..={}", self.robots)));
         }
         let pinned: BTreeMap<u32, String> = pinned.iter().map(|(r, p)| (*r, p.name.clone())).collect();
+        self.check_schedule(deployed)?;
         let transports = if deployed { &self.transports[..1] } else { &self.transports[..] };
         let mut points: Vec<PlannedPoint> = Vec::new();
         for name in &self.profiles {
@@ -184,8 +187,14 @@ impl SweepSpec {
                             p.uplink.loss = Loss::Bernoulli { p: l };
                         }
                         p.uplink.validate().map_err(|e| invalid("--delay-ms / --loss", format!("uplink.{e}")))?;
-                        let condition =
-                            Condition { profile: base.name.clone(), transport, delay_ms, loss, pinned: pinned.clone() };
+                        let condition = Condition {
+                            profile: base.name.clone(),
+                            transport,
+                            delay_ms,
+                            loss,
+                            pinned: pinned.clone(),
+                            events: self.schedule.clone(),
+                        };
                         if !points.iter().any(|(c, _)| *c == condition) {
                             points.push((condition, p));
                         }
@@ -209,6 +218,53 @@ impl SweepSpec {
                 Ok((*robot, p))
             })
             .collect()
+    }
+
+    /// Checks the schedule: known robots and profiles, inside the window, one event at a time
+    /// per robot; in process only (for now).
+    fn check_schedule(&self, deployed: bool) -> Result<(), SweepError> {
+        if deployed && !self.schedule.is_empty() {
+            return Err(invalid("--schedule", "runs in process only (a deployed sweep cannot time link changes yet)"));
+        }
+        for (i, e) in self.schedule.iter().enumerate() {
+            let bad = |m: String| invalid("--schedule", format!("{e}: {m}"));
+            if e.robot == 0 || e.robot > self.robots {
+                return Err(bad(format!("the sweep runs robots 1..={}", self.robots)));
+            }
+            if !(e.from_s.is_finite()
+                && e.to_s.is_finite()
+                && 0.0 <= e.from_s
+                && e.from_s < e.to_s
+                && e.to_s <= self.seconds)
+            {
+                return Err(bad(format!("needs 0 ≤ from < to ≤ --seconds ({})", self.seconds)));
+            }
+            LinkProfile::load(&e.profile).map_err(|x| bad(x.to_string()))?;
+            let overlaps = |o: &LinkEvent| o.robot == e.robot && o.from_s < e.to_s && e.from_s < o.to_s;
+            if let Some(o) = self.schedule[..i].iter().find(|o| overlaps(o)) {
+                return Err(bad(format!("overlaps {o}")));
+            }
+        }
+        Ok(())
+    }
+
+    /// The link changes of the schedule, in time order: (ns after the window's start, link,
+    /// profile); each event's end puts back `base` (the point's profile, or a pinned one).
+    fn schedule_steps(
+        &self,
+        base: &LinkProfile,
+        pinned: &BTreeMap<u32, LinkProfile>,
+    ) -> Result<Vec<(i64, String, LinkProfile)>, SweepError> {
+        let mut steps = Vec::new();
+        for e in &self.schedule {
+            let during = LinkProfile::load(&e.profile).map_err(|x| invalid("--schedule", x.to_string()))?;
+            let after = pinned.get(&e.robot).unwrap_or(base).clone();
+            let link = format!("robot{}", e.robot);
+            steps.push(((e.from_s * 1e9) as i64, link.clone(), during));
+            steps.push(((e.to_s * 1e9) as i64, link, after));
+        }
+        steps.sort_by_key(|(t, _, _)| *t);
+        Ok(steps)
     }
 
     /// Wall seconds one point takes, about.
@@ -333,7 +389,10 @@ impl SweepSpec {
             let client = system.join().await?;
             tokio::time::sleep(Duration::from_nanos((window_start - unix_now_ns()).max(0) as u64)).await;
             let before = server_stats(&client, &keys).await?;
-            system.wait_agents().await?;
+            let steps = self.schedule_steps(profile, &pinned)?;
+            let (waited, played) = tokio::join!(system.wait_agents(), play(&client, &keys, window_start, &steps));
+            waited?;
+            played?;
             tokio::time::sleep(Duration::from_millis(500)).await; // the last frames' deadlines
             let f1 = online_f1(&before, &server_stats(&client, &keys).await?);
             client.close().await.map_err(|e| SweepError::Deployed(format!("closing a session: {e}")))?;
@@ -442,6 +501,15 @@ impl SweepSpec {
         for (robot, d) in downlinks {
             live.per_robot.entry(robot).or_default().downlink = Some(d);
         }
+        let events = condition
+            .events
+            .iter()
+            .map(|e| {
+                let at = |t_s: f64| obs.window_ns.0 + (t_s * 1e9) as i64;
+                let (delivery_during, back_after_ms) = metrics::event_outcome(obs, e.robot, at(e.from_s), at(e.to_s));
+                EventOutcome { event: e.clone(), delivery_during, back_after_ms }
+            })
+            .collect();
         let mut uplink: Vec<f64> = obs.uplink_ns(&obs.radar).into_iter().map(|ns| ns as f64 / 1e6).collect();
         uplink.sort_by(f64::total_cmp);
         let tcp_rto = (condition.transport == Transport::Tcp).then(|| {
@@ -460,6 +528,7 @@ impl SweepSpec {
             links,
             occupancy_f1,
             uplink_cdf_ms: thin(&uplink, 400),
+            events,
         })
     }
 }
@@ -534,6 +603,24 @@ fn thin(sorted: &[f64], max: usize) -> Vec<f64> {
     (0..max).map(|i| sorted[i * (sorted.len() - 1) / (max - 1)]).collect()
 }
 
+/// Plays schedule `steps` (ns after `window_start_ns`) on the links over `session`.
+async fn play(
+    session: &zenoh::Session,
+    keys: &Keys,
+    window_start_ns: i64,
+    steps: &[(i64, String, LinkProfile)],
+) -> Result<(), SweepError> {
+    for (after_ns, link, profile) in steps {
+        let wait_ns = (window_start_ns + after_ns - unix_now_ns()).max(0);
+        tokio::time::sleep(Duration::from_nanos(wait_ns as u64)).await;
+        let message = toml::to_string(profile).map_err(|e| SweepError::Report(e.to_string()))?;
+        control::set_profile(session, keys, link, &message, Duration::from_secs(2))
+            .await
+            .map_err(|e| SweepError::Deployed(format!("scheduled change of link {link}: {e}")))?;
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -553,6 +640,7 @@ mod tests {
             robots: 2,
             model_messages: 1000,
             robot_links: BTreeMap::new(),
+            schedule: Vec::new(),
         }
     }
 
@@ -586,5 +674,14 @@ mod tests {
         let planned = pin(1, "lte").plan(false).unwrap();
         assert!(planned.iter().all(|(c, _)| c.label().ends_with("[robot1=lte]")), "{:?}", planned[0].0);
         pin(5, "lte").plan(true).unwrap();
+        let event = |robot, from_s, to_s| LinkEvent { robot, profile: "outage".into(), from_s, to_s };
+        let scheduled = |events: Vec<LinkEvent>| SweepSpec { schedule: events, seconds: 10.0, ..spec() };
+        assert!(bad(scheduled(vec![event(3, 1.0, 2.0)])).contains("robots 1..=2"));
+        assert!(bad(scheduled(vec![event(1, 2.0, 1.0)])).contains("0 ≤ from < to"));
+        assert!(bad(scheduled(vec![event(1, 1.0, 11.0)])).contains("--seconds"));
+        assert!(bad(scheduled(vec![event(1, 1.0, 3.0), event(1, 2.0, 4.0)])).contains("overlaps robot1=outage@1-3"));
+        let ok = scheduled(vec![event(1, 1.0, 2.0), event(2, 1.5, 3.0)]);
+        assert!(ok.plan(false).unwrap()[0].0.label().ends_with("{robot1=outage@1-2,robot2=outage@1.5-3}"));
+        assert!(ok.plan(true).unwrap_err().to_string().starts_with("--schedule"));
     }
 }

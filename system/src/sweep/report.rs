@@ -27,6 +27,43 @@ pub struct Condition {
     /// others run `profile`.
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub pinned: BTreeMap<u32, String>,
+    /// Timed link changes during the window (an outage, a handover).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub events: Vec<LinkEvent>,
+}
+
+/// One robot's link on another profile for a while (an outage, a handover, a dead zone):
+/// from `from_s` to `to_s` after the measurement window starts; before and after, the link
+/// runs its point's profile (or its pinned one).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LinkEvent {
+    /// The robot.
+    pub robot: u32,
+    /// The profile during the event (shipped name or file).
+    pub profile: String,
+    /// Start, s after the window's start.
+    pub from_s: f64,
+    /// End, s after the window's start.
+    pub to_s: f64,
+}
+
+impl std::fmt::Display for LinkEvent {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "robot{}={}@{}-{}", self.robot, self.profile, self.from_s, self.to_s)
+    }
+}
+
+/// What a link event did to its robot.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EventOutcome {
+    /// The event.
+    pub event: LinkEvent,
+    /// The robot's radar frames captured during the event: delivery (none when no frame
+    /// arrived after it to count from).
+    pub delivery_during: Option<f64>,
+    /// From the event's end to the first fused cycle holding a frame the robot captured
+    /// after it, ms (none: not within the window).
+    pub back_after_ms: Option<f64>,
 }
 
 impl Condition {
@@ -42,6 +79,10 @@ impl Condition {
         if !self.pinned.is_empty() {
             let pins: Vec<String> = self.pinned.iter().map(|(r, p)| format!("robot{r}={p}")).collect();
             s += &format!(" [{}]", pins.join(","));
+        }
+        if !self.events.is_empty() {
+            let events: Vec<String> = self.events.iter().map(LinkEvent::to_string).collect();
+            s += &format!(" {{{}}}", events.join(","));
         }
         s
     }
@@ -74,6 +115,9 @@ pub struct PointResult {
     pub occupancy_f1: Option<f64>,
     /// Sorted uplink radar latencies, ms, thinned to ≤ 400 points, for CDF plots.
     pub uplink_cdf_ms: Vec<f64>,
+    /// What each scheduled link event did.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub events: Vec<EventOutcome>,
 }
 
 /// The whole sweep (sweep.json).
@@ -258,6 +302,23 @@ impl SweepReport {
                 s += &format!(" {:.3} |", p.deadline_miss(*b));
             }
             s += "\n";
+        }
+        let events: Vec<&EventOutcome> = self.points.iter().flat_map(|p| &p.events).collect();
+        if !events.is_empty() {
+            s += "\nLink events (delivery of the robot's frames captured during the event; back = event end → first fused cycle with a frame it captured after):\n\n";
+            s += "| profile | transport | event | delivery during | back after ms |\n| --- | --- | --- | --- | --- |\n";
+            for p in &self.points {
+                for e in &p.events {
+                    s += &format!(
+                        "| {} | {} | {} | {} | {} |\n",
+                        p.condition.label(),
+                        p.condition.transport,
+                        e.event,
+                        f(e.delivery_during, 3),
+                        f(e.back_after_ms, 1)
+                    );
+                }
+            }
         }
         s += "\nPer robot (a robot on a worse link shows in its own row):\n\n";
         s += "| profile | transport | robot | delivery | paired | uplink p50 ms | uplink p99 ms | e2e per frame p99 ms | back at the robot p50 ms | back at the robot p99 ms |\n";
