@@ -38,7 +38,7 @@ pub struct SweepArgs {
     links_pinned: Vec<(u32, String)>,
     /// Timed link changes at every point, s after the window starts: `robot1=outage@2-4`
     /// (robot 1's link on the `outage` profile from 2 s to 4 s; comma-separated, repeatable;
-    /// in process).
+    /// with --deployed the link must be among --links).
     #[arg(long, value_name = "robotN=PROFILE@FROM-TO", value_delimiter = ',', value_parser = parse_event)]
     schedule: Vec<LinkEvent>,
     /// Deadline budgets, ms, comma-separated.

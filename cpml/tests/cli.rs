@@ -368,6 +368,7 @@ fn sweep_drives_a_deployed_system_over_zenoh() {
                 .args(["sweep", "--deployed", "--connect", &tcp2, "--no-multicast-scouting", "--profiles", "ideal,lte"])
                 .args(["--seconds", "2", "--warmup-s", "0.5", "--model-messages", "20000", "--out"])
                 .arg(&dir2)
+                .args(["--schedule", "robot2=outage@1-1.2"])
                 .output()
         })
         .await
@@ -390,6 +391,12 @@ fn sweep_drives_a_deployed_system_over_zenoh() {
         assert!(points[1]["live"]["radar_delivery"]["ratio"].as_f64().unwrap() > 0.9, "{}", points[1]["live"]);
         assert_eq!(points[1]["links"][0]["profile"], "lte");
         assert_eq!(points[1]["condition"]["transport"], "udp");
+        // robot 2's link was cut for 0.2 s of each window, over the deployment's control
+        for p in points {
+            let e = &p["events"][0];
+            assert!(e["delivery_during"].as_f64().unwrap() < 0.5, "{e}");
+            assert!((0.0..500.0).contains(&e["back_after_ms"].as_f64().unwrap()), "{e}");
+        }
         // the deployment's fleet is the robots whose clocks the server knows
         assert_eq!(report["robots"], 2);
         assert!(points[0]["live"]["complete_set_share"].as_f64().unwrap() > 0.8, "{}", points[0]["live"]);

@@ -122,7 +122,7 @@ pub struct SweepSpec {
     /// Robots whose link keeps one profile at every point (robot → shipped name or file),
     /// e.g. one robot on LTE while the others' link is swept.
     pub robot_links: BTreeMap<u32, String>,
-    /// Timed link changes at every point (in process): an outage, a handover burst.
+    /// Timed link changes at every point: an outage, a handover burst.
     pub schedule: Vec<LinkEvent>,
 }
 
@@ -221,14 +221,11 @@ impl SweepSpec {
     }
 
     /// Checks the schedule: known robots and profiles, inside the window, one event at a time
-    /// per robot; in process only (for now).
+    /// per robot (a deployment's links are checked when it is driven).
     fn check_schedule(&self, deployed: bool) -> Result<(), SweepError> {
-        if deployed && !self.schedule.is_empty() {
-            return Err(invalid("--schedule", "runs in process only (a deployed sweep cannot time link changes yet)"));
-        }
         for (i, e) in self.schedule.iter().enumerate() {
             let bad = |m: String| invalid("--schedule", format!("{e}: {m}"));
-            if e.robot == 0 || e.robot > self.robots {
+            if e.robot == 0 || (!deployed && e.robot > self.robots) {
                 return Err(bad(format!("the sweep runs robots 1..={}", self.robots)));
             }
             if !(e.from_s.is_finite()
@@ -442,6 +439,9 @@ impl SweepSpec {
         if let Some(r) = pinned.keys().find(|r| !d.links.contains(&format!("robot{r}"))) {
             return Err(invalid("--link", format!("robot{r}: the deployment has no link robot{r} (--links)")));
         }
+        if let Some(e) = self.schedule.iter().find(|e| !d.links.contains(&format!("robot{}", e.robot))) {
+            return Err(invalid("--schedule", format!("{e}: the deployment has no link robot{} (--links)", e.robot)));
+        }
         for l in &d.links {
             let chosen = l.strip_prefix("robot").and_then(|r| r.parse().ok()).and_then(|r: u32| pinned.get(&r));
             let message = toml::to_string(chosen.unwrap_or(profile)).map_err(|e| SweepError::Report(e.to_string()))?;
@@ -450,20 +450,23 @@ impl SweepSpec {
                 .map_err(|e| SweepError::Deployed(format!("setting link {l}'s profile: {e}")))?;
         }
         let started = unix_now_ns();
+        let steps = self.schedule_steps(profile, &pinned)?;
         let observe = async {
             tokio::time::sleep(Duration::from_secs_f64(self.warmup_s)).await;
             observer.clear();
             let before = server_stats(&d.session, &d.keys).await;
             let t0 = unix_now_ns();
-            tokio::time::sleep(Duration::from_secs_f64(self.seconds)).await;
+            let window = tokio::time::sleep(Duration::from_secs_f64(self.seconds));
+            let (_, played) = tokio::join!(window, play(&d.session, &d.keys, t0, &steps));
             let t1 = unix_now_ns();
             tokio::time::sleep(Duration::from_millis(500)).await; // in-window frames still on their way
-            (before, (t0, t1))
+            (before, (t0, t1), played)
         };
-        let (before, window) = tokio::select! {
+        let (before, window, played) = tokio::select! {
             w = observe => w,
             _ = ticker(started, self.warmup_s + self.seconds + 0.5, tick) => unreachable!("the ticker never ends"),
         };
+        played?;
         let stats = server_stats(&d.session, &d.keys).await?;
         let f1 = online_f1(&before?, &stats);
         let offsets: BTreeMap<u32, i64> =
@@ -682,6 +685,6 @@ mod tests {
         assert!(bad(scheduled(vec![event(1, 1.0, 3.0), event(1, 2.0, 4.0)])).contains("overlaps robot1=outage@1-3"));
         let ok = scheduled(vec![event(1, 1.0, 2.0), event(2, 1.5, 3.0)]);
         assert!(ok.plan(false).unwrap()[0].0.label().ends_with("{robot1=outage@1-2,robot2=outage@1.5-3}"));
-        assert!(ok.plan(true).unwrap_err().to_string().starts_with("--schedule"));
+        ok.plan(true).unwrap();
     }
 }
