@@ -135,6 +135,20 @@ fn stats_without_a_server_fails_clearly() {
     assert!(err.contains("fusion server") && err.contains("nobody answered on cpml/server/stats"), "{err}");
 }
 
+/// A one-point in-process sweep of two robots on the ideal UDP link with `extra` flags;
+/// its sweep.json.
+fn two_robot_sweep(dir: &std::path::Path, extra: &[&str]) -> serde_json::Value {
+    let out = cpml()
+        .args(["sweep", "--profiles", "ideal", "--transports", "udp", "--robots", "2"])
+        .args(["--warmup-s", "0.5", "--model-messages", "20000", "--out"])
+        .arg(dir)
+        .args(extra)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "sweep failed: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_str(&std::fs::read_to_string(dir.join("sweep.json")).unwrap()).unwrap()
+}
+
 /// Robot 1 pinned to a lossy link while robot 2's is the swept ideal one: robot 1's own
 /// figures show the loss, robot 2's do not.
 #[test]
@@ -144,16 +158,8 @@ fn a_lossy_robot1_link_leaves_robot2_unchanged() {
     let lossy = dir.join("lossy.toml");
     std::fs::write(&lossy, "name = \"lossy30\"\n[uplink]\nloss = { model = \"bernoulli\", p = 0.3 }\n[downlink]\n")
         .unwrap();
-    let out = cpml()
-        .args(["sweep", "--profiles", "ideal", "--transports", "udp", "--robots", "2", "--link"])
-        .arg(format!("robot1={}", lossy.display()))
-        .args(["--seconds", "3", "--warmup-s", "0.5", "--model-messages", "20000", "--out"])
-        .arg(&dir)
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "sweep failed: {}", String::from_utf8_lossy(&out.stderr));
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("sweep.json")).unwrap()).unwrap();
+    let pin = format!("robot1={}", lossy.display());
+    let report = two_robot_sweep(&dir, &["--link", &pin, "--seconds", "3"]);
     let point = &report["points"][0];
     assert_eq!(point["condition"]["pinned"]["1"], "lossy30", "{}", point["condition"]);
     let robot =
@@ -183,25 +189,7 @@ fn a_lossy_robot1_link_leaves_robot2_unchanged() {
 #[test]
 fn a_scheduled_outage_costs_its_robot_the_outage_and_nothing_more() {
     let dir = std::env::temp_dir().join(format!("cpml-sweep-outage-{}", std::process::id()));
-    let out = cpml()
-        .args([
-            "sweep",
-            "--profiles",
-            "ideal",
-            "--transports",
-            "udp",
-            "--robots",
-            "2",
-            "--schedule",
-            "robot1=outage@1-2",
-        ])
-        .args(["--seconds", "3.5", "--warmup-s", "0.5", "--model-messages", "20000", "--out"])
-        .arg(&dir)
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "sweep failed: {}", String::from_utf8_lossy(&out.stderr));
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("sweep.json")).unwrap()).unwrap();
+    let report = two_robot_sweep(&dir, &["--schedule", "robot1=outage@1-2", "--seconds", "3.5"]);
     let point = &report["points"][0];
     let event = &point["events"][0];
     assert_eq!(event["event"]["profile"], "outage", "{point}");
