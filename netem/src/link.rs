@@ -242,7 +242,8 @@ impl Link {
                     self.stats.queue_drops += 1;
                     return Fate::QueueFull;
                 }
-                let tx_ns = (size as f64 * 8.0 / (rate * 1e6) * 1e9).round() as i64;
+                let counted = self.profile.rate_accounting.counted_bytes(size, self.profile.rate_overhead_bytes);
+                let tx_ns = (counted as f64 * 8.0 / (rate * 1e6) * 1e9).round() as i64;
                 let done = self.busy_until_ns.max(now_ns) + tx_ns;
                 self.busy_until_ns = done;
                 self.backlog.push_back((done, size));

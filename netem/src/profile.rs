@@ -106,6 +106,34 @@ pub struct Outage {
     pub period_ms: Option<f64>,
 }
 
+/// What the rate limiter counts of a datagram.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RateAccounting {
+    /// The bytes the proxy forwards (the UDP payload, or a TCP segment's data).
+    #[default]
+    Payload,
+    /// The packet on an Ethernet wire, as tc-netem counts it: the payload plus
+    /// [`RateAccounting::PACKET_HEADER_BYTES`] (Ethernet 14, IPv4 20, UDP 8).
+    Packet,
+}
+
+impl RateAccounting {
+    /// Ethernet, IPv4 and UDP headers: what a UDP datagram of `n` payload bytes occupies on
+    /// the wire beyond them (a TCP segment's header is 12 bytes longer: add them with
+    /// `rate_overhead_bytes`).
+    pub const PACKET_HEADER_BYTES: i64 = 14 + 20 + 8;
+
+    /// The bytes the rate counts for `payload_bytes` with `overhead_bytes` more (at least 1).
+    pub fn counted_bytes(self, payload_bytes: usize, overhead_bytes: i64) -> i64 {
+        let headers = match self {
+            RateAccounting::Payload => 0,
+            RateAccounting::Packet => Self::PACKET_HEADER_BYTES,
+        };
+        (payload_bytes as i64 + headers + overhead_bytes).max(1)
+    }
+}
+
 /// One direction of a link.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -118,6 +146,12 @@ pub struct DirectionProfile {
     pub loss: Loss,
     /// Serialisation rate, Mbit/s (unset: unlimited).
     pub rate_mbps: Option<f64>,
+    /// What the rate counts of a datagram: its payload (default) or the whole packet on an
+    /// Ethernet wire, as tc-netem's `rate` does.
+    pub rate_accounting: RateAccounting,
+    /// Bytes added to (or, negative, taken from) every datagram's counted size: tc-netem's
+    /// `rate RATE PACKETOVERHEAD` (e.g. a link layer's framing).
+    pub rate_overhead_bytes: i64,
     /// Byte limit of the queue in front of the rate limiter; beyond it packets are tail-dropped.
     pub queue_bytes: usize,
     /// Transport block size, bytes: a datagram is carried in ⌈size / mtu⌉ blocks and is
@@ -140,6 +174,8 @@ impl Default for DirectionProfile {
             jitter: Jitter::default(),
             loss: Loss::None,
             rate_mbps: None,
+            rate_accounting: RateAccounting::Payload,
+            rate_overhead_bytes: 0,
             queue_bytes: 1 << 20,
             mtu_bytes: None,
             harq: None,
@@ -318,6 +354,12 @@ impl DirectionProfile {
         if let Some(rate) = self.rate_mbps {
             check(rate.is_finite() && rate > 0.0, "rate_mbps", rate, "must be a positive number of Mbit/s")?;
         }
+        check(
+            self.rate_overhead_bytes.abs() <= 65_535,
+            "rate_overhead_bytes",
+            self.rate_overhead_bytes,
+            "must be within ±65535 bytes",
+        )?;
         check(self.queue_bytes > 0, "queue_bytes", self.queue_bytes, "must be positive")?;
         probability("duplicate", self.duplicate)?;
         for (i, o) in self.outages.iter().enumerate() {

@@ -1,7 +1,7 @@
 //! The link model against analytic values: ≥ 10⁶ packets in simulated time, fixed seeds.
 
 use netem::link::{Fate, Link, Packet};
-use netem::profile::{DirectionProfile, Jitter, JitterDistribution, Loss, Outage};
+use netem::profile::{DirectionProfile, Jitter, JitterDistribution, Loss, Outage, RateAccounting};
 
 const MS: i64 = 1_000_000;
 
@@ -291,4 +291,36 @@ fn empirical_tables_shape_the_delay() {
     let mut missing = DirectionProfile::default();
     missing.jitter.distribution = JitterDistribution::Table;
     assert_eq!(missing.validate().unwrap_err().field, "jitter.table_file");
+}
+
+/// tc-netem's `rate 1mbit 10` on an Ethernet interface: 200-byte UDP datagrams occupy 242 bytes
+/// of headers and payload, plus the 10-byte overhead, so a saturated link carries
+/// 10⁶ / (252 · 8) datagrams a second; counting the payload alone it carries 10⁶ / 1600.
+#[test]
+fn the_rate_counts_what_tc_netem_counts() {
+    let throughput = |accounting, overhead| {
+        let profile = DirectionProfile {
+            rate_mbps: Some(1.0),
+            rate_accounting: accounting,
+            rate_overhead_bytes: overhead,
+            queue_bytes: 1 << 30,
+            ..Default::default()
+        };
+        let mut link = Link::new(profile, 1).unwrap();
+        let n = 10_000usize;
+        let mut last = 0;
+        for _ in 0..n {
+            if let Fate::Scheduled(at) = link.send(0, packet(200)) {
+                last = at;
+            }
+        }
+        n as f64 / (last as f64 / 1e9)
+    };
+    let per_s = |bytes: f64| 1e6 / (bytes * 8.0);
+    assert!(within(throughput(RateAccounting::Payload, 0), per_s(200.0), 1e-3));
+    assert!(within(throughput(RateAccounting::Packet, 0), per_s(242.0), 1e-3));
+    assert!(within(throughput(RateAccounting::Packet, 10), per_s(252.0), 1e-3));
+    assert!(within(throughput(RateAccounting::Payload, -100), per_s(100.0), 1e-3));
+    let bad = DirectionProfile { rate_overhead_bytes: 1 << 20, ..Default::default() };
+    assert!(bad.validate().unwrap_err().to_string().contains("rate_overhead_bytes"));
 }
