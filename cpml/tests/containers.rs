@@ -186,11 +186,15 @@ fn the_compose_stack_builds_starts_serves_and_leaves_nothing_behind() {
     println!("after lte on both links: agent → server p50 {after_p50:.0} µs");
     assert!(after_p50 > before_p50 + 7_000.0, "p50 {before_p50:.0} → {after_p50:.0} µs");
 
-    // the sweep drives the deployment through Zenoh alone and writes the in-process report
+    // the sweep drives the deployment through Zenoh alone and writes the in-process report;
+    // its queries get 5 s, not 2 (a link's status query once took longer while the full suite
+    // loaded this 2-core machine; this checks that the sweep drives, not how fast it is answered)
     let out_dir = dir.join("sweep");
     let sweep = stack.cpml(&[
         "sweep",
         "--deployed",
+        "--timeout-ms",
+        "5000",
         "--profiles",
         "lte,ideal",
         "--seconds",

@@ -36,7 +36,9 @@ fn bad_configuration_names_the_field() {
     let out = netem().arg("--config").arg(&bad).output().unwrap();
     assert!(String::from_utf8_lossy(&out.stderr).contains("sctp"));
     let out = netem().arg("--list-profiles").output().unwrap();
-    assert_eq!(String::from_utf8_lossy(&out.stdout).lines().count(), 7);
+    let listed = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert_eq!(listed.lines().count(), netem::profiles::LinkProfile::builtin_names().count(), "{listed}");
+    assert!(listed.lines().any(|l| l.starts_with("outage ")), "{listed}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
