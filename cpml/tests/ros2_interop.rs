@@ -87,7 +87,12 @@ fn fuse_offline(path: &Path) -> (Vec<Vec<(u32, i64)>>, Confusion) {
     let model = config.model.load(&core_config.graph, 2).unwrap().expect("the shipped model");
     let keys = Keys::default();
     let mut core = FusionServer::new(core_config).unwrap();
-    let records: Vec<_> = RecordingReader::open(path).unwrap().map(Result::unwrap).collect();
+    let mut records: Vec<_> = RecordingReader::open(path).unwrap().map(Result::unwrap).collect();
+    // in arrival order, as the server met them: a recording's file order is the subscriber
+    // threads' and can run a few ms behind (an import writes sorted)
+    let behind = records.windows(2).filter(|w| w[1].time_ns < w[0].time_ns).count();
+    println!("{}: {behind} records behind their predecessor in the file", path.display());
+    records.sort_by_key(|r| r.time_ns);
     let first_ns = records.iter().map(|r| r.time_ns).min().unwrap();
     for robot in [1, 2] {
         let replay = Replay::load(path, &keys, robot).unwrap();
