@@ -353,9 +353,9 @@ impl Model {
         run().map_err(GnnError::candle)
     }
 
-    /// Loads a network from `.safetensors` (names in `docs/models.md`; extra tensors such as
-    /// PyG's `num_batches_tracked` are ignored, a missing or misshaped one is an error naming
-    /// it). The file's own spec decides what it is; `expected` checks it, and is needed for a
+    /// Loads a network from `.safetensors` (names in `docs/models.md`; PyG's
+    /// `num_batches_tracked` are ignored; a missing, misshaped, unplaceable or non-float32
+    /// tensor is an error naming it). The file's own spec decides what it is; `expected` checks it, and is needed for a
     /// file without one ([`ModelFileSpec::resolve`]).
     pub fn load(path: &std::path::Path, expected: Option<ModelSpec>, device: &Device) -> Result<Model, GnnError> {
         let origin = path.display().to_string();
@@ -432,6 +432,7 @@ impl Model {
             if !spec.residual && vb.contains_tensor("convs.0.res.weight") {
                 candle_core::bail!("the file has residual convolutions (convs.0.res.weight): load it as residual");
             }
+            check_tensor_names_and_types(spec, &tensors)?;
             let net = Model::build(spec, vb)?;
             Ok(Model {
                 spec,
@@ -580,6 +581,47 @@ impl VoxelMlp {
     }
 }
 
+/// Refuses a file with tensors the network has no place for (another architecture, other
+/// options, a typo in an exporter) or weights in another type than float32, naming them;
+/// PyG's BatchNorm step counters (`*.num_batches_tracked`) are the one thing let through.
+fn check_tensor_names_and_types(
+    spec: ModelSpec,
+    tensors: &std::collections::HashMap<String, Tensor>,
+) -> candle_core::Result<()> {
+    // the names this network reads, from a throw-away one built on the CPU
+    let probe = VarMap::new();
+    Model::build(spec, candle_nn::VarBuilder::from_varmap(&probe, candle_core::DType::F32, &Device::Cpu))?;
+    let known = probe.data().lock().map_err(|_| candle_core::Error::Msg("variable map poisoned".into()))?;
+    let ignored = |name: &str| name.ends_with(".num_batches_tracked");
+    let mut unknown: Vec<&str> = tensors
+        .keys()
+        .map(String::as_str)
+        .filter(|k| !known.contains_key(*k) && ![NORM_MEAN, NORM_STD, THRESHOLD].contains(k) && !ignored(k))
+        .collect();
+    unknown.sort_unstable();
+    if let Some(first) = unknown.first() {
+        candle_core::bail!(
+            "{} tensor(s) a {spec} has no place for ({first}{}): a file for another architecture or options?",
+            unknown.len(),
+            if unknown.len() > 1 { ", …" } else { "" }
+        );
+    }
+    let mut wide: Vec<String> = tensors
+        .iter()
+        .filter(|(k, t)| !ignored(k) && t.dtype() != candle_core::DType::F32)
+        .map(|(k, t)| format!("{k} ({:?})", t.dtype()))
+        .collect();
+    wide.sort_unstable();
+    if let Some(first) = wide.first() {
+        candle_core::bail!(
+            "{} tensor(s) are not float32 ({first}{}): save the weights as float32 (e.g. model.float() in PyTorch)",
+            wide.len(),
+            if wide.len() > 1 { ", …" } else { "" }
+        );
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -616,6 +658,31 @@ mod tests {
                 assert!(n > 0.0 && n.is_finite(), "{spec} {name}: gradient norm {n}");
             }
         }
+    }
+
+    /// A tensor the network has no place for, or one in float64, is refused by name; PyG's
+    /// BatchNorm step counter is let through.
+    #[test]
+    fn unknown_and_float64_tensors_are_refused_by_name() {
+        let spec = ModelSpec::new(Arch::StandardGatv2, 1).unwrap();
+        let path = std::env::temp_dir().join(format!("gnn-model-extra-{}.safetensors", std::process::id()));
+        Model::fresh(spec, &VarMap::new(), None, &Device::Cpu).unwrap().save(&path).unwrap();
+        let tensors = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
+        let with = |name: &str, t: Tensor| {
+            let mut more = tensors.clone();
+            more.insert(name.to_owned(), t);
+            candle_core::safetensors::save(&more, &path).unwrap();
+            Model::load(&path, Some(spec), &Device::Cpu).map(|_| ()).map_err(|e| e.to_string())
+        };
+        let counter = Tensor::new(&[7i64], &Device::Cpu).unwrap();
+        assert_eq!(with("norms.0.num_batches_tracked", counter), Ok(()));
+        let stray = Tensor::zeros(4, candle_core::DType::F32, &Device::Cpu).unwrap();
+        let e = with("convs.9.lin_l.weight", stray).unwrap_err();
+        assert!(e.contains("convs.9.lin_l.weight") && e.contains("no place for"), "{e}");
+        let (name, weight) = tensors.iter().find(|(k, _)| k.ends_with("lin_l.weight")).unwrap();
+        let e = with(name, weight.to_dtype(candle_core::DType::F64).unwrap()).unwrap_err();
+        assert!(e.contains(name.as_str()) && e.contains("F64") && e.contains("float32"), "{e}");
+        std::fs::remove_file(&path).unwrap();
     }
 
     /// Standardisation, threshold and spec travel with the weights (the file says what it is);
