@@ -432,8 +432,9 @@ impl Model {
             if !spec.residual && vb.contains_tensor("convs.0.res.weight") {
                 candle_core::bail!("the file has residual convolutions (convs.0.res.weight): load it as residual");
             }
-            check_tensor_names_and_types(spec, &tensors)?;
+            // a missing tensor says more about a mismatch than an extra one: build first
             let net = Model::build(spec, vb)?;
+            check_tensor_names_and_types(spec, &tensors)?;
             Ok(Model {
                 spec,
                 net,
