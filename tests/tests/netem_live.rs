@@ -98,7 +98,9 @@ async fn lossy_link_shows_in_server_counters_and_changes_at_run_time() {
     assert!((p - LOSS).abs() < 0.05, "pose loss {p} under a {LOSS} profile");
     assert!((LOSS - 0.07..0.8).contains(&r), "radar loss {r}");
     assert!(paired > 0, "frames still pair under loss");
+    // ideal loses nothing on the link; the machine can (1.5 % of poses once, in a clean-clone
+    // CI run; 0 in every run alone): well apart from the 20 % above
     for (p, r, _) in [pose_loss[0], pose_loss[2]] {
-        assert!(p < 0.01 && r < 0.02, "ideal: pose loss {p}, radar loss {r}");
+        assert!(p < 0.03 && r < 0.03, "ideal: pose loss {p}, radar loss {r}");
     }
 }
