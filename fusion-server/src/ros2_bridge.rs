@@ -64,20 +64,14 @@ impl Ros2Config {
         if !(self.grid_interval_s.is_finite() && (0.1..=3600.0).contains(&self.grid_interval_s)) {
             return Err(invalid("ros2.grid_interval_s", format!("{} must be in [0.1, 3600] s", self.grid_interval_s)));
         }
-        let name_ok = |s: &str| {
-            !s.is_empty()
-                && !s.starts_with(|c: char| c.is_ascii_digit())
-                && s.chars().all(|c| c.is_ascii_alphanumeric() || c == '_')
-        };
-        if !name_ok(&self.node) {
+        if !rmw_zenoh::is_name_segment(&self.node) {
             return Err(invalid(
                 "ros2.node",
                 format!("{:?} is not a ROS node name ([A-Za-z_][A-Za-z0-9_]*)", self.node),
             ));
         }
         if self.namespace != "/" {
-            rmw_zenoh::Publisher::new(&self.node(String::new()), 0, &self.namespace, PoseStamped::TYPE)
-                .map_err(|e| invalid("ros2.namespace", e.to_string()))?;
+            rmw_zenoh::check_topic_name(&self.namespace).map_err(|e| invalid("ros2.namespace", e.to_string()))?;
         }
         Ok(())
     }

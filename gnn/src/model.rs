@@ -594,33 +594,30 @@ fn check_tensor_names_and_types(
     Model::build(spec, candle_nn::VarBuilder::from_varmap(&probe, candle_core::DType::F32, &Device::Cpu))?;
     let known = probe.data().lock().map_err(|_| candle_core::Error::Msg("variable map poisoned".into()))?;
     let ignored = |name: &str| name.ends_with(".num_batches_tracked");
-    let mut unknown: Vec<&str> = tensors
+    let unknown: Vec<String> = tensors
         .keys()
-        .map(String::as_str)
-        .filter(|k| !known.contains_key(*k) && ![NORM_MEAN, NORM_STD, THRESHOLD].contains(k) && !ignored(k))
+        .filter(|k| !known.contains_key(*k) && ![NORM_MEAN, NORM_STD, THRESHOLD].contains(&k.as_str()) && !ignored(k))
+        .cloned()
         .collect();
-    unknown.sort_unstable();
-    if let Some(first) = unknown.first() {
-        candle_core::bail!(
-            "{} tensor(s) a {spec} has no place for ({first}{}): a file for another architecture or options?",
-            unknown.len(),
-            if unknown.len() > 1 { ", …" } else { "" }
-        );
+    if let Some(named) = some_named(unknown) {
+        candle_core::bail!("{named} a {spec} has no place for: a file for another architecture or options?");
     }
-    let mut wide: Vec<String> = tensors
+    let wide: Vec<String> = tensors
         .iter()
         .filter(|(k, t)| !ignored(k) && t.dtype() != candle_core::DType::F32)
         .map(|(k, t)| format!("{k} ({:?})", t.dtype()))
         .collect();
-    wide.sort_unstable();
-    if let Some(first) = wide.first() {
-        candle_core::bail!(
-            "{} tensor(s) are not float32 ({first}{}): save the weights as float32 (e.g. model.float() in PyTorch)",
-            wide.len(),
-            if wide.len() > 1 { ", …" } else { "" }
-        );
+    if let Some(named) = some_named(wide) {
+        candle_core::bail!("{named} not float32: save the weights as float32 (e.g. model.float() in PyTorch)");
     }
     Ok(())
+}
+
+/// "N tensor(s) (first, …)" for a non-empty list, sorted so the message is stable.
+fn some_named(mut names: Vec<String>) -> Option<String> {
+    names.sort_unstable();
+    let more = if names.len() > 1 { ", …" } else { "" };
+    names.first().map(|first| format!("{} tensor(s) ({first}{more})", names.len()))
 }
 
 #[cfg(test)]

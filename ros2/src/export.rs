@@ -89,6 +89,9 @@ pub enum ExportError {
         /// Why.
         source: mcap::McapError,
     },
+    /// A message type without a definition here (a bug: every exported type has one).
+    #[error(transparent)]
+    Schema(#[from] crate::types::UnknownType),
     /// The output file.
     #[error("{path}")]
     Io {
@@ -133,9 +136,7 @@ impl Out {
                 let data = if encoding == "protobuf" {
                     cpml_proto::FILE_DESCRIPTOR_SET.to_vec()
                 } else {
-                    ros2msg_schema(name)
-                        .map_err(|e| ExportError::Io { path: self.path.clone(), source: std::io::Error::other(e) })?
-                        .into_bytes()
+                    ros2msg_schema(name)?.into_bytes()
                 };
                 let id = self.writer.add_schema(name, encoding, &data).map_err(self.err())?;
                 self.schemas.insert(name.to_owned(), id);

@@ -150,6 +150,9 @@ pub enum ImportError {
         /// Pitch.
         pitch_deg: f64,
     },
+    /// A file without MCAP's magic at its start.
+    #[error("{0} is not an MCAP file (no MCAP magic at its start)")]
+    NotMcap(PathBuf),
     /// Two robots on one topic, no robot, or an output that exists.
     #[error("{0}")]
     Options(String),
@@ -261,7 +264,8 @@ pub fn import(input: &Path, output: &Path, options: &ImportOptions) -> Result<Im
     let mut mounts: BTreeMap<u32, v1::RadarMount> =
         options.robots.iter().filter_map(|r| r.mount.map(|m| (r.robot, m))).collect();
     let mut field_maps: BTreeMap<u16, FieldMap> = BTreeMap::new();
-    let mut index: BTreeMap<&str, u64> = BTreeMap::new();
+    // messages seen per topic, for errors that name one
+    let mut index: BTreeMap<String, u64> = BTreeMap::new();
     let mut pending = Vec::new();
     let mut other_messages = 0;
     // a run id per input file and robot, so a replay of another bag is another run
@@ -279,9 +283,9 @@ pub fn import(input: &Path, output: &Path, options: &ImportOptions) -> Result<Im
                 continue;
             };
             let schema = m.channel.schema.as_ref().map_or("no schema", |s| s.name.as_str());
-            let i = index.entry(by_topic.get_key_value(topic).map_or("", |(k, _)| *k)).or_default();
-            let this_index = *i;
-            *i += 1;
+            let counter = index.entry(topic.to_owned()).or_default();
+            let this_index = *counter;
+            *counter += 1;
             let bad = |why: String| ImportError::BadMessage { robot, topic: topic.into(), index: this_index, why };
             let wrong = |expected| ImportError::WrongType {
                 robot,
@@ -364,7 +368,7 @@ pub fn import(input: &Path, output: &Path, options: &ImportOptions) -> Result<Im
         }
     }
     for (topic, (robot, _)) in &by_topic {
-        if !index.contains_key(topic) {
+        if !index.contains_key(*topic) {
             return Err(ImportError::NoTopic { robot: *robot, topic: (*topic).into(), available: available() });
         }
     }
@@ -400,9 +404,7 @@ fn mcap_files(input: &Path) -> Result<Vec<(PathBuf, Vec<u8>)>, ImportError> {
         .into_iter()
         .map(|p| match std::fs::read(&p) {
             Ok(b) if b.starts_with(mcap::MAGIC) => Ok((p, b)),
-            Ok(_) => {
-                Err(ImportError::Options(format!("{} is not an MCAP file (no MCAP magic at its start)", p.display())))
-            }
+            Ok(_) => Err(ImportError::NotMcap(p)),
             Err(source) => Err(ImportError::Io { path: p, source }),
         })
         .collect()

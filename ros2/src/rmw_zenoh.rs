@@ -32,18 +32,19 @@ pub enum TopicError {
     UnknownType(#[from] UnknownType),
 }
 
-fn check_name(name: &str) -> Result<(), TopicError> {
-    let bad = || TopicError::BadName(name.to_owned());
-    let rest = name.strip_prefix('/').ok_or_else(bad)?;
-    for segment in rest.split('/') {
-        let ok = !segment.is_empty()
-            && !segment.starts_with(|c: char| c.is_ascii_digit())
-            && segment.chars().all(|c| c.is_ascii_alphanumeric() || c == '_');
-        if !ok {
-            return Err(bad());
-        }
+/// A ROS 2 name segment (a node name, a namespace or topic part): `[A-Za-z_][A-Za-z0-9_]*`.
+pub fn is_name_segment(s: &str) -> bool {
+    !s.is_empty()
+        && !s.starts_with(|c: char| c.is_ascii_digit())
+        && s.chars().all(|c| c.is_ascii_alphanumeric() || c == '_')
+}
+
+/// Checks a fully qualified topic (or namespace) name: `/segment/segment…`.
+pub fn check_topic_name(name: &str) -> Result<(), TopicError> {
+    match name.strip_prefix('/') {
+        Some(rest) if rest.split('/').all(is_name_segment) => Ok(()),
+        _ => Err(TopicError::BadName(name.to_owned())),
     }
-    Ok(())
 }
 
 fn mangle(name: &str) -> String {
@@ -98,7 +99,7 @@ impl Publisher {
     /// A publisher of `type_name` (`package/msg/Name`) on `topic` (fully qualified), entity
     /// `entity_id` of `node`.
     pub fn new(node: &Node, entity_id: u32, topic: &str, type_name: &str) -> Result<Publisher, TopicError> {
-        check_name(topic)?;
+        check_topic_name(topic)?;
         let (dds, hash) = (dds_type_name(type_name), rihs01(type_name)?);
         let key_expr = format!("{}/{}/{dds}/{hash}", node.domain_id, &topic[1..]);
         let token = format!("{}/{}/{dds}/{hash}/{DEFAULT_QOS_KEYEXPR}", node.prefix(entity_id, "MP"), mangle(topic));

@@ -136,6 +136,46 @@ pub trait SweepProgress: Sync {
     fn point_done(&self, index: usize, result: &PointResult);
 }
 
+/// The links that do not simply run a point's profile: pinned ones and scheduled changes.
+struct LinkPlan {
+    /// Robot → the profile its link keeps.
+    pinned: BTreeMap<u32, LinkProfile>,
+    /// The schedule's events with their profiles.
+    schedule: Vec<(LinkEvent, LinkProfile)>,
+}
+
+impl LinkPlan {
+    /// The profile robot `robot`'s link runs at a point of profile `base` (outside events).
+    fn profile_of<'a>(&'a self, robot: u32, base: &'a LinkProfile) -> &'a LinkProfile {
+        self.pinned.get(&robot).unwrap_or(base)
+    }
+
+    /// The link changes of the schedule, in time order: (ns after the window's start, link,
+    /// profile); each event's end puts back the link's profile at a point of `base`.
+    fn steps(&self, base: &LinkProfile) -> Vec<(i64, String, LinkProfile)> {
+        let mut steps = Vec::new();
+        for (e, during) in &self.schedule {
+            let link = format!("robot{}", e.robot);
+            steps.push(((e.from_s * 1e9) as i64, link.clone(), during.clone()));
+            steps.push(((e.to_s * 1e9) as i64, link, self.profile_of(e.robot, base).clone()));
+        }
+        steps.sort_by_key(|(t, _, _)| *t);
+        steps
+    }
+
+    /// Fails unless every pinned or scheduled robot has a link among `links`.
+    fn check_links(&self, links: &[String]) -> Result<(), SweepError> {
+        let missing = |r: u32| !links.contains(&format!("robot{r}"));
+        if let Some(r) = self.pinned.keys().copied().find(|r| missing(*r)) {
+            return Err(invalid("--link", format!("robot{r}: the deployment has no link robot{r} (--links)")));
+        }
+        if let Some((e, _)) = self.schedule.iter().find(|(e, _)| missing(e.robot)) {
+            return Err(invalid("--schedule", format!("{e}: the deployment has no link robot{} (--links)", e.robot)));
+        }
+        Ok(())
+    }
+}
+
 /// A point planned: its condition and the profile it runs.
 pub type PlannedPoint = (Condition, LinkProfile);
 
@@ -245,23 +285,17 @@ impl SweepSpec {
         Ok(())
     }
 
-    /// The link changes of the schedule, in time order: (ns after the window's start, link,
-    /// profile); each event's end puts back `base` (the point's profile, or a pinned one).
-    fn schedule_steps(
-        &self,
-        base: &LinkProfile,
-        pinned: &BTreeMap<u32, LinkProfile>,
-    ) -> Result<Vec<(i64, String, LinkProfile)>, SweepError> {
-        let mut steps = Vec::new();
-        for e in &self.schedule {
-            let during = LinkProfile::load(&e.profile).map_err(|x| invalid("--schedule", x.to_string()))?;
-            let after = pinned.get(&e.robot).unwrap_or(base).clone();
-            let link = format!("robot{}", e.robot);
-            steps.push(((e.from_s * 1e9) as i64, link.clone(), during));
-            steps.push(((e.to_s * 1e9) as i64, link, after));
-        }
-        steps.sort_by_key(|(t, _, _)| *t);
-        Ok(steps)
+    /// The pinned links' and the schedule's profiles, loaded once for the whole sweep.
+    fn link_plan(&self) -> Result<LinkPlan, SweepError> {
+        let schedule = self
+            .schedule
+            .iter()
+            .map(|e| {
+                let p = LinkProfile::load(&e.profile).map_err(|x| invalid("--schedule", format!("{e}: {x}")))?;
+                Ok((e.clone(), p))
+            })
+            .collect::<Result<_, SweepError>>()?;
+        Ok(LinkPlan { pinned: self.pinned_profiles()?, schedule })
     }
 
     /// Wall seconds one point takes, about.
@@ -276,6 +310,10 @@ impl SweepSpec {
         progress: &dyn SweepProgress,
     ) -> Result<SweepReport, SweepError> {
         let points = self.plan(deployed.is_some())?;
+        let links = self.link_plan()?;
+        if let Some(d) = deployed {
+            links.check_links(&d.links)?;
+        }
         let deployment = match deployed {
             Some(d) => Some(connect_deployed(d).await?),
             None => None,
@@ -291,9 +329,9 @@ impl SweepSpec {
                 let tick = |f: f64| progress.point_fraction(i, f);
                 let result = match (&deployment, deployed) {
                     (Some((observer, _, _)), Some(d)) => {
-                        self.deployed_point(d, observer, &condition, profile, &tick).await
+                        self.deployed_point(d, observer, &condition, profile, &links, &tick).await
                     }
-                    _ => self.in_process_point(&condition, profile, &tick).await,
+                    _ => self.in_process_point(&condition, profile, &links, &tick).await,
                 };
                 let result = result.map_err(|e| SweepError::Point {
                     label: condition.label(),
@@ -334,10 +372,10 @@ impl SweepSpec {
         &self,
         condition: &Condition,
         profile: &LinkProfile,
+        links: &LinkPlan,
         tick: &(dyn Fn(f64) + Sync),
     ) -> Result<PointResult, SweepError> {
         let run_s = self.warmup_s + self.seconds;
-        let pinned = self.pinned_profiles()?;
         let agent = |id: u32| AgentConfig {
             id,
             layout: self.layout.clone(),
@@ -374,7 +412,7 @@ impl SweepSpec {
             // once both clocks are estimated (over the ideal links), within the warm-up
             system.wait_for_clocks(Duration::from_secs(5)).await?;
             system.set_profile(profile).await?;
-            for (robot, pinned) in &pinned {
+            for (robot, pinned) in &links.pinned {
                 system.set_link_profile(&format!("robot{robot}"), pinned).await?;
             }
             let switched = unix_now_ns();
@@ -386,7 +424,7 @@ impl SweepSpec {
             let client = system.join().await?;
             tokio::time::sleep(Duration::from_nanos((window_start - unix_now_ns()).max(0) as u64)).await;
             let before = server_stats(&client, &keys).await?;
-            let steps = self.schedule_steps(profile, &pinned)?;
+            let steps = links.steps(profile);
             let (waited, played) = tokio::join!(system.wait_agents(), play(&client, &keys, window_start, &steps));
             waited?;
             played?;
@@ -433,24 +471,16 @@ impl SweepSpec {
         observer: &Observer,
         condition: &Condition,
         profile: &LinkProfile,
+        links: &LinkPlan,
         tick: &(dyn Fn(f64) + Sync),
     ) -> Result<PointResult, SweepError> {
-        let pinned = self.pinned_profiles()?;
-        if let Some(r) = pinned.keys().find(|r| !d.links.contains(&format!("robot{r}"))) {
-            return Err(invalid("--link", format!("robot{r}: the deployment has no link robot{r} (--links)")));
-        }
-        if let Some(e) = self.schedule.iter().find(|e| !d.links.contains(&format!("robot{}", e.robot))) {
-            return Err(invalid("--schedule", format!("{e}: the deployment has no link robot{} (--links)", e.robot)));
-        }
         for l in &d.links {
-            let chosen = l.strip_prefix("robot").and_then(|r| r.parse().ok()).and_then(|r: u32| pinned.get(&r));
-            let message = toml::to_string(chosen.unwrap_or(profile)).map_err(|e| SweepError::Report(e.to_string()))?;
-            control::set_profile(&d.session, &d.keys, l, &message, Duration::from_secs(2))
-                .await
-                .map_err(|e| SweepError::Deployed(format!("setting link {l}'s profile: {e}")))?;
+            let robot = l.strip_prefix("robot").and_then(|r| r.parse().ok());
+            let chosen = robot.map_or(profile, |r| links.profile_of(r, profile));
+            set_link(&d.session, &d.keys, l, chosen).await.map_err(|e| SweepError::Deployed(format!("setting {e}")))?;
         }
         let started = unix_now_ns();
-        let steps = self.schedule_steps(profile, &pinned)?;
+        let steps = links.steps(profile);
         let observe = async {
             tokio::time::sleep(Duration::from_secs_f64(self.warmup_s)).await;
             observer.clear();
@@ -616,12 +646,20 @@ async fn play(
     for (after_ns, link, profile) in steps {
         let wait_ns = (window_start_ns + after_ns - unix_now_ns()).max(0);
         tokio::time::sleep(Duration::from_nanos(wait_ns as u64)).await;
-        let message = toml::to_string(profile).map_err(|e| SweepError::Report(e.to_string()))?;
-        control::set_profile(session, keys, link, &message, Duration::from_secs(2))
+        set_link(session, keys, link, profile)
             .await
-            .map_err(|e| SweepError::Deployed(format!("scheduled change of link {link}: {e}")))?;
+            .map_err(|e| SweepError::Deployed(format!("scheduled change of {e}")))?;
     }
     Ok(())
+}
+
+/// Sets `profile` on `link` over its Zenoh control; the error starts with the link's name.
+async fn set_link(session: &zenoh::Session, keys: &Keys, link: &str, profile: &LinkProfile) -> Result<(), String> {
+    let message = toml::to_string(profile).map_err(|e| format!("link {link}: serialising the profile: {e}"))?;
+    control::set_profile(session, keys, link, &message, Duration::from_secs(2))
+        .await
+        .map(drop)
+        .map_err(|e| format!("link {link}'s profile: {e}"))
 }
 
 #[cfg(test)]
