@@ -63,9 +63,10 @@ async fn two_robots_one_link_start_stop_and_report() {
     let link = &report.links[0];
     assert_eq!((link.link.as_str(), link.profile.as_str()), ("robot1", "lossy"));
     let up = &link.stats.uplink.link;
-    // (a few datagrams may still be on their way when the status is read)
+    // (a few datagrams may still be on their way when the status is read: 7 once, under a
+    // clean-clone CI run's load)
     let accounted = up.delivered + up.lost + up.queue_drops + up.outage_drops + up.harq_losses - up.duplicated;
-    assert!(accounted <= up.sent && up.sent - accounted <= 5, "{up:?}");
+    assert!(accounted <= up.sent && up.sent - accounted <= 20, "{up:?}");
     let loss = up.lost as f64 / up.sent as f64;
     assert!(up.sent > 300 && (0.04..0.2).contains(&loss), "{} datagrams, loss {loss:.3}", up.sent);
     let down = &link.stats.downlink.link;
