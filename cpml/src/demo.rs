@@ -111,6 +111,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
             transport: args.link_transport,
             profile: netem::profiles::LinkProfile::load(name).map_err(|e| anyhow::anyhow!("--link-profile: {e}"))?,
             seed: args.session.seed,
+            scheduling: Default::default(),
         }),
         None => None,
     };

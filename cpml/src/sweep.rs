@@ -9,6 +9,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use cpml_system::sweep::report::{Condition, LinkEvent, PointResult, SweepReport};
 use cpml_system::sweep::{Deployed, SweepProgress, SweepSpec};
 use netem::proxy::Transport;
+use netem::sched::Scheduling;
 
 /// Arguments of `cpml sweep`.
 #[derive(Debug, clap::Args)]
@@ -41,6 +42,11 @@ pub struct SweepArgs {
     /// with --deployed the link must be among --links).
     #[arg(long, value_name = "robotN=PROFILE@FROM-TO", value_delimiter = ',', value_parser = parse_event)]
     schedule: Vec<LinkEvent>,
+    /// How the in-process links' delivery threads are scheduled: `realtime` (SCHED_FIFO where
+    /// permitted, so a busy machine cannot delay a due delivery; the report says if it was
+    /// refused) or `normal`.
+    #[arg(long, value_enum, default_value_t = LinkClass::Realtime)]
+    link_class: LinkClass,
     /// Deadline budgets, ms, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1,10,25,50")]
     budgets_ms: Vec<f64>,
@@ -86,8 +92,21 @@ impl SweepArgs {
             model_messages: self.model_messages,
             robot_links: self.links_pinned.iter().cloned().collect(),
             schedule: self.schedule.clone(),
+            link_scheduling: match self.link_class {
+                LinkClass::Realtime => Scheduling::realtime(),
+                LinkClass::Normal => Scheduling::default(),
+            },
         }
     }
+}
+
+/// The scheduling class of the links' delivery threads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum LinkClass {
+    /// The real-time class where permitted.
+    Realtime,
+    /// The normal class.
+    Normal,
 }
 
 fn parse_pin(s: &str) -> Result<(u32, String), String> {

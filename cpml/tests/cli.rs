@@ -342,6 +342,7 @@ fn sweep_drives_a_deployed_system_over_zenoh() {
                 transport: netem::proxy::Transport::Udp,
                 profile: netem::profiles::LinkProfile::shipped("ideal").unwrap(),
                 seed: 1,
+                scheduling: Default::default(),
             }),
             ..Default::default()
         };
@@ -688,5 +689,48 @@ fn a_closed_pipe_ends_quietly() {
         assert_eq!(out.status.code(), Some(0), "{args:?}: {stderr}");
         assert!(!stderr.contains("panicked"), "{args:?}: {stderr}");
     }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// `cpml netem profiles` shows what a profile delivers beside what it draws: in-order
+/// delivery of N(2, 0.5) ms at 1 kHz raises the mean; a measured histogram's range shows; a
+/// bad file and a bad flag are named.
+#[test]
+fn netem_profiles_show_the_delay_drawn_and_delivered() {
+    let dir = std::env::temp_dir().join(format!("cpml-profiles-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("jittery.toml");
+    std::fs::write(
+        &file,
+        "name = 'jittery'\n[uplink]\ndelay_ms = 2.0\njitter = { distribution = 'normal', jitter_ms = 0.5 }\n",
+    )
+    .unwrap();
+    let out =
+        cpml().args(["netem", "profiles", "5g-urllc-mmw-measured", "--packets", "20000"]).arg(&file).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let row = |name: &str, dir: &str| -> Vec<String> {
+        let line =
+            stdout.lines().find(|l| l.starts_with(name) && l.contains(dir)).unwrap_or_else(|| panic!("{stdout}"));
+        line.split_whitespace().map(str::to_owned).collect()
+    };
+    let mean = |cell: &str| cell.split('±').next().unwrap().parse::<f64>().unwrap();
+    let jittery = row("jittery", "uplink");
+    let (drawn, delivered) = (mean(&jittery[2]), mean(&jittery[3]));
+    assert!((drawn - 2.0).abs() < 0.02 && delivered > drawn + 0.01, "{stdout}");
+    let measured = row("5g-urllc-mmw-measured", "uplink");
+    let p50: f64 = measured[4].parse().unwrap();
+    assert!((0.5..1.0).contains(&p50), "{stdout}");
+    assert!(stdout.contains("DETERMINISTIC6G"), "{stdout}");
+
+    std::fs::write(&file, "name = 'bad'\n[uplink]\ndelay_histogram = { file = 'missing.csv' }\n").unwrap();
+    let out = cpml().args(["netem", "profiles"]).arg(&file).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && stderr.contains("uplink.delay_histogram.file") && stderr.contains("missing.csv"),
+        "{stderr}"
+    );
+    let out = cpml().args(["netem", "profiles", "ideal", "--rate-hz", "0"]).output().unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--rate-hz"));
     std::fs::remove_dir_all(&dir).unwrap();
 }

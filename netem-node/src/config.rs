@@ -7,6 +7,8 @@ use serde::{Deserialize, Serialize};
 use cpml_endpoint::EndpointArgs;
 use netem::profiles::LinkProfile;
 use netem::proxy::Transport;
+use netem::sched::{Scheduling, RECEIVE_BUFFER_BYTES};
+use netem::udp::UdpOptions;
 
 /// A configuration value the service cannot run with; names the field.
 #[derive(Debug, thiserror::Error)]
@@ -42,6 +44,10 @@ fn ideal() -> String {
     "ideal".into()
 }
 
+fn default_receive_buffer() -> usize {
+    RECEIVE_BUFFER_BYTES
+}
+
 fn default_prefix() -> String {
     "cpml".into()
 }
@@ -56,6 +62,13 @@ pub struct NetemConfig {
     /// The control session's endpoint.
     #[serde(default)]
     pub zenoh: EndpointArgs,
+    /// How the UDP links' delivery threads are scheduled (`realtime`, `priority`, `cpu`).
+    #[serde(default)]
+    pub scheduling: Scheduling,
+    /// Receive buffer of each UDP link's input sockets, bytes: what waits there while a
+    /// delivery thread is late (the default holds 250 ms of 10 K datagrams/s of 1.5 kB).
+    #[serde(default = "default_receive_buffer")]
+    pub receive_buffer_bytes: usize,
     /// The links.
     #[serde(default, rename = "link")]
     pub links: Vec<LinkConfig>,
@@ -63,7 +76,13 @@ pub struct NetemConfig {
 
 impl Default for NetemConfig {
     fn default() -> Self {
-        NetemConfig { key_prefix: default_prefix(), zenoh: EndpointArgs::default(), links: Vec::new() }
+        NetemConfig {
+            key_prefix: default_prefix(),
+            zenoh: EndpointArgs::default(),
+            scheduling: Scheduling::default(),
+            receive_buffer_bytes: RECEIVE_BUFFER_BYTES,
+            links: Vec::new(),
+        }
     }
 }
 
@@ -78,6 +97,8 @@ pub struct ResolvedLink {
     pub upstream: SocketAddr,
     /// The starting profile.
     pub profile: LinkProfile,
+    /// How a UDP link runs: receive buffers, its threads' scheduling.
+    pub options: UdpOptions,
 }
 
 fn resolve(field: &str, addr: &str) -> Result<SocketAddr, NetemConfigError> {
@@ -107,6 +128,7 @@ impl LinkConfig {
             upstream: resolve(&field("upstream"), &self.upstream)?,
             profile: LinkProfile::load(&self.profile)
                 .map_err(|e| NetemConfigError { field: field("profile"), message: e.to_string() })?,
+            options: UdpOptions::default(),
         })
     }
 }
@@ -119,8 +141,16 @@ impl NetemConfig {
         if self.links.is_empty() {
             return Err(NetemConfigError { field: "link".into(), message: "no links configured".into() });
         }
-        let links: Vec<ResolvedLink> =
-            self.links.iter().enumerate().map(|(i, l)| l.resolve(i)).collect::<Result<_, _>>()?;
+        let options = UdpOptions { receive_buffer_bytes: self.receive_buffer_bytes, scheduling: self.scheduling };
+        options
+            .validate()
+            .map_err(|e| NetemConfigError { field: e.field.clone(), message: format!("{}: {}", e.value, e.reason) })?;
+        let links: Vec<ResolvedLink> = self
+            .links
+            .iter()
+            .enumerate()
+            .map(|(i, l)| Ok(ResolvedLink { options, ..l.resolve(i)? }))
+            .collect::<Result<_, NetemConfigError>>()?;
         for (i, l) in self.links.iter().enumerate() {
             if self.links[..i].iter().any(|o| o.name == l.name) {
                 return Err(NetemConfigError {
@@ -155,6 +185,10 @@ mod tests {
             (format!("{ok}{ok}"), "link[1].name"),
             (ok.replace("profile", "profil"), "profil"),
             (String::new(), "link"),
+            (format!("[scheduling]\nrealtime = true\npriority = 0\n{ok}"), "scheduling.priority"),
+            (format!("[scheduling]\ncpu = 100000\n{ok}"), "scheduling.cpu"),
+            (format!("[scheduling]\nrealtim = true\n{ok}"), "realtim"),
+            (format!("receive_buffer_bytes = 10\n{ok}"), "receive_buffer_bytes"),
         ] {
             let e = parse(&text).unwrap_err();
             assert!(e.contains(field), "{text}: {e}");

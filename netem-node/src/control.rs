@@ -4,7 +4,6 @@
 
 use std::future::Future;
 use std::net::SocketAddr;
-use std::path::Path;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
 
@@ -14,6 +13,7 @@ use cpml_endpoint::query::{first_reply, QueryError};
 use cpml_proto::keys::Keys;
 use netem::profiles::LinkProfile;
 use netem::proxy::{Proxy, ProxyStats, Transport};
+use netem::sched::SchedulingReport;
 
 use crate::config::ResolvedLink;
 
@@ -43,6 +43,9 @@ pub struct NetemStatus {
     pub last_rejection: Option<String>,
     /// The proxy's counters.
     pub stats: ProxyStats,
+    /// What the delivery threads got of the scheduling asked for.
+    #[serde(default)]
+    pub scheduling: SchedulingReport,
 }
 
 /// Why a control message was refused (the link keeps its profile).
@@ -65,9 +68,6 @@ pub enum ControlError {
         /// The shipped names.
         shipped: String,
     },
-    /// A profile that names a file.
-    #[error("jitter.table_file is not accepted over Zenoh (files are not read for remotes)")]
-    TableFile,
     /// A profile that does not parse or validate.
     #[error(transparent)]
     Profile(#[from] netem::profile::LoadError),
@@ -77,7 +77,8 @@ pub enum ControlError {
 }
 
 /// Parses a control message: a shipped profile's name, or a link profile as TOML. Files are
-/// not read on a remote's behalf, so `jitter.table_file` is refused.
+/// not read on a remote's behalf: a table or trace must come with its values inline (`cpml
+/// netem set FILE` loads the file and sends them).
 pub fn parse_control(payload: &[u8]) -> Result<LinkProfile, ControlError> {
     if payload.len() > MAX_CONTROL_BYTES {
         return Err(ControlError::TooLarge(payload.len()));
@@ -93,10 +94,7 @@ pub fn parse_control(payload: &[u8]) -> Result<LinkProfile, ControlError> {
             shipped: LinkProfile::builtin_names().collect::<Vec<_>>().join(", "),
         });
     }
-    if text.contains("table_file") {
-        return Err(ControlError::TableFile);
-    }
-    Ok(LinkProfile::from_toml(text, "control message", Path::new("."))?)
+    Ok(LinkProfile::from_toml_inline(text, "control message")?)
 }
 
 struct ControlState {
@@ -118,7 +116,7 @@ impl LinkService {
     /// Starts the link's proxy.
     pub fn start(link: ResolvedLink) -> std::io::Result<LinkService> {
         let c = &link.config;
-        let proxy = Proxy::start(c.transport, link.listen, link.upstream, &link.profile, c.seed)?;
+        let proxy = Proxy::start(c.transport, link.listen, link.upstream, &link.profile, c.seed, link.options)?;
         let state = ControlState {
             profile: link.profile.clone(),
             generation: 0,
@@ -194,6 +192,7 @@ impl LinkService {
             control_rejected: s.rejected,
             last_rejection: s.last_rejection.clone(),
             stats: self.proxy.stats(),
+            scheduling: self.proxy.scheduling(),
         }
     }
 }
@@ -313,11 +312,17 @@ mod tests {
             (b"name = 'x'\n[uplink.loss]\nmodel = 'bernoulli'\np = 2.0\n", "uplink.loss.p"),
             (b"name = 'x'\n[uplink.jitter]\ndistribution = 'lognormal'\n", "lognormal"),
             (b"name = 'x'\n[uplink.jitter]\ndistribution = 'table'\ntable_file = '/etc/passwd'\n", "table_file"),
+            (b"name = 'x'\n[downlink]\ndelay_trace = { file = '/etc/passwd' }\n", "downlink.delay_trace.file"),
+            (b"name = 'x'\n[uplink]\ndelivery_trace = { file = '/etc/shadow' }\n", "files are not read"),
             (b"name = [", "control message"),
         ] {
             let e = parse_control(msg).unwrap_err().to_string();
             assert!(e.contains(why), "{:?}: {e}", String::from_utf8_lossy(msg));
         }
+        // a loaded profile travels whole: its histogram's values are in the message
+        let measured = LinkProfile::shipped("5g-urllc-mmw-measured").unwrap();
+        let sent = toml::to_string(&LinkProfile { name: "copy".into(), ..measured.clone() }).unwrap();
+        assert_eq!(parse_control(sent.as_bytes()).unwrap().uplink, measured.uplink);
         let e = parse_control(&vec![b'#'; MAX_CONTROL_BYTES + 1]).unwrap_err();
         assert_eq!(e, ControlError::TooLarge(MAX_CONTROL_BYTES + 1));
     }

@@ -44,6 +44,11 @@ struct Cli {
     /// Its seed.
     #[arg(long, env = "CPML_NETEM_SEED", default_value_t = 0)]
     seed: u64,
+    /// Run the UDP links' delivery threads in the real-time class (SCHED_FIFO; needs
+    /// CAP_SYS_NICE, e.g. `cap_add: [SYS_NICE]` in Compose): overrides `[scheduling] realtime`.
+    /// Refused, the links run in the normal class and their status says why.
+    #[arg(long, env = "CPML_NETEM_REALTIME")]
+    realtime: Option<bool>,
     /// Key expression prefix.
     #[arg(long, env = "CPML_KEY_PREFIX")]
     key_prefix: Option<String>,
@@ -65,6 +70,9 @@ impl Cli {
         };
         if let Some(p) = self.key_prefix {
             c.key_prefix = p;
+        }
+        if let Some(realtime) = self.realtime {
+            c.scheduling.realtime = realtime;
         }
         if let Some(name) = self.link {
             let field = |f: &str| {

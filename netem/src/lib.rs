@@ -20,6 +20,7 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod achieved;
 pub mod link;
 pub mod profile;
 pub mod profiles;
@@ -30,5 +31,6 @@ pub mod sched;
 pub mod stream;
 #[cfg(target_os = "linux")]
 pub mod tcp;
+pub mod trace;
 #[cfg(target_os = "linux")]
 pub mod udp;

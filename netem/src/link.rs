@@ -2,10 +2,11 @@
 //! out, `poll_timeout()` for the next delivery. It never reads a clock; all randomness comes
 //! from its seed, so the same packets at the same times give the same outcome.
 //!
-//! Order of effects for a sent packet: outage → random (channel) loss → queue (tail drop) →
-//! rate limiter (serialisation) → HARQ per transport block (retransmission delay, or loss when
-//! a block fails every attempt) → delay + jitter → optional order preservation → delivery; a
-//! duplicate takes its own delay draw.
+//! Order of effects for a sent packet: outage → random (channel) loss and a delay trace's loss →
+//! queue (tail drop) → rate limiter (serialisation) or a delivery trace's opportunities → HARQ
+//! per transport block (retransmission delay, or loss when a block fails every attempt) →
+//! delay + jitter (or + the delay trace's value, or + a histogram draw) → optional order
+//! preservation → delivery; a duplicate takes its own delay draw.
 
 use std::cmp::Reverse;
 use std::collections::{BinaryHeap, VecDeque};
@@ -16,6 +17,7 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::Serialize;
 
 use crate::profile::{DirectionProfile, JitterDistribution, Loss, ProfileError};
+use crate::trace::OpportunityCursor;
 
 /// A packet in flight: opaque bytes and the flow it belongs to (front-ends use it to route).
 #[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Default)]
@@ -103,6 +105,7 @@ pub struct Link {
     /// Serialisation finish times and sizes of packets still in the queue.
     backlog: VecDeque<(i64, usize)>,
     busy_until_ns: i64,
+    opportunities: OpportunityCursor,
     last_delivery_ns: i64,
     /// Scheduled packets by (due time, send order): the order decides ties, never the packet.
     out: BinaryHeap<Reverse<(i64, u64, Packet)>>,
@@ -123,6 +126,7 @@ impl Link {
             ge_slot: 0,
             backlog: VecDeque::new(),
             busy_until_ns: i64::MIN,
+            opportunities: OpportunityCursor::default(),
             last_delivery_ns: i64::MIN,
             out: BinaryHeap::new(),
             next_id: 0,
@@ -207,8 +211,20 @@ impl Link {
         self.next_id += 1;
     }
 
-    fn delivery_time(&mut self, departed_ns: i64) -> i64 {
-        let delay = (self.profile.delay_ms * 1e6 + self.jitter_ns()).max(0.0);
+    /// The delay beyond the base: a delay trace's value (ms) if the packet has one, else a
+    /// histogram draw, else jitter; ns.
+    fn spread_ns(&mut self, traced_ms: Option<f64>) -> f64 {
+        if let Some(ms) = traced_ms {
+            return ms * 1e6;
+        }
+        if let Some(h) = &self.profile.delay_histogram {
+            return h.sample_ms(&mut self.rng) * 1e6;
+        }
+        self.jitter_ns()
+    }
+
+    fn delivery_time(&mut self, departed_ns: i64, traced_ms: Option<f64>) -> i64 {
+        let delay = (self.profile.delay_ms * 1e6 + self.spread_ns(traced_ms)).max(0.0);
         let mut at = departed_ns + delay.round() as i64;
         if !self.profile.reorder {
             at = at.max(self.last_delivery_ns);
@@ -226,29 +242,41 @@ impl Link {
             self.stats.outage_drops += 1;
             return Fate::Outage;
         }
-        if self.random_loss(now_ns) {
+        let since_start_ns = now_ns - self.start_ns.unwrap_or(now_ns);
+        let traced = self.profile.delay_trace.as_ref().map(|t| t.row(since_start_ns, self.stats.sent - 1));
+        if self.random_loss(now_ns) || traced.is_some_and(|r| r.delay_ms.is_none()) {
             self.stats.lost += 1;
             return Fate::Lost;
         }
+        let traced_ms = traced.and_then(|r| r.delay_ms);
         let size = packet.bytes.len().max(1);
-        let departed = match self.profile.rate_mbps {
-            None => now_ns,
-            Some(rate) => {
-                while self.backlog.front().is_some_and(|(done, _)| *done <= now_ns) {
-                    self.backlog.pop_front();
-                }
-                let queued: usize = self.backlog.iter().map(|(_, b)| b).sum();
-                if queued + size > self.profile.queue_bytes {
-                    self.stats.queue_drops += 1;
-                    return Fate::QueueFull;
-                }
-                let counted = self.profile.rate_accounting.counted_bytes(size, self.profile.rate_overhead_bytes);
-                let tx_ns = (counted as f64 * 8.0 / (rate * 1e6) * 1e9).round() as i64;
-                let done = self.busy_until_ns.max(now_ns) + tx_ns;
-                self.busy_until_ns = done;
-                self.backlog.push_back((done, size));
-                done
+        let shaped = self.profile.rate_mbps.is_some() || self.profile.delivery_trace.is_some();
+        let departed = if shaped {
+            while self.backlog.front().is_some_and(|(done, _)| *done <= now_ns) {
+                self.backlog.pop_front();
             }
+            let queued: usize = self.backlog.iter().map(|(_, b)| b).sum();
+            if queued + size > self.profile.queue_bytes {
+                self.stats.queue_drops += 1;
+                return Fate::QueueFull;
+            }
+            let done = match (&self.profile.delivery_trace, self.profile.rate_mbps) {
+                (Some(t), _) => {
+                    let start = self.start_ns.unwrap_or(now_ns);
+                    start + self.opportunities.depart(&t.opportunities_ms, since_start_ns, size)
+                }
+                (None, rate) => {
+                    let counted = self.profile.rate_accounting.counted_bytes(size, self.profile.rate_overhead_bytes);
+                    let tx_ns = rate.map_or(0, |rate| (counted as f64 * 8.0 / (rate * 1e6) * 1e9).round() as i64);
+                    let done = self.busy_until_ns.max(now_ns) + tx_ns;
+                    self.busy_until_ns = done;
+                    done
+                }
+            };
+            self.backlog.push_back((done, size));
+            done
+        } else {
+            now_ns
         };
         // the radio: every transport block must get through, HARQ retrying failed attempts
         let mut harq_extra_ns = 0i64;
@@ -268,10 +296,10 @@ impl Link {
             }
         }
         let departed = departed + harq_extra_ns;
-        let at = self.delivery_time(departed);
+        let at = self.delivery_time(departed, traced_ms);
         if self.profile.duplicate > 0.0 && self.rng.random::<f64>() < self.profile.duplicate {
             self.stats.duplicated += 1;
-            let again = self.delivery_time(departed);
+            let again = self.delivery_time(departed, traced_ms);
             self.schedule(again, packet.clone());
         }
         self.schedule(at, packet);

@@ -3,6 +3,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::trace::{DelayHistogram, DelayTrace, DeliveryTrace, TraceError};
+
 /// Distribution of the jitter added to the base delay.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
@@ -37,8 +39,9 @@ pub struct Jitter {
     /// For `table`: the `.dist` file, relative to the profile file.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub table_file: Option<String>,
-    /// For `table`: the loaded values (scaled by 8192), filled by [`DirectionProfile::load_table`].
-    #[serde(skip)]
+    /// For `table`: the values (scaled by 8192), filled by [`DirectionProfile::load_files`] or
+    /// written inline.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
     pub table: Vec<i16>,
 }
 
@@ -165,6 +168,17 @@ pub struct DirectionProfile {
     pub reorder: bool,
     /// Scheduled blackouts.
     pub outages: Vec<Outage>,
+    /// A Mahimahi delivery-opportunity trace: when the link can carry bytes (replaces
+    /// `rate_mbps`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub delivery_trace: Option<DeliveryTrace>,
+    /// A per-packet delay/loss trace: each packet's delay (plus `delay_ms`) or loss, as
+    /// measured.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub delay_trace: Option<DelayTrace>,
+    /// A measured delay histogram each packet's delay (plus `delay_ms`) is drawn from.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub delay_histogram: Option<DelayHistogram>,
 }
 
 impl Default for DirectionProfile {
@@ -182,6 +196,9 @@ impl Default for DirectionProfile {
             duplicate: 0.0,
             reorder: false,
             outages: Vec::new(),
+            delivery_trace: None,
+            delay_trace: None,
+            delay_histogram: None,
         }
     }
 }
@@ -218,13 +235,15 @@ pub enum LoadError {
         /// The parser's message (names the field and line).
         message: String,
     },
-    /// A jitter table file could not be read or parsed.
-    #[error("{origin}: {prefix}jitter.table_file {path}: {message}")]
+    /// A file the profile names (jitter table, trace, histogram) could not be read or parsed.
+    #[error("{origin}: {prefix}{field} {path}: {message}")]
     Table {
         /// Where the profile came from.
         origin: String,
         /// `uplink.` / `downlink.` for a link profile, empty for one direction.
         prefix: &'static str,
+        /// The field naming the file, e.g. `jitter.table_file`, `delay_trace.file`.
+        field: &'static str,
         /// The table file.
         path: String,
         /// What is wrong.
@@ -270,26 +289,74 @@ impl DirectionProfile {
     pub fn from_toml(text: &str, origin: &str, base: &std::path::Path) -> Result<Self, LoadError> {
         let mut p: DirectionProfile =
             toml::from_str(text).map_err(|e| LoadError::Parse { origin: origin.to_owned(), message: e.to_string() })?;
-        p.load_table(origin, "", base)?;
+        p.load_files(origin, "", base)?;
         p.validate().map_err(|error| LoadError::Invalid { origin: origin.to_owned(), prefix: "", error })?;
         Ok(p)
     }
 
-    /// Loads `jitter.table_file` (relative to `base`) into `jitter.table`; errors say it is
-    /// the `prefix` direction's of `origin`.
-    pub fn load_table(&mut self, origin: &str, prefix: &'static str, base: &std::path::Path) -> Result<(), LoadError> {
-        if let Some(file) = &self.jitter.table_file {
+    /// Loads the files the profile names — `jitter.table_file`, `delivery_trace.file`,
+    /// `delay_trace.file`, `delay_histogram.file` — relative to `base` (a `measured/…` name
+    /// that is no file there is a shipped measurement), unless their values are already
+    /// inline; errors say it is the `prefix` direction's of `origin`.
+    pub fn load_files(&mut self, origin: &str, prefix: &'static str, base: &std::path::Path) -> Result<(), LoadError> {
+        let read = |field: &'static str, file: &str| {
             let path = base.join(file);
-            let table = |message: String| LoadError::Table {
+            let text = std::fs::read_to_string(&path).map_err(|e| e.to_string());
+            let error = move |message: String| LoadError::Table {
                 origin: origin.to_owned(),
                 prefix,
+                field,
                 path: path.display().to_string(),
                 message,
             };
-            let text = std::fs::read_to_string(&path).map_err(|e| table(e.to_string()))?;
-            self.jitter.table = parse_dist_table(&text).map_err(|e| table(e.to_string()))?;
+            let text = match text {
+                Ok(text) => text,
+                Err(e) => crate::profiles::measured(file).map(str::to_owned).ok_or_else(|| error(e))?,
+            };
+            Ok::<_, LoadError>((text, error))
+        };
+        if let (Some(file), true) = (&self.jitter.table_file, self.jitter.table.is_empty()) {
+            let (text, error) = read("jitter.table_file", file)?;
+            self.jitter.table = parse_dist_table(&text).map_err(|e| error(e.to_string()))?;
+        }
+        if let Some(t) = self.delivery_trace.as_mut().filter(|t| t.opportunities_ms.is_empty()) {
+            if let Some(file) = &t.file {
+                let (text, error) = read("delivery_trace.file", file)?;
+                t.opportunities_ms = crate::trace::parse_mahimahi(&text).map_err(|e| error(e.to_string()))?;
+            }
+        }
+        if let Some(t) = self.delay_trace.as_mut().filter(|t| t.rows.is_empty()) {
+            if let Some(file) = &t.file {
+                let (text, error) = read("delay_trace.file", file)?;
+                t.rows = crate::trace::parse_delay_trace(&text).map_err(|e| error(e.to_string()))?;
+            }
+        }
+        if let Some(h) = self.delay_histogram.as_mut().filter(|h| h.bins.is_empty()) {
+            if let Some(file) = &h.file {
+                let (text, error) = read("delay_histogram.file", file)?;
+                h.bins = crate::trace::parse_histogram(&text).map_err(|e| error(e.to_string()))?;
+            }
         }
         Ok(())
+    }
+
+    /// The file fields whose values are not loaded (what [`DirectionProfile::load_files`]
+    /// would read).
+    pub fn unread_files(&self) -> Vec<&'static str> {
+        let mut unread = Vec::new();
+        if self.jitter.table_file.is_some() && self.jitter.table.is_empty() {
+            unread.push("jitter.table_file");
+        }
+        if self.delivery_trace.as_ref().is_some_and(|t| t.file.is_some() && t.opportunities_ms.is_empty()) {
+            unread.push("delivery_trace.file");
+        }
+        if self.delay_trace.as_ref().is_some_and(|t| t.file.is_some() && t.rows.is_empty()) {
+            unread.push("delay_trace.file");
+        }
+        if self.delay_histogram.as_ref().is_some_and(|h| h.file.is_some() && h.bins.is_empty()) {
+            unread.push("delay_histogram.file");
+        }
+        unread
     }
 
     /// Checks every field; the error names the first bad one.
@@ -362,6 +429,35 @@ impl DirectionProfile {
         )?;
         check(self.queue_bytes > 0, "queue_bytes", self.queue_bytes, "must be positive")?;
         probability("duplicate", self.duplicate)?;
+        let traced = |field: &str, e: TraceError| ProfileError {
+            field: field.to_owned(),
+            value: e.to_string(),
+            reason: "is not a valid trace",
+        };
+        if let Some(t) = &self.delivery_trace {
+            check(self.rate_mbps.is_none(), "delivery_trace", "set", "replaces rate_mbps: unset one of them")?;
+            crate::trace::validate_opportunities(&t.opportunities_ms).map_err(|e| traced("delivery_trace", e))?;
+        }
+        if let Some(t) = &self.delay_trace {
+            crate::trace::validate_delay_rows(&t.rows).map_err(|e| traced("delay_trace", e))?;
+        }
+        if let Some(h) = &self.delay_histogram {
+            check(
+                self.delay_trace.is_none(),
+                "delay_histogram",
+                "set",
+                "and delay_trace both give the delay: keep one",
+            )?;
+            crate::trace::validate_histogram(&h.bins).map_err(|e| traced("delay_histogram", e))?;
+        }
+        if self.delay_trace.is_some() || self.delay_histogram.is_some() {
+            check(
+                j.distribution == JitterDistribution::None,
+                "jitter.distribution",
+                format!("{:?}", j.distribution),
+                "must be none with a delay trace or histogram (they give the delay's spread)",
+            )?;
+        }
         for (i, o) in self.outages.iter().enumerate() {
             let f = |name: &str| format!("outages[{i}].{name}");
             check(

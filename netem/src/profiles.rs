@@ -28,7 +28,36 @@ pub struct LinkProfile {
     pub retransmit_ms: Option<f64>,
 }
 
-const BUILTIN: [(&str, &str); 8] = [
+/// The measured delay histograms shipped in `netem/profiles/measured/` (unchanged from the
+/// DETERMINISTIC6G data sets, CC BY-ND 4.0; sources in its README), by the name a profile
+/// gives them (`measured/<file>`).
+pub const MEASURED: [(&str, &str); 6] = [
+    (
+        "measured/5G-midband-Uplink_PD-Wireless-5G-2a.csv",
+        include_str!("../profiles/measured/5G-midband-Uplink_PD-Wireless-5G-2a.csv"),
+    ),
+    (
+        "measured/5G-midband-Downlink_PD-Wireless-5G-2a.csv",
+        include_str!("../profiles/measured/5G-midband-Downlink_PD-Wireless-5G-2a.csv"),
+    ),
+    (
+        "measured/5G-URLLC-mmW-Uplink_PD-Wireless-5G-3a.csv",
+        include_str!("../profiles/measured/5G-URLLC-mmW-Uplink_PD-Wireless-5G-3a.csv"),
+    ),
+    (
+        "measured/5G-URLLC-mmW-Downlink_PD-Wireless-5G-3a.csv",
+        include_str!("../profiles/measured/5G-URLLC-mmW-Downlink_PD-Wireless-5G-3a.csv"),
+    ),
+    ("measured/5G-mmW-UL-histData.csv", include_str!("../profiles/measured/5G-mmW-UL-histData.csv")),
+    ("measured/5G-mmW-DL-histData.csv", include_str!("../profiles/measured/5G-mmW-DL-histData.csv")),
+];
+
+/// A shipped measurement's text by its `measured/…` name.
+pub fn measured(name: &str) -> Option<&'static str> {
+    MEASURED.iter().find(|(n, _)| *n == name).map(|(_, t)| *t)
+}
+
+const BUILTIN: [(&str, &str); 11] = [
     ("ideal", include_str!("../profiles/ideal.toml")),
     ("6g-hrllc", include_str!("../profiles/6g-hrllc.toml")),
     ("5g-urllc", include_str!("../profiles/5g-urllc.toml")),
@@ -37,6 +66,9 @@ const BUILTIN: [(&str, &str); 8] = [
     ("wifi6-congested", include_str!("../profiles/wifi6-congested.toml")),
     ("lte", include_str!("../profiles/lte.toml")),
     ("outage", include_str!("../profiles/outage.toml")),
+    ("5g-midband-measured", include_str!("../profiles/5g-midband-measured.toml")),
+    ("5g-urllc-mmw-measured", include_str!("../profiles/5g-urllc-mmw-measured.toml")),
+    ("5g-mmw-measured", include_str!("../profiles/5g-mmw-measured.toml")),
 ];
 
 impl LinkProfile {
@@ -45,12 +77,36 @@ impl LinkProfile {
         BUILTIN.iter().map(|(n, _)| *n)
     }
 
-    /// Parses and validates link-profile TOML; errors name the direction and field.
+    /// Parses and validates link-profile TOML, reading the files it names relative to `base`;
+    /// errors name the direction and field.
     pub fn from_toml(text: &str, origin: &str, base: &Path) -> Result<LinkProfile, LoadError> {
+        Self::parse(text, origin, Some(base))
+    }
+
+    /// [`LinkProfile::from_toml`] for text from elsewhere (a control message): no file is
+    /// read on its sender's behalf, so tables and traces must come with their values inline
+    /// (a loaded profile serialises that way).
+    pub fn from_toml_inline(text: &str, origin: &str) -> Result<LinkProfile, LoadError> {
+        Self::parse(text, origin, None)
+    }
+
+    fn parse(text: &str, origin: &str, base: Option<&Path>) -> Result<LinkProfile, LoadError> {
         let mut p: LinkProfile =
             toml::from_str(text).map_err(|e| LoadError::Parse { origin: origin.to_owned(), message: e.to_string() })?;
         for (prefix, d) in [("uplink.", &mut p.uplink), ("downlink.", &mut p.downlink)] {
-            d.load_table(origin, prefix, base)?;
+            match base {
+                Some(base) => d.load_files(origin, prefix, base)?,
+                None => {
+                    if let Some(field) = d.unread_files().first() {
+                        return Err(LoadError::Parse {
+                            origin: origin.to_owned(),
+                            message: format!(
+                                "{prefix}{field}: files are not read for a remote; send the values inline (a loaded profile carries them)"
+                            ),
+                        });
+                    }
+                }
+            }
             d.validate().map_err(|error| LoadError::Invalid { origin: origin.to_owned(), prefix, error })?;
         }
         if let Some(rto) = p.retransmit_ms {

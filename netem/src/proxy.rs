@@ -9,9 +9,10 @@ use serde::{Deserialize, Serialize};
 use crate::link::LinkStats;
 use crate::profile::ProfileError;
 use crate::profiles::LinkProfile;
+use crate::sched::{Scheduling, SchedulingReport};
 use crate::stream::StreamStats;
 use crate::tcp::TcpProxy;
-use crate::udp::UdpProxy;
+use crate::udp::{UdpOptions, UdpProxy};
 
 /// Which transport a link carries (and which Zenoh transport runs through it).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
@@ -80,31 +81,51 @@ pub struct ProxyStats {
 pub enum Proxy {
     /// Datagram proxy.
     Udp(UdpProxy),
-    /// Stream proxy.
-    Tcp(TcpProxy),
+    /// Stream proxy, and the scheduling it was asked for (its threads stay in the normal
+    /// class, its sockets keep the kernel's buffers).
+    Tcp(TcpProxy, Scheduling),
 }
 
 impl Proxy {
-    /// Starts a `transport` proxy from `listen` to `upstream` with `profile`'s two directions.
+    /// Starts a `transport` proxy from `listen` to `upstream` with `profile`'s two directions;
+    /// a UDP proxy runs with `options` (receive buffers, scheduling).
     pub fn start(
         transport: Transport,
         listen: SocketAddr,
         upstream: SocketAddr,
         profile: &LinkProfile,
         seed: u64,
+        options: UdpOptions,
     ) -> io::Result<Proxy> {
         let (up, down) = (profile.uplink.clone(), profile.downlink.clone());
         Ok(match transport {
-            Transport::Udp => Proxy::Udp(UdpProxy::start(listen, upstream, up, down, seed)?),
-            Transport::Tcp => Proxy::Tcp(TcpProxy::start(listen, upstream, up, down, profile.retransmit_ms, seed)?),
+            Transport::Udp => Proxy::Udp(UdpProxy::start_with(listen, upstream, up, down, seed, options)?),
+            Transport::Tcp => Proxy::Tcp(
+                TcpProxy::start(listen, upstream, up, down, profile.retransmit_ms, seed)?,
+                options.scheduling,
+            ),
         })
+    }
+
+    /// What the delivery threads got of the scheduling asked for.
+    pub fn scheduling(&self) -> SchedulingReport {
+        match self {
+            Proxy::Udp(p) => p.scheduling(),
+            Proxy::Tcp(_, asked) => SchedulingReport {
+                refused: (asked.realtime || asked.cpu.is_some())
+                    .then(|| "the TCP proxy's threads run in the normal class, unpinned".to_owned())
+                    .into_iter()
+                    .collect(),
+                ..Default::default()
+            },
+        }
     }
 
     /// The transport.
     pub fn transport(&self) -> Transport {
         match self {
             Proxy::Udp(_) => Transport::Udp,
-            Proxy::Tcp(_) => Transport::Tcp,
+            Proxy::Tcp(..) => Transport::Tcp,
         }
     }
 
@@ -112,7 +133,7 @@ impl Proxy {
     pub fn local_addr(&self) -> SocketAddr {
         match self {
             Proxy::Udp(p) => p.local_addr(),
-            Proxy::Tcp(p) => p.local_addr(),
+            Proxy::Tcp(p, _) => p.local_addr(),
         }
     }
 
@@ -121,7 +142,7 @@ impl Proxy {
         let (up, down) = (profile.uplink.clone(), profile.downlink.clone());
         match self {
             Proxy::Udp(p) => p.set_profiles(up, down),
-            Proxy::Tcp(p) => p.set_profiles(up, down, profile.retransmit_ms),
+            Proxy::Tcp(p, _) => p.set_profiles(up, down, profile.retransmit_ms),
         }
     }
 
@@ -136,7 +157,7 @@ impl Proxy {
                     clients: p.clients() as u64,
                 }
             }
-            Proxy::Tcp(p) => {
+            Proxy::Tcp(p, _) => {
                 let ([(ul, us), (dl, ds)], connections) = p.stats();
                 ProxyStats {
                     uplink: DirectionStats { link: ul, stream: Some(us) },
@@ -151,7 +172,7 @@ impl Proxy {
     pub fn stop(self) {
         match self {
             Proxy::Udp(p) => drop(p.stop()),
-            Proxy::Tcp(p) => p.stop(),
+            Proxy::Tcp(p, _) => p.stop(),
         }
     }
 }

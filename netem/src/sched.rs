@@ -44,8 +44,97 @@ pub fn wait_readable(fds: &[RawFd], timeout_ns: i64) -> Vec<bool> {
     polls.iter().map(|p| p.revents & (libc::POLLIN | libc::POLLHUP | libc::POLLERR) != 0).collect()
 }
 
+/// How a proxy's threads ask to be scheduled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Scheduling {
+    /// Run the delivery threads in the real-time class (`SCHED_FIFO`), so a busy machine's
+    /// ordinary processes cannot delay a due delivery. Needs CAP_SYS_NICE (or an
+    /// `RLIMIT_RTPRIO`); where refused, the threads stay in the normal class and
+    /// [`SchedulingReport`] says why. The kernel's real-time throttling (95 % of each second by
+    /// default) keeps a spinning thread from taking a whole core.
+    pub realtime: bool,
+    /// `SCHED_FIFO` priority, 1..=99 (default 10).
+    pub priority: u8,
+    /// Pin the delivery threads to this CPU (unset: wherever the kernel puts them).
+    pub cpu: Option<usize>,
+}
+
+impl Default for Scheduling {
+    /// The normal class, unpinned (real time, if asked for, at [`Scheduling::DEFAULT_PRIORITY`]).
+    fn default() -> Self {
+        Scheduling { realtime: false, priority: Self::DEFAULT_PRIORITY, cpu: None }
+    }
+}
+
+impl Scheduling {
+    /// The default real-time priority: above ordinary work, below the kernel's own threads.
+    pub const DEFAULT_PRIORITY: u8 = 10;
+
+    /// Real time at the default priority, no pinning.
+    pub fn realtime() -> Self {
+        Scheduling { realtime: true, ..Scheduling::default() }
+    }
+
+    /// Checks the fields; the error names the bad one.
+    pub fn validate(&self) -> Result<(), crate::profile::ProfileError> {
+        let bad =
+            |field: &str, value: String, reason| crate::profile::ProfileError { field: field.into(), value, reason };
+        if self.realtime && !(1..=99).contains(&self.priority) {
+            return Err(bad("scheduling.priority", self.priority.to_string(), "must be in 1..=99"));
+        }
+        // SAFETY: sysconf has no preconditions.
+        let configured = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_CONF) }.max(1) as usize;
+        if let Some(cpu) = self.cpu.filter(|&c| c >= configured.min(libc::CPU_SETSIZE as usize)) {
+            return Err(bad("scheduling.cpu", cpu.to_string(), "is not a CPU of this machine"));
+        }
+        Ok(())
+    }
+
+    /// Applies the settings to the calling thread and says what it got.
+    pub fn apply_to_this_thread(&self) -> SchedulingReport {
+        let mut report = SchedulingReport::default();
+        if self.realtime {
+            let param = libc::sched_param { sched_priority: i32::from(self.priority) };
+            // SAFETY: pid 0 is the calling thread; `param` is a valid sched_param.
+            if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } == 0 {
+                report.realtime = true;
+            } else {
+                report.refused.push(format!("real-time class refused: {}", std::io::Error::last_os_error()));
+            }
+        }
+        if let Some(cpu) = self.cpu {
+            // SAFETY: a zeroed cpu_set_t is empty; CPU_SET stays within it for cpu < CPU_SETSIZE
+            // (checked); pid 0 is the calling thread.
+            let pinned = cpu < libc::CPU_SETSIZE as usize
+                && unsafe {
+                    let mut set: libc::cpu_set_t = std::mem::zeroed();
+                    libc::CPU_SET(cpu, &mut set);
+                    libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) == 0
+                };
+            if pinned {
+                report.cpu = Some(cpu);
+            } else {
+                report.refused.push(format!("pinning to CPU {cpu} refused: {}", std::io::Error::last_os_error()));
+            }
+        }
+        report
+    }
+}
+
+/// What a proxy's delivery threads got of what [`Scheduling`] asked.
+#[derive(Debug, Clone, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+pub struct SchedulingReport {
+    /// They run in the real-time class.
+    pub realtime: bool,
+    /// The CPU they are pinned to.
+    pub cpu: Option<usize>,
+    /// Why a request was not granted (empty: everything asked for was).
+    pub refused: Vec<String>,
+}
+
 /// Nanoseconds on `CLOCK_REALTIME` (what kernel receive timestamps use).
-fn realtime_ns() -> i64 {
+pub fn realtime_ns() -> i64 {
     let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
     // SAFETY: `ts` is a valid timespec to write into.
     unsafe { libc::clock_gettime(libc::CLOCK_REALTIME, &mut ts) };

@@ -19,8 +19,40 @@ use crate::link::{Link, LinkStats, Packet};
 use crate::profile::{DirectionProfile, ProfileError};
 use crate::sched::{
     enable_receive_timestamps, precise_timers_for_this_thread, recv_stamped, size_receive_buffer, socket_drops,
-    wait_ns, wait_readable, ArrivalClock, RECEIVE_BUFFER_BYTES,
+    wait_ns, wait_readable, ArrivalClock, Scheduling, SchedulingReport, RECEIVE_BUFFER_BYTES,
 };
+
+/// How a proxy runs: its sockets' receive buffers and its threads' scheduling.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct UdpOptions {
+    /// Receive buffer per input socket, bytes.
+    pub receive_buffer_bytes: usize,
+    /// The delivery threads' scheduling class and CPU.
+    pub scheduling: Scheduling,
+}
+
+impl UdpOptions {
+    /// Largest receive buffer one may ask for, bytes.
+    pub const MAX_RECEIVE_BUFFER_BYTES: usize = 1 << 30;
+
+    /// Checks the fields; the error names the bad one.
+    pub fn validate(&self) -> Result<(), ProfileError> {
+        if !(4096..=Self::MAX_RECEIVE_BUFFER_BYTES).contains(&self.receive_buffer_bytes) {
+            return Err(ProfileError {
+                field: "receive_buffer_bytes".into(),
+                value: self.receive_buffer_bytes.to_string(),
+                reason: "must be in 4096..=1073741824",
+            });
+        }
+        self.scheduling.validate()
+    }
+}
+
+impl Default for UdpOptions {
+    fn default() -> Self {
+        UdpOptions { receive_buffer_bytes: RECEIVE_BUFFER_BYTES, scheduling: Scheduling::default() }
+    }
+}
 
 /// How often a direction reads its input sockets' kernel drop counters, ns.
 const DROP_CHECK_NS: i64 = 20_000_000;
@@ -63,7 +95,8 @@ fn publish(stats: &Mutex<LinkStats>, link: &Link, instrument_drops: u64) {
 /// until the next delivery or arrival, so a datagram passes no thread hand-off.
 #[allow(clippy::too_many_arguments)]
 fn direction(
-    receive_buffer_bytes: usize,
+    options: UdpOptions,
+    scheduled: Arc<Mutex<SchedulingReport>>,
     mut link: Link,
     epoch: Instant,
     inbox: Inbox,
@@ -73,6 +106,12 @@ fn direction(
     flow_of: impl Fn(SocketAddr) -> u32,
 ) {
     precise_timers_for_this_thread();
+    let receive_buffer_bytes = options.receive_buffer_bytes;
+    let report = options.scheduling.apply_to_this_thread();
+    for why in &report.refused {
+        tracing::warn!("netem UDP proxy thread: {why}; timing under load will suffer");
+    }
+    *scheduled.lock().unwrap_or_else(|p| p.into_inner()) = report;
     let now = || epoch.elapsed().as_nanos() as i64;
     let clock = ArrivalClock::new(now());
     for (_, s) in &inputs {
@@ -164,13 +203,14 @@ pub struct UdpProxy {
     up: Arc<Waker>,
     down: Arc<Waker>,
     stats: [Arc<Mutex<LinkStats>>; 2],
+    scheduled: Arc<Mutex<SchedulingReport>>,
     threads: Vec<JoinHandle<()>>,
 }
 
 impl UdpProxy {
     /// Listens on `listen` for clients and forwards to `upstream` through `uplink`; replies come
-    /// back through `downlink`. Seeds: `seed` (uplink) and `seed + 1` (downlink). Input
-    /// sockets get [`RECEIVE_BUFFER_BYTES`] of receive buffer.
+    /// back through `downlink`. Seeds: `seed` (uplink) and `seed + 1` (downlink). Default
+    /// [`UdpOptions`]: [`RECEIVE_BUFFER_BYTES`] per input socket, normal scheduling.
     pub fn start(
         listen: SocketAddr,
         upstream: SocketAddr,
@@ -178,18 +218,20 @@ impl UdpProxy {
         downlink: DirectionProfile,
         seed: u64,
     ) -> io::Result<UdpProxy> {
-        UdpProxy::start_with_receive_buffer(listen, upstream, uplink, downlink, seed, RECEIVE_BUFFER_BYTES)
+        UdpProxy::start_with(listen, upstream, uplink, downlink, seed, UdpOptions::default())
     }
 
-    /// [`UdpProxy::start`] with `receive_buffer_bytes` of receive buffer per input socket.
-    pub fn start_with_receive_buffer(
+    /// [`UdpProxy::start`] with `options`.
+    pub fn start_with(
         listen: SocketAddr,
         upstream: SocketAddr,
         uplink: DirectionProfile,
         downlink: DirectionProfile,
         seed: u64,
-        receive_buffer_bytes: usize,
+        options: UdpOptions,
     ) -> io::Result<UdpProxy> {
+        options.validate().map_err(|e| io::Error::new(io::ErrorKind::InvalidInput, e.to_string()))?;
+        let scheduled: Arc<Mutex<SchedulingReport>> = Arc::default();
         let invalid = |e: ProfileError| io::Error::new(io::ErrorKind::InvalidInput, e.to_string());
         let up_link = Link::new(uplink, seed).map_err(invalid)?;
         let down_link = Link::new(downlink, seed.wrapping_add(1)).map_err(invalid)?;
@@ -242,9 +284,11 @@ impl UdpProxy {
                 }
             };
             let inputs = vec![(u32::MAX, client_sock.clone())];
+            let scheduled = scheduled.clone();
             threads.push(std::thread::Builder::new().name("netem-udp-uplink".into()).spawn(move || {
                 direction(
-                    receive_buffer_bytes,
+                    options,
+                    scheduled,
                     up_link,
                     epoch,
                     Inbox { wake: up_wake_rx, control: up_ctl_rx },
@@ -263,9 +307,11 @@ impl UdpProxy {
                 let to = flows.lock().unwrap_or_else(|p| p.into_inner()).get(p.flow as usize).copied();
                 to.is_some_and(|to| sock.send_to(&p.bytes, to).is_ok())
             });
+            let scheduled = scheduled.clone();
             threads.push(std::thread::Builder::new().name("netem-udp-downlink".into()).spawn(move || {
                 direction(
-                    receive_buffer_bytes,
+                    options,
+                    scheduled,
                     down_link,
                     epoch,
                     Inbox { wake: down_wake_rx, control: down_ctl_rx },
@@ -276,12 +322,17 @@ impl UdpProxy {
                 )
             })?);
         }
-        Ok(UdpProxy { local, flows, up, down, stats, threads })
+        Ok(UdpProxy { local, flows, up, down, stats, scheduled, threads })
     }
 
     /// The address clients send to.
     pub fn local_addr(&self) -> SocketAddr {
         self.local
+    }
+
+    /// What the delivery threads got of the scheduling asked for (once they have started).
+    pub fn scheduling(&self) -> SchedulingReport {
+        self.scheduled.lock().unwrap_or_else(|p| p.into_inner()).clone()
     }
 
     /// Client addresses seen.

@@ -4,7 +4,7 @@ use std::net::UdpSocket;
 use std::time::{Duration, Instant};
 
 use netem::profile::{DirectionProfile, Loss};
-use netem::udp::UdpProxy;
+use netem::udp::{UdpOptions, UdpProxy};
 
 fn echo_server() -> (std::net::SocketAddr, std::thread::JoinHandle<()>) {
     let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
@@ -92,13 +92,14 @@ fn the_instrument_counts_every_datagram_the_kernel_dropped() {
     netem::sched::size_receive_buffer(std::os::fd::AsRawFd::as_raw_fd(&upstream), 64 << 20);
     upstream.set_read_timeout(Some(Duration::from_millis(500))).unwrap();
     let ideal = DirectionProfile::default();
-    let proxy = UdpProxy::start_with_receive_buffer(
+    let options = UdpOptions { receive_buffer_bytes: 4096, ..Default::default() };
+    let proxy = UdpProxy::start_with(
         "127.0.0.1:0".parse().unwrap(),
         upstream.local_addr().unwrap(),
         ideal.clone(),
         ideal,
         3,
-        4096,
+        options,
     )
     .unwrap();
     let counting = std::thread::spawn(move || {
@@ -122,4 +123,73 @@ fn the_instrument_counts_every_datagram_the_kernel_dropped() {
     assert_eq!(up.lost + up.queue_drops + up.outage_drops, 0, "the ideal link loses nothing");
     assert_eq!(received + up.instrument_drops, SENT, "{received} received + {} dropped", up.instrument_drops);
     assert!(up.sent + up.instrument_drops >= SENT, "the link saw what the kernel did not drop");
+}
+
+/// A per-packet delay/loss trace played through the proxy comes back out: exactly its lost
+/// packets are missing, and every other packet's one-way delay is the trace's, give or take
+/// the proxy's timing error (the `proxy_timing` benchmark's figure; the bounds here are loose
+/// enough for a loaded machine).
+#[test]
+fn a_trace_replayed_through_the_proxy_gives_back_its_delays_and_losses() {
+    use netem::trace::{DelayTrace, TraceIndex, TraceRow};
+    const N: usize = 400;
+    // delays 1 to 6 ms in quarter-ms steps from a fixed LCG, every 13th packet lost
+    let mut x = 12_345u64;
+    let rows: Vec<TraceRow> = (0..N)
+        .map(|i| {
+            x = x.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+            let delay_ms = 1.0 + ((x >> 33) % 21) as f64 * 0.25;
+            TraceRow { t_ms: i as f64, delay_ms: (i % 13 != 5).then_some(delay_ms) }
+        })
+        .collect();
+    let up = DirectionProfile {
+        reorder: true,
+        delay_trace: Some(DelayTrace { file: None, index: TraceIndex::Packet, rows: rows.clone() }),
+        ..Default::default()
+    };
+    let sink = UdpSocket::bind("127.0.0.1:0").unwrap();
+    sink.set_read_timeout(Some(Duration::from_millis(500))).unwrap();
+    let proxy =
+        UdpProxy::start("127.0.0.1:0".parse().unwrap(), sink.local_addr().unwrap(), up, DirectionProfile::default(), 5)
+            .unwrap();
+    let epoch = Instant::now();
+    let target = proxy.local_addr();
+    let sender = std::thread::spawn(move || {
+        let s = UdpSocket::bind("127.0.0.1:0").unwrap();
+        for k in 0..N as u32 {
+            let due = epoch + Duration::from_millis(u64::from(k));
+            if let Some(wait) = due.checked_duration_since(Instant::now()) {
+                std::thread::sleep(wait);
+            }
+            let mut msg = [0u8; 16];
+            msg[..4].copy_from_slice(&k.to_le_bytes());
+            msg[4..12].copy_from_slice(&(epoch.elapsed().as_nanos() as u64).to_le_bytes());
+            s.send_to(&msg, target).unwrap();
+        }
+    });
+    let mut delay_of: Vec<Option<f64>> = vec![None; N];
+    let mut buf = [0u8; 64];
+    while let Ok(n) = sink.recv(&mut buf) {
+        let now = epoch.elapsed().as_nanos() as u64;
+        assert_eq!(n, 16);
+        let k = u32::from_le_bytes(buf[..4].try_into().unwrap()) as usize;
+        let sent = u64::from_le_bytes(buf[4..12].try_into().unwrap());
+        assert!(delay_of[k].replace((now - sent) as f64 / 1e6).is_none(), "packet {k} twice");
+    }
+    sender.join().unwrap();
+    let (link, _) = proxy.stop();
+    assert_eq!(link.instrument_drops, 0, "the instrument lost datagrams: {link:?}");
+    let mut errors_ms = Vec::new();
+    for (k, (row, got)) in rows.iter().zip(&delay_of).enumerate() {
+        match (row.delay_ms, got) {
+            (None, None) => {}
+            (Some(want), Some(got)) => errors_ms.push(got - want),
+            (want, got) => panic!("packet {k}: the trace says {want:?}, the proxy delivered {got:?}"),
+        }
+    }
+    errors_ms.sort_by(f64::total_cmp);
+    let (p50, p95) = (errors_ms[errors_ms.len() / 2], errors_ms[errors_ms.len() * 95 / 100]);
+    println!("{} delivered, timing error p50 {:.3} ms, p95 {p95:.3} ms", errors_ms.len(), p50);
+    assert!(errors_ms[0] > -0.01, "a packet came {:.3} ms before its traced delay", -errors_ms[0]);
+    assert!(p50 < 0.5 && p95 < 2.0, "timing error p50 {p50:.3} ms, p95 {p95:.3} ms");
 }

@@ -25,6 +25,7 @@
 //!         transport: netem::proxy::Transport::Udp,
 //!         profile: LinkProfile::shipped("5g-urllc").expect("a shipped profile"),
 //!         seed: 1,
+//!         scheduling: Default::default(), // or netem::sched::Scheduling::realtime()
 //!     }),
 //!     ..Default::default()
 //! };

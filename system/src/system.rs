@@ -15,6 +15,7 @@ use fusion_server::config::FusionServerConfig;
 use fusion_server::shell::{ServerError, ServerReport};
 use netem::profiles::LinkProfile;
 use netem::proxy::Transport;
+use netem::sched::Scheduling;
 use netem_node::config::LinkConfig;
 use netem_node::control::{self, LinkService, NetemStatus};
 use robot_agent::agent::{self, AgentError, AgentReport};
@@ -40,6 +41,8 @@ pub struct LinkSpec {
     pub profile: LinkProfile,
     /// Robot `id`'s link is seeded with `seed · 1000 + id`.
     pub seed: u64,
+    /// How the links' delivery threads are scheduled.
+    pub scheduling: Scheduling,
 }
 
 /// How the sessions reach each other.
@@ -260,6 +263,7 @@ fn start_links(
             };
             let mut resolved = config.resolve(0).map_err(|e| SystemError::Config(e.to_string()))?;
             resolved.profile = spec.profile.clone();
+            resolved.options.scheduling = spec.scheduling;
             let service = LinkService::start(resolved)
                 .map_err(|source| SystemError::Io { what: format!("starting link robot{id}"), source })?;
             Ok((id, Arc::new(service)))

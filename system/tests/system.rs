@@ -25,7 +25,13 @@ async fn two_robots_one_link_start_stop_and_report() {
     .unwrap();
     let spec = SystemSpec {
         agents: vec![agent(2), agent(1)], // any order: the report is in robot order
-        links: Some(LinkSpec { robots: vec![1], transport: Transport::Udp, profile, seed: 7 }),
+        links: Some(LinkSpec {
+            robots: vec![1],
+            transport: Transport::Udp,
+            profile,
+            seed: 7,
+            scheduling: Default::default(),
+        }),
         ..Default::default()
     };
     let mut system = System::start(spec).await.expect("the system starts");
@@ -92,7 +98,13 @@ async fn a_bad_spec_fails_before_anything_starts_and_names_the_field() {
     let behind_router = SystemSpec {
         agents: vec![agent(1)],
         network: Network::Router { server: Default::default(), robots: Default::default() },
-        links: Some(LinkSpec { robots: vec![], transport: Transport::Udp, profile: ideal, seed: 1 }),
+        links: Some(LinkSpec {
+            robots: vec![],
+            transport: Transport::Udp,
+            profile: ideal,
+            seed: 1,
+            scheduling: Default::default(),
+        }),
         ..Default::default()
     };
     let err = System::start(behind_router).await.err().unwrap();

@@ -33,7 +33,13 @@ async fn lossy_link_shows_in_server_counters_and_changes_at_run_time() {
         agents,
         // one UDP link per robot in front of the server's udp listener, controlled over Zenoh;
         // the robots are clients behind them: their traffic goes through the link, never around it
-        links: Some(LinkSpec { robots: Vec::new(), transport: Transport::Udp, profile: ideal, seed: 0 }),
+        links: Some(LinkSpec {
+            robots: Vec::new(),
+            transport: Transport::Udp,
+            profile: ideal,
+            seed: 0,
+            scheduling: Default::default(),
+        }),
         ..Default::default()
     };
     let mut system = System::start(spec).await.expect("the system starts");

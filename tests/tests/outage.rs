@@ -40,7 +40,7 @@ async fn outage_of_robot1(transport: Transport) -> Outcome {
     let ideal = LinkProfile::shipped("ideal").unwrap();
     let spec = SystemSpec {
         agents: [1u32, 2].map(|id| AgentConfig { id, ..Default::default() }).into(),
-        links: Some(LinkSpec { robots: vec![1], transport, profile: ideal, seed: 3 }),
+        links: Some(LinkSpec { robots: vec![1], transport, profile: ideal, seed: 3, scheduling: Default::default() }),
         ..Default::default()
     };
     let system = System::start(spec).await.expect("the system starts");

@@ -124,6 +124,9 @@ pub struct SweepSpec {
     pub robot_links: BTreeMap<u32, String>,
     /// Timed link changes at every point: an outage, a handover burst.
     pub schedule: Vec<LinkEvent>,
+    /// How the in-process links' delivery threads are scheduled (a deployment's netem
+    /// service has its own `[scheduling]`).
+    pub link_scheduling: netem::sched::Scheduling,
 }
 
 /// What a sweep tells its caller while it runs.
@@ -400,6 +403,7 @@ impl SweepSpec {
                 transport: condition.transport,
                 profile: ideal,
                 seed: self.seed,
+                scheduling: self.link_scheduling,
             }),
             record_arrivals: true,
             ..Default::default()
@@ -682,6 +686,7 @@ mod tests {
             model_messages: 1000,
             robot_links: BTreeMap::new(),
             schedule: Vec::new(),
+            link_scheduling: netem::sched::Scheduling::default(),
         }
     }
 

@@ -264,6 +264,27 @@ impl SweepReport {
         out
     }
 
+    /// How the links' delivery threads were scheduled (timing under load depends on it), and
+    /// why a real-time request was refused, if it was.
+    fn link_classes(&self) -> String {
+        let links: Vec<&NetemStatus> = self.points.iter().flat_map(|p| &p.links).collect();
+        if links.is_empty() {
+            return String::new();
+        }
+        let realtime = links.iter().filter(|l| l.scheduling.realtime).count();
+        let mut refused: Vec<&str> =
+            links.iter().flat_map(|l| l.scheduling.refused.iter().map(String::as_str)).collect();
+        refused.dedup();
+        let mut s = format!(
+            "\nLinks' delivery threads: {realtime} of {} in the real-time class (`SCHED_FIFO`), the others in the normal class.\n",
+            links.len()
+        );
+        for why in refused {
+            s += &format!("Not granted: {why}.\n");
+        }
+        s
+    }
+
     /// The headline table as Markdown (sweep.md), for docs and reports.
     pub fn to_markdown(&self) -> String {
         let f = |v: Option<f64>, digits: usize| v.map_or("–".to_owned(), |v| format!("{v:.digits$}"));
@@ -303,6 +324,7 @@ impl SweepReport {
             }
             s += "\n";
         }
+        s += &self.link_classes();
         let events: Vec<&EventOutcome> = self.points.iter().flat_map(|p| &p.events).collect();
         if !events.is_empty() {
             s += "\nLink events (delivery of the robot's frames captured during the event; back = event end → first fused cycle with a frame it captured after):\n\n";
