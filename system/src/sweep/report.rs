@@ -275,10 +275,13 @@ impl SweepReport {
         let mut refused: Vec<&str> =
             links.iter().flat_map(|l| l.scheduling.refused.iter().map(String::as_str)).collect();
         refused.dedup();
-        let mut s = format!(
-            "\nLinks' delivery threads: {realtime} of {} in the real-time class (`SCHED_FIFO`), the others in the normal class.\n",
-            links.len()
-        );
+        let mut s = match (realtime, links.len()) {
+            (0, _) => "\nLinks' delivery threads: all in the normal class.\n".to_owned(),
+            (r, n) if r == n => "\nLinks' delivery threads: all in the real-time class (`SCHED_FIFO`).\n".to_owned(),
+            (r, n) => format!(
+                "\nLinks' delivery threads: {r} of {n} in the real-time class (`SCHED_FIFO`), the others in the normal class.\n"
+            ),
+        };
         for why in refused {
             s += &format!("Not granted: {why}.\n");
         }
