@@ -310,6 +310,16 @@ fn print_summary(s: &DemoSummary) {
             l.p99 / 1e3,
             r.nearby_occupied_per_frame
         );
+        if let (Some(now), Some(then)) = (r.held_precision_now, r.held_precision_at_capture) {
+            println!(
+                "    what robot {} held nearby at its radar instants: age p50 / p99 {:.1} / {:.1} ms; occupied now {:.3}, at capture {:.3}",
+                r.id,
+                r.held_age_us.p50 / 1e3,
+                r.held_age_us.p99 / 1e3,
+                now,
+                then
+            );
+        }
     }
     let m = &s.map;
     println!(

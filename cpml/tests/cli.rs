@@ -171,6 +171,10 @@ fn a_lossy_robot1_link_leaves_robot2_unchanged() {
     // the occupancy comes back to both robots (robot 2's downlink is ideal)
     let downlink = &point["live"]["per_robot"]["2"]["downlink"];
     assert!(downlink["frames"].as_u64().unwrap() > 30 && downlink["p50_ms"].as_f64().unwrap() > 0.0, "{downlink}");
+    // what robot 2 held nearby at its radar instants: about one cycle old, mostly right now
+    let (age, precision) = (downlink["age_p50_ms"].as_f64().unwrap(), downlink["held_precision_now"].as_f64().unwrap());
+    assert!((1.0..200.0).contains(&age) && precision > 0.5, "{downlink}");
+    assert!(downlink["held_precision_at_capture"].as_f64().unwrap() >= precision - 0.05, "{downlink}");
     let md = std::fs::read_to_string(dir.join("sweep.md")).unwrap();
     assert!(md.contains("ideal [robot1=lossy30]") && md.contains("Per robot"), "{md}");
     // a pin on a robot the sweep does not run is refused before anything starts
@@ -237,6 +241,13 @@ fn sweep_writes_csv_json_and_plots_that_show_the_loss() {
     for p in points {
         let f1 = p["occupancy_f1"].as_f64().unwrap_or(f64::NAN);
         assert!(f1 > 0.5 && f1 <= 1.0, "occupancy_f1 {f1}");
+    }
+    // the occupancy (after inference) is published after the cycle's summary it came from
+    for p in points {
+        let live = &p["live"];
+        let (occupancy, fused) =
+            (live["occupancy_e2e_newest"]["p50"].as_f64().unwrap(), live["end_to_end_newest"]["p50"].as_f64().unwrap());
+        assert!(occupancy >= fused && live["occupancy_e2e"]["n"].as_u64().unwrap() > 50, "{live}");
     }
     let model_loss = points[0]["model"]["loss"].as_f64().unwrap();
     assert!((model_loss - 0.2).abs() < 0.02, "{model_loss}");

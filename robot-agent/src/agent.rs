@@ -21,6 +21,8 @@ use cpml_proto::keys::Keys;
 use cpml_proto::v1::{ClockSyncResponse, PointCodec};
 use cpml_proto::wire;
 use cpml_sim::{ClockModel, Event, Session};
+use fusion_core::labels::{Class, Labeller, LabellerConfig, PointLabel};
+use nalgebra::{Isometry3, Point3};
 
 use crate::config::{AgentConfig, ConfigError};
 use crate::downlink::{Downlink, DownlinkReport};
@@ -87,6 +89,40 @@ struct Outgoing {
     bytes: Vec<u8>,
     points: u32,
     position_m: Option<[f64; 2]>,
+    /// A simulated radar instant (session time, s): where the held occupancy is judged.
+    judge_at_s: Option<f64>,
+}
+
+/// The simulated world's ground truth, to judge what the robot holds at its own present: a
+/// voxel centre is occupied when the server's labeller (SPEC §5.4) would call a point there
+/// an object — another robot's body where that robot is at the time asked.
+struct GroundTruth<'a> {
+    session: &'a Session,
+    labeller: Labeller,
+    robot_id: u32,
+    epoch_unix_ns: i64,
+}
+
+impl GroundTruth<'_> {
+    /// Every robot's body at `unix_ns` (wall clock, which the server's sensor times use).
+    fn bodies_at(&self, unix_ns: i64) -> Vec<(u32, Isometry3<f64>)> {
+        let t_s = (unix_ns - self.epoch_unix_ns) as f64 / 1e9;
+        self.session.robot_ids().map(|r| (r, self.session.body_pose(r, t_s).isometry())).collect()
+    }
+
+    fn occupied(&self, c: &[f64; 3], bodies: &[(u32, Isometry3<f64>)]) -> bool {
+        let label = self.labeller.label(&Point3::new(c[0], c[1], c[2]), self.robot_id, bodies);
+        matches!(label, PointLabel::Class(class) if class != Class::Unknown)
+    }
+
+    /// Judges what `downlink` holds at the radar instant `t_s`.
+    fn judge(&self, downlink: &Downlink, t_s: f64) {
+        let now_ns = self.epoch_unix_ns + seconds_to_ns(t_s);
+        let capture_ns = downlink.held_capture_ns();
+        let here = self.session.body_pose(self.robot_id, t_s).position;
+        let (now, then) = (self.bodies_at(now_ns), capture_ns.map(|c| self.bodies_at(c)).unwrap_or_default());
+        downlink.judge(now_ns, [here.x, here.y], capture_ns, |c| self.occupied(c, &now), |c| self.occupied(c, &then));
+    }
 }
 
 /// Runs the agent on `zenoh` until the configured duration has passed (or, replaying, the
@@ -228,7 +264,7 @@ pub async fn run(
                         Ok(frame) => {
                             radar_seq += 1;
                             let (points, bytes) = (frame.point_count, wire::encode(&frame));
-                            Some(Outgoing { due, radar: true, bytes, points, position_m: None })
+                            Some(Outgoing { due, radar: true, bytes, points, position_m: None, judge_at_s: Some(t_s) })
                         }
                         Err(e) => {
                             encode_errors.fetch_add(1, Ordering::Relaxed);
@@ -240,7 +276,8 @@ pub async fn run(
                         let pose = build.pose(id, k, pose_seq);
                         pose_seq += 1;
                         let position_m = Some([pose.x_m, pose.y_m]);
-                        Some(Outgoing { due, radar: false, bytes: wire::encode(&pose), points: 0, position_m })
+                        let bytes = wire::encode(&pose);
+                        Some(Outgoing { due, radar: false, bytes, points: 0, position_m, judge_at_s: None })
                     }
                 }
             }))
@@ -260,8 +297,18 @@ pub async fn run(
                 bytes: m.bytes.clone(),
                 points: m.points,
                 position_m: m.position_m,
+                judge_at_s: None,
             }))
         }
+    };
+    let truth = match &source {
+        Source::Sim(session) if config.downlink => Some(GroundTruth {
+            session,
+            labeller: Labeller::new(session.spec().layout.clone(), session.spec().robot, LabellerConfig::default()),
+            robot_id: id,
+            epoch_unix_ns: epoch,
+        }),
+        _ => None,
     };
     tokio::pin!(shutdown);
     for out in outgoing {
@@ -284,6 +331,9 @@ pub async fn run(
         if let Err(e) = publisher.put(out.bytes).await {
             report.publish_errors += 1;
             tracing::warn!(robot = id, "publish failed: {e}");
+        }
+        if let (Some(t_s), Some(truth)) = (out.judge_at_s, &truth) {
+            truth.judge(&downlink, t_s);
         }
     }
     report.encode_errors = encode_errors.load(Ordering::Relaxed);

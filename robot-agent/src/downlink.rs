@@ -6,6 +6,13 @@
 //!
 //! Arrival is stamped with the wall clock, like the server's clocks: agent and server must
 //! share one (one host, or hosts synchronised by PTP/NTP), not the agent's simulated clock.
+//!
+//! It also keeps the newest occupancy it holds, so the picture can be judged at the robot's
+//! own present ([`Downlink::judge`]): at each of its radar instants, the occupied voxels it
+//! holds within the radius are checked against the ground truth at that instant — other
+//! robots have moved since the capture, so a stale picture puts them in the wrong place — and
+//! against the ground truth at the capture, which separates what delay costs from what the
+//! model got wrong.
 
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
@@ -31,6 +38,56 @@ pub struct DownlinkReport {
     pub latency: Percentiles,
     /// The same, by the robot whose radar frame was the newest in the occupancy.
     pub latency_by_source: BTreeMap<u32, Percentiles>,
+    /// The held picture judged at the robot's radar instants.
+    pub neighbourhood: NeighbourhoodReport,
+}
+
+/// The occupancy a robot holds about its surroundings, judged at its own present: at each of
+/// its radar instants, the occupied voxels of the newest occupancy frame it holds, within the
+/// downlink radius of where it is.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct NeighbourhoodReport {
+    /// Instants judged (a picture was held).
+    pub instants: u64,
+    /// Instants before any occupancy had come back.
+    pub instants_without: u64,
+    /// Occupied voxels held within the radius, summed over the instants.
+    pub held_occupied: u64,
+    /// ... of them occupied in the ground truth at the instant.
+    pub correct_now: u64,
+    /// ... of them occupied in the ground truth at the held frame's capture.
+    pub correct_at_capture: u64,
+    /// The held picture's age at each instant: the instant − its newest sensor capture.
+    pub age: Percentiles,
+}
+
+impl NeighbourhoodReport {
+    /// Share of the held occupied voxels that are occupied now (None: none held).
+    pub fn precision_now(&self) -> Option<f64> {
+        (self.held_occupied > 0).then(|| self.correct_now as f64 / self.held_occupied as f64)
+    }
+
+    /// Share that were occupied when captured: the model's part of the error.
+    pub fn precision_at_capture(&self) -> Option<f64> {
+        (self.held_occupied > 0).then(|| self.correct_at_capture as f64 / self.held_occupied as f64)
+    }
+}
+
+/// The newest occupancy frame received: its capture and its occupied voxels' centres.
+#[derive(Debug, Clone)]
+struct Held {
+    capture_ns: i64,
+    occupied_m: Vec<[f64; 3]>,
+}
+
+#[derive(Debug, Default)]
+struct Judged {
+    instants: u64,
+    instants_without: u64,
+    held_occupied: u64,
+    correct_now: u64,
+    correct_at_capture: u64,
+    age: LatencyStats,
 }
 
 #[derive(Debug)]
@@ -43,6 +100,8 @@ struct State {
     nearby_occupied: u64,
     latency: LatencyStats,
     by_source: BTreeMap<u32, LatencyStats>,
+    held: Option<Held>,
+    judged: Judged,
 }
 
 /// Shared between the subscriber callback and the publishing loop (which moves the robot).
@@ -61,6 +120,8 @@ impl Downlink {
             nearby_occupied: 0,
             latency: LatencyStats::default(),
             by_source: BTreeMap::new(),
+            held: None,
+            judged: Judged::default(),
         })))
     }
 
@@ -89,6 +150,19 @@ impl Downlink {
             let ns = received_ns - latency.sensor_timestamp_ns;
             s.latency.record(received_ns, ns);
             s.by_source.entry(latency.sensor_robot_id).or_default().record(received_ns, ns);
+            // the newest picture is kept: a frame overtaken on the way replaces nothing
+            let capture_ns = latency.sensor_timestamp_ns;
+            if s.held.as_ref().is_none_or(|h| capture_ns > h.capture_ns) {
+                let v = f64::from(frame.voxel_size_m);
+                let centre = |i: i32| (f64::from(i) + 0.5) * v;
+                let occupied_m = frame
+                    .voxels
+                    .iter()
+                    .filter(|vx| vx.probability > frame.decision_threshold)
+                    .map(|vx| [centre(vx.ix), centre(vx.iy), centre(vx.iz)])
+                    .collect();
+                s.held = Some(Held { capture_ns, occupied_m });
+            }
         }
         if let Some([x, y]) = s.position_m {
             let (v, r2) = (f64::from(frame.voxel_size_m), s.radius_m * s.radius_m);
@@ -106,6 +180,46 @@ impl Downlink {
         }
     }
 
+    /// When the held picture was captured (its newest sensor time, server clock), if one is.
+    pub fn held_capture_ns(&self) -> Option<i64> {
+        self.state().held.as_ref().map(|h| h.capture_ns)
+    }
+
+    /// Judges the held picture at instant `now_ns` (wall clock) with the robot at
+    /// `position_m`: each occupied voxel within the radius against `occupied_now` and
+    /// `occupied_at_capture` (the ground truth at the instant and at `capture_ns`, the capture
+    /// [`Downlink::held_capture_ns`] gave; a newer picture that came in between is judged at
+    /// the next instant).
+    pub fn judge(
+        &self,
+        now_ns: i64,
+        position_m: [f64; 2],
+        capture_ns: Option<i64>,
+        occupied_now: impl Fn(&[f64; 3]) -> bool,
+        occupied_at_capture: impl Fn(&[f64; 3]) -> bool,
+    ) {
+        let Some(capture_ns) = capture_ns else {
+            self.state().judged.instants_without += 1;
+            return;
+        };
+        // copied out: the truth is evaluated outside the lock (the subscriber callback takes it)
+        let near: Vec<[f64; 3]> = {
+            let s = self.state();
+            let Some(h) = s.held.as_ref().filter(|h| h.capture_ns == capture_ns) else { return };
+            let (r2, [x, y]) = (s.radius_m * s.radius_m, position_m);
+            h.occupied_m.iter().filter(|c| (c[0] - x).powi(2) + (c[1] - y).powi(2) <= r2).copied().collect()
+        };
+        let now = near.iter().filter(|c| occupied_now(c)).count() as u64;
+        let then = near.iter().filter(|c| occupied_at_capture(c)).count() as u64;
+        let mut s = self.state();
+        let j = &mut s.judged;
+        j.instants += 1;
+        j.held_occupied += near.len() as u64;
+        j.correct_now += now;
+        j.correct_at_capture += then;
+        j.age.record(now_ns, now_ns - capture_ns);
+    }
+
     /// What was seen so far.
     pub fn report(&self) -> DownlinkReport {
         let s = self.state();
@@ -116,6 +230,14 @@ impl Downlink {
             nearby_occupied: s.nearby_occupied,
             latency: s.latency.all_time(),
             latency_by_source: s.by_source.iter().map(|(r, l)| (*r, l.all_time())).collect(),
+            neighbourhood: NeighbourhoodReport {
+                instants: s.judged.instants,
+                instants_without: s.judged.instants_without,
+                held_occupied: s.judged.held_occupied,
+                correct_now: s.judged.correct_now,
+                correct_at_capture: s.judged.correct_at_capture,
+                age: s.judged.age.all_time(),
+            },
         }
     }
 }
@@ -151,5 +273,39 @@ mod tests {
         assert_eq!((r.latency.count, r.latency.max_ns), (2, 7_000));
         assert_eq!(r.latency_by_source[&1].p50_ns, 3_000);
         assert_eq!(r.latency_by_source[&2].p50_ns, 7_000);
+    }
+
+    /// The held picture is judged where the robot is at the instant, against the truth then
+    /// and at the capture; an older frame arriving late does not replace a newer one.
+    #[test]
+    fn the_held_picture_is_judged_at_the_robots_present() {
+        let d = Downlink::new(1.0);
+        d.judge(10, [0.0, 0.0], d.held_capture_ns(), |_| true, |_| true);
+        assert_eq!((d.report().neighbourhood.instants, d.report().neighbourhood.instants_without), (0, 1));
+        let voxel = |ix, probability| OccupiedVoxel { ix, iy: 0, iz: 0, probability, ..Default::default() };
+        let frame = |sensor_ns| OccupancyFrame {
+            header: Some(cpml_proto::wire::header(0, 0, sensor_ns + 5)),
+            voxel_size_m: 0.1,
+            decision_threshold: 0.5,
+            // centres at x = 0.05, 0.55 (below the threshold), 0.95 and 2.05 m
+            voxels: vec![voxel(0, 0.9), voxel(5, 0.1), voxel(9, 0.8), voxel(20, 0.9)],
+            latency: Some(LatencyBreakdown { sensor_timestamp_ns: sensor_ns, ..Default::default() }),
+            ..Default::default()
+        };
+        d.receive(&prost::Message::encode_to_vec(&frame(1_000)), 2_000);
+        d.receive(&prost::Message::encode_to_vec(&frame(500)), 2_500); // overtaken: ignored
+        assert_eq!(d.held_capture_ns(), Some(1_000));
+        // at x = 0: the voxels at 0.05 and 0.95 m are within 1 m; "now" only the first is
+        // occupied (the second was another robot, gone since), at the capture both were
+        let capture = d.held_capture_ns();
+        d.judge(31_000, [0.0, 0.0], capture, |c| c[0] < 0.5, |_| true);
+        // at x = 2: only the voxel at 2.05 m, still occupied
+        d.judge(41_000, [2.0, 0.0], capture, |_| true, |_| true);
+        // a capture that is no longer the held one is not judged
+        d.judge(51_000, [2.0, 0.0], Some(7), |_| true, |_| true);
+        let n = d.report().neighbourhood;
+        assert_eq!((n.instants, n.held_occupied, n.correct_now, n.correct_at_capture), (2, 3, 2, 3));
+        assert_eq!((n.precision_now(), n.precision_at_capture()), (Some(2.0 / 3.0), Some(1.0)));
+        assert_eq!((n.age.count, n.age.max_ns), (2, 40_000));
     }
 }

@@ -29,7 +29,8 @@ pub struct Arrival {
     pub bytes: usize,
 }
 
-/// A fusion cycle's summary as seen by the observer.
+/// A fusion cycle's summary, or the occupancy frame a model made of it, as seen by the
+/// observer.
 #[derive(Debug, Clone)]
 pub struct CycleSeen {
     /// When the server published it (server clock).
@@ -40,6 +41,23 @@ pub struct CycleSeen {
     pub single_robot: bool,
     /// Its frames: (robot, seq, sensor time in the robot's clock).
     pub sources: Vec<(u32, u64, i64)>,
+}
+
+impl CycleSeen {
+    /// From a published message's latency breakdown, flag and sources.
+    fn of(
+        latency: Option<v1::LatencyBreakdown>,
+        received_ns: i64,
+        single_robot: bool,
+        sources: &[v1::SourceFrame],
+    ) -> Self {
+        CycleSeen {
+            published_ns: latency.map_or(received_ns, |l| l.published_ns),
+            received_ns,
+            single_robot,
+            sources: sources.iter().map(|f| (f.robot_id, f.seq, f.source_timestamp_ns)).collect(),
+        }
+    }
 }
 
 /// Where an observer callback files what it sees.
@@ -84,6 +102,8 @@ pub struct Observed {
     pub poses: Vec<Arrival>,
     /// Cycle summaries.
     pub cycles: Vec<CycleSeen>,
+    /// Occupancy frames (published after inference).
+    pub occupancy: Vec<CycleSeen>,
     /// The counts since the observer was declared.
     pub counts: ObservedCounts,
 }
@@ -94,6 +114,7 @@ pub struct Observer {
     radar: Sink<Arrival>,
     poses: Sink<Arrival>,
     cycles: Sink<CycleSeen>,
+    occupancy: Sink<CycleSeen>,
     counters: Arc<Counters>,
     _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
 }
@@ -141,32 +162,28 @@ impl Observer {
                 let Ok(g) = v1::GraphSummary::decode(&*s.payload().to_bytes()) else { return };
                 c.graph_summaries.fetch_add(1, Ordering::Relaxed);
                 if record {
-                    push(
-                        &sink,
-                        CycleSeen {
-                            published_ns: g.latency.map_or(received_ns, |l| l.published_ns),
-                            received_ns,
-                            single_robot: g.single_robot,
-                            sources: g.sources.iter().map(|f| (f.robot_id, f.seq, f.source_timestamp_ns)).collect(),
-                        },
-                    );
+                    push(&sink, CycleSeen::of(g.latency, received_ns, g.single_robot, &g.sources));
                 }
             })
             .await
             .map_err(subscribing)?;
         subscribers.push(sub);
-        let c = counters.clone();
+        let occupancy: Sink<CycleSeen> = Arc::default();
+        let (sink, c) = (occupancy.clone(), counters.clone());
         let sub = session
             .declare_subscriber(keys.occupancy_frame())
             .callback(move |s| {
-                if v1::OccupancyFrame::decode(&*s.payload().to_bytes()).is_ok() {
-                    c.occupancy_frames.fetch_add(1, Ordering::Relaxed);
+                let received_ns = unix_now_ns();
+                let Ok(f) = v1::OccupancyFrame::decode(&*s.payload().to_bytes()) else { return };
+                c.occupancy_frames.fetch_add(1, Ordering::Relaxed);
+                if record {
+                    push(&sink, CycleSeen::of(f.latency, received_ns, f.single_robot, &f.sources));
                 }
             })
             .await
             .map_err(subscribing)?;
         subscribers.push(sub);
-        Ok(Observer { record, radar, poses, cycles, counters, _subscribers: subscribers })
+        Ok(Observer { record, radar, poses, cycles, occupancy, counters, _subscribers: subscribers })
     }
 
     /// Whether arrivals are recorded.
@@ -197,6 +214,7 @@ impl Observer {
             radar: take(&self.radar),
             poses: take(&self.poses),
             cycles: take(&self.cycles),
+            occupancy: take(&self.occupancy),
             counts: self.counts(),
         }
     }

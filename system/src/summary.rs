@@ -86,6 +86,13 @@ pub struct RobotSummary {
     pub downlink_latency_us: LatencyUs,
     /// Occupied voxels within the robot's downlink radius, per frame received.
     pub nearby_occupied_per_frame: f64,
+    /// At its radar instants: the share of the occupied voxels it held nearby that were
+    /// occupied at that instant (ground truth, other robots where they were then).
+    pub held_precision_now: Option<f64>,
+    /// The same against the truth at the held picture's capture (the model's part).
+    pub held_precision_at_capture: Option<f64>,
+    /// Age of the held picture at its radar instants, µs.
+    pub held_age_us: LatencyUs,
 }
 
 /// What the demo ran, for the summary's header.
@@ -201,6 +208,9 @@ pub fn summarise(
                 occupancy_received: r.downlink.frames,
                 downlink_latency_us: LatencyUs::of(&r.downlink.latency),
                 nearby_occupied_per_frame: r.downlink.nearby_occupied as f64 / r.downlink.frames.max(1) as f64,
+                held_precision_now: r.downlink.neighbourhood.precision_now(),
+                held_precision_at_capture: r.downlink.neighbourhood.precision_at_capture(),
+                held_age_us: LatencyUs::of(&r.downlink.neighbourhood.age),
             }
         })
         .collect();

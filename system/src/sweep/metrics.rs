@@ -27,6 +27,8 @@ pub struct Observation {
     pub poses: Vec<Arrival>,
     /// Cycle summaries.
     pub cycles: Vec<CycleSeen>,
+    /// Occupancy frames (the cycles after inference).
+    pub occupancy: Vec<CycleSeen>,
 }
 
 impl Observation {
@@ -129,6 +131,13 @@ pub struct PointMetrics {
     /// Per cycle: the newest contributing frame's sensor time → published (the network and
     /// processing part; the server's own `end_to_end`).
     pub end_to_end_newest: LatencyMs,
+    /// Per fused frame: its sensor time → the occupancy frame holding it published (after
+    /// inference): what a robot acting on the shared picture waits, less the downlink.
+    #[serde(default)]
+    pub occupancy_e2e: LatencyMs,
+    /// Per occupancy frame: its newest contributing frame's sensor time → published.
+    #[serde(default)]
+    pub occupancy_e2e_newest: LatencyMs,
     /// Per budget (ms): fraction of sent frames not fused within it (lost ones count).
     pub deadline_miss: BTreeMap<String, f64>,
     /// Age of the newest fused sensor data at the observer, sampled every ms: mean.
@@ -172,13 +181,43 @@ pub struct RobotDownlink {
     pub p99_ms: Option<f64>,
     /// Largest, ms.
     pub max_ms: Option<f64>,
+    /// At the robot's radar instants, the share of the occupied voxels it held within its
+    /// downlink radius that were occupied then, at its present (ground truth at the instant:
+    /// other robots have moved since the capture).
+    #[serde(default)]
+    pub held_precision_now: Option<f64>,
+    /// The same against the ground truth at the held picture's capture: the model's part; the
+    /// gap to `held_precision_now` is what the picture's age cost.
+    #[serde(default)]
+    pub held_precision_at_capture: Option<f64>,
+    /// Occupied voxels held within the radius, mean over the instants.
+    #[serde(default)]
+    pub held_voxels_mean: Option<f64>,
+    /// Age of the held picture at the robot's radar instants (instant − its newest capture),
+    /// median and 99th percentile, ms.
+    #[serde(default)]
+    pub age_p50_ms: Option<f64>,
+    /// ... 99th percentile.
+    #[serde(default)]
+    pub age_p99_ms: Option<f64>,
 }
 
 impl RobotDownlink {
     /// From an agent's downlink report.
-    pub fn of(frames: u64, latency: &cpml_stats::Percentiles) -> RobotDownlink {
-        let ms = |ns: u64| (latency.count > 0).then(|| ns as f64 / 1e6);
-        RobotDownlink { frames, p50_ms: ms(latency.p50_ns), p99_ms: ms(latency.p99_ns), max_ms: ms(latency.max_ns) }
+    pub fn of(d: &robot_agent::downlink::DownlinkReport) -> RobotDownlink {
+        let ms = |p: &cpml_stats::Percentiles, ns: u64| (p.count > 0).then(|| ns as f64 / 1e6);
+        let (latency, n) = (&d.latency, &d.neighbourhood);
+        RobotDownlink {
+            frames: d.frames,
+            p50_ms: ms(latency, latency.p50_ns),
+            p99_ms: ms(latency, latency.p99_ns),
+            max_ms: ms(latency, latency.max_ns),
+            held_precision_now: n.precision_now(),
+            held_precision_at_capture: n.precision_at_capture(),
+            held_voxels_mean: (n.instants > 0).then(|| n.held_occupied as f64 / n.instants as f64),
+            age_p50_ms: ms(&n.age, n.age.p50_ns),
+            age_p99_ms: ms(&n.age, n.age.p99_ns),
+        }
     }
 }
 
@@ -219,27 +258,35 @@ pub fn measure(obs: &Observation, budgets_ms: &[f64]) -> PointMetrics {
     let radar_delivery = delivery(&radar);
 
     // each frame's first fusion (a frame is fused once; the earliest publication counts)
-    let mut fused: HashMap<(u32, u64), (i64, bool)> = HashMap::new();
-    for c in &obs.cycles {
-        for &(robot, seq, stamp) in &c.sources {
-            if !in_window(stamp - offset(robot)) {
-                continue;
-            }
-            let latency = c.published_ns - (stamp - offset(robot));
-            let e = fused.entry((robot, seq)).or_insert((latency, !c.single_robot));
-            if latency < e.0 {
-                *e = (latency, !c.single_robot);
+    let first_publication = |cycles: &[CycleSeen]| {
+        let mut fused: HashMap<(u32, u64), (i64, bool)> = HashMap::new();
+        for c in cycles {
+            for &(robot, seq, stamp) in &c.sources {
+                if !in_window(stamp - offset(robot)) {
+                    continue;
+                }
+                let latency = c.published_ns - (stamp - offset(robot));
+                let e = fused.entry((robot, seq)).or_insert((latency, !c.single_robot));
+                if latency < e.0 {
+                    *e = (latency, !c.single_robot);
+                }
             }
         }
-    }
+        fused
+    };
+    let newest_latencies = |cycles: &[CycleSeen]| -> Vec<i64> {
+        cycles
+            .iter()
+            .filter_map(|c| c.sources.iter().map(|(r, _, s)| s - offset(*r)).max().map(|g| (c.published_ns, g)))
+            .filter(|(_, g)| in_window(*g))
+            .map(|(p, g)| p - g)
+            .collect()
+    };
+    let fused = first_publication(&obs.cycles);
     let mut e2e: Vec<i64> = fused.values().map(|(l, _)| *l).collect();
-    let mut newest_e2e: Vec<i64> = obs
-        .cycles
-        .iter()
-        .filter_map(|c| c.sources.iter().map(|(r, _, s)| s - offset(*r)).max().map(|g| (c.published_ns, g)))
-        .filter(|(_, g)| in_window(*g))
-        .map(|(p, g)| p - g)
-        .collect();
+    let mut newest_e2e = newest_latencies(&obs.cycles);
+    let mut occupancy_e2e: Vec<i64> = first_publication(&obs.occupancy).values().map(|(l, _)| *l).collect();
+    let mut occupancy_newest = newest_latencies(&obs.occupancy);
     let paired = fused.values().filter(|(_, p)| *p).count() as f64;
     // a set counts in the window of its newest frame, as the end-to-end figures do
     let sets: Vec<usize> = obs
@@ -313,6 +360,8 @@ pub fn measure(obs: &Observation, budgets_ms: &[f64]) -> PointMetrics {
         uplink_pose: uplink(&obs.poses),
         end_to_end: LatencyMs::of(&mut e2e),
         end_to_end_newest: LatencyMs::of(&mut newest_e2e),
+        occupancy_e2e: LatencyMs::of(&mut occupancy_e2e),
+        occupancy_e2e_newest: LatencyMs::of(&mut occupancy_newest),
         deadline_miss,
         aoi_mean_ms,
         aoi_p99_ms: aoi.p99,
@@ -431,7 +480,8 @@ mod tests {
 
     /// Hand-built: robot 1 sends seq 0..=9 every 10 ms, seq 3 is lost; each frame arrives
     /// 2 ms later; frames are fused in pairs with robot 2's, published 5 ms after the newer
-    /// sensor time; seq 9 of robot 1 is fused alone 30 ms late.
+    /// sensor time; seq 9 of robot 1 is fused alone 30 ms late. Occupancy follows each summary
+    /// by 4 ms, except seq 5's.
     #[test]
     fn delivery_pairing_deadlines_and_age_of_information() {
         let mut obs = Observation { window_ns: (0, 100_000_000), robots: 2, ..Default::default() };
@@ -448,6 +498,16 @@ mod tests {
             };
             let (published, single) =
                 if seq == 9 { ((t + 30) * 1_000_000, false) } else { ((t + 5) * 1_000_000, seq == 3) };
+            // the model's occupancy for the cycle comes 4 ms after its summary (seq 5's is dropped)
+            if seq != 5 {
+                let occupied = published + 4_000_000;
+                obs.occupancy.push(CycleSeen {
+                    published_ns: occupied,
+                    received_ns: occupied,
+                    single_robot: single,
+                    sources: sources.clone(),
+                });
+            }
             obs.cycles.push(CycleSeen {
                 published_ns: published,
                 received_ns: published,
@@ -456,6 +516,9 @@ mod tests {
             });
         }
         let m = measure(&obs, &[1.0, 10.0, 50.0]);
+        // the occupancy figures: 9 frames, 17 frame memberships (seq 5's two left out)
+        assert_eq!((m.occupancy_e2e_newest.n, m.occupancy_e2e_newest.p50), (9, Some(9.0)));
+        assert_eq!((m.occupancy_e2e.n, m.occupancy_e2e.max), (17, Some(34.0)));
         assert_eq!(m.radar_delivery, Delivery { sent: 20, received: 19, ratio: 0.95 });
         assert_eq!(m.uplink_radar.p50, Some(2.0));
         // 18 paired frames (seq 3 of robot 2 went alone, seq 3 of robot 1 never arrived)

@@ -449,11 +449,8 @@ impl SweepSpec {
             }
         };
         let report = system.stop().await?;
-        let downlinks: BTreeMap<u32, RobotDownlink> = report
-            .agents
-            .iter()
-            .map(|a| (a.robot_id, RobotDownlink::of(a.downlink.frames, &a.downlink.latency)))
-            .collect();
+        let downlinks: BTreeMap<u32, RobotDownlink> =
+            report.agents.iter().map(|a| (a.robot_id, RobotDownlink::of(&a.downlink))).collect();
         let o = report.observed;
         // the agents' clocks are exact: no offsets
         let obs = Observation {
@@ -463,6 +460,7 @@ impl SweepSpec {
             radar: o.radar,
             poses: o.poses,
             cycles: o.cycles,
+            occupancy: o.occupancy,
         };
         self.point_result(condition, profile, &obs, report.links, f1, downlinks)
     }
@@ -519,6 +517,7 @@ impl SweepSpec {
             radar: o.radar,
             poses: o.poses,
             cycles: o.cycles,
+            occupancy: o.occupancy,
         };
         self.point_result(condition, profile, &obs, links, f1, BTreeMap::new())
     }

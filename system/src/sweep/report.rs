@@ -208,6 +208,10 @@ impl SweepReport {
             "e2e_max_ms",
             "e2e_newest_p50_ms",
             "e2e_newest_p99_ms",
+            "occupancy_e2e_p50_ms",
+            "occupancy_e2e_p99_ms",
+            "occupancy_e2e_newest_p50_ms",
+            "occupancy_e2e_newest_p99_ms",
             "aoi_mean_ms",
             "aoi_p99_ms",
             "model_uplink_p99_ms",
@@ -249,6 +253,10 @@ impl SweepReport {
                 o(m.end_to_end.max),
                 o(m.end_to_end_newest.p50),
                 o(m.end_to_end_newest.p99),
+                o(m.occupancy_e2e.p50),
+                o(m.occupancy_e2e.p99),
+                o(m.occupancy_e2e_newest.p50),
+                o(m.occupancy_e2e_newest.p99),
                 o(m.aoi_mean_ms),
                 o(m.aoi_p99_ms),
                 o(p.model.latency.p99),
@@ -292,18 +300,18 @@ impl SweepReport {
     pub fn to_markdown(&self) -> String {
         let f = |v: Option<f64>, digits: usize| v.map_or("–".to_owned(), |v| format!("{v:.digits$}"));
         let mut s = String::from(
-            "| profile | transport | delivery | paired | complete sets | occupancy F1 | uplink p50 ms | uplink p99 ms | e2e newest p99 ms | e2e per frame p99 ms | AoI mean ms | AoI p99 ms | model uplink p99.999 ms | model loss |",
+            "| profile | transport | delivery | paired | complete sets | occupancy F1 | uplink p50 ms | uplink p99 ms | e2e newest p99 ms | e2e per frame p99 ms | occupancy newest p99 ms | occupancy per frame p99 ms | AoI mean ms | AoI p99 ms | model uplink p99.999 ms | model loss |",
         );
         for b in &self.budgets_ms {
             s += &format!(" miss {b} ms |");
         }
         s += "\n|";
-        s += &" --- |".repeat(14 + self.budgets_ms.len());
+        s += &" --- |".repeat(16 + self.budgets_ms.len());
         s += "\n";
         for p in &self.points {
             let m = &p.live;
             s += &format!(
-                "| {} | {} | {:.4} | {:.3} | {:.3} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1e} |",
+                "| {} | {} | {:.4} | {:.3} | {:.3} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1e} |",
                 match p.instrument_drops() {
                     0 => p.condition.label(),
                     n => format!("{} (instrument lost {n})", p.condition.label()),
@@ -317,6 +325,8 @@ impl SweepReport {
                 f(m.uplink_radar.p99, 2),
                 f(m.end_to_end_newest.p99, 2),
                 f(m.end_to_end.p99, 2),
+                f(m.occupancy_e2e_newest.p99, 2),
+                f(m.occupancy_e2e.p99, 2),
                 f(m.aoi_mean_ms, 1),
                 f(m.aoi_p99_ms, 1),
                 f(p.model.latency.p99_999, 2),
@@ -346,12 +356,12 @@ impl SweepReport {
             }
         }
         s += "\nPer robot (a robot on a worse link shows in its own row):\n\n";
-        s += "| profile | transport | robot | delivery | paired | uplink p50 ms | uplink p99 ms | e2e per frame p99 ms | back at the robot p50 ms | back at the robot p99 ms |\n";
-        s += &format!("|{}\n", " --- |".repeat(10));
+        s += "| profile | transport | robot | delivery | paired | uplink p50 ms | uplink p99 ms | e2e per frame p99 ms | back at the robot p50 ms | back at the robot p99 ms | held age p50 ms | held age p99 ms | held precision now | held precision at capture |\n";
+        s += &format!("|{}\n", " --- |".repeat(14));
         for p in &self.points {
             for (robot, r) in &p.live.per_robot {
                 s += &format!(
-                    "| {} | {} | {robot} | {:.4} | {:.3} | {} | {} | {} | {} | {} |\n",
+                    "| {} | {} | {robot} | {:.4} | {:.3} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
                     p.condition.label(),
                     p.condition.transport,
                     r.radar_delivery.ratio,
@@ -360,7 +370,11 @@ impl SweepReport {
                     f(r.uplink_radar.p99, 2),
                     f(r.end_to_end.p99, 2),
                     f(r.downlink.as_ref().and_then(|d| d.p50_ms), 2),
-                    f(r.downlink.as_ref().and_then(|d| d.p99_ms), 2)
+                    f(r.downlink.as_ref().and_then(|d| d.p99_ms), 2),
+                    f(r.downlink.as_ref().and_then(|d| d.age_p50_ms), 1),
+                    f(r.downlink.as_ref().and_then(|d| d.age_p99_ms), 1),
+                    f(r.downlink.as_ref().and_then(|d| d.held_precision_now), 3),
+                    f(r.downlink.as_ref().and_then(|d| d.held_precision_at_capture), 3)
                 );
             }
         }
