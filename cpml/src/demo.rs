@@ -15,6 +15,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use cpml_proto::keys::Keys;
 use cpml_sim::ClockModel;
 use cpml_system::summary::{resident_mib, summarise, DemoRun, DemoSummary};
+use cpml_system::sweep::metrics::ClockWatch;
 use cpml_system::{LinkSpec, Network, RunningSystem, System, SystemSpec};
 use cpml_world::Layout;
 use fusion_server::config::FusionServerConfig;
@@ -130,6 +131,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
     };
     let mut system = System::start(spec).await.with_context(|| format!("starting on {}", args.listen.join(",")))?;
     system.shutdown().trigger_on_signals();
+    let clock_watch = ClockWatch::start();
     print_banner(&args, &system);
 
     let bar = ProgressBar::new((args.seconds * 10.0) as u64)
@@ -146,6 +148,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         return Err(e.into());
     }
     tokio::time::sleep(Duration::from_millis(200)).await; // the last frames' deadlines
+    let clock_slew_ppm = clock_watch.slew_ppm();
     if args.linger > 0.0 && !system.shutdown().is_triggered() {
         bar.suspend(|| {
             println!(
@@ -178,6 +181,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         seed: args.session.seed,
         codec: args.codec,
         listen,
+        clock_slew_ppm,
     };
     // the system started the clocks' drift at its start
     let clocks = clocks.into_iter().map(|(id, c)| (id, ClockModel { epoch_ns: report.epoch_ns, ..c })).collect();
@@ -241,6 +245,12 @@ async fn progress(hub: &zenoh::Session, keys: &Keys, bar: &ProgressBar, seconds:
 }
 
 fn print_summary(s: &DemoSummary) {
+    if s.run.clock_slew_ppm.abs() > ClockWatch::FLAG_PPM {
+        println!(
+            "warning: the wall clock ran {:+.0} ppm against the monotonic clock during the run (a time daemon slewing it): the latency figures below drift by that rate",
+            s.run.clock_slew_ppm
+        );
+    }
     println!(
         "{:<6} {:>11} {:>10} {:>8} {:>10} {:>12} {:>22}",
         "robot", "radar sent", "poses sent", "pts/fr", "bytes/fr", "lateness ms", "clock est. error µs"

@@ -110,6 +110,9 @@ pub struct DemoRun {
     pub codec: CodecName,
     /// Where other programs could join.
     pub listen: Vec<String>,
+    /// How fast the wall clock ran against the monotonic clock while the agents ran, ppm
+    /// (beyond 100 the latency figures drift by that rate: an NTP or chrony slew).
+    pub clock_slew_ppm: f64,
 }
 
 /// The demo summary (also written by `--json`).

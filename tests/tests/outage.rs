@@ -32,6 +32,8 @@ struct Outcome {
     before: v1::ServerStats,
     /// One live window (10 s) after robot 1's backlog was through.
     after: v1::ServerStats,
+    /// From `before` to `after`.
+    outage_to_after: Duration,
     /// The run's largest agent → server latency, ms.
     all_time_max_ms: f64,
 }
@@ -58,6 +60,7 @@ async fn outage_of_robot1(transport: Transport) -> Outcome {
 
     tokio::time::sleep(Duration::from_secs(5)).await;
     let before = stats(&hub, &keys).await;
+    let before_at = Instant::now();
     control::set_profile(&hub, &keys, "robot1", &outage, Duration::from_secs(2)).await.expect("the outage starts");
     tokio::time::sleep(Duration::from_secs(5)).await;
     while summaries.try_recv().ok().flatten().is_some() {} // what came during the outage
@@ -73,14 +76,25 @@ async fn outage_of_robot1(transport: Transport) -> Outcome {
     };
     // a subscriber nobody reads fills its channel and then stalls the session: gone first
     summaries.undeclare().await.unwrap();
-    // "back" is robot 1's first frame in a set; over TCP the rest of its backlog that is still
-    // within the pairing window is fused in the next ≈ 0.5 s: wait a window past that too
-    tokio::time::sleep(Duration::from_secs(12)).await;
+    // "back" is robot 1's first frame in a set; over TCP more of its backlog may still come
+    // (stale, or fused late while within the pairing window): wait until the stale count has
+    // held still for 2 s, then one live window (10 s) and a margin past that
+    let (mut stale, mut still_since) = (stats(&hub, &keys).await.counters["stale"], Instant::now());
+    while still_since.elapsed() < Duration::from_secs(2) {
+        tokio::time::sleep(Duration::from_millis(250)).await;
+        let now = stats(&hub, &keys).await.counters["stale"];
+        if now != stale {
+            (stale, still_since) = (now, Instant::now());
+        }
+        assert!(ended.elapsed() < Duration::from_secs(30), "robot 1's backlog is still arriving");
+    }
+    tokio::time::sleep(Duration::from_secs(11)).await;
     let after = stats(&hub, &keys).await;
+    let outage_to_after = before_at.elapsed();
     hub.close().await.unwrap();
     let report = system.stop().await.expect("the system stops");
     let all_time_max_ms = report.server.latency["agent_to_server"].max_ns as f64 / 1e6;
-    Outcome { back, before, after, all_time_max_ms }
+    Outcome { back, before, after, outage_to_after, all_time_max_ms }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -105,7 +119,7 @@ async fn after_a_five_second_outage_the_robot_is_back_soon_and_the_figures_forge
             assert!(a <= (3.0 * b).max(b + 30.0), "{transport:?} {stage}: p99 {b:.1} ms before, {a:.1} ms after");
         }
         let cycles = |s: &v1::ServerStats| s.counters["cycles"];
-        let per_s = (cycles(&o.after) - cycles(&o.before)) as f64 / (10.0 + o.back.as_secs_f64() + 12.0);
+        let per_s = (cycles(&o.after) - cycles(&o.before)) as f64 / o.outage_to_after.as_secs_f64();
         assert!(per_s < 33.0, "{transport:?}: {per_s:.1} cycles/s: the backlog made cycles of its own");
         if transport == Transport::Tcp {
             assert!(o.after.counters["stale"] >= 100, "the backlog was fused: {:?}", o.after.counters);

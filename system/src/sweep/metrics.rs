@@ -49,6 +49,41 @@ impl Observation {
     }
 }
 
+/// The wall clock against the monotonic clock over a point: agents schedule their messages on
+/// the monotonic clock (mapped from the wall clock once, at their start) while sensor stamps
+/// and arrivals are wall-clock times, so a wall clock being slewed (NTP, chrony) during a point
+/// shows up as latency that grows through the run. Measured, a point can say so.
+#[derive(Debug, Clone, Copy)]
+pub struct ClockWatch {
+    monotonic: std::time::Instant,
+    wall_ns: i64,
+}
+
+impl ClockWatch {
+    /// Beyond this many ppm a point's latencies are flagged (1 ms over 10 s).
+    pub const FLAG_PPM: f64 = 100.0;
+
+    /// Starts watching now.
+    pub fn start() -> Self {
+        ClockWatch { monotonic: std::time::Instant::now(), wall_ns: cpml_endpoint::unix_now_ns() }
+    }
+
+    /// How fast the wall clock ran against the monotonic clock since the start, ppm.
+    pub fn slew_ppm(&self) -> f64 {
+        let mono_ns = self.monotonic.elapsed().as_nanos() as f64;
+        slew_ppm(mono_ns, (cpml_endpoint::unix_now_ns() - self.wall_ns) as f64)
+    }
+}
+
+/// Wall-clock rate against the monotonic clock, ppm, from the two clocks' elapsed ns (0 for a
+/// span too short to tell).
+pub fn slew_ppm(monotonic_ns: f64, wall_ns: f64) -> f64 {
+    if monotonic_ns < 1e8 {
+        return 0.0;
+    }
+    (wall_ns - monotonic_ns) / monotonic_ns * 1e6
+}
+
 /// Latency percentiles, ms; a tail quantile q is given only when the sample has at least one
 /// value beyond it (n·(1 − q) ≥ 1).
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
@@ -538,6 +573,16 @@ mod tests {
         assert_eq!(r2.radar_delivery, Delivery { sent: 10, received: 10, ratio: 1.0 });
         assert!((r1.pairing_success - 0.9).abs() < 1e-12 && (r2.pairing_success - 0.9).abs() < 1e-12);
         assert_eq!((r1.uplink_radar.p50, r1.end_to_end.p50, r1.end_to_end.max), (Some(2.0), Some(5.0), Some(30.0)));
+    }
+
+    #[test]
+    fn a_slewed_wall_clock_is_measured_in_ppm() {
+        assert_eq!(slew_ppm(10e9, 10e9), 0.0);
+        assert!((slew_ppm(10e9, 10.05e9) - 5000.0).abs() < 1e-6);
+        assert!((slew_ppm(2e9, 1.9998e9) + 100.0).abs() < 1e-6);
+        assert_eq!(slew_ppm(1e6, 2e6), 0.0, "too short to tell");
+        let watch = ClockWatch::start();
+        assert!(watch.slew_ppm().abs() < ClockWatch::FLAG_PPM);
     }
 
     #[test]

@@ -32,7 +32,7 @@ use robot_agent::config::AgentConfig;
 use crate::error::SystemError;
 use crate::observer::Observer;
 use crate::system::{LinkSpec, System, SystemSpec};
-use metrics::{measure, model_latency, online_f1, Observation, RobotDownlink};
+use metrics::{measure, model_latency, online_f1, ClockWatch, Observation, RobotDownlink};
 use report::{Condition, EventOutcome, LinkEvent, ModelTail, PointResult, SweepReport};
 
 /// Why a sweep could not be planned or run.
@@ -409,6 +409,7 @@ impl SweepSpec {
             ..Default::default()
         };
         let mut system = System::start(spec).await?;
+        let clocks = ClockWatch::start();
         let epoch = system.epoch_ns();
         let keys = system.keys().clone();
         let measured = async {
@@ -448,6 +449,7 @@ impl SweepSpec {
                 return Err(e);
             }
         };
+        let slew_ppm = clocks.slew_ppm();
         let report = system.stop().await?;
         let downlinks: BTreeMap<u32, RobotDownlink> =
             report.agents.iter().map(|a| (a.robot_id, RobotDownlink::of(&a.downlink))).collect();
@@ -462,7 +464,8 @@ impl SweepSpec {
             cycles: o.cycles,
             occupancy: o.occupancy,
         };
-        self.point_result(condition, profile, &obs, report.links, f1, downlinks)
+        let result = self.point_result(condition, profile, &obs, report.links, f1, downlinks)?;
+        Ok(PointResult { clock_slew_ppm: slew_ppm, ..result })
     }
 
     /// One point against a deployed system, over Zenoh alone: set the links' profile, wait the
@@ -487,14 +490,16 @@ impl SweepSpec {
             tokio::time::sleep(Duration::from_secs_f64(self.warmup_s)).await;
             observer.clear();
             let before = server_stats(&d.session, &d.keys).await;
+            let clocks = ClockWatch::start();
             let t0 = unix_now_ns();
             let window = tokio::time::sleep(Duration::from_secs_f64(self.seconds));
             let (_, played) = tokio::join!(window, play(&d.session, &d.keys, t0, &steps));
             let t1 = unix_now_ns();
+            let slew_ppm = clocks.slew_ppm();
             tokio::time::sleep(Duration::from_millis(500)).await; // in-window frames still on their way
-            (before, (t0, t1), played)
+            (before, (t0, t1), played, slew_ppm)
         };
-        let (before, window, played) = tokio::select! {
+        let (before, window, played, slew_ppm) = tokio::select! {
             w = observe => w,
             _ = ticker(started, self.warmup_s + self.seconds + 0.5, tick) => unreachable!("the ticker never ends"),
         };
@@ -519,7 +524,8 @@ impl SweepSpec {
             cycles: o.cycles,
             occupancy: o.occupancy,
         };
-        self.point_result(condition, profile, &obs, links, f1, BTreeMap::new())
+        let result = self.point_result(condition, profile, &obs, links, f1, BTreeMap::new())?;
+        Ok(PointResult { clock_slew_ppm: slew_ppm, ..result })
     }
 
     /// The figures of one point from what the observer saw (and, in process, what came back
@@ -565,6 +571,7 @@ impl SweepSpec {
             occupancy_f1,
             uplink_cdf_ms: thin(&uplink, 400),
             events,
+            clock_slew_ppm: 0.0,
         })
     }
 }

@@ -118,6 +118,10 @@ pub struct PointResult {
     /// What each scheduled link event did.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub events: Vec<EventOutcome>,
+    /// How fast the wall clock ran against the monotonic clock during the point, ppm: beyond
+    /// [`crate::sweep::metrics::ClockWatch::FLAG_PPM`] the latencies are off by the slew.
+    #[serde(default)]
+    pub clock_slew_ppm: f64,
 }
 
 /// The whole sweep (sweep.json).
@@ -165,7 +169,17 @@ impl PointResult {
         ) + &match self.instrument_drops() {
             0 => String::new(),
             n => format!(" — the instrument lost {n} datagrams"),
-        }
+        } + &self.clock_warning().map_or(String::new(), |w| format!(" — {w}"))
+    }
+
+    /// Says so when the wall clock was slewed during the point.
+    pub fn clock_warning(&self) -> Option<String> {
+        (self.clock_slew_ppm.abs() > crate::sweep::metrics::ClockWatch::FLAG_PPM).then(|| {
+            format!(
+                "the wall clock ran {:+.0} ppm against the monotonic clock: latencies drift by that much",
+                self.clock_slew_ppm
+            )
+        })
     }
 
     /// Datagrams the links' instrument itself lost at this point (kernel receive-buffer
@@ -219,6 +233,7 @@ impl SweepReport {
             "model_loss",
             "occupancy_f1",
             "instrument_drops",
+            "clock_slew_ppm",
             "pinned_links",
         ]
         .into_iter()
@@ -264,6 +279,7 @@ impl SweepReport {
                 format!("{}", p.model.loss),
                 o(p.occupancy_f1),
                 p.instrument_drops().to_string(),
+                format!("{:.1}", p.clock_slew_ppm),
                 p.condition.pinned.iter().map(|(r, n)| format!("robot{r}={n}")).collect::<Vec<_>>().join(";"),
             ];
             row.extend(self.budgets_ms.iter().map(|b| format!("{}", p.deadline_miss(*b))));
@@ -312,10 +328,15 @@ impl SweepReport {
             let m = &p.live;
             s += &format!(
                 "| {} | {} | {:.4} | {:.3} | {:.3} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1e} |",
-                match p.instrument_drops() {
-                    0 => p.condition.label(),
-                    n => format!("{} (instrument lost {n})", p.condition.label()),
-                },
+                p.condition.label()
+                    + &match p.instrument_drops() {
+                        0 => String::new(),
+                        n => format!(" (instrument lost {n})"),
+                    }
+                    + &match p.clock_warning() {
+                        None => String::new(),
+                        Some(_) => format!(" (wall clock slewed {:+.0} ppm)", p.clock_slew_ppm),
+                    },
                 p.condition.transport,
                 m.radar_delivery.ratio,
                 m.pairing_success,
