@@ -137,6 +137,10 @@ impl Link {
     /// Replaces the profile at run time (packets in flight keep their schedule).
     pub fn set_profile(&mut self, profile: DirectionProfile) -> Result<(), ProfileError> {
         profile.validate()?;
+        // a cursor into one trace means nothing in another
+        if profile.delivery_trace != self.profile.delivery_trace {
+            self.opportunities = OpportunityCursor::default();
+        }
         self.profile = profile;
         Ok(())
     }

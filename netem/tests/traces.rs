@@ -40,6 +40,19 @@ fn a_delivery_trace_releases_packets_at_its_opportunities() {
 }
 
 #[test]
+fn a_new_delivery_trace_starts_from_its_own_opportunities() {
+    let dense = DeliveryTrace { file: None, opportunities_ms: (1..=100).flat_map(|t| [t; 8]).collect() };
+    let sparse = DeliveryTrace { file: None, opportunities_ms: vec![10, 20] };
+    let mut link = Link::new(DirectionProfile { delivery_trace: Some(dense), ..Default::default() }, 1).unwrap();
+    for _ in 0..600 {
+        link.send(0, packet(1500)); // 600 of the dense trace's 800 opportunities used
+    }
+    link.set_profile(DirectionProfile { delivery_trace: Some(sparse), ..Default::default() }).unwrap();
+    // the sparse trace's first opportunity after 1 s is its own (1 000 + 10 ms), not its 600th
+    assert_eq!(link.send(1_000_000_000, packet(100)), Fate::Scheduled(1_010_000_000));
+}
+
+#[test]
 fn a_delay_trace_replays_each_packets_delay_and_loss() {
     let rows: Vec<TraceRow> = (0..50)
         .map(|i| TraceRow { t_ms: i as f64, delay_ms: (i % 7 != 3).then_some(1.0 + (i * 37 % 11) as f64 * 0.25) })
