@@ -42,10 +42,11 @@ pub struct SweepArgs {
     /// with --deployed the link must be among --links).
     #[arg(long, value_name = "robotN=PROFILE@FROM-TO", value_delimiter = ',', value_parser = parse_event)]
     schedule: Vec<LinkEvent>,
-    /// How the in-process links' delivery threads are scheduled: `realtime` (SCHED_FIFO where
-    /// permitted, so a busy machine cannot delay a due delivery; the report says if it was
-    /// refused) or `normal`.
-    #[arg(long, value_enum, default_value_t = LinkClass::Realtime)]
+    /// How the in-process links' delivery threads are scheduled: `normal`, or `realtime`
+    /// (SCHED_FIFO where permitted, so a busy machine cannot delay a due delivery; the report
+    /// says if it was refused). Real time is for a measurement that has the machine to itself:
+    /// its spinning threads take CPU from everything else running beside it.
+    #[arg(long, value_enum, default_value_t = LinkClass::Normal)]
     link_class: LinkClass,
     /// Deadline budgets, ms, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1,10,25,50")]
