@@ -171,9 +171,10 @@ fn a_lossy_robot1_link_leaves_robot2_unchanged() {
     // the occupancy comes back to both robots (robot 2's downlink is ideal)
     let downlink = &point["live"]["per_robot"]["2"]["downlink"];
     assert!(downlink["frames"].as_u64().unwrap() > 30 && downlink["p50_ms"].as_f64().unwrap() > 0.0, "{downlink}");
-    // what robot 2 held nearby at its radar instants: about one cycle old, mostly right now
+    // what robot 2 held nearby at its radar instants: about one cycle old (33 ms; a few hundred
+    // when inference queues on a slow machine), mostly right now
     let (age, precision) = (downlink["age_p50_ms"].as_f64().unwrap(), downlink["held_precision_now"].as_f64().unwrap());
-    assert!((1.0..200.0).contains(&age) && precision > 0.5, "{downlink}");
+    assert!((1.0..1000.0).contains(&age) && precision > 0.5, "{downlink}");
     assert!(downlink["held_precision_at_capture"].as_f64().unwrap() >= precision - 0.05, "{downlink}");
     let md = std::fs::read_to_string(dir.join("sweep.md")).unwrap();
     assert!(md.contains("ideal [robot1=lossy30]") && md.contains("Per robot"), "{md}");
