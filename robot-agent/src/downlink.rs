@@ -80,13 +80,10 @@ struct Held {
     occupied_m: Vec<[f64; 3]>,
 }
 
+/// The judged counts, with the age kept as a distribution until reported.
 #[derive(Debug, Default)]
 struct Judged {
-    instants: u64,
-    instants_without: u64,
-    held_occupied: u64,
-    correct_now: u64,
-    correct_at_capture: u64,
+    counts: NeighbourhoodReport,
     age: LatencyStats,
 }
 
@@ -199,7 +196,7 @@ impl Downlink {
         occupied_at_capture: impl Fn(&[f64; 3]) -> bool,
     ) {
         let Some(capture_ns) = capture_ns else {
-            self.state().judged.instants_without += 1;
+            self.state().judged.counts.instants_without += 1;
             return;
         };
         // copied out: the truth is evaluated outside the lock (the subscriber callback takes it)
@@ -213,10 +210,10 @@ impl Downlink {
         let then = near.iter().filter(|c| occupied_at_capture(c)).count() as u64;
         let mut s = self.state();
         let j = &mut s.judged;
-        j.instants += 1;
-        j.held_occupied += near.len() as u64;
-        j.correct_now += now;
-        j.correct_at_capture += then;
+        j.counts.instants += 1;
+        j.counts.held_occupied += near.len() as u64;
+        j.counts.correct_now += now;
+        j.counts.correct_at_capture += then;
         j.age.record(now_ns, now_ns - capture_ns);
     }
 
@@ -230,14 +227,7 @@ impl Downlink {
             nearby_occupied: s.nearby_occupied,
             latency: s.latency.all_time(),
             latency_by_source: s.by_source.iter().map(|(r, l)| (*r, l.all_time())).collect(),
-            neighbourhood: NeighbourhoodReport {
-                instants: s.judged.instants,
-                instants_without: s.judged.instants_without,
-                held_occupied: s.judged.held_occupied,
-                correct_now: s.judged.correct_now,
-                correct_at_capture: s.judged.correct_at_capture,
-                age: s.judged.age.all_time(),
-            },
+            neighbourhood: NeighbourhoodReport { age: s.judged.age.all_time(), ..s.judged.counts.clone() },
         }
     }
 }

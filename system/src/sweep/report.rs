@@ -298,6 +298,7 @@ impl SweepReport {
         let realtime = links.iter().filter(|l| l.scheduling.realtime).count();
         let mut refused: Vec<&str> =
             links.iter().flat_map(|l| l.scheduling.refused.iter().map(String::as_str)).collect();
+        refused.sort_unstable();
         refused.dedup();
         let mut s = match (realtime, links.len()) {
             (0, _) => "\nLinks' delivery threads: all in the normal class.\n".to_owned(),
