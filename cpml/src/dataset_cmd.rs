@@ -26,7 +26,9 @@ pub struct BuildArgs {
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
     /// Protocol: `thesis` (the shipped 34 sessions), `fleet` (the same with 2, 4 and 8
-    /// robots; needs --features fleet) or a protocol TOML file.
+    /// robots; needs --features fleet), `layout-out` (train on generated layouts and layouts 1
+    /// and 2, test on layout 3 and unseen generated ones; needs --features fleet) or a protocol
+    /// TOML file.
     #[arg(long, default_value = "thesis")]
     protocol: String,
     /// Frames per graph: 1 (T1), 3 (T3) or 5 (T5), the windows models exist for.

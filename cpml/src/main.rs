@@ -3,6 +3,7 @@
 //! - `cpml demo`: the embedded demo: two robot agents and an observer in one process over
 //!   real Zenoh sessions on loopback, with live progress and a summary.
 //! - `cpml sim-report`: how realistic the simulated radar is (points per frame, sources).
+//! - `cpml layout`: a layout's TOML, checked (shipped, generated:SEED, or a file).
 //! - `cpml dataset build`: graph datasets from a protocol, through the fusion core.
 //! - `cpml stats`: a running server's statistics, over Zenoh.
 //! - `cpml query`: a running server's occupancy map (whole, box, point, 2-D grid), over Zenoh.
@@ -18,6 +19,7 @@ mod client_args;
 mod dataset_cmd;
 mod demo;
 mod infer_cmd;
+mod layout_cmd;
 mod netem_cmd;
 mod ping_cmd;
 mod query_cmd;
@@ -47,6 +49,8 @@ enum Command {
     Demo(demo::DemoArgs),
     /// Report simulator realism: points per frame and where points come from.
     SimReport(sim_report::SimReportArgs),
+    /// Print a layout's TOML, checked: a shipped one, `generated:SEED` (to save and edit) or a file.
+    Layout(layout_cmd::LayoutArgs),
     /// Ask a running fusion server for its statistics (counters, rejections, latency, clocks).
     Stats(stats_cmd::StatsArgs),
     /// Query a running server's occupancy map: the whole map, a box, a point or a 2-D grid.
@@ -108,6 +112,7 @@ async fn run(cli: Cli) -> ExitCode {
     let result = match cli.command {
         Command::Demo(args) => demo::run(args).await,
         Command::SimReport(args) => sim_report::run(args),
+        Command::Layout(args) => layout_cmd::run(args),
         Command::Dataset(cmd) => dataset_cmd::run(cmd),
         Command::Stats(args) => stats_cmd::run(args).await,
         Command::Query(args) => query_cmd::run(args).await,

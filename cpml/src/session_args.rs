@@ -6,7 +6,7 @@ use robot_agent::config::AgentConfig;
 /// Which simulated session the agents run.
 #[derive(Debug, Clone, clap::Args)]
 pub struct SessionArgs {
-    /// Layout: layout1, layout2, layout3 or a layout TOML file.
+    /// Layout: layout1, layout2, layout3, generated:SEED (a seeded random hall) or a layout TOML file.
     #[arg(long, default_value = "layout1")]
     pub layout: String,
     /// Motion scenario.

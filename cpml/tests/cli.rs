@@ -515,8 +515,13 @@ fn train_and_eval_write_reports_plots_and_a_loadable_model() {
     assert!(stdout.contains("all occupied") && stdout.contains("voxel-mlp T1"), "{stdout}");
     let e: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(eval.join("eval.json")).unwrap()).unwrap();
     let rows = e["rows"].as_array().unwrap();
-    assert_eq!(rows.len(), 3, "two baselines and the model: {rows:?}");
+    assert_eq!(rows.len(), 4, "three baselines and the model: {rows:?}");
     assert_eq!(rows[0]["recall"], 1.0, "all occupied finds every occupied voxel");
+    assert_eq!(rows[0]["halo_false_alarm_rate"], 1.0, "and calls every empty voxel occupied");
+    assert!(rows[2]["name"].as_str().unwrap().contains("within 0.3 m"), "the density baseline: {rows:?}");
+    assert!(rows[3]["class_recall"]["boundary"].as_f64().is_some(), "{:?}", rows[3]);
+    let table = std::fs::read_to_string(eval.join("eval.md")).unwrap();
+    assert!(table.contains("recall boundary") && table.contains("F1 layout"), "{table}");
     assert!(eval.join("eval-f1.png").is_file() && eval.join("eval.md").is_file());
     // the model file says what it is: infer needs no --arch / --window, and refuses a wrong claim
     let graph = dir.join("graph.json");
@@ -744,5 +749,28 @@ fn netem_profiles_show_the_delay_drawn_and_delivered() {
     );
     let out = cpml().args(["netem", "profiles", "ideal", "--rate-hz", "0"]).output().unwrap();
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--rate-hz"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// `cpml layout`: a generated layout's TOML reads back as a layout file, byte for byte, and a
+/// bad name or seed is refused naming it.
+#[test]
+fn layout_prints_generated_layouts_that_load_as_files() {
+    let dir = std::env::temp_dir().join(format!("cpml-layout-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let out = cpml().args(["layout", "generated:7"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert!(text.contains("name = \"generated:7\"") && text.contains("[[workstation]]"), "{text}");
+    let file = dir.join("hall.toml");
+    std::fs::write(&file, &text).unwrap();
+    let again = cpml().arg("layout").arg(&file).output().unwrap();
+    assert!(again.status.success(), "{}", String::from_utf8_lossy(&again.stderr));
+    assert_eq!(String::from_utf8(again.stdout).unwrap(), text);
+    for (bad, named) in [("generated:-1", "seed"), ("no-such-hall", "no-such-hall")] {
+        let out = cpml().args(["layout", bad]).output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && stderr.contains(named), "{bad}: {stderr}");
+    }
     std::fs::remove_dir_all(&dir).unwrap();
 }

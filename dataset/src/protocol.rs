@@ -58,6 +58,10 @@ pub const THESIS_PROTOCOL: &str = include_str!("../../datasets/thesis-protocol.t
 /// The fleet protocol shipped in `datasets/fleet-protocol.toml`: the thesis's sessions with
 /// 2, 4 and 8 robots in turn.
 pub const FLEET_PROTOCOL: &str = include_str!("../../datasets/fleet-protocol.toml");
+/// The leave-one-layout-out protocol shipped in `datasets/layout-out-protocol.toml`: trains on
+/// generated layouts and layouts 1 and 2, tests on layout 3 and on generated layouts no
+/// session trains on.
+pub const LAYOUT_OUT_PROTOCOL: &str = include_str!("../../datasets/layout-out-protocol.toml");
 
 /// A protocol that cannot be read or used; the message names the file and field.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -95,11 +99,12 @@ impl Protocol {
         Ok(p)
     }
 
-    /// Reads a protocol file, or a shipped protocol: `thesis` or `fleet`.
+    /// Reads a protocol file, or a shipped protocol: `thesis`, `fleet` or `layout-out`.
     pub fn load(name_or_path: &str) -> Result<Protocol, ProtocolError> {
         match name_or_path {
             "thesis" => return Protocol::from_toml(THESIS_PROTOCOL, "thesis-protocol.toml"),
             "fleet" => return Protocol::from_toml(FLEET_PROTOCOL, "fleet-protocol.toml"),
+            "layout-out" => return Protocol::from_toml(LAYOUT_OUT_PROTOCOL, "layout-out-protocol.toml"),
             _ => {}
         }
         let text = std::fs::read_to_string(Path::new(name_or_path))
@@ -145,6 +150,27 @@ mod tests {
         }
         for n in [2, 4, 8] {
             assert!(fleet.sessions.iter().any(|s| s.robots == Some(n) && s.split == Split::Train), "{n} robots");
+        }
+    }
+
+    #[test]
+    fn the_layout_out_protocol_never_trains_on_what_it_tests() {
+        let p = Protocol::load("layout-out").unwrap();
+        let layouts = |split: Split| -> std::collections::BTreeSet<&str> {
+            p.sessions.iter().filter(|s| s.split == split).map(|s| s.layout.as_str()).collect()
+        };
+        let (train, validation, test) = (layouts(Split::Train), layouts(Split::Validation), layouts(Split::Test));
+        assert!(train.is_disjoint(&test), "{:?}", train.intersection(&test).collect::<Vec<_>>());
+        assert!(test.contains("layout3") && !train.contains("layout3"));
+        assert!(train.contains("layout1") && train.contains("layout2"));
+        let generated =
+            |set: &std::collections::BTreeSet<&str>| set.iter().filter(|l| l.starts_with("generated:")).count();
+        assert!(generated(&train) >= 10 && generated(&test) >= 5 && generated(&validation) >= 2);
+        for s in &p.sessions {
+            cpml_world::Layout::load(&s.layout).unwrap();
+        }
+        for n in [2, 4, 8] {
+            assert!(p.sessions.iter().any(|s| s.robots == Some(n) && s.split == Split::Test), "{n} robots");
         }
     }
 

@@ -24,7 +24,7 @@ struct Cli {
     /// Robot ids served (comma-separated).
     #[arg(long, env = "CPML_ROBOT_IDS", value_delimiter = ',')]
     robots: Vec<u32>,
-    /// Layout: layout1, layout2, layout3 or a layout TOML file.
+    /// Layout: layout1, layout2, layout3, generated:SEED (a seeded random hall) or a layout TOML file.
     #[arg(long, env = "CPML_LAYOUT")]
     layout: Option<String>,
     /// Key expression prefix.

@@ -24,7 +24,7 @@ struct Cli {
     /// Robot id (1..=robots).
     #[arg(long, env = "CPML_AGENT_ID")]
     id: Option<u32>,
-    /// Layout: layout1, layout2, layout3 or a layout TOML file.
+    /// Layout: layout1, layout2, layout3, generated:SEED (a seeded random hall) or a layout TOML file.
     #[arg(long, env = "CPML_LAYOUT")]
     layout: Option<String>,
     /// Motion scenario: horizontal, diagonal, vertical, horizontal-diagonal, horizontal-vertical, vertical-horizontal, random.

@@ -2,6 +2,7 @@
 //! batching into one node-stacked tensor.
 
 use std::path::Path;
+use std::sync::Arc;
 
 use candle_core::{Device, Tensor};
 use dataset::builder::{read_manifest, read_session, Manifest};
@@ -32,10 +33,25 @@ pub struct Sample {
     pub current: usize,
     /// Binary label per current node.
     pub y: Vec<bool>,
+    /// Ground-truth class id per current node (`fusion_core::labels::Class`).
+    pub class: Vec<u8>,
     /// Voxel centre per current node, m.
     pub centre_m: Vec<[f32; 3]>,
     /// Total point count per current node (the threshold baseline's input).
     pub points: Vec<f32>,
+    /// The session's layout, every generated one as `generated` (metrics are also kept per
+    /// layout: a split can mix layouts a model trained on with ones it never saw).
+    pub layout: Arc<str>,
+}
+
+/// The layout a session's metrics are filed under: its name, or `generated` for every
+/// generated layout.
+pub fn layout_group(layout: &str) -> &str {
+    if cpml_world::generate::generated_seed(layout).is_some() {
+        "generated"
+    } else {
+        layout
+    }
 }
 
 /// A split loaded into memory.
@@ -96,6 +112,7 @@ pub fn load_split(dir: &Path, split: Split, view: FeatureView) -> Result<SplitDa
     let mut samples = Vec::new();
     for session in manifest.sessions.iter().filter(|s| s.split == split) {
         let graphs = read_session(dir, session)?;
+        let layout: Arc<str> = layout_group(&session.layout).into();
         if graphs.num_features != f {
             return Err(TrainError::Data(format!(
                 "{}: {} features, the manifest says {f}",
@@ -103,7 +120,8 @@ pub fn load_split(dir: &Path, split: Split, view: FeatureView) -> Result<SplitDa
             )));
         }
         for g in graphs.graphs {
-            if g.x.len() != g.nodes() * f || g.current_nodes > g.nodes() || g.current_nodes == 0 {
+            let labelled = [g.class.len(), g.voxel.len()].into_iter().all(|n| n >= g.current_nodes);
+            if g.x.len() != g.nodes() * f || g.current_nodes > g.nodes() || g.current_nodes == 0 || !labelled {
                 return Err(TrainError::Data(format!("{}: a graph with inconsistent sizes", session.file)));
             }
             let nodes = g.nodes();
@@ -128,9 +146,11 @@ pub fn load_split(dir: &Path, split: Split, view: FeatureView) -> Result<SplitDa
                 nodes,
                 current: g.current_nodes,
                 y: g.y[..g.current_nodes].iter().map(|y| *y != 0).collect(),
+                class: g.class[..g.current_nodes].to_vec(),
                 centre_m,
                 points,
                 x,
+                layout: layout.clone(),
             });
         }
     }

@@ -1,10 +1,21 @@
 //! The thesis's metrics (SPEC §6.4) over current-frame nodes: confusion matrix, accuracy,
-//! precision, recall, F1, distance accuracy, and latency summaries.
+//! precision, recall, F1, distance accuracy, and latency summaries; and ours that tell models
+//! apart where those do not: recall per class, the false-alarm rate in the halo around real
+//! objects, and the confusion counts per layout.
+
+use std::collections::BTreeMap;
+
+use fusion_core::labels::Class;
 
 use crate::data::Sample;
 
 /// Distance thresholds of the distance accuracy, m.
 pub const DISTANCE_TAUS_M: [f32; 3] = [0.15, 0.25, 0.35];
+
+/// An unoccupied voxel whose centre is within this distance of an occupied voxel's centre (same
+/// frame) is in the halo: where radar ghosts and multipath gather, so where a model that has
+/// learnt "near an object" rather than "an object" calls empty space occupied.
+pub const HALO_M: f32 = 0.6;
 
 pub use cpml_stats::Confusion;
 
@@ -27,6 +38,21 @@ pub struct Metrics {
     /// Mean of those nearest distances, m (over predicted-occupied voxels of frames with any
     /// ground-truth occupied voxel).
     pub mean_distance_m: f64,
+    /// Recall of the occupied voxels of each class present (`workstation`, `robot`,
+    /// `boundary`, `klt`).
+    #[serde(default)]
+    pub class_recall: BTreeMap<String, f64>,
+    /// Share of the unoccupied voxels within [`HALO_M`] of an occupied one that were called
+    /// occupied.
+    #[serde(default)]
+    pub halo_false_alarm_rate: f64,
+    /// Share of the other unoccupied voxels (farther from every occupied one) called occupied.
+    #[serde(default)]
+    pub far_false_alarm_rate: f64,
+    /// Confusion counts per layout: the session's layout name, every generated layout as
+    /// `generated`.
+    #[serde(default)]
+    pub by_layout: BTreeMap<String, Confusion>,
 }
 
 /// Accumulates [`Metrics`] graph by graph.
@@ -36,6 +62,16 @@ pub struct MetricsAccumulator {
     within: [u64; 3],
     distances: u64,
     distance_sum_m: f64,
+    /// Per class id: (occupied voxels, of them called occupied).
+    class_hits: [(u64, u64); 5],
+    /// (unoccupied voxels, of them called occupied) in the halo and beyond it.
+    halo: (u64, u64),
+    far: (u64, u64),
+    by_layout: BTreeMap<String, Confusion>,
+}
+
+fn distance_m(a: &[f32; 3], b: &[f32; 3]) -> f32 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }
 
 impl MetricsAccumulator {
@@ -43,16 +79,23 @@ impl MetricsAccumulator {
     pub fn add(&mut self, sample: &Sample, predicted: &[bool]) {
         let truth: Vec<&[f32; 3]> =
             sample.centre_m.iter().zip(&sample.y).filter(|(_, y)| **y).map(|(c, _)| c).collect();
+        let layout = self.by_layout.entry(sample.layout.to_string()).or_default();
         for (k, (&t, &p)) in sample.y.iter().zip(predicted).enumerate() {
             self.confusion.add(t, p);
+            layout.add(t, p);
+            let c = &sample.centre_m[k];
+            let nearest = || truth.iter().map(|g| distance_m(g, c)).fold(f32::INFINITY, f32::min);
+            if t {
+                let hits = &mut self.class_hits[usize::from(sample.class[k]).min(4)];
+                *hits = (hits.0 + 1, hits.1 + u64::from(p));
+            } else {
+                let zone = if nearest() <= HALO_M { &mut self.halo } else { &mut self.far };
+                *zone = (zone.0 + 1, zone.1 + u64::from(p));
+            }
             if !p || truth.is_empty() {
                 continue;
             }
-            let c = &sample.centre_m[k];
-            let nearest = truth
-                .iter()
-                .map(|g| ((g[0] - c[0]).powi(2) + (g[1] - c[1]).powi(2) + (g[2] - c[2]).powi(2)).sqrt())
-                .fold(f32::INFINITY, f32::min);
+            let nearest = nearest();
             for (w, tau) in self.within.iter_mut().zip(DISTANCE_TAUS_M) {
                 *w += u64::from(nearest <= tau);
             }
@@ -65,6 +108,12 @@ impl MetricsAccumulator {
     pub fn finish(&self) -> Metrics {
         let c = self.confusion;
         let share = |w: u64| if self.distances == 0 { 0.0 } else { w as f64 / self.distances as f64 };
+        let rate = |(all, hit): (u64, u64)| if all == 0 { 0.0 } else { hit as f64 / all as f64 };
+        let class_recall = Class::ALL
+            .iter()
+            .filter(|c| **c != Class::Unknown && self.class_hits[**c as usize].0 > 0)
+            .map(|c| (c.name().to_owned(), rate(self.class_hits[*c as usize])))
+            .collect();
         Metrics {
             confusion: c,
             accuracy: c.accuracy(),
@@ -73,6 +122,10 @@ impl MetricsAccumulator {
             f1: c.f1(),
             distance_accuracy: self.within.map(share),
             mean_distance_m: if self.distances == 0 { 0.0 } else { self.distance_sum_m / self.distances as f64 },
+            class_recall,
+            halo_false_alarm_rate: rate(self.halo),
+            far_false_alarm_rate: rate(self.far),
+            by_layout: self.by_layout.clone(),
         }
     }
 }
@@ -120,9 +173,34 @@ mod tests {
             nodes: y.len(),
             current: y.len(),
             y: y.to_vec(),
+            class: y.iter().map(|o| if *o { Class::Workstation as u8 } else { 0 }).collect(),
             centre_m: centres.to_vec(),
             points: vec![1.0; y.len()],
+            layout: "layout1".into(),
         }
+    }
+
+    #[test]
+    fn class_recall_halo_and_layouts() {
+        // a workstation voxel and a robot voxel, found and missed; empty voxels 0.5 m (halo)
+        // and 2 m (far) from the workstation, one of each called occupied
+        let mut s = sample(
+            &[true, true, false, false, false, false],
+            &[[0.0; 3], [5.0, 0.0, 0.0], [0.5, 0.0, 0.0], [0.0, 0.5, 0.0], [2.0, 0.0, 0.0], [0.0, 2.5, 0.0]],
+        );
+        s.class[1] = Class::Robot as u8;
+        let mut acc = MetricsAccumulator::default();
+        acc.add(&s, &[true, false, true, false, true, false]);
+        s.layout = "generated".into();
+        acc.add(&s, &[true, true, false, false, false, false]);
+        let m = acc.finish();
+        assert_eq!(m.class_recall["workstation"], 1.0);
+        assert_eq!(m.class_recall["robot"], 0.5);
+        assert!(!m.class_recall.contains_key("klt"), "absent classes are not reported");
+        assert_eq!(m.halo_false_alarm_rate, 0.25, "one of the four halo voxels over both frames");
+        assert_eq!(m.far_false_alarm_rate, 0.25);
+        assert_eq!(m.by_layout["layout1"], Confusion { tn: 2, fp: 2, fn_: 1, tp: 1 });
+        assert_eq!(m.by_layout["generated"], Confusion { tn: 4, fp: 0, fn_: 0, tp: 2 });
     }
 
     #[test]

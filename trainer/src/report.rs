@@ -10,9 +10,12 @@ use dataset::protocol::Split;
 use gnn::Model;
 
 use crate::data::{load_split, FeatureView, SplitData};
-use crate::evaluate::{all_occupied, evaluate_model, point_threshold, tune_point_threshold};
+use crate::evaluate::{
+    all_occupied, density_threshold, evaluate_model, neighbourhood_points, point_threshold, tune_density_threshold,
+    tune_point_threshold, DENSITY_RADIUS_M,
+};
 use crate::fit::TrainReport;
-use crate::metrics::{LatencySummary, Metrics};
+use crate::metrics::{LatencySummary, Metrics, HALO_M};
 use crate::TrainError;
 
 /// The model file a training run leaves in its directory.
@@ -97,6 +100,14 @@ pub struct Row {
     pub latency_ms: Option<[f64; 3]>,
     /// Summed confusion counts over seeds: TN, FP, FN, TP.
     pub confusion: [u64; 4],
+    /// Mean over seeds, per class present.
+    pub class_recall: BTreeMap<String, f64>,
+    /// Mean over seeds.
+    pub halo_false_alarm_rate: f64,
+    /// Mean over seeds.
+    pub far_false_alarm_rate: f64,
+    /// F1 per layout (generated layouts together), mean over seeds.
+    pub f1_by_layout: BTreeMap<String, f64>,
 }
 
 impl Row {
@@ -130,6 +141,16 @@ impl Row {
                 *a += b;
             }
         }
+        let mut class_recall: BTreeMap<String, f64> = BTreeMap::new();
+        let mut by_layout: BTreeMap<String, f64> = BTreeMap::new();
+        for (m, _, _) in results {
+            for (class, recall) in &m.class_recall {
+                *class_recall.entry(class.clone()).or_default() += recall / n;
+            }
+            for (layout, c) in &m.by_layout {
+                *by_layout.entry(layout.clone()).or_default() += c.f1() / n;
+            }
+        }
         Row {
             name,
             window,
@@ -143,6 +164,10 @@ impl Row {
             parameters: results.first().map_or(0, |r| r.1),
             latency_ms: latency,
             confusion,
+            class_recall,
+            halo_false_alarm_rate: mean(&|m| m.halo_false_alarm_rate),
+            far_false_alarm_rate: mean(&|m| m.far_false_alarm_rate),
+            f1_by_layout: by_layout,
         }
     }
 }
@@ -156,6 +181,9 @@ pub struct EvalReport {
     pub runs: Vec<RunResult>,
     /// The tuned point-count threshold per window.
     pub point_thresholds: BTreeMap<usize, f32>,
+    /// The tuned density threshold per window (points within the density radius).
+    #[serde(default)]
+    pub density_thresholds: BTreeMap<usize, f32>,
     /// Where the data came from (the reports' dataset directories).
     pub data: BTreeMap<usize, String>,
     /// What the numbers are.
@@ -177,12 +205,15 @@ impl SplitCache {
 }
 
 /// What a run is, e.g. "standard-gatv2 T3", "standard-gatv2 residual T3 single-robot" or
-/// "standard-gatv2 residual T1 knn:16".
+/// "standard-gatv2 residual T1 knn:16 +offsets".
 pub fn run_name(r: &TrainReport) -> String {
     let res = if r.config.spec.residual { " residual" } else { "" };
     let mut base = format!("{}{res} T{}", r.config.spec.arch, r.config.spec.window);
     if r.config.spec.edges != gnn::Edges::Complete {
         base += &format!(" {}", r.config.spec.edges);
+    }
+    if r.config.spec.edge_offsets {
+        base += " +offsets";
     }
     match r.config.view {
         FeatureView::Full => base,
@@ -294,18 +325,28 @@ pub fn evaluate_runs(spec: &EvalSpec, log: &mut dyn FnMut(String)) -> Result<Eva
     let mut rows = Vec::new();
     let mut runs = Vec::new();
     let mut point_thresholds = BTreeMap::new();
+    let mut density_thresholds = BTreeMap::new();
     for (&window, dir) in &data {
         let dir = Path::new(dir);
         let mut splits = SplitCache::default();
-        let threshold = tune_point_threshold(&splits.get(dir, Split::Validation, FeatureView::Full)?.samples);
+        let validation = &splits.get(dir, Split::Validation, FeatureView::Full)?.samples;
+        let (threshold, density) = (tune_point_threshold(validation), tune_density_threshold(validation));
         let test = splits.get(dir, Split::Test, FeatureView::Full)?;
         point_thresholds.insert(window, threshold);
+        density_thresholds.insert(window, density);
         rows.push(Row::of("all occupied".into(), window, 0, &[(&all_occupied(&test.samples), 0, None)]));
         rows.push(Row::of(
             format!("≥ {threshold} points (tuned on validation)"),
             window,
             0,
             &[(&point_threshold(&test.samples, threshold), 0, None)],
+        ));
+        let test_density: Vec<Vec<f32>> = test.samples.iter().map(neighbourhood_points).collect();
+        rows.push(Row::of(
+            format!("≥ {density} points within {DENSITY_RADIUS_M} m (tuned on validation)"),
+            window,
+            0,
+            &[(&density_threshold(&test.samples, &test_density, density), 0, None)],
         ));
         let mut by_name: BTreeMap<String, Vec<RunResult>> = BTreeMap::new();
         let split = manifests[&window].splits.get(&Split::Test).map_or(
@@ -356,6 +397,7 @@ pub fn evaluate_runs(spec: &EvalSpec, log: &mut dyn FnMut(String)) -> Result<Eva
         rows,
         runs,
         point_thresholds,
+        density_thresholds,
         data,
         note: "Simulated data (SPEC §6.5): the thesis's figures come from real radar; these do not compare one to one."
             .into(),
@@ -409,6 +451,7 @@ pub fn markdown(report: &EvalReport) -> String {
     s += "\nΔ F1: percentage points above the best baseline of the window (all occupied, the tuned point-count \
           threshold, the voxel MLP). F1 per 1 K parameters is in F1 percentage points. Latency: one graph at a time, \
           CPU, eval mode.\n";
+    s += &breakdown(report);
     let reused: Vec<&str> = report.runs.iter().filter(|r| r.reused).map(|r| r.run.as_str()).collect();
     if !reused.is_empty() {
         s += &format!(
@@ -419,5 +462,38 @@ pub fn markdown(report: &EvalReport) -> String {
             reused.join(", ")
         );
     }
+    s
+}
+
+/// The second table: F1 per layout, recall per class, false alarms in and beyond the halo.
+fn breakdown(report: &EvalReport) -> String {
+    let layouts: std::collections::BTreeSet<&String> = report.rows.iter().flat_map(|r| r.f1_by_layout.keys()).collect();
+    let classes: std::collections::BTreeSet<&String> = report.rows.iter().flat_map(|r| r.class_recall.keys()).collect();
+    let mut head = String::from("| window | model |");
+    for l in &layouts {
+        head += &format!(" F1 {l} |");
+    }
+    for c in &classes {
+        head += &format!(" recall {c} |");
+    }
+    head += &format!(" false alarms ≤ {HALO_M} m of an object | beyond |\n");
+    let columns = 2 + layouts.len() + classes.len() + 2;
+    let mut s = format!("\n{head}|{}\n", " --- |".repeat(columns));
+    let pct = |v: Option<&f64>| v.map_or("–".into(), |v| format!("{:.1} %", 100.0 * v));
+    for r in &report.rows {
+        s += &format!("| T{} | {} |", r.window, r.name);
+        for l in &layouts {
+            s += &format!(" {} |", pct(r.f1_by_layout.get(*l)));
+        }
+        for c in &classes {
+            s += &format!(" {} |", pct(r.class_recall.get(*c)));
+        }
+        s += &format!(" {} | {} |\n", pct(Some(&r.halo_false_alarm_rate)), pct(Some(&r.far_false_alarm_rate)));
+    }
+    s += &format!(
+        "\nF1 per layout: the test split's sessions by layout, every generated layout together. False alarms: the \
+         share of unoccupied voxels called occupied, within {HALO_M} m of an occupied voxel of the same frame (the \
+         halo, where ghosts gather) and farther.\n"
+    );
     s
 }

@@ -6,7 +6,10 @@ use dataset::builder::{build, BuildOptions};
 use dataset::protocol::{Protocol, Split};
 use gnn::{Arch, Model, ModelSpec};
 use trainer::data::{load_split, FeatureView};
-use trainer::evaluate::{all_occupied, evaluate_model, point_threshold, tune_point_threshold};
+use trainer::evaluate::{
+    all_occupied, density_threshold, evaluate_model, neighbourhood_points, point_threshold, tune_density_threshold,
+    tune_point_threshold,
+};
 use trainer::fit::{predict, train, Progress, TrainConfig};
 
 fn small_dataset(dir: &std::path::Path) {
@@ -15,7 +18,7 @@ fn small_dataset(dir: &std::path::Path) {
          [[session]]\nid = 'a'\nlayout = 'layout1'\nscenario = 'horizontal'\nseed = 1\nsplit = 'train'\n\
          [[session]]\nid = 'b'\nlayout = 'layout2'\nscenario = 'random'\nseed = 2\nsplit = 'train'\n\
          [[session]]\nid = 'c'\nlayout = 'layout1'\nscenario = 'random'\nseed = 3\nsplit = 'validation'\nseconds = 2.0\n\
-         [[session]]\nid = 'd'\nlayout = 'layout2'\nscenario = 'horizontal'\nseed = 4\nsplit = 'test'\nseconds = 2.0\n",
+         [[session]]\nid = 'd'\nlayout = 'generated:5'\nscenario = 'horizontal'\nseed = 4\nsplit = 'test'\nseconds = 2.0\n",
         "mini",
     )
     .unwrap();
@@ -101,11 +104,23 @@ fn training_learns_checkpoints_and_evaluates() {
         );
     }
 
-    // the baselines on the same split
+    // the baselines on the same split; the test session's layout is a generated one
     let all = all_occupied(&test_data.samples);
     assert_eq!(all.recall, 1.0);
+    assert_eq!((all.halo_false_alarm_rate, all.far_false_alarm_rate), (1.0, 1.0));
+    assert!(all.class_recall.values().all(|r| *r == 1.0) && all.class_recall.contains_key("boundary"));
+    assert_eq!(all.by_layout.keys().collect::<Vec<_>>(), ["generated"]);
+    assert_eq!(all.by_layout["generated"], all.confusion);
     let t = tune_point_threshold(&val_data.samples);
     assert!(point_threshold(&test_data.samples, t).f1 > 0.0);
+    // the density baseline counts a voxel's own points and its neighbours' within 0.3 m
+    let density: Vec<Vec<f32>> = test_data.samples.iter().map(neighbourhood_points).collect();
+    for (s, d) in test_data.samples.iter().zip(&density) {
+        assert!(s.points.iter().zip(d).all(|(own, around)| around >= own));
+    }
+    let d = tune_density_threshold(&val_data.samples);
+    let dense = density_threshold(&test_data.samples, &density, d);
+    assert!(dense.f1 > 0.0 && dense.halo_false_alarm_rate <= 1.0, "{dense:?}");
 
     // the single-robot view merges the counts and zeroes the collaboration score
     let single = load_split(&dir.join("data"), Split::Test, FeatureView::SingleRobot).unwrap();

@@ -162,7 +162,7 @@ pub enum LayoutError {
         reason: String,
     },
     /// Neither a built-in layout nor a readable file.
-    #[error("unknown layout {0:?}: use layout1, layout2, layout3 or a path to a .toml file")]
+    #[error("unknown layout {0:?}: use layout1, layout2, layout3, generated:SEED or a path to a .toml file")]
     Unknown(String),
 }
 
@@ -207,10 +207,32 @@ impl Layout {
         BUILTIN.iter().map(|(n, _)| *n)
     }
 
-    /// A shipped layout by name, or a layout file by path.
+    /// A shipped layout by name, a generated one (`generated:SEED`), or a layout file by path.
     pub fn load(name_or_path: &str) -> Result<Layout, LayoutError> {
+        let (text, origin) = Layout::source(name_or_path)?;
+        Layout::from_toml(&text, &origin)
+    }
+
+    /// The layout TOML behind [`Layout::load`]'s name, checked: a shipped layout's file, a
+    /// generated layout's text (to save and edit), or the file itself.
+    pub fn toml(name_or_path: &str) -> Result<String, LayoutError> {
+        let (text, origin) = Layout::source(name_or_path)?;
+        Layout::from_toml(&text, &origin)?;
+        Ok(text)
+    }
+
+    /// A layout's text and the name its errors give.
+    fn source(name_or_path: &str) -> Result<(String, String), LayoutError> {
         if let Some((name, text)) = BUILTIN.iter().find(|(n, _)| *n == name_or_path) {
-            return Layout::from_toml(text, name);
+            return Ok(((*text).to_owned(), (*name).to_owned()));
+        }
+        if let Some(seed) = crate::generate::generated_seed(name_or_path) {
+            let seed = seed.map_err(|e| LayoutError::Invalid {
+                origin: name_or_path.to_owned(),
+                field: "seed".into(),
+                reason: format!("{e}: a generated layout is generated:SEED with SEED a whole number ≥ 0"),
+            })?;
+            return Ok((crate::generate::generated_toml(seed), name_or_path.to_owned()));
         }
         let path = std::path::Path::new(name_or_path);
         if !path.exists() {
@@ -218,7 +240,7 @@ impl Layout {
         }
         let text = std::fs::read_to_string(path)
             .map_err(|source| LayoutError::Io { path: name_or_path.to_owned(), source })?;
-        Layout::from_toml(&text, name_or_path)
+        Ok((text, name_or_path.to_owned()))
     }
 
     /// Parses and validates layout TOML; `origin` names it in errors.

@@ -14,6 +14,7 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod generate;
 pub mod geometry;
 pub mod layout;
 pub mod planner;
