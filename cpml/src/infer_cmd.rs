@@ -25,6 +25,10 @@ pub struct ModelArgs {
     /// and itself; the GATv2 models only).
     #[arg(long, default_value = "complete", value_parser = clap::builder::ValueParser::new(|s: &str| s.parse::<Edges>()))]
     pub edges: Edges,
+    /// Neighbourhood GATv2: the sources' offsets from the target (metres) as edge attributes
+    /// of the attention (PyG `GATv2Conv(edge_dim=3, fill_value=0.0)`).
+    #[arg(long)]
+    pub edge_offsets: bool,
 }
 
 fn parse_arch(s: &str) -> Result<Arch, gnn::UnknownArch> {
@@ -33,7 +37,10 @@ fn parse_arch(s: &str) -> Result<Arch, gnn::UnknownArch> {
 
 impl ModelArgs {
     pub fn spec(&self) -> anyhow::Result<ModelSpec> {
-        Ok(ModelSpec::new(self.arch, self.window.parse()?)?.with_residual(self.residual)?.with_edges(self.edges)?)
+        Ok(ModelSpec::new(self.arch, self.window.parse()?)?
+            .with_residual(self.residual)?
+            .with_edges(self.edges)?
+            .with_edge_offsets(self.edge_offsets)?)
     }
 }
 

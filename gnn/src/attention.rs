@@ -410,7 +410,7 @@ pub fn complete_gatv2_composed(
     negative_slope: f64,
     mask: Option<&Tensor>,
 ) -> Result<Tensor> {
-    gatv2_composed(xl, xr, att, negative_slope, None, mask)
+    gatv2_composed(xl, xr, att, negative_slope, None, None, mask)
 }
 
 /// The composed attention with an optional `[N,N,H]` bias added to the scores before the
@@ -421,10 +421,14 @@ pub(crate) fn gatv2_composed(
     att: &Tensor,
     negative_slope: f64,
     score_bias: Option<&Tensor>,
+    edge_term: Option<&Tensor>,
     mask: Option<&Tensor>,
 ) -> Result<Tensor> {
     let (n, h, c) = xl.dims3()?;
-    let z = xl.unsqueeze(0)?.broadcast_add(&xr.unsqueeze(1)?)?; // [i, j, h, c]
+    let mut z = xl.unsqueeze(0)?.broadcast_add(&xr.unsqueeze(1)?)?; // [i, j, h, c]
+    if let Some(e) = edge_term {
+        z = (z + e)?;
+    }
     let lrelu = candle_nn::ops::leaky_relu(&z, negative_slope)?;
     let mut scores = lrelu.broadcast_mul(&att.reshape((1, 1, h, c))?)?.sum(3)?; // [i, j, h]
     if let Some(b) = score_bias {

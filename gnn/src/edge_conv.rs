@@ -61,7 +61,11 @@ fn forward<T: Real>(offsets: &[usize], u: &[T], v: &[T], p: &[T], d: Dims) -> Ve
     let parts: Vec<(usize, Vec<T>)> = blocks(offsets)
         .into_par_iter()
         .map(|(a, b, lo, hi)| {
-            let mut acc = vec![T::ZERO; (b - a) * o];
+            // one message (K terms) in T, the sum over a graph's N sources in f64: in f32 the
+            // N·K-term running sum drifted 3–7× further from a float64 reference than PyG's
+            // float32 (per-edge messages, then a scatter over sources)
+            let mut acc = vec![0f64; (b - a) * o];
+            let mut message = vec![T::ZERO; o];
             simd.run(|| {
                 for j in lo..hi {
                     let (vj, pj) = (&v[j * k..][..k], &p[j * k * o..][..k * o]);
@@ -69,21 +73,22 @@ fn forward<T: Real>(offsets: &[usize], u: &[T], v: &[T], p: &[T], d: Dims) -> Ve
                         if i == j {
                             continue;
                         }
-                        let (ui, row) = (&u[i * k..][..k], &mut acc[(i - a) * o..][..o]);
+                        let ui = &u[i * k..][..k];
+                        message.fill(T::ZERO);
                         for kk in 0..k {
                             let z = ui[kk] + vj[kk];
                             if z > T::ZERO {
-                                axpy(row, z, &pj[kk * o..][..o]);
+                                axpy(&mut message, z, &pj[kk * o..][..o]);
                             }
+                        }
+                        for (x, m) in acc[(i - a) * o..][..o].iter_mut().zip(&message) {
+                            *x += m.to_f64();
                         }
                     }
                 }
-                let s = mean_scale::<T>(lo, hi);
-                for x in acc.iter_mut() {
-                    *x *= s;
-                }
             });
-            (a, acc)
+            let s = mean_scale::<f64>(lo, hi);
+            (a, acc.into_iter().map(|x| T::of(x * s)).collect::<Vec<T>>())
         })
         .collect();
     let mut out = vec![T::ZERO; d.n * o];
@@ -223,6 +228,22 @@ mod tests {
         let fused = batched_edge_conv(&u, &v, &p, &[0, n]).unwrap();
         let composed = edge_conv_composed(&u, &v, &p).unwrap();
         assert!(max_abs_diff(&fused, &composed) < 1e-5, "{}", max_abs_diff(&fused, &composed));
+    }
+
+    /// The fused forward in float32 is no further from its float64 result than candle's
+    /// composed float32 form (one matrix product per graph, as PyG's per-edge messages and
+    /// scatter are) is from the same reference, on a graph of the size a fleet cycle makes.
+    #[test]
+    fn float32_error_is_no_larger_than_the_composed_forms() {
+        let (n, k, o) = (300, 33, 64);
+        let inputs =
+            [random(&[n, k], 51, DType::F64), random(&[n, k], 52, DType::F64), random(&[n, k, o], 53, DType::F64)];
+        let reference = batched_edge_conv(&inputs[0], &inputs[1], &inputs[2], &[0, n]).unwrap();
+        let f32s = inputs.each_ref().map(|t| t.to_dtype(DType::F32).unwrap());
+        let error = |out: Tensor| max_abs_diff(&out.to_dtype(DType::F64).unwrap(), &reference);
+        let fused = error(batched_edge_conv(&f32s[0], &f32s[1], &f32s[2], &[0, n]).unwrap());
+        let composed = error(edge_conv_composed(&f32s[0], &f32s[1], &f32s[2]).unwrap());
+        assert!(fused <= composed, "fused f32 {fused:.2e} from f64, composed f32 {composed:.2e}");
     }
 
     #[test]

@@ -13,7 +13,7 @@ use rand::Rng;
 
 use crate::attention::{batched_complete_gatv2, CompleteGatv2};
 use crate::layers::{glorot_linear, Pass};
-use crate::neighbourhood::{neighbour_gatv2, Graphs};
+use crate::neighbourhood::{neighbour_gatv2, neighbour_gatv2_offsets, Graphs};
 use crate::GnnError;
 
 /// Sizes and regularisation of a GATv2 network.
@@ -40,6 +40,9 @@ pub struct Gatv2Config {
     /// PyG's `GATv2Conv(..., residual=True)`: each conv adds `res(x)` (Linear without bias),
     /// so a node keeps its own features through attention over a complete graph.
     pub residual: bool,
+    /// PyG's `GATv2Conv(edge_dim=3, fill_value=0.0)` with the sources' relative offsets as
+    /// edge attributes (`lin_edge`, no bias); neighbourhood graphs only.
+    pub edge_offsets: bool,
 }
 
 impl Gatv2Config {
@@ -56,6 +59,7 @@ impl Gatv2Config {
             head_hidden: 128,
             head_dropout: 0.5,
             residual: false,
+            edge_offsets: false,
         }
     }
 
@@ -72,12 +76,18 @@ impl Gatv2Config {
             head_hidden: 256,
             head_dropout: 0.5,
             residual: false,
+            edge_offsets: false,
         }
     }
 
     /// The same network with residual convolutions.
     pub fn with_residual(self, residual: bool) -> Self {
         Gatv2Config { residual, ..self }
+    }
+
+    /// The same network with relative offsets as edge attributes.
+    pub fn with_edge_offsets(self, edge_offsets: bool) -> Self {
+        Gatv2Config { edge_offsets, ..self }
     }
 
     fn channels(&self) -> usize {
@@ -87,12 +97,14 @@ impl Gatv2Config {
 
 /// PyG `GATv2Conv(hidden, C, heads=H, concat=True, add_self_loops=True, share_weights=False)`:
 /// `lin_l`, `lin_r` (weight `[H·C, in]`, bias `[H·C]`), `att` `[1, H, C]`, `bias` `[H·C]`,
-/// and with `residual=True` `res` (weight `[H·C, in]`, no bias).
+/// with `residual=True` `res` (weight `[H·C, in]`, no bias), and with `edge_dim=3` `lin_edge`
+/// (weight `[H·C, 3]`, no bias).
 #[derive(Debug, Clone)]
 pub struct Gatv2Conv {
     lin_l: Linear,
     lin_r: Linear,
     res: Option<Linear>,
+    lin_edge: Option<Linear>,
     att: Tensor,
     bias: Tensor,
     heads: usize,
@@ -100,8 +112,17 @@ pub struct Gatv2Conv {
 }
 
 impl Gatv2Conv {
-    fn new(inputs: usize, heads: usize, channels: usize, residual: bool, vb: VarBuilder) -> candle_core::Result<Self> {
+    fn new(config: &Gatv2Config, inputs: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+        let (heads, channels, residual) = (config.heads, config.channels(), config.residual);
         let hc = heads * channels;
+        let lin_edge = if config.edge_offsets {
+            // PyG: Linear(edge_dim, H·C, bias=False, weight_initializer='glorot')
+            let bound = (6.0 / (3 + hc) as f64).sqrt();
+            let w = vb.get_with_hints((hc, 3), "lin_edge.weight", Init::Uniform { lo: -bound, up: bound })?;
+            Some(Linear::new(w, None))
+        } else {
+            None
+        };
         let bound = (6.0 / (heads + channels) as f64).sqrt();
         let res = if residual {
             let bound = (6.0 / (inputs + hc) as f64).sqrt();
@@ -112,6 +133,7 @@ impl Gatv2Conv {
         };
         Ok(Gatv2Conv {
             res,
+            lin_edge,
             lin_l: glorot_linear(inputs, hc, vb.pp("lin_l"))?,
             lin_r: glorot_linear(inputs, hc, vb.pp("lin_r"))?,
             att: vb.get_with_hints((1, heads, channels), "att", Init::Uniform { lo: -bound, up: bound })?,
@@ -127,9 +149,16 @@ impl Gatv2Conv {
         let xl = self.lin_l.forward(x)?.reshape((n, self.heads, self.channels))?;
         let xr = self.lin_r.forward(x)?.reshape((n, self.heads, self.channels))?;
         let att = self.att.reshape((self.heads, self.channels))?;
-        let out = match graphs {
-            Graphs::Complete(offsets) => batched_complete_gatv2(&xl, &xr, &att, attention, offsets)?,
-            Graphs::Neighbours(g) => neighbour_gatv2(&xl, &xr, &att, attention, g)?,
+        let out = match (graphs, &self.lin_edge) {
+            (Graphs::Complete(offsets), None) => batched_complete_gatv2(&xl, &xr, &att, attention, offsets)?,
+            (Graphs::Neighbours(g) | Graphs::NeighboursWithOffsets(g, _), None) => {
+                neighbour_gatv2(&xl, &xr, &att, attention, g)?
+            }
+            (Graphs::NeighboursWithOffsets(g, positions), Some(lin_edge)) => {
+                let q = lin_edge.forward(positions)?.reshape((n, self.heads, self.channels))?;
+                neighbour_gatv2_offsets(&xl, &xr, &q, &att, attention, g)?
+            }
+            (_, Some(_)) => candle_core::bail!("a GATv2 layer with edge offsets needs neighbourhoods and positions"),
         };
         let out = out.reshape((n, self.heads * self.channels))?.broadcast_add(&self.bias)?;
         match &self.res {
@@ -170,11 +199,11 @@ pub struct Gatv2Net {
 impl Gatv2Net {
     /// Builds the network on `vb` (fresh variables in a `VarMap`, or tensors from a file).
     pub fn new(config: Gatv2Config, vb: VarBuilder) -> candle_core::Result<Self> {
-        let (hidden, heads) = (config.hidden, config.heads);
+        let hidden = config.hidden;
         let mut convs = Vec::new();
         let mut norms = Vec::new();
         for k in 0..config.layers {
-            convs.push(Gatv2Conv::new(hidden, heads, config.channels(), config.residual, vb.pp("convs").pp(k))?);
+            convs.push(Gatv2Conv::new(&config, hidden, vb.pp("convs").pp(k))?);
             norms.push(candle_nn::batch_norm(hidden, BatchNormConfig::default(), vb.pp("norms").pp(k).pp("module"))?);
         }
         let layer_norm = if config.layer_norm {

@@ -74,6 +74,11 @@ pub struct ModelSpec {
     /// which the model builds from the nodes' centroids. Not for ECC (complete only).
     #[serde(default)]
     pub edges: Edges,
+    /// Neighbourhood GATv2 only: the source's offset from the target (`p_j − p_i`, metres,
+    /// the centroid features before standardisation) as edge attributes of the attention
+    /// (PyG `GATv2Conv(edge_dim=3, fill_value=0.0)`, tensors `convs.k.lin_edge.weight`).
+    #[serde(default)]
+    pub edge_offsets: bool,
 }
 
 impl ModelSpec {
@@ -82,7 +87,7 @@ impl ModelSpec {
         if ![1, 3, 5].contains(&window) {
             return Err(GnnError::Input(format!("window {window}: models exist for windows 1, 3 and 5")));
         }
-        Ok(ModelSpec { arch, window, residual: false, edges: Edges::Complete })
+        Ok(ModelSpec { arch, window, residual: false, edges: Edges::Complete, edge_offsets: false })
     }
 
     /// The same spec on `edges` (neighbourhoods are the GATv2 models': ECC's fused message
@@ -92,6 +97,20 @@ impl ModelSpec {
             return Err(GnnError::Input(format!("{}: complete graphs only, not {edges}", self.arch)));
         }
         Ok(ModelSpec { edges, ..self })
+    }
+
+    /// The same spec with relative offsets as edge attributes (GATv2 on neighbourhoods only:
+    /// the complete-graph kernel takes none).
+    pub fn with_edge_offsets(self, edge_offsets: bool) -> Result<Self, GnnError> {
+        if edge_offsets
+            && !(matches!(self.arch, Arch::StandardGatv2 | Arch::ComplexGatv2) && self.edges != Edges::Complete)
+        {
+            return Err(GnnError::Input(format!(
+                "{}: edge offsets need a GATv2 model on neighbourhood graphs (knn:K)",
+                self
+            )));
+        }
+        Ok(ModelSpec { edge_offsets, ..self })
     }
 
     /// The same spec with residual GATv2 convolutions (refused for the other architectures).
@@ -133,7 +152,7 @@ impl std::fmt::Display for ModelSpec {
         write!(f, "{}{} T{}", self.arch, if self.residual { " (residual)" } else { "" }, self.window)?;
         match self.edges {
             Edges::Complete => Ok(()),
-            e => write!(f, " {e}"),
+            e => write!(f, " {e}{}", if self.edge_offsets { " +offsets" } else { "" }),
         }
     }
 }
@@ -194,6 +213,7 @@ impl ModelFileSpec {
         ModelSpec::new(spec.spec.arch, spec.spec.window)
             .and_then(|s| s.with_residual(spec.spec.residual))
             .and_then(|s| s.with_edges(spec.spec.edges))
+            .and_then(|s| s.with_edge_offsets(spec.spec.edge_offsets))
             .map_err(|e| bad(e.to_string()))?;
         Ok(Some(spec))
     }
@@ -207,7 +227,7 @@ impl ModelFileSpec {
         origin: &str,
     ) -> Result<ModelSpec, GnnError> {
         match (stored, expected) {
-            (Some(s), Some(e)) if s.spec != ModelSpec { edges: s.spec.edges, ..e } => Err(GnnError::Model {
+            (Some(s), Some(e)) if s.spec != ModelSpec { edges: s.spec.edges, edge_offsets: s.spec.edge_offsets, ..e } => Err(GnnError::Model {
                 path: origin.to_owned(),
                 message: format!("the file is {}, not {e} as asked (leave the architecture, window and residual out to take the file's)", s.spec),
             }),
@@ -314,10 +334,12 @@ impl Model {
     fn build(spec: ModelSpec, vb: candle_nn::VarBuilder) -> candle_core::Result<Net> {
         let f = spec.in_features();
         Ok(match spec.arch {
-            Arch::StandardGatv2 => {
-                Net::Gatv2(Gatv2Net::new(Gatv2Config::standard(f).with_residual(spec.residual), vb)?)
+            Arch::StandardGatv2 | Arch::ComplexGatv2 => {
+                let config =
+                    if spec.arch == Arch::StandardGatv2 { Gatv2Config::standard(f) } else { Gatv2Config::complex(f) };
+                let config = config.with_residual(spec.residual).with_edge_offsets(spec.edge_offsets);
+                Net::Gatv2(Gatv2Net::new(config, vb)?)
             }
-            Arch::ComplexGatv2 => Net::Gatv2(Gatv2Net::new(Gatv2Config::complex(f).with_residual(spec.residual), vb)?),
             Arch::Ecc => Net::Ecc(EccNet::new(EccConfig::standard(f), vb)?),
             Arch::VoxelMlp => Net::Mlp(VoxelMlp::new(f, vb)?),
         })
@@ -534,9 +556,15 @@ impl Model {
                 Some(std::sync::Arc::new(Neighbours::knn(&centroids, offsets, usize::from(k))))
             }
         };
-        let graphs = match &neighbours {
-            Some(g) => Graphs::Neighbours(g),
-            None => Graphs::Complete(offsets),
+        // offsets are metres between centroids: taken before standardisation, like the kNN
+        let positions = match self.spec.edge_offsets {
+            true => Some(x.narrow(1, CENTROID_COLUMN, 3).map_err(GnnError::candle)?),
+            false => None,
+        };
+        let graphs = match (&neighbours, &positions) {
+            (Some(g), Some(p)) => Graphs::NeighboursWithOffsets(g, p),
+            (Some(g), None) => Graphs::Neighbours(g),
+            (None, _) => Graphs::Complete(offsets),
         };
         let x = match &self.input_norm {
             Some((mean, std)) => x.broadcast_sub(mean).and_then(|t| t.broadcast_div(std)).map_err(GnnError::candle)?,
@@ -638,6 +666,14 @@ mod tests {
                 .unwrap()
                 .with_edges(Edges::Knn(4))
                 .unwrap(),
+            ModelSpec::new(Arch::StandardGatv2, 1)
+                .unwrap()
+                .with_residual(true)
+                .unwrap()
+                .with_edges(Edges::Knn(4))
+                .unwrap()
+                .with_edge_offsets(true)
+                .unwrap(),
         ]);
         for spec in specs {
             let varmap = VarMap::new();
@@ -656,6 +692,26 @@ mod tests {
                 assert!(n > 0.0 && n.is_finite(), "{spec} {name}: gradient norm {n}");
             }
         }
+    }
+
+    /// Edge offsets are a neighbourhood GATv2 setting, recorded in the file and taken from it.
+    #[test]
+    fn edge_offsets_travel_with_the_file() {
+        let plain = ModelSpec::new(Arch::StandardGatv2, 1).unwrap();
+        assert!(plain.with_edge_offsets(true).unwrap_err().to_string().contains("knn:K"));
+        let ecc = ModelSpec::new(Arch::Ecc, 1).unwrap();
+        assert!(ecc.with_edge_offsets(true).is_err());
+        let spec = plain.with_edges(Edges::Knn(6)).unwrap().with_edge_offsets(true).unwrap();
+        assert_eq!(spec.to_string(), "standard-gatv2 T1 knn:6 +offsets");
+        let path = std::env::temp_dir().join(format!("gnn-model-offsets-{}.safetensors", std::process::id()));
+        let model = Model::fresh(spec, &VarMap::new(), None, &Device::Cpu).unwrap();
+        model.save(&path).unwrap();
+        let loaded = Model::load(&path, Some(plain), &Device::Cpu).unwrap();
+        assert_eq!(loaded.spec(), spec, "the file says its edges and offsets");
+        let x = Tensor::randn(0f32, 1.0, (20, 16), &Device::Cpu).unwrap();
+        let a = loaded.forward(&x, Pass::Eval).unwrap();
+        assert_eq!(a.to_vec1::<f32>().unwrap(), model.forward(&x, Pass::Eval).unwrap().to_vec1::<f32>().unwrap());
+        std::fs::remove_file(&path).unwrap();
     }
 
     /// A tensor the network has no place for, or one in float64, is refused by name; PyG's

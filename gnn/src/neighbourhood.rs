@@ -163,6 +163,9 @@ pub enum Graphs<'a> {
     Complete(&'a [usize]),
     /// Neighbourhoods within the graphs.
     Neighbours(&'a Arc<Neighbours>),
+    /// Neighbourhoods, with the nodes' positions `[N, 3]` (metres) whose differences are the
+    /// edge attributes.
+    NeighboursWithOffsets(&'a Arc<Neighbours>, &'a Tensor),
 }
 
 /// Per-thread scratch of one target row.
@@ -200,13 +203,16 @@ struct Dims {
     n: usize,
     h: usize,
     c: usize,
+    /// The second input holds a source term `q` after the target term (edge attributes).
+    edge: bool,
 }
 
 fn dims(shapes: [&Shape; 3], graph: &Neighbours) -> Result<Dims> {
     let (n, h, c) = shapes[0].dims3()?;
-    if shapes[1].dims() != [n, h, c] || shapes[2].dims() != [h, c] {
+    let edge = shapes[1].dims() == [2, n, h, c];
+    if !(edge || shapes[1].dims() == [n, h, c]) || shapes[2].dims() != [h, c] {
         candle_core::bail!(
-            "neighbour-gatv2: shapes xl {:?}, xr {:?}, att {:?}; expected [N,H,C], [N,H,C], [H,C]",
+            "neighbour-gatv2: shapes xl {:?}, xr {:?}, att {:?}; expected [N,H,C], [N,H,C] or [2,N,H,C], [H,C]",
             shapes[0],
             shapes[1],
             shapes[2]
@@ -216,7 +222,7 @@ fn dims(shapes: [&Shape; 3], graph: &Neighbours) -> Result<Dims> {
     if graph.nodes() != n {
         candle_core::bail!("neighbour-gatv2: {n} nodes but neighbourhoods for {}", graph.nodes());
     }
-    Ok(Dims { n, h, c })
+    Ok(Dims { n, h, c, edge })
 }
 
 impl NeighbourOp {
@@ -228,14 +234,26 @@ impl NeighbourOp {
         let slope = T::of(self.settings.negative_slope);
         let xr_ih = &xr[(i * d.h + h) * d.c..][..d.c];
         let att_h = &att[h * d.c..][..d.c];
+        let q = d.edge.then(|| &xr[d.n * d.h * d.c..]);
         let Buffers { alpha, keep, lrelu, .. } = buf;
         lrelu.resize(d.c, T::ZERO);
         for ((a, k), &j) in alpha.iter_mut().zip(keep.iter_mut()).zip(self.graph.of(i)) {
-            let xl_jh = &xl[(j as usize * d.h + h) * d.c..][..d.c];
+            let at = (j as usize * d.h + h) * d.c;
+            let xl_jh = &xl[at..][..d.c];
             // element-wise, then a lane-split dot: a running sum here would stay scalar
-            for ((l, v), r) in lrelu.iter_mut().zip(xl_jh).zip(xr_ih) {
-                let z = *v + *r;
-                *l = z.fast_max(slope * z);
+            match q {
+                Some(q) => {
+                    for (((l, v), e), r) in lrelu.iter_mut().zip(xl_jh).zip(&q[at..][..d.c]).zip(xr_ih) {
+                        let z = *v + *e + *r;
+                        *l = z.fast_max(slope * z);
+                    }
+                }
+                None => {
+                    for ((l, v), r) in lrelu.iter_mut().zip(xl_jh).zip(xr_ih) {
+                        let z = *v + *r;
+                        *l = z.fast_max(slope * z);
+                    }
+                }
             }
             *a = dot(att_h, lrelu);
             *k = T::of(self.settings.keep_scale(d.h, i, j as usize, h));
@@ -270,22 +288,24 @@ impl NeighbourOp {
         out
     }
 
-    /// Gradients of xl, xr, att from the output gradient `g`: targets in one chunk per
-    /// thread, each with its own d xl (sources are shared between targets) and the d xr rows
-    /// of its targets only.
+    /// Gradients of xl, xr (and q after it), att from the output gradient `g`: targets in
+    /// one chunk per thread, each with its own d xl and d q (sources are shared between
+    /// targets) and the d xr rows of its targets only.
     fn backward_rows<T: Real>(&self, x: [&[T]; 3], d: Dims, g: &[T]) -> [Vec<T>; 3] {
         let hc = d.h * d.c;
         let slope = T::of(self.settings.negative_slope);
         let one = T::of(1.0);
         let chunk = d.n.div_ceil(rayon::current_num_threads().max(1)).max(1);
         let simd = Simd::detect();
-        let parts: Vec<(Vec<T>, Vec<T>, Vec<T>)> = (0..d.n.div_ceil(chunk))
+        let q = d.edge.then(|| &x[1][d.n * hc..]);
+        let parts: Vec<[Vec<T>; 4]> = (0..d.n.div_ceil(chunk))
             .into_par_iter()
             .map(|p| {
                 simd.run(|| {
                     let targets = p * chunk..((p + 1) * chunk).min(d.n);
                     let (mut dxl, mut dxr, mut datt) =
                         (vec![T::ZERO; d.n * hc], vec![T::ZERO; targets.len() * hc], vec![T::ZERO; hc]);
+                    let mut dq = vec![T::ZERO; if d.edge { d.n * hc } else { 0 }];
                     let mut buf = Buffers::new();
                     for i in targets.clone() {
                         let sources = self.graph.of(i);
@@ -309,26 +329,32 @@ impl NeighbourOp {
                                 let ds = alpha[e] * (dalpha[e] - weighted);
                                 let base = (j as usize * d.h + h) * d.c;
                                 for c in 0..d.c {
-                                    let z = x[0][base + c] + xr_ih[c];
+                                    let z = x[0][base + c] + xr_ih[c] + q.map_or(T::ZERO, |q| q[base + c]);
                                     datt[h * d.c + c] += ds * z.fast_max(slope * z);
                                     let dz = ds * att_h[c] * if z > T::ZERO { one } else { slope };
                                     dxl[base + c] += dz;
                                     dxr[((i - targets.start) * d.h + h) * d.c + c] += dz;
+                                    if d.edge {
+                                        dq[base + c] += dz;
+                                    }
                                 }
                             }
                         }
                     }
-                    (dxl, dxr, datt)
+                    [dxl, dxr, datt, dq]
                 })
             })
             .collect();
-        // the parts' d xr rows are consecutive, in target order
+        // the parts' d xr rows are consecutive, in target order; d q follows all of them
         let (mut dxl, mut dxr, mut datt) = (vec![T::ZERO; d.n * hc], Vec::with_capacity(d.n * hc), vec![T::ZERO; hc]);
-        for (a, b, c) in parts {
+        let mut dq = vec![T::ZERO; if d.edge { d.n * hc } else { 0 }];
+        for [a, b, c, e] in parts {
             dxl.iter_mut().zip(&a).for_each(|(o, v)| *o += *v);
             dxr.extend(b);
             datt.iter_mut().zip(&c).for_each(|(o, v)| *o += *v);
+            dq.iter_mut().zip(&e).for_each(|(o, v)| *o += *v);
         }
+        dxr.extend(dq);
         [dxl, dxr, datt]
     }
 }
@@ -362,15 +388,34 @@ pub fn neighbour_gatv2(
     xl.contiguous()?.apply_op3(&xr.contiguous()?, &att.contiguous()?, FusedOp(op))
 }
 
+/// The same with edge attributes that are differences of a node quantity, as relative
+/// offsets are (`p_j − p_i`): PyG's `lin_edge(p_j − p_i)` is `q_j − q_i` with `q = lin_edge(p)`
+/// `[N,H,C]`, so the score becomes `Σ_c att · LeakyReLU(xl_j + xr_i + q_j − q_i)` with no
+/// per-edge tensor; messages stay `xl_j` (PyG `GATv2Conv(edge_dim=3, fill_value=0.0)`, whose
+/// self-loops get a zero offset).
+pub fn neighbour_gatv2_offsets(
+    xl: &Tensor,
+    xr: &Tensor,
+    q: &Tensor,
+    att: &Tensor,
+    op: CompleteGatv2,
+    graph: &Arc<Neighbours>,
+) -> Result<Tensor> {
+    let target_and_source = Tensor::stack(&[&(xr - q)?, q], 0)?;
+    neighbour_gatv2(xl, &target_and_source, att, op, graph)
+}
+
 /// The same from candle ops over a dense `[N, N, H]` score tensor with the non-edges masked
-/// out: the reference the fused op is tested against (small graphs only). `mask`, if given,
-/// is the `[N,N,H]` dropout factor.
+/// out: the reference the fused op is tested against (small graphs only). `edge_term`, if
+/// given, is the `[N(i),N(j),H,C]` edge attributes' term added to every score input (PyG's
+/// `lin_edge(e_ij)`); `mask`, if given, is the `[N,N,H]` dropout factor.
 pub fn neighbour_gatv2_composed(
     xl: &Tensor,
     xr: &Tensor,
     att: &Tensor,
     negative_slope: f64,
     graph: &Neighbours,
+    edge_term: Option<&Tensor>,
     mask: Option<&Tensor>,
 ) -> Result<Tensor> {
     let (n, h, _) = xl.dims3()?;
@@ -383,7 +428,7 @@ pub fn neighbour_gatv2_composed(
         }
     }
     let bias = Tensor::from_vec(bias, (n, n, h), xl.device())?.to_dtype(xl.dtype())?;
-    crate::attention::gatv2_composed(xl, xr, att, negative_slope, Some(&bias), mask)
+    crate::attention::gatv2_composed(xl, xr, att, negative_slope, Some(&bias), edge_term, mask)
 }
 
 #[cfg(test)]
@@ -449,13 +494,50 @@ mod tests {
             let mask = op.seed.map(|_| mask(&op, n, h, DType::F64));
             let t = vars.each_ref().map(|v| v.as_tensor().clone());
             let fused = neighbour_gatv2(&t[0], &t[1], &t[2], op, &graph).unwrap();
-            let composed = neighbour_gatv2_composed(&t[0], &t[1], &t[2], 0.2, &graph, mask.as_ref()).unwrap();
+            let composed = neighbour_gatv2_composed(&t[0], &t[1], &t[2], 0.2, &graph, None, mask.as_ref()).unwrap();
             assert!(max_abs_diff(&fused, &composed) < 1e-10, "forward differs");
             // a weighted sum so every output element has its own gradient
             let w = random(&[n, h, c], 9, DType::F64);
             let gf = (fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
             let gc = (composed * &w).unwrap().sum_all().unwrap().backward().unwrap();
             for (k, v) in vars.iter().enumerate() {
+                let (a, b) = (gf.get(v).unwrap(), gc.get(v).unwrap());
+                assert!(max_abs_diff(a, b) < 1e-9, "gradient {k} differs by {}", max_abs_diff(a, b));
+            }
+        }
+    }
+
+    #[test]
+    fn offsets_as_edge_attributes_match_a_per_edge_reference() {
+        // PyG's lin_edge(p_j − p_i) on every edge, densely, against the fused op's q_j − q_i
+        let (n, h, c) = (19, 2, 3);
+        let p = centroids(n, 4);
+        let graph = Arc::new(Neighbours::knn(&p, &[0, 11, n], 5));
+        let pos =
+            Tensor::from_vec(p.concat(), (n, 3), &candle_core::Device::Cpu).unwrap().to_dtype(DType::F64).unwrap();
+        let train = CompleteGatv2 { negative_slope: 0.2, dropout: 0.3, seed: Some(5) };
+        for op in [CompleteGatv2::eval(0.2), train] {
+            let w_edge = Var::from_tensor(&random(&[h * c, 3], 8, DType::F64)).unwrap();
+            let vars = inputs(n, h, c, DType::F64).map(|t| Var::from_tensor(&t).unwrap());
+            let t = vars.each_ref().map(|v| v.as_tensor().clone());
+            let q = pos.matmul(&w_edge.as_tensor().t().unwrap()).unwrap().reshape((n, h, c)).unwrap();
+            let fused = neighbour_gatv2_offsets(&t[0], &t[1], &q, &t[2], op, &graph).unwrap();
+            let offsets = pos.unsqueeze(0).unwrap().broadcast_sub(&pos.unsqueeze(1).unwrap()).unwrap(); // [i, j, 3]
+            let edge_term = offsets
+                .reshape((n * n, 3))
+                .unwrap()
+                .matmul(&w_edge.as_tensor().t().unwrap())
+                .unwrap()
+                .reshape((n, n, h, c))
+                .unwrap();
+            let mask = op.seed.map(|_| mask(&op, n, h, DType::F64));
+            let composed =
+                neighbour_gatv2_composed(&t[0], &t[1], &t[2], 0.2, &graph, Some(&edge_term), mask.as_ref()).unwrap();
+            assert!(max_abs_diff(&fused, &composed) < 1e-10, "forward differs");
+            let w = random(&[n, h, c], 9, DType::F64);
+            let gf = (fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
+            let gc = (composed * &w).unwrap().sum_all().unwrap().backward().unwrap();
+            for (k, v) in vars.iter().chain([&w_edge]).enumerate() {
                 let (a, b) = (gf.get(v).unwrap(), gc.get(v).unwrap());
                 assert!(max_abs_diff(a, b) < 1e-9, "gradient {k} differs by {}", max_abs_diff(a, b));
             }
