@@ -449,8 +449,8 @@ pub fn markdown(report: &EvalReport) -> String {
         );
     }
     s += "\nΔ F1: percentage points above the best baseline of the window (all occupied, the tuned point-count \
-          threshold, the voxel MLP). F1 per 1 K parameters is in F1 percentage points. Latency: one graph at a time, \
-          CPU, eval mode.\n";
+          and density thresholds, the voxel MLP). F1 per 1 K parameters is in F1 percentage points. Latency: one \
+          graph at a time, CPU, eval mode.\n";
     s += &breakdown(report);
     let reused: Vec<&str> = report.runs.iter().filter(|r| r.reused).map(|r| r.run.as_str()).collect();
     if !reused.is_empty() {
