@@ -6,8 +6,19 @@ fn cpml() -> Command {
     Command::new(env!("CARGO_BIN_EXE_cpml"))
 }
 
+/// One live system at a time in this binary: the tests below run whole systems (agents,
+/// server, model, links) and assert on their delivery and latency. Eight of them side by side
+/// on two cores measured the machine instead (delivery 0.97 on an ideal link, an ideal
+/// uplink p50 of 8 ms), so each holds this while its system runs.
+fn live_system() -> std::sync::MutexGuard<'static, ()> {
+    static LIVE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    // a test that failed while holding it says nothing about the next one
+    LIVE.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 #[test]
 fn demo_runs_and_writes_a_complete_summary() {
+    let _live = live_system();
     let dir = std::env::temp_dir().join(format!("cpml-demo-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let (json, png) = (dir.join("summary.json"), dir.join("frame.png"));
@@ -100,6 +111,7 @@ fn bad_arguments_fail_with_a_clear_message() {
 
 #[test]
 fn demo_memory_stays_flat_over_a_minute() {
+    let _live = live_system();
     let json = std::env::temp_dir().join(format!("cpml-soak-{}.json", std::process::id()));
     let listen = cpml_tests::free_tcp_endpoint();
     let out = cpml()
@@ -155,6 +167,7 @@ fn two_robot_sweep(dir: &std::path::Path, extra: &[&str]) -> serde_json::Value {
 /// figures show the loss, robot 2's do not.
 #[test]
 fn a_lossy_robot1_link_leaves_robot2_unchanged() {
+    let _live = live_system();
     let dir = std::env::temp_dir().join(format!("cpml-sweep-pin-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let lossy = dir.join("lossy.toml");
@@ -195,6 +208,7 @@ fn a_lossy_robot1_link_leaves_robot2_unchanged() {
 /// fused again soon after, and robot 2 does not notice.
 #[test]
 fn a_scheduled_outage_costs_its_robot_the_outage_and_nothing_more() {
+    let _live = live_system();
     let dir = std::env::temp_dir().join(format!("cpml-sweep-outage-{}", std::process::id()));
     let report = two_robot_sweep(&dir, &["--schedule", "robot1=outage@1-2", "--seconds", "3.5"]);
     let point = &report["points"][0];
@@ -217,6 +231,7 @@ fn a_scheduled_outage_costs_its_robot_the_outage_and_nothing_more() {
 /// and the loss visible where it should be (UDP loses frames; TCP delivers them late).
 #[test]
 fn sweep_writes_csv_json_and_plots_that_show_the_loss() {
+    let _live = live_system();
     let dir = std::env::temp_dir().join(format!("cpml-sweep-{}", std::process::id()));
     let out = cpml()
         .args(["sweep", "--profiles", "ideal", "--transports", "udp,tcp", "--loss", "0.2", "--robots", "3"])
@@ -307,6 +322,7 @@ fn netem_commands_fail_clearly() {
 
 #[test]
 fn demo_through_emulated_links_reports_them() {
+    let _live = live_system();
     let dir = std::env::temp_dir().join(format!("cpml-demo-links-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let json = dir.join("summary.json");
@@ -338,6 +354,7 @@ fn demo_through_emulated_links_reports_them() {
 /// agents with offset clocks, here in this test's process), over Zenoh alone.
 #[test]
 fn sweep_drives_a_deployed_system_over_zenoh() {
+    let _live = live_system();
     use std::time::Duration;
 
     use cpml_system::{LinkSpec, System, SystemSpec};
@@ -474,6 +491,7 @@ fn infer_prints_logits_and_refuses_bad_input() {
 /// `cpml dataset build` → `cpml train` → `cpml eval` → `cpml infer` on what they wrote.
 #[test]
 fn train_and_eval_write_reports_plots_and_a_loadable_model() {
+    let _live = live_system();
     let dir = std::env::temp_dir().join(format!("cpml-train-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let protocol = dir.join("mini.toml");
@@ -644,6 +662,7 @@ fn deploy_init_writes_config_and_keeps_passwords_when_a_robot_is_added() {
 /// without the CA do not, and a wrong password says what to check.
 #[test]
 fn a_tls_deployment_lets_in_only_its_own_clients() {
+    let _live = live_system();
     let dir = std::env::temp_dir().join(format!("cpml-deploy-tls-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
