@@ -116,7 +116,6 @@ async fn after_a_five_second_outage_the_robot_is_back_soon_and_the_figures_forge
             o.after.counters["stale"],
         );
         assert!(o.back <= bound, "{transport:?}: robot 1 came back {:?} after the outage ended", o.back);
-        let (b, a) = (p99_ms(&o.before, "agent_to_server"), p99_ms(&o.after, "agent_to_server"));
         assert!(a <= (3.0 * b).max(b + 30.0), "{transport:?} agent_to_server: p99 {b:.1} ms before, {a:.1} ms after");
         // end to end (through inference) is printed, not asserted: after the outage some
         // cycles of the next windows take 0.2-0.5 s to reach the occupancy (p99 190-490 ms in 6

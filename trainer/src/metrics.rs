@@ -4,6 +4,7 @@
 //! objects, and the confusion counts per layout.
 
 use std::collections::BTreeMap;
+use std::sync::Arc;
 
 use fusion_core::labels::Class;
 
@@ -67,7 +68,7 @@ pub struct MetricsAccumulator {
     /// (unoccupied voxels, of them called occupied) in the halo and beyond it.
     halo: (u64, u64),
     far: (u64, u64),
-    by_layout: BTreeMap<String, Confusion>,
+    by_layout: BTreeMap<Arc<str>, Confusion>,
 }
 
 fn distance_m(a: &[f32; 3], b: &[f32; 3]) -> f32 {
@@ -79,23 +80,26 @@ impl MetricsAccumulator {
     pub fn add(&mut self, sample: &Sample, predicted: &[bool]) {
         let truth: Vec<&[f32; 3]> =
             sample.centre_m.iter().zip(&sample.y).filter(|(_, y)| **y).map(|(c, _)| c).collect();
-        let layout = self.by_layout.entry(sample.layout.to_string()).or_default();
+        let layout = self.by_layout.entry(sample.layout.clone()).or_default();
         for (k, (&t, &p)) in sample.y.iter().zip(predicted).enumerate() {
             self.confusion.add(t, p);
             layout.add(t, p);
-            let c = &sample.centre_m[k];
-            let nearest = || truth.iter().map(|g| distance_m(g, c)).fold(f32::INFINITY, f32::min);
-            if t {
+            // an occupied voxel is its own nearest occupied one; an empty one's distance sets
+            // its zone and, when called occupied, its distance accuracy
+            let nearest = if t {
                 let hits = &mut self.class_hits[usize::from(sample.class[k]).min(4)];
                 *hits = (hits.0 + 1, hits.1 + u64::from(p));
+                0.0
             } else {
-                let zone = if nearest() <= HALO_M { &mut self.halo } else { &mut self.far };
+                let c = &sample.centre_m[k];
+                let d = truth.iter().map(|g| distance_m(g, c)).fold(f32::INFINITY, f32::min);
+                let zone = if d <= HALO_M { &mut self.halo } else { &mut self.far };
                 *zone = (zone.0 + 1, zone.1 + u64::from(p));
-            }
+                d
+            };
             if !p || truth.is_empty() {
                 continue;
             }
-            let nearest = nearest();
             for (w, tau) in self.within.iter_mut().zip(DISTANCE_TAUS_M) {
                 *w += u64::from(nearest <= tau);
             }
@@ -125,7 +129,7 @@ impl MetricsAccumulator {
             class_recall,
             halo_false_alarm_rate: rate(self.halo),
             far_false_alarm_rate: rate(self.far),
-            by_layout: self.by_layout.clone(),
+            by_layout: self.by_layout.iter().map(|(l, c)| (l.to_string(), *c)).collect(),
         }
     }
 }
