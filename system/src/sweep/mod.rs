@@ -428,13 +428,13 @@ impl SweepSpec {
             }
             let client = system.join().await?;
             tokio::time::sleep(Duration::from_nanos((window_start - unix_now_ns()).max(0) as u64)).await;
-            let before = server_stats(&client, &keys).await?;
+            let before = server_stats(&client, &keys, IN_PROCESS_QUERY_TIMEOUT).await?;
             let steps = links.steps(profile);
             let (waited, played) = tokio::join!(system.wait_agents(), play(&client, &keys, window_start, &steps));
             waited?;
             played?;
             tokio::time::sleep(Duration::from_millis(500)).await; // the last frames' deadlines
-            let f1 = online_f1(&before, &server_stats(&client, &keys).await?);
+            let f1 = online_f1(&before, &server_stats(&client, &keys, IN_PROCESS_QUERY_TIMEOUT).await?);
             client.close().await.map_err(|e| SweepError::Deployed(format!("closing a session: {e}")))?;
             Ok(((window_start, window_end), f1))
         };
@@ -489,7 +489,7 @@ impl SweepSpec {
         let observe = async {
             tokio::time::sleep(Duration::from_secs_f64(self.warmup_s)).await;
             observer.clear();
-            let before = server_stats(&d.session, &d.keys).await;
+            let before = server_stats(&d.session, &d.keys, d.timeout).await;
             let clocks = ClockWatch::start();
             let t0 = unix_now_ns();
             let window = tokio::time::sleep(Duration::from_secs_f64(self.seconds));
@@ -504,7 +504,7 @@ impl SweepSpec {
             _ = ticker(started, self.warmup_s + self.seconds + 0.5, tick) => unreachable!("the ticker never ends"),
         };
         played?;
-        let stats = server_stats(&d.session, &d.keys).await?;
+        let stats = server_stats(&d.session, &d.keys, d.timeout).await?;
         let f1 = online_f1(&before?, &stats);
         let offsets: BTreeMap<u32, i64> =
             stats.clocks.iter().map(|c| (c.robot_id, c.offset_ns.round() as i64)).collect();
@@ -580,16 +580,24 @@ impl SweepSpec {
 /// one the netem service has under that name).
 async fn restore_links(d: &Deployed, originals: &[(String, String)]) -> Result<(), SweepError> {
     for (link, profile) in originals {
-        control::set_profile(&d.session, &d.keys, link, profile, Duration::from_secs(2))
+        control::set_profile(&d.session, &d.keys, link, profile, d.timeout)
             .await
             .map_err(|e| SweepError::Deployed(format!("restoring link {link}'s profile {profile:?}: {e}")))?;
     }
     Ok(())
 }
 
+/// How long a query to the sweep's own in-process system may take (a deployed system's take
+/// the user's `Deployed::timeout`: over a slow link or a loaded host 2 s was seen to be short).
+const IN_PROCESS_QUERY_TIMEOUT: Duration = Duration::from_secs(2);
+
 /// The server's stats answer (counters, clocks).
-async fn server_stats(session: &zenoh::Session, keys: &Keys) -> Result<cpml_proto::v1::ServerStats, SweepError> {
-    fusion_server::client::query_stats(session, keys, Duration::from_secs(2))
+async fn server_stats(
+    session: &zenoh::Session,
+    keys: &Keys,
+    timeout: Duration,
+) -> Result<cpml_proto::v1::ServerStats, SweepError> {
+    fusion_server::client::query_stats(session, keys, timeout)
         .await
         .map_err(|e| SweepError::Deployed(format!("the server's stats: {e}")))
 }
