@@ -128,6 +128,7 @@ pub async fn run(args: DemoArgs) -> anyhow::Result<()> {
         network: Network::Hub { listen: args.listen.clone() },
         links,
         record_arrivals: false,
+        more_servers: Vec::new(),
     };
     let mut system = System::start(spec).await.with_context(|| format!("starting on {}", args.listen.join(",")))?;
     system.shutdown().trigger_on_signals();

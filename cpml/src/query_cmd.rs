@@ -89,6 +89,7 @@ pub fn reply_json(r: &v1::OccupancyMapReply) -> Value {
         "voxel_size_m": r.voxel_size_m,
         "frames": r.frames,
         "map_voxels": r.map_voxels,
+        "regions": r.regions,
     });
     let (name, answer) = match &r.answer {
         Some(Answer::Voxels(v)) => (
@@ -133,6 +134,9 @@ fn print_table(r: &v1::OccupancyMapReply) {
         r.voxel_size_m,
         r.newest_frame_age_ns as f64 / 1e6
     );
+    if !r.regions.is_empty() {
+        println!("answered by the servers of regions {}", r.regions.join(", "));
+    }
     let centre = |i: i32| (f64::from(i) + 0.5) * f64::from(r.voxel_size_m);
     match &r.answer {
         Some(Answer::Voxels(v)) => {

@@ -4,42 +4,14 @@
 //! start and the map restored from its snapshot. Then the router is killed and started again:
 //! every session must find it again and occupancy flow within 5 s.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use cpml_endpoint::EndpointArgs;
 use cpml_proto::keys::Keys;
 use cpml_proto::v1;
-use cpml_tests::KillOnDrop;
 
-fn binary(name: &str) -> PathBuf {
-    let dir = Path::new(env!("CARGO_BIN_EXE_cpml")).parent().expect("the binaries' directory").to_owned();
-    let path = dir.join(name);
-    assert!(path.exists(), "{} is missing: run `cargo test --workspace` (it builds every binary)", path.display());
-    path
-}
-
-/// A binary started with its output discarded, killed when dropped.
-fn spawn(command: &mut Command) -> KillOnDrop {
-    KillOnDrop(command.stdout(Stdio::null()).stderr(Stdio::null()).spawn().expect("the binary starts"))
-}
-
-fn client_flags(endpoint: &str) -> [&str; 5] {
-    ["--mode", "client", "--connect", endpoint, "--no-multicast-scouting"]
-}
-
-fn router(endpoint: &str) -> KillOnDrop {
-    spawn(Command::new(binary("cpml")).args(["router", "--listen", endpoint, "--no-multicast-scouting"]))
-}
-
-fn server(endpoint: &str, config: &Path) -> KillOnDrop {
-    spawn(Command::new(binary("fusion-server")).arg("--config").arg(config).args(client_flags(endpoint)))
-}
-
-fn agent(endpoint: &str, id: u32) -> KillOnDrop {
-    spawn(Command::new(binary("robot-agent")).args(["--id", &id.to_string()]).args(client_flags(endpoint)))
-}
+mod support;
+use support::{agent, router, server};
 
 /// Waits for the next occupancy frame on `sub` for at most `limit`; how long it took.
 async fn next_frame(
@@ -84,9 +56,9 @@ async fn the_server_and_the_router_come_back_from_sigkill() {
     let endpoint = cpml_tests::free_tcp_endpoint();
     let keys = Keys::default();
 
-    let mut router_process = router(&endpoint);
+    let mut router_process = router(&endpoint, &[]);
     let mut server_process = server(&endpoint, &config);
-    let _agents = [agent(&endpoint, 1), agent(&endpoint, 2)];
+    let _agents = [agent(&endpoint, 1, &[]), agent(&endpoint, 2, &[])];
     let mut watcher_args = EndpointArgs::client(std::slice::from_ref(&endpoint));
     watcher_args.connect_retry_s = Some(10.0);
     let watcher = watcher_args.open_session(watcher_args.to_zenoh_config().unwrap(), Duration::ZERO).await.unwrap();
@@ -130,7 +102,7 @@ async fn the_server_and_the_router_come_back_from_sigkill() {
     router_process.kill();
     tokio::time::sleep(Duration::from_millis(500)).await;
     let restarted = Instant::now();
-    router_process = router(&endpoint);
+    router_process = router(&endpoint, &[]);
     let back = next_frame(&frames, Duration::from_secs(15)).await.map(|d| d.as_secs_f64());
     println!("router: occupancy back {back:?} s after its restart");
     let back = back.expect("occupancy after the router's restart");

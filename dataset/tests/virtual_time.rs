@@ -121,3 +121,75 @@ fn labeller_agrees_with_simulator_truth() {
     }
     assert!(share >= 0.95, "agreement {share}");
 }
+
+/// A hall split at `x_b` between two cores (docs/regions.md), each fed every robot's
+/// messages: every frame is fused by the server owning the robot's position, by both while
+/// the robot is within the hand-over margin of the boundary, and the published voxels of the
+/// two never overlap.
+#[test]
+fn two_region_servers_fuse_every_frame_and_share_the_margin() {
+    use fusion_core::region::{Ownership, Region, RegionPlan};
+    let mut spec = SessionSpec::new(Layout::load("layout1").unwrap(), Scenario::HorizontalDiagonal, 4);
+    spec.robots = 4;
+    let session = Session::new(spec).unwrap();
+    let seconds = 20.0;
+    // the boundary most crossed: every robot's mean x splits the fleet
+    let xs: Vec<f64> = session.robot_ids().map(|r| session.body_pose(r, 0.0).position.x).collect();
+    let x_b = xs.iter().sum::<f64>() / xs.len() as f64;
+    let margin_m = 1.0;
+    let layout = session.spec().layout.clone();
+    let plan = RegionPlan::new(
+        vec![Region::x_band("west", -100.0, x_b), Region::x_band("east", x_b, 100.0)],
+        margin_m,
+        &layout.arena,
+    )
+    .unwrap();
+    let mut fused: BTreeMap<(u32, u64), Vec<&str>> = BTreeMap::new();
+    let mut voxels: BTreeMap<&str, std::collections::BTreeSet<[i32; 3]>> = BTreeMap::new();
+    for name in ["west", "east"] {
+        let mut config = ServerConfig::new(layout.clone(), vec![1, 2, 3, 4]);
+        config.regions = Some(Ownership::new(plan.clone(), &[name.to_owned()]));
+        let replay_config = ReplayConfig { seconds, ..ReplayConfig::default() };
+        let outcome = replay(&session, config, &replay_config, |cycle| {
+            for s in &cycle.sources {
+                fused.entry((s.robot_id, s.seq)).or_default().push(name);
+            }
+            let owned = (0..cycle.graph.current_nodes).filter(|i| cycle.owns_node(*i));
+            voxels.entry(name).or_default().extend(owned.map(|i| cycle.graph.voxel[i]));
+        })
+        .unwrap();
+        assert!(outcome.server.counters().outside_regions > 0, "{name}: some robot was beyond its margin");
+    }
+    let (mut crossings, mut both) = (0, 0);
+    for robot in session.robot_ids() {
+        let mut side = None;
+        // frames after the first second (clock sync) and before the last (still pairing)
+        let frames = (0u64..).map(|k| (k, session.frame_time_s(robot, k))).take_while(|(_, t)| *t < seconds - 1.0);
+        for (seq, t) in frames.filter(|(_, t)| *t >= 1.0) {
+            let x = session.body_pose(robot, t).position.x;
+            let by = fused.get(&(robot, seq)).map_or(&[][..], Vec::as_slice);
+            let near = (x - x_b).abs() < margin_m - 0.05;
+            let far = (x - x_b).abs() > margin_m + 0.05;
+            assert!(!by.is_empty(), "robot {robot} frame {seq} at x = {x:.2} m (boundary {x_b:.2}) fused by nobody");
+            if near {
+                assert_eq!(by.len(), 2, "robot {robot} frame {seq} at x = {x:.2} m is in the margin: {by:?}");
+                both += 1;
+            }
+            if far {
+                let owner = if x < x_b { "west" } else { "east" };
+                assert_eq!(by, [owner], "robot {robot} frame {seq} at x = {x:.2} m");
+            }
+            let now = x < x_b;
+            crossings += usize::from(side.is_some_and(|s| s != now));
+            side = Some(now);
+        }
+    }
+    println!("boundary x = {x_b:.2} m: {crossings} crossings, {both} frames in the margin fused by both");
+    assert!(
+        crossings >= 2 && both > 30,
+        "the session must cross the boundary: {crossings} crossings, {both} frames in the margin"
+    );
+    let overlap = voxels["west"].intersection(&voxels["east"]).count();
+    assert_eq!(overlap, 0, "voxels published by both servers");
+    assert!(voxels.values().all(|v| v.len() > 100), "both servers publish voxels");
+}

@@ -5,7 +5,8 @@
 //! - `robot<N>` publishes radar and pose under `<prefix>/robot/<N>/`, answers its own clock
 //!   queryable, holds its own liveliness token, receives occupancy frames and queries the map;
 //! - `server` receives every robot's radar and pose, queries their clocks, watches their
-//!   liveliness, publishes occupancy frames and graph summaries, serves the map and stats;
+//!   liveliness, publishes occupancy frames and graph summaries, serves the map and stats, and
+//!   claims regions and watches the other servers' claims (docs/regions.md);
 //! - `operator` (the CLI, sweeps, dashboards) reads occupancy, graphs, map, stats, the robots'
 //!   streams and liveliness, and controls the emulated links;
 //! - `netem` serves the link control and statistics keys.
@@ -163,6 +164,9 @@ pub fn access_control(prefix: &str, robots: &[u32]) -> Value {
     server.extend(exchange("server-subscribe", &["declare_subscriber"], &["put"], &robot_streams));
     server.extend(exchange("server-clock", &["query"], &["reply"], &[k("robot/*/clock")]));
     server.extend(exchange("server-liveliness", &watch, &seen, &[k("alive/robot/*")]));
+    // servers of a hall split into regions claim regions and watch each other's claims
+    server.push(rule("server-region-claims", &["liveliness_token"], "ingress", &[k("region/*/*/*")]));
+    server.extend(exchange("server-regions", &watch, &seen, &[k("region/*/*/*")]));
     server.extend(exchange("server-serve", &["declare_queryable", "reply"], &["query"], &served));
     // health checks: the server may ask its own stats
     server.extend(exchange("server-self-check", &["query"], &["reply"], &[k("server/stats")]));

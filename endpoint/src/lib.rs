@@ -431,6 +431,15 @@ pub enum ConfigError {
         /// What is wrong.
         message: String,
     },
+    /// A value out of range in a list or table whose path is built at run time
+    /// (`regions.area[1].x_max_m`).
+    #[error("{field}: {message}")]
+    InvalidAt {
+        /// Field path.
+        field: String,
+        /// What is wrong.
+        message: String,
+    },
 }
 
 /// Parses TOML text into a binary's config; `origin` names it in errors.

@@ -32,6 +32,42 @@ pub enum QueryError {
     },
 }
 
+/// Sends a query on `selector` to every queryable that matches it (no consolidation: two
+/// servers answering on the same key are two replies) and returns every reply's bytes, once
+/// all have answered or `timeout` has passed. An error reply fails the whole query.
+pub async fn all_replies(
+    session: &zenoh::Session,
+    selector: &str,
+    timeout: Duration,
+) -> Result<Vec<Vec<u8>>, QueryError> {
+    let key = selector.to_owned();
+    let replies = session
+        .get(selector)
+        .target(zenoh::query::QueryTarget::All)
+        .consolidation(zenoh::query::ConsolidationMode::None)
+        .timeout(timeout)
+        .await
+        .map_err(|e| QueryError::Query { key: key.clone(), message: e.to_string() })?;
+    let mut out = Vec::new();
+    while let Ok(reply) = replies.recv_async().await {
+        match reply.result() {
+            Ok(sample) => out.push(sample.payload().to_bytes().into_owned()),
+            Err(e) => return Err(bad_reply(key, e)),
+        }
+    }
+    if out.is_empty() {
+        return Err(QueryError::NoAnswer { key, timeout_ms: timeout.as_millis() });
+    }
+    Ok(out)
+}
+
+fn bad_reply(key: String, e: &zenoh::query::ReplyError) -> QueryError {
+    QueryError::BadReply {
+        key,
+        message: e.payload().try_to_string().map(|s| s.into_owned()).unwrap_or_else(|_| "an error reply".into()),
+    }
+}
+
 /// Sends a query on `selector` (with `payload` if given) and returns the first reply's bytes.
 pub async fn first_reply(
     session: &zenoh::Session,
@@ -51,9 +87,6 @@ pub async fn first_reply(
         .map_err(|_| QueryError::NoAnswer { key: key.clone(), timeout_ms: timeout.as_millis() })?;
     match reply.result() {
         Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
-        Err(e) => Err(QueryError::BadReply {
-            key,
-            message: e.payload().try_to_string().map(|s| s.into_owned()).unwrap_or_else(|_| "an error reply".into()),
-        }),
+        Err(e) => Err(bad_reply(key, e)),
     }
 }

@@ -11,7 +11,9 @@ project's ``.proto`` (proto/schema/cpml/v1/cpml.proto).
     python3 examples/python/query_map.py --frames 10  # subscribe to cpml/occupancy/frame
 
 A map query prints the same JSON document as ``cpml query --format json`` (the CI test compares
-them field by field). Selector parameters are documented in docs/map.md.
+them field by field). Selector parameters are documented in docs/map.md. A hall split between
+several servers (docs/regions.md) answers with one reply per server: the query asks every
+queryable without consolidation and merges the replies as ``cpml query`` does.
 """
 
 import argparse
@@ -75,6 +77,7 @@ def reply_json(reply):
         "voxel_size_m": reply.voxel_size_m,
         "frames": reply.frames,
         "map_voxels": reply.map_voxels,
+        "regions": sorted(reply.regions),
     }
     kind = reply.WhichOneof("answer")
     if kind == "voxels":
@@ -131,15 +134,87 @@ def reply_json(reply):
     return doc
 
 
+def merge(pb, replies):
+    """One answer from every server's reply (the rules of occupancy-map's merge.rs)."""
+    if len(replies) == 1:
+        return replies[0]
+    kinds = {r.WhichOneof("answer") for r in replies}
+    if len(kinds) != 1 or len({r.voxel_size_m for r in replies}) != 1:
+        sys.exit("the servers answered differently")
+    out = pb.OccupancyMapReply()
+    newest = max(replies, key=lambda r: r.header.source_timestamp_ns)
+    out.header.CopyFrom(newest.header)
+    out.map_timestamp_ns = max(r.map_timestamp_ns for r in replies)
+    out.newest_frame_ns = max(r.newest_frame_ns for r in replies)
+    out.newest_frame_age_ns = min([r.newest_frame_age_ns for r in replies if r.frames > 0] or [0])
+    out.voxel_size_m = replies[0].voxel_size_m
+    out.frames = sum(r.frames for r in replies)
+    out.map_voxels = sum(r.map_voxels for r in replies)
+    out.regions.extend(sorted({name for r in replies for name in r.regions}))
+    kind = kinds.pop()
+    if kind == "voxels":
+        by_key, twice = {}, 0
+        for r in replies:
+            for v in r.voxels.voxels:
+                key = (v.ix, v.iy, v.iz)
+                twice += key in by_key
+                if key not in by_key or v.observed_ns > by_key[key].observed_ns:
+                    by_key[key] = v
+        first = replies[0].voxels
+        out.voxels.total = sum(r.voxels.total for r in replies) - twice
+        out.voxels.page, out.voxels.pages = first.page, max(r.voxels.pages for r in replies)
+        out.voxels.min_probability, out.voxels.occupied_only = first.min_probability, first.occupied_only
+        out.voxels.voxels.extend(by_key[k] for k in sorted(by_key))
+    elif kind == "point":
+        out.point.CopyFrom(max((r.point for r in replies), key=lambda p: (p.known, p.observed_ns)))
+    elif kind == "grid":
+        merge_grids(out.grid, [r.grid for r in replies])
+    return out
+
+
+def merge_grids(out, grids):
+    """Each cell the highest of the servers' cells over it, placed by cell centres."""
+    first = grids[0]
+    same = all((g.origin_x_m, g.origin_y_m, g.width, g.height) == (first.origin_x_m, first.origin_y_m, first.width, first.height) for g in grids)
+    if not same:
+        grids = [g for g in grids if g.width * g.height > 0] or [first]
+    r = first.resolution_m
+    x0, y0 = min(g.origin_x_m for g in grids), min(g.origin_y_m for g in grids)
+    if same:
+        width, height = first.width, first.height
+    else:
+        width = round((max(g.origin_x_m + g.width * r for g in grids) - x0) / r)
+        height = round((max(g.origin_y_m + g.height * r for g in grids) - y0) / r)
+    cells = [-1] * (width * height)
+    for g in grids:
+        for i, c in enumerate(g.cells):
+            c = c - 256 if c > 127 else c
+            if c < 0:
+                continue
+            col = int((g.origin_x_m + (i % g.width + 0.5) * r - x0) // r)
+            row = int((g.origin_y_m + (i // g.width + 0.5) * r - y0) // r)
+            if 0 <= col < width and 0 <= row < height:
+                cells[row * width + col] = max(cells[row * width + col], c)
+    out.origin_x_m, out.origin_y_m, out.resolution_m = x0, y0, r
+    out.width, out.height = width, height
+    out.cells = bytes(c & 0xFF for c in cells)
+    out.z_min_m, out.z_max_m = min(g.z_min_m for g in grids), max(g.z_max_m for g in grids)
+
+
 def query_map(session, pb, prefix, params, timeout_s):
     selector = f"{prefix}/occupancy/map" + (f"?{params}" if params else "")
-    for reply in session.get(selector, timeout=timeout_s):
-        if reply.ok is not None:
-            msg = pb.OccupancyMapReply()
-            msg.ParseFromString(reply.ok.payload.to_bytes())
-            return msg
-        sys.exit(f"the map refused {selector}: {reply.err.payload.to_string()}")
-    sys.exit(f"nobody answered on {selector} within {timeout_s} s")
+    replies = []
+    # every server of a split hall answers for its own regions: ask them all, keep every reply
+    for reply in session.get(selector, timeout=timeout_s, target=zenoh.QueryTarget.ALL,
+                             consolidation=zenoh.ConsolidationMode.NONE):
+        if reply.ok is None:
+            sys.exit(f"the map refused {selector}: {reply.err.payload.to_string()}")
+        msg = pb.OccupancyMapReply()
+        msg.ParseFromString(reply.ok.payload.to_bytes())
+        replies.append(msg)
+    if not replies:
+        sys.exit(f"nobody answered on {selector} within {timeout_s} s")
+    return merge(pb, replies)
 
 
 def subscribe_frames(session, pb, prefix, count, timeout_s):

@@ -10,6 +10,7 @@
 //! - [`filters`]: arena box, SNR, height, FoV, statistical outliers (k-d tree), temporal.
 //! - [`labels`]: geometric ground truth, classes 0–4.
 //! - [`graph`]: voxel graphs with collaborative features and temporal windows.
+//! - [`region`]: a hall split between servers: which robots a server fuses, which voxels it answers for.
 //! - [`server`]: all of the above as one sans-IO state machine fed with wire messages.
 //!
 //! ```
@@ -30,5 +31,6 @@ pub mod labels;
 pub mod pairing;
 pub mod point;
 pub mod pose_history;
+pub mod region;
 pub mod server;
 pub mod transform;

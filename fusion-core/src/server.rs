@@ -31,6 +31,7 @@ use crate::labels::{Class, Labeller, LabellerConfig, PointLabel};
 use crate::pairing::{FusionSet, Pairer, PairingConfig, PairingStats};
 use crate::point::FusedPoint;
 use crate::pose_history::{PoseHistory, PoseLookup};
+use crate::region::Ownership;
 use crate::transform::{self, AxisMap};
 
 /// Everything the server needs to know.
@@ -60,6 +61,9 @@ pub struct ServerConfig {
     pub clock_sync: ClockSyncConfig,
     /// How far ahead of the server's present a message's (mapped) timestamp may be, ns.
     pub future_tolerance_ns: i64,
+    /// The regions this server owns at the start, out of the hall's plan (None: the whole
+    /// arena, one server).
+    pub regions: Option<Ownership>,
 }
 
 impl ServerConfig {
@@ -79,6 +83,7 @@ impl ServerConfig {
             axis_maps: BTreeMap::new(),
             clock_sync: ClockSyncConfig::default(),
             future_tolerance_ns: 100_000_000,
+            regions: None,
         }
     }
 }
@@ -229,6 +234,18 @@ pub struct Cycle {
     pub self_detections: usize,
     /// The voxel graph.
     pub graph: Graph,
+    /// Per current-frame node, whether its voxel's centre lies in a region this server owns
+    /// (None: the server owns the whole arena). Frames and scores keep only owned voxels.
+    pub owned: Option<Vec<bool>>,
+    /// The regions owned when the cycle was processed (empty: the whole arena).
+    pub regions: Vec<String>,
+}
+
+impl Cycle {
+    /// Whether current-frame node `i` is answered for by this server.
+    pub fn owns_node(&self, i: usize) -> bool {
+        self.owned.as_ref().is_none_or(|o| o.get(i).copied().unwrap_or(false))
+    }
 }
 
 /// Counters, for the stats queryable and reports.
@@ -250,6 +267,8 @@ pub struct ServerCounters {
     pub seq_gaps: BTreeMap<&'static str, u64>,
     /// Frames without a pose at their time (not fused).
     pub out_of_span: u64,
+    /// Frames not fused because their robot was outside this server's regions and margin.
+    pub outside_regions: u64,
     /// Fusion cycles produced.
     pub cycles: u64,
     /// Points removed per filter.
@@ -430,6 +449,17 @@ impl FusionServer {
     /// The run `robot` is in, once its clock queryable has answered.
     pub fn run_id(&self, robot: u32) -> Option<u64> {
         self.robots.get(&robot)?.run_id
+    }
+
+    /// The regions owned now (None: the whole arena).
+    pub fn owned_regions(&self) -> Option<Vec<String>> {
+        self.config.regions.as_ref().map(Ownership::owned_names)
+    }
+
+    /// Owns exactly the regions named (a takeover or a release); returns whether anything
+    /// changed. Without a region plan, nothing changes.
+    pub fn set_owned_regions(&mut self, names: &[String]) -> bool {
+        self.config.regions.as_mut().is_some_and(|o| o.set_owned(names))
     }
 
     /// Robots served.
@@ -710,6 +740,13 @@ impl FusionServer {
                 self.counters.out_of_span += 1;
                 continue;
             };
+            if let Some(regions) = &self.config.regions {
+                let at = body.translation.vector;
+                if !regions.fuses_robot_at(at.x, at.y) {
+                    self.counters.outside_regions += 1;
+                    continue;
+                }
+            }
             let frame = &m.item;
             for p in &frame.points {
                 let local = Point3::new(f64::from(p.x_m), f64::from(p.y_m), f64::from(p.z_m));
@@ -774,6 +811,12 @@ impl FusionServer {
             .collect();
         let graph = self.graphs.push_frame(&labelled);
         watch.lap(Stage::Graph);
+        let voxel_m = self.config.graph.voxel_m;
+        let owned = self.config.regions.as_ref().map(|o| {
+            let centre = |i: i32| (f64::from(i) + 0.5) * voxel_m;
+            graph.voxel[..graph.current_nodes].iter().map(|[ix, iy, _]| o.owns(centre(*ix), centre(*iy))).collect()
+        });
+        let regions = self.owned_regions().unwrap_or_default();
 
         self.cycles += 1;
         self.counters.cycles += 1;
@@ -789,6 +832,8 @@ impl FusionServer {
             removed,
             self_detections,
             graph,
+            owned,
+            regions,
         })
     }
 }
@@ -824,6 +869,53 @@ mod tests {
     }
 
     const MS: i64 = 1_000_000;
+
+    /// A one-robot server on layout 1 split at x = 5 m (margin 1 m), owning `owned`.
+    fn region_server(owned: &[&str]) -> FusionServer {
+        use crate::region::{Region, RegionPlan};
+        let layout = Layout::load("layout1").unwrap();
+        let plan = RegionPlan::new(
+            vec![Region::x_band("west", -100.0, 5.0), Region::x_band("east", 5.0, 100.0)],
+            1.0,
+            &layout.arena,
+        )
+        .unwrap();
+        let mut config = ServerConfig::new(layout, vec![1]);
+        let owned: Vec<String> = owned.iter().map(|s| s.to_string()).collect();
+        config.regions = Some(Ownership::new(plan, &owned));
+        FusionServer::new(config).unwrap()
+    }
+
+    /// Robot 1 standing at the origin sends poses and one radar frame; the cycle, if any.
+    fn robot_at_origin(s: &mut FusionServer) -> Option<Cycle> {
+        s.handle_clock_exchange(1, 0, exchange_at(0, 0));
+        for k in 0..5 {
+            s.handle_pose(k * 10 * MS, Some(1), &pose(1, k as u64, k * 10 * MS)).unwrap();
+        }
+        s.handle_radar(45 * MS, Some(1), &radar(1, 0, 20 * MS)).unwrap();
+        s.handle_timeout(1_000 * MS);
+        s.poll_cycle(&mut ())
+    }
+
+    #[test]
+    fn a_server_fuses_only_robots_in_or_near_its_regions() {
+        let mut west = region_server(&["west"]);
+        let cycle = robot_at_origin(&mut west).expect("the robot is in the west region");
+        assert_eq!(cycle.regions, vec!["west".to_owned()]);
+        assert!((0..cycle.graph.current_nodes).all(|i| cycle.owns_node(i)), "its voxels lie west of 5 m");
+        let mut east = region_server(&["east"]);
+        assert!(robot_at_origin(&mut east).is_none(), "5 m from the boundary, beyond the 1 m margin");
+        assert_eq!((east.counters().outside_regions, east.counters().cycles), (1, 0));
+        assert!(east.set_owned_regions(&["east".into(), "west".into()]), "a takeover");
+        assert_eq!(east.owned_regions(), Some(vec!["west".to_owned(), "east".to_owned()]));
+        let mut standby = region_server(&[]);
+        assert!(robot_at_origin(&mut standby).is_none(), "a standby owning nothing fuses nothing");
+        assert!(standby.set_owned_regions(&["west".into()]));
+        let next = radar(1, 1, 40 * MS);
+        standby.handle_radar(50 * MS, Some(1), &next).unwrap();
+        standby.handle_timeout(1_000 * MS);
+        assert!(standby.poll_cycle(&mut ()).is_some(), "after the takeover it fuses the robot");
+    }
 
     #[test]
     fn a_restarted_robot_is_accepted_under_its_new_run_and_its_old_run_is_stale() {

@@ -4,7 +4,7 @@ use std::time::Duration;
 
 use prost::Message;
 
-use cpml_endpoint::query::{first_reply, QueryError};
+use cpml_endpoint::query::{all_replies, first_reply, QueryError};
 use cpml_proto::keys::Keys;
 use cpml_proto::v1::{OccupancyMapReply, ServerStats};
 
@@ -16,8 +16,9 @@ pub async fn query_stats(session: &zenoh::Session, keys: &Keys, timeout: Duratio
 }
 
 /// Queries `<prefix>/occupancy/map` with selector `parameters` (e.g. `box=0,0,0,2,2,1`; syntax
-/// in `docs/map.md`) and decodes the first reply; a refused query is a `BadReply` carrying the
-/// server's message.
+/// in `docs/map.md`): every server that answers for part of the hall replies, and the replies
+/// are merged into one answer (`occupancy_map::merge`; one server: its reply). A refused query
+/// is a `BadReply` carrying the server's message.
 pub async fn query_map(
     session: &zenoh::Session,
     keys: &Keys,
@@ -26,6 +27,11 @@ pub async fn query_map(
 ) -> Result<OccupancyMapReply, QueryError> {
     let key =
         if parameters.is_empty() { keys.occupancy_map() } else { format!("{}?{parameters}", keys.occupancy_map()) };
-    let bytes = first_reply(session, &key, None, timeout).await?;
-    OccupancyMapReply::decode(&*bytes).map_err(|e| QueryError::BadReply { key, message: e.to_string() })
+    let bad = |key: &str, message: String| QueryError::BadReply { key: key.to_owned(), message };
+    let replies = all_replies(session, &key, timeout)
+        .await?
+        .iter()
+        .map(|bytes| OccupancyMapReply::decode(&**bytes).map_err(|e| bad(&key, e.to_string())))
+        .collect::<Result<Vec<_>, _>>()?;
+    occupancy_map::merge::merge_replies(replies).map_err(|e| bad(&key, e.to_string()))
 }

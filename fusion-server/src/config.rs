@@ -65,6 +65,9 @@ pub struct FusionServerConfig {
     pub record: Option<std::path::PathBuf>,
     /// ROS 2 topics on rmw_zenoh's key expressions (off by default; docs/ros2.md).
     pub ros2: crate::ros2_bridge::Ros2Config,
+    /// The hall split between servers: which regions this one answers for (docs/regions.md;
+    /// none by default: the whole arena).
+    pub regions: crate::regions::RegionsConfig,
     /// Zenoh endpoint.
     pub zenoh: EndpointArgs,
 }
@@ -92,6 +95,7 @@ impl Default for FusionServerConfig {
             map_snapshot: Default::default(),
             record: None,
             ros2: Default::default(),
+            regions: Default::default(),
             zenoh: EndpointArgs::default(),
         }
     }
@@ -134,7 +138,9 @@ impl FusionServerConfig {
         let mut robots = self.robots.clone();
         robots.sort_unstable();
         robots.dedup();
+        let regions = self.regions.ownership(&layout.arena)?;
         let mut core = ServerConfig::new(layout, robots);
+        core.regions = regions;
         core.robot = self.robot;
         core.pairing = PairingConfig {
             window_ns: (self.pairing_window_ms * 1e6) as i64,
@@ -219,5 +225,38 @@ mod tests {
         assert_eq!(c.ros2.topic("map"), "/hall_a/map");
         let c = FusionServerConfig { robots: vec![], ..Default::default() };
         assert!(c.core_config().unwrap_err().to_string().starts_with("robots"));
+    }
+
+    const HALVES: &str = "[[regions.area]]\nname = 'west'\nx_min_m = -100.0\nx_max_m = 0.0\ny_min_m = -100.0\ny_max_m = 100.0\n[[regions.area]]\nname = 'east'\nx_min_m = 0.0\nx_max_m = 100.0\ny_min_m = -100.0\ny_max_m = 100.0\n";
+
+    #[test]
+    fn regions_parse_and_bad_ones_name_the_field() {
+        let c: FusionServerConfig =
+            toml::from_str(&format!("[regions]\nprimary = ['west']\nstandby = ['east']\n{HALVES}")).unwrap();
+        let core = c.core_config().unwrap();
+        assert_eq!(core.regions.unwrap().owned_names(), vec!["west".to_owned()]);
+        assert!(FusionServerConfig::default().core_config().unwrap().regions.is_none(), "no regions: the whole arena");
+        for (table, field) in [
+            ("[regions]\nprimary = ['west']\n", "regions.primary"),
+            (&format!("[regions]\nprimary = ['north']\n{HALVES}"), "regions.primary"),
+            (&format!("[regions]\nprimary = ['west']\nstandby = ['west']\n{HALVES}"), "regions.standby"),
+            (&format!("[regions]\n{HALVES}"), "regions.primary"),
+            (
+                &format!("[regions]\nprimary = ['west']\ntakeover_after_ms = -1.0\n{HALVES}"),
+                "regions.takeover_after_ms",
+            ),
+            (
+                &format!("[regions]\nprimary = ['west']\n{}", HALVES.replace("x_max_m = 0.0", "x_max_m = -1.0")),
+                "regions.area",
+            ),
+            (
+                &format!("[regions]\nprimary = ['west']\n{}", HALVES.replace("x_max_m = 100.0", "x_max_m = -200.0")),
+                "regions.area[1].x_max_m",
+            ),
+        ] {
+            let c: FusionServerConfig = toml::from_str(table).unwrap();
+            let e = c.core_config().unwrap_err().to_string();
+            assert!(e.starts_with(field), "{table}: {e}");
+        }
     }
 }

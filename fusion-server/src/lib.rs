@@ -11,6 +11,8 @@
 //! - [`occupancy`]: the model of every cycle and the `OccupancyFrame` it becomes.
 //! - [`map_service`]: the persistent occupancy map behind `<prefix>/occupancy/map`.
 //! - [`ros2_bridge`]: ROS 2 topics on rmw_zenoh's key expressions (optional).
+//! - [`regions`]: a hall split between servers: the `[regions]` table, the region claims
+//!   (liveliness tokens) and the failover between servers.
 #![deny(missing_docs)]
 
 pub mod client;
@@ -19,6 +21,7 @@ pub mod config;
 pub mod map_service;
 mod messages;
 pub mod occupancy;
+pub mod regions;
 pub mod ros2_bridge;
 mod shared;
 pub mod shell;

@@ -14,7 +14,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, watch};
 use zenoh::Wait;
 
 use cpml_proto::v1;
@@ -24,6 +24,9 @@ use occupancy_map::OccupancyMap;
 
 use cpml_endpoint::unix_now_ns;
 
+use fusion_core::region::Ownership;
+
+use crate::regions::release_voxels;
 use crate::ros2_bridge::Ros2Bridge;
 use crate::shared::{lock, Shared};
 
@@ -190,7 +193,9 @@ pub(crate) async fn map_task(
     counts: Shared<MapCounts>,
     snapshot: SnapshotConfig,
     ros2: Option<Arc<Ros2Bridge>>,
+    mut regions: Option<(Ownership, watch::Receiver<Vec<String>>)>,
 ) {
+    let mut watching = regions.is_some();
     let mut grid_tick = tokio::time::interval(ros2.as_ref().map_or(Duration::from_secs(3600), |r| r.grid_interval));
     grid_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut grid_frames = None;
@@ -201,6 +206,20 @@ pub(crate) async fn map_task(
     loop {
         let input = tokio::select! {
             input = inputs.recv() => input,
+            changed = async { match regions.as_mut() { Some((_, rx)) => rx.changed().await.is_ok(), None => std::future::pending().await } }, if watching => {
+                match (changed, regions.as_mut()) {
+                    (true, Some((ownership, rx))) => {
+                        let names = rx.borrow_and_update().clone();
+                        if ownership.set_owned(&names) {
+                            let released = release_voxels(&mut map, ownership);
+                            tracing::info!(owned = ?names, released, "map: regions changed");
+                            lock(&counts).voxels = map.len() as u64;
+                        }
+                    }
+                    _ => watching = false, // the region task ended
+                }
+                continue;
+            }
             _ = tick.tick(), if snapshot.file.is_some() => {
                 if let Some(path) = snapshot.file.as_deref().filter(|_| map.frames() != snapshotted_frames) {
                     write_snapshot(&map, path, &counts).await;
@@ -221,7 +240,13 @@ pub(crate) async fn map_task(
         };
         let Some(input) = input else { break };
         match input {
-            MapInput::Frame(frame) => {
+            MapInput::Frame(mut frame) => {
+                if let Some((ownership, _)) = &regions {
+                    // a frame classified before a release may still hold the released voxels
+                    let v = f64::from(frame.voxel_size_m);
+                    let centre = |i: i32| (f64::from(i) + 0.5) * v;
+                    frame.voxels.retain(|x| ownership.owns(centre(x.ix), centre(x.iy)));
+                }
                 let result = map.integrate(&frame);
                 let mut c = lock(&counts);
                 match result {
@@ -238,7 +263,8 @@ pub(crate) async fn map_task(
                 let reply =
                     MapQuery::parse(q.parameters().iter(), &map).and_then(|mq| answer(&map, &mq, unix_now_ns()));
                 let sent = match reply {
-                    Ok(reply) => {
+                    Ok(mut reply) => {
+                        reply.regions = regions.as_ref().map(|(o, _)| o.owned_names()).unwrap_or_default();
                         lock(&counts).queries += 1;
                         q.reply(q.key_expr().clone(), wire::encode(&reply)).await
                     }

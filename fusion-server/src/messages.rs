@@ -93,6 +93,7 @@ pub(crate) fn stats_message(
         ("set_live", p.set_live),
         ("dropped_unpaired", p.dropped),
         ("out_of_span", c.out_of_span),
+        ("outside_regions", c.outside_regions),
         ("self_detections", c.self_detections),
         ("overload", intake.overload_total()),
         ("alive_ignored", intake.alive_ignored.load(Ordering::Relaxed)),
@@ -172,5 +173,6 @@ pub(crate) fn stats_message(
                 })
             })
             .collect(),
+        regions: core.owned_regions().unwrap_or_default(),
     }
 }

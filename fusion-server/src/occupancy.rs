@@ -179,9 +179,12 @@ impl OccupancyModel {
 }
 
 /// Adds a cycle's predictions to the online score against the labeller's ground truth.
+/// Only the voxels this server answers for count (all of them without regions).
 pub fn score(confusion: &mut Confusion, cycle: &Cycle, probabilities: &[f32], threshold: f64) {
-    for (y, p) in cycle.graph.y.iter().zip(probabilities) {
-        confusion.add(*y != 0, f64::from(*p) > threshold);
+    for (i, (y, p)) in cycle.graph.y.iter().zip(probabilities).enumerate() {
+        if cycle.owns_node(i) {
+            confusion.add(*y != 0, f64::from(*p) > threshold);
+        }
     }
 }
 
@@ -220,7 +223,8 @@ pub struct FrameTiming {
 
 /// The `OccupancyFrame` of a cycle: every current-frame voxel with its probability, its
 /// labeller class (ground truth from the layout, for evaluation) and the robots whose points
-/// fell in it (`robots` in slot order, as the graph's per-robot counts).
+/// fell in it (`robots` in slot order, as the graph's per-robot counts). With regions, only
+/// the voxels whose centres lie in this server's owned regions.
 pub fn frame_message(
     cycle: &Cycle,
     probabilities: &[f32],
@@ -231,6 +235,7 @@ pub fn frame_message(
 ) -> v1::OccupancyFrame {
     let g = &cycle.graph;
     let voxels = (0..g.current_nodes)
+        .filter(|i| cycle.owns_node(*i))
         .map(|i| {
             let [ix, iy, iz] = g.voxel[i];
             let seen = g.robot_slots.get(i).copied().unwrap_or(0);
@@ -249,6 +254,7 @@ pub fn frame_message(
         latency: Some(latency_breakdown(cycle, timing)),
         model: model.name.clone(),
         decision_threshold: model.threshold() as f32,
+        regions: cycle.regions.clone(),
     }
 }
 

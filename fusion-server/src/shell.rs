@@ -39,6 +39,7 @@ use crate::clock_sync::clock_sync_loop;
 use crate::config::{ConfigError, FusionServerConfig};
 use crate::map_service::{initial_map, map_task, offer, MapCounts, MapInput, SnapshotFileError, MAP_QUEUE};
 use crate::messages;
+use crate::regions::RegionTask;
 use crate::ros2_bridge::Ros2Bridge;
 use crate::shared::{lock, record, send_or_count, AliveChanges, Announcement, Input, Intake, Latencies, Shared};
 use crate::worker::{occupancy_worker, OccupancyCounts, WorkerContext, INFERENCE_QUEUE};
@@ -134,6 +135,8 @@ pub struct Server {
     graph_pub: Publisher<'static>,
     tasks: Tasks,
     fusion_deadline_ns: i64,
+    /// The regions owned, as the region task decides (None: no regions).
+    owned: Option<tokio::sync::watch::Receiver<Vec<String>>>,
 }
 
 /// What runs beside the core task, ended one by one at the drain.
@@ -143,7 +146,8 @@ struct Tasks {
     token: LivelinessToken,
     recorder_thread: Option<std::thread::JoinHandle<()>>,
     clock_sync: JoinHandle<()>,
-    /// Ends the server's own tasks (clock sync) at the drain.
+    regions: Option<RegionTask>,
+    /// Ends the server's own tasks (clock sync, regions) at the drain.
     shutdown: Shutdown,
     clock_failures: Arc<AtomicU64>,
 }
@@ -156,7 +160,17 @@ impl Server {
         let robots = core_config.robots.clone();
         let model = config.model.load(&core_config.graph, core_config.robots.len())?;
         let voxel_m = core_config.graph.voxel_m;
+        let ownership = core_config.regions.clone();
         let core = FusionServer::new(core_config)?;
+        let tasks_shutdown = Shutdown::new();
+        let regions = match ownership.is_some() {
+            true => {
+                let id = zenoh.zid().to_string();
+                Some(RegionTask::start(zenoh, &keys, &config.regions, id, tasks_shutdown.clone()).await?)
+            }
+            false => None,
+        };
+        let map_regions = ownership.zip(regions.as_ref().map(|r| r.owned.clone()));
         let (recorder, recorder_thread) = match &config.record {
             Some(path) => {
                 let (sink, thread) = RecordingSink::spawn(cpml_recording::Recorder::open(path)?)?;
@@ -194,15 +208,20 @@ impl Server {
                         .await
                         .map_err(zenoh_error)?
                 };
-                let task =
-                    tokio::spawn(map_task(map, rx, map_counts.clone(), config.map_snapshot.clone(), ros2.clone()));
+                let task = tokio::spawn(map_task(
+                    map,
+                    rx,
+                    map_counts.clone(),
+                    config.map_snapshot.clone(),
+                    ros2.clone(),
+                    map_regions,
+                ));
                 Some(MapService { tx, _queryable: queryable, task })
             }
             false => None,
         };
         let token = zenoh.liveliness().declare_token(keys.alive_server()).await.map_err(zenoh_error)?;
 
-        let tasks_shutdown = Shutdown::new();
         let clock_failures = Arc::new(AtomicU64::new(0));
         let announcement: Shared<Announcement> = Arc::default();
         let interval = Duration::from_secs_f64(config.clock_sync_interval_ms / 1e3);
@@ -224,6 +243,8 @@ impl Server {
             occupancy = %keys.occupancy_frame(),
             map = %if map.is_some() { keys.occupancy_map() } else { "off".into() },
             model = model.as_ref().map_or("none", |m| m.name()),
+            regions = ?config.regions.primary,
+            standby = ?config.regions.standby,
             "fusion server started"
         );
 
@@ -265,8 +286,19 @@ impl Server {
             announce_phase: config.announce_phase,
             ros2,
         };
-        let tasks = Tasks { map, worker, token, recorder_thread, clock_sync, shutdown: tasks_shutdown, clock_failures };
-        Ok(Server { state, rx, inputs, graph_pub, tasks, fusion_deadline_ns: (config.fusion_deadline_ms * 1e6) as i64 })
+        let owned = regions.as_ref().map(|r| r.owned.clone());
+        let tasks = Tasks {
+            map,
+            worker,
+            token,
+            recorder_thread,
+            clock_sync,
+            regions,
+            shutdown: tasks_shutdown,
+            clock_failures,
+        };
+        let fusion_deadline_ns = (config.fusion_deadline_ms * 1e6) as i64;
+        Ok(Server { state, rx, inputs, graph_pub, tasks, fusion_deadline_ns, owned })
     }
 
     /// Feeds the core until `shutdown` completes (or every input source is gone), then drains.
@@ -283,6 +315,15 @@ impl Server {
                     None => break,
                 },
                 _ = alive.ready() => self.state.apply_alive_changes(),
+                changed = async { match self.owned.as_mut() { Some(rx) => rx.changed().await.is_ok(), None => std::future::pending().await } } => {
+                    match (changed, self.owned.as_mut()) {
+                        (true, Some(rx)) => {
+                            let names = rx.borrow_and_update().clone();
+                            self.state.core.set_owned_regions(&names);
+                        }
+                        _ => self.owned = None, // the region task ended: ownership stays as it is
+                    }
+                }
                 _ = async { match deadline { Some(d) => tokio::time::sleep_until(d).await, None => std::future::pending().await } } => {
                     self.state.core.handle_timeout(unix_now_ns());
                 }
@@ -296,12 +337,15 @@ impl Server {
     /// Takes no new inputs, processes what is queued, lets waiting frames pass their deadline,
     /// publishes the last cycles and lets every task finish its queue: nothing accepted is lost.
     async fn drain(self) -> Result<ServerReport, ServerError> {
-        let Server { mut state, mut rx, inputs, graph_pub, tasks, fusion_deadline_ns } = self;
-        let Tasks { map, worker, token, recorder_thread, clock_sync, shutdown, clock_failures } = tasks;
+        let Server { mut state, mut rx, inputs, graph_pub, tasks, fusion_deadline_ns, owned: _ } = self;
+        let Tasks { map, worker, token, recorder_thread, clock_sync, regions, shutdown, clock_failures } = tasks;
         drop(inputs);
         shutdown.trigger();
         if clock_sync.await.is_err() {
             tracing::warn!("the clock-sync task failed");
+        }
+        if let Some(regions) = regions {
+            regions.join().await; // its tokens go: a standby may take the regions now
         }
         while let Ok(input) = rx.try_recv() {
             state.handle(input).await;

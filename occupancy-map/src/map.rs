@@ -258,6 +258,14 @@ impl OccupancyMap {
         self.map_time_ns
     }
 
+    /// Keeps the voxels whose keys `keep` accepts (e.g. after a region went to another
+    /// server); how many were removed.
+    pub fn retain(&mut self, mut keep: impl FnMut(VoxelKey) -> bool) -> usize {
+        let before = self.cells.len();
+        self.cells.retain(|k, _| keep(*k));
+        before - self.cells.len()
+    }
+
     /// Capture time of the newest contributing radar frame.
     pub fn newest_frame_ns(&self) -> i64 {
         self.newest_frame_ns

@@ -87,6 +87,22 @@ impl Keys {
     pub fn server_stats(&self) -> String {
         format!("{}/server/stats", self.prefix)
     }
+    /// `<prefix>/region/<region>/<role>/<server>`: a fusion server's liveliness claim on a
+    /// region (`role`: primary or standby; `server`: its unique id).
+    pub fn region_token(&self, region: &str, role: &str, server: &str) -> String {
+        format!("{}/region/{region}/{role}/{server}", self.prefix)
+    }
+    /// `<prefix>/region/*/*/*`: every server's claims.
+    pub fn region_tokens(&self) -> String {
+        format!("{}/region/*/*/*", self.prefix)
+    }
+    /// The (region, role, server) of a region token's key.
+    pub fn region_token_of<'a>(&self, key: &'a str) -> Option<(&'a str, &'a str, &'a str)> {
+        let rest = key.strip_prefix(&self.prefix)?.strip_prefix("/region/")?;
+        let mut parts = rest.split('/');
+        let (region, role, server) = (parts.next()?, parts.next()?, parts.next()?);
+        parts.next().is_none().then_some((region, role, server))
+    }
     /// `<prefix>/netem/<link>/config`.
     pub fn netem_config(&self, link: &str) -> String {
         format!("{}/netem/{link}/config", self.prefix)
@@ -136,6 +152,11 @@ mod tests {
         assert_eq!(k.robot_id_of("cpml/robot/4294967295/radar"), Some(u32::MAX));
         assert_eq!(k.robot_id_of("other/robot/1/pose"), None);
         assert_eq!(Keys::new("lab/cpml").unwrap().pose(1), "lab/cpml/robot/1/pose");
+        let token = k.region_token("west", "primary", "a1b2");
+        assert_eq!(token, "cpml/region/west/primary/a1b2");
+        assert_eq!(k.region_token_of(&token), Some(("west", "primary", "a1b2")));
+        assert_eq!(k.region_token_of("cpml/region/west/primary/a/b"), None);
+        assert_eq!(k.region_token_of("cpml/region/west/primary"), None);
     }
 
     #[test]

@@ -86,6 +86,9 @@ pub struct SystemSpec {
     /// Record every arrival the observer sees (the sweep's raw data; memory grows with the
     /// run) instead of only counting.
     pub record_arrivals: bool,
+    /// More fusion servers, each on a session of its own joined to the hub (a hall split
+    /// into regions, docs/regions.md; only with [`Network::Hub`]).
+    pub more_servers: Vec<FusionServerConfig>,
 }
 
 /// A started system.
@@ -95,6 +98,7 @@ pub struct RunningSystem {
     listen: Vec<String>,
     shutdown: Shutdown,
     server: JoinHandle<Result<ServerReport, ServerError>>,
+    more_servers: Vec<(zenoh::Session, JoinHandle<Result<ServerReport, ServerError>>)>,
     links: Vec<Arc<LinkService>>,
     control: Option<(zenoh::Session, JoinHandle<Result<(), control::DeclareError>>)>,
     agent_sessions: BTreeMap<u32, zenoh::Session>,
@@ -109,6 +113,8 @@ pub struct RunningSystem {
 pub struct SystemReport {
     /// The server's report.
     pub server: ServerReport,
+    /// The reports of [`SystemSpec::more_servers`], in their order.
+    pub more_servers: Vec<ServerReport>,
     /// Each agent's report, in robot order.
     pub agents: Vec<AgentReport>,
     /// Each link's status at the stop, in robot order (named `robot<id>`).
@@ -196,6 +202,7 @@ impl System {
             listen,
             shutdown,
             server,
+            more_servers: Vec::new(),
             links,
             control: None,
             agent_sessions: BTreeMap::new(),
@@ -205,7 +212,11 @@ impl System {
             epoch_ns: 0,
         };
         // a part that fails to connect stops what already runs
-        match system.connect(&spec.network, agent_endpoints, agents).await {
+        let started = match system.start_more_servers(&spec.network, spec.more_servers).await {
+            Ok(()) => system.connect(&spec.network, agent_endpoints, agents).await,
+            Err(e) => Err(e),
+        };
+        match started {
             Ok(()) => Ok(system),
             Err(e) => {
                 if let Err(stopping) = system.stop().await {
@@ -356,6 +367,25 @@ impl RunningSystem {
         &self.keys
     }
 
+    /// Starts each of `configs` on a session of its own joined to the hub.
+    async fn start_more_servers(
+        &mut self,
+        network: &Network,
+        configs: Vec<FusionServerConfig>,
+    ) -> Result<(), SystemError> {
+        if !configs.is_empty() && !matches!(network, Network::Hub { .. }) {
+            return Err(SystemError::Config("more_servers: only on a hub network".into()));
+        }
+        for config in configs {
+            let session = open_hub(&EndpointArgs::peer(&[], &[self.listen[0].clone()])).await?;
+            connected(&session, &self.hub, "another server's session", &self.listen[0]).await?;
+            let (s, signal) = (session.clone(), self.shutdown.signal());
+            let task = tokio::spawn(async move { fusion_server::shell::run(&config, &s, signal).await });
+            self.more_servers.push((session, task));
+        }
+        Ok(())
+    }
+
     /// The server's session.
     pub fn hub(&self) -> &zenoh::Session {
         &self.hub
@@ -458,6 +488,11 @@ impl RunningSystem {
         let agents = self.wait_agents().await.map(<[_]>::to_vec);
         let links = self.links.iter().map(|l| l.status()).collect();
         let server = self.server.await.map_err(|e| SystemError::Task("server", e))?;
+        let mut more_servers = Vec::new();
+        for (session, task) in std::mem::take(&mut self.more_servers) {
+            more_servers.push(task.await.map_err(|e| SystemError::Task("another server", e))?);
+            session.close().await.map_err(zenoh_error("closing another server's session"))?;
+        }
         let control = match self.control.take() {
             Some((session, task)) => {
                 let served = task.await.map_err(|e| SystemError::Task("link control", e))?;
@@ -474,7 +509,8 @@ impl RunningSystem {
         self.hub.close().await.map_err(zenoh_error("closing the server's session"))?;
         drop(self.links); // stops the proxies
         let (server, agents) = (server?, agents?);
+        let more_servers = more_servers.into_iter().collect::<Result<Vec<_>, _>>()?;
         control?;
-        Ok(SystemReport { server, agents, links, observed, epoch_ns: self.epoch_ns })
+        Ok(SystemReport { server, more_servers, agents, links, observed, epoch_ns: self.epoch_ns })
     }
 }
