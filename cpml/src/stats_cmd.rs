@@ -22,6 +22,7 @@ pub async fn run(args: StatsArgs) -> anyhow::Result<()> {
     if args.json {
         let value = serde_json::json!({
             "uptime_s": stats.uptime_ns as f64 / 1e9,
+            "regions": stats.regions,
             "counters": stats.counters,
             "rejected": stats.rejected,
             "latency": stats.latency.iter().map(|l| serde_json::json!({
@@ -37,6 +38,10 @@ pub async fn run(args: StatsArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     println!("fusion server up {:.1} s", stats.uptime_ns as f64 / 1e9);
+    if !stats.regions.is_empty() {
+        // one server of a hall split into regions (docs/regions.md): the first to answer
+        println!("answering for regions {}", stats.regions.join(", "));
+    }
     let mut counters: Vec<_> = stats.counters.iter().collect();
     counters.sort();
     for (k, v) in counters {
