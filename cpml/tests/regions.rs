@@ -71,47 +71,40 @@ struct Seen {
     frames: Vec<(i64, Vec<String>)>,
 }
 
+/// A subscriber on `key` that hands each payload and the record to `note`.
+async fn subscribe(
+    session: &zenoh::Session,
+    key: String,
+    seen: &Arc<Mutex<Seen>>,
+    note: impl Fn(&[u8], &mut Seen) + Send + Sync + 'static,
+) -> zenoh::pubsub::Subscriber<()> {
+    let seen = seen.clone();
+    let callback = move |sample: zenoh::sample::Sample| note(&sample.payload().to_bytes(), &mut seen.lock().unwrap());
+    session.declare_subscriber(key).callback(callback).await.unwrap()
+}
+
 async fn watch(session: &zenoh::Session, keys: &Keys, seen: &Arc<Mutex<Seen>>) -> Vec<zenoh::pubsub::Subscriber<()>> {
-    let mut subs = Vec::new();
-    let s = seen.clone();
-    subs.push(
-        session
-            .declare_subscriber(keys.all_robots("radar"))
-            .callback(move |sample| {
-                if let Ok((frame, _)) = wire::decode_radar_frame(&sample.payload().to_bytes()) {
-                    let h = frame.header.unwrap_or_default();
-                    s.lock().unwrap().radar.push((h.robot_id, h.seq, h.source_timestamp_ns));
-                }
-            })
-            .await
-            .unwrap(),
-    );
-    let s = seen.clone();
-    subs.push(
-        session
-            .declare_subscriber(keys.server_graph())
-            .callback(move |sample| {
-                if let Ok(g) = v1::GraphSummary::decode(&*sample.payload().to_bytes()) {
-                    let fused = g.sources.iter().map(|f| (f.robot_id, f.seq, f.source_timestamp_ns));
-                    s.lock().unwrap().fused.extend(fused);
-                }
-            })
-            .await
-            .unwrap(),
-    );
-    let s = seen.clone();
-    subs.push(
-        session
-            .declare_subscriber(keys.occupancy_frame())
-            .callback(move |sample| {
-                if let Ok(f) = v1::OccupancyFrame::decode(&*sample.payload().to_bytes()) {
-                    s.lock().unwrap().frames.push((unix_now_ns(), f.regions));
-                }
-            })
-            .await
-            .unwrap(),
-    );
-    subs
+    vec![
+        subscribe(session, keys.all_robots("radar"), seen, |bytes, seen| {
+            if let Ok((frame, _)) = wire::decode_radar_frame(bytes) {
+                let h = frame.header.unwrap_or_default();
+                seen.radar.push((h.robot_id, h.seq, h.source_timestamp_ns));
+            }
+        })
+        .await,
+        subscribe(session, keys.server_graph(), seen, |bytes, seen| {
+            if let Ok(g) = v1::GraphSummary::decode(bytes) {
+                seen.fused.extend(g.sources.iter().map(|f| (f.robot_id, f.seq, f.source_timestamp_ns)));
+            }
+        })
+        .await,
+        subscribe(session, keys.occupancy_frame(), seen, |bytes, seen| {
+            if let Ok(f) = v1::OccupancyFrame::decode(bytes) {
+                seen.frames.push((unix_now_ns(), f.regions));
+            }
+        })
+        .await,
+    ]
 }
 
 /// Every server's own map reply to a whole-map query (`min_p=0`: every voxel held).

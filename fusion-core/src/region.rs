@@ -213,6 +213,18 @@ impl Ownership {
     pub fn owns(&self, x_m: f64, y_m: f64) -> bool {
         self.owned_areas().any(|r| r.contains(x_m, y_m))
     }
+
+    /// Whether the voxel `(ix, iy, ·)` of side `voxel_m` is answered for here: its centre
+    /// lies in an owned region (the one rule the cycles, the map and its prunes share).
+    pub fn owns_voxel(&self, ix: i32, iy: i32, voxel_m: f64) -> bool {
+        let centre = |i: i32| (f64::from(i) + 0.5) * voxel_m;
+        self.owns(centre(ix), centre(iy))
+    }
+
+    /// Whether the region named `name` is owned now.
+    pub fn owns_region(&self, name: &str) -> bool {
+        self.owned_areas().any(|r| r.name == name)
+    }
 }
 
 /// A server's claim on a region, as its liveliness token says.

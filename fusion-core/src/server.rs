@@ -813,8 +813,7 @@ impl FusionServer {
         watch.lap(Stage::Graph);
         let voxel_m = self.config.graph.voxel_m;
         let owned = self.config.regions.as_ref().map(|o| {
-            let centre = |i: i32| (f64::from(i) + 0.5) * voxel_m;
-            graph.voxel[..graph.current_nodes].iter().map(|[ix, iy, _]| o.owns(centre(*ix), centre(*iy))).collect()
+            graph.voxel[..graph.current_nodes].iter().map(|[ix, iy, _]| o.owns_voxel(*ix, *iy, voxel_m)).collect()
         });
         let regions = self.owned_regions().unwrap_or_default();
 

@@ -26,7 +26,6 @@ use cpml_endpoint::unix_now_ns;
 
 use fusion_core::region::Ownership;
 
-use crate::regions::release_voxels;
 use crate::ros2_bridge::Ros2Bridge;
 use crate::shared::{lock, Shared};
 
@@ -211,7 +210,9 @@ pub(crate) async fn map_task(
                     (true, Some((ownership, rx))) => {
                         let names = rx.borrow_and_update().clone();
                         if ownership.set_owned(&names) {
-                            let released = release_voxels(&mut map, ownership);
+                            // the regions' new owner is the only one answering for them now
+                            let v = map.voxel_m();
+                            let released = map.retain(|[ix, iy, _]| ownership.owns_voxel(ix, iy, v));
                             tracing::info!(owned = ?names, released, "map: regions changed");
                             lock(&counts).voxels = map.len() as u64;
                         }
@@ -241,11 +242,12 @@ pub(crate) async fn map_task(
         let Some(input) = input else { break };
         match input {
             MapInput::Frame(mut frame) => {
-                if let Some((ownership, _)) = &regions {
-                    // a frame classified before a release may still hold the released voxels
+                // a frame classified before a release still holds the released region's voxels
+                let stale =
+                    regions.as_ref().map(|(o, _)| o).filter(|o| !frame.regions.iter().all(|r| o.owns_region(r)));
+                if let Some(ownership) = stale {
                     let v = f64::from(frame.voxel_size_m);
-                    let centre = |i: i32| (f64::from(i) + 0.5) * v;
-                    frame.voxels.retain(|x| ownership.owns(centre(x.ix), centre(x.iy)));
+                    frame.voxels.retain(|x| ownership.owns_voxel(x.ix, x.iy, v));
                 }
                 let result = map.integrate(&frame);
                 let mut c = lock(&counts);

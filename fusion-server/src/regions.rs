@@ -159,11 +159,3 @@ impl RegionTask {
         }
     }
 }
-
-/// Keeps only what `map` holds inside `ownership`'s owned regions (after a release, so the
-/// regions' new owner is the only one answering for them); how many voxels went.
-pub(crate) fn release_voxels(map: &mut occupancy_map::OccupancyMap, ownership: &Ownership) -> usize {
-    let v = map.voxel_m();
-    let centre = |i: i32| (f64::from(i) + 0.5) * v;
-    map.retain(|[ix, iy, _]| ownership.owns(centre(ix), centre(iy)))
-}
