@@ -10,17 +10,39 @@ pub struct StatsArgs {
     /// Print the reply as JSON instead of tables.
     #[arg(long)]
     json: bool,
+    /// Ask every server of a hall split into regions (docs/regions.md), not the first to
+    /// answer: one table each, or a JSON array.
+    #[arg(long)]
+    all: bool,
     #[command(flatten)]
     client: ClientArgs,
 }
 
 pub async fn run(args: StatsArgs) -> anyhow::Result<()> {
     let (keys, zenoh, timeout) = args.client.open().await?;
-    let stats = fusion_server::client::query_stats(&zenoh, &keys, timeout).await;
+    let stats = match args.all {
+        true => fusion_server::client::query_all_stats(&zenoh, &keys, timeout).await,
+        false => fusion_server::client::query_stats(&zenoh, &keys, timeout).await.map(|s| vec![s]),
+    };
     close(zenoh).await?;
     let stats = stats.context("asking the fusion server for its statistics")?;
-    if args.json {
-        let value = serde_json::json!({
+    match (args.json, args.all) {
+        (true, true) => println!("{}", serde_json::to_string_pretty(&stats.iter().map(json).collect::<Vec<_>>())?),
+        (true, false) => println!("{}", serde_json::to_string_pretty(&json(&stats[0]))?),
+        (false, _) => {
+            for (i, s) in stats.iter().enumerate() {
+                if i > 0 {
+                    println!();
+                }
+                print_tables(s, args.all);
+            }
+        }
+    }
+    Ok(())
+}
+
+fn json(stats: &cpml_proto::v1::ServerStats) -> serde_json::Value {
+    serde_json::json!({
             "uptime_s": stats.uptime_ns as f64 / 1e9,
             "regions": stats.regions,
             "counters": stats.counters,
@@ -33,14 +55,15 @@ pub async fn run(args: StatsArgs) -> anyhow::Result<()> {
                 "robot_id": c.robot_id, "offset_ns": c.offset_ns, "drift_ppm": c.drift_ppm,
                 "residual_ns": c.residual_ns, "min_rtt_ns": c.min_rtt_ns, "samples": c.samples,
             })).collect::<Vec<_>>(),
-        });
-        println!("{}", serde_json::to_string_pretty(&value)?);
-        return Ok(());
-    }
+    })
+}
+
+fn print_tables(stats: &cpml_proto::v1::ServerStats, all: bool) {
     println!("fusion server up {:.1} s", stats.uptime_ns as f64 / 1e9);
     if !stats.regions.is_empty() {
-        // one server of a hall split into regions (docs/regions.md): the first to answer
-        println!("answering for regions {}", stats.regions.join(", "));
+        // a server of a hall split into regions (docs/regions.md)
+        let which = if all { "" } else { " (the first server to answer; --all for every one)" };
+        println!("answering for regions {}{which}", stats.regions.join(", "));
     }
     let mut counters: Vec<_> = stats.counters.iter().collect();
     counters.sort();
@@ -74,5 +97,4 @@ pub async fn run(args: StatsArgs) -> anyhow::Result<()> {
             c.samples
         );
     }
-    Ok(())
 }

@@ -15,6 +15,25 @@ pub async fn query_stats(session: &zenoh::Session, keys: &Keys, timeout: Duratio
     ServerStats::decode(&*bytes).map_err(|e| QueryError::BadReply { key, message: e.to_string() })
 }
 
+/// Asks every fusion server for its statistics (a hall split into regions has several), in the
+/// order of their regions' names.
+pub async fn query_all_stats(
+    session: &zenoh::Session,
+    keys: &Keys,
+    timeout: Duration,
+) -> Result<Vec<ServerStats>, QueryError> {
+    let key = keys.server_stats();
+    let mut all = all_replies(session, &key, timeout)
+        .await?
+        .iter()
+        .map(|bytes| {
+            ServerStats::decode(&**bytes).map_err(|e| QueryError::BadReply { key: key.clone(), message: e.to_string() })
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    all.sort_by(|a, b| a.regions.cmp(&b.regions));
+    Ok(all)
+}
+
 /// Queries `<prefix>/occupancy/map` with selector `parameters` (e.g. `box=0,0,0,2,2,1`; syntax
 /// in `docs/map.md`): every server that answers for part of the hall replies, and the replies
 /// are merged into one answer (`occupancy_map::merge`; one server: its reply). A refused query

@@ -195,6 +195,16 @@ pub(crate) async fn map_task(
     mut regions: Option<(Ownership, watch::Receiver<Vec<String>>)>,
 ) {
     let mut watching = regions.is_some();
+    if let Some((ownership, _)) = &regions {
+        // a snapshot written while this server also held a standby region holds voxels that
+        // region's primary answers for now
+        let v = map.voxel_m();
+        let dropped = map.retain(|[ix, iy, _]| ownership.owns_voxel(ix, iy, v));
+        if dropped > 0 {
+            tracing::info!(dropped, owned = ?ownership.owned_names(), "map: restored voxels outside the owned regions dropped");
+            lock(&counts).voxels = map.len() as u64;
+        }
+    }
     let mut grid_tick = tokio::time::interval(ros2.as_ref().map_or(Duration::from_secs(3600), |r| r.grid_interval));
     grid_tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut grid_frames = None;

@@ -243,8 +243,7 @@ impl Server {
             occupancy = %keys.occupancy_frame(),
             map = %if map.is_some() { keys.occupancy_map() } else { "off".into() },
             model = model.as_ref().map_or("none", |m| m.name()),
-            regions = ?config.regions.primary,
-            standby = ?config.regions.standby,
+            regions = %describe_regions(&config.regions),
             "fusion server started"
         );
 
@@ -606,5 +605,13 @@ impl State {
                 }
             }
         }
+    }
+}
+
+/// The start line's regions: `whole arena`, or `primary [west] standby [east]`.
+fn describe_regions(regions: &crate::regions::RegionsConfig) -> String {
+    match regions.area.is_empty() {
+        true => "whole arena".into(),
+        false => format!("primary {:?} standby {:?}", regions.primary, regions.standby),
     }
 }

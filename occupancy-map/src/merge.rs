@@ -9,7 +9,8 @@
 //! - a grid: each cell the highest of the servers' cells over it (servers' grids over the same
 //!   `box` line up cell for cell; without a box each server's grid covers its own part and
 //!   its cells are placed by their centres on a grid over the union);
-//! - frames and voxels held are summed, times are the newest, `regions` the union.
+//! - frames and voxels held are summed, times are the newest, `regions` the union (in name
+//!   order, also for a single reply).
 
 use std::collections::BTreeMap;
 
@@ -42,7 +43,10 @@ fn kind(a: &Option<Answer>) -> &'static str {
 /// Merges the replies of every server to one map query.
 pub fn merge_replies(mut replies: Vec<v1::OccupancyMapReply>) -> Result<v1::OccupancyMapReply, MergeError> {
     if replies.len() <= 1 {
-        return replies.pop().ok_or(MergeError::Empty);
+        // its regions in name order, as a merge of several names them
+        let mut reply = replies.pop().ok_or(MergeError::Empty)?;
+        reply.regions.sort();
+        return Ok(reply);
     }
     let first = &replies[0];
     let (voxel_m, answer_kind) = (first.voxel_size_m, kind(&first.answer));
