@@ -52,8 +52,16 @@ pub struct InitArgs {
     out: PathBuf,
     /// Robot ids: a list (1,2,5), a range (1..10) or both; each gets a user, a link and an
     /// agent.
-    #[arg(long, default_value = "1,2", value_parser = |s: &str| cpml_system::compose::parse_robots(s).map_err(|cpml_system::compose::ComposeError::Robots(why)| why))]
+    #[arg(long, default_value = "1,2", value_parser = |s: &str| cpml_system::compose::parse_robots(s).map_err(|e| e.reason()))]
     robots: std::vec::Vec<u32>,
+    /// Split the hall into these regions (e.g. west,east): a router and a fusion server per
+    /// region, the routers in a mesh, the robots shared out in id order (docs/regions.md).
+    #[arg(long, value_parser = |s: &str| cpml_system::compose::parse_regions(s).map_err(|e| e.reason()))]
+    regions: Option<std::vec::Vec<String>>,
+    /// The layout whose arena the regions split into equal east–west bands (the servers'
+    /// files name the bands; CPML_LAYOUT at `up` chooses the hall they run).
+    #[arg(long, default_value = "layout1", requires = "regions")]
+    layout: String,
     /// Key expression prefix.
     #[arg(long, default_value = "cpml")]
     key_prefix: String,
@@ -69,15 +77,24 @@ pub struct InitArgs {
     #[arg(long)]
     rotate: bool,
     /// Names and addresses the sessions reach the router by (the router certificate's
-    /// subject alternative names) [default: router, localhost, 127.0.0.1 and netem<i> for
-    /// each robot's link].
+    /// subject alternative names) [default: router (router-<region> for each region),
+    /// localhost, 127.0.0.1 and netem<i> for each robot's link].
     #[arg(long, value_delimiter = ',')]
     tls_names: Vec<String>,
 }
 
 pub fn run_deploy(cmd: DeployCommand) -> anyhow::Result<()> {
     let DeployCommand::Init(args) = cmd;
-    let compose = cpml_system::compose::compose_file(&args.robots, ".")?;
+    let regions = args.regions.clone().unwrap_or_default();
+    let mesh = !regions.is_empty();
+    let compose = cpml_system::compose::compose_file(&args.robots, &regions, ".")?;
+    let region_configs = match mesh {
+        true => {
+            let layout = cpml_world::Layout::load(&args.layout).context("--layout")?;
+            cpml_system::compose::region_server_configs(&regions, &layout.arena)?
+        }
+        false => Vec::new(),
+    };
     cpml_proto::keys::Keys::new(&args.key_prefix).context("--key-prefix")?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let dictionary = args.out.join("credentials.txt");
@@ -88,12 +105,12 @@ pub fn run_deploy(cmd: DeployCommand) -> anyhow::Result<()> {
         _ => Credentials(Default::default()),
     };
     // roles new to the deployment (e.g. an added robot) get a password; existing ones keep theirs
-    let fresh = Credentials::generate(&args.robots).context("reading random bytes")?;
+    let fresh = Credentials::generate(&Role::all(&args.robots, mesh)).context("reading random bytes")?;
     for (user, password) in fresh.0 {
         credentials.0.entry(user).or_insert(password);
     }
     let listen: Vec<String> = args.listen.iter().map(|e| e.replacen("tcp/", "tls/", 1)).collect();
-    let mut config = router_config(&args.key_prefix, &args.robots, &listen, &args.dictionary_path);
+    let mut config = router_config(&args.key_prefix, &args.robots, &listen, &args.dictionary_path, mesh);
     let write = |name: &str, text: String, private: bool| -> anyhow::Result<()> {
         let path = args.out.join(name);
         std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
@@ -114,14 +131,15 @@ pub fn run_deploy(cmd: DeployCommand) -> anyhow::Result<()> {
             _ => cpml_endpoint::tls::new_ca()?,
         };
         let names = match args.tls_names.is_empty() {
-            true => ["router", "localhost", "127.0.0.1"]
-                .map(str::to_owned)
+            true => cpml_system::compose::router_names(&regions)
                 .into_iter()
+                .chain(["localhost", "127.0.0.1"].map(str::to_owned))
                 .chain(args.robots.iter().map(|id| format!("netem{id}")))
                 .collect(),
             false => args.tls_names.clone(),
         };
-        // a new router certificate every time, so added robots' link names are in it
+        // a new router certificate every time, so added robots' link names are in it; every
+        // router of a mesh has this one (its common name is how routers know each other)
         let router = cpml_endpoint::tls::router_certificate(&ca, &names)?;
         write("ca/ca.pem", ca.certificate, false)?;
         write("ca-key.pem", ca.private_key, true)?;
@@ -140,14 +158,30 @@ pub fn run_deploy(cmd: DeployCommand) -> anyhow::Result<()> {
     let secrets_dir = std::fs::canonicalize(&args.out).with_context(|| format!("resolving {}", args.out.display()))?;
     let mut env = format!(
         "# written by cpml deploy init: pass it to every docker-compose command with --env-file\n\
-         CPML_SECRETS_DIR={}\nCPML_ROUTER_PORT=7447\n",
+         CPML_SECRETS_DIR={}\n",
         secrets_dir.display()
     );
-    env.extend(Role::all(&args.robots).into_iter().filter_map(|role| {
+    match mesh {
+        false => env.push_str("CPML_ROUTER_PORT=7447\n"),
+        true => env.extend(
+            regions
+                .iter()
+                .enumerate()
+                .map(|(i, r)| format!("{}={}\n", cpml_system::compose::region_env("ROUTER_PORT", r), 7447 + i)),
+        ),
+    }
+    env.extend(Role::all(&args.robots, mesh).into_iter().filter_map(|role| {
         let user = role.user();
         credentials.password(role).map(|p| format!("CPML_PASSWORD_{}={p}\n", user.to_uppercase()))
     }));
     write("credentials.env", env, true)?;
+    if mesh {
+        std::fs::create_dir_all(args.out.join("regions"))
+            .with_context(|| format!("creating {}/regions", args.out.display()))?;
+        for (region, text) in region_configs {
+            write(&format!("regions/server-{region}.toml"), text, false)?;
+        }
+    }
     write("docker-compose.yml", compose, false)?;
     Ok(())
 }

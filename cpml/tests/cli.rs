@@ -654,6 +654,25 @@ fn deploy_init_writes_config_and_keeps_passwords_when_a_robot_is_added() {
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(out.status.code() == Some(2) && err.contains("--robots"), "{bad}: {err}");
     }
+    // a hall split into regions: a mesh password, a server file per region the server accepts
+    let out = cpml().args(["deploy", "init", "--robots", "1..4", "--regions", "west,east", "--out"]).arg(&dir).output();
+    let out = out.unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let meshed =
+        cpml_endpoint::access::Credentials::parse(&std::fs::read_to_string(dir.join("credentials.txt")).unwrap());
+    assert!(meshed.unwrap().0.contains_key("mesh"));
+    let env = std::fs::read_to_string(dir.join("credentials.env")).unwrap();
+    assert!(env.contains("CPML_ROUTER_PORT_WEST=7447\nCPML_ROUTER_PORT_EAST=7448\n"), "{env}");
+    for region in ["west", "east"] {
+        let file = dir.join(format!("regions/server-{region}.toml"));
+        let mut config = fusion_server::config::FusionServerConfig::from_file(&file).unwrap();
+        config.robots = vec![1, 2, 3, 4];
+        let core = config.core_config().unwrap_or_else(|e| panic!("{}: {e}", file.display()));
+        assert_eq!(core.regions.expect("regions").owned_names(), vec![region.to_owned()]);
+    }
+    let out = cpml().args(["deploy", "init", "--regions", "west", "--out"]).arg(&dir).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.code() == Some(2) && err.contains("--regions") && err.contains("2 to 8"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

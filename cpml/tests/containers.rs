@@ -3,7 +3,10 @@
 //! (`cpml deploy init`, which writes the Compose file too), the stack up; from the host through the router: health,
 //! statistics, occupancy; one link's profile changed at run time and seen in the server's
 //! latency; one agent stopped and the server fusing the other alone; then everything down,
-//! leaving no container, network or volume of the project behind.
+//! leaving no container, network or volume of the project behind. And a hall split into two
+//! regions (`deploy init --regions west,east`): two routers in a mesh, two servers, four
+//! robots on two networks; the whole map from either router; one server killed, its region
+//! served by the other within 5 s, and given back with its snapshot when it returns.
 //!
 //! It needs `docker` and `docker-compose` (the machine's 1.29) and the workspace's binaries of
 //! this build (`cargo test --workspace` builds them); without them it fails, it never skips.
@@ -15,6 +18,10 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 
 const TAG: &str = "test";
+
+/// One stack at a time: both tests build and remove the same images, and two stacks would
+/// share this machine's two cores.
+static DOCKER: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn run(cmd: &mut Command) -> Output {
     let out = cmd.output().unwrap_or_else(|e| panic!("{cmd:?}: {e}"));
@@ -31,7 +38,9 @@ fn run(cmd: &mut Command) -> Output {
 struct Stack {
     project: String,
     secrets: PathBuf,
-    port: u16,
+    /// The routers' host ports, by the variable that sets them (`CPML_ROUTER_PORT`, or one
+    /// per region); the first is where `cpml` connects.
+    ports: Vec<(String, u16)>,
 }
 
 impl Stack {
@@ -44,9 +53,13 @@ impl Stack {
             .arg("--env-file")
             .arg(self.secrets.join("credentials.env"))
             .env_remove("CPML_SECRETS_DIR")
-            .env("CPML_ROUTER_PORT", self.port.to_string())
+            .envs(self.ports.iter().map(|(var, port)| (var, port.to_string())))
             .env("CPML_IMAGE_TAG", TAG);
         c
+    }
+
+    fn port(&self) -> u16 {
+        self.ports[0].1
     }
 
     fn down(&self) -> Output {
@@ -56,21 +69,51 @@ impl Stack {
             .expect("docker-compose down")
     }
 
+    /// Waits until every one of `services` is healthy.
+    fn wait_healthy(&self, services: &[String], within: Duration) {
+        let up = Instant::now();
+        while !services.iter().all(|v| self.health(v) == "healthy") {
+            assert!(up.elapsed() < within, "the stack was not healthy within {within:?}");
+            std::thread::sleep(Duration::from_millis(500));
+        }
+        println!("stack healthy {:.1} s after `up`", up.elapsed().as_secs_f64());
+    }
+
+    /// `down`, then nothing of the project may be left.
+    fn down_and_check(&self) {
+        let down = self.down();
+        assert!(down.status.success(), "down: {}", String::from_utf8_lossy(&down.stderr));
+        let label = format!("label=com.docker.compose.project={}", self.project);
+        for what in [&["ps", "-aq"][..], &["network", "ls", "-q"], &["volume", "ls", "-q"]] {
+            let out = run(Command::new("docker").args(what).args(["--filter", &label]));
+            assert!(
+                out.stdout.is_empty(),
+                "left behind after down: docker {what:?}: {}",
+                String::from_utf8_lossy(&out.stdout)
+            );
+        }
+    }
+
     fn health(&self, service: &str) -> String {
         let id = String::from_utf8_lossy(&run(self.compose().args(["ps", "-q", service])).stdout).trim().to_owned();
         let out = run(Command::new("docker").args(["inspect", "--format", "{{.State.Health.Status}}", &id]));
         String::from_utf8_lossy(&out.stdout).trim().to_owned()
     }
 
-    /// `cpml` from the host, through the router, as the operator.
+    /// `cpml` from the host, through the (first) router, as the operator.
     fn cpml(&self, args: &[&str]) -> Output {
+        self.cpml_via(self.port(), args)
+    }
+
+    /// `cpml` from the host, through the router on `port`, as the operator.
+    fn cpml_via(&self, port: u16, args: &[&str]) -> Output {
         let password = std::fs::read_to_string(self.secrets.join("credentials.txt"))
             .ok()
             .and_then(|t| t.lines().find_map(|l| l.strip_prefix("operator:").map(str::to_owned)))
             .expect("the operator's password");
         Command::new(env!("CARGO_BIN_EXE_cpml"))
             .args(args)
-            .args(["--connect", &format!("tls/127.0.0.1:{}", self.port), "--mode", "client", "--no-multicast-scouting"])
+            .args(["--connect", &format!("tls/127.0.0.1:{port}"), "--mode", "client", "--no-multicast-scouting"])
             .arg("--tls-ca")
             .arg(self.secrets.join("ca/ca.pem"))
             .args(["--zenoh-user", "operator"])
@@ -83,15 +126,21 @@ impl Stack {
     /// after an agent was stopped) is reported with the server's and router's last log lines
     /// and asked again; a second one fails the test.
     fn stats(&self) -> Value {
-        let mut out = self.cpml(&["stats", "--json"]);
+        self.stats_of(&["stats", "--json"], &["server", "router"])
+    }
+
+    /// `cpml` with `args`, asked once more (and `logged` services' logs printed) when
+    /// unanswered once.
+    fn stats_of(&self, args: &[&str], logged: &[&str]) -> Value {
+        let mut out = self.cpml(args);
         if !out.status.success() {
-            let logs = self.compose().args(["logs", "--no-color", "--tail", "40", "server", "router"]).output();
+            let logs = self.compose().args(["logs", "--no-color", "--tail", "40"]).args(logged).output();
             let logs = logs.map(|l| String::from_utf8_lossy(&l.stdout).into_owned()).unwrap_or_default();
             println!(
-                "stats unanswered once ({}); the server's and router's logs:\n{logs}",
+                "stats unanswered once ({}); the servers' and routers' logs:\n{logs}",
                 String::from_utf8_lossy(&out.stderr).trim()
             );
-            out = self.cpml(&["stats", "--json"]);
+            out = self.cpml(args);
         }
         assert!(out.status.success(), "stats: {}", String::from_utf8_lossy(&out.stderr));
         serde_json::from_slice(&out.stdout).expect("stats JSON")
@@ -113,43 +162,68 @@ fn latency_us(stats: &Value, stage: &str, q: &str) -> f64 {
     l[q].as_f64().unwrap_or(0.0) / 1e3
 }
 
-#[test]
-fn the_compose_stack_builds_starts_serves_and_leaves_nothing_behind() {
-    let bin_dir = Path::new(env!("CARGO_BIN_EXE_cpml")).parent().expect("the binaries' directory").to_owned();
-    for b in ["fusion-server", "robot-agent", "netem"] {
-        assert!(
-            bin_dir.join(b).exists(),
-            "{} is missing: run `cargo test --workspace` (it builds every binary)",
-            bin_dir.join(b).display()
-        );
-    }
-    let started = Instant::now();
-    let built = run(Command::new(cpml_tests::workspace_root().join("docker/build-local.sh"))
-        .arg(&bin_dir)
-        .env("CPML_IMAGE_TAG", TAG));
-    println!("{}images built in {:.1} s", String::from_utf8_lossy(&built.stdout), started.elapsed().as_secs_f64());
+/// The images of this build's binaries, removed when dropped.
+struct Images;
 
-    let dir = std::env::temp_dir().join(format!("cpml-compose-{}", std::process::id()));
+impl Images {
+    fn build() -> Images {
+        let bin_dir = Path::new(env!("CARGO_BIN_EXE_cpml")).parent().expect("the binaries' directory").to_owned();
+        for b in ["fusion-server", "robot-agent", "netem"] {
+            assert!(
+                bin_dir.join(b).exists(),
+                "{} is missing: run `cargo test --workspace` (it builds every binary)",
+                bin_dir.join(b).display()
+            );
+        }
+        let started = Instant::now();
+        let built = run(Command::new(cpml_tests::workspace_root().join("docker/build-local.sh"))
+            .arg(&bin_dir)
+            .env("CPML_IMAGE_TAG", TAG));
+        println!("{}images built in {:.1} s", String::from_utf8_lossy(&built.stdout), started.elapsed().as_secs_f64());
+        Images
+    }
+}
+
+impl Drop for Images {
+    fn drop(&mut self) {
+        let images: Vec<String> =
+            ["router", "fusion-server", "robot-agent", "netem"].iter().map(|t| format!("cpml/{t}:{TAG}")).collect();
+        let _ = Command::new("docker").arg("rmi").args(&images).output();
+    }
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// `cpml deploy init` with `args` into a fresh directory named `name`; the stack up.
+fn deploy(name: &str, args: &[&str], port_vars: &[String]) -> (PathBuf, Stack) {
+    let dir = std::env::temp_dir().join(format!("cpml-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let secrets = dir.join("secrets");
-    run(Command::new(env!("CARGO_BIN_EXE_cpml")).args(["deploy", "init", "--out"]).arg(&secrets));
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let stack = Stack { project: format!("cpmltest{}", std::process::id()), secrets, port };
-
-    let up = Instant::now();
+    run(Command::new(env!("CARGO_BIN_EXE_cpml")).args(["deploy", "init"]).args(args).arg("--out").arg(&secrets));
+    let ports = port_vars.iter().map(|v| (v.clone(), free_port())).collect();
+    let stack = Stack { project: format!("cpml{name}{}", std::process::id()), secrets, ports };
     run(stack.compose().args(["up", "-d"]));
-    let healthy = |s: &Stack| {
-        ["router", "server", "netem1", "netem2", "agent1", "agent2"].iter().all(|v| s.health(v) == "healthy")
-    };
-    while !healthy(&stack) {
-        assert!(up.elapsed() < Duration::from_secs(90), "the stack was not healthy within 90 s");
-        std::thread::sleep(Duration::from_millis(500));
-    }
-    println!("stack healthy {:.1} s after `up`", up.elapsed().as_secs_f64());
+    (dir, stack)
+}
+
+fn services(names: &[&str], robots: &[u32]) -> Vec<String> {
+    let mut all: Vec<String> = names.iter().map(|s| s.to_string()).collect();
+    all.extend(robots.iter().flat_map(|id| [format!("netem{id}"), format!("agent{id}")]));
+    all
+}
+
+#[test]
+fn the_compose_stack_builds_starts_serves_and_leaves_nothing_behind() {
+    let _one_at_a_time = DOCKER.lock().unwrap_or_else(|e| e.into_inner());
+    let _images = Images::build();
+    let (dir, stack) = deploy("compose", &[], &["CPML_ROUTER_PORT".into()]);
+    stack.wait_healthy(&services(&["router", "server"], &[1, 2]), Duration::from_secs(90));
     // every link is TLS: a plaintext session on the router's port gets nowhere
     let plaintext = Command::new(env!("CARGO_BIN_EXE_cpml"))
         .args(["ping", "--mode", "client", "--no-multicast-scouting", "--connect"])
-        .arg(format!("tcp/127.0.0.1:{}", stack.port))
+        .arg(format!("tcp/127.0.0.1:{}", stack.port()))
         .output()
         .expect("run cpml");
     assert!(!plaintext.status.success(), "a plaintext session reached the router");
@@ -235,19 +309,98 @@ fn the_compose_stack_builds_starts_serves_and_leaves_nothing_behind() {
     assert!(single > 40, "{single} single-robot cycles after agent 2 stopped");
 
     // down: nothing of the project is left
-    let down = stack.down();
-    assert!(down.status.success(), "down: {}", String::from_utf8_lossy(&down.stderr));
-    let label = format!("label=com.docker.compose.project={}", stack.project);
-    for what in [&["ps", "-aq"][..], &["network", "ls", "-q"], &["volume", "ls", "-q"]] {
-        let out = run(Command::new("docker").args(what).args(["--filter", &label]));
-        assert!(
-            out.stdout.is_empty(),
-            "left behind after down: docker {what:?}: {}",
-            String::from_utf8_lossy(&out.stdout)
-        );
+    stack.down_and_check();
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// The regions of a map reply and its voxel total.
+fn map_parts(map: &Value) -> (Vec<String>, u64) {
+    let regions = map["regions"].as_array().map(|a| a.iter().filter_map(|r| r.as_str().map(str::to_owned)).collect());
+    (regions.unwrap_or_default(), map["voxels"]["total"].as_u64().unwrap_or(0))
+}
+
+#[test]
+fn a_split_hall_in_containers_serves_one_map_from_either_router_and_fails_over() {
+    let _one_at_a_time = DOCKER.lock().unwrap_or_else(|e| e.into_inner());
+    let _images = Images::build();
+    let regions = ["west", "east"];
+    let port_vars: Vec<String> = regions.iter().map(|r| cpml_system::compose::region_env("ROUTER_PORT", r)).collect();
+    let (dir, stack) = deploy("regions", &["--robots", "1..4", "--regions", "west,east"], &port_vars);
+    let names = ["router-west", "router-east", "server-west", "server-east"];
+    stack.wait_healthy(&services(&names, &[1, 2, 3, 4]), Duration::from_secs(150));
+    let (west_port, east_port) = (stack.ports[0].1, stack.ports[1].1);
+
+    // both servers answer, each for its region, with every robot's clock known
+    let all_stats = || stack.stats_of(&["stats", "--all", "--json"], &names);
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let mut stats = all_stats();
+    let fused = |s: &Value| {
+        s.as_array().is_some_and(|a| {
+            a.len() == 2
+                && a.iter()
+                    .all(|s| counter(s, "paired_frames") >= 100 && s["clocks"].as_array().map_or(0, Vec::len) == 4)
+        })
+    };
+    while !fused(&stats) {
+        assert!(Instant::now() < deadline, "two servers did not fuse four robots within 60 s: {stats}");
+        std::thread::sleep(Duration::from_millis(500));
+        stats = all_stats();
     }
-    let images: Vec<String> =
-        ["router", "fusion-server", "robot-agent", "netem"].iter().map(|t| format!("cpml/{t}:{TAG}")).collect();
-    let _ = Command::new("docker").arg("rmi").args(&images).output();
+    let owned: Vec<&Value> = stats.as_array().unwrap().iter().map(|s| &s["regions"]).collect();
+    assert_eq!(owned, [&serde_json::json!(["east"]), &serde_json::json!(["west"])], "{stats}");
+
+    // one map from either router: both regions, the same voxels give or take a cycle
+    let query = |port: u16| {
+        let out = stack.cpml_via(port, &["query", "--format", "json", "--limit", "1"]);
+        assert!(out.status.success(), "query: {}", String::from_utf8_lossy(&out.stderr));
+        map_parts(&serde_json::from_slice(&out.stdout).expect("map JSON"))
+    };
+    let (from_west, from_east) = (query(west_port), query(east_port));
+    println!("map from router-west: {from_west:?}; from router-east: {from_east:?}");
+    for (regions, voxels) in [&from_west, &from_east] {
+        assert_eq!(regions, &["east", "west"], "both servers' parts");
+        assert!(*voxels > 0);
+    }
+
+    // the west server is killed: the east one serves west within 5 s
+    run(stack.compose().args(["kill", "server-west"]));
+    let killed = Instant::now();
+    let taken = loop {
+        let out = stack.cpml_via(east_port, &["stats", "--all", "--json"]);
+        let stats: Value = serde_json::from_slice(&out.stdout).unwrap_or(Value::Null);
+        let served: Vec<&Value> =
+            stats.as_array().map(|a| a.iter().map(|s| &s["regions"]).collect()).unwrap_or_default();
+        if served.len() == 1 && served[0].as_array().is_some_and(|r| r.len() == 2) {
+            break killed.elapsed();
+        }
+        assert!(killed.elapsed() < Duration::from_secs(15), "the east server never took west: {stats}");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    println!("west served by the east server {:.2} s after the kill", taken.as_secs_f64());
+    assert!(taken <= Duration::from_secs(5), "west served again only {taken:?} after the kill");
+    let (regions, voxels) = query(west_port);
+    assert!(regions.len() == 2 && voxels > 0, "the whole hall from the dead server's router: {regions:?}");
+
+    // it returns with its snapshot; the east server gives west back
+    run(stack.compose().args(["start", "server-west"]));
+    let started = Instant::now();
+    let back = loop {
+        let stats = all_stats();
+        let parts: Vec<&Value> = stats.as_array().map(|a| a.iter().collect()).unwrap_or_default();
+        if parts.len() == 2
+            && parts.iter().map(|s| &s["regions"]).eq([&serde_json::json!(["east"]), &serde_json::json!(["west"])])
+        {
+            break parts[1].clone();
+        }
+        assert!(started.elapsed() < Duration::from_secs(60), "west was not given back within 60 s: {stats}");
+        std::thread::sleep(Duration::from_millis(500));
+    };
+    println!(
+        "west back {:.1} s after its start, {} voxels restored from its snapshot",
+        started.elapsed().as_secs_f64(),
+        counter(&back, "map_restored_voxels")
+    );
+    assert!(counter(&back, "map_restored_voxels") > 0, "the restarted server restored its map: {back}");
+    stack.down_and_check();
     std::fs::remove_dir_all(&dir).unwrap();
 }

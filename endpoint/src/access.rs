@@ -9,7 +9,12 @@
 //!   claims regions and watches the other servers' claims (docs/regions.md);
 //! - `operator` (the CLI, sweeps, dashboards) reads occupancy, graphs, map, stats, the robots'
 //!   streams and liveliness, and controls the emulated links;
-//! - `netem` serves the link control and statistics keys.
+//! - `netem` serves the link control and statistics keys;
+//! - `mesh` (only in a deployment of several routers) is another router of the deployment:
+//!   routers forward everything under the prefix to each other, each enforcing the roles of
+//!   its own clients. A router that opens a link authenticates with the `mesh` password; the
+//!   one it opened to is known by its certificate's common name
+//!   ([`crate::tls::ROUTER_COMMON_NAME`]), so a mesh runs on TLS.
 //!
 //! Nobody else can connect; nobody may publish under another robot's id or publish occupancy.
 //!
@@ -35,6 +40,8 @@ pub enum Role {
     Operator,
     /// The link emulators' control.
     Netem,
+    /// Another router of a mesh.
+    Mesh,
 }
 
 impl Role {
@@ -45,13 +52,17 @@ impl Role {
             Role::Robot(id) => format!("robot{id}"),
             Role::Operator => "operator".into(),
             Role::Netem => "netem".into(),
+            Role::Mesh => "mesh".into(),
         }
     }
 
-    /// Every role of a deployment with these robots.
-    pub fn all(robots: &[u32]) -> Vec<Role> {
+    /// Every role of a deployment with these robots (and routers in a `mesh`).
+    pub fn all(robots: &[u32], mesh: bool) -> Vec<Role> {
         let mut roles = vec![Role::Server, Role::Operator, Role::Netem];
         roles.extend(robots.iter().map(|r| Role::Robot(*r)));
+        if mesh {
+            roles.push(Role::Mesh);
+        }
         roles
     }
 }
@@ -71,11 +82,11 @@ pub struct DictionaryError {
 }
 
 impl Credentials {
-    /// Fresh random passwords (128 bits from the OS) for every role.
-    pub fn generate(robots: &[u32]) -> std::io::Result<Credentials> {
+    /// Fresh random passwords (128 bits from the OS) for `roles`.
+    pub fn generate(roles: &[Role]) -> std::io::Result<Credentials> {
         let mut random = std::fs::File::open("/dev/urandom")?;
         let mut map = BTreeMap::new();
-        for role in Role::all(robots) {
+        for role in roles {
             let mut bytes = [0u8; 16];
             random.read_exact(&mut bytes)?;
             map.insert(role.user(), bytes.iter().map(|b| format!("{b:02x}")).collect());
@@ -118,8 +129,22 @@ fn exchange(id: &str, sends: &[&str], receives: &[&str], keys: &[String]) -> [Va
     [rule(id, sends, "ingress", keys), rule(&format!("{id}-back"), receives, "egress", keys)]
 }
 
-/// The access-control rules, subjects and policies for `robots` under `prefix`.
-pub fn access_control(prefix: &str, robots: &[u32]) -> Value {
+/// Every message kind Zenoh's access control knows.
+const ALL_MESSAGES: [&str; 9] = [
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "declare_queryable",
+    "reply",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+];
+
+/// The access-control rules, subjects and policies for `robots` under `prefix`, with the
+/// `mesh` role when the deployment has several routers.
+pub fn access_control(prefix: &str, robots: &[u32], mesh: bool) -> Value {
     let k = |suffix: &str| format!("{prefix}/{suffix}");
     let (mut rules, mut subjects, mut policies) = (Vec::new(), Vec::new(), Vec::new());
     let mut role = |role: Role, role_rules: Vec<Value>| {
@@ -194,6 +219,15 @@ pub fn access_control(prefix: &str, robots: &[u32]) -> Value {
     // health checks: a link node may ask its own stats
     netem.extend(exchange("netem-self-check", &["query"], &["reply"], &links));
     role(Role::Netem, netem);
+    if mesh {
+        let user = Role::Mesh.user();
+        let rules_mesh = [("ingress", "mesh-in"), ("egress", "mesh-out")]
+            .map(|(flow, id)| rule(id, &ALL_MESSAGES, flow, &[k("**")]));
+        policies.push(json!({ "id": user, "rules": ["mesh-in", "mesh-out"], "subjects": [user, "mesh-routers"] }));
+        rules.extend(rules_mesh);
+        subjects.push(json!({ "id": user, "usernames": [user] }));
+        subjects.push(json!({ "id": "mesh-routers", "cert_common_names": [crate::tls::ROUTER_COMMON_NAME] }));
+    }
     json!({
         "enabled": true,
         "default_permission": "deny",
@@ -204,14 +238,15 @@ pub fn access_control(prefix: &str, robots: &[u32]) -> Value {
 }
 
 /// A router's Zenoh configuration (JSON, which is JSON5): listens on `listen`, requires a user
-/// name and password from `dictionary_file` of everyone, and applies [`access_control`].
-pub fn router_config(prefix: &str, robots: &[u32], listen: &[String], dictionary_file: &str) -> Value {
+/// name and password from `dictionary_file` of everyone, and applies [`access_control`]
+/// (`mesh`: the deployment has several routers, each given this file).
+pub fn router_config(prefix: &str, robots: &[u32], listen: &[String], dictionary_file: &str, mesh: bool) -> Value {
     json!({
         "mode": "router",
         "listen": { "endpoints": listen },
         "scouting": { "multicast": { "enabled": false } },
         "transport": { "auth": { "usrpwd": { "dictionary_file": dictionary_file } } },
-        "access_control": access_control(prefix, robots),
+        "access_control": access_control(prefix, robots, mesh),
     })
 }
 
@@ -221,11 +256,12 @@ mod tests {
 
     #[test]
     fn zenoh_accepts_the_router_config() {
-        let v = router_config("cpml", &[1, 2], &["tcp/0.0.0.0:7447".into()], "/etc/cpml/credentials.txt");
+        let v = router_config("cpml", &[1, 2], &["tcp/0.0.0.0:7447".into()], "/etc/cpml/credentials.txt", false);
         let config = zenoh::Config::from_json5(&v.to_string());
         assert!(config.is_ok(), "{:?}", config.err());
         let acl = &v["access_control"];
         assert_eq!(acl["subjects"].as_array().map(Vec::len), Some(5));
+        assert!(!acl.to_string().contains("mesh"), "a single router trusts no other");
         // a robot's publishing rule names only its own keys
         let rules = acl["rules"].as_array().unwrap();
         let publish = rules.iter().find(|r| r["id"] == "robot2-publish").unwrap();
@@ -241,8 +277,27 @@ mod tests {
     }
 
     #[test]
+    fn a_mesh_adds_one_role_for_the_other_routers_and_nothing_else() {
+        let single = access_control("cpml", &[1, 2], false);
+        let meshed = access_control("cpml", &[1, 2], true);
+        let v = router_config("cpml", &[1, 2], &["tls/0.0.0.0:7447".into()], "/etc/cpml/credentials.txt", true);
+        assert!(zenoh::Config::from_json5(&v.to_string()).is_ok());
+        let ids = |acl: &Value, what: &str| -> Vec<Value> {
+            acl[what].as_array().unwrap().iter().map(|r| r["id"].clone()).collect()
+        };
+        let added: Vec<Value> =
+            ids(&meshed, "rules").into_iter().filter(|id| !ids(&single, "rules").contains(id)).collect();
+        assert_eq!(added, vec![json!("mesh-in"), json!("mesh-out")]);
+        let subjects = &meshed["subjects"].as_array().unwrap()[5..];
+        assert_eq!(subjects[0]["usernames"], json!(["mesh"]));
+        assert_eq!(subjects[1]["cert_common_names"], json!([crate::tls::ROUTER_COMMON_NAME]));
+        assert_eq!(Role::all(&[1, 2], true).last(), Some(&Role::Mesh));
+        assert!(!Role::all(&[1, 2], false).contains(&Role::Mesh));
+    }
+
+    #[test]
     fn credentials_round_trip_and_bad_lines_are_named() {
-        let c = Credentials::generate(&[1, 2]).unwrap();
+        let c = Credentials::generate(&Role::all(&[1, 2], false)).unwrap();
         assert_eq!(c.0.len(), 5);
         assert!(c.password(Role::Robot(2)).is_some_and(|p| p.len() == 32));
         assert_ne!(c.password(Role::Robot(1)), c.password(Role::Robot(2)));

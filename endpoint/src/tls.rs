@@ -37,12 +37,17 @@ pub fn new_ca() -> Result<Pem, CertificateError> {
     Ok(Pem { certificate: certificate.pem(), private_key: key.serialize_pem() })
 }
 
+/// The common name of every router certificate of a deployment: the routers of a mesh know
+/// each other by it (`access`'s mesh subject), since a router that opens a link to another
+/// authenticates to it, but not it to the opener, with a password.
+pub const ROUTER_COMMON_NAME: &str = "CPML router";
+
 /// A router certificate valid for `names` (the host names and IP addresses sessions connect
 /// to: the router's, and those of any TCP proxy in front of it), signed by `ca`.
 pub fn router_certificate(ca: &Pem, names: &[String]) -> Result<Pem, CertificateError> {
     let issuer = Issuer::new(ca_params()?, KeyPair::from_pem(&ca.private_key)?);
     let mut params = CertificateParams::new(names.to_vec())?;
-    params.distinguished_name.push(DnType::CommonName, "CPML router");
+    params.distinguished_name.push(DnType::CommonName, ROUTER_COMMON_NAME);
     let key = KeyPair::generate()?;
     let certificate = params.signed_by(&key, &issuer)?;
     Ok(Pem { certificate: certificate.pem(), private_key: key.serialize_pem() })

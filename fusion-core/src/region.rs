@@ -67,7 +67,7 @@ pub struct RegionPlan {
 }
 
 /// Whether `name` can be a key chunk and a config name.
-fn valid_name(name: &str) -> bool {
+pub fn valid_name(name: &str) -> bool {
     !name.is_empty() && name.len() <= 64 && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
 }
 
