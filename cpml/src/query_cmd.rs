@@ -69,6 +69,14 @@ pub async fn run(args: QueryArgs) -> anyhow::Result<()> {
     let reply = fusion_server::client::query_map(&zenoh, &keys, &parameters, timeout).await;
     close(zenoh).await?;
     let reply = reply.context("asking the occupancy map")?;
+    let missing = occupancy_map::merge::missing_regions(&reply);
+    if !missing.is_empty() {
+        // a partial map is still an answer; the gap goes to stderr so scripts see it
+        eprintln!(
+            "warning: no server answered for region(s) {} of the hall within the timeout: the map is partial",
+            missing.join(", ")
+        );
+    }
     if let (Some(path), Some(Answer::Grid(grid))) = (&args.png, &reply.answer) {
         cpml_plots::grid_png(path, grid)?;
         eprintln!("grid drawn to {}", path.display());
@@ -90,6 +98,7 @@ pub fn reply_json(r: &v1::OccupancyMapReply) -> Value {
         "frames": r.frames,
         "map_voxels": r.map_voxels,
         "regions": r.regions,
+        "missing_regions": occupancy_map::merge::missing_regions(r),
     });
     let (name, answer) = match &r.answer {
         Some(Answer::Voxels(v)) => (

@@ -68,6 +68,11 @@ def selector_parameters(args):
     return ";".join(params)
 
 
+def missing_regions(reply):
+    """The hall's regions no server answered for: a partial map."""
+    return sorted(set(reply.hall_regions) - set(reply.regions))
+
+
 def reply_json(reply):
     """The reply as the JSON document `cpml query --format json` prints."""
     doc = {
@@ -78,6 +83,7 @@ def reply_json(reply):
         "frames": reply.frames,
         "map_voxels": reply.map_voxels,
         "regions": sorted(reply.regions),
+        "missing_regions": missing_regions(reply),
     }
     kind = reply.WhichOneof("answer")
     if kind == "voxels":
@@ -151,6 +157,7 @@ def merge(pb, replies):
     out.frames = sum(r.frames for r in replies)
     out.map_voxels = sum(r.map_voxels for r in replies)
     out.regions.extend(sorted({name for r in replies for name in r.regions}))
+    out.hall_regions.extend(sorted({name for r in replies for name in r.hall_regions}))
     kind = kinds.pop()
     if kind == "voxels":
         by_key, twice = {}, 0

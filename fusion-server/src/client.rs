@@ -4,7 +4,7 @@ use std::time::Duration;
 
 use prost::Message;
 
-use cpml_endpoint::query::{all_replies, first_reply, QueryError};
+use cpml_endpoint::query::{all_replies, first_reply, time_for_another_try, QueryError, ASK_AGAIN_AFTER};
 use cpml_proto::keys::Keys;
 use cpml_proto::v1::{OccupancyMapReply, ServerStats};
 
@@ -36,8 +36,10 @@ pub async fn query_all_stats(
 
 /// Queries `<prefix>/occupancy/map` with selector `parameters` (e.g. `box=0,0,0,2,2,1`; syntax
 /// in `docs/map.md`): every server that answers for part of the hall replies, and the replies
-/// are merged into one answer (`occupancy_map::merge`; one server: its reply). A refused query
-/// is a `BadReply` carrying the server's message.
+/// are merged into one answer (`occupancy_map::merge`; one server: its reply). While a region
+/// of the hall is unanswered it asks again until `timeout`, then returns what it has
+/// (`occupancy_map::merge::missing_regions` names the gap). A refused query is a `BadReply`
+/// carrying the server's message.
 pub async fn query_map(
     session: &zenoh::Session,
     keys: &Keys,
@@ -47,10 +49,26 @@ pub async fn query_map(
     let key =
         if parameters.is_empty() { keys.occupancy_map() } else { format!("{}?{parameters}", keys.occupancy_map()) };
     let bad = |key: &str, message: String| QueryError::BadReply { key: key.to_owned(), message };
-    let replies = all_replies(session, &key, timeout)
-        .await?
-        .iter()
-        .map(|bytes| OccupancyMapReply::decode(&**bytes).map_err(|e| bad(&key, e.to_string())))
-        .collect::<Result<Vec<_>, _>>()?;
-    occupancy_map::merge::merge_replies(replies).map_err(|e| bad(&key, e.to_string()))
+    let deadline = std::time::Instant::now() + timeout;
+    let mut partial = None;
+    loop {
+        let left = deadline.saturating_duration_since(std::time::Instant::now());
+        let replies = match (all_replies(session, &key, left).await, partial) {
+            (Ok(replies), _) => replies,
+            (Err(_), Some(partial)) => return Ok(partial),
+            (Err(e), None) => return Err(e),
+        };
+        let replies = replies
+            .iter()
+            .map(|bytes| OccupancyMapReply::decode(&**bytes).map_err(|e| bad(&key, e.to_string())))
+            .collect::<Result<Vec<_>, _>>()?;
+        let merged = occupancy_map::merge::merge_replies(replies).map_err(|e| bad(&key, e.to_string()))?;
+        // a region of the hall unanswered: its server is down, or Zenoh lost its reply (see
+        // `cpml_endpoint::query::ASK_AGAIN_AFTER`); ask again while there is time
+        if occupancy_map::merge::missing_regions(&merged).is_empty() || !time_for_another_try(deadline) {
+            return Ok(merged);
+        }
+        partial = Some(merged);
+        tokio::time::sleep(ASK_AGAIN_AFTER).await;
+    }
 }

@@ -277,6 +277,10 @@ pub(crate) async fn map_task(
                 let sent = match reply {
                     Ok(mut reply) => {
                         reply.regions = regions.as_ref().map(|(o, _)| o.owned_names()).unwrap_or_default();
+                        reply.hall_regions = regions
+                            .as_ref()
+                            .map(|(o, _)| o.plan().areas().iter().map(|a| a.name.clone()).collect())
+                            .unwrap_or_default();
                         lock(&counts).queries += 1;
                         q.reply(q.key_expr().clone(), wire::encode(&reply)).await
                     }

@@ -9,8 +9,9 @@
 //! - a grid: each cell the highest of the servers' cells over it (servers' grids over the same
 //!   `box` line up cell for cell; without a box each server's grid covers its own part and
 //!   its cells are placed by their centres on a grid over the union);
-//! - frames and voxels held are summed, times are the newest, `regions` the union (in name
-//!   order, also for a single reply).
+//! - frames and voxels held are summed, times are the newest, `regions` and `hall_regions`
+//!   the unions (in name order, also for a single reply); [`missing_regions`] is what the
+//!   replies did not cover.
 
 use std::collections::BTreeMap;
 
@@ -40,12 +41,18 @@ fn kind(a: &Option<Answer>) -> &'static str {
     }
 }
 
+/// The hall's regions no reply answered for: a partial map (a server down, or its reply lost).
+pub fn missing_regions(merged: &v1::OccupancyMapReply) -> Vec<String> {
+    merged.hall_regions.iter().filter(|r| !merged.regions.contains(r)).cloned().collect()
+}
+
 /// Merges the replies of every server to one map query.
 pub fn merge_replies(mut replies: Vec<v1::OccupancyMapReply>) -> Result<v1::OccupancyMapReply, MergeError> {
     if replies.len() <= 1 {
         // its regions in name order, as a merge of several names them
         let mut reply = replies.pop().ok_or(MergeError::Empty)?;
         reply.regions.sort();
+        reply.hall_regions.sort();
         return Ok(reply);
     }
     let first = &replies[0];
@@ -59,9 +66,13 @@ pub fn merge_replies(mut replies: Vec<v1::OccupancyMapReply>) -> Result<v1::Occu
         }
     }
     let header = replies.iter().filter_map(|r| r.header).max_by_key(|h| h.source_timestamp_ns);
-    let mut regions: Vec<String> = replies.iter().flat_map(|r| r.regions.iter().cloned()).collect();
-    regions.sort();
-    regions.dedup();
+    let names = |of: fn(&v1::OccupancyMapReply) -> &Vec<String>| {
+        let mut names: Vec<String> = replies.iter().flat_map(|r| of(r).iter().cloned()).collect();
+        names.sort();
+        names.dedup();
+        names
+    };
+    let (regions, hall_regions) = (names(|r| &r.regions), names(|r| &r.hall_regions));
     let with_frames = || replies.iter().filter(|r| r.frames > 0);
     let mut merged = v1::OccupancyMapReply {
         header,
@@ -72,6 +83,7 @@ pub fn merge_replies(mut replies: Vec<v1::OccupancyMapReply>) -> Result<v1::Occu
         frames: replies.iter().map(|r| r.frames).sum(),
         map_voxels: replies.iter().map(|r| r.map_voxels).sum(),
         regions,
+        hall_regions,
         answer: None,
     };
     let answers: Vec<Answer> = replies.into_iter().filter_map(|r| r.answer).collect();

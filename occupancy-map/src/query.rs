@@ -370,7 +370,8 @@ pub fn answer(map: &OccupancyMap, query: &MapQuery, reply_ns: i64) -> Result<v1:
         voxel_size_m: map.voxel_m() as f32,
         frames: map.frames(),
         map_voxels: map.len() as u64,
-        regions: Vec::new(), // the server names its regions
+        regions: Vec::new(), // the server names its regions and the hall's
+        hall_regions: Vec::new(),
         answer: Some(answer),
     })
 }
