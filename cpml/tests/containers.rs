@@ -284,7 +284,9 @@ fn the_compose_stack_builds_starts_serves_and_leaves_nothing_behind() {
     let report: Value = serde_json::from_str(&std::fs::read_to_string(out_dir.join("sweep.json")).unwrap()).unwrap();
     let uplink_p50 = |i: usize| report["points"][i]["live"]["uplink_radar"]["p50"].as_f64().unwrap();
     println!("sweep over the containers: uplink p50 lte {:.2} ms, ideal {:.2} ms", uplink_p50(0), uplink_p50(1));
-    assert!(uplink_p50(1) < 5.0 && uplink_p50(0) > 9.0, "{report}");
+    // the change again, not absolute figures: right after the split-hall test's twelve
+    // containers, ideal read 17 ms here in one CI run (3.6 ms on a quiet machine)
+    assert!(uplink_p50(0) > uplink_p50(1) + 7.0, "{report}");
     for p in report["points"].as_array().unwrap() {
         let f1 = p["occupancy_f1"].as_f64().unwrap_or(f64::NAN);
         assert!(f1 > 0.5 && f1 <= 1.0, "the server's online F1 over the point's window: {p}");
