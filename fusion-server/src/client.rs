@@ -12,7 +12,12 @@ use cpml_proto::v1::{OccupancyMapReply, ServerStats};
 pub async fn query_stats(session: &zenoh::Session, keys: &Keys, timeout: Duration) -> Result<ServerStats, QueryError> {
     let key = keys.server_stats();
     let bytes = first_reply(session, &key, None, timeout).await?;
-    ServerStats::decode(&*bytes).map_err(|e| QueryError::BadReply { key, message: e.to_string() })
+    decode(&key, &bytes)
+}
+
+/// A reply's bytes as message `M`; bytes that do not decode are a `BadReply` on `key`.
+fn decode<M: Message + Default>(key: &str, bytes: &[u8]) -> Result<M, QueryError> {
+    M::decode(bytes).map_err(|e| QueryError::BadReply { key: key.to_owned(), message: e.to_string() })
 }
 
 /// Asks every fusion server for its statistics (a hall split into regions has several), in the
@@ -26,9 +31,7 @@ pub async fn query_all_stats(
     let mut all = all_replies(session, &key, timeout)
         .await?
         .iter()
-        .map(|bytes| {
-            ServerStats::decode(&**bytes).map_err(|e| QueryError::BadReply { key: key.clone(), message: e.to_string() })
-        })
+        .map(|bytes| decode::<ServerStats>(&key, bytes))
         .collect::<Result<Vec<_>, _>>()?;
     all.sort_by(|a, b| a.regions.cmp(&b.regions));
     Ok(all)
@@ -58,10 +61,7 @@ pub async fn query_map(
             (Err(_), Some(partial)) => return Ok(partial),
             (Err(e), None) => return Err(e),
         };
-        let replies = replies
-            .iter()
-            .map(|bytes| OccupancyMapReply::decode(&**bytes).map_err(|e| bad(&key, e.to_string())))
-            .collect::<Result<Vec<_>, _>>()?;
+        let replies = replies.iter().map(|bytes| decode(&key, bytes)).collect::<Result<Vec<_>, _>>()?;
         let merged = occupancy_map::merge::merge_replies(replies).map_err(|e| bad(&key, e.to_string()))?;
         // a region of the hall unanswered: its server is down, or Zenoh lost its reply (see
         // `cpml_endpoint::query::ASK_AGAIN_AFTER`); ask again while there is time
