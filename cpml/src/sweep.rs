@@ -7,7 +7,9 @@ use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use cpml_system::sweep::report::{Condition, LinkEvent, PointResult, SweepReport};
+use cpml_system::sweep::virtual_time::{VirtualSession, VirtualSpec};
 use cpml_system::sweep::{Deployed, SweepProgress, SweepSpec};
+use dataset::protocol::Protocol;
 use netem::proxy::Transport;
 use netem::sched::Scheduling;
 
@@ -17,8 +19,8 @@ pub struct SweepArgs {
     /// Link profiles (shipped names or files), comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "ideal,6g-hrllc,5g-urllc,5g-embb,wifi6,wifi6-congested,lte")]
     profiles: Vec<String>,
-    /// Transports, comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "udp,tcp")]
+    /// Transports, comma-separated (default udp,tcp; with --virtual udp, the only one it models).
+    #[arg(long, value_delimiter = ',')]
     transports: Vec<Transport>,
     /// Grid over the uplink base delay, ms (replaces each profile's), comma-separated.
     #[arg(long, value_delimiter = ',')]
@@ -48,6 +50,20 @@ pub struct SweepArgs {
     /// its spinning threads take CPU from everything else running beside it.
     #[arg(long, value_enum, default_value_t = LinkClass::Normal)]
     link_class: LinkClass,
+    /// The server's node features, and with them its shipped model: `per-robot` (SPEC §5.5,
+    /// the complete-graph two-robot model) or `fleet` (the kNN-16 fleet model, any number of
+    /// robots); default: the ones shipped for --robots. Not with --deployed (the deployed
+    /// server has its own).
+    #[arg(long, conflicts_with = "deployed")]
+    features: Option<fusion_core::graph::FeatureSet>,
+    /// The fusion policy's deadline: the longest a cycle waits for the other robots' frames
+    /// after its first frame arrived, ms (default: the server's, 50). Not with --deployed.
+    #[arg(long, conflicts_with = "deployed")]
+    fusion_deadline_ms: Option<f64>,
+    /// The robots keep their radars' own phases instead of the one the server announces
+    /// (in process and --virtual; a deployed system's agents have their own setting).
+    #[arg(long, conflicts_with = "deployed")]
+    no_align_phase: bool,
     /// Deadline budgets, ms, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1,10,25,50")]
     budgets_ms: Vec<f64>,
@@ -74,13 +90,38 @@ pub struct SweepArgs {
     /// With --deployed: how to reach the system.
     #[command(flatten)]
     client: crate::client_args::ClientArgs,
+    /// Run in virtual time instead of live: every message through seeded link models, the
+    /// fusion core, the model and each robot's held picture, without sleeping
+    /// (docs/link-study.md). Deterministic; as fast as the machine goes.
+    #[arg(long = "virtual", conflicts_with = "deployed")]
+    virtual_time: bool,
+    /// With --virtual: the sessions to play at every point — a dataset protocol (`thesis`,
+    /// `layout-out`, `fleet` or a protocol file) — instead of the one session of --layout,
+    /// --scenario, --seed, --robots and --seconds.
+    #[arg(long, requires = "virtual_time")]
+    protocol: Option<String>,
+    /// With --virtual: times the sessions are played at every point, each with other link seeds.
+    #[arg(long, default_value_t = 1, requires = "virtual_time")]
+    repeats: u32,
+    /// With --virtual: the server's time per cycle from fusion to the occupancy frame going
+    /// out (its preprocessing and inference), ms; the live server's own is in `cpml stats`.
+    #[arg(long, default_value_t = 0.0, requires = "virtual_time")]
+    compute_ms: f64,
+    /// With --virtual: points run side by side on this many threads (default: one per core).
+    #[arg(long, requires = "virtual_time")]
+    threads: Option<usize>,
 }
 
 impl SweepArgs {
     fn spec(&self) -> SweepSpec {
+        let transports = match (&self.transports[..], self.virtual_time) {
+            ([], true) => vec![Transport::Udp],
+            ([], false) => vec![Transport::Udp, Transport::Tcp],
+            (t, _) => t.to_vec(),
+        };
         SweepSpec {
             profiles: self.profiles.clone(),
-            transports: self.transports.clone(),
+            transports,
             delay_ms: self.delay_ms.clone(),
             loss: self.loss.clone(),
             seconds: self.seconds,
@@ -97,6 +138,78 @@ impl SweepArgs {
                 LinkClass::Realtime => Scheduling::realtime(),
                 LinkClass::Normal => Scheduling::default(),
             },
+            features: self.features,
+            fusion_deadline_ms: self.fusion_deadline_ms,
+            align_phase: !self.no_align_phase,
+        }
+    }
+}
+
+impl SweepArgs {
+    /// The sessions and settings of a virtual sweep.
+    fn virtual_spec(&self) -> anyhow::Result<VirtualSpec> {
+        let sessions = match &self.protocol {
+            None => vec![VirtualSession {
+                layout: self.session.layout.clone(),
+                scenario: self.session.scenario,
+                seed: self.session.seed,
+                seconds: self.seconds,
+                robots: self.session.robots as usize,
+            }],
+            Some(name) => {
+                let protocol = Protocol::load(name).context("--protocol")?;
+                protocol
+                    .sessions
+                    .iter()
+                    .map(|s| VirtualSession {
+                        layout: s.layout.clone(),
+                        scenario: s.scenario,
+                        seed: s.seed,
+                        seconds: s.seconds.unwrap_or(protocol.seconds),
+                        robots: s.robots.unwrap_or(2),
+                    })
+                    .collect()
+            }
+        };
+        let threads = self.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+        if threads == 0 {
+            anyhow::bail!("--threads: must be at least 1");
+        }
+        Ok(VirtualSpec { sessions, repeats: self.repeats, compute_ms: self.compute_ms, threads })
+    }
+}
+
+/// Progress of points that run side by side: each point's share of the bar.
+struct SharedBar {
+    bar: ProgressBar,
+    fractions: std::sync::Mutex<Vec<f64>>,
+}
+
+impl SharedBar {
+    fn set(&self, index: usize, fraction: f64) {
+        let mut f = self.fractions.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(slot) = f.get_mut(index) {
+            *slot = fraction;
+        }
+        self.bar.set_position((f.iter().sum::<f64>() * 100.0) as u64);
+    }
+}
+
+impl SweepProgress for SharedBar {
+    fn point_started(&self, _index: usize, _total: usize, condition: &Condition) {
+        self.bar.set_message(format!("{} in virtual time", condition.label()));
+    }
+
+    fn point_fraction(&self, index: usize, fraction: f64) {
+        self.set(index, fraction);
+    }
+
+    fn point_done(&self, index: usize, result: &PointResult) {
+        self.set(index, 1.0);
+        if self.bar.is_hidden() {
+            println!("{}", result.one_line());
+        } else {
+            self.bar.println(result.one_line());
         }
     }
 }
@@ -167,6 +280,9 @@ pub async fn run(args: SweepArgs) -> anyhow::Result<()> {
         return write_outputs(dir, &report);
     }
     let spec = args.spec();
+    if args.virtual_time {
+        return run_virtual(&args, &spec);
+    }
     let points = spec.plan(args.deployed)?.len();
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     println!(
@@ -190,6 +306,30 @@ pub async fn run(args: SweepArgs) -> anyhow::Result<()> {
         }
     };
     bar.0.finish_and_clear();
+    write_outputs(&args.out, &report)
+}
+
+/// `cpml sweep --virtual`: every point in virtual time, side by side on the cores.
+fn run_virtual(args: &SweepArgs, spec: &SweepSpec) -> anyhow::Result<()> {
+    let v = args.virtual_spec()?;
+    let points = spec.plan(false)?.len();
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let seconds: f64 = v.sessions.iter().map(|s| s.seconds).sum::<f64>() * f64::from(v.repeats);
+    println!(
+        "cpml sweep --virtual: {points} points × {} sessions ({seconds:.0} s of session time each), {} threads; results in {}",
+        v.sessions.len() * v.repeats as usize,
+        v.threads,
+        args.out.display()
+    );
+    let bar = SharedBar {
+        bar: ProgressBar::new(points as u64 * 100).with_style(
+            ProgressStyle::with_template("{bar:30} {pos:>5}/{len} {elapsed:>4} eta {eta} {msg}")
+                .context("progress style")?,
+        ),
+        fractions: std::sync::Mutex::new(vec![0.0; points]),
+    };
+    let report = spec.run_virtual(&v, &bar)?;
+    bar.bar.finish_and_clear();
     write_outputs(&args.out, &report)
 }
 

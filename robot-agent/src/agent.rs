@@ -21,11 +21,10 @@ use cpml_proto::keys::Keys;
 use cpml_proto::v1::{ClockSyncResponse, PointCodec};
 use cpml_proto::wire;
 use cpml_sim::{ClockModel, Event, Session};
-use fusion_core::labels::{Class, Labeller, LabellerConfig, PointLabel};
-use nalgebra::{Isometry3, Point3};
 
+use crate::alignment::Alignment;
 use crate::config::{AgentConfig, ConfigError};
-use crate::downlink::{Downlink, DownlinkReport};
+use crate::downlink::{Downlink, DownlinkReport, GroundTruth};
 use crate::replay::{Replay, ReplayError};
 use cpml_sim::messages::{seconds_to_ns, MessageBuilder};
 
@@ -91,38 +90,6 @@ struct Outgoing {
     position_m: Option<[f64; 2]>,
     /// A simulated radar instant (session time, s): where the held occupancy is judged.
     judge_at_s: Option<f64>,
-}
-
-/// The simulated world's ground truth, to judge what the robot holds at its own present: a
-/// voxel centre is occupied when the server's labeller (SPEC §5.4) would call a point there
-/// an object — another robot's body where that robot is at the time asked.
-struct GroundTruth<'a> {
-    session: &'a Session,
-    labeller: Labeller,
-    robot_id: u32,
-    epoch_unix_ns: i64,
-}
-
-impl GroundTruth<'_> {
-    /// Every robot's body at `unix_ns` (wall clock, which the server's sensor times use).
-    fn bodies_at(&self, unix_ns: i64) -> Vec<(u32, Isometry3<f64>)> {
-        let t_s = (unix_ns - self.epoch_unix_ns) as f64 / 1e9;
-        self.session.robot_ids().map(|r| (r, self.session.body_pose(r, t_s).isometry())).collect()
-    }
-
-    fn occupied(&self, c: &[f64; 3], bodies: &[(u32, Isometry3<f64>)]) -> bool {
-        let label = self.labeller.label(&Point3::new(c[0], c[1], c[2]), self.robot_id, bodies);
-        matches!(label, PointLabel::Class(class) if class != Class::Unknown)
-    }
-
-    /// Judges what `downlink` holds at the radar instant `t_s`.
-    fn judge(&self, downlink: &Downlink, t_s: f64) {
-        let now_ns = self.epoch_unix_ns + seconds_to_ns(t_s);
-        let capture_ns = downlink.held_capture_ns();
-        let here = self.session.body_pose(self.robot_id, t_s).position;
-        let (now, then) = (self.bodies_at(now_ns), capture_ns.map(|c| self.bodies_at(c)).unwrap_or_default());
-        downlink.judge(now_ns, [here.x, here.y], capture_ns, |c| self.occupied(c, &now), |c| self.occupied(c, &then));
-    }
 }
 
 /// Runs the agent on `zenoh` until the configured duration has passed (or, replaying, the
@@ -243,14 +210,10 @@ pub async fn run(
                 } else {
                     None
                 };
-                if let Some(a) = told.filter(|a| a.fits(period_ns)) {
-                    let mut shift_ns = a.shift_ns(build.stamp(next_s));
-                    if next_s + shift_ns as f64 / 1e9 < last_s {
-                        shift_ns += period_ns; // never into the past: a later instant of the grid
-                    }
-                    if shift_ns.abs() > ALIGN_DEADBAND_NS {
-                        timeline.shift_radar(shift_ns as f64 / 1e9);
-                    }
+                if let Some(shift_s) =
+                    told.and_then(|a| a.radar_shift_s(next_s, build.stamp(next_s), last_s, period_ns))
+                {
+                    timeline.shift_radar(shift_s);
                 }
                 let next = timeline.next()?;
                 last_s = next.0;
@@ -302,12 +265,7 @@ pub async fn run(
         }
     };
     let truth = match &source {
-        Source::Sim(session) if config.downlink => Some(GroundTruth {
-            session,
-            labeller: Labeller::new(session.spec().layout.clone(), session.spec().robot, LabellerConfig::default()),
-            robot_id: id,
-            epoch_unix_ns: epoch,
-        }),
+        Source::Sim(session) if config.downlink => Some(GroundTruth::new(session, id, epoch)),
         _ => None,
     };
     tokio::pin!(shutdown);
@@ -378,42 +336,6 @@ async fn wait_until(due: Instant, precise: bool) {
     }
 }
 
-/// A radar frame closer than this to the server's cycle grid is left where it is, ns.
-const ALIGN_DEADBAND_NS: i64 = 200_000;
-
-/// What the server's clock-sync requests announce: its estimate of this robot's clock offset
-/// and its fusion cycles' grid.
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct Alignment {
-    /// Robot clock minus server clock, ns.
-    robot_offset_ns: i64,
-    /// A cycle instant, server clock, ns.
-    phase_ns: i64,
-    /// The cycle period, ns.
-    period_ns: i64,
-}
-
-impl Alignment {
-    /// Whether the server's cycles have this radar's period (within 1 %).
-    fn fits(&self, radar_period_ns: i64) -> bool {
-        (self.period_ns - radar_period_ns).abs() * 100 < radar_period_ns
-    }
-
-    /// How far to move a capture stamped `stamp_ns` (robot clock) onto a cycle instant, ns:
-    /// back only within the first quarter period after an instant (so the frame stays in its
-    /// cycle, which may be about to go out), otherwise forward — a frame moved back into a
-    /// cycle the server already emitted would be late.
-    fn shift_ns(&self, stamp_ns: i64) -> i64 {
-        let p = self.period_ns;
-        let past = (stamp_ns - self.robot_offset_ns - self.phase_ns).rem_euclid(p);
-        if past > p / 4 {
-            p - past
-        } else {
-            -past
-        }
-    }
-}
-
 /// A run id for an agent starting now: unique per start in practice (time, process, robot
 /// and a per-process counter through splitmix64), never 0.
 fn new_run_id(robot: u32) -> u64 {
@@ -447,9 +369,7 @@ fn answer_clock_sync(
     let mut announced = None;
     let result = match request {
         Ok(req) => {
-            if let (Some(robot_offset_ns), Some(phase_ns)) = (req.robot_offset_ns, req.frame_phase_ns) {
-                announced = Some(Alignment { robot_offset_ns, phase_ns, period_ns: req.frame_period_ns as i64 });
-            }
+            announced = Alignment::announced(&req);
             let t3 = clock.local_ns(unix_now_ns());
             let resp = ClockSyncResponse {
                 header: Some(wire::run_header(id, run_id, req.seq, t3)),
@@ -469,22 +389,4 @@ fn answer_clock_sync(
         tracing::debug!(robot = id, "clock-sync reply failed: {e}");
     }
     announced
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn a_capture_moves_to_the_nearest_cycle_instant_of_the_server() {
-        let ms = 1_000_000;
-        // the robot's clock reads 40 ms ahead; the server's cycles fall on 10 ms + k · 33 ms
-        let a = Alignment { robot_offset_ns: 40 * ms, phase_ns: 10 * ms, period_ns: 33 * ms };
-        assert_eq!(a.shift_ns(50 * ms), 0, "server time 10 ms: on the grid");
-        assert_eq!(a.shift_ns(55 * ms), -5 * ms, "5 ms late: earlier");
-        assert_eq!(a.shift_ns(80 * ms), 3 * ms, "30 ms past: 3 ms to the next instant");
-        assert_eq!(a.shift_ns(60 * ms), 23 * ms, "10 ms past: forward, never back into an emitted cycle");
-        assert_eq!(a.shift_ns(50 * ms + 330 * ms), 0, "any cycle");
-        assert!(a.fits(33 * ms) && !a.fits(50 * ms));
-    }
 }

@@ -21,7 +21,11 @@ use prost::Message;
 
 use cpml_proto::v1::OccupancyFrame;
 use cpml_proto::SCHEMA_VERSION;
+use cpml_sim::messages::seconds_to_ns;
+use cpml_sim::Session;
 use cpml_stats::{LatencyStats, Percentiles};
+use fusion_core::labels::{Class, Labeller, LabellerConfig, PointLabel};
+use nalgebra::{Isometry3, Point3};
 
 /// What the downlink saw, returned in the agent's report.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -177,6 +181,11 @@ impl Downlink {
         }
     }
 
+    /// Forgets the held picture: the robot starts over in another session (another hall).
+    pub fn forget_held(&self) {
+        self.state().held = None;
+    }
+
     /// When the held picture was captured (its newest sensor time, server clock), if one is.
     pub fn held_capture_ns(&self) -> Option<i64> {
         self.state().held.as_ref().map(|h| h.capture_ns)
@@ -229,6 +238,45 @@ impl Downlink {
             latency_by_source: s.by_source.iter().map(|(r, l)| (*r, l.all_time())).collect(),
             neighbourhood: NeighbourhoodReport { age: s.judged.age.all_time(), ..s.judged.counts.clone() },
         }
+    }
+}
+
+/// The simulated world's ground truth, to judge what the robot holds at its own present: a
+/// voxel centre is occupied when the server's labeller (SPEC §5.4) would call a point there
+/// an object — another robot's body where that robot is at the time asked.
+pub struct GroundTruth<'a> {
+    session: &'a Session,
+    labeller: Labeller,
+    robot_id: u32,
+    epoch_unix_ns: i64,
+}
+
+impl<'a> GroundTruth<'a> {
+    /// The truth of `session` for robot `robot_id`, whose session time 0 is `epoch_unix_ns`
+    /// on the clock the server's sensor times use.
+    pub fn new(session: &'a Session, robot_id: u32, epoch_unix_ns: i64) -> Self {
+        let labeller = Labeller::new(session.spec().layout.clone(), session.spec().robot, LabellerConfig::default());
+        GroundTruth { session, labeller, robot_id, epoch_unix_ns }
+    }
+
+    /// Every robot's body at `unix_ns` (wall clock, which the server's sensor times use).
+    fn bodies_at(&self, unix_ns: i64) -> Vec<(u32, Isometry3<f64>)> {
+        let t_s = (unix_ns - self.epoch_unix_ns) as f64 / 1e9;
+        self.session.robot_ids().map(|r| (r, self.session.body_pose(r, t_s).isometry())).collect()
+    }
+
+    fn occupied(&self, c: &[f64; 3], bodies: &[(u32, Isometry3<f64>)]) -> bool {
+        let label = self.labeller.label(&Point3::new(c[0], c[1], c[2]), self.robot_id, bodies);
+        matches!(label, PointLabel::Class(class) if class != Class::Unknown)
+    }
+
+    /// Judges what `downlink` holds at the radar instant `t_s`.
+    pub fn judge(&self, downlink: &Downlink, t_s: f64) {
+        let now_ns = self.epoch_unix_ns + seconds_to_ns(t_s);
+        let capture_ns = downlink.held_capture_ns();
+        let here = self.session.body_pose(self.robot_id, t_s).position;
+        let (now, then) = (self.bodies_at(now_ns), capture_ns.map(|c| self.bodies_at(c)).unwrap_or_default());
+        downlink.judge(now_ns, [here.x, here.y], capture_ns, |c| self.occupied(c, &now), |c| self.occupied(c, &then));
     }
 }
 

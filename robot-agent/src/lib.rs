@@ -3,7 +3,9 @@
 //! - [`config`]: the agent's settings (TOML file, flags, environment).
 //! - [`agent`]: the async shell that publishes in real time, answers clock-sync requests and
 //!   holds the liveliness token.
-//! - [`downlink`]: the occupancy frames coming back to the robot, timed on arrival.
+//! - [`alignment`]: radar frames moved onto the server's announced cycle grid (pure).
+//! - [`downlink`]: the occupancy frames coming back to the robot, timed on arrival, and the
+//!   held picture judged against the simulated world's truth.
 //! - [`replay`]: a server recording played back instead of the simulation.
 //!
 //! ```no_run
@@ -18,6 +20,7 @@
 #![deny(missing_docs)]
 
 pub mod agent;
+pub mod alignment;
 pub mod config;
 pub mod downlink;
 pub mod replay;

@@ -12,6 +12,7 @@
 
 pub mod metrics;
 pub mod report;
+pub mod virtual_time;
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -127,6 +128,16 @@ pub struct SweepSpec {
     /// How the in-process links' delivery threads are scheduled (a deployment's netem
     /// service has its own `[scheduling]`).
     pub link_scheduling: netem::sched::Scheduling,
+    /// The server's node features, and so its shipped model (in process and in virtual
+    /// time; none: those shipped for the fleet's size — SPEC §5.5's for two robots).
+    pub features: Option<FeatureSet>,
+    /// The fusion policy's deadline: the longest a cycle waits after its first frame
+    /// arrived, ms (none: the server's default, 50 ms). Short deadlines trade pairing for
+    /// latency on a slow or lossy link.
+    pub fusion_deadline_ms: Option<f64>,
+    /// Robots trigger their radars on the server's announced cycle phase (the agents'
+    /// default; off: each radar keeps its own phase).
+    pub align_phase: bool,
 }
 
 /// What a sweep tells its caller while it runs.
@@ -200,6 +211,11 @@ impl SweepSpec {
         }
         if !(1..=64).contains(&self.robots) {
             return Err(invalid("--robots", "1 to 64 robots"));
+        }
+        if let Some(d) = self.fusion_deadline_ms {
+            if !(d.is_finite() && d > 0.0 && d <= 60_000.0) {
+                return Err(invalid("--fusion-deadline-ms", format!("{d} must be in (0, 60000] ms")));
+            }
         }
         if self.profiles.is_empty() || self.transports.is_empty() {
             return Err(invalid("--profiles / --transports", "name at least one each"));
@@ -301,6 +317,19 @@ impl SweepSpec {
         Ok(LinkPlan { pinned: self.pinned_profiles()?, schedule })
     }
 
+    /// The node features the server builds for a fleet of `robots`.
+    pub fn features_for(&self, robots: usize) -> FeatureSet {
+        self.features.unwrap_or_else(|| FeatureSet::shipped_for(robots))
+    }
+
+    /// The sweep's fusion policy in a server's configuration.
+    pub fn apply_policy(&self, server: &mut FusionServerConfig) {
+        if let Some(d) = self.fusion_deadline_ms {
+            server.fusion_deadline_ms = d;
+        }
+        server.announce_phase = self.align_phase;
+    }
+
     /// Wall seconds one point takes, about.
     pub fn point_seconds(&self) -> f64 {
         self.seconds + self.warmup_s + 3.0
@@ -366,6 +395,9 @@ impl SweepSpec {
                 Some(_) => results.iter().map(|p| p.live.robots).max().unwrap_or(0) as u32,
                 None => self.robots,
             },
+            features: deployment.is_none().then(|| self.features_for(self.robots as usize)),
+            fusion_deadline_ms: self.fusion_deadline_ms,
+            align_phase: deployment.is_none().then_some(self.align_phase),
             points: results,
         })
     }
@@ -386,6 +418,7 @@ impl SweepSpec {
             seed: self.seed,
             robots: self.robots as usize,
             duration_s: Some(run_s),
+            align_phase: self.align_phase,
             ..AgentConfig::default()
         };
         let ideal = LinkProfile::shipped("ideal").ok_or_else(|| invalid("--profiles", "no shipped ideal profile"))?;
@@ -394,7 +427,8 @@ impl SweepSpec {
             robots: (1..=self.robots).collect(),
             ..Default::default()
         };
-        server.graph.features = FeatureSet::shipped_for(self.robots as usize);
+        server.graph.features = self.features_for(self.robots as usize);
+        self.apply_policy(&mut server);
         let spec = SystemSpec {
             server,
             agents: (1..=self.robots).map(agent).collect(),
@@ -572,6 +606,7 @@ impl SweepSpec {
             uplink_cdf_ms: thin(&uplink, 400),
             events,
             clock_slew_ppm: 0.0,
+            virtual_time: None,
         })
     }
 }
@@ -701,6 +736,9 @@ mod tests {
             robot_links: BTreeMap::new(),
             schedule: Vec::new(),
             link_scheduling: netem::sched::Scheduling::default(),
+            features: None,
+            fusion_deadline_ms: None,
+            align_phase: true,
         }
     }
 
@@ -726,6 +764,7 @@ mod tests {
         assert!(bad(SweepSpec { loss: vec![1.5], ..spec() }).contains("uplink.loss"));
         assert!(bad(SweepSpec { layout: "no-such-layout".into(), ..spec() }).starts_with("--layout"));
         assert!(bad(SweepSpec { robots: 0, ..spec() }).starts_with("--robots"));
+        assert!(bad(SweepSpec { fusion_deadline_ms: Some(0.0), ..spec() }).starts_with("--fusion-deadline-ms"));
         let pin = |r: u32, p: &str| SweepSpec { robot_links: [(r, p.to_owned())].into(), ..spec() };
         assert!(bad(pin(3, "lte")).starts_with("--link: robot3"), "only robots 1..=2 run");
         assert!(bad(pin(1, "7g")).starts_with("--link: robot1"));

@@ -122,6 +122,9 @@ pub struct PointResult {
     /// [`crate::sweep::metrics::ClockWatch::FLAG_PPM`] the latencies are off by the slew.
     #[serde(default)]
     pub clock_slew_ppm: f64,
+    /// A virtual-time point: what it played (none for a live point).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub virtual_time: Option<super::virtual_time::VirtualRun>,
 }
 
 /// The whole sweep (sweep.json).
@@ -140,6 +143,17 @@ pub struct SweepReport {
     /// Robots in the fleet (reports from before fleets: two).
     #[serde(default = "two")]
     pub robots: u32,
+    /// The server's node features, which choose its shipped model (none for a deployed
+    /// system, which has its own).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub features: Option<fusion_core::graph::FeatureSet>,
+    /// The fusion deadline set for the sweep, ms (none: the server's own).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fusion_deadline_ms: Option<f64>,
+    /// Whether the robots' radars followed the announced cycle phase (none: a deployed
+    /// system's own setting, or a report from before the option).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub align_phase: Option<bool>,
     /// Points.
     pub points: Vec<PointResult>,
 }
@@ -148,24 +162,38 @@ fn two() -> u32 {
     2
 }
 
+/// A unit enum as serde names it (`fleet`, `per-robot`).
+fn serde_plain(v: impl Serialize) -> String {
+    serde_json::to_value(v).ok().and_then(|v| v.as_str().map(str::to_owned)).unwrap_or_default()
+}
+
 fn ms(v: Option<f64>) -> String {
     v.map_or("-".into(), |v| format!("{v:.3}"))
 }
 
 impl PointResult {
+    /// How the point ran: its transport, or `virtual` for a virtual-time point.
+    pub fn transport_label(&self) -> String {
+        match self.virtual_time {
+            Some(_) => "virtual".to_owned(),
+            None => self.condition.transport.to_string(),
+        }
+    }
+
     /// One line for the log while a sweep runs.
     pub fn one_line(&self) -> String {
         let m = &self.live;
         format!(
-            "{:<24} {:<3} delivery {:.4} paired {:.3} complete sets {:.3} uplink p50/p99 {}/{} ms e2e p99 {} ms",
+            "{:<24} {:<3} delivery {:.4} paired {:.3} complete sets {:.3} uplink p50/p99 {}/{} ms e2e p99 {} ms{}",
             self.condition.label(),
-            self.condition.transport,
+            self.transport_label(),
             m.radar_delivery.ratio,
             m.pairing_success,
             m.complete_set_share,
             ms(m.uplink_radar.p50),
             ms(m.uplink_radar.p99),
-            ms(m.end_to_end.p99)
+            ms(m.end_to_end.p99),
+            self.occupancy_f1.map_or(String::new(), |f| format!(" F1 {f:.4}"))
         ) + &match self.instrument_drops() {
             0 => String::new(),
             n => format!(" — the instrument lost {n} datagrams"),
@@ -246,7 +274,7 @@ impl SweepReport {
             let m = &p.live;
             let mut row = vec![
                 p.condition.profile.clone(),
-                p.condition.transport.to_string(),
+                p.transport_label(),
                 o(p.condition.delay_ms),
                 o(p.condition.loss),
                 m.radar_delivery.sent.to_string(),
@@ -313,6 +341,44 @@ impl SweepReport {
         s
     }
 
+    /// What the virtual-time points played, if there are any.
+    fn virtual_runs(&self) -> String {
+        let runs: Vec<(&PointResult, &super::virtual_time::VirtualRun)> =
+            self.points.iter().filter_map(|p| p.virtual_time.as_ref().map(|v| (p, v))).collect();
+        let Some((_, first)) = runs.first() else { return String::new() };
+        let mut s = format!(
+            "\nVirtual time: every point played {} sessions ({:.0} s of session time) through seeded links, both directions; the server's compute {} ms per cycle.\n\n",
+            first.sessions, first.session_seconds, first.compute_ms,
+        );
+        s += "| profile | radar frames | uplink lost | downlink lost | model runs | cached | TP | FP | FN | wall s |\n";
+        s += &format!("|{}\n", " --- |".repeat(10));
+        for (p, v) in runs {
+            let lost = |up: bool| -> u64 {
+                v.links
+                    .values()
+                    .map(|(u, d)| {
+                        let l = if up { u } else { d };
+                        l.lost + l.queue_drops + l.outage_drops + l.harq_losses
+                    })
+                    .sum()
+            };
+            s += &format!(
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1} |\n",
+                p.condition.label(),
+                v.radar_frames,
+                lost(true),
+                lost(false),
+                v.model_runs,
+                v.model_cache_hits,
+                v.confusion.tp,
+                v.confusion.fp,
+                v.confusion.fn_,
+                v.wall_s
+            );
+        }
+        s
+    }
+
     /// The headline table as Markdown (sweep.md), for docs and reports.
     pub fn to_markdown(&self) -> String {
         let f = |v: Option<f64>, digits: usize| v.map_or("–".to_owned(), |v| format!("{v:.digits$}"));
@@ -338,7 +404,7 @@ impl SweepReport {
                         None => String::new(),
                         Some(_) => format!(" (wall clock slewed {:+.0} ppm)", p.clock_slew_ppm),
                     },
-                p.condition.transport,
+                p.transport_label(),
                 m.radar_delivery.ratio,
                 m.pairing_success,
                 m.complete_set_share,
@@ -360,6 +426,18 @@ impl SweepReport {
             s += "\n";
         }
         s += &self.link_classes();
+        if let Some(f) = self.features {
+            s += &format!(
+                "\nServer: {} node features and the model shipped for them; fusion deadline {}; radars {}.\n",
+                serde_plain(f),
+                self.fusion_deadline_ms.map_or("the server's (50 ms)".to_owned(), |d| format!("{d} ms")),
+                match self.align_phase {
+                    Some(false) => "on their own phases",
+                    _ => "on the announced cycle phase",
+                }
+            );
+        }
+        s += &self.virtual_runs();
         let events: Vec<&EventOutcome> = self.points.iter().flat_map(|p| &p.events).collect();
         if !events.is_empty() {
             s += "\nLink events (delivery of the robot's frames captured during the event; back = event end → first fused cycle with a frame it captured after):\n\n";
@@ -369,7 +447,7 @@ impl SweepReport {
                     s += &format!(
                         "| {} | {} | {} | {} | {} |\n",
                         p.condition.label(),
-                        p.condition.transport,
+                        p.transport_label(),
                         e.event,
                         f(e.delivery_during, 3),
                         f(e.back_after_ms, 1)
@@ -385,7 +463,7 @@ impl SweepReport {
                 s += &format!(
                     "| {} | {} | {robot} | {:.4} | {:.3} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
                     p.condition.label(),
-                    p.condition.transport,
+                    p.transport_label(),
                     r.radar_delivery.ratio,
                     r.pairing_success,
                     f(r.uplink_radar.p50, 2),
