@@ -61,6 +61,10 @@ pub struct NeighbourhoodReport {
     pub correct_now: u64,
     /// ... of them occupied in the ground truth at the held frame's capture.
     pub correct_at_capture: u64,
+    /// ... of them another robot's body at the capture: what moves while the picture ages.
+    pub held_robot: u64,
+    /// ... of those occupied in the ground truth at the instant.
+    pub robot_correct_now: u64,
     /// The held picture's age at each instant: the instant − its newest sensor capture.
     pub age: Percentiles,
 }
@@ -74,6 +78,13 @@ impl NeighbourhoodReport {
     /// Share that were occupied when captured: the model's part of the error.
     pub fn precision_at_capture(&self) -> Option<f64> {
         (self.held_occupied > 0).then(|| self.correct_at_capture as f64 / self.held_occupied as f64)
+    }
+
+    /// Of the held voxels that were another robot at the capture, the share still occupied
+    /// now (None: none held): where the picture's age shows, since robots move and the hall
+    /// does not.
+    pub fn robot_precision_now(&self) -> Option<f64> {
+        (self.held_robot > 0).then(|| self.robot_correct_now as f64 / self.held_robot as f64)
     }
 }
 
@@ -181,9 +192,31 @@ impl Downlink {
         }
     }
 
-    /// Forgets the held picture: the robot starts over in another session (another hall).
-    pub fn forget_held(&self) {
-        self.state().held = None;
+    /// Adds what `other` saw (another run of the same robot, e.g. another session of a
+    /// virtual sweep): its counts, latencies and judged instants. The held picture stays.
+    pub fn absorb(&self, other: &Downlink) {
+        if Arc::ptr_eq(&self.0, &other.0) {
+            return;
+        }
+        let o = other.state();
+        let mut s = self.state();
+        s.frames += o.frames;
+        s.rejected += o.rejected;
+        s.nearby_voxels += o.nearby_voxels;
+        s.nearby_occupied += o.nearby_occupied;
+        s.latency.merge(&o.latency);
+        for (robot, l) in &o.by_source {
+            s.by_source.entry(*robot).or_default().merge(l);
+        }
+        let (j, oj) = (&mut s.judged, &o.judged);
+        j.counts.instants += oj.counts.instants;
+        j.counts.instants_without += oj.counts.instants_without;
+        j.counts.held_occupied += oj.counts.held_occupied;
+        j.counts.correct_now += oj.counts.correct_now;
+        j.counts.correct_at_capture += oj.counts.correct_at_capture;
+        j.counts.held_robot += oj.counts.held_robot;
+        j.counts.robot_correct_now += oj.counts.robot_correct_now;
+        j.age.merge(&oj.age);
     }
 
     /// When the held picture was captured (its newest sensor time, server clock), if one is.
@@ -192,17 +225,17 @@ impl Downlink {
     }
 
     /// Judges the held picture at instant `now_ns` (wall clock) with the robot at
-    /// `position_m`: each occupied voxel within the radius against `occupied_now` and
-    /// `occupied_at_capture` (the ground truth at the instant and at `capture_ns`, the capture
-    /// [`Downlink::held_capture_ns`] gave; a newer picture that came in between is judged at
-    /// the next instant).
+    /// `position_m`: each occupied voxel within the radius against `occupied_now` (the ground
+    /// truth at the instant) and `class_at_capture` (its class at `capture_ns`, the capture
+    /// [`Downlink::held_capture_ns`] gave, None where unoccupied; a newer picture that came in
+    /// between is judged at the next instant).
     pub fn judge(
         &self,
         now_ns: i64,
         position_m: [f64; 2],
         capture_ns: Option<i64>,
         occupied_now: impl Fn(&[f64; 3]) -> bool,
-        occupied_at_capture: impl Fn(&[f64; 3]) -> bool,
+        class_at_capture: impl Fn(&[f64; 3]) -> Option<Class>,
     ) {
         let Some(capture_ns) = capture_ns else {
             self.state().judged.counts.instants_without += 1;
@@ -215,14 +248,24 @@ impl Downlink {
             let (r2, [x, y]) = (s.radius_m * s.radius_m, position_m);
             h.occupied_m.iter().filter(|c| (c[0] - x).powi(2) + (c[1] - y).powi(2) <= r2).copied().collect()
         };
-        let now = near.iter().filter(|c| occupied_now(c)).count() as u64;
-        let then = near.iter().filter(|c| occupied_at_capture(c)).count() as u64;
+        let (mut now, mut then, mut robot, mut robot_now) = (0, 0, 0, 0);
+        for c in &near {
+            let (is_now, class) = (occupied_now(c), class_at_capture(c));
+            now += u64::from(is_now);
+            then += u64::from(class.is_some());
+            if class == Some(Class::Robot) {
+                robot += 1;
+                robot_now += u64::from(is_now);
+            }
+        }
         let mut s = self.state();
         let j = &mut s.judged;
         j.counts.instants += 1;
         j.counts.held_occupied += near.len() as u64;
         j.counts.correct_now += now;
         j.counts.correct_at_capture += then;
+        j.counts.held_robot += robot;
+        j.counts.robot_correct_now += robot_now;
         j.age.record(now_ns, now_ns - capture_ns);
     }
 
@@ -265,9 +308,12 @@ impl<'a> GroundTruth<'a> {
         self.session.robot_ids().map(|r| (r, self.session.body_pose(r, t_s).isometry())).collect()
     }
 
-    fn occupied(&self, c: &[f64; 3], bodies: &[(u32, Isometry3<f64>)]) -> bool {
-        let label = self.labeller.label(&Point3::new(c[0], c[1], c[2]), self.robot_id, bodies);
-        matches!(label, PointLabel::Class(class) if class != Class::Unknown)
+    /// The class a point at voxel centre `c` would get (None: unoccupied).
+    fn class(&self, c: &[f64; 3], bodies: &[(u32, Isometry3<f64>)]) -> Option<Class> {
+        match self.labeller.label(&Point3::new(c[0], c[1], c[2]), self.robot_id, bodies) {
+            PointLabel::Class(class) if class != Class::Unknown => Some(class),
+            _ => None,
+        }
     }
 
     /// Judges what `downlink` holds at the radar instant `t_s`.
@@ -276,7 +322,13 @@ impl<'a> GroundTruth<'a> {
         let capture_ns = downlink.held_capture_ns();
         let here = self.session.body_pose(self.robot_id, t_s).position;
         let (now, then) = (self.bodies_at(now_ns), capture_ns.map(|c| self.bodies_at(c)).unwrap_or_default());
-        downlink.judge(now_ns, [here.x, here.y], capture_ns, |c| self.occupied(c, &now), |c| self.occupied(c, &then));
+        downlink.judge(
+            now_ns,
+            [here.x, here.y],
+            capture_ns,
+            |c| self.class(c, &now).is_some(),
+            |c| self.class(c, &then),
+        );
     }
 }
 
@@ -318,7 +370,8 @@ mod tests {
     #[test]
     fn the_held_picture_is_judged_at_the_robots_present() {
         let d = Downlink::new(1.0);
-        d.judge(10, [0.0, 0.0], d.held_capture_ns(), |_| true, |_| true);
+        let wall = |_: &[f64; 3]| Some(Class::Boundary);
+        d.judge(10, [0.0, 0.0], d.held_capture_ns(), |_| true, wall);
         assert_eq!((d.report().neighbourhood.instants, d.report().neighbourhood.instants_without), (0, 1));
         let voxel = |ix, probability| OccupiedVoxel { ix, iy: 0, iz: 0, probability, ..Default::default() };
         let frame = |sensor_ns| OccupancyFrame {
@@ -336,14 +389,16 @@ mod tests {
         // at x = 0: the voxels at 0.05 and 0.95 m are within 1 m; "now" only the first is
         // occupied (the second was another robot, gone since), at the capture both were
         let capture = d.held_capture_ns();
-        d.judge(31_000, [0.0, 0.0], capture, |c| c[0] < 0.5, |_| true);
+        let robot_beyond_half_a_metre = |c: &[f64; 3]| Some(if c[0] > 0.5 { Class::Robot } else { Class::Boundary });
+        d.judge(31_000, [0.0, 0.0], capture, |c| c[0] < 0.5, robot_beyond_half_a_metre);
         // at x = 2: only the voxel at 2.05 m, still occupied
-        d.judge(41_000, [2.0, 0.0], capture, |_| true, |_| true);
+        d.judge(41_000, [2.0, 0.0], capture, |_| true, wall);
         // a capture that is no longer the held one is not judged
-        d.judge(51_000, [2.0, 0.0], Some(7), |_| true, |_| true);
+        d.judge(51_000, [2.0, 0.0], Some(7), |_| true, wall);
         let n = d.report().neighbourhood;
         assert_eq!((n.instants, n.held_occupied, n.correct_now, n.correct_at_capture), (2, 3, 2, 3));
         assert_eq!((n.precision_now(), n.precision_at_capture()), (Some(2.0 / 3.0), Some(1.0)));
+        assert_eq!((n.held_robot, n.robot_correct_now, n.robot_precision_now()), (1, 0, Some(0.0)));
         assert_eq!((n.age.count, n.age.max_ns), (2, 40_000));
     }
 }

@@ -51,6 +51,15 @@ impl Histogram {
         self.max = self.max.max(v);
     }
 
+    /// Adds every value `other` recorded (the same bucket layout: the sum is exact).
+    pub fn merge(&mut self, other: &Histogram) {
+        for (a, b) in self.counts.iter_mut().zip(&other.counts) {
+            *a += b;
+        }
+        self.count += other.count;
+        self.max = self.max.max(other.max);
+    }
+
     /// Values recorded.
     pub fn count(&self) -> u64 {
         self.count

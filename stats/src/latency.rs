@@ -58,6 +58,19 @@ impl LatencyStats {
         self.expire(at_ns);
     }
 
+    /// Adds `other`'s samples: all of them to the all-time figures; to the window those its
+    /// time span keeps (the newest, up to its sample limit, within its span of the newest).
+    pub fn merge(&mut self, other: &LatencyStats) {
+        self.all_time.merge(&other.all_time);
+        let mut window: Vec<(i64, u64)> = self.window.iter().chain(&other.window).copied().collect();
+        window.sort_by_key(|(at, _)| *at);
+        let keep = window.len().saturating_sub(self.max_samples);
+        self.window = window.into_iter().skip(keep).collect();
+        if let Some(&(newest, _)) = self.window.back() {
+            self.expire(newest);
+        }
+    }
+
     fn expire(&mut self, now_ns: i64) {
         while self.window.front().is_some_and(|(at, _)| *at < now_ns - self.window_ns) {
             self.window.pop_front();
@@ -105,6 +118,23 @@ impl Default for LatencyStats {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn merged_stats_are_the_stats_of_all_samples() {
+        let (mut a, mut b, mut all) = (LatencyStats::default(), LatencyStats::default(), LatencyStats::default());
+        for i in 0..1000i64 {
+            let (at, v) = (i * 1_000_000, (i * 7919) % 5000);
+            if i % 3 == 0 {
+                a.record(at, v)
+            } else {
+                b.record(at, v)
+            }
+            all.record(at, v);
+        }
+        a.merge(&b);
+        assert_eq!(a.all_time(), all.all_time());
+        assert_eq!(a.window(999_000_000), all.window(999_000_000));
+    }
 
     const S: i64 = 1_000_000_000;
 

@@ -55,14 +55,13 @@ fn sessions(threads: usize) -> VirtualSpec {
     }
 }
 
-/// A report with what may differ between two runs of the same sweep left out: the wall time,
-/// and how the model's outputs split between cache and model (points share the cache).
+/// A report with what may differ between two runs of the same sweep left out: wall times.
 fn comparable(r: &SweepReport) -> Vec<serde_json::Value> {
     r.points
         .iter()
         .map(|p| {
             let mut v = serde_json::to_value(p).unwrap();
-            for field in ["wall_s", "model_cache_hits", "model_runs"] {
+            for field in ["wall_s", "model_s"] {
                 v["virtual_time"].as_object_mut().unwrap().remove(field);
             }
             v

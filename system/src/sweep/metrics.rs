@@ -225,6 +225,11 @@ pub struct RobotDownlink {
     /// gap to `held_precision_now` is what the picture's age cost.
     #[serde(default)]
     pub held_precision_at_capture: Option<f64>,
+    /// Of the held voxels that were another robot's body at the capture, the share still
+    /// occupied at the robot's present: robots move, the hall does not, so this is where a
+    /// picture's age shows first.
+    #[serde(default)]
+    pub held_robot_precision_now: Option<f64>,
     /// Occupied voxels held within the radius, mean over the instants.
     #[serde(default)]
     pub held_voxels_mean: Option<f64>,
@@ -249,6 +254,7 @@ impl RobotDownlink {
             max_ms: ms(latency, latency.max_ns),
             held_precision_now: n.precision_now(),
             held_precision_at_capture: n.precision_at_capture(),
+            held_robot_precision_now: n.robot_precision_now(),
             held_voxels_mean: (n.instants > 0).then(|| n.held_occupied as f64 / n.instants as f64),
             age_p50_ms: ms(&n.age, n.age.p50_ns),
             age_p99_ms: ms(&n.age, n.age.p99_ns),

@@ -350,7 +350,8 @@ impl SweepReport {
             "\nVirtual time: every point played {} sessions ({:.0} s of session time) through seeded links, both directions; the server's compute {} ms per cycle.\n\n",
             first.sessions, first.session_seconds, first.compute_ms,
         );
-        s += "| profile | radar frames | uplink lost | downlink lost | model runs | cached | TP | FP | FN | wall s |\n";
+        s +=
+            "| profile | radar frames | uplink lost | downlink lost | model runs | model s | TP | FP | FN | wall s |\n";
         s += &format!("|{}\n", " --- |".repeat(10));
         for (p, v) in runs {
             let lost = |up: bool| -> u64 {
@@ -363,13 +364,13 @@ impl SweepReport {
                     .sum()
             };
             s += &format!(
-                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.1} |\n",
+                "| {} | {} | {} | {} | {} | {:.1} | {} | {} | {} | {:.1} |\n",
                 p.condition.label(),
                 v.radar_frames,
                 lost(true),
                 lost(false),
                 v.model_runs,
-                v.model_cache_hits,
+                v.model_s,
                 v.confusion.tp,
                 v.confusion.fp,
                 v.confusion.fn_,
@@ -456,12 +457,12 @@ impl SweepReport {
             }
         }
         s += "\nPer robot (a robot on a worse link shows in its own row):\n\n";
-        s += "| profile | transport | robot | delivery | paired | uplink p50 ms | uplink p99 ms | e2e per frame p99 ms | back at the robot p50 ms | back at the robot p99 ms | held age p50 ms | held age p99 ms | held precision now | held precision at capture |\n";
-        s += &format!("|{}\n", " --- |".repeat(14));
+        s += "| profile | transport | robot | delivery | paired | uplink p50 ms | uplink p99 ms | e2e per frame p99 ms | back at the robot p50 ms | back at the robot p99 ms | held age p50 ms | held age p99 ms | held precision now | held precision at capture | held robots now |\n";
+        s += &format!("|{}\n", " --- |".repeat(15));
         for p in &self.points {
             for (robot, r) in &p.live.per_robot {
                 s += &format!(
-                    "| {} | {} | {robot} | {:.4} | {:.3} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+                    "| {} | {} | {robot} | {:.4} | {:.3} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
                     p.condition.label(),
                     p.transport_label(),
                     r.radar_delivery.ratio,
@@ -474,7 +475,8 @@ impl SweepReport {
                     f(r.downlink.as_ref().and_then(|d| d.age_p50_ms), 1),
                     f(r.downlink.as_ref().and_then(|d| d.age_p99_ms), 1),
                     f(r.downlink.as_ref().and_then(|d| d.held_precision_now), 3),
-                    f(r.downlink.as_ref().and_then(|d| d.held_precision_at_capture), 3)
+                    f(r.downlink.as_ref().and_then(|d| d.held_precision_at_capture), 3),
+                    f(r.downlink.as_ref().and_then(|d| d.held_robot_precision_now), 3)
                 );
             }
         }

@@ -23,7 +23,7 @@
 use std::collections::hash_map::DefaultHasher;
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::hash::{Hash, Hasher};
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
 use serde::{Deserialize, Serialize};
@@ -35,7 +35,6 @@ use cpml_sim::{ClockModel, Event, Session, SessionSpec, Timeline};
 use cpml_stats::Confusion;
 use cpml_world::{Layout, Scenario};
 use fusion_core::clock_sync::Exchange;
-use fusion_core::graph::Graph;
 use fusion_core::server::{Cycle, FusionServer};
 use fusion_server::config::FusionServerConfig;
 use fusion_server::occupancy::{frame_message, score, FrameTiming, OccupancyModel};
@@ -90,10 +89,10 @@ pub struct VirtualRun {
     pub links: BTreeMap<u32, (LinkStats, LinkStats)>,
     /// The fixed compute time per cycle, ms.
     pub compute_ms: f64,
-    /// Cycles whose model output came from the cache / from the model.
-    pub model_cache_hits: u64,
-    /// ... from running the model.
+    /// Cycles the model ran on.
     pub model_runs: u64,
+    /// Wall seconds spent in the model (of `wall_s`, summed over the threads).
+    pub model_s: f64,
     /// Wall seconds the point took.
     pub wall_s: f64,
     /// The online confusion counts behind `occupancy_f1` (every cycle of every session).
@@ -126,41 +125,20 @@ struct Prepared {
     frames: Mutex<HashMap<(u32, u64, i64, u64), Arc<Vec<u8>>>>,
 }
 
-/// The model with a cache of its outputs by graph content.
-struct Inference {
-    model: OccupancyModel,
-    outputs: Mutex<HashMap<(u64, u64), Arc<Vec<f32>>>>,
-    hits: AtomicU64,
-    runs: AtomicU64,
+/// How much a session used the model.
+#[derive(Debug, Clone, Copy, Default)]
+struct ModelUse {
+    runs: u64,
+    ns: u64,
 }
 
-impl Inference {
-    fn probabilities(&self, cycle: &Cycle) -> Result<Arc<Vec<f32>>, SweepError> {
-        let key = graph_key(&cycle.graph);
-        if let Some(p) = lock(&self.outputs).get(&key) {
-            self.hits.fetch_add(1, Ordering::Relaxed);
-            return Ok(p.clone());
-        }
-        let p = Arc::new(self.model.probabilities(cycle).map_err(|e| invalid("--model", e.to_string()))?);
-        self.runs.fetch_add(1, Ordering::Relaxed);
-        lock(&self.outputs).insert(key, p.clone());
-        Ok(p)
-    }
-}
-
-/// 128 bits of a graph's model input (what `OccupancyModel::probabilities` reads): two
-/// differently keyed SipHashes, so a collision would need both to collide.
-fn graph_key(g: &Graph) -> (u64, u64) {
-    let hash = |salt: u64| {
-        let mut h = DefaultHasher::new();
-        salt.hash(&mut h);
-        (g.num_features, g.current_nodes, g.x.len()).hash(&mut h);
-        for v in &g.x {
-            v.to_bits().hash(&mut h);
-        }
-        h.finish()
-    };
-    (hash(0x5eed_0001), hash(0x5eed_0002))
+/// The server's model on one cycle, timed.
+fn probabilities(model: &OccupancyModel, cycle: &Cycle, used: &mut ModelUse) -> Result<Vec<f32>, SweepError> {
+    let started = std::time::Instant::now();
+    let p = model.probabilities(cycle).map_err(|e| invalid("--model", e.to_string()))?;
+    used.ns += started.elapsed().as_nanos() as u64;
+    used.runs += 1;
+    Ok(p)
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -176,7 +154,23 @@ const TURNAROUND_NS: i64 = 30_000;
 /// The agents' downlink radius (their default), m.
 const DOWNLINK_RADIUS_M: f64 = 3.0;
 
-/// Everything one point accumulates over its sessions.
+/// What one session left at one point, in its own sequence numbers.
+struct SessionRecord {
+    radar: Vec<Arrival>,
+    poses: Vec<Arrival>,
+    cycles: Vec<CycleSeen>,
+    occupancy: Vec<CycleSeen>,
+    confusion: Confusion,
+    downlinks: BTreeMap<u32, Downlink>,
+    /// Per robot: radar and pose sequence numbers used.
+    seqs: BTreeMap<u32, (u64, u64)>,
+    links: BTreeMap<u32, (LinkStats, LinkStats)>,
+    radar_frames: u64,
+    model: ModelUse,
+}
+
+/// A point's sessions, folded one after another onto one time axis.
+#[derive(Default)]
 struct PointSink {
     radar: Vec<Arrival>,
     poses: Vec<Arrival>,
@@ -188,6 +182,48 @@ struct PointSink {
     seq_offsets: BTreeMap<u32, (u64, u64)>,
     links: BTreeMap<u32, (LinkStats, LinkStats)>,
     radar_frames: u64,
+    model: ModelUse,
+}
+
+impl PointSink {
+    /// Appends session `r`, its robots' sequence numbers after those already in.
+    fn fold(&mut self, r: SessionRecord) {
+        let offsets = self.seq_offsets.clone();
+        let off = |robot: u32| offsets.get(&robot).copied().unwrap_or((0, 0));
+        let shift = |v: Vec<Arrival>, pose: bool| {
+            v.into_iter().map(move |a| {
+                let (radar, poses) = off(a.robot);
+                Arrival { seq: a.seq + if pose { poses } else { radar }, ..a }
+            })
+        };
+        self.radar.extend(shift(r.radar, false));
+        self.poses.extend(shift(r.poses, true));
+        let sources = |v: Vec<CycleSeen>| {
+            v.into_iter().map(|c| CycleSeen {
+                sources: c.sources.iter().map(|(robot, seq, stamp)| (*robot, seq + off(*robot).0, *stamp)).collect(),
+                ..c
+            })
+        };
+        self.cycles.extend(sources(r.cycles));
+        self.occupancy.extend(sources(r.occupancy));
+        self.confusion = self.confusion.merged(r.confusion);
+        for (robot, d) in r.downlinks {
+            self.downlinks.entry(robot).or_insert_with(|| Downlink::new(DOWNLINK_RADIUS_M)).absorb(&d);
+        }
+        for (robot, (radar, poses)) in r.seqs {
+            let o = self.seq_offsets.entry(robot).or_default();
+            o.0 += radar;
+            o.1 += poses;
+        }
+        for (robot, (up, down)) in r.links {
+            let e = self.links.entry(robot).or_default();
+            e.0 += up;
+            e.1 += down;
+        }
+        self.radar_frames += r.radar_frames;
+        self.model.runs += r.model.runs;
+        self.model.ns += r.model.ns;
+    }
 }
 
 /// One robot during one session.
@@ -245,7 +281,8 @@ enum Next {
 
 impl SweepSpec {
     /// Runs every point of the grid in virtual time over `v`'s sessions; `progress` hears
-    /// of each point (points run side by side on `v.threads` threads).
+    /// of each point. Every (point, session) is a task of its own, on `v.threads` threads;
+    /// a point is folded and reported when its last session is in.
     pub fn run_virtual(
         &self,
         v: &VirtualSpec,
@@ -272,33 +309,72 @@ impl SweepSpec {
             .load(&server.graph, robots)
             .map_err(|e| invalid("--model", e.to_string()))?
             .ok_or_else(|| invalid("--model", "the server's model is disabled"))?;
-        let inference =
-            Inference { model, outputs: Mutex::new(HashMap::new()), hits: AtomicU64::new(0), runs: AtomicU64::new(0) };
-        let next_point = AtomicUsize::new(0);
+        // each played session: (repeat, session index, its time 0 on the point's axis)
+        let mut plays = Vec::new();
+        let mut base_ns = BASE_NS;
+        for repeat in 0..v.repeats {
+            for (j, p) in prepared.iter().enumerate() {
+                plays.push((repeat, j, base_ns));
+                base_ns += seconds_to_ns(p.entry.seconds);
+            }
+        }
+        let end_ns = base_ns;
+        let tasks = points.len() * plays.len();
+        let next_task = AtomicUsize::new(0);
+        let started: Vec<Mutex<Option<std::time::Instant>>> = points.iter().map(|_| Mutex::new(None)).collect();
+        let records: Vec<Mutex<Vec<Option<SessionRecord>>>> =
+            points.iter().map(|_| Mutex::new((0..plays.len()).map(|_| None).collect())).collect();
+        let remaining: Vec<AtomicUsize> = points.iter().map(|_| AtomicUsize::new(plays.len())).collect();
         let results: Mutex<Vec<Option<Result<PointResult, SweepError>>>> =
             Mutex::new((0..points.len()).map(|_| None).collect());
-        std::thread::scope(|scope| {
-            for _ in 0..v.threads.clamp(1, points.len().max(1)) {
-                scope.spawn(|| loop {
-                    let i = next_point.fetch_add(1, Ordering::Relaxed);
-                    let Some((condition, profile)) = points.get(i) else { return };
-                    progress.point_started(i, points.len(), condition);
-                    let r = self
-                        .virtual_point(v, &prepared, &inference, condition, profile, &links, &|f| {
-                            progress.point_fraction(i, f)
-                        })
-                        .map_err(|e| SweepError::Point {
-                            label: condition.label(),
-                            transport: condition.transport,
-                            source: Box::new(e),
-                        });
-                    if let Ok(r) = &r {
-                        progress.point_done(i, r);
+        let failed = |e: SweepError, i: usize| {
+            lock(&results)[i] = Some(Err(e));
+            next_task.store(tasks, Ordering::Relaxed); // stop taking tasks
+        };
+        // the workers are the pool's threads, so the model's own parallel loops run on the
+        // calling worker instead of queueing for a second pool that every worker shares
+        let threads = v.threads.clamp(1, tasks.max(1));
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .map_err(|e| invalid("--threads", e.to_string()))?;
+        pool.scope(|scope| {
+            for _ in 0..threads {
+                scope.spawn(|_| loop {
+                    let task = next_task.fetch_add(1, Ordering::Relaxed);
+                    if task >= tasks {
+                        return;
                     }
-                    let failed = r.is_err();
-                    lock(&results)[i] = Some(r);
-                    if failed {
-                        next_point.store(points.len(), Ordering::Relaxed); // stop taking points
+                    let (i, k) = (task / plays.len(), task % plays.len());
+                    let (condition, profile) = &points[i];
+                    if lock(&started[i]).get_or_insert_with(std::time::Instant::now).elapsed().is_zero() || k == 0 {
+                        progress.point_started(i, points.len(), condition);
+                    }
+                    let (repeat, j, base_ns) = plays[k];
+                    let seed = mix(&[self.seed, u64::from(repeat), j as u64]);
+                    let compute_ns = (v.compute_ms * 1e6).round() as i64;
+                    match self.play_session(&prepared[j], &model, compute_ns, profile, &links, base_ns, seed) {
+                        Ok(r) => lock(&records[i])[k] = Some(r),
+                        Err(e) => return failed(e, i),
+                    }
+                    let left = remaining[i].fetch_sub(1, Ordering::AcqRel) - 1;
+                    progress.point_fraction(i, (plays.len() - left) as f64 / plays.len() as f64);
+                    if left > 0 {
+                        continue;
+                    }
+                    // the point's last session: fold them in play order and measure
+                    let mut sink = PointSink::default();
+                    for r in std::mem::take(&mut *lock(&records[i])).into_iter().flatten() {
+                        sink.fold(r);
+                    }
+                    let wall_s = lock(&started[i]).map_or(0.0, |t| t.elapsed().as_secs_f64());
+                    let windows: Vec<i64> = plays.iter().map(|(_, _, b)| *b).collect();
+                    match self.point_of(condition, profile, sink, (BASE_NS, end_ns), &windows, v, wall_s) {
+                        Ok(r) => {
+                            progress.point_done(i, &r);
+                            lock(&results)[i] = Some(Ok(r));
+                        }
+                        Err(e) => failed(e, i),
                     }
                 });
             }
@@ -310,7 +386,7 @@ impl SweepSpec {
         let first = &v.sessions[0];
         Ok(super::report::SweepReport {
             unix_time_s: cpml_endpoint::unix_now_ns() / 1_000_000_000,
-            seconds: v.sessions.iter().map(|s| s.seconds).sum::<f64>() * f64::from(v.repeats),
+            seconds: (end_ns - BASE_NS) as f64 / 1e9,
             budgets_ms: self.budgets_ms.clone(),
             layout: if v.sessions.len() == 1 { first.layout.clone() } else { format!("{} sessions", v.sessions.len()) },
             scenario: if v.sessions.len() == 1 { first.scenario.to_string() } else { "protocol".into() },
@@ -349,48 +425,21 @@ impl SweepSpec {
         check.plan(false)
     }
 
-    /// One point: every session (and repeat) in turn on one time axis.
+    /// A point's figures from its folded sessions; `starts` are the sessions' time 0s.
     #[allow(clippy::too_many_arguments)]
-    fn virtual_point(
+    fn point_of(
         &self,
-        v: &VirtualSpec,
-        prepared: &[Prepared],
-        inference: &Inference,
         condition: &Condition,
         profile: &LinkProfile,
-        links: &LinkPlan,
-        tick: &dyn Fn(f64),
+        mut sink: PointSink,
+        window_ns: (i64, i64),
+        starts: &[i64],
+        v: &VirtualSpec,
+        wall_s: f64,
     ) -> Result<PointResult, SweepError> {
-        let started = std::time::Instant::now();
-        let mut sink = PointSink {
-            radar: Vec::new(),
-            poses: Vec::new(),
-            cycles: Vec::new(),
-            occupancy: Vec::new(),
-            confusion: Confusion::default(),
-            downlinks: BTreeMap::new(),
-            seq_offsets: BTreeMap::new(),
-            links: BTreeMap::new(),
-            radar_frames: 0,
-        };
-        let total = prepared.len() * v.repeats as usize;
-        let mut base_ns = BASE_NS;
-        let mut windows = Vec::new();
-        let (hits0, runs0) = (inference.hits.load(Ordering::Relaxed), inference.runs.load(Ordering::Relaxed));
-        for repeat in 0..v.repeats {
-            for (j, p) in prepared.iter().enumerate() {
-                let index = repeat as usize * prepared.len() + j;
-                let seed = mix(&[self.seed, u64::from(repeat), j as u64]);
-                self.play_session(v, p, inference, profile, links, base_ns, seed, &mut sink)?;
-                let seconds_ns = seconds_to_ns(p.entry.seconds);
-                windows.push((base_ns, base_ns + seconds_ns));
-                base_ns += seconds_ns;
-                tick((index + 1) as f64 / total as f64);
-            }
-        }
         let robots = v.sessions.iter().map(|s| s.robots).max().unwrap_or(2);
         let obs = Observation {
-            window_ns: (BASE_NS, base_ns),
+            window_ns,
             robots,
             clock_offset_ns: BTreeMap::new(),
             radar: std::mem::take(&mut sink.radar),
@@ -407,9 +456,9 @@ impl SweepSpec {
             .events
             .iter()
             .map(|e| {
-                let outcomes: Vec<(Option<f64>, Option<f64>)> = windows
+                let outcomes: Vec<(Option<f64>, Option<f64>)> = starts
                     .iter()
-                    .map(|(start, _)| {
+                    .map(|start| {
                         let at = |t_s: f64| start + seconds_to_ns(t_s);
                         super::metrics::event_outcome(&obs, e.robot, at(e.from_s), at(e.to_s))
                     })
@@ -429,14 +478,14 @@ impl SweepSpec {
                 .map_err(|e| invalid("--profiles", format!("uplink.{e}")))?;
         let confusion = sink.confusion;
         let virtual_time = VirtualRun {
-            sessions: total,
-            session_seconds: (base_ns - BASE_NS) as f64 / 1e9,
+            sessions: starts.len(),
+            session_seconds: (window_ns.1 - window_ns.0) as f64 / 1e9,
             radar_frames: sink.radar_frames,
             links: sink.links,
             compute_ms: v.compute_ms,
-            model_cache_hits: inference.hits.load(Ordering::Relaxed) - hits0,
-            model_runs: inference.runs.load(Ordering::Relaxed) - runs0,
-            wall_s: started.elapsed().as_secs_f64(),
+            model_runs: sink.model.runs,
+            model_s: sink.model.ns as f64 / 1e9,
+            wall_s,
             confusion,
         };
         Ok(PointResult {
@@ -456,15 +505,14 @@ impl SweepSpec {
     #[allow(clippy::too_many_arguments)]
     fn play_session(
         &self,
-        v: &VirtualSpec,
         p: &Prepared,
-        inference: &Inference,
+        model: &OccupancyModel,
+        compute_ns: i64,
         profile: &LinkProfile,
         links: &LinkPlan,
         base_ns: i64,
         seed: u64,
-        sink: &mut PointSink,
-    ) -> Result<(), SweepError> {
+    ) -> Result<SessionRecord, SweepError> {
         let session = &p.session;
         let spec = session.spec();
         let end_s = p.entry.seconds;
@@ -479,11 +527,18 @@ impl SweepSpec {
         let mut server = FusionServer::new(core_config).map_err(|e| invalid("--protocol", e.to_string()))?;
         let sync_interval_ns = (config.clock_sync_interval_ms * 1e6).round() as i64;
         let period_ns = seconds_to_ns(spec.radar.frame_period_s());
-        let out = Publisher {
-            inference,
-            compute_ns: (v.compute_ms * 1e6).round() as i64,
-            voxel_m: config.graph.voxel_m,
-            ids: &ids,
+        let out = Publisher { model, compute_ns, voxel_m: config.graph.voxel_m, ids: &ids };
+        let mut sink = SessionRecord {
+            radar: Vec::new(),
+            poses: Vec::new(),
+            cycles: Vec::new(),
+            occupancy: Vec::new(),
+            confusion: Confusion::default(),
+            downlinks: ids.iter().map(|id| (*id, Downlink::new(DOWNLINK_RADIUS_M))).collect(),
+            seqs: BTreeMap::new(),
+            links: BTreeMap::new(),
+            radar_frames: 0,
+            model: ModelUse::default(),
         };
         let mut robots: Vec<Robot> = Vec::new();
         for &id in &ids {
@@ -494,8 +549,6 @@ impl SweepSpec {
             let down = Link::new(chosen.downlink.clone(), link_seed ^ 0xd0_d0)
                 .map_err(|e| invalid("--profiles", format!("downlink.{e}")))?;
             let clock = ClockModel { epoch_ns: base_ns, ..ClockModel::default() };
-            let downlink = sink.downlinks.entry(id).or_insert_with(|| Downlink::new(DOWNLINK_RADIUS_M));
-            downlink.forget_held();
             let mut r = Robot {
                 id,
                 timeline: session.timeline(id, 0.0, end_s),
@@ -527,13 +580,6 @@ impl SweepSpec {
         let mut offsets: BTreeMap<u32, i64> = BTreeMap::new();
         let mut sync_ns = base_ns - SYNC_LEAD_NS;
         let mut sync_seq = 0u64;
-        let (radar_off, pose_off): (BTreeMap<u32, u64>, BTreeMap<u32, u64>) = ids
-            .iter()
-            .map(|id| {
-                let (r, p) = sink.seq_offsets.get(id).copied().unwrap_or((0, 0));
-                ((*id, r), (*id, p))
-            })
-            .unzip();
         let to_ns = |t_s: f64| base_ns + seconds_to_ns(t_s);
         let align = self.align_phase;
         loop {
@@ -615,7 +661,7 @@ impl SweepSpec {
                         match s.kind {
                             Kind::Radar => {
                                 let _ = server.handle_radar(now, Some(id), &packet.bytes);
-                                let seq = s.seq + radar_off[&id];
+                                let seq = s.seq;
                                 sink.radar.push(Arrival {
                                     robot: id,
                                     seq,
@@ -626,7 +672,7 @@ impl SweepSpec {
                             }
                             Kind::Pose => {
                                 let _ = server.handle_pose(now, Some(id), &packet.bytes);
-                                let seq = s.seq + pose_off[&id];
+                                let seq = s.seq;
                                 sink.poses.push(Arrival {
                                     robot: id,
                                     seq,
@@ -656,11 +702,11 @@ impl SweepSpec {
                             Kind::ClockRequest | Kind::Occupancy => {}
                         }
                     }
-                    out.drain(&mut server, now, &radar_off, &mut worker_free_ns, &mut publications, sink)?;
+                    out.drain(&mut server, now, &mut worker_free_ns, &mut publications, &mut sink)?;
                 }
                 Next::Core => {
                     server.handle_timeout(now);
-                    out.drain(&mut server, now, &radar_off, &mut worker_free_ns, &mut publications, sink)?;
+                    out.drain(&mut server, now, &mut worker_free_ns, &mut publications, &mut sink)?;
                 }
                 Next::Publish => {
                     if let Some((_, bytes, seen)) = publications.pop_front() {
@@ -718,14 +764,10 @@ impl SweepSpec {
             }
         }
         for r in &robots {
-            let e = sink.links.entry(r.id).or_default();
-            e.0 += r.up.stats();
-            e.1 += r.down.stats();
-            let o = sink.seq_offsets.entry(r.id).or_default();
-            o.0 += r.radar_seq;
-            o.1 += r.pose_seq;
+            sink.links.insert(r.id, (r.up.stats(), r.down.stats()));
+            sink.seqs.insert(r.id, (r.radar_seq, r.pose_seq));
         }
-        Ok(())
+        Ok(sink)
     }
 }
 
@@ -739,7 +781,7 @@ fn mix(parts: &[u64]) -> u64 {
 /// The server's side after the core: the model on each cycle, the online score, and the
 /// occupancy frame published `compute_ns` after the worker is free.
 struct Publisher<'a> {
-    inference: &'a Inference,
+    model: &'a OccupancyModel,
     compute_ns: i64,
     voxel_m: f64,
     ids: &'a [u32],
@@ -751,21 +793,17 @@ impl Publisher<'_> {
         &self,
         server: &mut FusionServer,
         now: i64,
-        radar_off: &BTreeMap<u32, u64>,
         worker_free_ns: &mut i64,
         publications: &mut VecDeque<(i64, Vec<u8>, CycleSeen)>,
-        sink: &mut PointSink,
+        sink: &mut SessionRecord,
     ) -> Result<(), SweepError> {
         while let Some(cycle) = server.poll_cycle(&mut ()) {
-            let sources: Vec<(u32, u64, i64)> = cycle
-                .sources
-                .iter()
-                .map(|s| (s.robot_id, s.seq + radar_off.get(&s.robot_id).copied().unwrap_or(0), s.source_timestamp_ns))
-                .collect();
+            let sources: Vec<(u32, u64, i64)> =
+                cycle.sources.iter().map(|s| (s.robot_id, s.seq, s.source_timestamp_ns)).collect();
             let single_robot = cycle.single_robot;
             sink.cycles.push(CycleSeen { published_ns: now, received_ns: now, single_robot, sources: sources.clone() });
-            let probabilities = self.inference.probabilities(&cycle)?;
-            let model = &self.inference.model;
+            let probabilities = probabilities(self.model, &cycle, &mut sink.model)?;
+            let model = self.model;
             score(&mut sink.confusion, &cycle, &probabilities, model.threshold());
             // one cycle at a time, as the server's inference worker
             let published_ns = now.max(*worker_free_ns) + self.compute_ns;
