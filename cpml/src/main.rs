@@ -69,9 +69,10 @@ enum Command {
     /// Inspect and reconfigure a running system's emulated links.
     #[command(subcommand)]
     Netem(netem_cmd::NetemCommand),
-    /// Run the live system under each network condition of a grid and report latency,
-    /// delivery, pairing, deadline misses and age of information (CSV, JSON, plots).
-    Sweep(sweep::SweepArgs),
+    /// Run the live system (or, --virtual, the same in simulated time) under each network
+    /// condition of a grid and report latency, delivery, pairing, deadline misses, age of
+    /// information, F1 and what each robot holds (CSV, JSON, plots).
+    Sweep(Box<sweep::SweepArgs>),
     /// Export a recording to MCAP (ROS 2 messages in CDR, and the native protobuf ones) for
     /// Foxglove, rosbag2 and ROS 2 tools.
     Export(ros2_cmd::ExportArgs),
@@ -121,7 +122,7 @@ async fn run(cli: Cli) -> ExitCode {
         Command::Train(args) => train_cmd::run_train(args),
         Command::Eval(args) => train_cmd::run_eval(args),
         Command::Replot(args) => train_cmd::run_replot(args),
-        Command::Sweep(args) => sweep::run(args).await,
+        Command::Sweep(args) => sweep::run(*args).await,
         Command::Router(args) => router_cmd::run(args).await,
         Command::Ping(args) => ping_cmd::run(args).await,
         Command::Deploy(cmd) => router_cmd::run_deploy(cmd),

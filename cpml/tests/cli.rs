@@ -163,6 +163,58 @@ fn two_robot_sweep(dir: &std::path::Path, extra: &[&str]) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(dir.join("sweep.json")).unwrap()).unwrap()
 }
 
+/// The sweep in virtual time from the command line: a protocol file's two sessions, a delay
+/// grid, the fleet model; the report says what it played, and misuse names the flag.
+#[test]
+fn a_virtual_sweep_plays_a_protocol_and_reports_what_it_played() {
+    let _live = live_system(); // it takes both cores while it runs
+    let dir = std::env::temp_dir().join(format!("cpml-sweep-virtual-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let protocol = dir.join("two.toml");
+    std::fs::write(
+        &protocol,
+        "name = \"two\"\nseconds = 3.0\n[[session]]\nid = \"a\"\nlayout = \"layout1\"\nscenario = \"horizontal\"\nseed = 1\nsplit = \"test\"\n[[session]]\nid = \"b\"\nlayout = \"layout2\"\nscenario = \"diagonal\"\nseed = 2\nsplit = \"test\"\n",
+    )
+    .unwrap();
+    let slow = dir.join("both-50.toml");
+    std::fs::write(&slow, "name = \"both-50ms\"\n[uplink]\ndelay_ms = 50.0\n[downlink]\ndelay_ms = 50.0\n").unwrap();
+    let out = cpml()
+        .args(["sweep", "--virtual", "--features", "fleet", "--model-messages", "20000", "--compute-ms", "1"])
+        .arg("--profiles")
+        .arg(format!("ideal,{}", slow.display()))
+        .arg("--protocol")
+        .arg(&protocol)
+        .arg("--out")
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("sweep.json")).unwrap()).unwrap();
+    assert_eq!(report["features"], "fleet");
+    let points = report["points"].as_array().unwrap();
+    assert_eq!(points.len(), 2);
+    for p in points {
+        let v = &p["virtual_time"];
+        assert_eq!((v["sessions"].as_u64(), v["session_seconds"].as_f64()), (Some(2), Some(6.0)), "{v}");
+        assert!(p["occupancy_f1"].as_f64().unwrap() > 0.8, "{}", p["occupancy_f1"]);
+    }
+    // 50 ms each way: 50 ms more from sensor to fusion, and a picture a round trip older held
+    let e2e = |i: usize| points[i]["live"]["end_to_end_newest"]["p50"].as_f64().unwrap();
+    assert!((e2e(1) - e2e(0) - 50.0).abs() < 5.0, "{} → {}", e2e(0), e2e(1));
+    let age = |i: usize| points[i]["live"]["per_robot"]["1"]["downlink"]["age_p50_ms"].as_f64().unwrap();
+    assert!(age(1) > age(0) + 90.0, "{} → {}", age(0), age(1));
+    let md = std::fs::read_to_string(dir.join("sweep.md")).unwrap();
+    assert!(md.contains("| virtual |") && md.contains("Virtual time: every point played 2 sessions"), "{md}");
+    // virtual time models datagram links only; --protocol belongs to --virtual
+    let out = cpml().args(["sweep", "--virtual", "--transports", "tcp", "--out"]).arg(&dir).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("--transports"), "{err}");
+    let out = cpml().args(["sweep", "--protocol", "thesis", "--out"]).arg(&dir).output().unwrap();
+    assert_eq!(out.status.code(), Some(2), "{}", String::from_utf8_lossy(&out.stderr));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// Robot 1 pinned to a lossy link while robot 2's is the swept ideal one: robot 1's own
 /// figures show the loss, robot 2's do not.
 #[test]

@@ -15,52 +15,61 @@ use fusion_core::clock_sync::Exchange;
 
 use crate::shared::{lock, Announcement, Input, Shared};
 
-/// Runs the exchanges until `shutdown` (or until the core task is gone); counts the requests
-/// that got no valid answer in `failures`. Each request carries what `announcement` holds
-/// for its robot.
+/// Runs the exchanges until `shutdown` (or until the core task is gone), each robot on its own
+/// schedule: one exchange every `interval`, each waiting up to `answer_timeout` for its answer,
+/// so a robot with a long round trip slows only its own exchanges. Counts the requests that
+/// got no valid answer in `failures`. Each request carries what `announcement` holds for its
+/// robot.
 #[allow(clippy::too_many_arguments)]
 pub(crate) async fn clock_sync_loop(
     zenoh: zenoh::Session,
     keys: Keys,
     robots: Vec<u32>,
     interval: Duration,
+    answer_timeout: Duration,
     tx: mpsc::Sender<Input>,
     failures: Arc<AtomicU64>,
     announcement: Shared<Announcement>,
     shutdown: Shutdown,
 ) {
-    let mut seq = 0u64;
-    let mut tick = tokio::time::interval(interval);
-    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    let stopped = shutdown.signal();
-    tokio::pin!(stopped);
-    loop {
-        tokio::select! {
-            _ = tick.tick() => {}
-            _ = &mut stopped => return,
-        }
-        for &robot in &robots {
-            seq += 1;
-            let told = {
-                let a = lock(&announcement);
-                (a.offsets_ns.get(&robot).copied(), a.cycle)
-            };
-            let exchange = tokio::select! {
-                e = exchange(&zenoh, &keys, robot, seq, told, interval) => e,
-                _ = &mut stopped => return,
-            };
-            match exchange {
-                Some((run_id, exchange)) => {
-                    if tx.send(Input::Clock { robot, run_id, exchange }).await.is_err() {
-                        return;
+    let mut tasks = tokio::task::JoinSet::new();
+    for robot in robots {
+        let (zenoh, keys, tx) = (zenoh.clone(), keys.clone(), tx.clone());
+        let (failures, announcement, shutdown) = (failures.clone(), announcement.clone(), shutdown.clone());
+        tasks.spawn(async move {
+            let mut seq = 0u64;
+            let mut tick = tokio::time::interval(interval);
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+            let stopped = shutdown.signal();
+            tokio::pin!(stopped);
+            loop {
+                tokio::select! {
+                    _ = tick.tick() => {}
+                    _ = &mut stopped => return,
+                }
+                seq += 1;
+                let told = {
+                    let a = lock(&announcement);
+                    (a.offsets_ns.get(&robot).copied(), a.cycle)
+                };
+                let exchange = tokio::select! {
+                    e = exchange(&zenoh, &keys, robot, seq, told, answer_timeout) => e,
+                    _ = &mut stopped => return,
+                };
+                match exchange {
+                    Some((run_id, exchange)) => {
+                        if tx.send(Input::Clock { robot, run_id, exchange }).await.is_err() {
+                            return;
+                        }
+                    }
+                    None => {
+                        failures.fetch_add(1, Ordering::Relaxed);
                     }
                 }
-                None => {
-                    failures.fetch_add(1, Ordering::Relaxed);
-                }
             }
-        }
+        });
     }
+    while tasks.join_next().await.is_some() {}
 }
 
 /// One exchange with `robot`: its answer must echo our send time and name the robot; it

@@ -103,7 +103,19 @@ impl Default for FusionServerConfig {
 
 pub use cpml_endpoint::ConfigError;
 
+/// How long the server waits for a robot's clock-sync answer, at the least, ms. A robot behind
+/// a slow link (a round trip above the exchange interval) still gets its clock estimated: the
+/// estimator weighs exchanges by their round trip, so a slow answer is a usable one.
+pub const CLOCK_ANSWER_TIMEOUT_MS: f64 = 1000.0;
+
 impl FusionServerConfig {
+    /// How long an exchange waits for its answer, ms: the interval, or
+    /// [`CLOCK_ANSWER_TIMEOUT_MS`] if longer. A robot's next exchange starts once its last one
+    /// is answered or given up.
+    pub fn clock_answer_timeout_ms(&self) -> f64 {
+        self.clock_sync_interval_ms.max(CLOCK_ANSWER_TIMEOUT_MS)
+    }
+
     /// Reads a TOML file.
     pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
         cpml_endpoint::config_from_file(path)

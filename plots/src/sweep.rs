@@ -4,7 +4,7 @@ use std::path::Path;
 
 use plotters::prelude::*;
 
-use cpml_system::sweep::metrics::LatencyMs;
+use cpml_system::sweep::metrics::{LatencyMs, RobotDownlink};
 use cpml_system::sweep::report::{PointResult, SweepReport};
 use netem::proxy::Transport;
 
@@ -139,5 +139,49 @@ pub fn sweep_plots(dir: &Path, report: &SweepReport) -> Result<Vec<String>, Plot
         chart.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
         Ok(())
     })?);
+
+    // 4. perception: the server's F1 and what the robots hold at their present
+    type Figure = fn(&PointResult) -> Option<f64>;
+    let figures: [(&str, Figure, RGBColor); 3] = [
+        ("occupancy F1 (server)", |p| p.occupancy_f1, PALETTE[0]),
+        ("held precision now (robot mean)", |p| held(p, |d| d.held_precision_now), PALETTE[1]),
+        ("held robots now (robot mean)", |p| held(p, |d| d.held_robot_precision_now), PALETTE[3]),
+    ];
+    let lowest =
+        report.points.iter().flat_map(|p| figures.iter().filter_map(|(_, get, _)| get(p))).fold(1.0f64, f64::min);
+    if lowest < 1.0 {
+        let bottom = (lowest - 0.05).max(0.0);
+        written.push(transport_panels(&dir.join("perception.png"), &transports, |area, t| {
+            let mut chart = ChartBuilder::on(area)
+                .caption(format!("what the link costs perception, over {t}"), ("sans-serif", 18))
+                .margin(12)
+                .x_label_area_size(40)
+                .y_label_area_size(56)
+                .build_cartesian_2d(x_range.clone(), bottom..1.0f64)?;
+            chart
+                .configure_mesh()
+                .x_labels(labels.len())
+                .x_label_formatter(&label_of)
+                .x_label_style(("sans-serif", 12))
+                .y_desc("share")
+                .draw()?;
+            for (name, get, c) in figures {
+                let pts: Vec<(f64, f64)> = on(t).filter_map(|p| Some((x_of(p)? as f64, get(p)?))).collect();
+                chart
+                    .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))?
+                    .label(name)
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
+                chart.draw_series(pts.iter().map(|p| Circle::new(*p, 4, c.filled())))?;
+            }
+            chart.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
+            Ok(())
+        })?);
+    }
     Ok(written)
+}
+
+/// The mean over the robots of a figure of what each held (None: no robot has it).
+fn held(p: &PointResult, get: fn(&RobotDownlink) -> Option<f64>) -> Option<f64> {
+    let v: Vec<f64> = p.live.per_robot.values().filter_map(|r| r.downlink.as_ref().and_then(get)).collect();
+    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
 }

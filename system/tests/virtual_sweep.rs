@@ -129,6 +129,17 @@ fn a_lossy_robot1_link_leaves_robot2_unchanged_in_virtual_time() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// A robot whose round trip is longer than the clock-sync interval still gets its clock
+/// estimated, so its frames are fused (the server used to give up on every answer).
+#[test]
+fn a_round_trip_beyond_the_clock_sync_interval_still_fuses() {
+    let slow = SweepSpec { delay_ms: vec![150.0], ..sweep(&["ideal"], BTreeMap::new()) };
+    let p = &slow.run_virtual(&sessions(1), &Quiet).unwrap().points[0];
+    assert!(p.live.pairing_success > 0.9, "paired {}", p.live.pairing_success);
+    let e2e = p.live.end_to_end_newest.p50.unwrap();
+    assert!((150.0..160.0).contains(&e2e), "sensor → fused p50 {e2e} ms behind a 150 ms uplink");
+}
+
 #[test]
 fn bad_virtual_settings_name_the_flag() {
     let spec = sweep(&["ideal"], BTreeMap::new());

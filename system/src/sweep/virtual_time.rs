@@ -117,12 +117,14 @@ struct Sent {
     stamp_ns: i64,
 }
 
-/// A session simulated once and shared by every point: its radar frames' bytes by
-/// (robot, frame index, capture instant, sequence number).
+/// Encoded radar frames by (robot, frame index, capture instant ns, sequence number).
+type FrameCache = Mutex<HashMap<(u32, u64, i64, u64), Arc<Vec<u8>>>>;
+
+/// A session simulated once and shared by every point, with its radar frames' bytes.
 struct Prepared {
     entry: VirtualSession,
     session: Session,
-    frames: Mutex<HashMap<(u32, u64, i64, u64), Arc<Vec<u8>>>>,
+    frames: FrameCache,
 }
 
 /// How much a session used the model.
@@ -259,6 +261,9 @@ impl Robot<'_> {
         }
     }
 }
+
+/// What one occurrence of a link event did: delivery during it, ms until the robot is back.
+type Outcome = (Option<f64>, Option<f64>);
 
 /// What happens next in a session.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
@@ -410,7 +415,7 @@ impl SweepSpec {
             return Err(invalid("--compute-ms", "must be in [0, 1000] ms"));
         }
         for s in &v.sessions {
-            if !(s.seconds.is_finite() && s.seconds > 0.0) || !(1..=64).contains(&s.robots) {
+            if !(s.seconds.is_finite() && s.seconds > 0.0 && (1..=64).contains(&s.robots)) {
                 return Err(invalid(
                     "--protocol",
                     format!("session {} {}: seconds > 0 and 1..=64 robots", s.layout, s.seed),
@@ -456,14 +461,14 @@ impl SweepSpec {
             .events
             .iter()
             .map(|e| {
-                let outcomes: Vec<(Option<f64>, Option<f64>)> = starts
+                let outcomes: Vec<Outcome> = starts
                     .iter()
                     .map(|start| {
                         let at = |t_s: f64| start + seconds_to_ns(t_s);
                         super::metrics::event_outcome(&obs, e.robot, at(e.from_s), at(e.to_s))
                     })
                     .collect();
-                let mean = |f: fn(&(Option<f64>, Option<f64>)) -> Option<f64>| {
+                let mean = |f: fn(&Outcome) -> Option<f64>| {
                     let v: Vec<f64> = outcomes.iter().filter_map(f).collect();
                     (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
                 };
@@ -526,6 +531,10 @@ impl SweepSpec {
         let core_config = config.core_config().map_err(|e| invalid("--protocol", e.to_string()))?;
         let mut server = FusionServer::new(core_config).map_err(|e| invalid("--protocol", e.to_string()))?;
         let sync_interval_ns = (config.clock_sync_interval_ms * 1e6).round() as i64;
+        let answer_timeout_ns = (config.clock_answer_timeout_ms() * 1e6).round() as i64;
+        // per robot, the exchange waiting for its answer: (its send time); the live server
+        // starts a robot's next exchange once the last is answered or given up
+        let mut awaiting: BTreeMap<u32, i64> = BTreeMap::new();
         let period_ns = seconds_to_ns(spec.radar.frame_period_s());
         let out = Publisher { model, compute_ns, voxel_m: config.graph.voxel_m, ids: &ids };
         let mut sink = SessionRecord {
@@ -684,9 +693,10 @@ impl SweepSpec {
                             Kind::ClockAnswer => {
                                 // the server's query waits one interval for its answer
                                 let Ok(resp) = wire::decode_clock_response(&packet.bytes) else { continue };
-                                if now - resp.server_send_ns > sync_interval_ns {
-                                    continue;
+                                if awaiting.get(&id) != Some(&resp.server_send_ns) {
+                                    continue; // given up on (or a duplicate)
                                 }
+                                awaiting.remove(&id);
                                 let exchange = Exchange {
                                     t1: resp.server_send_ns,
                                     t2: resp.robot_receive_ns,
@@ -747,6 +757,10 @@ impl SweepSpec {
                 Next::Sync => {
                     let cycle = server.cycle_phase().filter(|_| align);
                     for r in &mut robots {
+                        if awaiting.get(&r.id).is_some_and(|sent| now - sent < answer_timeout_ns) {
+                            continue;
+                        }
+                        awaiting.insert(r.id, now);
                         sync_seq += 1;
                         let request = ClockSyncRequest {
                             schema_version: SCHEMA_VERSION,
