@@ -156,41 +156,27 @@ const TURNAROUND_NS: i64 = 30_000;
 /// The agents' downlink radius (their default), m.
 const DOWNLINK_RADIUS_M: f64 = 3.0;
 
-/// What one session left at one point, in its own sequence numbers.
-struct SessionRecord {
+/// What was played: one session at one point (in its own sequence numbers), or a point's
+/// sessions folded one after another onto one time axis.
+#[derive(Default)]
+struct Played {
     radar: Vec<Arrival>,
     poses: Vec<Arrival>,
     cycles: Vec<CycleSeen>,
     occupancy: Vec<CycleSeen>,
     confusion: Confusion,
     downlinks: BTreeMap<u32, Downlink>,
-    /// Per robot: radar and pose sequence numbers used.
+    /// Per robot: radar and pose sequence numbers used (a fold's next session continues them).
     seqs: BTreeMap<u32, (u64, u64)>,
     links: BTreeMap<u32, (LinkStats, LinkStats)>,
     radar_frames: u64,
     model: ModelUse,
 }
 
-/// A point's sessions, folded one after another onto one time axis.
-#[derive(Default)]
-struct PointSink {
-    radar: Vec<Arrival>,
-    poses: Vec<Arrival>,
-    cycles: Vec<CycleSeen>,
-    occupancy: Vec<CycleSeen>,
-    confusion: Confusion,
-    downlinks: BTreeMap<u32, Downlink>,
-    /// Per robot: radar and pose sequence numbers used so far (sessions continue them).
-    seq_offsets: BTreeMap<u32, (u64, u64)>,
-    links: BTreeMap<u32, (LinkStats, LinkStats)>,
-    radar_frames: u64,
-    model: ModelUse,
-}
-
-impl PointSink {
+impl Played {
     /// Appends session `r`, its robots' sequence numbers after those already in.
-    fn fold(&mut self, r: SessionRecord) {
-        let offsets = self.seq_offsets.clone();
+    fn fold(&mut self, r: Played) {
+        let offsets = self.seqs.clone();
         let off = |robot: u32| offsets.get(&robot).copied().unwrap_or((0, 0));
         let shift = |v: Vec<Arrival>, pose: bool| {
             v.into_iter().map(move |a| {
@@ -213,7 +199,7 @@ impl PointSink {
             self.downlinks.entry(robot).or_insert_with(|| Downlink::new(DOWNLINK_RADIUS_M)).absorb(&d);
         }
         for (robot, (radar, poses)) in r.seqs {
-            let o = self.seq_offsets.entry(robot).or_default();
+            let o = self.seqs.entry(robot).or_default();
             o.0 += radar;
             o.1 += poses;
         }
@@ -327,7 +313,7 @@ impl SweepSpec {
         let tasks = points.len() * plays.len();
         let next_task = AtomicUsize::new(0);
         let started: Vec<Mutex<Option<std::time::Instant>>> = points.iter().map(|_| Mutex::new(None)).collect();
-        let records: Vec<Mutex<Vec<Option<SessionRecord>>>> =
+        let records: Vec<Mutex<Vec<Option<Played>>>> =
             points.iter().map(|_| Mutex::new((0..plays.len()).map(|_| None).collect())).collect();
         let remaining: Vec<AtomicUsize> = points.iter().map(|_| AtomicUsize::new(plays.len())).collect();
         let results: Mutex<Vec<Option<Result<PointResult, SweepError>>>> =
@@ -368,7 +354,7 @@ impl SweepSpec {
                         continue;
                     }
                     // the point's last session: fold them in play order and measure
-                    let mut sink = PointSink::default();
+                    let mut sink = Played::default();
                     for r in std::mem::take(&mut *lock(&records[i])).into_iter().flatten() {
                         sink.fold(r);
                     }
@@ -436,7 +422,7 @@ impl SweepSpec {
         &self,
         condition: &Condition,
         profile: &LinkProfile,
-        mut sink: PointSink,
+        mut sink: Played,
         window_ns: (i64, i64),
         starts: &[i64],
         v: &VirtualSpec,
@@ -517,7 +503,7 @@ impl SweepSpec {
         links: &LinkPlan,
         base_ns: i64,
         seed: u64,
-    ) -> Result<SessionRecord, SweepError> {
+    ) -> Result<Played, SweepError> {
         let session = &p.session;
         let spec = session.spec();
         let end_s = p.entry.seconds;
@@ -537,17 +523,9 @@ impl SweepSpec {
         let mut awaiting: BTreeMap<u32, i64> = BTreeMap::new();
         let period_ns = seconds_to_ns(spec.radar.frame_period_s());
         let out = Publisher { model, compute_ns, voxel_m: config.graph.voxel_m, ids: &ids };
-        let mut sink = SessionRecord {
-            radar: Vec::new(),
-            poses: Vec::new(),
-            cycles: Vec::new(),
-            occupancy: Vec::new(),
-            confusion: Confusion::default(),
+        let mut sink = Played {
             downlinks: ids.iter().map(|id| (*id, Downlink::new(DOWNLINK_RADIUS_M))).collect(),
-            seqs: BTreeMap::new(),
-            links: BTreeMap::new(),
-            radar_frames: 0,
-            model: ModelUse::default(),
+            ..Played::default()
         };
         let mut robots: Vec<Robot> = Vec::new();
         for &id in &ids {
@@ -809,7 +787,7 @@ impl Publisher<'_> {
         now: i64,
         worker_free_ns: &mut i64,
         publications: &mut VecDeque<(i64, Vec<u8>, CycleSeen)>,
-        sink: &mut SessionRecord,
+        sink: &mut Played,
     ) -> Result<(), SweepError> {
         while let Some(cycle) = server.poll_cycle(&mut ()) {
             let sources: Vec<(u32, u64, i64)> =
