@@ -285,8 +285,16 @@ async fn two_servers_share_a_hall_hand_robots_over_and_fail_over() {
     let released = frame_with(&seen, released_ns + 200_000_000, Duration::from_secs(5), |r| r == ["east"]).await;
     println!("west server back {back:.2} s after its restart; the east one publishes east alone {released:?} s later");
     assert!(released.is_some(), "the east server never gave the west region back");
-    tokio::time::sleep(Duration::from_millis(500)).await;
-    assert_split(&map_parts(&watcher_b, &keys).await, x_b, "after the hand-back");
+    // a restarted server's map fills from its own cycles: it may answer empty for a moment
+    // after it came back (each robot's clock is estimated at once since the exchanges run side
+    // by side, so "back" can be within 50 ms of the restart)
+    let mut parts = map_parts(&watcher_b, &keys).await;
+    let filling = tokio::time::Instant::now() + Duration::from_secs(5);
+    while parts.iter().any(|p| voxels(p).is_empty()) && tokio::time::Instant::now() < filling {
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        parts = map_parts(&watcher_b, &keys).await;
+    }
+    assert_split(&parts, x_b, "after the hand-back");
     drop(west);
     std::fs::remove_dir_all(&dir).unwrap();
 }
