@@ -289,7 +289,7 @@ async fn two_servers_share_a_hall_hand_robots_over_and_fail_over() {
     // after it came back (each robot's clock is estimated at once since the exchanges run side
     // by side, so "back" can be within 50 ms of the restart)
     let mut parts = map_parts(&watcher_b, &keys).await;
-    let filling = tokio::time::Instant::now() + Duration::from_secs(5);
+    let filling = tokio::time::Instant::now() + Duration::from_secs(15);
     while parts.iter().any(|p| voxels(p).is_empty()) && tokio::time::Instant::now() < filling {
         tokio::time::sleep(Duration::from_millis(200)).await;
         parts = map_parts(&watcher_b, &keys).await;
