@@ -103,19 +103,27 @@ impl Default for FusionServerConfig {
 
 pub use cpml_endpoint::ConfigError;
 
-/// How long the server waits for a robot's clock-sync answer, at the least, ms. A robot behind
-/// a slow link (a round trip above the exchange interval) still gets its clock estimated: the
+/// The longest the server waits for a robot's clock-sync answer, ms. A robot behind a slow
+/// link (a round trip above the exchange interval) still gets its clock estimated: the
 /// estimator weighs exchanges by their round trip, so a slow answer is a usable one.
 pub const CLOCK_ANSWER_TIMEOUT_MS: f64 = 1000.0;
 
-impl FusionServerConfig {
-    /// How long an exchange waits for its answer, ms: the interval, or
-    /// [`CLOCK_ANSWER_TIMEOUT_MS`] if longer. A robot's next exchange starts once its last one
-    /// is answered or given up.
-    pub fn clock_answer_timeout_ms(&self) -> f64 {
-        self.clock_sync_interval_ms.max(CLOCK_ANSWER_TIMEOUT_MS)
+/// How long a robot's next clock-sync exchange waits for its answer, ms, with exchanges every
+/// `interval_ms`, after one that waited `current_ms` and was answered within `answered_rtt_ms`
+/// (None: given up). It starts at the interval; a robot that does not answer in time gets
+/// twice as long next time, up to [`CLOCK_ANSWER_TIMEOUT_MS`]; one that answers gets four of
+/// its round trips, but never less than the interval. So a fast robot's exchanges run as they
+/// always did, and a slow one's stretch to its link. A robot's next exchange starts once its
+/// last one is answered or given up.
+pub fn next_clock_answer_timeout_ms(interval_ms: f64, current_ms: f64, answered_rtt_ms: Option<f64>) -> f64 {
+    let longest = interval_ms.max(CLOCK_ANSWER_TIMEOUT_MS);
+    match answered_rtt_ms {
+        Some(rtt) => (4.0 * rtt).clamp(interval_ms, longest),
+        None => (2.0 * current_ms).clamp(interval_ms, longest),
     }
+}
 
+impl FusionServerConfig {
     /// Reads a TOML file.
     pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
         cpml_endpoint::config_from_file(path)
@@ -198,6 +206,16 @@ mod tests {
         assert_eq!(core.robots, vec![1, 2, 3]);
         assert_eq!(core.pairing.unpaired, UnpairedPolicy::Drop);
         assert_eq!(core.filters, vec![Filter::Snr { min_db: 6.0 }, Filter::Outlier { neighbours: 10, std_ratio: 2.0 }]);
+    }
+
+    #[test]
+    fn a_clock_answer_is_waited_for_as_long_as_the_robot_needs() {
+        let next = next_clock_answer_timeout_ms;
+        assert_eq!(next(100.0, 100.0, Some(1.0)), 100.0, "a fast robot: the interval");
+        assert_eq!(next(100.0, 100.0, None), 200.0, "no answer: twice as long");
+        assert_eq!(next(100.0, 800.0, None), 1000.0, "at most a second");
+        assert_eq!(next(100.0, 400.0, Some(150.0)), 600.0, "a slow robot: four round trips");
+        assert_eq!(next(2000.0, 2000.0, None), 2000.0, "never below the interval");
     }
 
     #[test]

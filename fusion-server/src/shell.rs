@@ -230,7 +230,6 @@ impl Server {
             keys.clone(),
             robots.clone(),
             interval,
-            Duration::from_secs_f64(config.clock_answer_timeout_ms() / 1e3),
             tx.clone(),
             clock_failures.clone(),
             announcement.clone(),

@@ -36,7 +36,7 @@ use cpml_stats::Confusion;
 use cpml_world::{Layout, Scenario};
 use fusion_core::clock_sync::Exchange;
 use fusion_core::server::{Cycle, FusionServer};
-use fusion_server::config::FusionServerConfig;
+use fusion_server::config::{next_clock_answer_timeout_ms, FusionServerConfig};
 use fusion_server::occupancy::{frame_message, score, FrameTiming, OccupancyModel};
 use netem::link::{Link, LinkStats, Packet};
 use netem::profiles::LinkProfile;
@@ -517,10 +517,12 @@ impl SweepSpec {
         let core_config = config.core_config().map_err(|e| invalid("--protocol", e.to_string()))?;
         let mut server = FusionServer::new(core_config).map_err(|e| invalid("--protocol", e.to_string()))?;
         let sync_interval_ns = (config.clock_sync_interval_ms * 1e6).round() as i64;
-        let answer_timeout_ns = (config.clock_answer_timeout_ms() * 1e6).round() as i64;
-        // per robot, the exchange waiting for its answer: (its send time); the live server
-        // starts a robot's next exchange once the last is answered or given up
+        // per robot, the exchange waiting for its answer (its send time) and how long it
+        // waits, ms; the live server starts a robot's next exchange once the last is answered
+        // or given up, and stretches the wait to the robot's round trip
         let mut awaiting: BTreeMap<u32, i64> = BTreeMap::new();
+        let mut answer_timeout_ms: BTreeMap<u32, f64> =
+            ids.iter().map(|id| (*id, config.clock_sync_interval_ms)).collect();
         let period_ns = seconds_to_ns(spec.radar.frame_period_s());
         let out = Publisher { model, compute_ns, voxel_m: config.graph.voxel_m, ids: &ids };
         let mut sink = Played {
@@ -675,6 +677,13 @@ impl SweepSpec {
                                     continue; // given up on (or a duplicate)
                                 }
                                 awaiting.remove(&id);
+                                let rtt_ms = ((now - resp.server_send_ns)
+                                    - (resp.robot_transmit_ns - resp.robot_receive_ns))
+                                    as f64
+                                    / 1e6;
+                                if let Some(t) = answer_timeout_ms.get_mut(&id) {
+                                    *t = next_clock_answer_timeout_ms(config.clock_sync_interval_ms, *t, Some(rtt_ms));
+                                }
                                 let exchange = Exchange {
                                     t1: resp.server_send_ns,
                                     t2: resp.robot_receive_ns,
@@ -735,10 +744,16 @@ impl SweepSpec {
                 Next::Sync => {
                     let cycle = server.cycle_phase().filter(|_| align);
                     for r in &mut robots {
-                        if awaiting.get(&r.id).is_some_and(|sent| now - sent < answer_timeout_ns) {
+                        let wait_ns = (answer_timeout_ms[&r.id] * 1e6) as i64;
+                        if awaiting.get(&r.id).is_some_and(|sent| now - sent < wait_ns) {
                             continue;
                         }
-                        awaiting.insert(r.id, now);
+                        if awaiting.insert(r.id, now).is_some() {
+                            // the last one was given up on: wait longer this time
+                            if let Some(t) = answer_timeout_ms.get_mut(&r.id) {
+                                *t = next_clock_answer_timeout_ms(config.clock_sync_interval_ms, *t, None);
+                            }
+                        }
                         sync_seq += 1;
                         let request = ClockSyncRequest {
                             schema_version: SCHEMA_VERSION,
