@@ -338,7 +338,13 @@ impl SweepSpec {
                     }
                     let (i, k) = (task / plays.len(), task % plays.len());
                     let (condition, profile) = &points[i];
-                    if lock(&started[i]).get_or_insert_with(std::time::Instant::now).elapsed().is_zero() || k == 0 {
+                    let first = {
+                        let mut t = lock(&started[i]);
+                        let first = t.is_none();
+                        t.get_or_insert_with(std::time::Instant::now);
+                        first
+                    };
+                    if first {
                         progress.point_started(i, points.len(), condition);
                     }
                     let (repeat, j, base_ns) = plays[k];
@@ -647,31 +653,18 @@ impl SweepSpec {
                     while let Some(packet) = robots[i].up.poll_transmit(now) {
                         let Some(s) = sent.get(packet.flow as usize).copied() else { continue };
                         let bytes = packet.bytes.len();
+                        let arrival = Arrival { robot: id, seq: s.seq, stamp_ns: s.stamp_ns, received_ns: now, bytes };
                         match s.kind {
                             Kind::Radar => {
                                 let _ = server.handle_radar(now, Some(id), &packet.bytes);
-                                let seq = s.seq;
-                                sink.radar.push(Arrival {
-                                    robot: id,
-                                    seq,
-                                    stamp_ns: s.stamp_ns,
-                                    received_ns: now,
-                                    bytes,
-                                });
+                                sink.radar.push(arrival);
                             }
                             Kind::Pose => {
                                 let _ = server.handle_pose(now, Some(id), &packet.bytes);
-                                let seq = s.seq;
-                                sink.poses.push(Arrival {
-                                    robot: id,
-                                    seq,
-                                    stamp_ns: s.stamp_ns,
-                                    received_ns: now,
-                                    bytes,
-                                });
+                                sink.poses.push(arrival);
                             }
                             Kind::ClockAnswer => {
-                                // the server's query waits one interval for its answer
+                                // only the answer the server still waits for counts
                                 let Ok(resp) = wire::decode_clock_response(&packet.bytes) else { continue };
                                 if awaiting.get(&id) != Some(&resp.server_send_ns) {
                                     continue; // given up on (or a duplicate)
