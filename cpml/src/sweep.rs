@@ -60,6 +60,11 @@ pub struct SweepArgs {
     /// after its first frame arrived, ms (default: the server's, 50). Not with --deployed.
     #[arg(long, conflicts_with = "deployed")]
     fusion_deadline_ms: Option<f64>,
+    /// The fusion policy: `wait` (for the other robots' frames of each cycle, up to the
+    /// deadline; the server's default) or `at-once` (every frame on arrival, with the other
+    /// robots' newest frames). Not with --deployed.
+    #[arg(long, conflicts_with = "deployed", default_value = "wait", value_parser = clap::builder::ValueParser::new(|s: &str| s.parse::<fusion_core::pairing::FusionPolicy>()))]
+    fusion_policy: fusion_core::pairing::FusionPolicy,
     /// The robots keep their radars' own phases instead of the one the server announces
     /// (in process and --virtual; a deployed system's agents have their own setting).
     #[arg(long, conflicts_with = "deployed")]
@@ -140,6 +145,7 @@ impl SweepArgs {
             },
             features: self.features,
             fusion_deadline_ms: self.fusion_deadline_ms,
+            fusion_policy: self.fusion_policy,
             align_phase: !self.no_align_phase,
         }
     }

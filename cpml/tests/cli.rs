@@ -212,6 +212,9 @@ fn a_virtual_sweep_plays_a_protocol_and_reports_what_it_played() {
     assert!(!out.status.success() && err.contains("--transports"), "{err}");
     let out = cpml().args(["sweep", "--protocol", "thesis", "--out"]).arg(&dir).output().unwrap();
     assert_eq!(out.status.code(), Some(2), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = cpml().args(["sweep", "--virtual", "--fusion-policy", "hurry", "--out"]).arg(&dir).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.code() == Some(2) && err.contains("--fusion-policy") && err.contains("at-once"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -33,6 +33,13 @@
 //! 0.5 s it never is). Nothing is lost silently: every frame ends in exactly one emitted set or
 //! a counter.
 //!
+//! **Fuse at once** ([`FusionPolicy::AtOnce`]) replaces the cycles: every frame goes out the
+//! moment it arrives, joined by every other live robot's newest frame (marked
+//! [`Member::reused`]), so nothing waits for a partner and a frame may be fused several times.
+//! What that costs is age: the others' frames are up to a period old (or a link's delay), and
+//! the server runs a graph per frame instead of per cycle. The counters then count each fresh
+//! frame once: it is paired when some other robot's frame joined it.
+//!
 //! Sans-IO: `handle_frame(now, …)`, `handle_timeout(now)`, `poll_fused()`, `poll_timeout()`.
 
 use std::collections::{BTreeMap, VecDeque};
@@ -49,6 +56,37 @@ pub enum UnpairedPolicy {
     Drop,
 }
 
+/// When a frame is fused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum FusionPolicy {
+    /// Wait for the other robots' frames of the same cycle, up to the deadline.
+    #[default]
+    Wait,
+    /// Fuse each frame on arrival with the other robots' newest frames.
+    AtOnce,
+}
+
+impl std::str::FromStr for FusionPolicy {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "wait" => Ok(FusionPolicy::Wait),
+            "at-once" => Ok(FusionPolicy::AtOnce),
+            other => Err(format!("{other:?} is not a fusion policy: wait or at-once")),
+        }
+    }
+}
+
+impl std::fmt::Display for FusionPolicy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            FusionPolicy::Wait => "wait",
+            FusionPolicy::AtOnce => "at-once",
+        })
+    }
+}
+
 /// Pairing settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PairingConfig {
@@ -60,6 +98,8 @@ pub struct PairingConfig {
     pub unpaired: UnpairedPolicy,
     /// The cycle period: the radars' frame period, ns (30 Hz).
     pub period_ns: i64,
+    /// Wait for partners, or fuse at once.
+    pub policy: FusionPolicy,
 }
 
 impl Default for PairingConfig {
@@ -69,6 +109,7 @@ impl Default for PairingConfig {
             deadline_ns: 50_000_000,
             unpaired: UnpairedPolicy::FuseAlone,
             period_ns: 33_333_333,
+            policy: FusionPolicy::Wait,
         }
     }
 }
@@ -118,6 +159,8 @@ pub struct Member<T> {
     pub arrived_ns: i64,
     /// The frame itself.
     pub item: T,
+    /// Fused before and joined to another robot's fresh frame ([`FusionPolicy::AtOnce`]).
+    pub reused: bool,
 }
 
 /// Frames that fuse together.
@@ -125,9 +168,9 @@ pub struct Member<T> {
 pub struct FusionSet<T> {
     /// Members, by robot id.
     pub members: Vec<Member<T>>,
-    /// Robot of the oldest member.
+    /// Robot of the oldest fresh member.
     pub anchor_robot: u32,
-    /// From the first member's arrival to the set's emission, ns.
+    /// From the first fresh member's arrival to the set's emission, ns.
     pub sync_wait_ns: i64,
     /// The set is a late frame fused alone.
     pub late: bool,
@@ -167,6 +210,8 @@ struct RobotQueue<T> {
     /// [`LIVE_NS`] after it became expected: a robot starting up, whose first frames wait for
     /// its clock estimate).
     expected_until_ns: Option<i64>,
+    /// Its newest frame, for the others' sets ([`FusionPolicy::AtOnce`] only).
+    newest: Option<Member<T>>,
 }
 
 impl<T> RobotQueue<T> {
@@ -180,6 +225,7 @@ impl<T> RobotQueue<T> {
             recent_t_ns: VecDeque::with_capacity(RECENT_FRAMES),
             gone: false,
             expected_until_ns: None,
+            newest: None,
         }
     }
 
@@ -243,7 +289,7 @@ pub struct Pairer<T> {
     stats: PairingStats,
 }
 
-impl<T> Pairer<T> {
+impl<T: Clone> Pairer<T> {
     /// A pairer that knows no robots yet (they join with their first frame, or [`Pairer::add_robot`]).
     pub fn new(config: PairingConfig) -> Self {
         Pairer {
@@ -294,7 +340,7 @@ impl<T> Pairer<T> {
             self.stats.stale += 1;
             return;
         }
-        let member = Member { robot_id, t_ns, arrived_ns: now_ns, item };
+        let member = Member { robot_id, t_ns, arrived_ns: now_ns, item, reused: false };
         let Some(q) = self.robots.get_mut(&robot_id) else {
             return;
         };
@@ -307,6 +353,10 @@ impl<T> Pairer<T> {
         }
         q.recent_t_ns.push_back(t_ns);
         q.observe(t_ns, now_ns);
+        if self.config.policy == FusionPolicy::AtOnce {
+            self.phase_ns.get_or_insert(t_ns);
+            return self.fuse_at_once(now_ns, member);
+        }
         if self.next_start_ns.is_some_and(|s| t_ns < s) {
             self.stats.late += 1;
             self.emit(vec![member], now_ns, true);
@@ -442,6 +492,40 @@ impl<T> Pairer<T> {
         self.follow_phases();
     }
 
+    /// Emits `member` with every other live robot's newest frame within the window, and keeps
+    /// it as its robot's newest (unless that robot has sent a newer one: then it is late).
+    fn fuse_at_once(&mut self, now_ns: i64, member: Member<T>) {
+        let live = self.robots.values().filter(|q| q.live(now_ns)).count();
+        let window_ns = self.config.window_ns;
+        let mut members = vec![member.clone()];
+        members.extend(self.robots.iter().filter(|(id, q)| **id != member.robot_id && q.live(now_ns)).filter_map(
+            |(_, q)| {
+                let newest = q.newest.as_ref().filter(|n| (n.t_ns - member.t_ns).abs() <= window_ns)?;
+                Some(Member { reused: true, ..newest.clone() })
+            },
+        ));
+        let late = match self.robots.get_mut(&member.robot_id) {
+            Some(q) if q.newest.as_ref().is_some_and(|n| n.t_ns > member.t_ns) => true,
+            Some(q) => {
+                q.newest = Some(member);
+                false
+            }
+            None => false,
+        };
+        if late {
+            self.stats.late += 1;
+        } else {
+            self.stats.cycle_sets += 1;
+            self.stats.set_members += members.len() as u64;
+            self.stats.set_live += live.max(members.len()) as u64;
+            if members.len() >= live {
+                self.stats.complete_sets += 1;
+            }
+        }
+        self.emit_with_live(members, now_ns, late, live);
+        self.follow_phases();
+    }
+
     /// Moves φ to the middle of the shortest arc holding every robot's phase when a robot's
     /// phase has come within P/8 of a cycle boundary and the middle keeps every robot at least
     /// P/8 further from one. Robots that align to the announced φ stay near it, so φ stays put
@@ -487,14 +571,15 @@ impl<T> Pairer<T> {
 
     fn emit_with_live(&mut self, mut members: Vec<Member<T>>, now_ns: i64, late: bool, live: usize) {
         members.sort_by_key(|m| m.robot_id);
-        let Some(anchor) = members.iter().min_by_key(|m| (m.t_ns, m.robot_id)) else {
+        let fresh = || members.iter().filter(|m| !m.reused);
+        let Some(anchor) = fresh().min_by_key(|m| (m.t_ns, m.robot_id)) else {
             return;
         };
         let anchor_robot = anchor.robot_id;
-        let sync_wait_ns = now_ns - members.iter().map(|m| m.arrived_ns).min().unwrap_or(now_ns);
+        let sync_wait_ns = now_ns - fresh().map(|m| m.arrived_ns).min().unwrap_or(now_ns);
         if members.len() > 1 {
             self.stats.paired_sets += 1;
-            self.stats.paired_frames += members.len() as u64;
+            self.stats.paired_frames += fresh().count() as u64;
         } else if self.config.unpaired == UnpairedPolicy::Drop && !late {
             self.stats.dropped += 1;
             return;
@@ -674,6 +759,37 @@ mod tests {
         let fused = sets.iter().flatten().filter(|(r, t)| *r == 1 && (100..=400).contains(t)).count();
         assert_eq!(fused, 0, "no stale frame was fused");
         assert!(sets.iter().flatten().any(|(r, t)| *r == 1 && *t > 1_000), "robot 1's fresh frames fuse again");
+    }
+
+    #[test]
+    fn at_once_fuses_every_frame_on_arrival_with_the_others_newest() {
+        // robot 2's frames come 20 ms after robot 1's (a slow link); nothing waits for them
+        let frames: Vec<_> = (0..5).flat_map(|k| [(1u32, 33 * k, 33 * k + 1), (2, 33 * k, 33 * k + 20)]).collect();
+        let config = PairingConfig { policy: FusionPolicy::AtOnce, ..config() };
+        let (sets, stats) = run_sets(config, &frames, 1_000);
+        assert_eq!(sets.len(), 10, "one set per frame");
+        assert!(sets.iter().all(|s| s.sync_wait_ns <= MS), "no set waited: {sets:?}");
+        let members = |s: &FusionSet<()>| -> Vec<(u32, i64, bool)> {
+            s.members.iter().map(|m| (m.robot_id, m.t_ns / MS, m.reused)).collect()
+        };
+        assert_eq!(members(&sets[0]), vec![(1, 0, false)], "robot 2 had sent nothing yet");
+        assert_eq!(members(&sets[1]), vec![(1, 0, true), (2, 0, false)]);
+        assert_eq!(members(&sets[2]), vec![(1, 33, false), (2, 0, true)], "robot 2's newest is a period old");
+        assert_eq!(sets[2].anchor_robot, 1, "the anchor is the fresh frame");
+        assert_eq!(stats.frames, 10);
+        assert_eq!(stats.paired_frames + stats.single_sets, 10, "each fresh frame counted once");
+        assert_eq!(stats.cycle_sets, 10);
+        assert_eq!(stats.late, 0);
+        // an older frame of robot 1 after its newer one is late, and does not replace it
+        let mut p: Pairer<()> = Pairer::new(config);
+        p.handle_frame(MS, 1, 0, ());
+        p.handle_frame(34 * MS, 1, 33 * MS, ());
+        p.handle_frame(35 * MS, 1, 10 * MS, ());
+        p.handle_frame(36 * MS, 2, 35 * MS, ());
+        let sets: Vec<_> = std::iter::from_fn(|| p.poll_fused()).collect();
+        assert!(sets[2].late);
+        assert_eq!(members(&sets[3]), vec![(1, 33, true), (2, 35, false)]);
+        assert_eq!(p.stats().late, 1);
     }
 
     #[test]

@@ -207,6 +207,9 @@ pub struct CycleSource {
     pub received_ns: i64,
     /// Points in the frame.
     pub points: usize,
+    /// Fused before, here as context for another robot's fresh frame (fuse at once): its
+    /// latency and pairing were counted where it was fresh.
+    pub reused: bool,
 }
 
 /// What one fusion cycle produced.
@@ -734,6 +737,9 @@ impl FusionServer {
         let mut sources = Vec::new();
         let mut points: Vec<FusedPoint> = Vec::new();
         let mut frame_of_point: Vec<(u32, i64)> = Vec::new();
+        // a reused frame is labelled at the fresh frame's time: where the others are *now*
+        // decides whether its points are still right
+        let fresh_t_ns = set.members.iter().filter(|m| !m.reused).map(|m| m.t_ns).max();
         for m in &set.members {
             let Ok(body) = self.robots.get(&m.robot_id).map_or(Err(()), |r| r.poses.pose_at(m.t_ns).map_err(|_| ()))
             else {
@@ -758,7 +764,7 @@ impl FusionServer {
                     snr_db: p.snr_db,
                     doppler_mps: p.doppler_mps,
                 });
-                frame_of_point.push((m.robot_id, m.t_ns));
+                frame_of_point.push((m.robot_id, if m.reused { fresh_t_ns.unwrap_or(m.t_ns) } else { m.t_ns }));
             }
             sources.push(CycleSource {
                 robot_id: m.robot_id,
@@ -767,6 +773,7 @@ impl FusionServer {
                 server_timestamp_ns: m.t_ns,
                 received_ns: m.arrived_ns,
                 points: frame.points.len(),
+                reused: m.reused,
             });
         }
         if sources.is_empty() {
@@ -780,8 +787,9 @@ impl FusionServer {
         }
         watch.lap(Stage::Filters);
 
-        // every robot's body at each contributing frame's time
-        let times: Vec<i64> = sources.iter().map(|s| s.server_timestamp_ns).collect();
+        // every robot's body at each time a frame's points are labelled at
+        let times: Vec<i64> =
+            frame_of_point.iter().map(|(_, t)| *t).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
         let bodies: BTreeMap<i64, Vec<(u32, Isometry3<f64>)>> = times
             .iter()
             .map(|&t| (t, self.robots.iter().filter_map(|(&r, s)| s.poses.pose_at(t).ok().map(|b| (r, b))).collect()))

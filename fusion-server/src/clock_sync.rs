@@ -13,15 +13,15 @@ use cpml_proto::v1::ClockSyncRequest;
 use cpml_proto::{wire, SCHEMA_VERSION};
 use fusion_core::clock_sync::Exchange;
 
-use crate::config::next_clock_answer_timeout_ms;
+use crate::config::clock_answer_timeout_ms;
 use crate::shared::{lock, Announcement, Input, Shared};
 
-/// Runs the exchanges until `shutdown` (or until the core task is gone), each robot on its own
-/// schedule: one exchange every `interval`, each waiting for its answer as long as
-/// [`next_clock_answer_timeout_ms`] says, so a robot with a long
-/// round trip is still estimated and slows only its own exchanges. Counts the requests that
-/// got no valid answer in `failures`. Each request carries what `announcement` holds for its
-/// robot.
+/// Runs the exchanges until `shutdown` (or until the core task is gone): with each robot, one
+/// exchange every `interval`, each waiting for its answer as long as
+/// [`clock_answer_timeout_ms`] says while the next ones start on schedule, so a robot with a
+/// long round trip is estimated from its first answer and a dead one delays nobody. Counts the
+/// requests that got no valid answer in `failures`. Each request carries what `announcement`
+/// holds for its robot.
 #[allow(clippy::too_many_arguments)]
 pub(crate) async fn clock_sync_loop(
     zenoh: zenoh::Session,
@@ -39,14 +39,29 @@ pub(crate) async fn clock_sync_loop(
         let (failures, announcement, shutdown) = (failures.clone(), announcement.clone(), shutdown.clone());
         tasks.spawn(async move {
             let mut seq = 0u64;
-            let mut answer_timeout_ms = interval.as_secs_f64() * 1e3;
+            let wait = Duration::from_secs_f64(clock_answer_timeout_ms(interval.as_secs_f64() * 1e3) / 1e3);
             let mut tick = tokio::time::interval(interval);
             tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
             let stopped = shutdown.signal();
             tokio::pin!(stopped);
+            // the exchanges in flight; dropped (aborted) with this task at shutdown
+            let mut in_flight = tokio::task::JoinSet::new();
             loop {
                 tokio::select! {
                     _ = tick.tick() => {}
+                    Some(done) = in_flight.join_next() => {
+                        match done {
+                            Ok(Some((run_id, exchange))) => {
+                                if tx.send(Input::Clock { robot, run_id, exchange }).await.is_err() {
+                                    return;
+                                }
+                            }
+                            _ => {
+                                failures.fetch_add(1, Ordering::Relaxed);
+                            }
+                        }
+                        continue;
+                    }
                     _ = &mut stopped => return,
                 }
                 seq += 1;
@@ -54,24 +69,8 @@ pub(crate) async fn clock_sync_loop(
                     let a = lock(&announcement);
                     (a.offsets_ns.get(&robot).copied(), a.cycle)
                 };
-                let wait = Duration::from_secs_f64(answer_timeout_ms / 1e3);
-                let exchange = tokio::select! {
-                    e = exchange(&zenoh, &keys, robot, seq, told, wait) => e,
-                    _ = &mut stopped => return,
-                };
-                let rtt_ms = exchange.map(|(_, e)| ((e.t4 - e.t1) - (e.t3 - e.t2)) as f64 / 1e6);
-                answer_timeout_ms =
-                    next_clock_answer_timeout_ms(interval.as_secs_f64() * 1e3, answer_timeout_ms, rtt_ms);
-                match exchange {
-                    Some((run_id, exchange)) => {
-                        if tx.send(Input::Clock { robot, run_id, exchange }).await.is_err() {
-                            return;
-                        }
-                    }
-                    None => {
-                        failures.fetch_add(1, Ordering::Relaxed);
-                    }
-                }
+                let (zenoh, keys) = (zenoh.clone(), keys.clone());
+                in_flight.spawn(async move { exchange(&zenoh, &keys, robot, seq, told, wait).await });
             }
         });
     }

@@ -13,7 +13,7 @@ use cpml_world::{Layout, RobotSpec};
 use fusion_core::filters::{thesis_filters, Filter};
 use fusion_core::graph::GraphConfig;
 use fusion_core::labels::LabellerConfig;
-use fusion_core::pairing::{PairingConfig, UnpairedPolicy};
+use fusion_core::pairing::{FusionPolicy, PairingConfig, UnpairedPolicy};
 use fusion_core::server::ServerConfig;
 use fusion_core::transform::AxisMap;
 
@@ -31,6 +31,9 @@ pub struct FusionServerConfig {
     pub pairing_window_ms: f64,
     /// Longest a fusion cycle waits after its first frame arrived, ms.
     pub fusion_deadline_ms: f64,
+    /// `wait` (for the other robots' frames of a cycle, up to the deadline) or `at-once`
+    /// (every frame on arrival, with the others' newest frames).
+    pub fusion_policy: FusionPolicy,
     /// The robots' radar frame rate, Hz: one fusion cycle per frame period.
     pub frame_rate_hz: f64,
     /// Announce the cycle phase in clock-sync requests, so robots that can trigger their
@@ -80,6 +83,7 @@ impl Default for FusionServerConfig {
             key_prefix: "cpml".into(),
             pairing_window_ms: 500.0,
             fusion_deadline_ms: 50.0,
+            fusion_policy: FusionPolicy::Wait,
             frame_rate_hz: 30.0,
             announce_phase: true,
             future_tolerance_ms: 100.0,
@@ -108,19 +112,13 @@ pub use cpml_endpoint::ConfigError;
 /// estimator weighs exchanges by their round trip, so a slow answer is a usable one.
 pub const CLOCK_ANSWER_TIMEOUT_MS: f64 = 1000.0;
 
-/// How long a robot's next clock-sync exchange waits for its answer, ms, with exchanges every
-/// `interval_ms`, after one that waited `current_ms` and was answered within `answered_rtt_ms`
-/// (None: given up). It starts at the interval; a robot that does not answer in time gets
-/// twice as long next time, up to [`CLOCK_ANSWER_TIMEOUT_MS`]; one that answers gets four of
-/// its round trips, but never less than the interval. So a fast robot's exchanges run as they
-/// always did, and a slow one's stretch to its link. A robot's next exchange starts once its
-/// last one is answered or given up.
-pub fn next_clock_answer_timeout_ms(interval_ms: f64, current_ms: f64, answered_rtt_ms: Option<f64>) -> f64 {
-    let longest = interval_ms.max(CLOCK_ANSWER_TIMEOUT_MS);
-    match answered_rtt_ms {
-        Some(rtt) => (4.0 * rtt).clamp(interval_ms, longest),
-        None => (2.0 * current_ms).clamp(interval_ms, longest),
-    }
+/// How long each clock-sync exchange waits for its answer, ms, with exchanges every
+/// `interval_ms`: [`CLOCK_ANSWER_TIMEOUT_MS`], or the interval if that is longer. Exchanges
+/// start on the interval whether or not the last was answered (NTP's way), so a robot whose
+/// round trip exceeds the interval has several in flight and is estimated from its first
+/// answer, and a lost request on a fast link costs one interval, not the wait.
+pub fn clock_answer_timeout_ms(interval_ms: f64) -> f64 {
+    interval_ms.max(CLOCK_ANSWER_TIMEOUT_MS)
 }
 
 impl FusionServerConfig {
@@ -167,6 +165,7 @@ impl FusionServerConfig {
             deadline_ns: (self.fusion_deadline_ms * 1e6) as i64,
             unpaired: self.unpaired,
             period_ns: (1e9 / self.frame_rate_hz).round() as i64,
+            policy: self.fusion_policy,
         };
         core.future_tolerance_ns = (self.future_tolerance_ms * 1e6) as i64;
         core.filters = self.filters.clone();
@@ -209,16 +208,6 @@ mod tests {
     }
 
     #[test]
-    fn a_clock_answer_is_waited_for_as_long_as_the_robot_needs() {
-        let next = next_clock_answer_timeout_ms;
-        assert_eq!(next(100.0, 100.0, Some(1.0)), 100.0, "a fast robot: the interval");
-        assert_eq!(next(100.0, 100.0, None), 200.0, "no answer: twice as long");
-        assert_eq!(next(100.0, 800.0, None), 1000.0, "at most a second");
-        assert_eq!(next(100.0, 400.0, Some(150.0)), 600.0, "a slow robot: four round trips");
-        assert_eq!(next(2000.0, 2000.0, None), 2000.0, "never below the interval");
-    }
-
-    #[test]
     fn the_example_config_is_valid() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("server.example.toml");
         let c = FusionServerConfig::from_file(&path).unwrap();
@@ -230,6 +219,8 @@ mod tests {
     fn bad_values_name_the_field() {
         let e = toml::from_str::<FusionServerConfig>("[[filters]]\nkind = 'sharpen'\n").unwrap_err();
         assert!(e.to_string().contains("sharpen"), "{e}");
+        let e = toml::from_str::<FusionServerConfig>("fusion_policy = 'hurry'\n").unwrap_err();
+        assert!(e.to_string().contains("fusion_policy") && e.to_string().contains("at-once"), "{e}");
         let c = FusionServerConfig { fusion_deadline_ms: -1.0, ..Default::default() };
         assert!(c.core_config().unwrap_err().to_string().starts_with("fusion_deadline_ms"));
         let c = FusionServerConfig { filters: vec![Filter::Height { min_m: 3.0, max_m: 1.0 }], ..Default::default() };

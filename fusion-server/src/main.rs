@@ -36,6 +36,10 @@ struct Cli {
     /// Fusion deadline, ms.
     #[arg(long, env = "CPML_FUSION_DEADLINE_MS")]
     fusion_deadline_ms: Option<f64>,
+    /// Fusion policy: wait (for the other robots' frames of each cycle, up to the deadline) or
+    /// at-once (every frame on arrival, with the others' newest frames).
+    #[arg(long, env = "CPML_FUSION_POLICY", value_parser = clap::builder::ValueParser::new(|s: &str| s.parse::<fusion_core::pairing::FusionPolicy>()))]
+    fusion_policy: Option<fusion_core::pairing::FusionPolicy>,
     /// Graph node features: per-robot (SPEC §5.5; two robots for the shipped model) or fleet
     /// (any number of robots; the shipped fleet model).
     #[arg(long, env = "CPML_GRAPH_FEATURES", value_parser = clap::builder::ValueParser::new(|s: &str| s.parse::<fusion_core::graph::FeatureSet>()))]
@@ -88,6 +92,9 @@ async fn run() -> anyhow::Result<()> {
     }
     if let Some(v) = cli.fusion_deadline_ms {
         config.fusion_deadline_ms = v;
+    }
+    if let Some(v) = cli.fusion_policy {
+        config.fusion_policy = v;
     }
     if let Some(v) = cli.features {
         config.graph.features = v;

@@ -562,7 +562,7 @@ impl State {
                 let Some(cycle) = self.core.poll_cycle(&mut timer) else { break };
                 let preprocessing_ns = timer.total_ns;
                 record(&mut latency, "preprocessing", now, preprocessing_ns);
-                for s in &cycle.sources {
+                for s in cycle.sources.iter().filter(|s| !s.reused) {
                     record(&mut latency, "agent_to_server", now, s.received_ns - s.server_timestamp_ns);
                 }
                 record(&mut latency, "sync_wait", now, cycle.sync_wait_ns);

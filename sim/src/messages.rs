@@ -26,6 +26,11 @@ impl MessageBuilder<'_> {
         self.clock.local_ns(self.epoch_unix_ns + seconds_to_ns(t_s))
     }
 
+    /// The header of `robot_id`'s message number `seq` captured at session time `time_s`.
+    pub fn header(&self, robot_id: u32, seq: u64, time_s: f64) -> v1::Header {
+        wire::run_header(robot_id, self.run_id, seq, self.stamp(time_s))
+    }
+
     /// Radar frame `index` of `robot_id` as a protobuf message.
     pub fn radar(&self, robot_id: u32, index: u64, seq: u64, codec: PointCodec) -> Result<v1::RadarFrame, CodecError> {
         self.radar_at(robot_id, index, self.session.frame_time_s(robot_id, index), seq, codec)
@@ -44,7 +49,7 @@ impl MessageBuilder<'_> {
         let m = self.session.spec().robot.radar_mount;
         let mount =
             v1::RadarMount { x_m: m.x_m as f32, y_m: m.y_m as f32, z_m: m.z_m as f32, yaw_rad: m.yaw_rad as f32 };
-        let header = wire::run_header(robot_id, self.run_id, seq, self.stamp(frame.time_s));
+        let header = self.header(robot_id, seq, frame.time_s);
         // the sensor's frame counter is 32 bits wide and wraps
         wire::radar_frame(header, Some(mount), index as u32, &frame.detections.points, codec)
     }
@@ -54,7 +59,7 @@ impl MessageBuilder<'_> {
         let p = self.session.pose_sample(robot_id, index);
         let q = p.orientation.quaternion();
         v1::Pose {
-            header: Some(wire::run_header(robot_id, self.run_id, seq, self.stamp(p.time_s))),
+            header: Some(self.header(robot_id, seq, p.time_s)),
             x_m: p.position.x,
             y_m: p.position.y,
             z_m: p.position.z,

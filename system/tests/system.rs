@@ -122,3 +122,48 @@ async fn a_bad_spec_fails_before_anything_starts_and_names_the_field() {
     let err = System::start(bad_listen).await.err().unwrap();
     assert!(err.to_string().contains("bogus"), "{err}");
 }
+
+/// Robot 1 behind a 150 ms link each way from the start: a clock-sync round trip of 300 ms,
+/// three exchange intervals. The exchanges overlap, so its clock is estimated from the first
+/// answers and its frames are fused with robot 2's (under a deadline longer than its transit).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_robot_behind_a_slow_link_from_the_start_is_estimated_and_fused() {
+    let profile = LinkProfile::from_toml(
+        "name = 'slow'\n[uplink]\ndelay_ms = 150.0\n[downlink]\ndelay_ms = 150.0\n",
+        "test profile",
+        Path::new("."),
+    )
+    .unwrap();
+    let mut server = fusion_server::config::FusionServerConfig { fusion_deadline_ms: 400.0, ..Default::default() };
+    server.model.enabled = false; // the pairing is the question here, not the occupancy
+    let spec = SystemSpec {
+        server,
+        agents: vec![
+            AgentConfig { duration_s: Some(5.0), ..agent(1) },
+            AgentConfig { duration_s: Some(5.0), ..agent(2) },
+        ],
+        links: Some(LinkSpec {
+            robots: vec![1],
+            transport: Transport::Udp,
+            profile,
+            seed: 3,
+            scheduling: Default::default(),
+        }),
+        ..Default::default()
+    };
+    let mut system = System::start(spec).await.expect("the system starts");
+    system.wait_agents().await.expect("the agents ran");
+    let report = system.stop().await.expect("the system stops cleanly");
+    let server = &report.server;
+    println!("clocks {:?}, pairing {:?}, clock failures {}", server.clocks, server.pairing, server.clock_failures);
+    assert!(server.clocks.contains_key(&1), "robot 1's clock was estimated: {:?}", server.clocks);
+    let robot1 = report.agents[0].radar_frames;
+    // robot 1's first second goes to its session start and first estimate; after it, its
+    // frames pair with robot 2's
+    assert!(
+        server.pairing.paired_sets as f64 > 0.5 * robot1 as f64,
+        "{} pairs of {robot1} robot 1 frames: {:?}",
+        server.pairing.paired_sets,
+        server.pairing
+    );
+}

@@ -7,6 +7,7 @@ use cpml_system::sweep::report::{Condition, PointResult, SweepReport};
 use cpml_system::sweep::virtual_time::{VirtualSession, VirtualSpec};
 use cpml_system::sweep::{SweepProgress, SweepSpec};
 use cpml_world::Scenario;
+use fusion_core::pairing::FusionPolicy;
 use netem::proxy::Transport;
 
 struct Quiet;
@@ -36,6 +37,7 @@ fn sweep(profiles: &[&str], robot_links: BTreeMap<u32, String>) -> SweepSpec {
         link_scheduling: Default::default(),
         features: None,
         fusion_deadline_ms: None,
+        fusion_policy: FusionPolicy::Wait,
         align_phase: true,
     }
 }
@@ -104,6 +106,22 @@ fn a_virtual_sweep_is_deterministic_and_its_f1_is_its_confusion_counts() {
     );
 }
 
+/// A repeat plays the sessions again on a later stretch of the time axis: its frames are
+/// stamped there and fused like the first play's (cached frames once kept the first play's
+/// stamps, so every repeat after the first was stale at the server).
+#[test]
+fn every_repeat_is_fused_like_the_first() {
+    let spec = sweep(&["ideal"], BTreeMap::new());
+    let once = &spec.run_virtual(&sessions(1), &Quiet).unwrap().points[0];
+    let twice = &spec.run_virtual(&VirtualSpec { repeats: 3, ..sessions(1) }, &Quiet).unwrap().points[0];
+    let (a, b) = (once.virtual_time.clone().unwrap(), twice.virtual_time.clone().unwrap());
+    assert_eq!(b.radar_frames, 3 * a.radar_frames);
+    assert!(b.model_runs + 3 >= 3 * a.model_runs, "model runs {} against {} once", b.model_runs, a.model_runs);
+    assert!(twice.live.pairing_success > 0.98, "paired {}", twice.live.pairing_success);
+    let e2e = twice.live.end_to_end.p90.unwrap();
+    assert!(e2e < 1.0, "ideal sensor → fused p90 {e2e} ms over every repeat");
+}
+
 /// Robot 1 behind a lossy link changes nothing about robot 2's own link: with the radars on
 /// their own phases robot 2 sends the same frames at the same instants, and its link's draws
 /// do not depend on robot 1's.
@@ -138,6 +156,34 @@ fn a_round_trip_beyond_the_clock_sync_interval_still_fuses() {
     assert!(p.live.pairing_success > 0.9, "paired {}", p.live.pairing_success);
     let e2e = p.live.end_to_end_newest.p50.unwrap();
     assert!((150.0..160.0).contains(&e2e), "sensor → fused p50 {e2e} ms behind a 150 ms uplink");
+}
+
+/// Behind the wait policy a robot on a slow link holds up every robot's frames of its cycle;
+/// fusing at once takes each frame as it comes, with the slow robot's newest, so only the slow
+/// robot's own frames are late — and the model sees about the same picture.
+#[test]
+fn fusing_at_once_keeps_a_slow_robot_from_delaying_the_others() {
+    let dir = std::env::temp_dir().join(format!("cpml-virtual-at-once-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    // symmetric, so the clock estimate is unbiased (an asymmetric delay D shifts it by D/2)
+    let slow = dir.join("slow.toml");
+    std::fs::write(&slow, "name = \"slow20\"\n[uplink]\ndelay_ms = 20.0\n[downlink]\ndelay_ms = 20.0\n").unwrap();
+    let policy =
+        |fusion_policy| SweepSpec { fusion_policy, ..sweep(&["ideal"], [(1, slow.display().to_string())].into()) };
+    let wait = &policy(FusionPolicy::Wait).run_virtual(&sessions(1), &Quiet).unwrap().points[0];
+    let report = policy(FusionPolicy::AtOnce).run_virtual(&sessions(1), &Quiet).unwrap();
+    let at_once = &report.points[0];
+    assert_eq!(report.fusion_policy, Some(FusionPolicy::AtOnce), "the report says what it ran");
+    let e2e_p99 = |p: &PointResult, robot: u32| p.live.per_robot[&robot].end_to_end.p99.unwrap();
+    assert!(e2e_p99(wait, 2) >= 19.0, "waiting for robot 1: robot 2's p99 {} ms", e2e_p99(wait, 2));
+    assert!(e2e_p99(at_once, 2) < 1.0, "at once: robot 2's p99 {} ms", e2e_p99(at_once, 2));
+    assert!((20.0..22.0).contains(&e2e_p99(at_once, 1)), "robot 1's own link: {} ms", e2e_p99(at_once, 1));
+    assert!(at_once.live.pairing_success > 0.95, "the others' newest frames join: {}", at_once.live.pairing_success);
+    let run = |p: &PointResult| p.virtual_time.clone().unwrap();
+    assert!(run(at_once).model_runs > run(wait).model_runs * 3 / 2, "a graph per frame, not per cycle");
+    let (f_wait, f_once) = (wait.occupancy_f1.unwrap(), at_once.occupancy_f1.unwrap());
+    assert!((f_wait - f_once).abs() < 0.02, "F1 wait {f_wait}, at once {f_once}");
+    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]

@@ -22,6 +22,7 @@ use cpml_endpoint::unix_now_ns;
 use cpml_proto::keys::Keys;
 use cpml_world::Scenario;
 use fusion_core::graph::FeatureSet;
+use fusion_core::pairing::FusionPolicy;
 use fusion_server::config::FusionServerConfig;
 use netem::profile::Loss;
 use netem::profiles::LinkProfile;
@@ -135,6 +136,9 @@ pub struct SweepSpec {
     /// arrived, ms (none: the server's default, 50 ms). Short deadlines trade pairing for
     /// latency on a slow or lossy link.
     pub fusion_deadline_ms: Option<f64>,
+    /// Wait for the other robots' frames of a cycle, or fuse each frame at once with the
+    /// others' newest (in process and in virtual time).
+    pub fusion_policy: FusionPolicy,
     /// Robots trigger their radars on the server's announced cycle phase (the agents'
     /// default; off: each radar keeps its own phase).
     pub align_phase: bool,
@@ -327,6 +331,7 @@ impl SweepSpec {
         if let Some(d) = self.fusion_deadline_ms {
             server.fusion_deadline_ms = d;
         }
+        server.fusion_policy = self.fusion_policy;
         server.announce_phase = self.align_phase;
     }
 
@@ -397,6 +402,7 @@ impl SweepSpec {
             },
             features: deployment.is_none().then(|| self.features_for(self.robots as usize)),
             fusion_deadline_ms: self.fusion_deadline_ms,
+            fusion_policy: deployment.is_none().then_some(self.fusion_policy),
             align_phase: deployment.is_none().then_some(self.align_phase),
             points: results,
         })
@@ -738,6 +744,7 @@ mod tests {
             link_scheduling: netem::sched::Scheduling::default(),
             features: None,
             fusion_deadline_ms: None,
+            fusion_policy: FusionPolicy::Wait,
             align_phase: true,
         }
     }

@@ -150,6 +150,9 @@ pub struct SweepReport {
     /// The fusion deadline set for the sweep, ms (none: the server's own).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fusion_deadline_ms: Option<f64>,
+    /// The fusion policy (none: a deployed system's own, or a report from before the option).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fusion_policy: Option<fusion_core::pairing::FusionPolicy>,
     /// Whether the robots' radars followed the announced cycle phase (none: a deployed
     /// system's own setting, or a report from before the option).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -429,9 +432,16 @@ impl SweepReport {
         s += &self.link_classes();
         if let Some(f) = self.features {
             s += &format!(
-                "\nServer: {} node features and the model shipped for them; fusion deadline {}; radars {}.\n",
+                "\nServer: {} node features and the model shipped for them; {}; radars {}.\n",
                 serde_plain(f),
-                self.fusion_deadline_ms.map_or("the server's (50 ms)".to_owned(), |d| format!("{d} ms")),
+                match self.fusion_policy {
+                    Some(fusion_core::pairing::FusionPolicy::AtOnce) =>
+                        "every frame fused at once with the others' newest".to_owned(),
+                    _ => format!(
+                        "fusion deadline {}",
+                        self.fusion_deadline_ms.map_or("the server's (50 ms)".to_owned(), |d| format!("{d} ms"))
+                    ),
+                },
                 match self.align_phase {
                     Some(false) => "on their own phases",
                     _ => "on the announced cycle phase",

@@ -17,8 +17,8 @@
 //! plays the sessions again with other link seeds. The link seeds depend on the session and
 //! repeat only, not on the point, so every profile meets the same random draws where it can
 //! (common random numbers: differences between points are the links', not the dice's).
-//! Simulated radar frames and model outputs are cached across points: a cycle whose graph
-//! is bit for bit one already seen gets the same probabilities without running the model.
+//! Simulated radar frames are cached across points and repeats (their points, not their
+//! headers: a repeat stamps them on its own time axis).
 
 use std::collections::hash_map::DefaultHasher;
 use std::collections::{BTreeMap, HashMap, VecDeque};
@@ -28,7 +28,7 @@ use std::sync::{Arc, Mutex};
 
 use serde::{Deserialize, Serialize};
 
-use cpml_proto::v1::{ClockSyncRequest, ClockSyncResponse, PointCodec};
+use cpml_proto::v1::{self, ClockSyncRequest, ClockSyncResponse, PointCodec};
 use cpml_proto::{wire, SCHEMA_VERSION};
 use cpml_sim::messages::{seconds_to_ns, MessageBuilder};
 use cpml_sim::{ClockModel, Event, Session, SessionSpec, Timeline};
@@ -36,7 +36,7 @@ use cpml_stats::Confusion;
 use cpml_world::{Layout, Scenario};
 use fusion_core::clock_sync::Exchange;
 use fusion_core::server::{Cycle, FusionServer};
-use fusion_server::config::{next_clock_answer_timeout_ms, FusionServerConfig};
+use fusion_server::config::{clock_answer_timeout_ms, FusionServerConfig};
 use fusion_server::occupancy::{frame_message, score, FrameTiming, OccupancyModel};
 use netem::link::{Link, LinkStats, Packet};
 use netem::profiles::LinkProfile;
@@ -117,8 +117,9 @@ struct Sent {
     stamp_ns: i64,
 }
 
-/// Encoded radar frames by (robot, frame index, capture instant ns, sequence number).
-type FrameCache = Mutex<HashMap<(u32, u64, i64, u64), Arc<Vec<u8>>>>;
+/// Radar frames by (robot, frame index, capture instant in session time ns), headers to be
+/// replaced: a repeat plays the same instants on a later stretch of the time axis.
+type FrameCache = Mutex<HashMap<(u32, u64, i64), Arc<v1::RadarFrame>>>;
 
 /// A session simulated once and shared by every point, with its radar frames' bytes.
 struct Prepared {
@@ -390,6 +391,7 @@ impl SweepSpec {
             robots: robots as u32,
             features: Some(features),
             fusion_deadline_ms: self.fusion_deadline_ms,
+            fusion_policy: Some(self.fusion_policy),
             align_phase: Some(self.align_phase),
             points: done,
         })
@@ -523,12 +525,10 @@ impl SweepSpec {
         let core_config = config.core_config().map_err(|e| invalid("--protocol", e.to_string()))?;
         let mut server = FusionServer::new(core_config).map_err(|e| invalid("--protocol", e.to_string()))?;
         let sync_interval_ns = (config.clock_sync_interval_ms * 1e6).round() as i64;
-        // per robot, the exchange waiting for its answer (its send time) and how long it
-        // waits, ms; the live server starts a robot's next exchange once the last is answered
-        // or given up, and stretches the wait to the robot's round trip
-        let mut awaiting: BTreeMap<u32, i64> = BTreeMap::new();
-        let mut answer_timeout_ms: BTreeMap<u32, f64> =
-            ids.iter().map(|id| (*id, config.clock_sync_interval_ms)).collect();
+        // the exchanges in flight, (robot, send time): as live, one starts every interval and
+        // each is answered within the answer timeout or given up
+        let mut in_flight: std::collections::BTreeSet<(u32, i64)> = std::collections::BTreeSet::new();
+        let answer_timeout_ns = (clock_answer_timeout_ms(config.clock_sync_interval_ms) * 1e6).round() as i64;
         let period_ns = seconds_to_ns(spec.radar.frame_period_s());
         let out = Publisher { model, compute_ns, voxel_m: config.graph.voxel_m, ids: &ids };
         let mut sink = Played {
@@ -615,25 +615,27 @@ impl SweepSpec {
                         Event::Radar(k) => {
                             let seq = r.radar_seq;
                             r.radar_seq += 1;
-                            let key = (r.id, k, seconds_to_ns(t_s), seq);
+                            let key = (r.id, k, seconds_to_ns(t_s));
                             let cached = lock(&p.frames).get(&key).cloned();
-                            let bytes = match cached {
-                                Some(b) => b,
+                            let frame = match cached {
+                                Some(f) => f,
                                 None => {
                                     let frame = r
                                         .build
                                         .radar_at(r.id, k, t_s, seq, PointCodec::QuantDeltaRice)
                                         .map_err(|e| invalid("--protocol", e.to_string()))?;
-                                    let b = Arc::new(wire::encode(&frame));
-                                    lock(&p.frames).insert(key, b.clone());
-                                    b
+                                    let f = Arc::new(frame);
+                                    lock(&p.frames).insert(key, f.clone());
+                                    f
                                 }
                             };
+                            let mut frame = frame.as_ref().clone();
+                            frame.header = Some(r.build.header(r.id, seq, t_s));
                             sink.radar_frames += 1;
                             let downlink = &sink.downlinks[&r.id];
                             r.truth.judge(downlink, t_s);
                             sent.push(Sent { kind: Kind::Radar, seq, stamp_ns: r.build.stamp(t_s) });
-                            bytes.as_ref().clone()
+                            wire::encode(&frame)
                         }
                         Event::Pose(k) => {
                             let seq = r.pose_seq;
@@ -666,16 +668,9 @@ impl SweepSpec {
                             Kind::ClockAnswer => {
                                 // only the answer the server still waits for counts
                                 let Ok(resp) = wire::decode_clock_response(&packet.bytes) else { continue };
-                                if awaiting.get(&id) != Some(&resp.server_send_ns) {
+                                let asked = (id, resp.server_send_ns);
+                                if !in_flight.remove(&asked) || now - asked.1 > answer_timeout_ns {
                                     continue; // given up on (or a duplicate)
-                                }
-                                awaiting.remove(&id);
-                                let rtt_ms = ((now - resp.server_send_ns)
-                                    - (resp.robot_transmit_ns - resp.robot_receive_ns))
-                                    as f64
-                                    / 1e6;
-                                if let Some(t) = answer_timeout_ms.get_mut(&id) {
-                                    *t = next_clock_answer_timeout_ms(config.clock_sync_interval_ms, *t, Some(rtt_ms));
                                 }
                                 let exchange = Exchange {
                                     t1: resp.server_send_ns,
@@ -736,17 +731,9 @@ impl SweepSpec {
                 }
                 Next::Sync => {
                     let cycle = server.cycle_phase().filter(|_| align);
+                    in_flight.retain(|(_, sent)| now - sent <= answer_timeout_ns);
                     for r in &mut robots {
-                        let wait_ns = (answer_timeout_ms[&r.id] * 1e6) as i64;
-                        if awaiting.get(&r.id).is_some_and(|sent| now - sent < wait_ns) {
-                            continue;
-                        }
-                        if awaiting.insert(r.id, now).is_some() {
-                            // the last one was given up on: wait longer this time
-                            if let Some(t) = answer_timeout_ms.get_mut(&r.id) {
-                                *t = next_clock_answer_timeout_ms(config.clock_sync_interval_ms, *t, None);
-                            }
-                        }
+                        in_flight.insert((r.id, now));
                         sync_seq += 1;
                         let request = ClockSyncRequest {
                             schema_version: SCHEMA_VERSION,
