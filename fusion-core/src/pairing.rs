@@ -478,12 +478,7 @@ impl<T: Clone> Pairer<T> {
         }
         self.next_start_ns = Some(cycle.end_ns);
         if !members.is_empty() {
-            self.stats.cycle_sets += 1;
-            self.stats.set_members += members.len() as u64;
-            self.stats.set_live += live.max(members.len()) as u64;
-            if members.len() >= live {
-                self.stats.complete_sets += 1;
-            }
+            self.count_set(members.len(), live);
             self.emit_with_live(members, now_ns, false, live);
         }
         for m in outliers {
@@ -515,15 +510,20 @@ impl<T: Clone> Pairer<T> {
         if late {
             self.stats.late += 1;
         } else {
-            self.stats.cycle_sets += 1;
-            self.stats.set_members += members.len() as u64;
-            self.stats.set_live += live.max(members.len()) as u64;
-            if members.len() >= live {
-                self.stats.complete_sets += 1;
-            }
+            self.count_set(members.len(), live);
         }
         self.emit_with_live(members, now_ns, late, live);
         self.follow_phases();
+    }
+
+    /// Counts a set of `members` frames going out while `live` robots are live.
+    fn count_set(&mut self, members: usize, live: usize) {
+        self.stats.cycle_sets += 1;
+        self.stats.set_members += members as u64;
+        self.stats.set_live += live.max(members) as u64;
+        if members >= live {
+            self.stats.complete_sets += 1;
+        }
     }
 
     /// Moves φ to the middle of the shortest arc holding every robot's phase when a robot's
