@@ -18,8 +18,10 @@ use crate::occupancy::{frame_message, score, FrameTiming, OccupancyModel};
 use crate::ros2_bridge::Ros2Bridge;
 use crate::shared::{lock, record, Latencies, Shared};
 
-/// Cycles waiting for the model; beyond this the core does not wait, it drops (counted).
-pub(crate) const INFERENCE_QUEUE: usize = 8;
+/// Cycles waiting for the model; beyond this the core does not wait, it drops (counted). A
+/// second of cycles: when a robot's first clock estimate releases the frames held for it,
+/// the sets come in a burst (8 dropped two cycles of a ten-robot start-up at 500 nodes).
+pub(crate) const INFERENCE_QUEUE: usize = 32;
 
 /// What the occupancy worker counts (read by stats queries and the final report).
 #[derive(Debug, Clone, Copy, Default)]
