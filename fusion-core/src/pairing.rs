@@ -78,15 +78,6 @@ impl std::str::FromStr for FusionPolicy {
     }
 }
 
-impl std::fmt::Display for FusionPolicy {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            FusionPolicy::Wait => "wait",
-            FusionPolicy::AtOnce => "at-once",
-        })
-    }
-}
-
 /// Pairing settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PairingConfig {
@@ -353,8 +344,9 @@ impl<T: Clone> Pairer<T> {
         }
         q.recent_t_ns.push_back(t_ns);
         q.observe(t_ns, now_ns);
+        // (a late frame comes after an emission, so the phase is set by then)
+        self.phase_ns.get_or_insert(t_ns);
         if self.config.policy == FusionPolicy::AtOnce {
-            self.phase_ns.get_or_insert(t_ns);
             return self.fuse_at_once(now_ns, member);
         }
         if self.next_start_ns.is_some_and(|s| t_ns < s) {
@@ -364,7 +356,6 @@ impl<T: Clone> Pairer<T> {
         }
         let at = q.pending.partition_point(|m| m.t_ns < t_ns);
         q.pending.insert(at, member);
-        self.phase_ns.get_or_insert(t_ns);
         self.process(now_ns);
     }
 

@@ -15,7 +15,7 @@
 //! message stamped more than `future_tolerance_ns` ahead of the server's present is
 //! `future_timestamp` and moves no mark.
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
 
 use nalgebra::{Isometry3, Point3};
 use serde::Serialize;
@@ -740,6 +740,7 @@ impl FusionServer {
         // a reused frame is labelled at the fresh frame's time: where the others are *now*
         // decides whether its points are still right
         let fresh_t_ns = set.members.iter().filter(|m| !m.reused).map(|m| m.t_ns).max();
+        let mut label_times = BTreeSet::new();
         for m in &set.members {
             let Ok(body) = self.robots.get(&m.robot_id).map_or(Err(()), |r| r.poses.pose_at(m.t_ns).map_err(|_| ()))
             else {
@@ -754,6 +755,8 @@ impl FusionServer {
                 }
             }
             let frame = &m.item;
+            let label_t_ns = if m.reused { fresh_t_ns.unwrap_or(m.t_ns) } else { m.t_ns };
+            label_times.insert(label_t_ns);
             for p in &frame.points {
                 let local = Point3::new(f64::from(p.x_m), f64::from(p.y_m), f64::from(p.z_m));
                 let g = transform::to_global(local, &frame.mount, &body);
@@ -764,7 +767,7 @@ impl FusionServer {
                     snr_db: p.snr_db,
                     doppler_mps: p.doppler_mps,
                 });
-                frame_of_point.push((m.robot_id, if m.reused { fresh_t_ns.unwrap_or(m.t_ns) } else { m.t_ns }));
+                frame_of_point.push((m.robot_id, label_t_ns));
             }
             sources.push(CycleSource {
                 robot_id: m.robot_id,
@@ -788,11 +791,9 @@ impl FusionServer {
         watch.lap(Stage::Filters);
 
         // every robot's body at each time a frame's points are labelled at
-        let times: Vec<i64> =
-            frame_of_point.iter().map(|(_, t)| *t).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
-        let bodies: BTreeMap<i64, Vec<(u32, Isometry3<f64>)>> = times
-            .iter()
-            .map(|&t| (t, self.robots.iter().filter_map(|(&r, s)| s.poses.pose_at(t).ok().map(|b| (r, b))).collect()))
+        let bodies: BTreeMap<i64, Vec<(u32, Isometry3<f64>)>> = label_times
+            .into_iter()
+            .map(|t| (t, self.robots.iter().filter_map(|(&r, s)| s.poses.pose_at(t).ok().map(|b| (r, b))).collect()))
             .collect();
         let mut out_points = Vec::with_capacity(kept.len());
         let mut labels = Vec::with_capacity(kept.len());

@@ -21,7 +21,7 @@
 //! headers: a repeat stamps them on its own time axis).
 
 use std::collections::hash_map::DefaultHasher;
-use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::collections::{BTreeMap, BTreeSet, HashMap, VecDeque};
 use std::hash::{Hash, Hasher};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
@@ -527,7 +527,7 @@ impl SweepSpec {
         let sync_interval_ns = (config.clock_sync_interval_ms * 1e6).round() as i64;
         // the exchanges in flight, (robot, send time): as live, one starts every interval and
         // each is answered within the answer timeout or given up
-        let mut in_flight: std::collections::BTreeSet<(u32, i64)> = std::collections::BTreeSet::new();
+        let mut in_flight: BTreeSet<(u32, i64)> = BTreeSet::new();
         let answer_timeout_ns = (clock_answer_timeout_ms(config.clock_sync_interval_ms) * 1e6).round() as i64;
         let period_ns = seconds_to_ns(spec.radar.frame_period_s());
         let out = Publisher { model, compute_ns, voxel_m: config.graph.voxel_m, ids: &ids };
