@@ -64,6 +64,12 @@ pub struct DemoArgs {
     /// --model has residual GATv2 convolutions (with --model-arch and --model-window).
     #[arg(long, requires = "model")]
     model_residual: bool,
+    /// Graph edges of --model, complete or knn:K (with --model-arch and --model-window).
+    #[arg(long, requires = "model")]
+    model_edges: Option<String>,
+    /// --model takes edge offsets (with --model-edges knn:K).
+    #[arg(long, requires = "model")]
+    model_edge_offsets: bool,
     /// Run no model (graph summaries only).
     #[arg(long, conflicts_with = "model")]
     no_model: bool,
@@ -89,6 +95,8 @@ fn server_config(args: &DemoArgs) -> anyhow::Result<FusionServerConfig> {
         m.arch = args.model_arch.map(|a| a.name().to_owned());
         m.window = args.model_window;
         m.residual = args.model_residual.then_some(true);
+        m.edges = args.model_edges.clone();
+        m.edge_offsets = args.model_edge_offsets.then_some(true);
     }
     config.model.enabled &= !args.no_model;
     // the graphs are of the model's window

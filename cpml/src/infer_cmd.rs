@@ -57,13 +57,21 @@ pub struct ModelCheckArgs {
     /// Residual GATv2 convolutions (with --arch and --window).
     #[arg(long)]
     pub residual: bool,
+    /// Graph edges (with --arch and --window): complete or knn:K. A file that says its own
+    /// edges is checked against this only when it names neighbourhoods.
+    #[arg(long, value_parser = clap::builder::ValueParser::new(|s: &str| s.parse::<Edges>()))]
+    pub edges: Option<Edges>,
+    /// The sources' relative offsets as edge attributes (with --edges knn:K).
+    #[arg(long)]
+    pub edge_offsets: bool,
 }
 
 impl ModelCheckArgs {
     /// The spec they name, if any.
     pub fn expected(&self) -> anyhow::Result<Option<ModelSpec>> {
         let residual = self.residual.then_some(true);
-        ModelSpec::expected(self.arch, self.window, residual).context("--arch / --window / --residual")
+        ModelSpec::expected(self.arch, self.window, residual, self.edges, self.edge_offsets)
+            .context("--arch / --window / --residual / --edges / --edge-offsets")
     }
 }
 

@@ -2,8 +2,10 @@
 
 Train here, export with `export.py`, run in CPML (`cpml infer`, the fusion server). The Rust
 definitions are in `gnn/src/`; the state-dict names and shapes are listed in `docs/models.md`.
-Every graph is complete: each node attends to / receives from every other node (GATv2 adds the
-self-loops itself; ECC uses its root weight for the node itself).
+Graphs are complete (each node attends to / receives from every other node; the thesis's) or,
+for GATv2, kNN neighbourhoods of the centroids (`knn_edge_index`, the same rule as CPML's
+`edges = "knn:K"`), optionally with the sources' offsets as edge attributes (`edge_offsets`).
+GATv2 adds the self-loops itself; ECC uses its root weight for the node itself.
 """
 
 import torch
@@ -20,27 +22,53 @@ def complete_edge_index(n: int) -> torch.Tensor:
     return torch.stack([src[keep], dst[keep]])
 
 
+CENTROID = slice(3, 6)
+"""The node features that hold the voxel's centroid (metres, before any standardisation)."""
+
+
+def knn_edge_index(pos: torch.Tensor, k: int) -> torch.Tensor:
+    """Edges j → i from each node's k nearest other nodes by Euclidean distance of `pos`, ties
+    to the lower index (CPML's rule; PyG's `knn_graph` breaks ties by its own search order).
+    A graph of at most k + 1 nodes is complete."""
+    n = pos.shape[0]
+    d = ((pos[:, None, :] - pos[None, :, :]) ** 2).sum(-1)
+    d.fill_diagonal_(float("inf"))
+    k = min(k, n - 1)
+    # a stable sort keeps equal distances in index order
+    nearest = torch.sort(d, dim=1, stable=True).indices[:, :k]
+    dst = torch.arange(n).repeat_interleave(k)
+    return torch.stack([nearest.reshape(-1), dst])
+
+
+def edge_offsets(pos: torch.Tensor, edge_index: torch.Tensor) -> torch.Tensor:
+    """Each edge's attribute: the source's offset from the target, p_j − p_i."""
+    src, dst = edge_index
+    return pos[src] - pos[dst]
+
+
 class Gatv2Net(torch.nn.Module):
     """Standard GATv2 (hidden 64, 4 heads, 3 layers) or Complex GATv2 (128, 8, 4, LayerNorm)."""
 
     def __init__(self, in_features, hidden, heads, layers, attention_dropout, layer_dropout, layer_norm,
-                 head_hidden, head_dropout=0.5, residual=False):
+                 head_hidden, head_dropout=0.5, residual=False, edge_offsets=False):
         super().__init__()
         self.layer_dropout = layer_dropout
         self.input_proj = Linear(in_features, hidden)
         self.convs = ModuleList([
             GATv2Conv(hidden, hidden // heads, heads=heads, concat=True, add_self_loops=True,
-                      negative_slope=0.2, dropout=attention_dropout, residual=residual)
+                      negative_slope=0.2, dropout=attention_dropout, residual=residual,
+                      # self-loops get offset 0, as in CPML (PyG's default fills in the mean)
+                      **({"edge_dim": 3, "fill_value": 0.0} if edge_offsets else {}))
             for _ in range(layers)
         ])
         self.norms = ModuleList([BatchNorm(hidden) for _ in range(layers)])
         self.layer_norm = torch.nn.LayerNorm(hidden, eps=1e-5) if layer_norm else None
         self.head = Sequential(Linear(hidden, head_hidden), ReLU(), Dropout(head_dropout), Linear(head_hidden, 1))
 
-    def forward(self, x, edge_index):
+    def forward(self, x, edge_index, edge_attr=None):
         h = self.input_proj(x)
         for conv, norm in zip(self.convs, self.norms):
-            h = F.elu(norm(conv(h, edge_index)))
+            h = F.elu(norm(conv(h, edge_index, edge_attr)))
             h = F.dropout(h, self.layer_dropout, self.training)
         if self.layer_norm is not None:
             h = self.layer_norm(h)
@@ -64,7 +92,7 @@ class EccNet(torch.nn.Module):
         self.norms = ModuleList([BatchNorm(hidden) for _ in range(layers)])
         self.head = Sequential(Linear(hidden, head_hidden), ReLU(), Linear(head_hidden, 1))
 
-    def forward(self, x, edge_index):
+    def forward(self, x, edge_index, edge_attr=None):
         h = self.input_proj(x)
         src, dst = edge_index
         for conv, norm in zip(self.convs, self.norms):
@@ -82,22 +110,27 @@ class VoxelMlp(torch.nn.Module):
         self.input_proj = Linear(in_features, 64)
         self.head = Sequential(Linear(64, 128), ReLU(), Dropout(0.5), Linear(128, 1))
 
-    def forward(self, x, edge_index):
+    def forward(self, x, edge_index, edge_attr=None):
         return self.head(F.relu(self.input_proj(x))).squeeze(-1)
 
 
-def build(arch: str, window: int, residual: bool = False) -> torch.nn.Module:
+def build(arch: str, window: int, residual: bool = False, edge_offsets: bool = False) -> torch.nn.Module:
     """The model for an architecture name and temporal window (T1: 16 features, T3/T5: 17).
 
-    `residual` selects GATv2Conv(residual=True) (PyG ≥ 2.5), CPML's `--residual` variant.
+    `residual` selects GATv2Conv(residual=True) (PyG ≥ 2.5), CPML's `--residual` variant;
+    `edge_offsets` GATv2Conv(edge_dim=3, fill_value=0.0), CPML's `--edge-offsets` (feed it
+    `edge_offsets(x[:, CENTROID], edge_index)` on kNN graphs).
     """
     features = 16 if window == 1 else 17
-    if residual and arch not in ("standard-gatv2", "complex-gatv2"):
+    gatv2 = ("standard-gatv2", "complex-gatv2")
+    if residual and arch not in gatv2:
         raise ValueError(f"{arch}: only the GATv2 models have a residual variant")
+    if edge_offsets and arch not in gatv2:
+        raise ValueError(f"{arch}: only the GATv2 models take edge offsets")
     if arch == "standard-gatv2":
-        return Gatv2Net(features, 64, 4, 3, 0.2, 0.0, False, 128, residual=residual)
+        return Gatv2Net(features, 64, 4, 3, 0.2, 0.0, False, 128, residual=residual, edge_offsets=edge_offsets)
     if arch == "complex-gatv2":
-        return Gatv2Net(features, 128, 8, 4, 0.0, 0.3, True, 256, residual=residual)
+        return Gatv2Net(features, 128, 8, 4, 0.0, 0.3, True, 256, residual=residual, edge_offsets=edge_offsets)
     if arch == "ecc":
         return EccNet(features)
     if arch == "voxel-mlp":

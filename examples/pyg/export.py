@@ -2,11 +2,11 @@
 
     pip install torch torch_geometric safetensors
     python examples/pyg/export.py --arch standard-gatv2 --window 3 --out model.safetensors \
-        [--residual] [--state trained.pt] [--graph graph.json --logits expected.json] \
-        [--input-norm norm.json] [--threshold 0.3]
+        [--residual] [--edges knn:16 [--edge-offsets]] [--state trained.pt] \
+        [--graph graph.json --logits expected.json] [--input-norm norm.json] [--threshold 0.3]
 
-Then `cpml infer --arch standard-gatv2 --window 3 [--residual] --model model.safetensors --graph graph.json`
-prints the same logits (within 1e-4). Without `--state` the weights are the random
+Then `cpml infer --arch standard-gatv2 --window 3 [--residual] [--edges knn:16 [--edge-offsets]]
+--model model.safetensors --graph graph.json` prints the same logits (within 1e-4). Without `--state` the weights are the random
 initialisation (after one training-mode pass, so BatchNorm's running statistics are not the
 defaults), which is enough to check the loading.
 
@@ -22,13 +22,27 @@ import json
 import torch
 from safetensors.torch import save_file
 
-from cpml_models import build, complete_edge_index
+from cpml_models import CENTROID, build, complete_edge_index, edge_offsets, knn_edge_index
+
+
+def parse_edges(s: str):
+    """`complete` → None, `knn:K` → K."""
+    if s == "complete":
+        return None
+    kind, _, k = s.partition(":")
+    if kind != "knn" or not k.isdigit() or int(k) < 1:
+        raise argparse.ArgumentTypeError(f"{s!r}: expected complete or knn:K")
+    return int(k)
 
 
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--arch", required=True, choices=["standard-gatv2", "complex-gatv2", "ecc", "voxel-mlp"])
     p.add_argument("--residual", action="store_true", help="GATv2Conv(residual=True)")
+    p.add_argument("--edges", type=parse_edges, default=None, metavar="complete|knn:K",
+                   help="graph edges: complete (default) or each node's K nearest by centroid (GATv2)")
+    p.add_argument("--edge-offsets", action="store_true",
+                   help="GATv2Conv(edge_dim=3, fill_value=0.0) fed the sources' offsets (needs --edges knn:K)")
     p.add_argument("--input-norm", help='JSON {"mean": [...], "std": [...]} to store with the weights')
     p.add_argument("--threshold", type=float, help="decision threshold on the probability to store")
     p.add_argument("--window", type=int, default=3, choices=[1, 3, 5])
@@ -40,11 +54,16 @@ def main():
     p.add_argument("--seed", type=int, default=1)
     a = p.parse_args()
 
+    if a.edge_offsets and a.edges is None:
+        p.error("--edge-offsets needs --edges knn:K")
     torch.manual_seed(a.seed)
-    model = build(a.arch, a.window, a.residual)
+    model = build(a.arch, a.window, a.residual, a.edge_offsets)
     features = 16 if a.window == 1 else 17
     x = torch.rand(a.nodes, features)
-    edge_index = complete_edge_index(a.nodes)
+    x[:, CENTROID] *= 5.0  # centroids a few metres apart, as in a hall
+    pos = x[:, CENTROID]
+    edge_index = complete_edge_index(a.nodes) if a.edges is None else knn_edge_index(pos, a.edges)
+    edge_attr = edge_offsets(pos, edge_index) if a.edge_offsets else None
     extra = {}
     if a.input_norm:
         with open(a.input_norm) as f:
@@ -57,13 +76,14 @@ def main():
         model.load_state_dict(torch.load(a.state))
     else:
         model.train()
-        model(x, edge_index)  # moves the running statistics
+        model(x, edge_index, edge_attr)  # moves the running statistics
     model.eval()
     with torch.no_grad():
         inputs = x
         if "input_norm.mean" in extra:
             inputs = (x - extra["input_norm.mean"]) / extra["input_norm.std"]
-        logits = model(inputs, edge_index)
+        # the neighbourhoods and offsets come from the raw centroids, as in CPML
+        logits = model(inputs, edge_index, edge_attr)
     # safetensors wants contiguous tensors; num_batches_tracked (int64) is kept, CPML ignores it
     tensors = {k: v.contiguous() for k, v in model.state_dict().items()}
     tensors.update(extra)

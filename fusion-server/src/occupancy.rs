@@ -47,13 +47,27 @@ pub struct ModelConfig {
     /// GATv2 with residual convolutions; a check, or for a file that does not say, what it is
     /// (default false).
     pub residual: Option<bool>,
+    /// Graph edges, `complete` or `knn:K`; a check when it names neighbourhoods, or for a file
+    /// that does not say, what it is (default complete).
+    pub edges: Option<String>,
+    /// Relative offsets as edge attributes (with `edges = "knn:K"`), likewise.
+    pub edge_offsets: Option<bool>,
     /// Decision threshold on the probability (default: the file's, else 0.5).
     pub threshold: Option<f64>,
 }
 
 impl Default for ModelConfig {
     fn default() -> Self {
-        ModelConfig { enabled: true, file: "shipped".into(), arch: None, window: None, residual: None, threshold: None }
+        ModelConfig {
+            enabled: true,
+            file: "shipped".into(),
+            arch: None,
+            window: None,
+            residual: None,
+            edges: None,
+            edge_offsets: None,
+            threshold: None,
+        }
     }
 }
 
@@ -67,8 +81,16 @@ impl ModelConfig {
             .map(str::parse::<Arch>)
             .transpose()
             .map_err(|e| invalid("model.arch", e.to_string()))?;
-        let field = if arch.is_some() && self.window.is_some() { "model.window" } else { "model.arch" };
-        ModelSpec::expected(arch, self.window, self.residual).map_err(|e| invalid(field, e.to_string()))
+        let edges =
+            self.edges.as_deref().map(str::parse::<gnn::Edges>).transpose().map_err(|e| invalid("model.edges", e))?;
+        let field = match (arch.is_some() && self.window.is_some(), self.edge_offsets == Some(true)) {
+            (false, _) => "model.arch",
+            (true, true) => "model.edge_offsets",
+            (true, false) if edges.is_some() => "model.edges",
+            (true, false) => "model.window",
+        };
+        ModelSpec::expected(arch, self.window, self.residual, edges, self.edge_offsets == Some(true))
+            .map_err(|e| invalid(field, e.to_string()))
     }
 
     /// What the model is (the file's spec, checked against the settings) without building
@@ -282,6 +304,13 @@ mod tests {
         assert!(e.starts_with("model.file") && e.contains("the file is complex-gatv2"), "{e}");
         let e = err(ModelConfig { residual: Some(false), ..Default::default() }, 1);
         assert!(e.starts_with("model.residual"), "{e}");
+        let named = ModelConfig { arch: Some("standard-gatv2".into()), window: Some(1), ..Default::default() };
+        let e = err(ModelConfig { edges: Some("knn:x".into()), ..named.clone() }, 1);
+        assert!(e.starts_with("model.edges") && e.contains("knn:K"), "{e}");
+        let e = err(ModelConfig { edge_offsets: Some(true), ..named }, 1);
+        assert!(e.starts_with("model.edge_offsets") && e.contains("knn:K"), "{e}");
+        let e = err(ModelConfig { edges: Some("knn:16".into()), ..Default::default() }, 1);
+        assert!(e.starts_with("model.arch") && e.contains("with the edges"), "{e}");
         let e = err(ModelConfig { threshold: Some(1.5), ..Default::default() }, 1);
         assert!(e.starts_with("model.threshold"), "{e}");
         // settings that agree load

@@ -122,15 +122,24 @@ impl ModelSpec {
     }
 
     /// What flags or settings say a model is: `None` when they say nothing (the file's own
-    /// spec decides); architecture and window must come together.
+    /// spec decides); architecture and window must come together, and the graph options
+    /// (`edges`, `edge_offsets`) need them.
     pub fn expected(
         arch: Option<Arch>,
         window: Option<usize>,
         residual: Option<bool>,
+        edges: Option<Edges>,
+        edge_offsets: bool,
     ) -> Result<Option<Self>, GnnError> {
         match (arch, window) {
-            (Some(arch), Some(window)) => {
-                Ok(Some(ModelSpec::new(arch, window)?.with_residual(residual.unwrap_or(false))?))
+            (Some(arch), Some(window)) => Ok(Some(
+                ModelSpec::new(arch, window)?
+                    .with_residual(residual.unwrap_or(false))?
+                    .with_edges(edges.unwrap_or(Edges::Complete))?
+                    .with_edge_offsets(edge_offsets)?,
+            )),
+            (None, None) if edges.is_some() || edge_offsets => {
+                Err(GnnError::Input("give the architecture and the window with the edges".into()))
             }
             (None, None) => Ok(None),
             _ => Err(GnnError::Input("give the architecture and the window together, or neither".into())),
@@ -219,23 +228,30 @@ impl ModelFileSpec {
     }
 
     /// The spec to load a file with: the file's own, checked against `expected` (from flags or
-    /// a config; architecture, window and residual — the file says its edges) when both
-    /// exist; `expected` for a file without one.
+    /// a config) when both exist; `expected` for a file without one. The check covers the
+    /// graph options only when `expected` names neighbourhoods: otherwise the file says its
+    /// edges.
     pub fn resolve(
         stored: Option<&ModelFileSpec>,
         expected: Option<ModelSpec>,
         origin: &str,
     ) -> Result<ModelSpec, GnnError> {
+        let asked = |s: &ModelFileSpec, e: ModelSpec| match e.edges {
+            Edges::Complete if !e.edge_offsets => {
+                ModelSpec { edges: s.spec.edges, edge_offsets: s.spec.edge_offsets, ..e }
+            }
+            _ => e,
+        };
         match (stored, expected) {
-            (Some(s), Some(e)) if s.spec != ModelSpec { edges: s.spec.edges, edge_offsets: s.spec.edge_offsets, ..e } => Err(GnnError::Model {
+            (Some(s), Some(e)) if s.spec != asked(s, e) => Err(GnnError::Model {
                 path: origin.to_owned(),
-                message: format!("the file is {}, not {e} as asked (leave the architecture, window and residual out to take the file's)", s.spec),
+                message: format!("the file is {}, not {} as asked (leave the architecture, window, residual and edges out to take the file's)", s.spec, asked(s, e)),
             }),
             (Some(s), _) => Ok(s.spec),
             (None, Some(e)) => Ok(e),
             (None, None) => Err(GnnError::Model {
                 path: origin.to_owned(),
-                message: format!("the file does not say what it is (no {METADATA_KEY} metadata: saved by an older build or by PyG); give its architecture, window and residual"),
+                message: format!("the file does not say what it is (no {METADATA_KEY} metadata: saved by an older build or by PyG); give its architecture, window, residual and edges"),
             }),
         }
     }
@@ -711,6 +727,23 @@ mod tests {
         let x = Tensor::randn(0f32, 1.0, (20, 16), &Device::Cpu).unwrap();
         let a = loaded.forward(&x, Pass::Eval).unwrap();
         assert_eq!(a.to_vec1::<f32>().unwrap(), model.forward(&x, Pass::Eval).unwrap().to_vec1::<f32>().unwrap());
+        // asking for other neighbourhoods than the file's is refused, naming both
+        let other = plain.with_edges(Edges::Knn(16)).unwrap();
+        let e = Model::load(&path, Some(other), &Device::Cpu).unwrap_err().to_string();
+        assert!(e.contains("the file is standard-gatv2 T1 knn:6 +offsets, not standard-gatv2 T1 knn:16"), "{e}");
+        // the same tensors without metadata (as PyG writes them): the flags must name the
+        // edges and offsets, and only the right ones load
+        let tensors = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
+        candle_core::safetensors::save(&tensors, &path).unwrap();
+        let expected = |edges, offsets| ModelSpec::expected(Some(Arch::StandardGatv2), Some(1), None, edges, offsets);
+        let e = Model::load(&path, expected(None, false).unwrap(), &Device::Cpu).unwrap_err().to_string();
+        assert!(e.contains("lin_edge") && e.contains("no place for"), "{e}");
+        let pyg = Model::load(&path, expected(Some(Edges::Knn(6)), true).unwrap(), &Device::Cpu).unwrap();
+        assert_eq!(pyg.spec(), spec);
+        assert_eq!(pyg.forward(&x, Pass::Eval).unwrap().to_vec1::<f32>().unwrap(), a.to_vec1::<f32>().unwrap());
+        assert!(expected(None, true).unwrap_err().to_string().contains("knn:K"), "offsets without neighbourhoods");
+        let e = ModelSpec::expected(None, None, None, Some(Edges::Knn(6)), false).unwrap_err().to_string();
+        assert!(e.contains("with the edges"), "{e}");
         std::fs::remove_file(&path).unwrap();
     }
 

@@ -4,14 +4,21 @@
 //!     cpml dataset build --window 3 --out data/t3
 //!     CPML_BENCH_DATA=data/t3 cargo bench -p trainer --bench epoch
 //!
-//! `CPML_BENCH_GRAPHS` (default 1600) sets the graphs timed; `CPML_BENCH_ARCH` the architecture.
+//! `CPML_BENCH_GRAPHS` (default 1600) sets the graphs timed; `CPML_BENCH_ARCH` the architecture,
+//! `CPML_BENCH_EDGES` its graphs (`complete`, `knn:16`), and `CPML_BENCH_RESIDUAL=1` /
+//! `CPML_BENCH_EDGE_OFFSETS=1` the options of `cpml train --residual` / `--edge-offsets`. The
+//! shipped fleet model's configuration on T3:
+//!
+//!     cpml dataset build --window 3 --features fleet --out data/t3-fleet
+//!     CPML_BENCH_DATA=data/t3-fleet CPML_BENCH_EDGES=knn:16 CPML_BENCH_RESIDUAL=1 \
+//!         CPML_BENCH_EDGE_OFFSETS=1 cargo bench -p trainer --bench epoch
 
 use std::time::Instant;
 
 use candle_core::Device;
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
 use dataset::protocol::Split;
-use gnn::{Arch, Model, ModelSpec};
+use gnn::{Arch, Edges, Model, ModelSpec};
 use trainer::data::{load_split, FeatureView, Sample};
 use trainer::fit::train_step;
 
@@ -23,8 +30,14 @@ fn main() {
     };
     let graphs: usize = std::env::var("CPML_BENCH_GRAPHS").ok().and_then(|v| v.parse().ok()).unwrap_or(1600);
     let arch: Arch = std::env::var("CPML_BENCH_ARCH").ok().map_or(Ok(Arch::StandardGatv2), |v| v.parse()).unwrap();
+    let edges: Edges = std::env::var("CPML_BENCH_EDGES").ok().map_or(Ok(Edges::Complete), |v| v.parse()).unwrap();
+    let on = |name| std::env::var(name).is_ok_and(|v| v == "1");
     let data = load_split(std::path::Path::new(&dir), Split::Train, FeatureView::Full).expect("dataset");
-    let spec = ModelSpec::new(arch, data.manifest.window).unwrap();
+    let spec = ModelSpec::new(arch, data.manifest.window)
+        .and_then(|s| s.with_residual(on("CPML_BENCH_RESIDUAL")))
+        .and_then(|s| s.with_edges(edges))
+        .and_then(|s| s.with_edge_offsets(on("CPML_BENCH_EDGE_OFFSETS")))
+        .unwrap();
     let varmap = VarMap::new();
     let model = Model::fresh(spec, &varmap, None, &Device::Cpu).unwrap();
     let mut opt =
