@@ -332,7 +332,7 @@ mod tests {
         let spec = crate::ModelSpec::new(crate::Arch::StandardGatv2, 3).unwrap();
         // a file without a spec in its metadata (as PyG writes them): loads when told what it is
         let e = crate::Model::load(&path, None, &Device::Cpu).unwrap_err().to_string();
-        assert!(e.contains("does not say what it is") && e.contains("architecture, window and residual"), "{e}");
+        assert!(e.contains("does not say what it is") && e.contains("architecture, window, residual and edges"), "{e}");
         let loaded = crate::Model::load(&path, Some(spec), &Device::Cpu).unwrap();
         let after = loaded.forward(&x, Pass::Eval).unwrap();
         let diff = (before - after).unwrap().abs().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
