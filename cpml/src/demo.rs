@@ -65,8 +65,8 @@ pub struct DemoArgs {
     #[arg(long, requires = "model")]
     model_residual: bool,
     /// Graph edges of --model, complete or knn:K (with --model-arch and --model-window).
-    #[arg(long, requires = "model")]
-    model_edges: Option<String>,
+    #[arg(long, requires = "model", value_parser = clap::builder::ValueParser::new(|s: &str| s.parse::<gnn::Edges>()))]
+    model_edges: Option<gnn::Edges>,
     /// --model takes edge offsets (with --model-edges knn:K).
     #[arg(long, requires = "model")]
     model_edge_offsets: bool,
@@ -95,7 +95,7 @@ fn server_config(args: &DemoArgs) -> anyhow::Result<FusionServerConfig> {
         m.arch = args.model_arch.map(|a| a.name().to_owned());
         m.window = args.model_window;
         m.residual = args.model_residual.then_some(true);
-        m.edges = args.model_edges.clone();
+        m.edges = args.model_edges.map(|e| e.to_string());
         m.edge_offsets = args.model_edge_offsets.then_some(true);
     }
     config.model.enabled &= !args.no_model;

@@ -142,7 +142,7 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
         ms.push(t.elapsed().as_secs_f64() * 1e3);
     }
     ms.sort_by(f64::total_cmp);
-    let q = |p: f64| ms[((ms.len() - 1) as f64 * p).round() as usize];
+    let q = |p: f64| cpml_stats::quantile(&ms, p).unwrap_or(f64::NAN);
     println!(
         "{}",
         serde_json::json!({

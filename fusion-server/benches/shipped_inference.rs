@@ -34,11 +34,6 @@ fn graph(n: usize, width: usize, seed: u64) -> Tensor {
     Tensor::from_vec(x, (n, width), &Device::Cpu).expect("shape matches the data")
 }
 
-fn load_average() -> String {
-    std::fs::read_to_string("/proc/loadavg")
-        .map_or_else(|_| "unknown".into(), |s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
-}
-
 struct Timed {
     name: &'static str,
     model: Model,
@@ -56,7 +51,7 @@ fn main() {
     for m in &models {
         println!("{}: {}", m.name, m.model.spec());
     }
-    println!("load average before: {}", load_average());
+    println!("load average before: {}", cpml_stats::load_average());
     println!("| model | nodes | runs | p50 ms | p90 ms | p99 ms | max ms |");
     println!("| --- | --- | --- | --- | --- | --- | --- |");
     let mut ratios = Vec::new();
@@ -92,5 +87,5 @@ fn main() {
             "{n} nodes: the two-robot (complete-graph) model takes {p50:.1}× the fleet model at p50, {p99:.1}× at p99; the fleet model's p99 {verdict} the {goal} ms goal"
         );
     }
-    println!("load average after: {}", load_average());
+    println!("load average after: {}", cpml_stats::load_average());
 }

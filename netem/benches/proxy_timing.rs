@@ -115,11 +115,6 @@ impl Drop for CpuLoad {
     }
 }
 
-fn load_average() -> String {
-    std::fs::read_to_string("/proc/loadavg")
-        .map_or_else(|_| "?".into(), |l| l.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
-}
-
 /// Sends `count` 200-byte messages at `rate` per second over one TCP connection through a
 /// proxy with `uplink`; the one-way delays (µs) at the sink.
 fn tcp_one_way_us(uplink: DirectionProfile, rate: f64, count: usize) -> Vec<f64> {
@@ -216,7 +211,7 @@ fn main() {
                     pct(&mut r.errors_us, 0.99),
                     pct(&mut r.errors_us, 0.999),
                     r.uncounted,
-                    load_average()
+                    cpml_stats::load_average()
                 );
             }
             drop(load);

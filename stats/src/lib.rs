@@ -9,6 +9,7 @@
 //!   and over all time (a log-linear histogram: bounded memory, ≤ 1.6 % relative error,
 //!   exact count and maximum).
 //! - [`Confusion`]: occupied-is-positive confusion counts with precision, recall and F1.
+//! - [`load_average`]: the machine's load, which every benchmark prints beside its figures.
 #![deny(missing_docs)]
 
 mod confusion;
@@ -18,6 +19,13 @@ mod latency;
 pub use confusion::Confusion;
 pub use histogram::Histogram;
 pub use latency::{LatencyStats, Percentiles};
+
+/// The 1-, 5- and 15-minute load averages ("1.35 2.78 3.93"), or "?" where the system does
+/// not say (no `/proc/loadavg`).
+pub fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map_or_else(|_| "?".into(), |l| l.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+}
 
 /// The nearest-rank quantile `q` ∈ [0, 1] of an ascending slice, or `None` when it is empty.
 ///

@@ -39,9 +39,9 @@ async fn round_trip(asking: &zenoh::Session) -> Duration {
     start.elapsed()
 }
 
+/// `cpml_stats::quantile` of the round trips, µs.
 fn quantile(sorted: &[Duration], q: f64) -> f64 {
-    let rank = ((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len());
-    sorted[rank - 1].as_secs_f64() * 1e6
+    cpml_stats::quantile(sorted, q).map_or(f64::NAN, |d| d.as_secs_f64() * 1e6)
 }
 
 #[tokio::main(flavor = "multi_thread", worker_threads = 2)]
@@ -83,8 +83,8 @@ async fn main() {
     }
     over_tcp.sort_unstable();
     over_tls.sort_unstable();
-    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
-    println!("query round trip through a router, {ROUNDS} each, interleaved (load {})", load.trim());
+    let load = cpml_stats::load_average();
+    println!("query round trip through a router, {ROUNDS} each, interleaved (load {load})");
     for (name, d) in [("tcp", &over_tcp), ("tls", &over_tls)] {
         println!("  {name}: p50 {:7.1} µs   p99 {:7.1} µs", quantile(d, 0.5), quantile(d, 0.99));
     }
