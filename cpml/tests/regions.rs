@@ -191,10 +191,27 @@ async fn two_servers_share_a_hall_hand_robots_over_and_fail_over() {
     let seen = Arc::new(Mutex::new(Seen::default()));
     let _subs = watch(&watcher_a, &keys, &seen).await;
 
-    // the window, plus a second for its last frames to be fused
+    // the window, plus a second for its last frames to be fused. An agent never skips a
+    // frame but runs late when the machine is loaded (on a busy CI run one robot's frames of
+    // the window were a third short at the planned end), so the wait lasts until every robot
+    // has published past the window, and the second counts from then
     let at_session_s = |s: f64| epoch_ns + (s * 1e9) as i64;
     let wait_until = |t_ns: i64| tokio::time::sleep(Duration::from_nanos((t_ns - unix_now_ns()).max(0) as u64));
-    wait_until(at_session_s(WINDOW_S.1 + 1.0)).await;
+    wait_until(at_session_s(WINDOW_S.1)).await;
+    let all_past_window = || {
+        let seen = seen.lock().unwrap();
+        (1..=ROBOTS).all(|robot| seen.radar.iter().any(|(r, _, t)| *r == robot && *t >= at_session_s(WINDOW_S.1)))
+    };
+    let lagging = tokio::time::Instant::now() + Duration::from_secs(30);
+    while !all_past_window() && tokio::time::Instant::now() < lagging {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert!(all_past_window(), "some robot published nothing past the window within 30 s");
+    println!(
+        "every robot past the window {:.2} s after its end",
+        (unix_now_ns() - at_session_s(WINDOW_S.1)) as f64 / 1e9
+    );
+    tokio::time::sleep(Duration::from_secs(1)).await;
     let stats = all_replies(&watcher_b, &keys.server_stats(), Duration::from_secs(3)).await.unwrap();
     for s in stats.iter().map(|b| v1::ServerStats::decode(&**b).unwrap()) {
         let c = |name: &str| s.counters.get(name).copied().unwrap_or(0);
@@ -220,8 +237,13 @@ async fn two_servers_share_a_hall_hand_robots_over_and_fail_over() {
         // frames, their seq_gaps_radar, sometimes a few in a row), while a robot fused by
         // neither server would leave a gap as long as its crossing, seconds
         let seen = seen.lock().unwrap();
-        let window = at_session_s(WINDOW_S.0)..at_session_s(WINDOW_S.1);
         for robot in 1..=ROBOTS {
+            // an agent starts publishing at the session time it starts: on a loaded machine
+            // that can be after the window's planned start
+            let first_ns = seen.radar.iter().filter(|(r, _, _)| *r == robot).map(|f| f.2).min().unwrap_or(i64::MAX);
+            let window = at_session_s(WINDOW_S.0).max(first_ns)..at_session_s(WINDOW_S.1);
+            let span_s = (window.end - window.start) as f64 / 1e9;
+            assert!(span_s >= 5.0, "robot {robot} started publishing only {span_s:.2} s before the window's end");
             let sent = seen.radar.iter().filter(|(r, _, t)| *r == robot && window.contains(t)).count();
             let fused: Vec<i64> =
                 seen.fused.iter().filter(|(r, _, t)| *r == robot && window.contains(t)).map(|f| f.2).collect();
@@ -231,7 +253,7 @@ async fn two_servers_share_a_hall_hand_robots_over_and_fail_over() {
             let edges_ms = [stamps.first().map(|t| t - window.start), stamps.last().map(|t| window.end - t)]
                 .map(|d| d.map_or(f64::INFINITY, |d| d as f64 / 1e6));
             println!(
-                "robot {robot}: {sent} frames in the window, {} fused, longest gap {gap_ms:.1} ms, edges {edges_ms:?} ms",
+                "robot {robot}: {sent} frames in the {span_s:.2} s of the window, {} fused, longest gap {gap_ms:.1} ms, edges {edges_ms:?} ms",
                 fused.len()
             );
             let missed: Vec<String> = seen
@@ -243,7 +265,7 @@ async fn two_servers_share_a_hall_hand_robots_over_and_fail_over() {
                 .map(|(_, s, t)| format!("{s}@{:.2}", (t - epoch_ns) as f64 / 1e9))
                 .collect();
             println!("  missed {missed:?}");
-            assert!(sent as f64 > 0.8 * 30.0 * (WINDOW_S.1 - WINDOW_S.0), "robot {robot} sent {sent}");
+            assert!(sent as f64 > 0.8 * 30.0 * span_s, "robot {robot} sent {sent} in {span_s:.2} s");
             assert!(gap_ms <= 250.0 && edges_ms.iter().all(|e| *e <= 250.0), "robot {robot}: no server fused it");
             assert!(fused.len() as f64 >= 0.95 * sent as f64, "robot {robot}: {} of {sent} fused", fused.len());
         }
