@@ -489,15 +489,36 @@ pub fn quiet_broken_pipe() {
     }));
 }
 
-/// A binary's exit: success, or the error with its causes (`{:#}`) on stderr and exit code 2.
-pub fn exit_code<E: std::fmt::Display>(program: &str, result: Result<(), E>) -> std::process::ExitCode {
+/// A binary's exit: success, or the error with its causes ([`error_chain`]) on stderr and
+/// exit code 2.
+pub fn exit_code<E>(program: &str, result: Result<(), E>) -> std::process::ExitCode
+where
+    E: std::ops::Deref<Target = dyn std::error::Error + Send + Sync + 'static>,
+{
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("{program}: {e:#}");
+            eprintln!("{program}: {}", error_chain(&*e));
             std::process::ExitCode::from(2)
         }
     }
+}
+
+/// An error and its causes, `: `-separated, like anyhow's `{:#}` but without a cause its error's
+/// text already ends with: the library errors quote their source (`reading {path}: {source}`)
+/// so that they read whole on their own, and `{:#}` printed the OS error twice.
+pub fn error_chain(error: &(dyn std::error::Error + 'static)) -> String {
+    let mut text = error.to_string();
+    let mut cause = error.source();
+    while let Some(c) = cause {
+        let c_text = c.to_string();
+        if !text.ends_with(&c_text) {
+            text.push_str(": ");
+            text.push_str(&c_text);
+        }
+        cause = c.source();
+    }
+    text
 }
 
 /// Logs to stderr through `tracing`, filtered by `RUST_LOG` (default: `info`, zenoh at `warn`).
@@ -516,6 +537,20 @@ pub fn init_tracing_with_default(filter: &str) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A context layer over a library error, as a binary's `anyhow` context adds one.
+    #[derive(Debug, thiserror::Error)]
+    #[error("starting the server")]
+    struct Starting(#[source] ConfigError);
+
+    #[test]
+    fn an_error_chain_names_each_cause_once() {
+        let missing = std::env::temp_dir().join(format!("cpml-no-such-config-{}.toml", std::process::id()));
+        let e = config_from_file::<EndpointArgs>(&missing).unwrap_err();
+        let text = error_chain(&Starting(e));
+        assert!(text.starts_with(&format!("starting the server: reading {}: ", missing.display())), "{text}");
+        assert_eq!(text.matches("os error 2").count(), 1, "{text}");
+    }
 
     #[test]
     fn a_printed_config_never_carries_the_password() {

@@ -124,7 +124,15 @@ impl AgentConfig {
             return Err(invalid("robots", format!("{} is not in 1..=64", self.robots)));
         }
         if self.id == 0 || self.id as usize > self.robots {
-            return Err(invalid("id", format!("{} is not in 1..={} (robots)", self.id, self.robots)));
+            // an agent simulates the whole fleet, so it must be told the fleet's size
+            return Err(invalid(
+                "id",
+                format!(
+                    "{} is not in 1..={} (robots): give every agent of a fleet of N robots --robots N, \
+                     as the server's robot list has",
+                    self.id, self.robots
+                ),
+            ));
         }
         Keys::new(&self.key_prefix).map_err(|e| invalid("key_prefix", e.to_string()))?;
         if let Some(d) = self.duration_s {
@@ -175,7 +183,7 @@ mod tests {
         let e = AgentConfig::from_toml("scenario = 'sideways'\n", "agent.toml").unwrap_err();
         assert!(e.to_string().contains("scenario"), "{e}");
         let e = AgentConfig { id: 3, ..Default::default() }.session_spec().unwrap_err();
-        assert!(e.to_string().starts_with("id:"), "{e}");
+        assert!(e.to_string().starts_with("id:") && e.to_string().contains("--robots N"), "{e}");
         let mut c = AgentConfig::default();
         c.radar.frame_rate_hz = -1.0;
         assert!(c.session_spec().unwrap_err().to_string().contains("radar.frame_rate_hz"));
