@@ -12,7 +12,7 @@
 use candle_core::{Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::kernels::{dot, graph_spans, max, sum, Fused3, FusedOp, Real, Simd};
+use crate::kernels::{dot, graph_spans, max, simd_run, sum, Fused3, FusedOp, Real, Simd};
 
 /// The fused attention step (a candle `CustomOp3` on `xl [N,H,C]`, `xr [N,H,C]`, `att [H,C]`).
 #[derive(Debug, Clone, Copy)]
@@ -239,7 +239,7 @@ fn forward<T: Real>(op: &CompleteGatv2, spans: &[(usize, usize)], xl: &[T], xr: 
     let simd = Simd::detect();
     out.par_chunks_mut(d.h * d.c)
         .enumerate()
-        .for_each_init(|| vec![T::ZERO; 2 * d.n], |buf, (i, row)| simd.run(|| kernel.forward_row(i, buf, row)));
+        .for_each_init(|| vec![T::ZERO; 2 * d.n], |buf, (i, row)| simd_run!(simd, kernel.forward_row(i, buf, row)));
     out
 }
 
@@ -324,7 +324,7 @@ fn backward<T: Real>(
                 targets,
             };
             for i in part.targets.clone() {
-                simd.run(|| kernel.backward_row(i, g, &mut part));
+                simd_run!(simd, kernel.backward_row(i, g, &mut part));
             }
             part
         })

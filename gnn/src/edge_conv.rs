@@ -17,7 +17,7 @@
 use candle_core::{Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::kernels::{axpy, dot, graph_spans, Fused3, FusedOp, Real, Simd};
+use crate::kernels::{axpy, dot, graph_spans, simd_run, Fused3, FusedOp, Real, Simd};
 
 /// Targets (forward) or sources (backward) per work item: `P_j` rows are reused across the
 /// block while they are in L1.
@@ -66,7 +66,7 @@ fn forward<T: Real>(offsets: &[usize], u: &[T], v: &[T], p: &[T], d: Dims) -> Ve
             // float32 (per-edge messages, then a scatter over sources)
             let mut acc = vec![0f64; (b - a) * o];
             let mut message = vec![T::ZERO; o];
-            simd.run(|| {
+            simd_run!(simd, {
                 for j in lo..hi {
                     let (vj, pj) = (&v[j * k..][..k], &p[j * k * o..][..k * o]);
                     for i in a..b {
@@ -118,7 +118,7 @@ fn backward<T: Real>(offsets: &[usize], u: &[T], v: &[T], p: &[T], g: &[T], d: D
         .fold(zeros, |(mut du, mut parts), (a, b, lo, hi)| {
             let mut dv = vec![T::ZERO; (b - a) * k];
             let mut dp = vec![T::ZERO; (b - a) * k * o];
-            simd.run(|| {
+            simd_run!(simd, {
                 for i in lo..hi {
                     let (ui, gi) = (&u[i * k..][..k], &gs[i * o..][..o]);
                     for j in a..b {

@@ -15,6 +15,7 @@ pub(crate) trait Real:
     + std::ops::Mul<Output = Self>
     + std::ops::Div<Output = Self>
     + std::ops::AddAssign
+    + std::ops::MulAssign
 {
     const ZERO: Self;
     fn of(v: f64) -> Self;
@@ -143,7 +144,10 @@ impl Simd {
         Simd::Baseline
     }
 
-    /// Runs `f` (whose body is inlined) compiled for this instruction set.
+    /// Runs `f` compiled for this instruction set. That holds only for code inlined into
+    /// `with_avx2`: a closure the compiler keeps as a function of its own is built for the
+    /// baseline, and its AVX2 path is one jump to SSE code. Call it through [`simd_run!`],
+    /// which marks the closure `#[inline(always)]`.
     #[inline(always)]
     pub(crate) fn run<R>(self, f: impl FnOnce() -> R) -> R {
         match self {
@@ -154,6 +158,20 @@ impl Simd {
         }
     }
 }
+
+/// `simd.run` of `body` as a closure marked `#[inline(always)]`, so the body is compiled into
+/// the instruction set's function. Without the mark, the large kernels (the neighbourhood
+/// attention, the kNN rows, the ECC messages) stayed baseline code on the AVX2 path, which
+/// only the disassembly showed: results were right, and slower.
+macro_rules! simd_run {
+    ($simd:expr, $body:expr) => {
+        $simd.run(
+            #[inline(always)]
+            || $body,
+        )
+    };
+}
+pub(crate) use simd_run;
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]

@@ -10,13 +10,14 @@
 //!   own backward (the complete-graph kernel's arithmetic and dropout mask, gathered per
 //!   target); [`neighbour_gatv2_composed`] is the op-by-op reference it is tested against.
 
-use std::sync::Arc;
+use std::any::Any;
+use std::sync::{Arc, Mutex};
 
 use candle_core::{Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use crate::attention::CompleteGatv2;
-use crate::kernels::{axpy, dot, Fused3, FusedOp, Real, Simd};
+use crate::kernels::{axpy, dot, simd_run, Fused3, FusedOp, Real, Simd};
 
 /// Which nodes a node's messages come from.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
@@ -91,7 +92,7 @@ impl Neighbours {
         let (xs, ys, zs) = (axis(0), axis(1), axis(2));
         let simd = Simd::detect();
         let row = |(dist, best): &mut (Vec<f32>, Vec<(f32, u32)>), lo: usize, hi: usize, i: usize| {
-            simd.run(|| {
+            simd_run!(simd, {
                 let (x, y, z) = (xs[i], ys[i], zs[i]);
                 dist.clear();
                 dist.extend(
@@ -168,34 +169,41 @@ pub enum Graphs<'a> {
     NeighboursWithOffsets(&'a Arc<Neighbours>, &'a Tensor),
 }
 
+/// The attention of every edge and head, `[edge, H]` in the CSR edge order: the softmax
+/// `alpha` and the dropout factors `keep` (all 1 without dropout).
+struct Attention<T> {
+    alpha: Vec<T>,
+    keep: Vec<T>,
+}
+
+impl<T> Attention<T> {
+    fn empty() -> Self {
+        Attention { alpha: Vec::new(), keep: Vec::new() }
+    }
+}
+
 /// Per-thread scratch of one target row.
 struct Buffers<T> {
-    /// Attention over the row's sources.
-    alpha: Vec<T>,
-    /// Dropout factors of the row's edges.
-    keep: Vec<T>,
-    /// Gradient of the attention (backward).
-    dalpha: Vec<T>,
-    /// LeakyReLU of one source's score terms, per channel.
+    /// LeakyReLU of one source's score terms `[H·C]`.
     lrelu: Vec<T>,
+    /// Per head: the running maximum, then the softmax total.
+    per_head: Vec<T>,
 }
 
 impl<T: Real> Buffers<T> {
     fn new() -> Self {
-        Buffers { alpha: Vec::new(), keep: Vec::new(), dalpha: Vec::new(), lrelu: Vec::new() }
-    }
-
-    fn fit(&mut self, sources: usize) {
-        self.alpha.resize(sources, T::ZERO);
-        self.keep.resize(sources, T::ZERO);
-        self.dalpha.resize(sources, T::ZERO);
+        Buffers { lrelu: Vec::new(), per_head: Vec::new() }
     }
 }
 
-/// The fused op: settings and the neighbourhoods.
+/// The fused op: settings and the neighbourhoods, and the attention of the forward pass when
+/// an input tracks gradients, so the backward reads it instead of computing it again (the
+/// type-erased `Attention<T>`: the op serves f32 and f64).
 struct NeighbourOp {
     settings: CompleteGatv2,
     graph: Arc<Neighbours>,
+    keep_for_backward: bool,
+    kept: Mutex<Option<Box<dyn Any + Send>>>,
 }
 
 #[derive(Clone, Copy)]
@@ -225,137 +233,279 @@ fn dims(shapes: [&Shape; 3], graph: &Neighbours) -> Result<Dims> {
     Ok(Dims { n, h, c, edge })
 }
 
+/// `slices` cut into consecutive pieces of `width ×` each target's source count.
+fn per_target<'a, T>(mut slices: &'a mut [T], graph: &Neighbours, width: usize) -> Vec<&'a mut [T]> {
+    (0..graph.nodes())
+        .map(|i| {
+            let (row, rest) = std::mem::take(&mut slices).split_at_mut(graph.of(i).len() * width);
+            slices = rest;
+            row
+        })
+        .collect()
+}
+
 impl NeighbourOp {
-    /// Attention of target `i`, head `h` over its sources into `alpha` (softmax, then the
-    /// dropout factors into `keep`; `keep` all 1 without dropout).
+    /// Attention of target `i` over its sources, all heads at once (a source's `[H·C]` row is
+    /// contiguous): `alpha` and `keep` `[source, H]`.
     #[inline(always)]
-    fn attention<T: Real>(&self, x: [&[T]; 3], d: Dims, i: usize, h: usize, buf: &mut Buffers<T>) {
+    fn attention<T: Real>(
+        &self,
+        x: [&[T]; 3],
+        d: Dims,
+        i: usize,
+        alpha: &mut [T],
+        keep: &mut [T],
+        buf: &mut Buffers<T>,
+    ) {
+        let (hc, c) = (d.h * d.c, d.c);
         let (xl, xr, att) = (x[0], x[1], x[2]);
         let slope = T::of(self.settings.negative_slope);
-        let xr_ih = &xr[(i * d.h + h) * d.c..][..d.c];
-        let att_h = &att[h * d.c..][..d.c];
-        let q = d.edge.then(|| &xr[d.n * d.h * d.c..]);
-        let Buffers { alpha, keep, lrelu, .. } = buf;
-        lrelu.resize(d.c, T::ZERO);
-        for ((a, k), &j) in alpha.iter_mut().zip(keep.iter_mut()).zip(self.graph.of(i)) {
-            let at = (j as usize * d.h + h) * d.c;
-            let xl_jh = &xl[at..][..d.c];
-            // element-wise, then a lane-split dot: a running sum here would stay scalar
+        let xr_i = &xr[i * hc..][..hc];
+        let q = d.edge.then(|| &xr[d.n * hc..]);
+        let Buffers { lrelu, per_head, .. } = buf;
+        lrelu.resize(hc, T::ZERO);
+        for ((a, k), &j) in alpha.chunks_exact_mut(d.h).zip(keep.chunks_exact_mut(d.h)).zip(self.graph.of(i)) {
+            let xl_j = &xl[j as usize * hc..][..hc];
+            // element-wise, then lane-split dots: a running sum here would stay scalar
             match q {
                 Some(q) => {
-                    for (((l, v), e), r) in lrelu.iter_mut().zip(xl_jh).zip(&q[at..][..d.c]).zip(xr_ih) {
+                    for (((l, v), e), r) in lrelu.iter_mut().zip(xl_j).zip(&q[j as usize * hc..][..hc]).zip(xr_i) {
                         let z = *v + *e + *r;
                         *l = z.fast_max(slope * z);
                     }
                 }
                 None => {
-                    for ((l, v), r) in lrelu.iter_mut().zip(xl_jh).zip(xr_ih) {
+                    for ((l, v), r) in lrelu.iter_mut().zip(xl_j).zip(xr_i) {
                         let z = *v + *r;
                         *l = z.fast_max(slope * z);
                     }
                 }
             }
-            *a = dot(att_h, lrelu);
-            *k = T::of(self.settings.keep_scale(d.h, i, j as usize, h));
+            for h in 0..d.h {
+                a[h] = dot(&att[h * c..][..c], &lrelu[h * c..][..c]);
+                k[h] = T::of(self.settings.keep_scale(d.h, i, j as usize, h));
+            }
         }
-        let max = alpha.iter().copied().fold(alpha[0], T::fast_max);
-        let mut total = T::ZERO;
-        for a in alpha.iter_mut() {
-            *a = (*a - max).exp();
-            total += *a;
+        // softmax over the sources, per head (stride H)
+        per_head.clear();
+        per_head.extend_from_slice(&alpha[..d.h]);
+        for a in alpha.chunks_exact(d.h) {
+            per_head.iter_mut().zip(a).for_each(|(m, v)| *m = m.fast_max(*v));
         }
-        let inv = T::of(1.0) / total;
-        alpha.iter_mut().for_each(|a| *a *= inv);
+        for a in alpha.chunks_exact_mut(d.h) {
+            a.iter_mut().zip(per_head.iter()).for_each(|(v, m)| *v = (*v - *m).exp());
+        }
+        per_head.iter_mut().for_each(|t| *t = T::ZERO);
+        for a in alpha.chunks_exact(d.h) {
+            per_head.iter_mut().zip(a).for_each(|(t, v)| *t += *v);
+        }
+        per_head.iter_mut().for_each(|t| *t = T::of(1.0) / *t);
+        for a in alpha.chunks_exact_mut(d.h) {
+            a.iter_mut().zip(per_head.iter()).for_each(|(v, inv)| *v *= *inv);
+        }
+    }
+
+    /// Output row of target `i` from its attention.
+    #[inline(always)]
+    fn aggregate<T: Real>(&self, xl: &[T], d: Dims, i: usize, alpha: &[T], keep: &[T], row: &mut [T]) {
+        let (hc, c) = (d.h * d.c, d.c);
+        for ((a, k), &j) in alpha.chunks_exact(d.h).zip(keep.chunks_exact(d.h)).zip(self.graph.of(i)) {
+            let xl_j = &xl[j as usize * hc..][..hc];
+            for h in 0..d.h {
+                axpy(&mut row[h * c..][..c], a[h] * k[h], &xl_j[h * c..][..c]);
+            }
+        }
     }
 
     fn forward_rows<T: Real>(&self, x: [&[T]; 3], d: Dims) -> Vec<T> {
         let hc = d.h * d.c;
         let mut out = vec![T::ZERO; d.n * hc];
         let simd = Simd::detect();
-        out.par_chunks_mut(hc).enumerate().for_each_init(Buffers::new, |buf, (i, row)| {
-            simd.run(|| {
-                let sources = self.graph.of(i);
-                buf.fit(sources.len());
-                for h in 0..d.h {
-                    self.attention(x, d, i, h, buf);
-                    let out_h = &mut row[h * d.c..][..d.c];
-                    for ((a, k), &j) in buf.alpha.iter().zip(&buf.keep).zip(sources) {
-                        axpy(out_h, *a * *k, &x[0][(j as usize * d.h + h) * d.c..][..d.c]);
-                    }
-                }
-            })
-        });
+        if self.keep_for_backward {
+            let edges = self.graph.edges() * d.h;
+            let mut kept = Attention { alpha: vec![T::ZERO; edges], keep: vec![T::ZERO; edges] };
+            let (alpha, keep) =
+                (per_target(&mut kept.alpha, &self.graph, d.h), per_target(&mut kept.keep, &self.graph, d.h));
+            out.par_chunks_mut(hc).zip(alpha).zip(keep).enumerate().for_each_init(
+                Buffers::new,
+                |buf, (i, ((row, alpha), keep))| {
+                    simd_run!(simd, {
+                        self.attention(x, d, i, alpha, keep, buf);
+                        self.aggregate(x[0], d, i, alpha, keep, row);
+                    })
+                },
+            );
+            *self.kept() = Some(Box::new(kept));
+        } else {
+            let init = || (Buffers::new(), Attention::empty());
+            out.par_chunks_mut(hc).enumerate().for_each_init(init, |(buf, attention), (i, row)| {
+                simd_run!(simd, {
+                    let edges = self.graph.of(i).len() * d.h;
+                    attention.alpha.resize(edges, T::ZERO);
+                    attention.keep.resize(edges, T::ZERO);
+                    self.attention(x, d, i, &mut attention.alpha, &mut attention.keep, buf);
+                    self.aggregate(x[0], d, i, &attention.alpha, &attention.keep, row);
+                })
+            });
+        }
         out
     }
 
+    fn kept(&self) -> std::sync::MutexGuard<'_, Option<Box<dyn Any + Send>>> {
+        self.kept.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
     /// Gradients of xl, xr (and q after it), att from the output gradient `g`: targets in
-    /// one chunk per thread, each with its own d xl and d q (sources are shared between
-    /// targets) and the d xr rows of its targets only.
-    fn backward_rows<T: Real>(&self, x: [&[T]; 3], d: Dims, g: &[T]) -> [Vec<T>; 3] {
-        let hc = d.h * d.c;
-        let slope = T::of(self.settings.negative_slope);
-        let one = T::of(1.0);
+    /// one chunk per thread, each with its own [`Part`].
+    fn backward_rows<T: Real>(&self, x: [&[T]; 3], d: Dims, g: &[T]) -> Result<[Vec<T>; 3]> {
         let chunk = d.n.div_ceil(rayon::current_num_threads().max(1)).max(1);
         let simd = Simd::detect();
-        let q = d.edge.then(|| &x[1][d.n * hc..]);
-        let parts: Vec<[Vec<T>; 4]> = (0..d.n.div_ceil(chunk))
+        let kept = self.kept();
+        // candle runs a backward only for a forward that had an input tracking gradients,
+        // and that forward kept its attention
+        let Some(kept) = kept.as_ref().and_then(|k| k.downcast_ref::<Attention<T>>()) else {
+            candle_core::bail!("neighbour-gatv2: a backward without its forward's attention");
+        };
+        let mut parts: Vec<Part<T>> = (0..d.n.div_ceil(chunk))
             .into_par_iter()
             .map(|p| {
-                simd.run(|| {
+                simd_run!(simd, {
                     let targets = p * chunk..((p + 1) * chunk).min(d.n);
-                    let (mut dxl, mut dxr, mut datt) =
-                        (vec![T::ZERO; d.n * hc], vec![T::ZERO; targets.len() * hc], vec![T::ZERO; hc]);
-                    let mut dq = vec![T::ZERO; if d.edge { d.n * hc } else { 0 }];
-                    let mut buf = Buffers::new();
-                    for i in targets.clone() {
-                        let sources = self.graph.of(i);
-                        buf.fit(sources.len());
-                        for h in 0..d.h {
-                            self.attention(x, d, i, h, &mut buf);
-                            let Buffers { alpha, keep, dalpha, .. } = &mut buf;
-                            let g_ih = &g[(i * d.h + h) * d.c..][..d.c];
-                            // out = Σ_e a'_e xl_j with a' = alpha · keep
-                            let mut weighted = T::ZERO;
-                            for (e, &j) in sources.iter().enumerate() {
-                                let da = dot(g_ih, &x[0][(j as usize * d.h + h) * d.c..][..d.c]);
-                                dalpha[e] = da * keep[e];
-                                weighted += alpha[e] * dalpha[e];
-                                axpy(&mut dxl[(j as usize * d.h + h) * d.c..][..d.c], alpha[e] * keep[e], g_ih);
-                            }
-                            // through the softmax, then the scores
-                            let xr_ih = &x[1][(i * d.h + h) * d.c..][..d.c];
-                            let att_h = &x[2][h * d.c..][..d.c];
-                            for (e, &j) in sources.iter().enumerate() {
-                                let ds = alpha[e] * (dalpha[e] - weighted);
-                                let base = (j as usize * d.h + h) * d.c;
-                                for c in 0..d.c {
-                                    let z = x[0][base + c] + xr_ih[c] + q.map_or(T::ZERO, |q| q[base + c]);
-                                    datt[h * d.c + c] += ds * z.fast_max(slope * z);
-                                    let dz = ds * att_h[c] * if z > T::ZERO { one } else { slope };
-                                    dxl[base + c] += dz;
-                                    dxr[((i - targets.start) * d.h + h) * d.c + c] += dz;
-                                    if d.edge {
-                                        dq[base + c] += dz;
-                                    }
-                                }
-                            }
-                        }
+                    let mut part = Part::new(d, targets.clone());
+                    for i in targets {
+                        let (at, edges) = (self.graph.starts[i] * d.h, self.graph.of(i).len() * d.h);
+                        let attention = [&kept.alpha[at..][..edges], &kept.keep[at..][..edges]];
+                        self.row_gradient(x, d, g, i, attention, &mut part);
                     }
-                    [dxl, dxr, datt, dq]
+                    part
                 })
             })
             .collect();
-        // the parts' d xr rows are consecutive, in target order; d q follows all of them
-        let (mut dxl, mut dxr, mut datt) = (vec![T::ZERO; d.n * hc], Vec::with_capacity(d.n * hc), vec![T::ZERO; hc]);
-        let mut dq = vec![T::ZERO; if d.edge { d.n * hc } else { 0 }];
-        for [a, b, c, e] in parts {
-            dxl.iter_mut().zip(&a).for_each(|(o, v)| *o += *v);
-            dxr.extend(b);
-            datt.iter_mut().zip(&c).for_each(|(o, v)| *o += *v);
-            dq.iter_mut().zip(&e).for_each(|(o, v)| *o += *v);
+        // the parts summed into the first; their d xr rows are consecutive, in target order
+        let one = T::of(1.0);
+        let rest = parts.split_off(1);
+        let Part { mut dxl, mut dxr, mut datt, mut dsource, .. } = parts.pop().expect("at least one part");
+        for other in rest {
+            axpy(&mut dxl, one, &other.dxl);
+            dxr.extend(other.dxr);
+            axpy(&mut datt, one, &other.datt);
+            axpy(&mut dsource, one, &other.dsource);
         }
-        dxr.extend(dq);
-        [dxl, dxr, datt]
+        if d.edge {
+            axpy(&mut dxl, one, &dsource);
+            dxr.extend(dsource);
+        }
+        Ok([dxl, dxr, datt])
+    }
+
+    /// Adds target `i`'s share of the gradients to `part`, from its attention `[alpha, keep]`.
+    #[inline(always)]
+    fn row_gradient<T: Real>(
+        &self,
+        x: [&[T]; 3],
+        d: Dims,
+        g: &[T],
+        i: usize,
+        attention: [&[T]; 2],
+        part: &mut Part<T>,
+    ) {
+        let (hc, c) = (d.h * d.c, d.c);
+        let (xl, xr, att) = (x[0], x[1], x[2]);
+        let [alpha, keep] = attention;
+        let sources = self.graph.of(i);
+        let g_i = &g[i * hc..][..hc];
+        let Part { dxl, dxr, datt, dsource, dalpha, weighted, z, targets_start } = part;
+        // out_i = Σ_e alpha_e · keep_e · xl_j: the message path, and the attention's gradient
+        dalpha.resize(alpha.len(), T::ZERO);
+        weighted.clear();
+        weighted.resize(d.h, T::ZERO);
+        for (e, &j) in sources.iter().enumerate() {
+            let (xl_j, dxl_j) = (&xl[j as usize * hc..][..hc], &mut dxl[j as usize * hc..][..hc]);
+            for h in 0..d.h {
+                let eh = e * d.h + h;
+                dalpha[eh] = dot(&g_i[h * c..][..c], &xl_j[h * c..][..c]) * keep[eh];
+                weighted[h] += alpha[eh] * dalpha[eh];
+                axpy(&mut dxl_j[h * c..][..c], alpha[eh] * keep[eh], &g_i[h * c..][..c]);
+            }
+        }
+        // through the softmax to the scores, and the scores' inputs
+        let slope = T::of(self.settings.negative_slope);
+        let xr_i = &xr[i * hc..][..hc];
+        let dxr_i = &mut dxr[(i - *targets_start) * hc..][..hc];
+        let q = d.edge.then(|| &xr[d.n * hc..]);
+        // without edge attributes the score path's source gradient is d xl's
+        let dsrc = if d.edge { dsource } else { dxl };
+        z.resize(hc, T::ZERO);
+        for (e, &j) in sources.iter().enumerate() {
+            let j = j as usize;
+            match q {
+                Some(q) => z
+                    .iter_mut()
+                    .zip(&xl[j * hc..][..hc])
+                    .zip(&q[j * hc..][..hc])
+                    .zip(xr_i)
+                    .for_each(|(((z, l), q), r)| *z = *l + *q + *r),
+                None => z.iter_mut().zip(&xl[j * hc..][..hc]).zip(xr_i).for_each(|((z, l), r)| *z = *l + *r),
+            }
+            for (h, w) in weighted.iter().enumerate() {
+                let eh = e * d.h + h;
+                let ds = alpha[eh] * (dalpha[eh] - *w);
+                let span = h * c..(h + 1) * c;
+                score_grad(
+                    ds,
+                    slope,
+                    &z[span.clone()],
+                    &att[span.clone()],
+                    &mut datt[span.clone()],
+                    &mut dsrc[j * hc..][span.clone()],
+                    &mut dxr_i[span],
+                );
+            }
+        }
+    }
+}
+
+/// One thread's share of the backward: d xl, the d xr rows of its targets, d att, the score
+/// path's gradient of the sources' terms (with edge attributes: added to d xl at the end,
+/// and d q), and scratch.
+struct Part<T> {
+    dxl: Vec<T>,
+    dxr: Vec<T>,
+    datt: Vec<T>,
+    dsource: Vec<T>,
+    dalpha: Vec<T>,
+    weighted: Vec<T>,
+    z: Vec<T>,
+    targets_start: usize,
+}
+
+impl<T: Real> Part<T> {
+    fn new(d: Dims, targets: std::ops::Range<usize>) -> Self {
+        let hc = d.h * d.c;
+        Part {
+            dxl: vec![T::ZERO; d.n * hc],
+            dxr: vec![T::ZERO; targets.len() * hc],
+            datt: vec![T::ZERO; hc],
+            dsource: vec![T::ZERO; if d.edge { d.n * hc } else { 0 }],
+            dalpha: Vec::new(),
+            weighted: Vec::new(),
+            z: Vec::new(),
+            targets_start: targets.start,
+        }
+    }
+}
+
+/// One edge and head's score gradient `ds` through `s = Σ_c att_c · LeakyReLU(z_c)`: into
+/// d att, and d z, which is both the source's and the target's. One select per channel, no
+/// branch, so the loop vectorises.
+#[inline(always)]
+fn score_grad<T: Real>(ds: T, slope: T, z: &[T], att: &[T], datt: &mut [T], dsource: &mut [T], dtarget: &mut [T]) {
+    let one = T::of(1.0);
+    for ((((z, a), da), dsrc), dtgt) in z.iter().zip(att).zip(datt).zip(dsource).zip(dtarget) {
+        *da += ds * z.fast_max(slope * *z);
+        let dz = ds * *a * if *z > T::ZERO { one } else { slope };
+        *dsrc += dz;
+        *dtgt += dz;
     }
 }
 
@@ -369,7 +519,7 @@ impl Fused3 for NeighbourOp {
 
     fn backward<T: Real>(&self, x: [&[T]; 3], shapes: [&Shape; 3], g: &[T]) -> Result<[Vec<T>; 3]> {
         let d = dims(shapes, &self.graph)?;
-        Ok(self.backward_rows(x, d, g))
+        self.backward_rows(x, d, g)
     }
 }
 
@@ -384,7 +534,10 @@ pub fn neighbour_gatv2(
     op: CompleteGatv2,
     graph: &Arc<Neighbours>,
 ) -> Result<Tensor> {
-    let op = NeighbourOp { settings: op, graph: graph.clone() };
+    // candle records the op for a backward only when an input tracks gradients: otherwise
+    // (inference) the attention is not kept
+    let keep_for_backward = xl.track_op() || xr.track_op() || att.track_op();
+    let op = NeighbourOp { settings: op, graph: graph.clone(), keep_for_backward, kept: Mutex::new(None) };
     xl.contiguous()?.apply_op3(&xr.contiguous()?, &att.contiguous()?, FusedOp(op))
 }
 
@@ -496,6 +649,11 @@ mod tests {
             let fused = neighbour_gatv2(&t[0], &t[1], &t[2], op, &graph).unwrap();
             let composed = neighbour_gatv2_composed(&t[0], &t[1], &t[2], 0.2, &graph, None, mask.as_ref()).unwrap();
             assert!(max_abs_diff(&fused, &composed) < 1e-10, "forward differs");
+            // inputs without gradients take the forward that keeps no attention
+            let plain = t.each_ref().map(|t| t.detach());
+            let inference = neighbour_gatv2(&plain[0], &plain[1], &plain[2], op, &graph).unwrap();
+            assert!(!inference.track_op() && fused.track_op());
+            assert_eq!(max_abs_diff(&fused, &inference), 0.0, "the two forwards differ");
             // a weighted sum so every output element has its own gradient
             let w = random(&[n, h, c], 9, DType::F64);
             let gf = (fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
