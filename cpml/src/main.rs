@@ -93,13 +93,18 @@ enum Command {
 const ROUTER_LOG: &str = "info,zenoh_transport::unicast::establishment::accept=debug";
 
 fn main() -> ExitCode {
-    gnn::tune_process(); // before any thread exists: it sets an environment variable
     cpml_endpoint::quiet_broken_pipe();
+    let cli = Cli::parse(); // starts no thread
+                            // before any thread exists: these set environment variables
+    gnn::tune_process();
+    if matches!(&cli.command, Command::Train(args) if args.shards() > 1) {
+        gnn::tune_process_for_shards();
+    }
     let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
         Ok(rt) => rt,
         Err(e) => return cpml_endpoint::exit_code("cpml", Err(anyhow::anyhow!("starting the async runtime: {e}"))),
     };
-    runtime.block_on(run(Cli::parse()))
+    runtime.block_on(run(cli))
 }
 
 async fn run(cli: Cli) -> ExitCode {

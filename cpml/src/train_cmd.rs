@@ -54,6 +54,10 @@ pub struct TrainArgs {
     /// Graphs per optimiser step (SPEC: 8–32).
     #[arg(long, default_value_t = 16)]
     batch_graphs: usize,
+    /// Shards a batch is split into, run side by side on the cores with their gradients
+    /// added; BatchNorm normalises each shard by its own statistics (1: one pass per batch).
+    #[arg(long, default_value_t = 1, env = "CPML_TRAIN_SHARDS")]
+    shards: usize,
     /// Training graphs per epoch, drawn afresh each epoch (default: the whole split).
     #[arg(long)]
     epoch_graphs: Option<usize>,
@@ -70,6 +74,13 @@ pub struct TrainArgs {
     /// is always scored on all of it).
     #[arg(long)]
     val_graphs: Option<usize>,
+}
+
+impl TrainArgs {
+    /// Shards a batch is split into.
+    pub fn shards(&self) -> usize {
+        self.shards
+    }
 }
 
 /// A line above the bar, or on stderr when the bar is hidden (not a terminal).
@@ -92,6 +103,7 @@ pub fn run_train(args: TrainArgs) -> anyhow::Result<()> {
     config.max_epochs = args.epochs;
     config.patience = args.patience;
     config.batch_graphs = args.batch_graphs;
+    config.shards = args.shards;
     config.epoch_graphs = args.epoch_graphs;
     config.restart_epochs = args.restart_epochs;
     config.val_graphs = args.val_graphs;

@@ -8,7 +8,7 @@
 //! `[in, out]` matrix of the edge. Messages run through the fused [`crate::edge_conv`] step,
 //! which never builds those matrices.
 
-use candle_core::{Module, ModuleT, Tensor};
+use candle_core::{Module, Tensor};
 use candle_nn::{BatchNorm, BatchNormConfig, Init, Linear, VarBuilder};
 
 use crate::edge_conv::batched_edge_conv;
@@ -174,7 +174,7 @@ impl EccNet {
             let mut h = self.input_proj.forward(x)?;
             for (conv, norm) in self.convs.iter().zip(&self.norms) {
                 h = conv.forward(&h, offsets)?;
-                h = norm.forward_t(&h, pass.train())?.relu()?;
+                h = pass.batch_norm(norm, &h)?.relu()?;
                 h = pass.dropout(&h, self.config.layer_dropout)?;
             }
             self.head_out.forward(&self.head_hidden.forward(&h)?.relu()?)?.squeeze(1)

@@ -7,7 +7,7 @@
 //! A graph is complete with self-loops (the fused [`crate::attention`] kernel) or a
 //! neighbourhood graph ([`crate::neighbourhood`]), as the model was trained.
 
-use candle_core::{DType, Device, Module, ModuleT, Tensor};
+use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{BatchNorm, BatchNormConfig, Init, Linear, VarBuilder, VarMap};
 use rand::Rng;
 
@@ -262,7 +262,7 @@ impl Gatv2Net {
             for (conv, norm) in self.convs.iter().zip(&self.norms) {
                 let attention = attention_settings(&mut pass, self.config.attention_dropout);
                 h = conv.forward(&h, graphs, attention)?;
-                h = norm.forward_t(&h, pass.train())?.elu(1.0)?;
+                h = pass.batch_norm(norm, &h)?.elu(1.0)?;
                 h = pass.dropout(&h, self.config.layer_dropout)?;
             }
             if let Some(ln) = &self.layer_norm {
@@ -277,8 +277,8 @@ impl Gatv2Net {
 
 /// The fused attention's settings for this pass: seeded dropout in training.
 fn attention_settings(pass: &mut Pass<'_>, p: f64) -> CompleteGatv2 {
-    match pass {
-        Pass::Train(rng) if p > 0.0 => CompleteGatv2 { negative_slope: 0.2, dropout: p, seed: Some(rng.random()) },
+    match pass.rng() {
+        Some(rng) if p > 0.0 => CompleteGatv2 { negative_slope: 0.2, dropout: p, seed: Some(rng.random()) },
         _ => CompleteGatv2::eval(0.2),
     }
 }

@@ -22,7 +22,7 @@ pub mod loss;
 pub mod model;
 pub mod neighbourhood;
 
-pub use layers::{training_rng, Pass};
+pub use layers::{training_rng, update_running_statistics, NormStatistics, Pass};
 pub use model::{Arch, Model, ModelFileSpec, ModelSpec, UnknownArch};
 pub use neighbourhood::Edges;
 
@@ -47,6 +47,18 @@ pub fn tune_process() {
     unsafe {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 256 << 20);
         libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+    }
+}
+
+/// Sets up a process that trains with shards side by side (`cpml train --shards`); call it
+/// after [`tune_process`], before other threads exist. candle runs its element-wise ops on a
+/// spin-barrier pool of its own (`CANDLE_NUM_THREADS`, else `RAYON_NUM_THREADS` threads) that
+/// one caller uses at a time: shards on every core queued for it and spun, and two shards ran
+/// 1.7× slower than one pass. This gives that pool one thread (no helper, no spinning) unless
+/// the user set `CANDLE_NUM_THREADS`.
+pub fn tune_process_for_shards() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
     }
 }
 

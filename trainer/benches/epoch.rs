@@ -6,7 +6,8 @@
 //!
 //! `CPML_BENCH_GRAPHS` (default 1600) sets the graphs timed; `CPML_BENCH_ARCH` the architecture,
 //! `CPML_BENCH_EDGES` its graphs (`complete`, `knn:16`), and `CPML_BENCH_RESIDUAL=1` /
-//! `CPML_BENCH_EDGE_OFFSETS=1` the options of `cpml train --residual` / `--edge-offsets`. The
+//! `CPML_BENCH_EDGE_OFFSETS=1` the options of `cpml train --residual` / `--edge-offsets`, and
+//! `CPML_BENCH_SHARDS` those of `--shards` (default 1). The
 //! shipped fleet model's configuration on T3:
 //!
 //!     cpml dataset build --window 3 --features fleet --out data/t3-fleet
@@ -24,6 +25,10 @@ use trainer::fit::train_step;
 
 fn main() {
     gnn::tune_process();
+    let shards: usize = std::env::var("CPML_BENCH_SHARDS").ok().map_or(Ok(1), |v| v.parse()).unwrap();
+    if shards > 1 {
+        gnn::tune_process_for_shards();
+    }
     let Some(dir) = std::env::var_os("CPML_BENCH_DATA") else {
         eprintln!("set CPML_BENCH_DATA to a dataset directory (cpml dataset build --window 3 --out DIR)");
         std::process::exit(2);
@@ -49,14 +54,14 @@ fn main() {
     for batch in data.samples.iter().step_by(step).take(graphs).collect::<Vec<_>>().chunks(16) {
         let refs: Vec<&Sample> = batch.to_vec();
         let t = Instant::now();
-        train_step(&model, &mut opt, &refs, 0.43, &mut rng).unwrap();
+        train_step(&model, &mut opt, &refs, 0.43, &mut rng, shards).unwrap();
         times.push((t.elapsed().as_secs_f64(), refs.len(), refs.iter().map(|s| s.nodes).sum::<usize>()));
     }
     let (seconds, timed, nodes) = times.iter().fold((0.0, 0, 0), |a, t| (a.0 + t.0, a.1 + t.1, a.2 + t.2));
     let mut per_step: Vec<f64> = times.iter().map(|t| t.0 * 1e3).collect();
     per_step.sort_by(f64::total_cmp);
     println!(
-        "{spec}: {timed} graphs ({:.0} nodes each on average) in batches of 16: {:.1} graphs/s, step median {:.1} ms",
+        "{spec}: {timed} graphs ({:.0} nodes each on average) in batches of 16, {shards} shard(s): {:.1} graphs/s, step median {:.1} ms",
         nodes as f64 / timed as f64,
         timed as f64 / seconds,
         per_step[per_step.len() / 2]

@@ -4,14 +4,16 @@
 //! and initialisation.
 
 use std::path::Path;
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
+use candle_core::backprop::GradStore;
 use candle_core::Device;
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
 use gnn::model::InputNorm;
-use gnn::{Arch, Model, ModelSpec, Pass};
+use gnn::{Arch, Model, ModelSpec, NormStatistics, Pass};
 use rand::seq::SliceRandom;
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::data::{Batch, FeatureView, Sample, SplitData};
@@ -33,6 +35,11 @@ pub struct TrainConfig {
     pub patience: usize,
     /// Graphs per optimiser step.
     pub batch_graphs: usize,
+    /// Shards a batch is split into, each run forward and backward on its own thread with its
+    /// gradients added (1: the whole batch in one pass). BatchNorm then normalises each shard
+    /// by its own statistics; its running statistics still move as the whole batch's would.
+    #[serde(default = "one_shard")]
+    pub shards: usize,
     /// Training graphs drawn (without replacement, fresh each epoch) per epoch; all if unset.
     pub epoch_graphs: Option<usize>,
     /// Peak learning rate.
@@ -62,6 +69,7 @@ impl TrainConfig {
             max_epochs: 200,
             patience: 20,
             batch_graphs: 16,
+            shards: 1,
             epoch_graphs: None,
             lr,
             weight_decay,
@@ -80,6 +88,9 @@ impl TrainConfig {
         }
         if self.batch_graphs == 0 {
             return bad("batch_graphs", "must be at least 1");
+        }
+        if self.shards == 0 || self.shards > self.batch_graphs {
+            return bad("shards", "must be between 1 and batch_graphs");
         }
         if self.val_graphs == Some(0) {
             return bad("val_graphs", "must be at least 1");
@@ -113,6 +124,47 @@ impl TrainConfig {
         let t = (epoch - start) as f64 / len as f64;
         self.min_lr + 0.5 * (self.lr - self.min_lr) * (1.0 + (std::f64::consts::PI * t).cos())
     }
+}
+
+/// `graphs` cut into at most `shards` consecutive runs of about equal node counts, each of one
+/// graph at least: a step lasts as long as its largest shard.
+fn balanced<'a, 'b>(graphs: &'a [&'b Sample], shards: usize) -> Vec<&'a [&'b Sample]> {
+    let total: usize = graphs.iter().map(|s| s.nodes).sum();
+    let (mut parts, mut start, mut before) = (Vec::with_capacity(shards), 0, 0);
+    for (i, s) in graphs.iter().enumerate() {
+        let after = before + s.nodes;
+        // cut before or after graph i, whichever lands nearer the next shard's share
+        let target = total * (parts.len() + 1) / shards;
+        if parts.len() + 1 < shards && after >= target {
+            let cut = if target.saturating_sub(before) < after - target && i > start { i } else { i + 1 };
+            if cut < graphs.len() {
+                parts.push(&graphs[start..cut]);
+                start = cut;
+            }
+        }
+        before = after;
+    }
+    parts.push(&graphs[start..]);
+    parts
+}
+
+/// `count` one-thread pools, built once per process and shared by every training run.
+fn shard_pools(count: usize) -> Result<Vec<Arc<rayon::ThreadPool>>, TrainError> {
+    static POOLS: Mutex<Vec<Arc<rayon::ThreadPool>>> = Mutex::new(Vec::new());
+    let mut pools = POOLS.lock().unwrap_or_else(|e| e.into_inner());
+    while pools.len() < count {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .thread_name(|_| "cpml-shard".to_owned())
+            .build()
+            .map_err(|e| TrainError::Config(format!("shards: starting a shard's thread: {e}")))?;
+        pools.push(Arc::new(pool));
+    }
+    Ok(pools[..count].to_vec())
+}
+
+fn one_shard() -> usize {
+    1
 }
 
 /// One epoch of a run.
@@ -243,19 +295,64 @@ pub fn pr_curve(samples: &[Sample], logits: &[Vec<f32>]) -> Vec<(f64, f64, f64)>
 }
 
 /// One optimiser step on a batch of graphs: the weighted loss over their current-frame nodes,
-/// backward, update. Returns the loss.
+/// backward, update, with the batch split into `shards` that run side by side (rayon) and
+/// whose gradients are added. Returns the loss.
 pub fn train_step(
     model: &Model,
     opt: &mut AdamW,
     graphs: &[&Sample],
     pos_weight: f64,
     dropout_rng: &mut ChaCha8Rng,
+    shards: usize,
 ) -> Result<f64, TrainError> {
-    let b = Batch::of(graphs, model.in_features(), &Device::Cpu)?;
-    let logits = model.forward_batch(&b.x, &b.offsets, Pass::Train(dropout_rng))?;
-    let loss = gnn::loss::bce_with_logits(&logits.index_select(&b.current, 0)?, &b.y, pos_weight)?;
-    opt.backward_step(&loss)?;
-    Ok(f64::from(loss.to_scalar::<f32>()?))
+    if shards <= 1 {
+        let b = Batch::of(graphs, model.in_features(), &Device::Cpu)?;
+        let logits = model.forward_batch(&b.x, &b.offsets, Pass::Train(dropout_rng))?;
+        let loss = gnn::loss::bce_with_logits(&logits.index_select(&b.current, 0)?, &b.y, pos_weight)?;
+        opt.backward_step(&loss)?;
+        return Ok(f64::from(loss.to_scalar::<f32>()?));
+    }
+    // each shard's loss is its nodes' mean, weighted by its share of the batch's nodes, so the
+    // added gradients are the whole batch's mean loss's; a shard's dropout stream is seeded
+    // from the batch's, so the step does not depend on which thread ran which shard
+    let parts = balanced(graphs, shards);
+    let nodes: usize = graphs.iter().map(|s| s.current).sum();
+    let seeds: Vec<u64> = parts.iter().map(|_| dropout_rng.random()).collect();
+    let shard = |part: &[&Sample], seed: u64| -> Result<(GradStore, f64, Vec<NormStatistics>), TrainError> {
+        let b = Batch::of(part, model.in_features(), &Device::Cpu)?;
+        let (mut rng, mut norms) = (gnn::training_rng(seed), Vec::new());
+        let logits = model.forward_batch(&b.x, &b.offsets, Pass::Shard { rng: &mut rng, norms: &mut norms })?;
+        let share = part.iter().map(|s| s.current).sum::<usize>() as f64 / nodes as f64;
+        let loss = (gnn::loss::bce_with_logits(&logits.index_select(&b.current, 0)?, &b.y, pos_weight)? * share)?;
+        Ok((loss.backward()?, f64::from(loss.to_scalar::<f32>()?), norms))
+    };
+    // each shard on a one-thread pool of its own: in the shared pool, the shards' nested
+    // parallel loops stole each other's pieces and the step ran 1.7× slower than one pass
+    let pools = shard_pools(parts.len())?;
+    let done: Vec<_> = std::thread::scope(|scope| {
+        let running: Vec<_> = parts
+            .iter()
+            .zip(seeds)
+            .zip(&pools)
+            .map(|((part, seed), pool)| scope.spawn(move || pool.install(|| shard(part, seed))))
+            .collect();
+        running.into_iter().map(|h| h.join().expect("a shard panicked")).collect()
+    });
+    let (mut grads, mut loss, mut norms) = (None::<GradStore>, 0.0, Vec::with_capacity(done.len()));
+    for result in done {
+        let (g, l, n) = result?;
+        match &mut grads {
+            None => grads = Some(g),
+            Some(sum) => sum.extend(g)?,
+        }
+        loss += l;
+        norms.push(n);
+    }
+    gnn::update_running_statistics(&norms)?;
+    if let Some(grads) = grads {
+        opt.step(&grads)?;
+    }
+    Ok(loss)
 }
 
 /// Trains `config` on `train`, validating on `val` every epoch, and writes the best model to
@@ -304,7 +401,7 @@ pub fn train(
         let mut loss_sum = 0.0;
         for chunk in order[..take].chunks(config.batch_graphs) {
             let refs: Vec<&Sample> = chunk.iter().map(|i| &train.samples[*i]).collect();
-            let l = train_step(&model, &mut opt, &refs, pos_weight, &mut dropout_rng)?;
+            let l = train_step(&model, &mut opt, &refs, pos_weight, &mut dropout_rng, config.shards)?;
             if !l.is_finite() {
                 return Err(TrainError::Diverged { epoch: epoch + 1 });
             }
@@ -388,7 +485,33 @@ mod tests {
         c.batch_graphs = 0;
         assert!(c.validate().unwrap_err().to_string().contains("batch_graphs"));
         c.batch_graphs = 8;
+        c.shards = 9;
+        assert!(c.validate().unwrap_err().to_string().contains("shards"));
+        c.shards = 2;
         c.lr = f64::NAN;
         assert!(c.validate().unwrap_err().to_string().contains("lr"));
+    }
+
+    #[test]
+    fn shards_take_about_equal_nodes() {
+        let sample = |nodes| Sample {
+            x: Vec::new(),
+            nodes,
+            current: 0,
+            y: Vec::new(),
+            class: Vec::new(),
+            centre_m: Vec::new(),
+            points: Vec::new(),
+            layout: "t".into(),
+        };
+        let graphs: Vec<Sample> = [100, 100, 100, 300, 50].into_iter().map(sample).collect();
+        let refs: Vec<&Sample> = graphs.iter().collect();
+        let nodes =
+            |parts: Vec<&[&Sample]>| parts.iter().map(|p| p.iter().map(|s| s.nodes).sum()).collect::<Vec<usize>>();
+        assert_eq!(nodes(balanced(&refs, 2)), [300, 350]);
+        assert_eq!(nodes(balanced(&refs, 3)), [200, 100, 350], "a large graph is one shard's");
+        assert_eq!(nodes(balanced(&refs, 1)), [650]);
+        assert_eq!(nodes(balanced(&refs[..1], 2)), [100], "never an empty shard");
+        assert_eq!(nodes(balanced(&refs, 5)), [100, 200, 300, 50], "fewer shards than asked when graphs are uneven");
     }
 }

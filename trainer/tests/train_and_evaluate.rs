@@ -45,13 +45,17 @@ fn training_learns_checkpoints_and_evaluates() {
     let test_data = load_split(&dir.join("data"), Split::Test, FeatureView::Full).unwrap();
     assert!(train_data.samples.len() > 100, "{} training graphs", train_data.samples.len());
 
-    for (arch, residual) in [(Arch::VoxelMlp, false), (Arch::StandardGatv2, true)] {
+    // the GATv2 also in two shards side by side: it learns too, and a run repeats itself
+    for (arch, residual, shards) in
+        [(Arch::VoxelMlp, false, 1), (Arch::StandardGatv2, true, 1), (Arch::StandardGatv2, true, 2)]
+    {
         let spec = ModelSpec::new(arch, 1).unwrap().with_residual(residual).unwrap();
         let mut config = TrainConfig::defaults(spec, FeatureView::Full, 7);
+        config.shards = shards;
         config.max_epochs = 4;
         config.batch_graphs = 8;
         config.epoch_graphs = Some(96);
-        let path = dir.join(format!("{arch}.safetensors"));
+        let path = dir.join(format!("{arch}-{shards}.safetensors"));
         let (mut epochs, mut steps) = (0, 0);
         let report = train(&config, &train_data, &val_data, &path, |p| match p {
             Progress::EpochStart { .. } => epochs += 1,
