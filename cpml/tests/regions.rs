@@ -192,9 +192,10 @@ async fn two_servers_share_a_hall_hand_robots_over_and_fail_over() {
     let _subs = watch(&watcher_a, &keys, &seen).await;
 
     // the window, plus a second for its last frames to be fused. An agent never skips a
-    // frame but runs late when the machine is loaded (on a busy CI run one robot's frames of
-    // the window were a third short at the planned end), so the wait lasts until every robot
-    // has published past the window, and the second counts from then
+    // frame but can run late on a loaded machine, so the wait lasts until every robot has
+    // published past the window, and the second counts from then. (A robot with a third of
+    // its frames missing was not late: it was told two servers' cycle phases and captured at
+    // 20 Hz; `FusionServer::phase_is_for`)
     let at_session_s = |s: f64| epoch_ns + (s * 1e9) as i64;
     let wait_until = |t_ns: i64| tokio::time::sleep(Duration::from_nanos((t_ns - unix_now_ns()).max(0) as u64));
     wait_until(at_session_s(WINDOW_S.1)).await;

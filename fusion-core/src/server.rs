@@ -703,6 +703,19 @@ impl FusionServer {
         }
     }
 
+    /// Whether this server's cycle phase is for `robot` to align its radar to: always without
+    /// regions; with regions only while the robot's newest pose lies in a region owned here.
+    /// Every server of a hall exchanges clocks with every robot, and their cycle grids differ:
+    /// a robot told both phases in turn moved each frame onto the other grid, and when the
+    /// grids were more than a quarter period apart every move went forward, so it captured at
+    /// 20 Hz instead of 30.
+    pub fn phase_is_for(&self, robot: u32) -> bool {
+        let Some(regions) = &self.config.regions else { return true };
+        let Some(state) = self.robots.get(&robot) else { return false };
+        let newest = state.poses.span().and_then(|(_, t_ns)| state.poses.pose_at(t_ns).ok());
+        newest.is_some_and(|p| regions.owns(p.translation.vector.x, p.translation.vector.y))
+    }
+
     /// Whether `robot` is one this server serves.
     pub fn serves(&self, robot: u32) -> bool {
         self.robots.contains_key(&robot)
@@ -914,10 +927,14 @@ mod tests {
         let mut east = region_server(&["east"]);
         assert!(robot_at_origin(&mut east).is_none(), "5 m from the boundary, beyond the 1 m margin");
         assert_eq!((east.counters().outside_regions, east.counters().cycles), (1, 0));
+        // the robot aligns to the cycles of the server whose region it is in, only
+        assert!(west.phase_is_for(1) && !east.phase_is_for(1));
         assert!(east.set_owned_regions(&["east".into(), "west".into()]), "a takeover");
         assert_eq!(east.owned_regions(), Some(vec!["west".to_owned(), "east".to_owned()]));
+        assert!(east.phase_is_for(1), "once it holds the robot's region");
         let mut standby = region_server(&[]);
         assert!(robot_at_origin(&mut standby).is_none(), "a standby owning nothing fuses nothing");
+        assert!(!standby.phase_is_for(1), "nor gives it a phase");
         assert!(standby.set_owned_regions(&["west".into()]));
         let next = radar(1, 1, 40 * MS);
         standby.handle_radar(50 * MS, Some(1), &next).unwrap();

@@ -67,7 +67,7 @@ pub(crate) async fn clock_sync_loop(
                 seq += 1;
                 let told = {
                     let a = lock(&announcement);
-                    (a.offsets_ns.get(&robot).copied(), a.cycle)
+                    (a.offsets_ns.get(&robot).copied(), a.cycle.filter(|_| a.phase_for.contains(&robot)))
                 };
                 let (zenoh, keys) = (zenoh.clone(), keys.clone());
                 in_flight.spawn(async move { exchange(&zenoh, &keys, robot, seq, told, wait).await });

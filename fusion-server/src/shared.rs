@@ -1,7 +1,7 @@
 //! What the server's tasks share: the inputs of the core task, counters behind a mutex, and
 //! its latency figures.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 
@@ -117,6 +117,8 @@ pub(crate) struct Announcement {
     pub offsets_ns: BTreeMap<u32, i64>,
     /// (phase, period) of the fusion cycles, server clock, ns.
     pub cycle: Option<(i64, i64)>,
+    /// The robots told the phase ([`fusion_core::server::FusionServer::phase_is_for`]).
+    pub phase_for: BTreeSet<u32>,
 }
 
 /// The server's latencies by name (stages, agent_to_server, sync_wait, inference, end_to_end).

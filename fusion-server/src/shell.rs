@@ -529,6 +529,11 @@ impl State {
                     None => a.offsets_ns.remove(&robot),
                 };
                 a.cycle = core.cycle_phase().filter(|_| self.announce_phase);
+                if core.phase_is_for(robot) {
+                    a.phase_for.insert(robot);
+                } else {
+                    a.phase_for.remove(&robot);
+                }
             }
             Input::Stats(q) => {
                 let counts = *lock(&self.occupancy);

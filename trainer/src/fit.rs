@@ -295,8 +295,8 @@ pub fn pr_curve(samples: &[Sample], logits: &[Vec<f32>]) -> Vec<(f64, f64, f64)>
 }
 
 /// One optimiser step on a batch of graphs: the weighted loss over their current-frame nodes,
-/// backward, update, with the batch split into `shards` that run side by side (rayon) and
-/// whose gradients are added. Returns the loss.
+/// backward, update, with the batch split into `shards` that run side by side, each on a
+/// thread of its own, and whose gradients are added. Returns the loss.
 pub fn train_step(
     model: &Model,
     opt: &mut AdamW,
@@ -326,8 +326,8 @@ pub fn train_step(
         let loss = (gnn::loss::bce_with_logits(&logits.index_select(&b.current, 0)?, &b.y, pos_weight)? * share)?;
         Ok((loss.backward()?, f64::from(loss.to_scalar::<f32>()?), norms))
     };
-    // each shard on a one-thread pool of its own: in the shared pool, the shards' nested
-    // parallel loops stole each other's pieces and the step ran 1.7× slower than one pass
+    // each shard on a one-thread pool of its own, so the kernels' parallel loops inside a
+    // shard stay on its thread instead of queueing in the pool the other shard also uses
     let pools = shard_pools(parts.len())?;
     let done: Vec<_> = std::thread::scope(|scope| {
         let running: Vec<_> = parts
