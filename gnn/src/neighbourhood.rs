@@ -176,12 +176,6 @@ struct Attention<T> {
     keep: Vec<T>,
 }
 
-impl<T> Attention<T> {
-    fn empty() -> Self {
-        Attention { alpha: Vec::new(), keep: Vec::new() }
-    }
-}
-
 /// Per-thread scratch of one target row.
 struct Buffers<T> {
     /// LeakyReLU of one source's score terms `[H·C]`.
@@ -321,32 +315,23 @@ impl NeighbourOp {
         let hc = d.h * d.c;
         let mut out = vec![T::ZERO; d.n * hc];
         let simd = Simd::detect();
-        if self.keep_for_backward {
-            let edges = self.graph.edges() * d.h;
-            let mut kept = Attention { alpha: vec![T::ZERO; edges], keep: vec![T::ZERO; edges] };
-            let (alpha, keep) =
-                (per_target(&mut kept.alpha, &self.graph, d.h), per_target(&mut kept.keep, &self.graph, d.h));
-            out.par_chunks_mut(hc).zip(alpha).zip(keep).enumerate().for_each_init(
-                Buffers::new,
-                |buf, (i, ((row, alpha), keep))| {
-                    simd_run!(simd, {
-                        self.attention(x, d, i, alpha, keep, buf);
-                        self.aggregate(x[0], d, i, alpha, keep, row);
-                    })
-                },
-            );
-            *self.kept() = Some(Box::new(kept));
-        } else {
-            let init = || (Buffers::new(), Attention::empty());
-            out.par_chunks_mut(hc).enumerate().for_each_init(init, |(buf, attention), (i, row)| {
+        // the whole graph's attention in one allocation (a few hundred KB at 500 nodes), kept
+        // only when a backward will read it
+        let edges = self.graph.edges() * d.h;
+        let mut attention = Attention { alpha: vec![T::ZERO; edges], keep: vec![T::ZERO; edges] };
+        let (alpha, keep) =
+            (per_target(&mut attention.alpha, &self.graph, d.h), per_target(&mut attention.keep, &self.graph, d.h));
+        out.par_chunks_mut(hc).zip(alpha).zip(keep).enumerate().for_each_init(
+            Buffers::new,
+            |buf, (i, ((row, alpha), keep))| {
                 simd_run!(simd, {
-                    let edges = self.graph.of(i).len() * d.h;
-                    attention.alpha.resize(edges, T::ZERO);
-                    attention.keep.resize(edges, T::ZERO);
-                    self.attention(x, d, i, &mut attention.alpha, &mut attention.keep, buf);
-                    self.aggregate(x[0], d, i, &attention.alpha, &attention.keep, row);
+                    self.attention(x, d, i, alpha, keep, buf);
+                    self.aggregate(x[0], d, i, alpha, keep, row);
                 })
-            });
+            },
+        );
+        if self.keep_for_backward {
+            *self.kept() = Some(Box::new(attention));
         }
         out
     }

@@ -8,7 +8,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use candle_core::backprop::GradStore;
-use candle_core::Device;
+use candle_core::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
 use gnn::model::InputNorm;
 use gnn::{Arch, Model, ModelSpec, NormStatistics, Pass};
@@ -306,9 +306,7 @@ pub fn train_step(
     shards: usize,
 ) -> Result<f64, TrainError> {
     if shards <= 1 {
-        let b = Batch::of(graphs, model.in_features(), &Device::Cpu)?;
-        let logits = model.forward_batch(&b.x, &b.offsets, Pass::Train(dropout_rng))?;
-        let loss = gnn::loss::bce_with_logits(&logits.index_select(&b.current, 0)?, &b.y, pos_weight)?;
+        let loss = batch_loss(model, graphs, pos_weight, Pass::Train(dropout_rng))?;
         opt.backward_step(&loss)?;
         return Ok(f64::from(loss.to_scalar::<f32>()?));
     }
@@ -319,11 +317,9 @@ pub fn train_step(
     let nodes: usize = graphs.iter().map(|s| s.current).sum();
     let seeds: Vec<u64> = parts.iter().map(|_| dropout_rng.random()).collect();
     let shard = |part: &[&Sample], seed: u64| -> Result<(GradStore, f64, Vec<NormStatistics>), TrainError> {
-        let b = Batch::of(part, model.in_features(), &Device::Cpu)?;
         let (mut rng, mut norms) = (gnn::training_rng(seed), Vec::new());
-        let logits = model.forward_batch(&b.x, &b.offsets, Pass::Shard { rng: &mut rng, norms: &mut norms })?;
-        let share = part.iter().map(|s| s.current).sum::<usize>() as f64 / nodes as f64;
-        let loss = (gnn::loss::bce_with_logits(&logits.index_select(&b.current, 0)?, &b.y, pos_weight)? * share)?;
+        let loss = batch_loss(model, part, pos_weight, Pass::Shard { rng: &mut rng, norms: &mut norms })?;
+        let loss = (loss * (part.iter().map(|s| s.current).sum::<usize>() as f64 / nodes as f64))?;
         Ok((loss.backward()?, f64::from(loss.to_scalar::<f32>()?), norms))
     };
     // each shard on a one-thread pool of its own, so the kernels' parallel loops inside a
@@ -353,6 +349,13 @@ pub fn train_step(
         opt.step(&grads)?;
     }
     Ok(loss)
+}
+
+/// The weighted loss of `graphs` in a training `pass`: its mean over their current-frame nodes.
+fn batch_loss(model: &Model, graphs: &[&Sample], pos_weight: f64, pass: Pass<'_>) -> Result<Tensor, TrainError> {
+    let b = Batch::of(graphs, model.in_features(), &Device::Cpu)?;
+    let logits = model.forward_batch(&b.x, &b.offsets, pass)?;
+    Ok(gnn::loss::bce_with_logits(&logits.index_select(&b.current, 0)?, &b.y, pos_weight)?)
 }
 
 /// Trains `config` on `train`, validating on `val` every epoch, and writes the best model to
