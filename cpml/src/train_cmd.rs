@@ -58,6 +58,10 @@ pub struct TrainArgs {
     /// added; BatchNorm normalises each shard by its own statistics (1: one pass per batch).
     #[arg(long, default_value_t = 1, env = "CPML_TRAIN_SHARDS")]
     shards: usize,
+    /// Extra loss weight of a class's occupied voxels, on top of pos_weight: CLASS=WEIGHT
+    /// with CLASS one of workstation, robot, boundary, klt (e.g. robot=4); repeat per class.
+    #[arg(long = "class-weight", value_name = "CLASS=WEIGHT", value_parser = parse_class_weight)]
+    class_weights: Vec<(String, f64)>,
     /// Training graphs per epoch, drawn afresh each epoch (default: the whole split).
     #[arg(long)]
     epoch_graphs: Option<usize>,
@@ -83,6 +87,12 @@ impl TrainArgs {
     }
 }
 
+fn parse_class_weight(arg: &str) -> Result<(String, f64), String> {
+    let (class, weight) = arg.split_once('=').ok_or("expected CLASS=WEIGHT, e.g. robot=4")?;
+    let weight = weight.trim().parse().map_err(|e| format!("the weight of {class}: {e}"))?;
+    Ok((class.trim().to_owned(), weight))
+}
+
 /// A line above the bar, or on stderr when the bar is hidden (not a terminal).
 fn println_above(bar: &ProgressBar, line: String) {
     if bar.is_hidden() {
@@ -104,6 +114,11 @@ pub fn run_train(args: TrainArgs) -> anyhow::Result<()> {
     config.patience = args.patience;
     config.batch_graphs = args.batch_graphs;
     config.shards = args.shards;
+    for (class, weight) in &args.class_weights {
+        if config.class_weights.insert(class.clone(), *weight).is_some() {
+            anyhow::bail!("--class-weight {class} is given twice");
+        }
+    }
     config.epoch_graphs = args.epoch_graphs;
     config.restart_epochs = args.restart_epochs;
     config.val_graphs = args.val_graphs;

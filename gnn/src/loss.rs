@@ -9,9 +9,22 @@ use candle_core::{Result, Tensor};
 /// `BCEWithLogitsLoss(pos_weight = w)`), finite for any logit. `targets` are 0/1.
 pub fn bce_with_logits(logits: &Tensor, targets: &Tensor, pos_weight: f64) -> Result<Tensor> {
     let y = targets.to_dtype(logits.dtype())?;
+    let weight = ((&y * (pos_weight - 1.0))? + 1.0)?;
+    weighted(logits, &y, &weight)
+}
+
+/// [`bce_with_logits`] with a weight of its own for each occupied node: `pos_weights[i]` is
+/// node i's `w` (read only where its target is 1), e.g. pos_weight times its class's weight.
+pub fn bce_with_logits_per_node(logits: &Tensor, targets: &Tensor, pos_weights: &Tensor) -> Result<Tensor> {
+    let y = targets.to_dtype(logits.dtype())?;
+    let weight = ((&y * (pos_weights.to_dtype(logits.dtype())? - 1.0)?)? + 1.0)?;
+    weighted(logits, &y, &weight)
+}
+
+/// The stable form, given each node's factor `1 + (w − 1)·y` of its log term.
+fn weighted(logits: &Tensor, y: &Tensor, weight: &Tensor) -> Result<Tensor> {
     let softplus_neg_abs = (logits.abs()?.neg()?.exp()? + 1.0)?.log()?;
     let log_term = (softplus_neg_abs + logits.neg()?.relu()?)?;
-    let weight = ((&y * (pos_weight - 1.0))? + 1.0)?;
     let negative = ((y.neg()? + 1.0)? * logits)?;
     (negative + (weight * log_term)?)?.mean_all()
 }
@@ -51,6 +64,21 @@ mod tests {
         assert!((got - (1000.0 + 3.0 * 1000.0) / 2.0).abs() < 1e-9, "{got}");
         assert_eq!(pos_weight(0, 10), 1.0);
         assert!((pos_weight(382, 618) - 618.0 / 382.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn per_node_weights_weigh_only_the_occupied_nodes() {
+        let xs = [-3.0, -0.5, 0.0, 0.7, 4.0];
+        let ys = [0.0, 1.0, 1.0, 0.0, 1.0];
+        // the weights of unoccupied nodes are never read
+        let ws = [100.0, 2.0, 6.0, -7.0, 1.5];
+        let t = |v: &[f64]| Tensor::new(v, &Device::Cpu).unwrap();
+        let got = bce_with_logits_per_node(&t(&xs), &t(&ys), &t(&ws)).unwrap().to_scalar::<f64>().unwrap();
+        let want: f64 = (0..5).map(|i| reference(xs[i], ys[i], ws[i])).sum::<f64>() / 5.0;
+        assert!((got - want).abs() < 1e-12, "{got} vs {want}");
+        let same = bce_with_logits_per_node(&t(&xs), &t(&ys), &t(&[2.5; 5])).unwrap().to_scalar::<f64>().unwrap();
+        let scalar = bce_with_logits(&t(&xs), &t(&ys), 2.5).unwrap().to_scalar::<f64>().unwrap();
+        assert!((same - scalar).abs() < 1e-15);
     }
 
     #[test]

@@ -21,7 +21,7 @@ use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
 use dataset::protocol::Split;
 use gnn::{Arch, Edges, Model, ModelSpec};
 use trainer::data::{load_split, FeatureView, Sample};
-use trainer::fit::train_step;
+use trainer::fit::{train_step, LossWeights, TrainConfig};
 
 fn main() {
     gnn::tune_process();
@@ -48,13 +48,14 @@ fn main() {
     let mut opt =
         AdamW::new(varmap.all_vars(), ParamsAdamW { lr: 1e-3, weight_decay: 0.0, ..Default::default() }).unwrap();
     let mut rng = gnn::training_rng(1);
+    let weights = LossWeights::of(data.manifest.pos_weight, &TrainConfig::defaults(spec, FeatureView::Full, 1));
     // a stride that spreads the timed graphs over the split (sessions differ in size)
     let step = (data.samples.len() / graphs.max(1)).max(1);
     let mut times = Vec::new();
     for batch in data.samples.iter().step_by(step).take(graphs).collect::<Vec<_>>().chunks(16) {
         let refs: Vec<&Sample> = batch.to_vec();
         let t = Instant::now();
-        train_step(&model, &mut opt, &refs, 0.43, &mut rng, shards).unwrap();
+        train_step(&model, &mut opt, &refs, &weights, &mut rng, shards).unwrap();
         times.push((t.elapsed().as_secs_f64(), refs.len(), refs.iter().map(|s| s.nodes).sum::<usize>()));
     }
     let (seconds, timed, nodes) = times.iter().fold((0.0, 0, 0), |a, t| (a.0 + t.0, a.1 + t.1, a.2 + t.2));

@@ -3,6 +3,7 @@
 //! validation loss, a checkpoint on every validation improvement, seeded shuffling, dropout
 //! and initialisation.
 
+use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
@@ -10,6 +11,7 @@ use std::time::Instant;
 use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
+use fusion_core::labels::Class;
 use gnn::model::InputNorm;
 use gnn::{Arch, Model, ModelSpec, NormStatistics, Pass};
 use rand::seq::SliceRandom;
@@ -40,6 +42,10 @@ pub struct TrainConfig {
     /// by its own statistics; its running statistics still move as the whole batch's would.
     #[serde(default = "one_shard")]
     pub shards: usize,
+    /// Extra weight in the loss of the occupied voxels of a class, on top of pos_weight, by
+    /// class name (e.g. `robot = 4`: rare classes count for more); a class not named weighs 1.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub class_weights: BTreeMap<String, f64>,
     /// Training graphs drawn (without replacement, fresh each epoch) per epoch; all if unset.
     pub epoch_graphs: Option<usize>,
     /// Peak learning rate.
@@ -70,6 +76,7 @@ impl TrainConfig {
             patience: 20,
             batch_graphs: 16,
             shards: 1,
+            class_weights: BTreeMap::new(),
             epoch_graphs: None,
             lr,
             weight_decay,
@@ -91,6 +98,16 @@ impl TrainConfig {
         }
         if self.shards == 0 || self.shards > self.batch_graphs {
             return bad("shards", "must be between 1 and batch_graphs");
+        }
+        for (class, weight) in &self.class_weights {
+            let field = format!("class_weights.{class}");
+            if !Class::ALL.iter().any(|c| *c != Class::Unknown && c.name() == class) {
+                let names: Vec<&str> = Class::ALL[1..].iter().map(|c| c.name()).collect();
+                return bad(&field, &format!("not a class of occupied voxels ({})", names.join(", ")));
+            }
+            if !(weight.is_finite() && *weight > 0.0) {
+                return bad(&field, "must be a positive number");
+            }
         }
         if self.val_graphs == Some(0) {
             return bad("val_graphs", "must be at least 1");
@@ -123,6 +140,32 @@ impl TrainConfig {
         }
         let t = (epoch - start) as f64 / len as f64;
         self.min_lr + 0.5 * (self.lr - self.min_lr) * (1.0 + (std::f64::consts::PI * t).cos())
+    }
+}
+
+/// The loss's weight of each current-frame node: pos_weight times its class's weight when it
+/// is occupied, 1 when it is not.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LossWeights {
+    /// Per class id, the weight of an occupied voxel of that class.
+    occupied: [f64; Class::ALL.len()],
+}
+
+impl LossWeights {
+    /// pos_weight of a training split, with `config`'s class weights on top.
+    pub fn of(pos_weight: f64, config: &TrainConfig) -> LossWeights {
+        LossWeights {
+            occupied: Class::ALL.map(|c| pos_weight * config.class_weights.get(c.name()).copied().unwrap_or(1.0)),
+        }
+    }
+
+    /// The weight of a node with label `y` and class id `class`.
+    fn node(&self, y: bool, class: u8) -> f64 {
+        if y {
+            self.occupied[usize::from(class).min(Class::ALL.len() - 1)]
+        } else {
+            1.0
+        }
     }
 }
 
@@ -176,7 +219,7 @@ pub struct EpochRecord {
     pub lr: f64,
     /// Mean training loss over the epoch's steps.
     pub train_loss: f64,
-    /// Validation loss (current-frame nodes, same pos_weight).
+    /// Validation loss (current-frame nodes, the training loss's weights).
     pub val_loss: f64,
     /// Validation F1 at p = 0.5.
     pub val_f1: f64,
@@ -255,17 +298,17 @@ pub fn predict(model: &Model, samples: &[Sample], batch: usize, device: &Device)
 }
 
 /// Metrics of logits above `cut`, and the mean weighted loss.
-fn score(samples: &[Sample], logits: &[Vec<f32>], cut: f32, pos_weight: f64) -> (Metrics, f64) {
+fn score(samples: &[Sample], logits: &[Vec<f32>], cut: f32, weights: &LossWeights) -> (Metrics, f64) {
     let mut acc = MetricsAccumulator::default();
     let (mut loss, mut n) = (0.0, 0usize);
     for (s, l) in samples.iter().zip(logits) {
         let predicted: Vec<bool> = l.iter().map(|v| *v > cut).collect();
         acc.add(s, &predicted);
-        for (z, y) in l.iter().zip(&s.y) {
+        for ((z, y), class) in l.iter().zip(&s.y).zip(&s.class) {
             let z = f64::from(*z);
             // the stable BCE of gnn::loss, in f64 on the host
             let softplus_neg = (-z.abs()).exp().ln_1p() + (-z).max(0.0);
-            loss += if *y { pos_weight * softplus_neg } else { z + softplus_neg };
+            loss += if *y { weights.node(true, *class) * softplus_neg } else { z + softplus_neg };
             n += 1;
         }
     }
@@ -301,12 +344,12 @@ pub fn train_step(
     model: &Model,
     opt: &mut AdamW,
     graphs: &[&Sample],
-    pos_weight: f64,
+    weights: &LossWeights,
     dropout_rng: &mut ChaCha8Rng,
     shards: usize,
 ) -> Result<f64, TrainError> {
     if shards <= 1 {
-        let loss = batch_loss(model, graphs, pos_weight, Pass::Train(dropout_rng))?;
+        let loss = batch_loss(model, graphs, weights, Pass::Train(dropout_rng))?;
         opt.backward_step(&loss)?;
         return Ok(f64::from(loss.to_scalar::<f32>()?));
     }
@@ -318,7 +361,7 @@ pub fn train_step(
     let seeds: Vec<u64> = parts.iter().map(|_| dropout_rng.random()).collect();
     let shard = |part: &[&Sample], seed: u64| -> Result<(GradStore, f64, Vec<NormStatistics>), TrainError> {
         let (mut rng, mut norms) = (gnn::training_rng(seed), Vec::new());
-        let loss = batch_loss(model, part, pos_weight, Pass::Shard { rng: &mut rng, norms: &mut norms })?;
+        let loss = batch_loss(model, part, weights, Pass::Shard { rng: &mut rng, norms: &mut norms })?;
         let loss = (loss * (part.iter().map(|s| s.current).sum::<usize>() as f64 / nodes as f64))?;
         Ok((loss.backward()?, f64::from(loss.to_scalar::<f32>()?), norms))
     };
@@ -352,10 +395,13 @@ pub fn train_step(
 }
 
 /// The weighted loss of `graphs` in a training `pass`: its mean over their current-frame nodes.
-fn batch_loss(model: &Model, graphs: &[&Sample], pos_weight: f64, pass: Pass<'_>) -> Result<Tensor, TrainError> {
+fn batch_loss(model: &Model, graphs: &[&Sample], weights: &LossWeights, pass: Pass<'_>) -> Result<Tensor, TrainError> {
     let b = Batch::of(graphs, model.in_features(), &Device::Cpu)?;
     let logits = model.forward_batch(&b.x, &b.offsets, pass)?;
-    Ok(gnn::loss::bce_with_logits(&logits.index_select(&b.current, 0)?, &b.y, pos_weight)?)
+    let node_weights: Vec<f32> =
+        graphs.iter().flat_map(|s| s.y.iter().zip(&s.class).map(|(y, c)| weights.node(*y, *c) as f32)).collect();
+    let node_weights = Tensor::from_vec(node_weights, b.y.dims1()?, &Device::Cpu)?;
+    Ok(gnn::loss::bce_with_logits_per_node(&logits.index_select(&b.current, 0)?, &b.y, &node_weights)?)
 }
 
 /// Trains `config` on `train`, validating on `val` every epoch, and writes the best model to
@@ -378,6 +424,7 @@ pub fn train(
         )));
     }
     let pos_weight = train.manifest.pos_weight;
+    let weights = LossWeights::of(pos_weight, config);
     let norm = InputNorm::fit(train.samples.iter().flat_map(|s| s.x.chunks_exact(f)), f);
     let varmap = VarMap::new();
     let model = Model::fresh(config.spec, &varmap, Some(&norm), &device)?.with_features(&train.features);
@@ -404,7 +451,7 @@ pub fn train(
         let mut loss_sum = 0.0;
         for chunk in order[..take].chunks(config.batch_graphs) {
             let refs: Vec<&Sample> = chunk.iter().map(|i| &train.samples[*i]).collect();
-            let l = train_step(&model, &mut opt, &refs, pos_weight, &mut dropout_rng, config.shards)?;
+            let l = train_step(&model, &mut opt, &refs, &weights, &mut dropout_rng, config.shards)?;
             if !l.is_finite() {
                 return Err(TrainError::Diverged { epoch: epoch + 1 });
             }
@@ -413,7 +460,7 @@ pub fn train(
         }
         let train_seconds = epoch_started.elapsed().as_secs_f64();
         let logits = predict(&model, &val_subset, 32, &device)?;
-        let (metrics, val_loss) = score(&val_subset, &logits, 0.0, pos_weight);
+        let (metrics, val_loss) = score(&val_subset, &logits, 0.0, &weights);
         let improved = val_loss < best_loss;
         if improved {
             best_loss = val_loss;
@@ -446,7 +493,7 @@ pub fn train(
         .max_by(|a, b| a.1.total_cmp(&b.1))
         .map_or(0.5, |(p, _)| p);
     best.with_decision_threshold(threshold).save(model_path)?;
-    let (validation, _) = score(&val.samples, &logits, logit(threshold), pos_weight);
+    let (validation, _) = score(&val.samples, &logits, logit(threshold), &weights);
     Ok(TrainReport {
         config: config.clone(),
         data: String::new(),
@@ -491,8 +538,62 @@ mod tests {
         c.shards = 9;
         assert!(c.validate().unwrap_err().to_string().contains("shards"));
         c.shards = 2;
+        c.class_weights.insert("robots".into(), 4.0);
+        let err = c.validate().unwrap_err().to_string();
+        assert!(err.contains("class_weights.robots") && err.contains("workstation, robot"), "{err}");
+        c.class_weights = [("unknown".to_owned(), 2.0)].into();
+        assert!(c.validate().unwrap_err().to_string().contains("class_weights.unknown"));
+        for weight in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            c.class_weights = [("robot".to_owned(), weight)].into();
+            assert!(c.validate().unwrap_err().to_string().contains("class_weights.robot"), "{weight}");
+        }
+        c.class_weights = [("robot".to_owned(), 4.0)].into();
+        c.validate().unwrap();
         c.lr = f64::NAN;
         assert!(c.validate().unwrap_err().to_string().contains("lr"));
+    }
+
+    #[test]
+    fn class_weights_weigh_the_training_and_the_validation_loss_alike() {
+        let spec = ModelSpec::new(Arch::VoxelMlp, 1).unwrap();
+        let f = spec.in_features();
+        let varmap = VarMap::new();
+        let model = Model::fresh(spec, &varmap, None, &Device::Cpu).unwrap();
+        let classes = [Class::Unknown, Class::Robot, Class::Workstation, Class::Robot, Class::Klt, Class::Unknown];
+        let graph = |seed: f32| Sample {
+            x: (0..classes.len() * f).map(|i| ((i as f32 + seed) * 0.37).sin()).collect(),
+            nodes: classes.len(),
+            current: classes.len(),
+            y: classes.iter().map(|c| *c != Class::Unknown).collect(),
+            class: classes.iter().map(|c| *c as u8).collect(),
+            centre_m: vec![[0.0; 3]; classes.len()],
+            points: vec![1.0; classes.len()],
+            layout: "t".into(),
+        };
+        let samples = vec![graph(0.0), graph(5.0)];
+        let refs: Vec<&Sample> = samples.iter().collect();
+        let logits = predict(&model, &samples, 8, &Device::Cpu).unwrap();
+        let mut config = TrainConfig::defaults(spec, FeatureView::Full, 1);
+        let plain = LossWeights::of(0.8, &config);
+        config.class_weights = [("robot".to_owned(), 5.0)].into();
+        let weighted = LossWeights::of(0.8, &config);
+        let loss_of = |w: &LossWeights| {
+            let tensor = batch_loss(&model, &refs, w, Pass::Eval).unwrap().to_scalar::<f32>().unwrap();
+            (f64::from(tensor), score(&samples, &logits, 0.0, w).1)
+        };
+        let ((plain_tensor, plain_host), (weighted_tensor, weighted_host)) = (loss_of(&plain), loss_of(&weighted));
+        assert!((plain_tensor - plain_host).abs() < 1e-5, "{plain_tensor} vs {plain_host}");
+        assert!((weighted_tensor - weighted_host).abs() < 1e-5, "{weighted_tensor} vs {weighted_host}");
+        // only the robot voxels' terms grow, by 5×
+        let robot_terms: f64 = samples
+            .iter()
+            .zip(&logits)
+            .flat_map(|(s, l)| l.iter().zip(&s.class).filter(|(_, c)| **c == Class::Robot as u8))
+            .map(|(z, _)| 0.8 * (-f64::from(*z)).exp().ln_1p())
+            .sum::<f64>()
+            / 12.0;
+        assert!((weighted_host - plain_host - 4.0 * robot_terms).abs() < 1e-9);
+        assert_eq!(weighted.node(false, Class::Robot as u8), 1.0, "empty voxels keep weight 1");
     }
 
     #[test]

@@ -205,7 +205,8 @@ impl SplitCache {
 }
 
 /// What a run is, e.g. "standard-gatv2 T3", "standard-gatv2 residual T3 single-robot" or
-/// "standard-gatv2 residual T1 knn:16 +offsets".
+/// "standard-gatv2 residual T1 knn:16 +offsets 2 shards robot×4": runs of one name are seeds of
+/// one configuration.
 pub fn run_name(r: &TrainReport) -> String {
     let res = if r.config.spec.residual { " residual" } else { "" };
     let mut base = format!("{}{res} T{}", r.config.spec.arch, r.config.spec.window);
@@ -214,6 +215,12 @@ pub fn run_name(r: &TrainReport) -> String {
     }
     if r.config.spec.edge_offsets {
         base += " +offsets";
+    }
+    if r.config.shards > 1 {
+        base += &format!(" {} shards", r.config.shards);
+    }
+    for (class, weight) in &r.config.class_weights {
+        base += &format!(" {class}×{weight}");
     }
     match r.config.view {
         FeatureView::Full => base,
