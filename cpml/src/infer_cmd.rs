@@ -22,11 +22,12 @@ pub struct ModelArgs {
     #[arg(long)]
     pub residual: bool,
     /// Graph edges: complete (the thesis's) or knn:K (each node's K nearest nodes by centroid
-    /// and itself; the GATv2 models only).
+    /// and itself; the GATv2 and ECC models).
     #[arg(long, default_value = "complete", value_parser = clap::builder::ValueParser::new(|s: &str| s.parse::<Edges>()))]
     pub edges: Edges,
-    /// Neighbourhood GATv2: the sources' offsets from the target (metres) as edge attributes
-    /// of the attention (PyG `GATv2Conv(edge_dim=3, fill_value=0.0)`).
+    /// Neighbourhood GATv2 or ECC: the sources' offsets from the target (metres) as edge
+    /// attributes (PyG `GATv2Conv(edge_dim=3, fill_value=0.0)`; ECC's edge network takes
+    /// `[h_i ‖ h_j ‖ p_j − p_i]`).
     #[arg(long)]
     pub edge_offsets: bool,
 }

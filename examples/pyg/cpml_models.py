@@ -3,8 +3,9 @@
 Train here, export with `export.py`, run in CPML (`cpml infer`, the fusion server). The Rust
 definitions are in `gnn/src/`; the state-dict names and shapes are listed in `docs/models.md`.
 Graphs are complete (each node attends to / receives from every other node; the thesis's) or,
-for GATv2, kNN neighbourhoods of the centroids (`knn_edge_index`, the same rule as CPML's
-`edges = "knn:K"`), optionally with the sources' offsets as edge attributes (`edge_offsets`).
+for GATv2 and ECC, kNN neighbourhoods of the centroids (`knn_edge_index`, the same rule as
+CPML's `edges = "knn:K"`), optionally with the sources' offsets as edge attributes
+(`edge_offsets`).
 GATv2 adds the self-loops itself; ECC uses its root weight for the node itself.
 """
 
@@ -77,15 +78,18 @@ class Gatv2Net(torch.nn.Module):
 
 class EccNet(torch.nn.Module):
     """ECC: NNConv(64, 64, aggr='mean') with edge network Linear(128→32) → ReLU → Linear(32→64·64)
-    fed with [h_i ‖ h_j] (target ‖ source) of the layer's input."""
+    fed with [h_i ‖ h_j] (target ‖ source) of the layer's input, and with `edge_offsets` also
+    the edge's offset p_j − p_i (Linear(131→32); pass the offsets as `edge_attr`)."""
 
-    def __init__(self, in_features, hidden=64, layers=3, edge_hidden=32, layer_dropout=0.2, head_hidden=128):
+    def __init__(self, in_features, hidden=64, layers=3, edge_hidden=32, layer_dropout=0.2, head_hidden=128,
+                 edge_offsets=False):
         super().__init__()
         self.layer_dropout = layer_dropout
         self.input_proj = Linear(in_features, hidden)
+        attribute = 2 * hidden + (3 if edge_offsets else 0)
         self.convs = ModuleList([
             NNConv(hidden, hidden,
-                   Sequential(Linear(2 * hidden, edge_hidden), ReLU(), Linear(edge_hidden, hidden * hidden)),
+                   Sequential(Linear(attribute, edge_hidden), ReLU(), Linear(edge_hidden, hidden * hidden)),
                    aggr="mean", root_weight=True, bias=True)
             for _ in range(layers)
         ])
@@ -95,9 +99,10 @@ class EccNet(torch.nn.Module):
     def forward(self, x, edge_index, edge_attr=None):
         h = self.input_proj(x)
         src, dst = edge_index
+        offsets = [] if edge_attr is None else [edge_attr]
         for conv, norm in zip(self.convs, self.norms):
-            edge_attr = torch.cat([h[dst], h[src]], dim=-1)
-            h = F.relu(norm(conv(h, edge_index, edge_attr)))
+            attribute = torch.cat([h[dst], h[src]] + offsets, dim=-1)
+            h = F.relu(norm(conv(h, edge_index, attribute)))
             h = F.dropout(h, self.layer_dropout, self.training)
         return self.head(h).squeeze(-1)
 
@@ -118,21 +123,22 @@ def build(arch: str, window: int, residual: bool = False, edge_offsets: bool = F
     """The model for an architecture name and temporal window (T1: 16 features, T3/T5: 17).
 
     `residual` selects GATv2Conv(residual=True) (PyG ≥ 2.5), CPML's `--residual` variant;
-    `edge_offsets` GATv2Conv(edge_dim=3, fill_value=0.0), CPML's `--edge-offsets` (feed it
-    `edge_offsets(x[:, CENTROID], edge_index)` on kNN graphs).
+    `edge_offsets` GATv2Conv(edge_dim=3, fill_value=0.0), or for ECC the offset appended to the
+    edge network's input, CPML's `--edge-offsets` (feed it `edge_offsets(x[:, CENTROID],
+    edge_index)` on kNN graphs).
     """
     features = 16 if window == 1 else 17
     gatv2 = ("standard-gatv2", "complex-gatv2")
     if residual and arch not in gatv2:
         raise ValueError(f"{arch}: only the GATv2 models have a residual variant")
-    if edge_offsets and arch not in gatv2:
-        raise ValueError(f"{arch}: only the GATv2 models take edge offsets")
+    if edge_offsets and arch not in gatv2 + ("ecc",):
+        raise ValueError(f"{arch}: only the GATv2 and ECC models take edge offsets")
     if arch == "standard-gatv2":
         return Gatv2Net(features, 64, 4, 3, 0.2, 0.0, False, 128, residual=residual, edge_offsets=edge_offsets)
     if arch == "complex-gatv2":
         return Gatv2Net(features, 128, 8, 4, 0.0, 0.3, True, 256, residual=residual, edge_offsets=edge_offsets)
     if arch == "ecc":
-        return EccNet(features)
+        return EccNet(features, edge_offsets=edge_offsets)
     if arch == "voxel-mlp":
         return VoxelMlp(features)
     raise ValueError(f"unknown architecture {arch!r}: standard-gatv2, complex-gatv2, ecc or voxel-mlp")

@@ -40,9 +40,9 @@ def main():
     p.add_argument("--arch", required=True, choices=["standard-gatv2", "complex-gatv2", "ecc", "voxel-mlp"])
     p.add_argument("--residual", action="store_true", help="GATv2Conv(residual=True)")
     p.add_argument("--edges", type=parse_edges, default=None, metavar="complete|knn:K",
-                   help="graph edges: complete (default) or each node's K nearest by centroid (GATv2)")
+                   help="graph edges: complete (default) or each node's K nearest by centroid (GATv2, ECC)")
     p.add_argument("--edge-offsets", action="store_true",
-                   help="GATv2Conv(edge_dim=3, fill_value=0.0) fed the sources' offsets (needs --edges knn:K)")
+                   help="the sources' offsets as edge attributes (GATv2Conv(edge_dim=3, fill_value=0.0); ECC: appended to the edge network's input; needs --edges knn:K)")
     p.add_argument("--input-norm", help='JSON {"mean": [...], "std": [...]} to store with the weights')
     p.add_argument("--threshold", type=float, help="decision threshold on the probability to store")
     p.add_argument("--window", type=int, default=3, choices=[1, 3, 5])

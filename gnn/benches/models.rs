@@ -2,7 +2,8 @@
 //! anchor: 5 ms mean on a GPU; goals here: Standard ≤ 1 ms at 100, ≤ 15 ms at 500), one
 //! training step's forward + backward of Standard GATv2 T3 at 250 nodes, Standard GATv2 +
 //! residual T1 on complete and kNN-16 graphs (inference at 100 / 500, a training step of
-//! 16 × 320 nodes), and the peak heap an
+//! 16 × 320 nodes), ECC T1 on complete graphs and on kNN-16 with offsets (inference at
+//! 100 / 500), and the peak heap an
 //! ECC forward pass allocates at N = 500 (per-edge weight matrices would need N²·64·64 floats).
 
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -83,11 +84,19 @@ fn bench(c: &mut Criterion) {
     g.bench_function("standard-gatv2_t3_train_step_n250", |b| {
         b.iter(|| net.forward(&x, Pass::Train(&mut rng)).unwrap().sqr().unwrap().sum_all().unwrap().backward().unwrap())
     });
-    // the shipped fleet model's shape (Standard + residual, T1) on complete graphs and on
-    // kNN-16 neighbourhoods (built inside the forward pass, as the server runs it)
+    // the shipped fleet model's shape (Standard + residual, T1) and ECC T1 on complete graphs
+    // and on kNN-16 neighbourhoods (built inside the forward pass, as the server runs it)
+    let t1 = |arch| ModelSpec::new(arch, 1).unwrap();
+    let ecc_knn = t1(Arch::Ecc).with_edges(Edges::Knn(16)).unwrap().with_edge_offsets(true).unwrap();
+    for (name, spec) in [("ecc_t1_complete", t1(Arch::Ecc)), ("ecc_t1_knn16-offsets", ecc_knn)] {
+        let net = Model::fresh(spec, &VarMap::new(), None, &dev).unwrap();
+        for n in [100, 500] {
+            let x = Tensor::randn(0f32, 1.0, (n, 16), &dev).unwrap();
+            g.bench_function(format!("{name}_forward_n{n}"), |b| b.iter(|| net.forward(&x, Pass::Eval).unwrap()));
+        }
+    }
     for edges in [Edges::Complete, Edges::Knn(16)] {
-        let spec =
-            ModelSpec::new(Arch::StandardGatv2, 1).unwrap().with_residual(true).unwrap().with_edges(edges).unwrap();
+        let spec = t1(Arch::StandardGatv2).with_residual(true).unwrap().with_edges(edges).unwrap();
         let net = Model::fresh(spec, &VarMap::new(), None, &dev).unwrap();
         for n in [100, 500] {
             let x = Tensor::randn(0f32, 1.0, (n, 16), &dev).unwrap();

@@ -7,12 +7,18 @@
 //! Linear(32 → 64·64) on the edge attribute `[h_i ‖ h_j]` (target ‖ source); its output is the
 //! `[in, out]` matrix of the edge. Messages run through the fused [`crate::edge_conv`] step,
 //! which never builds those matrices.
+//!
+//! On neighbourhood graphs a node averages over its k nearest nodes instead of its whole
+//! graph, and with edge offsets the edge attribute is `[h_i ‖ h_j ‖ p_j − p_i]` (the centroids'
+//! offset in metres; `nn.0` takes 2C + 3 inputs). The offset's term splits like the rest:
+//! `A_e (p_j − p_i)` is a source term `A_e p_j` and a target term `−A_e p_i`.
 
 use candle_core::{Module, Tensor};
 use candle_nn::{BatchNorm, BatchNormConfig, Init, Linear, VarBuilder};
 
-use crate::edge_conv::batched_edge_conv;
+use crate::edge_conv::{batched_edge_conv, neighbour_edge_conv};
 use crate::layers::{glorot_linear, Pass};
+use crate::neighbourhood::{Graphs, Neighbours};
 use crate::GnnError;
 
 /// Sizes and regularisation of an ECC network.
@@ -30,20 +36,31 @@ pub struct EccConfig {
     pub layer_dropout: f64,
     /// Width of the head's hidden layer.
     pub head_hidden: usize,
+    /// The edge attribute also holds the relative offset of the centroids (neighbourhood
+    /// graphs only).
+    pub edge_offsets: bool,
 }
 
 impl EccConfig {
     /// SPEC §6.1: 64 wide, edge network 128 → 32 → 64·64, 3 layers, dropout 0.2, head 128.
     pub fn standard(in_features: usize) -> Self {
-        EccConfig { in_features, hidden: 64, edge_hidden: 32, layers: 3, layer_dropout: 0.2, head_hidden: 128 }
+        EccConfig {
+            in_features,
+            hidden: 64,
+            edge_hidden: 32,
+            layers: 3,
+            layer_dropout: 0.2,
+            head_hidden: 128,
+            edge_offsets: false,
+        }
     }
 }
 
-/// PyG `NNConv(C, C, nn, aggr='mean', root_weight=True, bias=True)` on a complete graph
-/// without self-loops, edge attribute `[h_i ‖ h_j]`.
+/// PyG `NNConv(C, C, nn, aggr='mean', root_weight=True, bias=True)` on a complete graph or
+/// neighbourhoods, without self-loops, edge attribute `[h_i ‖ h_j]` (`‖ p_j − p_i` with offsets).
 #[derive(Debug, Clone)]
 pub struct EccConv {
-    /// `nn.0`: weight `[K, 2C]`, bias `[K]`.
+    /// `nn.0`: weight `[K, 2C]` (`[K, 2C + 3]` with offsets), bias `[K]`.
     edge_in: Linear,
     /// `nn.2.weight` `[C·C, K]` and `nn.2.bias` `[C·C]`.
     edge_out_weight: Tensor,
@@ -55,12 +72,12 @@ pub struct EccConv {
 }
 
 impl EccConv {
-    fn new(channels: usize, edge_hidden: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+    fn new(channels: usize, edge_hidden: usize, edge_offsets: bool, vb: VarBuilder) -> candle_core::Result<Self> {
         let out = channels * channels;
         let bound = (6.0 / (edge_hidden + out) as f64).sqrt();
         let root_bound = (3.0 / channels as f64).sqrt(); // Glorot, as `layers::reseed` draws it
         Ok(EccConv {
-            edge_in: glorot_linear(2 * channels, edge_hidden, vb.pp("nn").pp(0))?,
+            edge_in: glorot_linear(2 * channels + if edge_offsets { 3 } else { 0 }, edge_hidden, vb.pp("nn").pp(0))?,
             edge_out_weight: vb.get_with_hints(
                 (out, edge_hidden),
                 "nn.2.weight",
@@ -77,13 +94,26 @@ impl EccConv {
         })
     }
 
-    /// `h [N, C]` → `[N, C]` over the graphs delimited by `offsets`.
-    pub fn forward(&self, h: &Tensor, offsets: &[usize]) -> candle_core::Result<Tensor> {
+    /// Whether the edge attribute holds the offsets.
+    fn edge_offsets(&self) -> bool {
+        self.edge_in.weight().dims().get(1) == Some(&(2 * self.channels + 3))
+    }
+
+    /// `h [N, C]` → `[N, C]` over `graphs`.
+    pub fn forward(&self, h: &Tensor, graphs: Graphs<'_>) -> candle_core::Result<Tensor> {
         let (n, c) = (h.dim(0)?, self.channels);
         let k = self.edge_out_weight.dim(1)?;
-        let a = self.edge_in.weight(); // [K, 2C]: target half, then source half
+        let a = self.edge_in.weight(); // [K, 2C (+3)]: target half, source half (, offset)
         let u = h.matmul(&a.narrow(1, 0, c)?.t()?)?.broadcast_add(self.edge_in.bias().expect("built with a bias"))?;
         let v = h.matmul(&a.narrow(1, c, c)?.t()?)?;
+        let (u, v) = match (graphs, self.edge_offsets()) {
+            (Graphs::NeighboursWithOffsets(_, positions), true) => {
+                let e = positions.to_dtype(h.dtype())?.matmul(&a.narrow(1, 2 * c, 3)?.t()?)?;
+                ((u - &e)?, (v + e)?)
+            }
+            (_, true) => candle_core::bail!("an ECC layer with edge offsets needs neighbourhoods and positions"),
+            (_, false) => (u, v),
+        };
         // the edge network's output bias is one more hidden unit, constant 1 (u = 1, v = 0)
         let u = Tensor::cat(&[&u, &Tensor::ones((n, 1), h.dtype(), h.device())?], 1)?;
         let v = Tensor::cat(&[&v, &Tensor::zeros((n, 1), h.dtype(), h.device())?], 1)?;
@@ -91,23 +121,46 @@ impl EccConv {
         let b = self.edge_out_weight.reshape((c, c, k))?.permute((0, 2, 1))?;
         let b = Tensor::cat(&[&b, &self.edge_out_bias.reshape((c, 1, c))?], 1)?; // [C, K+1, C]
         let p = h.matmul(&b.reshape((c, (k + 1) * c))?)?.reshape((n, k + 1, c))?;
-        let messages = batched_edge_conv(&u, &v, &p, offsets)?;
+        let messages = match graphs {
+            Graphs::Complete(offsets) => batched_edge_conv(&u, &v, &p, offsets)?,
+            Graphs::Neighbours(g) | Graphs::NeighboursWithOffsets(g, _) => neighbour_edge_conv(&u, &v, &p, g)?,
+        };
         (messages + h.matmul(&self.root.t()?)?)?.broadcast_add(&self.bias)
     }
 
-    /// The same layer as PyG computes it, one `[C, C]` matrix per edge: the reference the
-    /// fused form is tested against (small graphs only).
-    pub fn forward_composed(&self, h: &Tensor) -> candle_core::Result<Tensor> {
+    /// The same layer as PyG computes it, one `[C, C]` matrix per edge, on one complete
+    /// graph (`edges` `None`) or on neighbourhoods, with the nodes' `positions` `[N, 3]` when
+    /// the layer takes offsets: the reference the fused form is tested against (small graphs).
+    pub fn forward_composed(
+        &self,
+        h: &Tensor,
+        edges: Option<&Neighbours>,
+        positions: Option<&Tensor>,
+    ) -> candle_core::Result<Tensor> {
         let (n, c) = h.dims2()?;
         let target = h.unsqueeze(1)?.broadcast_as((n, n, c))?; // [i, j, :] = h_i
         let source = h.unsqueeze(0)?.broadcast_as((n, n, c))?; // [i, j, :] = h_j
-        let edge_attr = Tensor::cat(&[&target, &source], 2)?.reshape((n * n, 2 * c))?;
+        let mut attributes = vec![target, source.clone()];
+        if let Some(p) = positions {
+            attributes.push(p.unsqueeze(0)?.broadcast_sub(&p.unsqueeze(1)?)?); // [i, j, :] = p_j − p_i
+        }
+        let edge_attr = Tensor::cat(&attributes, 2)?;
+        let edge_attr = edge_attr.reshape((n * n, edge_attr.dim(2)?))?;
         let hidden = self.edge_in.forward(&edge_attr)?.relu()?;
         let w = hidden.matmul(&self.edge_out_weight.t()?)?.broadcast_add(&self.edge_out_bias)?;
         let w = w.reshape((n * n, c, c))?;
         let messages = source.reshape((n * n, 1, c))?.matmul(&w)?.reshape((n, n, c))?;
-        let off_diagonal = (Tensor::ones((n, n), h.dtype(), h.device())? - Tensor::eye(n, h.dtype(), h.device())?)?;
-        let mean = (messages.broadcast_mul(&off_diagonal.unsqueeze(2)?)?.sum(1)? / (n.max(2) - 1) as f64)?;
+        // which j each i averages over: every other node, or its other sources
+        let mut mask = vec![0f32; n * n];
+        for i in 0..n {
+            for j in 0..n {
+                let edge = edges.is_none_or(|g| g.of(i).contains(&(j as u32)));
+                mask[i * n + j] = f32::from(u8::from(edge && i != j));
+            }
+        }
+        let mask = Tensor::from_vec(mask, (n, n, 1), h.device())?.to_dtype(h.dtype())?;
+        let count = mask.sum(1)?.clamp(1.0, f64::INFINITY)?; // [N, 1]: a mean over nothing is 0
+        let mean = messages.broadcast_mul(&mask)?.sum(1)?.broadcast_div(&count)?;
         (mean + h.matmul(&self.root.t()?)?)?.broadcast_add(&self.bias)
     }
 }
@@ -129,7 +182,7 @@ impl EccNet {
         let mut convs = Vec::new();
         let mut norms = Vec::new();
         for k in 0..config.layers {
-            convs.push(EccConv::new(config.hidden, config.edge_hidden, vb.pp("convs").pp(k))?);
+            convs.push(EccConv::new(config.hidden, config.edge_hidden, config.edge_offsets, vb.pp("convs").pp(k))?);
             norms.push(candle_nn::batch_norm(
                 config.hidden,
                 BatchNormConfig::default(),
@@ -156,24 +209,24 @@ impl EccNet {
         &self.convs
     }
 
-    /// A batch of graphs stacked along the node axis (graph g is nodes
+    /// A batch of complete graphs stacked along the node axis (graph g is nodes
     /// `offsets[g]..offsets[g + 1]`) → one logit per node.
     pub fn forward_batch(&self, x: &Tensor, offsets: &[usize], pass: Pass<'_>) -> Result<Tensor, GnnError> {
         crate::check_features(x, self.config.in_features)?;
-        self.forward_checked(x, offsets, pass).map_err(GnnError::candle)
+        self.forward_checked(x, Graphs::Complete(offsets), pass).map_err(GnnError::candle)
     }
 
     /// [`Self::forward_batch`] on features already checked (the `Model` checks once).
     pub(crate) fn forward_checked(
         &self,
         x: &Tensor,
-        offsets: &[usize],
+        graphs: Graphs<'_>,
         mut pass: Pass<'_>,
     ) -> candle_core::Result<Tensor> {
         {
             let mut h = self.input_proj.forward(x)?;
             for (conv, norm) in self.convs.iter().zip(&self.norms) {
-                h = conv.forward(&h, offsets)?;
+                h = conv.forward(&h, graphs)?;
                 h = pass.batch_norm(norm, &h)?.relu()?;
                 h = pass.dropout(&h, self.config.layer_dropout)?;
             }
@@ -209,8 +262,8 @@ mod tests {
             EccNet::new(EccConfig::standard(16), VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu)).unwrap();
         let conv = &net.convs()[0];
         let h = Tensor::randn(0f32, 1.0, (23, 64), &Device::Cpu).unwrap();
-        let fused = conv.forward(&h, &[0, 23]).unwrap();
-        let composed = conv.forward_composed(&h).unwrap();
+        let fused = conv.forward(&h, Graphs::Complete(&[0, 23])).unwrap();
+        let composed = conv.forward_composed(&h, None, None).unwrap();
         assert!(max_abs_diff(&fused, &composed) < 1e-5, "{}", max_abs_diff(&fused, &composed));
         let w = Tensor::randn(0f32, 1.0, (23, 64), &Device::Cpu).unwrap();
         let g_fused = (fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
@@ -223,6 +276,44 @@ mod tests {
             let scale = b.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
             assert!(max_abs_diff(a, b) <= 1e-4 * scale.max(1.0), "{name}: {} (scale {scale})", max_abs_diff(a, b));
         }
+    }
+
+    /// On neighbourhoods with offsets too: the fused layer is PyG's per-edge-matrix form
+    /// restricted to the kNN edges, with `p_j − p_i` appended to each edge attribute.
+    #[test]
+    fn neighbourhood_layer_with_offsets_matches_the_per_edge_matrix_form() {
+        let varmap = VarMap::new();
+        let config = EccConfig { edge_offsets: true, ..EccConfig::standard(16) };
+        let net = EccNet::new(config, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu)).unwrap();
+        let conv = &net.convs()[1];
+        let n = 31;
+        let positions = Tensor::randn(0f32, 2.0, (n, 3), &Device::Cpu).unwrap();
+        let xyz: Vec<[f32; 3]> = positions.to_vec2::<f32>().unwrap().iter().map(|r| [r[0], r[1], r[2]]).collect();
+        let graph = std::sync::Arc::new(Neighbours::knn(&xyz, &[0, n], 7));
+        let h = Tensor::randn(0f32, 1.0, (n, 64), &Device::Cpu).unwrap();
+        let fused = conv.forward(&h, Graphs::NeighboursWithOffsets(&graph, &positions)).unwrap();
+        let composed = conv.forward_composed(&h, Some(&graph), Some(&positions)).unwrap();
+        assert!(max_abs_diff(&fused, &composed) < 1e-4, "{}", max_abs_diff(&fused, &composed));
+        // the offsets count: without them the layer's output differs
+        assert!(
+            max_abs_diff(
+                &fused,
+                &conv.forward_composed(&h, Some(&graph), Some(&positions.zeros_like().unwrap())).unwrap()
+            ) > 1e-3
+        );
+        let w = Tensor::randn(0f32, 1.0, (n, 64), &Device::Cpu).unwrap();
+        let g_fused = (fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let g_composed = (composed * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        for (name, var) in varmap.data().lock().unwrap().iter() {
+            if !name.starts_with("convs.1.") {
+                continue;
+            }
+            let (a, b) = (g_fused.get(var.as_tensor()).unwrap(), g_composed.get(var.as_tensor()).unwrap());
+            let scale = b.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            assert!(max_abs_diff(a, b) <= 1e-4 * scale.max(1.0), "{name}: {} (scale {scale})", max_abs_diff(a, b));
+        }
+        // a layer with offsets refuses graphs without positions
+        assert!(conv.forward(&h, Graphs::Neighbours(&graph)).is_err());
     }
 
     #[test]

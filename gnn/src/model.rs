@@ -71,12 +71,13 @@ pub struct ModelSpec {
     #[serde(default)]
     pub residual: bool,
     /// The graphs it was trained on: complete (the thesis's) or k-nearest neighbourhoods,
-    /// which the model builds from the nodes' centroids. Not for ECC (complete only).
+    /// which the model builds from the nodes' centroids. Not for the voxel MLP.
     #[serde(default)]
     pub edges: Edges,
-    /// Neighbourhood GATv2 only: the source's offset from the target (`p_j − p_i`, metres,
-    /// the centroid features before standardisation) as edge attributes of the attention
-    /// (PyG `GATv2Conv(edge_dim=3, fill_value=0.0)`, tensors `convs.k.lin_edge.weight`).
+    /// Neighbourhood GATv2 and ECC only: the source's offset from the target (`p_j − p_i`,
+    /// metres, the centroid features before standardisation) as edge attributes (PyG
+    /// `GATv2Conv(edge_dim=3, fill_value=0.0)`, tensors `convs.k.lin_edge.weight`; ECC's edge
+    /// network takes it after `[h_i ‖ h_j]`, `convs.k.nn.0.weight` `[32, 131]`).
     #[serde(default)]
     pub edge_offsets: bool,
 }
@@ -90,23 +91,20 @@ impl ModelSpec {
         Ok(ModelSpec { arch, window, residual: false, edges: Edges::Complete, edge_offsets: false })
     }
 
-    /// The same spec on `edges` (neighbourhoods are the GATv2 models': ECC's fused message
-    /// step is for complete graphs, and the voxel MLP passes no messages).
+    /// The same spec on `edges` (refused for the voxel MLP, which passes no messages).
     pub fn with_edges(self, edges: Edges) -> Result<Self, GnnError> {
-        if edges != Edges::Complete && matches!(self.arch, Arch::Ecc | Arch::VoxelMlp) {
+        if edges != Edges::Complete && self.arch == Arch::VoxelMlp {
             return Err(GnnError::Input(format!("{}: complete graphs only, not {edges}", self.arch)));
         }
         Ok(ModelSpec { edges, ..self })
     }
 
-    /// The same spec with relative offsets as edge attributes (GATv2 on neighbourhoods only:
-    /// the complete-graph kernel takes none).
+    /// The same spec with relative offsets as edge attributes (GATv2 and ECC on
+    /// neighbourhoods only: the complete-graph kernels take none).
     pub fn with_edge_offsets(self, edge_offsets: bool) -> Result<Self, GnnError> {
-        if edge_offsets
-            && !(matches!(self.arch, Arch::StandardGatv2 | Arch::ComplexGatv2) && self.edges != Edges::Complete)
-        {
+        if edge_offsets && (self.arch == Arch::VoxelMlp || self.edges == Edges::Complete) {
             return Err(GnnError::Input(format!(
-                "{}: edge offsets need a GATv2 model on neighbourhood graphs (knn:K)",
+                "{}: edge offsets need a GATv2 or ECC model on neighbourhood graphs (knn:K)",
                 self
             )));
         }
@@ -356,7 +354,9 @@ impl Model {
                 let config = config.with_residual(spec.residual).with_edge_offsets(spec.edge_offsets);
                 Net::Gatv2(Gatv2Net::new(config, vb)?)
             }
-            Arch::Ecc => Net::Ecc(EccNet::new(EccConfig::standard(f), vb)?),
+            Arch::Ecc => {
+                Net::Ecc(EccNet::new(EccConfig { edge_offsets: spec.edge_offsets, ..EccConfig::standard(f) }, vb)?)
+            }
             Arch::VoxelMlp => Net::Mlp(VoxelMlp::new(f, vb)?),
         })
     }
@@ -588,7 +588,7 @@ impl Model {
         };
         match &self.net {
             Net::Gatv2(n) => n.forward_checked(&x, graphs, pass),
-            Net::Ecc(n) => n.forward_checked(&x, offsets, pass),
+            Net::Ecc(n) => n.forward_checked(&x, graphs, pass),
             Net::Mlp(n) => n.forward(&x, pass),
         }
         .map_err(GnnError::candle)
@@ -690,6 +690,7 @@ mod tests {
                 .unwrap()
                 .with_edge_offsets(true)
                 .unwrap(),
+            ModelSpec::new(Arch::Ecc, 1).unwrap().with_edges(Edges::Knn(4)).unwrap().with_edge_offsets(true).unwrap(),
         ]);
         for spec in specs {
             let varmap = VarMap::new();
@@ -710,7 +711,7 @@ mod tests {
         }
     }
 
-    /// Edge offsets are a neighbourhood GATv2 setting, recorded in the file and taken from it.
+    /// Edge offsets are a neighbourhood setting (GATv2, ECC), recorded in the file and taken from it.
     #[test]
     fn edge_offsets_travel_with_the_file() {
         let plain = ModelSpec::new(Arch::StandardGatv2, 1).unwrap();
@@ -836,7 +837,10 @@ mod tests {
             write(&model.file_spec(), bad.0, bad.1);
             assert!(Model::load(&path, None, &Device::Cpu).is_err(), "{}", bad.1);
         }
-        assert!(ModelSpec::new(Arch::Ecc, 1).unwrap().with_edges(Edges::Knn(16)).is_err());
+        assert!(ModelSpec::new(Arch::VoxelMlp, 1).unwrap().with_edges(Edges::Knn(16)).is_err());
+        let ecc = ModelSpec::new(Arch::Ecc, 1).unwrap().with_edges(Edges::Knn(16)).unwrap();
+        assert!(ecc.with_edge_offsets(true).is_ok());
+        assert!(ModelSpec::new(Arch::Ecc, 1).unwrap().with_edge_offsets(true).is_err(), "offsets need neighbourhoods");
         assert!(ModelSpec::new(Arch::Ecc, 2).is_err());
         assert!(ModelSpec::new(Arch::Ecc, 1).unwrap().with_residual(true).is_err());
         let wrong = InputNorm { mean: vec![0.0; 17], std: vec![1.0; 17] };

@@ -155,6 +155,28 @@ impl Neighbours {
     pub fn of(&self, i: usize) -> &[u32] {
         &self.sources[self.starts[i]..self.starts[i + 1]]
     }
+
+    /// The same edges reversed: node j lists, in increasing order, the targets that read it
+    /// (a backward gathers a source's gradient from them instead of scattering to it).
+    pub fn transpose(&self) -> Neighbours {
+        let n = self.nodes();
+        let mut starts = vec![0usize; n + 1];
+        for &j in &self.sources {
+            starts[j as usize + 1] += 1;
+        }
+        for i in 0..n {
+            starts[i + 1] += starts[i];
+        }
+        let mut next = starts.clone();
+        let mut sources = vec![0u32; self.sources.len()];
+        for i in 0..n {
+            for &j in self.of(i) {
+                sources[next[j as usize]] = i as u32;
+                next[j as usize] += 1;
+            }
+        }
+        Neighbours { starts, sources }
+    }
 }
 
 /// The graphs of a batch as a convolution sees them.
@@ -583,6 +605,19 @@ mod tests {
 
     fn inputs(n: usize, h: usize, c: usize, dtype: DType) -> [Tensor; 3] {
         [random(&[n, h, c], 1, dtype), random(&[n, h, c], 2, dtype), random(&[h, c], 3, dtype)]
+    }
+
+    #[test]
+    fn transpose_reverses_every_edge() {
+        let graph = Neighbours::knn(&centroids(40, 9), &[0, 15, 40], 4);
+        let reversed = graph.transpose();
+        assert_eq!((reversed.nodes(), reversed.edges()), (graph.nodes(), graph.edges()));
+        for i in 0..graph.nodes() {
+            for &j in graph.of(i) {
+                assert!(reversed.of(j as usize).contains(&(i as u32)), "{i} reads {j}");
+            }
+            assert!(reversed.of(i).windows(2).all(|w| w[0] < w[1]), "targets in increasing order");
+        }
     }
 
     #[test]
