@@ -37,15 +37,16 @@ struct Dims {
     o: usize,
 }
 
-/// Work items: runs of at most [`BLOCK`] consecutive nodes of one graph, with the graph's span.
-fn blocks(offsets: &[usize]) -> Vec<(usize, usize, usize, usize)> {
+/// Work items: runs `a..b` of at most [`BLOCK`] consecutive nodes of one graph, with the
+/// graph's span `(lo, hi)`.
+fn blocks(offsets: &[usize]) -> Vec<(usize, usize, (usize, usize))> {
     let mut items = Vec::new();
     for w in offsets.windows(2) {
         let (lo, hi) = (w[0], w[1]);
         let mut a = lo;
         while a < hi {
             let b = (a + BLOCK).min(hi);
-            items.push((a, b, lo, hi));
+            items.push((a, b, (lo, hi)));
             a = b;
         }
     }
@@ -97,7 +98,7 @@ fn forward<T: Real>(offsets: &[usize], u: &[T], v: &[T], p: &[T], d: Dims) -> Ve
     let (k, o) = (d.k, d.o);
     let parts: Vec<(usize, Vec<T>)> = blocks(offsets)
         .into_par_iter()
-        .map(|(a, b, lo, hi)| {
+        .map(|(a, b, (lo, hi))| {
             // one message (K terms) in T, the sum over a graph's N sources in f64: in f32 the
             // N·K-term running sum drifted 3–7× further from a float64 reference than PyG's
             // float32 (per-edge messages, then a scatter over sources)
@@ -140,10 +141,8 @@ fn backward<T: Real>(offsets: &[usize], u: &[T], v: &[T], p: &[T], g: &[T], d: D
             *x *= s;
         }
     }
-    let items: Vec<(usize, usize, (usize, usize))> =
-        blocks(offsets).into_iter().map(|(a, b, lo, hi)| (a, b, (lo, hi))).collect();
     // every node of a source's graph reads it
-    gather_backward(items, |&(lo, hi), _| lo..hi, [u, v, p], &gs, d)
+    gather_backward(blocks(offsets), |&(lo, hi), _| lo..hi, [u, v, p], &gs, d)
 }
 
 /// The backward over blocks of sources `(a, b, what the block's targets come from)`: for each

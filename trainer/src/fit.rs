@@ -308,7 +308,7 @@ fn score(samples: &[Sample], logits: &[Vec<f32>], cut: f32, weights: &LossWeight
             let z = f64::from(*z);
             // the stable BCE of gnn::loss, in f64 on the host
             let softplus_neg = (-z.abs()).exp().ln_1p() + (-z).max(0.0);
-            loss += if *y { weights.node(true, *class) * softplus_neg } else { z + softplus_neg };
+            loss += weights.node(*y, *class) * softplus_neg + if *y { 0.0 } else { z };
             n += 1;
         }
     }
