@@ -3,7 +3,8 @@
 //! training step's forward + backward of Standard GATv2 T3 at 250 nodes, Standard GATv2 +
 //! residual T1 on complete and kNN-16 graphs (inference at 100 / 500, a training step of
 //! 16 × 320 nodes), ECC T1 on complete graphs and on kNN-16 with offsets (inference at
-//! 100 / 500), and the peak heap an
+//! 100 / 500), building the kNN-16 neighbourhoods alone at 100 / 500 nodes (every kNN forward
+//! pays it first), and the peak heap an
 //! ECC forward pass allocates at N = 500 (per-edge weight matrices would need N²·64·64 floats).
 
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -12,7 +13,9 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
 use criterion::{criterion_group, criterion_main, Criterion};
+use gnn::neighbourhood::Neighbours;
 use gnn::{training_rng, Arch, Edges, Model, ModelSpec, Pass};
+use rand::Rng;
 
 /// The system allocator, counting the bytes in use and their peak.
 struct Counting;
@@ -94,6 +97,14 @@ fn bench(c: &mut Criterion) {
             let x = Tensor::randn(0f32, 1.0, (n, 16), &dev).unwrap();
             g.bench_function(format!("{name}_forward_n{n}"), |b| b.iter(|| net.forward(&x, Pass::Eval).unwrap()));
         }
+    }
+    for n in [100usize, 500] {
+        // centroids over a 12 m × 12 m × 2 m hall, as the shipped-inference bench draws them
+        let mut rng = training_rng(n as u64);
+        let centroids: Vec<[f32; 3]> = (0..n)
+            .map(|_| [rng.random_range(-6.0..6.0), rng.random_range(-6.0..6.0), rng.random_range(0.0..2.0)])
+            .collect();
+        g.bench_function(format!("knn16_neighbourhoods_n{n}"), |b| b.iter(|| Neighbours::knn(&centroids, &[0, n], 16)));
     }
     for edges in [Edges::Complete, Edges::Knn(16)] {
         let spec = t1(Arch::StandardGatv2).with_residual(true).unwrap().with_edges(edges).unwrap();
