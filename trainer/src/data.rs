@@ -42,6 +42,8 @@ pub struct Sample {
     /// The session's layout, every generated one as `generated` (metrics are also kept per
     /// layout: a split can mix layouts a model trained on with ones it never saw).
     pub layout: Arc<str>,
+    /// Robots in the session (metrics are also kept per fleet size).
+    pub robots: usize,
 }
 
 /// The layout a session's metrics are filed under: its name, or `generated` for every
@@ -151,6 +153,7 @@ pub fn load_split(dir: &Path, split: Split, view: FeatureView) -> Result<SplitDa
                 points,
                 x,
                 layout: layout.clone(),
+                robots: session.robots,
             });
         }
     }

@@ -569,6 +569,7 @@ mod tests {
             centre_m: vec![[0.0; 3]; classes.len()],
             points: vec![1.0; classes.len()],
             layout: "t".into(),
+            robots: 2,
         };
         let samples = vec![graph(0.0), graph(5.0)];
         let refs: Vec<&Sample> = samples.iter().collect();
@@ -607,6 +608,7 @@ mod tests {
             centre_m: Vec::new(),
             points: Vec::new(),
             layout: "t".into(),
+            robots: 2,
         };
         let graphs: Vec<Sample> = [100, 100, 100, 300, 50].into_iter().map(sample).collect();
         let refs: Vec<&Sample> = graphs.iter().collect();

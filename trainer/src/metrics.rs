@@ -1,7 +1,7 @@
 //! The thesis's metrics (SPEC §6.4) over current-frame nodes: confusion matrix, accuracy,
 //! precision, recall, F1, distance accuracy, and latency summaries; and ours that tell models
 //! apart where those do not: recall per class, the false-alarm rate in the halo around real
-//! objects, and the confusion counts per layout.
+//! objects, and the confusion counts per layout and per fleet size.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -54,6 +54,9 @@ pub struct Metrics {
     /// `generated`.
     #[serde(default)]
     pub by_layout: BTreeMap<String, Confusion>,
+    /// Confusion counts per fleet size (robots in the session).
+    #[serde(default)]
+    pub by_robots: BTreeMap<usize, Confusion>,
 }
 
 /// Accumulates [`Metrics`] graph by graph.
@@ -69,6 +72,7 @@ pub struct MetricsAccumulator {
     halo: (u64, u64),
     far: (u64, u64),
     by_layout: BTreeMap<Arc<str>, Confusion>,
+    by_robots: BTreeMap<usize, Confusion>,
 }
 
 fn distance_m(a: &[f32; 3], b: &[f32; 3]) -> f32 {
@@ -81,9 +85,11 @@ impl MetricsAccumulator {
         let truth: Vec<&[f32; 3]> =
             sample.centre_m.iter().zip(&sample.y).filter(|(_, y)| **y).map(|(c, _)| c).collect();
         let layout = self.by_layout.entry(sample.layout.clone()).or_default();
+        let fleet = self.by_robots.entry(sample.robots).or_default();
         for (k, (&t, &p)) in sample.y.iter().zip(predicted).enumerate() {
             self.confusion.add(t, p);
             layout.add(t, p);
+            fleet.add(t, p);
             // an occupied voxel is its own nearest occupied one; an empty one's distance sets
             // its zone and, when called occupied, its distance accuracy
             let nearest = if t {
@@ -130,6 +136,7 @@ impl MetricsAccumulator {
             halo_false_alarm_rate: rate(self.halo),
             far_false_alarm_rate: rate(self.far),
             by_layout: self.by_layout.iter().map(|(l, c)| (l.to_string(), *c)).collect(),
+            by_robots: self.by_robots.clone(),
         }
     }
 }
@@ -181,11 +188,12 @@ mod tests {
             centre_m: centres.to_vec(),
             points: vec![1.0; y.len()],
             layout: "layout1".into(),
+            robots: 2,
         }
     }
 
     #[test]
-    fn class_recall_halo_and_layouts() {
+    fn class_recall_halo_layouts_and_fleet_sizes() {
         // a workstation voxel and a robot voxel, found and missed; empty voxels 0.5 m (halo)
         // and 2 m (far) from the workstation, one of each called occupied
         let mut s = sample(
@@ -196,6 +204,7 @@ mod tests {
         let mut acc = MetricsAccumulator::default();
         acc.add(&s, &[true, false, true, false, true, false]);
         s.layout = "generated".into();
+        s.robots = 8;
         acc.add(&s, &[true, true, false, false, false, false]);
         let m = acc.finish();
         assert_eq!(m.class_recall["workstation"], 1.0);
@@ -205,6 +214,11 @@ mod tests {
         assert_eq!(m.far_false_alarm_rate, 0.25);
         assert_eq!(m.by_layout["layout1"], Confusion { tn: 2, fp: 2, fn_: 1, tp: 1 });
         assert_eq!(m.by_layout["generated"], Confusion { tn: 4, fp: 0, fn_: 0, tp: 2 });
+        assert_eq!(m.by_robots[&2], m.by_layout["layout1"]);
+        assert_eq!(m.by_robots[&8], m.by_layout["generated"]);
+        // the counts survive test.json (integer keys)
+        let back: Metrics = serde_json::from_str(&serde_json::to_string(&m).unwrap()).unwrap();
+        assert_eq!(back, m);
     }
 
     #[test]

@@ -15,7 +15,7 @@ use crate::evaluate::{
     tune_point_threshold, DENSITY_RADIUS_M,
 };
 use crate::fit::TrainReport;
-use crate::metrics::{LatencySummary, Metrics, HALO_M};
+use crate::metrics::{Confusion, LatencySummary, Metrics, HALO_M};
 use crate::TrainError;
 
 /// The model file a training run leaves in its directory.
@@ -108,6 +108,22 @@ pub struct Row {
     pub far_false_alarm_rate: f64,
     /// F1 per layout (generated layouts together), mean over seeds.
     pub f1_by_layout: BTreeMap<String, f64>,
+    /// F1 per fleet size (robots in the session), mean over the seeds that have it (results
+    /// from before it was kept have none).
+    pub f1_by_robots: BTreeMap<usize, f64>,
+}
+
+/// The mean F1 per key over the results that hold the key.
+fn mean_f1<'a, K: Ord + Clone + 'a>(maps: impl Iterator<Item = &'a BTreeMap<K, Confusion>>) -> BTreeMap<K, f64> {
+    let mut sums: BTreeMap<K, (f64, f64)> = BTreeMap::new();
+    for map in maps {
+        for (k, c) in map {
+            let (sum, n) = sums.entry(k.clone()).or_default();
+            *sum += c.f1();
+            *n += 1.0;
+        }
+    }
+    sums.into_iter().map(|(k, (sum, n))| (k, sum / n)).collect()
 }
 
 impl Row {
@@ -142,13 +158,9 @@ impl Row {
             }
         }
         let mut class_recall: BTreeMap<String, f64> = BTreeMap::new();
-        let mut by_layout: BTreeMap<String, f64> = BTreeMap::new();
         for (m, _, _) in results {
             for (class, recall) in &m.class_recall {
                 *class_recall.entry(class.clone()).or_default() += recall / n;
-            }
-            for (layout, c) in &m.by_layout {
-                *by_layout.entry(layout.clone()).or_default() += c.f1() / n;
             }
         }
         Row {
@@ -167,7 +179,8 @@ impl Row {
             class_recall,
             halo_false_alarm_rate: mean(&|m| m.halo_false_alarm_rate),
             far_false_alarm_rate: mean(&|m| m.far_false_alarm_rate),
-            f1_by_layout: by_layout,
+            f1_by_layout: mean_f1(results.iter().map(|(m, _, _)| &m.by_layout)),
+            f1_by_robots: mean_f1(results.iter().map(|(m, _, _)| &m.by_robots)),
         }
     }
 }
@@ -476,15 +489,22 @@ pub fn markdown(report: &EvalReport) -> String {
 fn breakdown(report: &EvalReport) -> String {
     let layouts: std::collections::BTreeSet<&String> = report.rows.iter().flat_map(|r| r.f1_by_layout.keys()).collect();
     let classes: std::collections::BTreeSet<&String> = report.rows.iter().flat_map(|r| r.class_recall.keys()).collect();
+    // a split of one fleet size has nothing to break down
+    let fleets: std::collections::BTreeSet<usize> =
+        report.rows.iter().flat_map(|r| r.f1_by_robots.keys().copied()).collect();
+    let fleets: Vec<usize> = if fleets.len() > 1 { fleets.into_iter().collect() } else { Vec::new() };
     let mut head = String::from("| window | model |");
     for l in &layouts {
         head += &format!(" F1 {l} |");
+    }
+    for n in &fleets {
+        head += &format!(" F1 {n} robots |");
     }
     for c in &classes {
         head += &format!(" recall {c} |");
     }
     head += &format!(" false alarms ≤ {HALO_M} m of an object | beyond |\n");
-    let columns = 2 + layouts.len() + classes.len() + 2;
+    let columns = 2 + layouts.len() + fleets.len() + classes.len() + 2;
     let mut s = format!("\n{head}|{}\n", " --- |".repeat(columns));
     let pct = |v: Option<&f64>| v.map_or("–".into(), |v| format!("{:.1} %", 100.0 * v));
     for r in &report.rows {
@@ -492,13 +512,17 @@ fn breakdown(report: &EvalReport) -> String {
         for l in &layouts {
             s += &format!(" {} |", pct(r.f1_by_layout.get(*l)));
         }
+        for n in &fleets {
+            s += &format!(" {} |", pct(r.f1_by_robots.get(n)));
+        }
         for c in &classes {
             s += &format!(" {} |", pct(r.class_recall.get(*c)));
         }
         s += &format!(" {} | {} |\n", pct(Some(&r.halo_false_alarm_rate)), pct(Some(&r.far_false_alarm_rate)));
     }
     s += &format!(
-        "\nF1 per layout: the test split's sessions by layout, every generated layout together. False alarms: the \
+        "\nF1 per layout: the test split's sessions by layout, every generated layout together; per fleet size: by \
+         the robots in the session (– for results kept before it was measured). False alarms: the \
          share of unoccupied voxels called occupied, within {HALO_M} m of an occupied voxel of the same frame (the \
          halo, where ghosts gather) and farther.\n"
     );

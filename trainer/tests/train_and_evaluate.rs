@@ -115,6 +115,9 @@ fn training_learns_checkpoints_and_evaluates() {
     assert!(all.class_recall.values().all(|r| *r == 1.0) && all.class_recall.contains_key("boundary"));
     assert_eq!(all.by_layout.keys().collect::<Vec<_>>(), ["generated"]);
     assert_eq!(all.by_layout["generated"], all.confusion);
+    // and its two robots, read from the manifest
+    assert_eq!(all.by_robots.keys().collect::<Vec<_>>(), [&2]);
+    assert_eq!(all.by_robots[&2], all.confusion);
     let t = tune_point_threshold(&val_data.samples);
     assert!(point_threshold(&test_data.samples, t).f1 > 0.0);
     // the density baseline counts a voxel's own points and its neighbours' within 0.3 m
