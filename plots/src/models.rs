@@ -92,7 +92,7 @@ pub fn training_plots(dir: &Path, report: &TrainReport) -> Result<Vec<String>, P
     Ok(written)
 }
 
-/// A short label for a row name ("standard-gatv2 residual T1 single-robot" → "Std+res 1-robot").
+/// A short label for a row name ("standard-gatv2 residual T1 knn:16 +offsets" → "Std+res k16+off").
 fn short_name(name: &str, window: usize) -> String {
     name.replace(&format!(" T{window}"), "")
         .replace("standard-gatv2", "Std")
@@ -101,6 +101,9 @@ fn short_name(name: &str, window: usize) -> String {
         .replace("voxel-mlp", "MLP")
         .replace(" residual", "+res")
         .replace(" single-robot", " 1-robot")
+        .replace(" knn:", " k")
+        .replace(" +offsets", "+off")
+        .replace(" shards", "sh")
 }
 
 /// eval-f1.png: test F1 of every trained model (mean, ± sd over seeds as whiskers, the value
@@ -110,7 +113,10 @@ pub fn eval_plot(path: &Path, rows: &[Row]) -> Result<String, PlotError> {
     windows.dedup();
     let lowest = rows.iter().map(|r| r.f1.0).fold(1.0f64, f64::min);
     let bottom = ((lowest - 0.05) * 20.0).floor().max(0.0) / 20.0;
-    draw_png(path, (760 * windows.len().max(1) as u32, 560), |root| {
+    // a panel widens with its bars, so their labels never overlap
+    let most = windows.iter().map(|w| rows.iter().filter(|r| r.window == *w && r.seeds > 0).count()).max();
+    let panel = (110 * most.unwrap_or(0) as u32).max(760);
+    draw_png(path, (panel * windows.len().max(1) as u32, 560), |root| {
         for (area, w) in root.split_evenly((1, windows.len().max(1))).iter().zip(&windows) {
             let models: Vec<&Row> = rows.iter().filter(|r| r.window == *w && r.seeds > 0).collect();
             let baseline =
