@@ -18,6 +18,7 @@ use cpml_system::summary::{resident_mib, summarise, DemoRun, DemoSummary};
 use cpml_system::sweep::metrics::ClockWatch;
 use cpml_system::{LinkSpec, Network, RunningSystem, System, SystemSpec};
 use cpml_world::Layout;
+use fusion_core::graph::FeatureSet;
 use fusion_server::config::FusionServerConfig;
 use robot_agent::config::{AgentConfig, CodecName};
 
@@ -80,7 +81,8 @@ pub struct DemoArgs {
 }
 
 /// The server's configuration for the demo's flags. A fleet of other than two robots gets the
-/// robot-count-free features and the model shipped for them (or `--model`, trained on them).
+/// robot-count-free features and the model shipped for them (or `--model`, trained on them);
+/// a `--model` trained on those features gets them for two robots too.
 fn server_config(args: &DemoArgs) -> anyhow::Result<FusionServerConfig> {
     let robots = args.session.robots;
     let mut config = FusionServerConfig {
@@ -88,7 +90,7 @@ fn server_config(args: &DemoArgs) -> anyhow::Result<FusionServerConfig> {
         robots: (1..=robots).collect(),
         ..Default::default()
     };
-    config.graph.features = fusion_core::graph::FeatureSet::shipped_for(robots as usize);
+    config.graph.features = FeatureSet::shipped_for(robots as usize);
     if let Some(file) = &args.model {
         let m = &mut config.model;
         m.file = file.display().to_string();
@@ -97,6 +99,13 @@ fn server_config(args: &DemoArgs) -> anyhow::Result<FusionServerConfig> {
         m.residual = args.model_residual.then_some(true);
         m.edges = args.model_edges.map(|e| e.to_string());
         m.edge_offsets = args.model_edge_offsets.then_some(true);
+        // the demo has no graph.features to set: the file's own features decide
+        let origin = file.display().to_string();
+        let bytes = std::fs::read(file).with_context(|| format!("--model {origin}"))?;
+        let fleet = FeatureSet::Fleet.model_name(robots as usize);
+        if gnn::ModelFileSpec::read(&bytes, &origin)?.is_some_and(|spec| spec.features == fleet) {
+            config.graph.features = FeatureSet::Fleet;
+        }
     }
     config.model.enabled &= !args.no_model;
     // the graphs are of the model's window
@@ -365,5 +374,44 @@ fn print_summary(s: &DemoSummary) {
     }
     if let Some(p) = &s.png {
         println!("fused frame drawn to {}", p.display());
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        demo: DemoArgs,
+    }
+
+    fn config(flags: &[&str]) -> anyhow::Result<FusionServerConfig> {
+        server_config(&Cli::try_parse_from(std::iter::once("demo").chain(flags.iter().copied()))?.demo)
+    }
+
+    #[test]
+    fn a_model_trained_on_fleet_features_gets_them_for_two_robots_too() {
+        let dir = std::env::temp_dir().join(format!("cpml-demo-features-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let (fleet, two_robot) = (dir.join("fleet.safetensors"), dir.join("two-robot.safetensors"));
+        std::fs::write(&fleet, fusion_server::occupancy::SHIPPED_FLEET_MODEL).unwrap();
+        std::fs::write(&two_robot, fusion_server::occupancy::SHIPPED_MODEL).unwrap();
+        let path = |p: &std::path::Path| p.display().to_string();
+        assert_eq!(config(&["--robots", "2"]).unwrap().graph.features, FeatureSet::PerRobot);
+        let c = config(&["--robots", "2", "--model", &path(&fleet)]).unwrap();
+        assert_eq!(c.graph.features, FeatureSet::Fleet);
+        assert_eq!(
+            config(&["--robots", "2", "--model", &path(&two_robot)]).unwrap().graph.features,
+            FeatureSet::PerRobot
+        );
+        // a per-robot file cannot serve four robots: refused before anything starts
+        let e = format!("{:#}", config(&["--robots", "4", "--model", &path(&two_robot)]).unwrap_err());
+        assert!(e.contains("spec-5.5-two-robot"), "{e}");
+        let e = format!("{:#}", config(&["--robots", "2", "--model", &path(&dir.join("missing"))]).unwrap_err());
+        assert!(e.contains("missing"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
