@@ -99,18 +99,16 @@ fn server_config(args: &DemoArgs) -> anyhow::Result<FusionServerConfig> {
         m.residual = args.model_residual.then_some(true);
         m.edges = args.model_edges.map(|e| e.to_string());
         m.edge_offsets = args.model_edge_offsets.then_some(true);
-        // the demo has no graph.features to set: the file's own features decide
-        let origin = file.display().to_string();
-        let bytes = std::fs::read(file).with_context(|| format!("--model {origin}"))?;
-        let fleet = FeatureSet::Fleet.model_name(robots as usize);
-        if gnn::ModelFileSpec::read(&bytes, &origin)?.is_some_and(|spec| spec.features == fleet) {
-            config.graph.features = FeatureSet::Fleet;
-        }
     }
     config.model.enabled &= !args.no_model;
-    // the graphs are of the model's window
-    if let Some(spec) = config.model.spec(config.graph.features).context("--model")? {
+    // the graphs are of the model's window, and of its features when the file was trained on
+    // the fleet ones (the demo has no graph.features to set)
+    if let Some((spec, stored)) = config.model.spec(config.graph.features).context("--model")? {
         config.graph.window = spec.window;
+        let fleet = FeatureSet::Fleet.model_name(robots as usize);
+        if stored.is_some_and(|s| s.features == fleet) {
+            config.graph.features = FeatureSet::Fleet;
+        }
     }
     let core = config.core_config()?;
     config.model.load(&core.graph, core.robots.len())?; // a bad model file fails before anything starts

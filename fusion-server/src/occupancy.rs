@@ -94,9 +94,10 @@ impl ModelConfig {
     }
 
     /// What the model is (the file's spec, checked against the settings) without building
-    /// it, or `None` when disabled: e.g. to build graphs of its window; `features` chooses
-    /// the shipped model.
-    pub fn spec(&self, features: FeatureSet) -> Result<Option<ModelSpec>, ConfigError> {
+    /// it, with what the file itself records (`None` for a file without metadata), or `None`
+    /// when disabled: e.g. to build graphs of its window and features; `features` chooses the
+    /// shipped model.
+    pub fn spec(&self, features: FeatureSet) -> Result<Option<(ModelSpec, Option<ModelFileSpec>)>, ConfigError> {
         if !self.enabled {
             return Ok(None);
         }
@@ -109,7 +110,9 @@ impl ModelConfig {
             file => (std::fs::read(file).map_err(|e| invalid(format!("{file}: {e}")))?.into(), file),
         };
         let stored = ModelFileSpec::read(&bytes, origin).map_err(|e| invalid(e.to_string()))?;
-        ModelFileSpec::resolve(stored.as_ref(), self.expected()?, origin).map(Some).map_err(|e| invalid(e.to_string()))
+        let spec =
+            ModelFileSpec::resolve(stored.as_ref(), self.expected()?, origin).map_err(|e| invalid(e.to_string()))?;
+        Ok(Some((spec, stored)))
     }
 
     /// Loads the model, or `None` when disabled; errors name the field. The file's own spec
