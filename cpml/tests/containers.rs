@@ -332,19 +332,24 @@ fn a_split_hall_in_containers_serves_one_map_from_either_router_and_fails_over()
     stack.wait_healthy(&services(&names, &[1, 2, 3, 4]), Duration::from_secs(150));
     let (west_port, east_port) = (stack.ports[0].1, stack.ports[1].1);
 
-    // both servers answer, each for its region, with every robot's clock known
+    // both servers answer, each for its region, with every robot's clock known and a map
+    // snapshot on disk (written every 5 s once the map changed: a kill before the first one
+    // leaves nothing to restore)
     let all_stats = || stack.stats_of(&["stats", "--all", "--json"], &names);
     let deadline = Instant::now() + Duration::from_secs(60);
     let mut stats = all_stats();
     let fused = |s: &Value| {
         s.as_array().is_some_and(|a| {
             a.len() == 2
-                && a.iter()
-                    .all(|s| counter(s, "paired_frames") >= 100 && s["clocks"].as_array().map_or(0, Vec::len) == 4)
+                && a.iter().all(|s| {
+                    counter(s, "paired_frames") >= 100
+                        && s["clocks"].as_array().map_or(0, Vec::len) == 4
+                        && counter(s, "map_snapshots") >= 1
+                })
         })
     };
     while !fused(&stats) {
-        assert!(Instant::now() < deadline, "two servers did not fuse four robots within 60 s: {stats}");
+        assert!(Instant::now() < deadline, "two servers did not fuse four robots and snapshot within 60 s: {stats}");
         std::thread::sleep(Duration::from_millis(500));
         stats = all_stats();
     }
