@@ -65,10 +65,10 @@ pub struct DemoArgs {
     /// --model has residual GATv2 convolutions (with --model-arch and --model-window).
     #[arg(long, requires = "model")]
     model_residual: bool,
-    /// Graph edges of --model, complete or knn:K (with --model-arch and --model-window).
+    /// Graph edges of --model, complete, knn:K or radius:R[:K] (with --model-arch and --model-window).
     #[arg(long, requires = "model", value_parser = clap::builder::ValueParser::new(|s: &str| s.parse::<gnn::Edges>()))]
     model_edges: Option<gnn::Edges>,
-    /// --model takes edge offsets (with --model-edges knn:K).
+    /// --model takes edge offsets (with --model-edges knn:K or radius:R).
     #[arg(long, requires = "model")]
     model_edge_offsets: bool,
     /// Run no model (graph summaries only).

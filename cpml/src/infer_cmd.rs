@@ -21,8 +21,9 @@ pub struct ModelArgs {
     /// definition, see docs/models.md).
     #[arg(long)]
     pub residual: bool,
-    /// Graph edges: complete (the thesis's) or knn:K (each node's K nearest nodes by centroid
-    /// and itself; the GATv2 and ECC models).
+    /// Graph edges: complete (the thesis's), knn:K (each node's K nearest nodes by centroid
+    /// and itself) or radius:R[:K] (the nodes within R metres, at most K = 32 of them, nearest
+    /// first, and itself); neighbourhoods for the GATv2 and ECC models.
     #[arg(long, default_value = "complete", value_parser = clap::builder::ValueParser::new(|s: &str| s.parse::<Edges>()))]
     pub edges: Edges,
     /// Neighbourhood GATv2 or ECC: the sources' offsets from the target (metres) as edge
@@ -58,11 +59,11 @@ pub struct ModelCheckArgs {
     /// Residual GATv2 convolutions (with --arch and --window).
     #[arg(long)]
     pub residual: bool,
-    /// Graph edges (with --arch and --window): complete or knn:K. A file that says its own
+    /// Graph edges (with --arch and --window): complete, knn:K or radius:R[:K]. A file that says its own
     /// edges is checked against this only when it names neighbourhoods.
     #[arg(long, value_parser = clap::builder::ValueParser::new(|s: &str| s.parse::<Edges>()))]
     pub edges: Option<Edges>,
-    /// The sources' relative offsets as edge attributes (with --edges knn:K).
+    /// The sources' relative offsets as edge attributes (with --edges knn:K or radius:R).
     #[arg(long)]
     pub edge_offsets: bool,
 }

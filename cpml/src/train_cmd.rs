@@ -137,6 +137,9 @@ pub fn run_train(args: TrainArgs) -> anyhow::Result<()> {
         val_data.samples.len(),
         train_data.manifest.pos_weight
     );
+    if let Some(sizes) = trainer::data::neighbourhood_sizes(&val_data.samples, spec.edges) {
+        eprintln!("{}, validation graphs: {sizes}", spec.edges);
+    }
     let bar = ProgressBar::new(0).with_style(
         ProgressStyle::with_template("epoch {prefix} {bar:30} {pos}/{len} steps loss {msg} [{elapsed} / {eta}]")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),

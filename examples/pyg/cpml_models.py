@@ -3,9 +3,9 @@
 Train here, export with `export.py`, run in CPML (`cpml infer`, the fusion server). The Rust
 definitions are in `gnn/src/`; the state-dict names and shapes are listed in `docs/models.md`.
 Graphs are complete (each node attends to / receives from every other node; the thesis's) or,
-for GATv2 and ECC, kNN neighbourhoods of the centroids (`knn_edge_index`, the same rule as
-CPML's `edges = "knn:K"`), optionally with the sources' offsets as edge attributes
-(`edge_offsets`).
+for GATv2 and ECC, neighbourhoods of the centroids (`knn_edge_index` and `radius_edge_index`,
+the same rules as CPML's `edges = "knn:K"` and `"radius:R:K"`; `edge_index` takes the text),
+optionally with the sources' offsets as edge attributes (`edge_offsets`).
 GATv2 adds the self-loops itself; ECC uses its root weight for the node itself.
 """
 
@@ -39,6 +39,51 @@ def knn_edge_index(pos: torch.Tensor, k: int) -> torch.Tensor:
     nearest = torch.sort(d, dim=1, stable=True).indices[:, :k]
     dst = torch.arange(n).repeat_interleave(k)
     return torch.stack([nearest.reshape(-1), dst])
+
+
+def radius_edge_index(pos: torch.Tensor, radius_mm: int, max_neighbours: int) -> torch.Tensor:
+    """Edges j → i from the nodes within radius_mm / 1000 metres of i (boundary included), at
+    most max_neighbours of them, nearest first with ties to the lower index (CPML's rule; PyG's
+    `radius_graph(max_num_neighbors)` keeps an arbitrary subset)."""
+    n = pos.shape[0]
+    d = ((pos[:, None, :] - pos[None, :, :]) ** 2).sum(-1)
+    d.fill_diagonal_(float("inf"))
+    k = min(max_neighbours, n - 1)
+    nearest = torch.sort(d, dim=1, stable=True)
+    # the squared radius in float32, as CPML compares it
+    r = torch.tensor(radius_mm, dtype=torch.float32) / torch.tensor(1000.0, dtype=torch.float32)
+    within = nearest.values[:, :k] <= r * r
+    dst = torch.arange(n)[:, None].expand(n, k)
+    return torch.stack([nearest.indices[:, :k][within], dst[within]])
+
+
+def parse_edges(text: str):
+    """CPML's `edges` text: `complete` → None, `knn:K` → ("knn", K), `radius:R[:K]` →
+    ("radius", R in millimetres, K; 32 when not given). ValueError otherwise."""
+    kind, _, rest = text.partition(":")
+    if text == "complete":
+        return None
+    if kind == "knn" and rest.isdigit() and 1 <= int(rest) <= 256:
+        return ("knn", int(rest))
+    if kind == "radius":
+        r, _, k = rest.partition(":")
+        k = k or "32"
+        try:
+            r_mm = round(float(r) * 1000.0)
+        except ValueError:
+            r_mm = 0
+        if 1 <= r_mm <= 50_000 and k.isdigit() and 1 <= int(k) <= 256:
+            return ("radius", r_mm, int(k))
+    raise ValueError(f"{text!r}: expected complete, knn:K or radius:R[:K]")
+
+
+def edge_index(pos: torch.Tensor, edges) -> torch.Tensor:
+    """The edges of a graph with centroids `pos` for `parse_edges`'s result."""
+    if edges is None:
+        return complete_edge_index(pos.shape[0])
+    if edges[0] == "knn":
+        return knn_edge_index(pos, edges[1])
+    return radius_edge_index(pos, edges[1], edges[2])
 
 
 def edge_offsets(pos: torch.Tensor, edge_index: torch.Tensor) -> torch.Tensor:

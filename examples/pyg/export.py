@@ -2,7 +2,7 @@
 
     pip install torch torch_geometric safetensors
     python examples/pyg/export.py --arch standard-gatv2 --window 3 --out model.safetensors \
-        [--residual] [--edges knn:16 [--edge-offsets]] [--state trained.pt] \
+        [--residual] [--edges knn:16|radius:0.5 [--edge-offsets]] [--state trained.pt] \
         [--graph graph.json --logits expected.json] [--input-norm norm.json] [--threshold 0.3]
 
 Then `cpml infer --arch standard-gatv2 --window 3 [--residual] [--edges knn:16 [--edge-offsets]]
@@ -22,27 +22,17 @@ import json
 import torch
 from safetensors.torch import save_file
 
-from cpml_models import CENTROID, build, complete_edge_index, edge_offsets, knn_edge_index
-
-
-def parse_edges(s: str):
-    """`complete` → None, `knn:K` → K."""
-    if s == "complete":
-        return None
-    kind, _, k = s.partition(":")
-    if kind != "knn" or not k.isdigit() or int(k) < 1:
-        raise argparse.ArgumentTypeError(f"{s!r}: expected complete or knn:K")
-    return int(k)
+from cpml_models import CENTROID, build, edge_index, edge_offsets, parse_edges
 
 
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--arch", required=True, choices=["standard-gatv2", "complex-gatv2", "ecc", "voxel-mlp"])
     p.add_argument("--residual", action="store_true", help="GATv2Conv(residual=True)")
-    p.add_argument("--edges", type=parse_edges, default=None, metavar="complete|knn:K",
-                   help="graph edges: complete (default) or each node's K nearest by centroid (GATv2, ECC)")
+    p.add_argument("--edges", type=parse_edges, default=None, metavar="complete|knn:K|radius:R[:K]",
+                   help="graph edges: complete (default), each node's K nearest by centroid, or the nodes within R metres (at most K, nearest first; GATv2, ECC)")
     p.add_argument("--edge-offsets", action="store_true",
-                   help="the sources' offsets as edge attributes (GATv2Conv(edge_dim=3, fill_value=0.0); ECC: appended to the edge network's input; needs --edges knn:K)")
+                   help="the sources' offsets as edge attributes (GATv2Conv(edge_dim=3, fill_value=0.0); ECC: appended to the edge network's input; needs --edges knn:K or radius:R)")
     p.add_argument("--input-norm", help='JSON {"mean": [...], "std": [...]} to store with the weights')
     p.add_argument("--threshold", type=float, help="decision threshold on the probability to store")
     p.add_argument("--window", type=int, default=3, choices=[1, 3, 5])
@@ -55,15 +45,15 @@ def main():
     a = p.parse_args()
 
     if a.edge_offsets and a.edges is None:
-        p.error("--edge-offsets needs --edges knn:K")
+        p.error("--edge-offsets needs --edges knn:K or radius:R")
     torch.manual_seed(a.seed)
     model = build(a.arch, a.window, a.residual, a.edge_offsets)
     features = 16 if a.window == 1 else 17
     x = torch.rand(a.nodes, features)
     x[:, CENTROID] *= 5.0  # centroids a few metres apart, as in a hall
     pos = x[:, CENTROID]
-    edge_index = complete_edge_index(a.nodes) if a.edges is None else knn_edge_index(pos, a.edges)
-    edge_attr = edge_offsets(pos, edge_index) if a.edge_offsets else None
+    edges = edge_index(pos, a.edges)
+    edge_attr = edge_offsets(pos, edges) if a.edge_offsets else None
     extra = {}
     if a.input_norm:
         with open(a.input_norm) as f:
@@ -76,14 +66,14 @@ def main():
         model.load_state_dict(torch.load(a.state))
     else:
         model.train()
-        model(x, edge_index, edge_attr)  # moves the running statistics
+        model(x, edges, edge_attr)  # moves the running statistics
     model.eval()
     with torch.no_grad():
         inputs = x
         if "input_norm.mean" in extra:
             inputs = (x - extra["input_norm.mean"]) / extra["input_norm.std"]
         # the neighbourhoods and offsets come from the raw centroids, as in CPML
-        logits = model(inputs, edge_index, edge_attr)
+        logits = model(inputs, edges, edge_attr)
     # safetensors wants contiguous tensors; num_batches_tracked (int64) is kept, CPML ignores it
     tensors = {k: v.contiguous() for k, v in model.state_dict().items()}
     tensors.update(extra)

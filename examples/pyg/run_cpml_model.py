@@ -16,20 +16,19 @@ import json
 import torch
 from safetensors import safe_open
 
-from cpml_models import CENTROID, build, complete_edge_index, edge_offsets, knn_edge_index
+from cpml_models import CENTROID, build, edge_index, edge_offsets, parse_edges
 
 
 def load(path: str):
-    """The PyG module for a CPML file, its edges (None = complete, else K), whether it takes
-    edge offsets, and its input standardisation (mean, std) or None."""
+    """The PyG module for a CPML file, its edges (`parse_edges`), whether it takes edge
+    offsets, and its input standardisation (mean, std) or None."""
     with safe_open(path, "pt") as f:
         meta = (f.metadata() or {}).get("cpml.model")
         if meta is None:
             raise SystemExit(f"{path}: no cpml.model metadata (a PyG file: give it to cpml, not here)")
         spec = json.loads(meta)
         tensors = {k: f.get_tensor(k) for k in f.keys()}
-    edges = spec.get("edges", "complete")
-    k = None if edges == "complete" else int(edges.split(":")[1])
+    edges = parse_edges(spec.get("edges", "complete"))
     offsets = bool(spec.get("edge_offsets", False))
     model = build(spec["arch"], spec["window"], spec.get("residual", False), offsets)
     norm = None
@@ -41,7 +40,7 @@ def load(path: str):
     missing = [m for m in missing if not m.endswith("num_batches_tracked")]
     if missing or unexpected:
         raise SystemExit(f"{path}: names do not match the PyG module: missing {missing}, unexpected {unexpected}")
-    return model.eval(), k, offsets, norm
+    return model.eval(), edges, offsets, norm
 
 
 def main():
@@ -51,7 +50,7 @@ def main():
     p.add_argument("--nodes", type=int, help="first write a random graph of this many nodes to --graph")
     p.add_argument("--seed", type=int, default=1)
     a = p.parse_args()
-    model, k, offsets, norm = load(a.model)
+    model, edges, offsets, norm = load(a.model)
     if a.nodes:
         torch.manual_seed(a.seed)
         features = model.input_proj.in_features
@@ -63,11 +62,11 @@ def main():
     with open(a.graph) as f:
         x = torch.tensor(json.load(f)["x"], dtype=torch.float32)
     pos = x[:, CENTROID]
-    edge_index = complete_edge_index(x.shape[0]) if k is None else knn_edge_index(pos, k)
-    edge_attr = edge_offsets(pos, edge_index) if offsets else None
+    graph = edge_index(pos, edges)
+    edge_attr = edge_offsets(pos, graph) if offsets else None
     inputs = x if norm is None else (x - norm[0]) / norm[1]
     with torch.no_grad():
-        logits = model(inputs, edge_index, edge_attr)
+        logits = model(inputs, graph, edge_attr)
     print(json.dumps({"logits": logits.tolist()}))
 
 

@@ -47,10 +47,10 @@ pub struct ModelConfig {
     /// GATv2 with residual convolutions; a check, or for a file that does not say, what it is
     /// (default false).
     pub residual: Option<bool>,
-    /// Graph edges, `complete` or `knn:K`; a check when it names neighbourhoods, or for a file
+    /// Graph edges, `complete`, `knn:K` or `radius:R[:K]`; a check when it names neighbourhoods, or for a file
     /// that does not say, what it is (default complete).
     pub edges: Option<String>,
-    /// Relative offsets as edge attributes (with `edges = "knn:K"`), likewise.
+    /// Relative offsets as edge attributes (with `edges = "knn:K"` or `"radius:R"`), likewise.
     pub edge_offsets: Option<bool>,
     /// Decision threshold on the probability (default: the file's, else 0.5).
     pub threshold: Option<f64>,

@@ -7,7 +7,7 @@ use candle_nn::VarMap;
 use crate::ecc::{EccConfig, EccNet};
 use crate::gatv2::{Gatv2Config, Gatv2Net};
 use crate::layers::Pass;
-use crate::neighbourhood::{Edges, Graphs, Neighbours, CENTROID_COLUMN};
+use crate::neighbourhood::{Edges, Graphs, CENTROID_COLUMN};
 use crate::GnnError;
 
 /// The architectures of SPEC §6.1.
@@ -104,7 +104,7 @@ impl ModelSpec {
     pub fn with_edge_offsets(self, edge_offsets: bool) -> Result<Self, GnnError> {
         if edge_offsets && (self.arch == Arch::VoxelMlp || self.edges == Edges::Complete) {
             return Err(GnnError::Input(format!(
-                "{}: edge offsets need a GATv2 or ECC model on neighbourhood graphs (knn:K)",
+                "{}: edge offsets need a GATv2 or ECC model on neighbourhood graphs (knn:K or radius:R)",
                 self
             )));
         }
@@ -561,15 +561,16 @@ impl Model {
         crate::check_features(x, self.in_features())?;
         let neighbours = match self.spec.edges {
             Edges::Complete => None,
-            Edges::Knn(k) => {
+            edges => {
                 let n = x.dim(0).map_err(GnnError::candle)?;
-                crate::kernels::check_offsets("knn", offsets, n).map_err(|e| GnnError::Input(e.to_string()))?;
+                crate::kernels::check_offsets("neighbourhoods", offsets, n)
+                    .map_err(|e| GnnError::Input(e.to_string()))?;
                 let centroids = x
                     .narrow(1, CENTROID_COLUMN, 3)
                     .and_then(|c| c.to_dtype(candle_core::DType::F32)?.to_vec2::<f32>())
                     .map_err(GnnError::candle)?;
                 let centroids: Vec<[f32; 3]> = centroids.iter().map(|r| [r[0], r[1], r[2]]).collect();
-                Some(std::sync::Arc::new(Neighbours::knn(&centroids, offsets, usize::from(k))))
+                edges.neighbours(&centroids, offsets).map(std::sync::Arc::new)
             }
         };
         // offsets are metres between centroids: taken before standardisation, like the kNN

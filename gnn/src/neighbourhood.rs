@@ -1,8 +1,9 @@
-//! Neighbourhood graphs: each node attends to its k nearest nodes (and itself) instead of to
-//! every node of its graph, so a layer costs O(N·k) instead of O(N²).
+//! Neighbourhood graphs: each node attends to its k nearest nodes, or to the nodes within a
+//! radius (and itself), instead of to every node of its graph, so a layer costs O(N·k) instead
+//! of O(N²).
 //!
-//! - [`Edges`]: the graph construction a model was trained with (`complete`, the thesis's, or
-//!   `knn:K`), recorded in its file.
+//! - [`Edges`]: the graph construction a model was trained with (`complete`, the thesis's,
+//!   `knn:K` or `radius:R[:K]`), recorded in its file.
 //! - [`Neighbours`]: the sources of every target node in CSR form, built from the nodes'
 //!   centroids (SPEC §5.5 features 3–5, metres in the global frame) within each graph of a
 //!   batch, so the same graphs serve complete and neighbourhood models.
@@ -28,16 +29,54 @@ pub enum Edges {
     Complete,
     /// Its `k` nearest nodes by centroid distance, and itself.
     Knn(u16),
+    /// The nodes whose centroid lies within `radius_mm` of its own (boundary included), at
+    /// most `max` of them, nearest first, and itself. The cap bounds a node's cost where
+    /// voxels crowd (a workstation can put a hundred within half a metre); PyG's
+    /// `radius_graph(max_num_neighbors)` keeps an arbitrary subset instead.
+    Radius {
+        /// Radius, millimetres (whole, so a spec compares and hashes exactly).
+        radius_mm: u32,
+        /// Most neighbours kept besides itself.
+        max: u16,
+    },
 }
 
-/// Largest k a neighbourhood takes.
+/// Largest k a neighbourhood takes (nearest or within a radius).
 pub const MAX_K: u16 = 256;
+/// Largest radius, millimetres: beyond a hall's size every graph is complete.
+pub const MAX_RADIUS_MM: u32 = 50_000;
+/// Neighbours a radius keeps when `radius:R` does not say (PyG's `max_num_neighbors`).
+pub const DEFAULT_RADIUS_MAX: u16 = 32;
+
+impl Edges {
+    /// Most sources a node gets besides itself (`None`: the complete graph, no bound).
+    pub fn max_sources(self) -> Option<usize> {
+        match self {
+            Edges::Complete => None,
+            Edges::Knn(k) | Edges::Radius { max: k, .. } => Some(usize::from(k)),
+        }
+    }
+
+    /// The neighbourhoods of a batch's graphs (graph g = nodes `offsets[g]..offsets[g+1]`)
+    /// from the nodes' centroids; `None` for complete graphs.
+    pub fn neighbours(self, centroids: &[[f32; 3]], offsets: &[usize]) -> Option<Neighbours> {
+        match self {
+            Edges::Complete => None,
+            Edges::Knn(k) => Some(Neighbours::knn(centroids, offsets, usize::from(k))),
+            Edges::Radius { radius_mm, max } => {
+                Some(Neighbours::radius(centroids, offsets, radius_mm as f32 / 1000.0, usize::from(max)))
+            }
+        }
+    }
+}
 
 impl std::fmt::Display for Edges {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             Edges::Complete => f.write_str("complete"),
             Edges::Knn(k) => write!(f, "knn:{k}"),
+            // the cap is always written, so a file keeps its meaning if the default changes
+            Edges::Radius { radius_mm, max } => write!(f, "radius:{}:{max}", f64::from(*radius_mm) / 1000.0),
         }
     }
 }
@@ -45,13 +84,32 @@ impl std::fmt::Display for Edges {
 impl std::str::FromStr for Edges {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, String> {
-        let bad = || format!("{s:?}: expected complete or knn:K (1 ≤ K ≤ {MAX_K})");
+        let bad = || {
+            format!(
+                "{s:?}: expected complete, knn:K or radius:R[:K] (1 ≤ K ≤ {MAX_K}; R in metres, \
+                 0 < R ≤ {}, whole millimetres)",
+                MAX_RADIUS_MM / 1000
+            )
+        };
+        let k = |k: &str| k.parse::<u16>().ok().filter(|k| (1..=MAX_K).contains(k)).ok_or_else(bad);
         match s.split_once(':') {
             None if s == "complete" => Ok(Edges::Complete),
-            Some(("knn", k)) => match k.parse::<u16>() {
-                Ok(k) if (1..=MAX_K).contains(&k) => Ok(Edges::Knn(k)),
-                _ => Err(bad()),
-            },
+            Some(("knn", n)) => Ok(Edges::Knn(k(n)?)),
+            Some(("radius", rest)) => {
+                let (r, max) = match rest.split_once(':') {
+                    Some((r, n)) => (r, k(n)?),
+                    None => (rest, DEFAULT_RADIUS_MAX),
+                };
+                let r_m: f64 = r.parse().map_err(|_| bad())?;
+                let radius_mm = (r_m * 1000.0).round();
+                // whole millimetres, so the text and the stored value say the same
+                if !(radius_mm >= 1.0 && radius_mm <= f64::from(MAX_RADIUS_MM))
+                    || (r_m * 1000.0 - radius_mm).abs() > 1e-6
+                {
+                    return Err(bad());
+                }
+                Ok(Edges::Radius { radius_mm: radius_mm as u32, max })
+            }
             _ => Err(bad()),
         }
     }
@@ -86,6 +144,17 @@ impl Neighbours {
     /// by Euclidean distance between `centroids`, plus itself; ties go to the lower index, so
     /// the result depends on the graphs alone. A graph of at most k + 1 nodes is complete.
     pub fn knn(centroids: &[[f32; 3]], offsets: &[usize], k: usize) -> Neighbours {
+        Self::nearest(centroids, offsets, k, u32::MAX)
+    }
+
+    /// Each node's nodes of its graph within `radius_m` (boundary included), at most `max`
+    /// of them, nearest first with ties to the lower index, plus itself.
+    pub fn radius(centroids: &[[f32; 3]], offsets: &[usize], radius_m: f32, max: usize) -> Neighbours {
+        Self::nearest(centroids, offsets, max, (radius_m * radius_m).to_bits())
+    }
+
+    /// The `k` nearest candidates whose squared distance's bits are at most `limit_bits`.
+    fn nearest(centroids: &[[f32; 3]], offsets: &[usize], k: usize, limit_bits: u32) -> Neighbours {
         let n = centroids.len();
         // coordinates apart, so a row of distances is one vectorised loop
         let axis = |a: usize| centroids.iter().map(|c| c[a]).collect::<Vec<f32>>();
@@ -106,6 +175,9 @@ impl Neighbours {
                     },
                 ));
                 keys.swap_remove(i - lo);
+                if limit_bits != u32::MAX {
+                    keys.retain(|&key| (key >> 32) as u32 <= limit_bits);
+                }
                 // selecting the k smallest, then sorting those, is linear in the graph; a
                 // sorted insertion per candidate was 3.6-4x slower at 100-500 nodes
                 let m = k.min(keys.len());
@@ -125,7 +197,7 @@ impl Neighbours {
             .collect();
         let mut starts = Vec::with_capacity(n + 1);
         starts.push(0);
-        let mut sources = Vec::with_capacity(n * (k + 1));
+        let mut sources = Vec::with_capacity(rows.iter().map(Vec::len).sum());
         for r in rows {
             sources.extend(r);
             starts.push(sources.len());
@@ -639,14 +711,82 @@ mod tests {
     }
 
     #[test]
+    fn radius_takes_the_nearest_within_the_radius_up_to_the_cap() {
+        // on a line: 0, 0.3, 0.5, 0.9 (graph one), 5 (graph two, alone)
+        let c: Vec<[f32; 3]> = [0.0, 0.3, 0.5, 0.9, 5.0].iter().map(|&x| [x, 0.0, 0.0]).collect();
+        let g = Neighbours::radius(&c, &[0, 4, 5], 0.5, 8);
+        assert_eq!(g.of(0), [0, 1, 2], "the boundary is inside");
+        assert_eq!(g.of(1), [1, 2, 0]);
+        assert_eq!(g.of(3), [3, 2]);
+        assert_eq!(g.of(4), [4], "a node with nobody near has itself only");
+        assert_eq!(Neighbours::radius(&c, &[0, 4, 5], 0.5, 1).of(1), [1, 2], "the cap keeps the nearest");
+        // against filtering and sorting every candidate, with repeated positions and a cap
+        // that binds for some nodes only
+        let mut c = centroids(80, 12);
+        c[9] = c[2];
+        c[10] = c[2];
+        for (r, cap) in [(1.5f32, 2usize), (2.5, 6), (30.0, 200)] {
+            let g = Neighbours::radius(&c, &[0, 30, 80], r, cap);
+            let mut capped = 0;
+            for i in 0..80 {
+                let (lo, hi) = if i < 30 { (0, 30) } else { (30, 80) };
+                let d = |j: usize| {
+                    let [a, b, z] = [0, 1, 2].map(|k| c[j][k] - c[i][k]);
+                    a * a + b * b + z * z
+                };
+                let mut near: Vec<usize> = (lo..hi).filter(|&j| j != i && d(j) <= r * r).collect();
+                near.sort_by(|&a, &b| d(a).total_cmp(&d(b)).then(a.cmp(&b)));
+                capped += usize::from(near.len() > cap);
+                let expected: Vec<u32> =
+                    std::iter::once(i).chain(near.into_iter().take(cap)).map(|j| j as u32).collect();
+                assert_eq!(g.of(i), expected, "node {i}, radius {r}");
+            }
+            if r < 3.0 {
+                assert!(capped > 0 && capped < 80, "the cap binds for some nodes: {capped}");
+            }
+        }
+        // a radius beyond the graphs with a cap beyond their size: the kNN graph of every node
+        assert_eq!(Neighbours::radius(&c, &[0, 30, 80], 100.0, 200), Neighbours::knn(&c, &[0, 30, 80], 200));
+    }
+
+    #[test]
     fn edges_parse_and_print() {
         assert_eq!("knn:16".parse::<Edges>(), Ok(Edges::Knn(16)));
         assert_eq!("complete".parse::<Edges>(), Ok(Edges::Complete));
         assert_eq!(Edges::Knn(8).to_string(), "knn:8");
-        for bad in ["knn:0", "knn:", "knn:999", "radius:0.5", "full"] {
-            assert!(bad.parse::<Edges>().unwrap_err().contains("expected complete or knn:K"), "{bad}");
+        let half_metre = Edges::Radius { radius_mm: 500, max: DEFAULT_RADIUS_MAX };
+        assert_eq!("radius:0.5".parse::<Edges>(), Ok(half_metre));
+        assert_eq!(half_metre.to_string(), "radius:0.5:32", "the cap is written out");
+        assert_eq!("radius:0.5:32".parse::<Edges>(), Ok(half_metre));
+        assert_eq!("radius:1.25:64".parse::<Edges>(), Ok(Edges::Radius { radius_mm: 1250, max: 64 }));
+        assert_eq!(
+            Edges::Radius { radius_mm: 1, max: 1 }.to_string().parse::<Edges>(),
+            Ok(Edges::Radius { radius_mm: 1, max: 1 })
+        );
+        for bad in [
+            "knn:0",
+            "knn:",
+            "knn:999",
+            "full",
+            "radius:",
+            "radius:0",
+            "radius:-0.5",
+            "radius:NaN",
+            "radius:inf",
+            "radius:0.0005",
+            "radius:0.5:0",
+            "radius:0.5:300",
+            "radius:51",
+            "radius:0.5:16:1",
+        ] {
+            let e = bad.parse::<Edges>().unwrap_err();
+            assert!(e.contains("expected complete, knn:K or radius:R[:K]"), "{bad}: {e}");
         }
         assert_eq!(serde_json::to_string(&Edges::Knn(16)).unwrap(), "\"knn:16\"");
+        assert_eq!(
+            serde_json::from_str::<Edges>("\"radius:0.3:16\"").unwrap(),
+            Edges::Radius { radius_mm: 300, max: 16 }
+        );
     }
 
     #[test]
@@ -711,6 +851,34 @@ mod tests {
                 let (a, b) = (gf.get(v).unwrap(), gc.get(v).unwrap());
                 assert!(max_abs_diff(a, b) < 1e-9, "gradient {k} differs by {}", max_abs_diff(a, b));
             }
+        }
+    }
+
+    #[test]
+    fn the_fused_op_matches_the_reference_on_radius_graphs_with_lone_nodes() {
+        let (n, h, c) = (30, 2, 3);
+        // a tight cluster of eight in a sparse hall
+        let mut p = centroids(n, 21);
+        for i in 1..8 {
+            p[i] = [p[0][0] + 0.01 * i as f32, p[0][1], p[0][2]];
+        }
+        let graph = Arc::new(Neighbours::radius(&p, &[0, 12, n], 1.2, 5));
+        let degrees: Vec<usize> = (0..n).map(|i| graph.of(i).len()).collect();
+        assert!(degrees.contains(&1) && degrees.contains(&6), "lone and capped nodes: {degrees:?}");
+        let op = CompleteGatv2 { negative_slope: 0.2, dropout: 0.3, seed: Some(4) };
+        let vars = inputs(n, h, c, DType::F64).map(|t| Var::from_tensor(&t).unwrap());
+        let t = vars.each_ref().map(|v| v.as_tensor().clone());
+        let fused = neighbour_gatv2(&t[0], &t[1], &t[2], op, &graph).unwrap();
+        let composed =
+            neighbour_gatv2_composed(&t[0], &t[1], &t[2], 0.2, &graph, None, Some(&mask(&op, n, h, DType::F64)))
+                .unwrap();
+        assert!(max_abs_diff(&fused, &composed) < 1e-10, "forward differs");
+        let w = random(&[n, h, c], 9, DType::F64);
+        let gf = (fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let gc = (composed * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        for (k, v) in vars.iter().enumerate() {
+            let (a, b) = (gf.get(v).unwrap(), gc.get(v).unwrap());
+            assert!(max_abs_diff(a, b) < 1e-9, "gradient {k} differs by {}", max_abs_diff(a, b));
         }
     }
 

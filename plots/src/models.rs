@@ -92,7 +92,8 @@ pub fn training_plots(dir: &Path, report: &TrainReport) -> Result<Vec<String>, P
     Ok(written)
 }
 
-/// A short label for a row name ("standard-gatv2 residual T1 knn:16 +offsets" → "Std+res k16+off").
+/// A short label for a row name ("standard-gatv2 residual T1 knn:16 +offsets" → "Std+res k16+off",
+/// "radius:0.6:32" → "r0.6:32").
 fn short_name(name: &str, window: usize) -> String {
     name.replace(&format!(" T{window}"), "")
         .replace("standard-gatv2", "Std")
@@ -102,6 +103,7 @@ fn short_name(name: &str, window: usize) -> String {
         .replace(" residual", "+res")
         .replace(" single-robot", " 1-robot")
         .replace(" knn:", " k")
+        .replace(" radius:", " r")
         .replace(" +offsets", "+off")
         .replace(" shards", "sh")
 }

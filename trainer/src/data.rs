@@ -74,6 +74,60 @@ impl SplitData {
     }
 }
 
+/// How many sources besides itself every node of `samples` gets on `edges`: what a
+/// neighbourhood model costs and sees on this data (a radius's count follows the voxels'
+/// density). `None` for complete graphs or no nodes.
+pub fn neighbourhood_sizes(samples: &[Sample], edges: gnn::Edges) -> Option<NeighbourhoodSizes> {
+    let cap = edges.max_sources()?;
+    let mut sizes: Vec<usize> = Vec::new();
+    for s in samples.iter().filter(|s| s.nodes > 0) {
+        let width = s.x.len() / s.nodes;
+        let column = gnn::neighbourhood::CENTROID_COLUMN;
+        let centroids: Vec<[f32; 3]> =
+            s.x.chunks_exact(width).map(|r| [r[column], r[column + 1], r[column + 2]]).collect();
+        let graph = edges.neighbours(&centroids, &[0, s.nodes])?;
+        sizes.extend((0..s.nodes).map(|i| graph.of(i).len() - 1));
+    }
+    sizes.sort_unstable();
+    let q = |p: f64| cpml_stats::quantile(&sizes, p);
+    Some(NeighbourhoodSizes {
+        mean: sizes.iter().sum::<usize>() as f64 / sizes.len().max(1) as f64,
+        p50: q(0.5)?,
+        p99: q(0.99)?,
+        at_cap: sizes.iter().filter(|&&n| n == cap).count() as f64 / sizes.len() as f64,
+        cap,
+    })
+}
+
+/// Sources per node (itself not counted) over a split's graphs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NeighbourhoodSizes {
+    /// Mean.
+    pub mean: f64,
+    /// Median.
+    pub p50: usize,
+    /// 99th percentile.
+    pub p99: usize,
+    /// Share of nodes that reach the cap (k, or the radius's most).
+    pub at_cap: f64,
+    /// The cap.
+    pub cap: usize,
+}
+
+impl std::fmt::Display for NeighbourhoodSizes {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "sources per node mean {:.1}, p50 {}, p99 {}; {:.1} % of nodes at the cap of {}",
+            self.mean,
+            self.p50,
+            self.p99,
+            100.0 * self.at_cap,
+            self.cap
+        )
+    }
+}
+
 /// Where a manifest's features hold the point counts and what the robots share.
 struct CountFeatures {
     /// Per-robot counts (`count_robot*`), or the one total (`count_total`, fleet features).
@@ -195,5 +249,43 @@ impl Batch {
             current: Tensor::from_vec(current, n_current, device)?,
             y: Tensor::from_vec(y, n_current, device)?,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample(xs: &[f32]) -> Sample {
+        // 16 features, the centroid's x in column 3
+        let x = xs.iter().flat_map(|&c| (0..16).map(move |f| if f == 3 { c } else { 0.0 })).collect();
+        let n = xs.len();
+        Sample {
+            x,
+            nodes: n,
+            current: n,
+            y: vec![false; n],
+            class: vec![0; n],
+            centre_m: vec![[0.0; 3]; n],
+            points: vec![0.0; n],
+            layout: "layout1".into(),
+            robots: 2,
+        }
+    }
+
+    #[test]
+    fn neighbourhood_sizes_count_sources_and_the_cap() {
+        // on a line: 0, 0.2, 0.4, 3 and a graph of its own at 0
+        let samples = [sample(&[0.0, 0.2, 0.4, 3.0]), sample(&[0.0])];
+        let radius = "radius:0.3:1".parse().unwrap();
+        let sizes = neighbourhood_sizes(&samples, radius).unwrap();
+        // sources: 1, 1 (capped from 2), 1, 0, 0
+        assert_eq!((sizes.mean, sizes.p50, sizes.p99, sizes.cap), (0.6, 1, 1, 1));
+        assert_eq!(sizes.at_cap, 0.6);
+        let knn = neighbourhood_sizes(&samples, gnn::Edges::Knn(2)).unwrap();
+        assert_eq!((knn.mean, knn.at_cap), (1.6, 0.8), "a graph of one node has no sources");
+        assert!(neighbourhood_sizes(&samples, gnn::Edges::Complete).is_none());
+        assert!(neighbourhood_sizes(&[], gnn::Edges::Knn(2)).is_none());
+        assert!(sizes.to_string().contains("60.0 % of nodes at the cap of 1"), "{sizes}");
     }
 }
