@@ -789,31 +789,37 @@ mod tests {
         );
     }
 
+    /// The fused op against the dense reference on `graph`, forward (both forwards) and the
+    /// gradients of all three inputs, in f64.
+    fn check_against_composed(graph: &Arc<Neighbours>, h: usize, c: usize, op: CompleteGatv2) {
+        let n = graph.nodes();
+        let vars = inputs(n, h, c, DType::F64).map(|t| Var::from_tensor(&t).unwrap());
+        let mask = op.seed.map(|_| mask(&op, n, h, DType::F64));
+        let t = vars.each_ref().map(|v| v.as_tensor().clone());
+        let fused = neighbour_gatv2(&t[0], &t[1], &t[2], op, graph).unwrap();
+        let composed = neighbour_gatv2_composed(&t[0], &t[1], &t[2], 0.2, graph, None, mask.as_ref()).unwrap();
+        assert!(max_abs_diff(&fused, &composed) < 1e-10, "forward differs");
+        // inputs without gradients take the forward that keeps no attention
+        let plain = t.each_ref().map(|t| t.detach());
+        let inference = neighbour_gatv2(&plain[0], &plain[1], &plain[2], op, graph).unwrap();
+        assert!(!inference.track_op() && fused.track_op());
+        assert_eq!(max_abs_diff(&fused, &inference), 0.0, "the two forwards differ");
+        // a weighted sum so every output element has its own gradient
+        let w = random(&[n, h, c], 9, DType::F64);
+        let gf = (fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let gc = (composed * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        for (k, v) in vars.iter().enumerate() {
+            let (a, b) = (gf.get(v).unwrap(), gc.get(v).unwrap());
+            assert!(max_abs_diff(a, b) < 1e-9, "gradient {k} differs by {}", max_abs_diff(a, b));
+        }
+    }
+
     #[test]
     fn the_fused_op_matches_the_composed_reference_forward_and_backward() {
-        let (n, h, c) = (23, 2, 5);
-        let graph = Arc::new(Neighbours::knn(&centroids(n, 7), &[0, 15, n], 4));
+        let graph = Arc::new(Neighbours::knn(&centroids(23, 7), &[0, 15, 23], 4));
         let train = CompleteGatv2 { negative_slope: 0.2, dropout: 0.3, seed: Some(11) };
         for op in [CompleteGatv2::eval(0.2), train] {
-            let vars = inputs(n, h, c, DType::F64).map(|t| Var::from_tensor(&t).unwrap());
-            let mask = op.seed.map(|_| mask(&op, n, h, DType::F64));
-            let t = vars.each_ref().map(|v| v.as_tensor().clone());
-            let fused = neighbour_gatv2(&t[0], &t[1], &t[2], op, &graph).unwrap();
-            let composed = neighbour_gatv2_composed(&t[0], &t[1], &t[2], 0.2, &graph, None, mask.as_ref()).unwrap();
-            assert!(max_abs_diff(&fused, &composed) < 1e-10, "forward differs");
-            // inputs without gradients take the forward that keeps no attention
-            let plain = t.each_ref().map(|t| t.detach());
-            let inference = neighbour_gatv2(&plain[0], &plain[1], &plain[2], op, &graph).unwrap();
-            assert!(!inference.track_op() && fused.track_op());
-            assert_eq!(max_abs_diff(&fused, &inference), 0.0, "the two forwards differ");
-            // a weighted sum so every output element has its own gradient
-            let w = random(&[n, h, c], 9, DType::F64);
-            let gf = (fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
-            let gc = (composed * &w).unwrap().sum_all().unwrap().backward().unwrap();
-            for (k, v) in vars.iter().enumerate() {
-                let (a, b) = (gf.get(v).unwrap(), gc.get(v).unwrap());
-                assert!(max_abs_diff(a, b) < 1e-9, "gradient {k} differs by {}", max_abs_diff(a, b));
-            }
+            check_against_composed(&graph, 2, 5, op);
         }
     }
 
@@ -865,21 +871,7 @@ mod tests {
         let graph = Arc::new(Neighbours::radius(&p, &[0, 12, n], 1.2, 5));
         let degrees: Vec<usize> = (0..n).map(|i| graph.of(i).len()).collect();
         assert!(degrees.contains(&1) && degrees.contains(&6), "lone and capped nodes: {degrees:?}");
-        let op = CompleteGatv2 { negative_slope: 0.2, dropout: 0.3, seed: Some(4) };
-        let vars = inputs(n, h, c, DType::F64).map(|t| Var::from_tensor(&t).unwrap());
-        let t = vars.each_ref().map(|v| v.as_tensor().clone());
-        let fused = neighbour_gatv2(&t[0], &t[1], &t[2], op, &graph).unwrap();
-        let composed =
-            neighbour_gatv2_composed(&t[0], &t[1], &t[2], 0.2, &graph, None, Some(&mask(&op, n, h, DType::F64)))
-                .unwrap();
-        assert!(max_abs_diff(&fused, &composed) < 1e-10, "forward differs");
-        let w = random(&[n, h, c], 9, DType::F64);
-        let gf = (fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
-        let gc = (composed * &w).unwrap().sum_all().unwrap().backward().unwrap();
-        for (k, v) in vars.iter().enumerate() {
-            let (a, b) = (gf.get(v).unwrap(), gc.get(v).unwrap());
-            assert!(max_abs_diff(a, b) < 1e-9, "gradient {k} differs by {}", max_abs_diff(a, b));
-        }
+        check_against_composed(&graph, h, c, CompleteGatv2 { negative_slope: 0.2, dropout: 0.3, seed: Some(4) });
     }
 
     #[test]

@@ -96,6 +96,7 @@ pub fn neighbourhood_sizes(samples: &[Sample], edges: gnn::Edges) -> Option<Neig
         p99: q(0.99)?,
         at_cap: sizes.iter().filter(|&&n| n == cap).count() as f64 / sizes.len() as f64,
         cap,
+        alone: sizes.iter().take_while(|&&n| n == 0).count() as f64 / sizes.len() as f64,
     })
 }
 
@@ -112,18 +113,21 @@ pub struct NeighbourhoodSizes {
     pub at_cap: f64,
     /// The cap.
     pub cap: usize,
+    /// Share of nodes with no source but themselves (nobody within a radius).
+    pub alone: f64,
 }
 
 impl std::fmt::Display for NeighbourhoodSizes {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "sources per node mean {:.1}, p50 {}, p99 {}; {:.1} % of nodes at the cap of {}",
+            "sources per node mean {:.1}, p50 {}, p99 {}; {:.1} % of nodes at the cap of {}, {:.1} % with none",
             self.mean,
             self.p50,
             self.p99,
             100.0 * self.at_cap,
-            self.cap
+            self.cap,
+            100.0 * self.alone
         )
     }
 }
@@ -281,11 +285,11 @@ mod tests {
         let sizes = neighbourhood_sizes(&samples, radius).unwrap();
         // sources: 1, 1 (capped from 2), 1, 0, 0
         assert_eq!((sizes.mean, sizes.p50, sizes.p99, sizes.cap), (0.6, 1, 1, 1));
-        assert_eq!(sizes.at_cap, 0.6);
+        assert_eq!((sizes.at_cap, sizes.alone), (0.6, 0.4));
         let knn = neighbourhood_sizes(&samples, gnn::Edges::Knn(2)).unwrap();
-        assert_eq!((knn.mean, knn.at_cap), (1.6, 0.8), "a graph of one node has no sources");
+        assert_eq!((knn.mean, knn.at_cap, knn.alone), (1.6, 0.8, 0.2), "a graph of one node has no sources");
         assert!(neighbourhood_sizes(&samples, gnn::Edges::Complete).is_none());
         assert!(neighbourhood_sizes(&[], gnn::Edges::Knn(2)).is_none());
-        assert!(sizes.to_string().contains("60.0 % of nodes at the cap of 1"), "{sizes}");
+        assert!(sizes.to_string().contains("60.0 % of nodes at the cap of 1, 40.0 % with none"), "{sizes}");
     }
 }
