@@ -838,6 +838,16 @@ mod tests {
             write(&model.file_spec(), bad.0, bad.1);
             assert!(Model::load(&path, None, &Device::Cpu).is_err(), "{}", bad.1);
         }
+        // a radius model likewise, its cap written out; a radius the file cannot mean is refused
+        let radius = spec.with_edges("radius:0.5".parse().unwrap()).unwrap().with_edge_offsets(true).unwrap();
+        let model = Model::fresh(radius, &VarMap::new(), Some(&norm), &Device::Cpu).unwrap();
+        model.save(&path).unwrap();
+        let back = Model::load(&path, None, &Device::Cpu).unwrap();
+        assert_eq!(back.spec().to_string(), "standard-gatv2 (residual) T1 radius:0.5:32 +offsets");
+        let (a, b) = (model.forward(&x, Pass::Eval).unwrap(), back.forward(&x, Pass::Eval).unwrap());
+        assert_eq!(a.to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap());
+        write(&model.file_spec(), "\"edges\":\"radius:0.5:32\"", "\"edges\":\"radius:-1\"");
+        assert!(Model::load(&path, None, &Device::Cpu).is_err(), "a negative radius");
         assert!(ModelSpec::new(Arch::VoxelMlp, 1).unwrap().with_edges(Edges::Knn(16)).is_err());
         let ecc = ModelSpec::new(Arch::Ecc, 1).unwrap().with_edges(Edges::Knn(16)).unwrap();
         assert!(ecc.with_edge_offsets(true).is_ok());

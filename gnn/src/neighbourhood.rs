@@ -153,7 +153,8 @@ impl Neighbours {
         Self::nearest(centroids, offsets, max, (radius_m * radius_m).to_bits())
     }
 
-    /// The `k` nearest candidates whose squared distance's bits are at most `limit_bits`.
+    /// The `k` nearest candidates whose squared distance's bits are at most `limit_bits`
+    /// (`u32::MAX`: every candidate, the kNN).
     fn nearest(centroids: &[[f32; 3]], offsets: &[usize], k: usize, limit_bits: u32) -> Neighbours {
         let n = centroids.len();
         // coordinates apart, so a row of distances is one vectorised loop
