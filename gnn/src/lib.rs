@@ -76,6 +76,10 @@ pub enum GnnError {
     /// The input graph is unusable.
     #[error("graph: {0}")]
     Input(String),
+    /// A model spec is not one that exists (a window, graph option or variant the
+    /// architecture does not have).
+    #[error("model spec: {0}")]
+    Spec(String),
     /// A tensor operation failed.
     #[error("tensor: {0}")]
     Tensor(String),

@@ -86,7 +86,7 @@ impl ModelSpec {
     /// Checks the window.
     pub fn new(arch: Arch, window: usize) -> Result<Self, GnnError> {
         if ![1, 3, 5].contains(&window) {
-            return Err(GnnError::Input(format!("window {window}: models exist for windows 1, 3 and 5")));
+            return Err(GnnError::Spec(format!("window {window}: models exist for windows 1, 3 and 5")));
         }
         Ok(ModelSpec { arch, window, residual: false, edges: Edges::Complete, edge_offsets: false })
     }
@@ -94,7 +94,7 @@ impl ModelSpec {
     /// The same spec on `edges` (refused for the voxel MLP, which passes no messages).
     pub fn with_edges(self, edges: Edges) -> Result<Self, GnnError> {
         if edges != Edges::Complete && self.arch == Arch::VoxelMlp {
-            return Err(GnnError::Input(format!("{}: complete graphs only, not {edges}", self.arch)));
+            return Err(GnnError::Spec(format!("{}: complete graphs only, not {edges}", self.arch)));
         }
         Ok(ModelSpec { edges, ..self })
     }
@@ -103,7 +103,7 @@ impl ModelSpec {
     /// neighbourhoods only: the complete-graph kernels take none).
     pub fn with_edge_offsets(self, edge_offsets: bool) -> Result<Self, GnnError> {
         if edge_offsets && (self.arch == Arch::VoxelMlp || self.edges == Edges::Complete) {
-            return Err(GnnError::Input(format!(
+            return Err(GnnError::Spec(format!(
                 "{}: edge offsets need a GATv2 or ECC model on neighbourhood graphs (knn:K or radius:R)",
                 self
             )));
@@ -114,7 +114,7 @@ impl ModelSpec {
     /// The same spec with residual GATv2 convolutions (refused for the other architectures).
     pub fn with_residual(self, residual: bool) -> Result<Self, GnnError> {
         if residual && !matches!(self.arch, Arch::StandardGatv2 | Arch::ComplexGatv2) {
-            return Err(GnnError::Input(format!("{}: only the GATv2 models have a residual variant", self.arch)));
+            return Err(GnnError::Spec(format!("{}: only the GATv2 models have a residual variant", self.arch)));
         }
         Ok(ModelSpec { residual, ..self })
     }
@@ -137,10 +137,10 @@ impl ModelSpec {
                     .with_edge_offsets(edge_offsets)?,
             )),
             (None, None) if edges.is_some() || edge_offsets => {
-                Err(GnnError::Input("give the architecture and the window with the edges".into()))
+                Err(GnnError::Spec("give the architecture and the window with the edges".into()))
             }
             (None, None) => Ok(None),
-            _ => Err(GnnError::Input("give the architecture and the window together, or neither".into())),
+            _ => Err(GnnError::Spec("give the architecture and the window together, or neither".into())),
         }
     }
 
@@ -370,7 +370,7 @@ impl Model {
     ) -> Result<Model, GnnError> {
         if let Some(n) = input_norm {
             if n.mean.len() != spec.in_features() || n.std.len() != spec.in_features() {
-                return Err(GnnError::Input(format!(
+                return Err(GnnError::Spec(format!(
                     "input normalisation for {} features; {spec} takes {}",
                     n.mean.len(),
                     spec.in_features()
