@@ -117,7 +117,7 @@ pub fn eval_plot(path: &Path, rows: &[Row]) -> Result<String, PlotError> {
     let bottom = ((lowest - 0.05) * 20.0).floor().max(0.0) / 20.0;
     // a panel widens with its bars, so their labels never overlap
     let most = windows.iter().map(|w| rows.iter().filter(|r| r.window == *w && r.seeds > 0).count()).max();
-    let panel = (110 * most.unwrap_or(0) as u32).max(760);
+    let panel = (140 * most.unwrap_or(0) as u32).max(760);
     draw_png(path, (panel * windows.len().max(1) as u32, 560), |root| {
         for (area, w) in root.split_evenly((1, windows.len().max(1))).iter().zip(&windows) {
             let models: Vec<&Row> = rows.iter().filter(|r| r.window == *w && r.seeds > 0).collect();
