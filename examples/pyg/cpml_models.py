@@ -27,34 +27,35 @@ CENTROID = slice(3, 6)
 """The node features that hold the voxel's centroid (metres, before any standardisation)."""
 
 
-def knn_edge_index(pos: torch.Tensor, k: int) -> torch.Tensor:
+def _nearest_edge_index(pos: torch.Tensor, k: int, max_sq_dist=None) -> torch.Tensor:
     """Edges j → i from each node's k nearest other nodes by Euclidean distance of `pos`, ties
-    to the lower index (CPML's rule; PyG's `knn_graph` breaks ties by its own search order).
-    A graph of at most k + 1 nodes is complete."""
+    to the lower index, keeping only those within `max_sq_dist` (float32) when given: the one
+    rule behind CPML's kNN and radius neighbourhoods."""
     n = pos.shape[0]
     d = ((pos[:, None, :] - pos[None, :, :]) ** 2).sum(-1)
     d.fill_diagonal_(float("inf"))
     k = min(k, n - 1)
     # a stable sort keeps equal distances in index order
-    nearest = torch.sort(d, dim=1, stable=True).indices[:, :k]
-    dst = torch.arange(n).repeat_interleave(k)
-    return torch.stack([nearest.reshape(-1), dst])
+    nearest = torch.sort(d, dim=1, stable=True)
+    keep = torch.ones(n, k, dtype=torch.bool) if max_sq_dist is None else nearest.values[:, :k] <= max_sq_dist
+    dst = torch.arange(n)[:, None].expand(n, k)
+    return torch.stack([nearest.indices[:, :k][keep], dst[keep]])
+
+
+def knn_edge_index(pos: torch.Tensor, k: int) -> torch.Tensor:
+    """Edges j → i from each node's k nearest other nodes by Euclidean distance of `pos`, ties
+    to the lower index (CPML's rule; PyG's `knn_graph` breaks ties by its own search order).
+    A graph of at most k + 1 nodes is complete."""
+    return _nearest_edge_index(pos, k)
 
 
 def radius_edge_index(pos: torch.Tensor, radius_mm: int, max_neighbours: int) -> torch.Tensor:
     """Edges j → i from the nodes within radius_mm / 1000 metres of i (boundary included), at
     most max_neighbours of them, nearest first with ties to the lower index (CPML's rule; PyG's
     `radius_graph(max_num_neighbors)` keeps an arbitrary subset)."""
-    n = pos.shape[0]
-    d = ((pos[:, None, :] - pos[None, :, :]) ** 2).sum(-1)
-    d.fill_diagonal_(float("inf"))
-    k = min(max_neighbours, n - 1)
-    nearest = torch.sort(d, dim=1, stable=True)
     # the squared radius in float32, as CPML compares it
     r = torch.tensor(radius_mm, dtype=torch.float32) / torch.tensor(1000.0, dtype=torch.float32)
-    within = nearest.values[:, :k] <= r * r
-    dst = torch.arange(n)[:, None].expand(n, k)
-    return torch.stack([nearest.indices[:, :k][within], dst[within]])
+    return _nearest_edge_index(pos, max_neighbours, r * r)
 
 
 def parse_edges(text: str):

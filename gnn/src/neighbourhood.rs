@@ -144,18 +144,18 @@ impl Neighbours {
     /// by Euclidean distance between `centroids`, plus itself; ties go to the lower index, so
     /// the result depends on the graphs alone. A graph of at most k + 1 nodes is complete.
     pub fn knn(centroids: &[[f32; 3]], offsets: &[usize], k: usize) -> Neighbours {
-        Self::nearest(centroids, offsets, k, u32::MAX)
+        Self::nearest(centroids, offsets, k, None)
     }
 
     /// Each node's nodes of its graph within `radius_m` (boundary included), at most `max`
     /// of them, nearest first with ties to the lower index, plus itself.
     pub fn radius(centroids: &[[f32; 3]], offsets: &[usize], radius_m: f32, max: usize) -> Neighbours {
-        Self::nearest(centroids, offsets, max, (radius_m * radius_m).to_bits())
+        Self::nearest(centroids, offsets, max, Some((radius_m * radius_m).to_bits()))
     }
 
-    /// The `k` nearest candidates whose squared distance's bits are at most `limit_bits`
-    /// (`u32::MAX`: every candidate, the kNN).
-    fn nearest(centroids: &[[f32; 3]], offsets: &[usize], k: usize, limit_bits: u32) -> Neighbours {
+    /// The `k` nearest candidates, of those whose squared distance's bits are at most
+    /// `limit_bits` when given (a radius).
+    fn nearest(centroids: &[[f32; 3]], offsets: &[usize], k: usize, limit_bits: Option<u32>) -> Neighbours {
         let n = centroids.len();
         // coordinates apart, so a row of distances is one vectorised loop
         let axis = |a: usize| centroids.iter().map(|c| c[a]).collect::<Vec<f32>>();
@@ -176,8 +176,8 @@ impl Neighbours {
                     },
                 ));
                 keys.swap_remove(i - lo);
-                if limit_bits != u32::MAX {
-                    keys.retain(|&key| (key >> 32) as u32 <= limit_bits);
+                if let Some(limit) = limit_bits {
+                    keys.retain(|&key| (key >> 32) as u32 <= limit);
                 }
                 // selecting the k smallest, then sorting those, is linear in the graph; a
                 // sorted insertion per candidate was 3.6-4x slower at 100-500 nodes

@@ -88,15 +88,19 @@ pub fn neighbourhood_sizes(samples: &[Sample], edges: gnn::Edges) -> Option<Neig
         let graph = edges.neighbours(&centroids, &[0, s.nodes])?;
         sizes.extend((0..s.nodes).map(|i| graph.of(i).len() - 1));
     }
+    if sizes.is_empty() {
+        return None;
+    }
     sizes.sort_unstable();
-    let q = |p: f64| cpml_stats::quantile(&sizes, p);
+    let share = |count: usize| count as f64 / sizes.len() as f64;
+    let q = |p: f64| cpml_stats::quantile(&sizes, p).unwrap_or(0);
     Some(NeighbourhoodSizes {
-        mean: sizes.iter().sum::<usize>() as f64 / sizes.len().max(1) as f64,
-        p50: q(0.5)?,
-        p99: q(0.99)?,
-        at_cap: sizes.iter().filter(|&&n| n == cap).count() as f64 / sizes.len() as f64,
+        mean: share(sizes.iter().sum()),
+        p50: q(0.5),
+        p99: q(0.99),
+        at_cap: share(sizes.iter().filter(|&&n| n == cap).count()),
         cap,
-        alone: sizes.iter().take_while(|&&n| n == 0).count() as f64 / sizes.len() as f64,
+        alone: share(sizes.iter().take_while(|&&n| n == 0).count()),
     })
 }
 
