@@ -98,6 +98,7 @@ pub(crate) fn stats_message(
         ("overload", intake.overload_total()),
         ("alive_ignored", intake.alive_ignored.load(Ordering::Relaxed)),
         ("occupancy_frames", occupancy.published),
+        ("occupancy_empty", occupancy.empty),
         ("inference_failures", occupancy.failures),
         ("inference_dropped", occupancy.dropped),
         ("online_tp", occupancy.online.tp),

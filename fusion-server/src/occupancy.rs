@@ -187,9 +187,14 @@ impl OccupancyModel {
         &self.name
     }
 
-    /// The probability of each current-frame node of `cycle`'s graph.
+    /// The probability of each current-frame node of `cycle`'s graph. A current frame without
+    /// nodes (every point filtered out, as when a lone robot's points all lie beyond the arena
+    /// box) gets none without running the model: an empty frame is an answer, not a failure.
     pub fn probabilities(&self, cycle: &Cycle) -> Result<Vec<f32>, gnn::GnnError> {
         let g = &cycle.graph;
+        if g.current_nodes == 0 {
+            return Ok(Vec::new());
+        }
         let x = Tensor::from_slice(&g.x, (g.nodes(), g.num_features), &Device::Cpu)
             .map_err(|e| gnn::GnnError::Tensor(e.to_string()))?;
         let logits = self.model.forward(&x, Pass::Eval)?;

@@ -394,7 +394,13 @@ impl Server {
         report.overload = intake.overload_total();
         report.counters.rejected = intake.rejected(&report.counters.rejected);
         report.clock_failures = clock_failures.load(Ordering::Relaxed);
-        tracing::info!(cycles = report.counters.cycles, published = report.published, "fusion server stopped");
+        tracing::info!(
+            cycles = report.counters.cycles,
+            published = report.published,
+            occupancy = report.occupancy_published,
+            inference_failures = report.inference_failures,
+            "fusion server stopped"
+        );
         Ok(report)
     }
 }

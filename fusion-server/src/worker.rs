@@ -27,6 +27,8 @@ pub(crate) const INFERENCE_QUEUE: usize = 32;
 #[derive(Debug, Clone, Copy, Default)]
 pub(crate) struct OccupancyCounts {
     pub(crate) published: u64,
+    /// Published frames without a voxel (nothing seen, or nothing in this server's regions).
+    pub(crate) empty: u64,
     pub(crate) failures: u64,
     pub(crate) dropped: u64,
     pub(crate) online: Confusion,
@@ -86,7 +88,10 @@ pub(crate) async fn occupancy_worker(
         let published = unix_now_ns();
         {
             let mut latency = lock(&cx.latency);
-            record(&mut latency, "inference", published, inference_ns);
+            // an empty frame ran no model: its microseconds would flatter the model's figures
+            if !probabilities.is_empty() {
+                record(&mut latency, "inference", published, inference_ns);
+            }
             if let Some(newest) = cycle.sources.iter().map(|s| s.server_timestamp_ns).max() {
                 record(&mut latency, "end_to_end", published, published - newest);
             }
@@ -95,7 +100,10 @@ pub(crate) async fn occupancy_worker(
             let mut counts = lock(&cx.counts);
             score(&mut counts.online, &cycle, &probabilities, cx.model.threshold());
             match sent {
-                Ok(()) => counts.published += 1,
+                Ok(()) => {
+                    counts.published += 1;
+                    counts.empty += u64::from(frame.voxels.is_empty());
+                }
                 Err(e) => tracing::warn!("publishing an occupancy frame failed: {e}"),
             }
         }

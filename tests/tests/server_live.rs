@@ -2,7 +2,7 @@
 //! clocks are estimated, latency stays low, the shipped model's occupancy frames go out, and
 //! the stats queryable tells it all; the frames come back to the agents (downlink) and the
 //! occupancy map answers every kind of query, and refuses malformed ones with a clear message
-//! while it keeps serving.
+//! while it keeps serving; a cycle with no voxels still gets its (empty) occupancy frame.
 
 use std::time::Duration;
 
@@ -121,6 +121,63 @@ async fn agents_to_server_fuse_pair_and_report() {
     assert!(online.f1() > 0.7, "online F1 {}", online.f1());
     assert!(stats.counters["online_tp"] + stats.counters["online_fn"] > 0);
     println!("inference p50 {} µs", lat("inference").p50_ns / 1000);
+}
+
+/// A cycle whose points the filters all remove (a lone robot facing open floor, say) has a
+/// graph without nodes. It still gets its occupancy frame, empty, and the model is not asked:
+/// an empty frame is an answer ("nothing seen"), not a failure, and the robots go on
+/// receiving one frame per cycle.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_cycle_with_no_voxels_gets_an_empty_occupancy_frame() {
+    use fusion_core::filters::Filter;
+    let mut spec = SystemSpec {
+        agents: [1, 2].map(|id| AgentConfig { id, duration_s: Some(3.0), ..Default::default() }).to_vec(),
+        ..Default::default()
+    };
+    // nothing the radars see lies 10–11 m above the floor
+    spec.server.filters = vec![Filter::Height { min_m: 10.0, max_m: 11.0 }];
+    let mut system = System::start(spec).await.expect("the system starts");
+    let keys = system.keys().clone();
+    let hub = system.join().await.expect("a client joins");
+    let summaries = hub.declare_subscriber(keys.server_graph()).await.unwrap();
+    let occupancy = hub.declare_subscriber(keys.occupancy_frame()).await.unwrap();
+    let agents = system.wait_agents().await.expect("the agents run").to_vec();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let stats = fusion_server::client::query_stats(&hub, &keys, Duration::from_secs(2)).await.expect("stats reply");
+    let report = system.stop().await.expect("the system stops cleanly").server;
+
+    let graphs: Vec<v1::GraphSummary> = received(&summaries);
+    let frames: Vec<v1::OccupancyFrame> = received(&occupancy);
+    println!(
+        "{} cycles, {} occupancy frames published, {} received, failures {}, dropped {}",
+        report.counters.cycles,
+        report.occupancy_published,
+        frames.len(),
+        report.inference_failures,
+        report.inference_dropped
+    );
+    assert!(graphs.len() > 50 && graphs.iter().all(|g| g.nodes == 0), "{} summaries", graphs.len());
+    assert_eq!(report.inference_failures, 0, "an empty graph is not a model failure");
+    assert_eq!(report.occupancy_published + report.inference_dropped, report.counters.cycles);
+    let counter = |name: &str| stats.counters[name];
+    assert!(counter("occupancy_frames") > 50 && counter("occupancy_empty") == counter("occupancy_frames"));
+    assert!(stats.rejected.is_empty(), "{:?}", stats.rejected);
+    assert!(frames.len() as u64 + 5 >= report.occupancy_published && frames.len() > 50, "{} frames", frames.len());
+    for f in &frames {
+        assert!(f.voxels.is_empty() && !f.sources.is_empty() && f.latency.is_some(), "{f:?}");
+    }
+    for a in &agents {
+        assert!(a.downlink.frames > 50 && a.downlink.rejected == 0, "robot {}: {:?}", a.robot_id, a.downlink);
+    }
+}
+
+/// Every message `sub` has received so far, decoded.
+fn received<M: Message + Default>(
+    sub: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+) -> Vec<M> {
+    std::iter::from_fn(|| sub.try_recv().ok().flatten())
+        .map(|s| M::decode(&*s.payload().to_bytes()).expect("a message of the key's type"))
+        .collect()
 }
 
 /// Every kind of map query against the live map, and malformed ones.
