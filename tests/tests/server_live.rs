@@ -9,8 +9,9 @@ use std::time::Duration;
 use cpml_endpoint::unix_now_ns;
 use cpml_proto::keys::Keys;
 use cpml_proto::v1;
-use cpml_system::{System, SystemSpec};
+use cpml_system::{RunningSystem, System, SystemSpec};
 use prost::Message;
+use robot_agent::agent::AgentReport;
 use robot_agent::config::AgentConfig;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -23,13 +24,7 @@ async fn agents_to_server_fuse_pair_and_report() {
     };
     let spec =
         SystemSpec { agents: vec![agent(1, 300_000_000, 50.0), agent(2, -300_000_000, -50.0)], ..Default::default() };
-    let mut system = System::start(spec).await.expect("the system starts");
-    let keys = system.keys().clone();
-    // a client of its own, so what it sees crossed Zenoh from the server's session
-    let hub = system.join().await.expect("a client joins");
-    let summaries = hub.declare_subscriber(keys.server_graph()).await.unwrap();
-    let occupancy = hub.declare_subscriber(keys.occupancy_frame()).await.unwrap();
-    let agents = system.wait_agents().await.expect("the agents run").to_vec();
+    let Watched { system, keys, hub, summaries, occupancy, agents } = run_watched(spec).await;
     let (a, b) = (&agents[0], &agents[1]);
     let sent = a.radar_frames + b.radar_frames;
     tokio::time::sleep(Duration::from_millis(300)).await;
@@ -136,12 +131,7 @@ async fn a_cycle_with_no_voxels_gets_an_empty_occupancy_frame() {
     };
     // nothing the radars see lies 10–11 m above the floor
     spec.server.filters = vec![Filter::Height { min_m: 10.0, max_m: 11.0 }];
-    let mut system = System::start(spec).await.expect("the system starts");
-    let keys = system.keys().clone();
-    let hub = system.join().await.expect("a client joins");
-    let summaries = hub.declare_subscriber(keys.server_graph()).await.unwrap();
-    let occupancy = hub.declare_subscriber(keys.occupancy_frame()).await.unwrap();
-    let agents = system.wait_agents().await.expect("the agents run").to_vec();
+    let Watched { system, keys, hub, summaries, occupancy, agents } = run_watched(spec).await;
     tokio::time::sleep(Duration::from_millis(300)).await;
     let stats = fusion_server::client::query_stats(&hub, &keys, Duration::from_secs(2)).await.expect("stats reply");
     let report = system.stop().await.expect("the system stops cleanly").server;
@@ -171,10 +161,31 @@ async fn a_cycle_with_no_voxels_gets_an_empty_occupancy_frame() {
     }
 }
 
+type Subscriber = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
+
+/// A system whose agents have run to their end, and a client of its own (so what it saw
+/// crossed Zenoh from the server's session) subscribed to cycle summaries and occupancy frames.
+struct Watched {
+    system: RunningSystem,
+    keys: Keys,
+    hub: zenoh::Session,
+    summaries: Subscriber,
+    occupancy: Subscriber,
+    agents: Vec<AgentReport>,
+}
+
+async fn run_watched(spec: SystemSpec) -> Watched {
+    let mut system = System::start(spec).await.expect("the system starts");
+    let keys = system.keys().clone();
+    let hub = system.join().await.expect("a client joins");
+    let summaries = hub.declare_subscriber(keys.server_graph()).await.unwrap();
+    let occupancy = hub.declare_subscriber(keys.occupancy_frame()).await.unwrap();
+    let agents = system.wait_agents().await.expect("the agents run").to_vec();
+    Watched { system, keys, hub, summaries, occupancy, agents }
+}
+
 /// Every message `sub` has received so far, decoded.
-fn received<M: Message + Default>(
-    sub: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
-) -> Vec<M> {
+fn received<M: Message + Default>(sub: &Subscriber) -> Vec<M> {
     std::iter::from_fn(|| sub.try_recv().ok().flatten())
         .map(|s| M::decode(&*s.payload().to_bytes()).expect("a message of the key's type"))
         .collect()
