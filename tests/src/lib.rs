@@ -29,6 +29,16 @@ pub async fn open_joined(args: &EndpointArgs, hub: &zenoh::Session) -> zenoh::Se
     s
 }
 
+/// A subscriber that queues what it receives.
+pub type Subscriber = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
+
+/// Every message `sub` has queued so far, decoded; panics on one that is not an `M`.
+pub fn received_messages<M: prost::Message + Default>(sub: &Subscriber) -> Vec<M> {
+    std::iter::from_fn(|| sub.try_recv().ok().flatten())
+        .map(|s| M::decode(&*s.payload().to_bytes()).expect("a message of the key's type"))
+        .collect()
+}
+
 /// Opens a Zenoh session from endpoint args.
 pub async fn open(args: &EndpointArgs) -> zenoh::Session {
     let config = args.to_zenoh_config().expect("valid endpoint config");

@@ -8,16 +8,14 @@ use cpml_endpoint::{unix_now_ns, Shutdown};
 use cpml_proto::keys::Keys;
 use cpml_proto::v1;
 use cpml_system::{System, SystemSpec};
-use prost::Message;
+use cpml_tests::{received_messages, Subscriber};
 use robot_agent::config::AgentConfig;
 
 /// Every cycle summary the hub received, with its publication time (the server's clock, the
 /// same as this process's).
-fn collect(
-    sub: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
-) -> Vec<(i64, v1::GraphSummary)> {
-    std::iter::from_fn(|| sub.try_recv().ok().flatten())
-        .filter_map(|s| v1::GraphSummary::decode(&*s.payload().to_bytes()).ok())
+fn collect(sub: &Subscriber) -> Vec<(i64, v1::GraphSummary)> {
+    received_messages::<v1::GraphSummary>(sub)
+        .into_iter()
         .map(|g| (g.header.as_ref().map_or(0, |h| h.source_timestamp_ns), g))
         .collect()
 }

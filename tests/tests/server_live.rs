@@ -10,7 +10,7 @@ use cpml_endpoint::unix_now_ns;
 use cpml_proto::keys::Keys;
 use cpml_proto::v1;
 use cpml_system::{RunningSystem, System, SystemSpec};
-use prost::Message;
+use cpml_tests::{received_messages, Subscriber};
 use robot_agent::agent::AgentReport;
 use robot_agent::config::AgentConfig;
 
@@ -83,18 +83,16 @@ async fn agents_to_server_fuse_pair_and_report() {
     // the latency goals are the benchmarks' and the demo's: on a shared 2-core CI machine
     // only a generous sanity bound holds (a loopback hop is ~0.1 ms; 100 ms is a broken path)
     assert!(a2s.p50_ns < 100_000_000, "agent → server p50 {} µs", a2s.p50_ns / 1000);
-    let mut n = 0;
-    while let Ok(Some(s)) = summaries.try_recv() {
-        let g = v1::GraphSummary::decode(&*s.payload().to_bytes()).unwrap();
+    let graphs: Vec<v1::GraphSummary> = received_messages(&summaries);
+    for g in &graphs {
         assert!(g.features == 16 && u64::from(g.nodes) * u64::from(g.nodes.saturating_sub(1)) == g.edges);
-        n += 1;
     }
+    let n = graphs.len();
     assert!(n as u64 >= report.published.saturating_sub(5) && n > 100, "{n} summaries received");
 
     // occupancy: one frame per cycle, every current-frame voxel with a probability
-    let mut frames = 0;
-    while let Ok(Some(s)) = occupancy.try_recv() {
-        let f = v1::OccupancyFrame::decode(&*s.payload().to_bytes()).unwrap();
+    let frames: Vec<v1::OccupancyFrame> = received_messages(&occupancy);
+    for f in &frames {
         assert!(f.model.contains("shipped") && f.decision_threshold > 0.0 && f.decision_threshold < 1.0);
         assert!((f.voxel_size_m - 0.1).abs() < 1e-6);
         assert!(!f.voxels.is_empty());
@@ -103,10 +101,10 @@ async fn agents_to_server_fuse_pair_and_report() {
             assert!(!v.robot_ids.is_empty() && v.robot_ids.iter().all(|r| *r == 1 || *r == 2), "{:?}", v.robot_ids);
             assert!(v.class_id <= 4);
         }
-        let l = f.latency.unwrap();
+        let l = f.latency.as_ref().unwrap();
         assert!(l.inference_ns > 0 && l.published_ns >= l.received_ns && l.received_ns > 0);
-        frames += 1;
     }
+    let frames = frames.len();
     assert!(frames as u64 >= report.occupancy_published.saturating_sub(5) && frames > 100, "{frames} occupancy frames");
     assert_eq!(report.inference_failures, 0);
     assert!(report.inference_dropped <= 5, "{} cycles dropped by the model", report.inference_dropped);
@@ -118,8 +116,8 @@ async fn agents_to_server_fuse_pair_and_report() {
     println!("inference p50 {} µs", lat("inference").p50_ns / 1000);
 }
 
-/// A cycle whose points the filters all remove (a lone robot facing open floor, say) has a
-/// graph without nodes. It still gets its occupancy frame, empty, and the model is not asked:
+/// A cycle whose points the filters all remove (a lone robot that sees only what lies beyond
+/// the arena box, say) has a graph without nodes. It still gets its occupancy frame, empty, and the model is not asked:
 /// an empty frame is an answer ("nothing seen"), not a failure, and the robots go on
 /// receiving one frame per cycle.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -136,8 +134,8 @@ async fn a_cycle_with_no_voxels_gets_an_empty_occupancy_frame() {
     let stats = fusion_server::client::query_stats(&hub, &keys, Duration::from_secs(2)).await.expect("stats reply");
     let report = system.stop().await.expect("the system stops cleanly").server;
 
-    let graphs: Vec<v1::GraphSummary> = received(&summaries);
-    let frames: Vec<v1::OccupancyFrame> = received(&occupancy);
+    let graphs: Vec<v1::GraphSummary> = received_messages(&summaries);
+    let frames: Vec<v1::OccupancyFrame> = received_messages(&occupancy);
     println!(
         "{} cycles, {} occupancy frames published, {} received, failures {}, dropped {}",
         report.counters.cycles,
@@ -161,8 +159,6 @@ async fn a_cycle_with_no_voxels_gets_an_empty_occupancy_frame() {
     }
 }
 
-type Subscriber = zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>;
-
 /// A system whose agents have run to their end, and a client of its own (so what it saw
 /// crossed Zenoh from the server's session) subscribed to cycle summaries and occupancy frames.
 struct Watched {
@@ -182,13 +178,6 @@ async fn run_watched(spec: SystemSpec) -> Watched {
     let occupancy = hub.declare_subscriber(keys.occupancy_frame()).await.unwrap();
     let agents = system.wait_agents().await.expect("the agents run").to_vec();
     Watched { system, keys, hub, summaries, occupancy, agents }
-}
-
-/// Every message `sub` has received so far, decoded.
-fn received<M: Message + Default>(sub: &Subscriber) -> Vec<M> {
-    std::iter::from_fn(|| sub.try_recv().ok().flatten())
-        .map(|s| M::decode(&*s.payload().to_bytes()).expect("a message of the key's type"))
-        .collect()
 }
 
 /// Every kind of map query against the live map, and malformed ones.
